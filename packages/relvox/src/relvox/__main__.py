@@ -1,0 +1,7 @@
+"""``python -m relvox``."""
+
+import sys
+
+from relvox.cli import main
+
+sys.exit(main())

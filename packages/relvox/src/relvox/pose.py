@@ -1,0 +1,124 @@
+"""Rigid poses: a position (m) and a rotation matrix.
+
+A :class:`Pose` maps points from the body frame into the parent frame: ``p_parent = R @ p_body + t``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from relvox._checks import finite_array
+
+_ORTHONORMAL_TOLERANCE = 1e-6
+
+
+def rotation_about_z(yaw: float) -> np.ndarray:
+    """Return the (3, 3) rotation by ``yaw`` (rad) about the z axis."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rotation_from_euler(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """Return the (3, 3) rotation R = Rz(yaw) @ Ry(pitch) @ Rx(roll) (rad, extrinsic x-y-z)."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    return rotation_about_z(yaw) @ ry @ rx
+
+
+def rotation_from_quaternion(quaternion_xyzw: object) -> np.ndarray:
+    """Return the (3, 3) rotation of a unit quaternion given as (x, y, z, w); it is normalised first."""
+    q = finite_array("quaternion", quaternion_xyzw, (4,))
+    norm = float(np.linalg.norm(q))
+    if norm < 1e-12:
+        raise ValueError("quaternion must not be zero")
+    x, y, z, w = q / norm
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def yaw_of(rotation: np.ndarray) -> float:
+    """Return the heading (rad) of a rotation: the angle of its x axis projected on the xy plane.
+
+    Where the x axis is (nearly) vertical the heading of the y axis, less pi/2, is used instead.
+    """
+    x_axis, y_axis = rotation[:, 0], rotation[:, 1]
+    if math.hypot(x_axis[0], x_axis[1]) > 1e-6:
+        return math.atan2(x_axis[1], x_axis[0])
+    return math.atan2(y_axis[1], y_axis[0]) - math.pi / 2
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A rigid transform from a body frame into its parent frame.
+
+    Attributes:
+        position: (3,) translation of the body origin in the parent frame [m].
+        rotation: (3, 3) rotation matrix whose columns are the body axes in the parent frame.
+    """
+
+    position: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+
+    def __post_init__(self) -> None:
+        position = finite_array("pose.position", self.position, (3,))
+        rotation = finite_array("pose.rotation", self.rotation, (3, 3))
+        if not np.allclose(rotation.T @ rotation, np.eye(3), atol=_ORTHONORMAL_TOLERANCE):
+            raise ValueError("pose.rotation must be orthonormal (R^T R = I)")
+        if np.linalg.det(rotation) < 0.0:
+            raise ValueError("pose.rotation must be a proper rotation (det = +1), got a reflection")
+        position.setflags(write=False)
+        rotation.setflags(write=False)
+        object.__setattr__(self, "position", position)
+        object.__setattr__(self, "rotation", rotation)
+
+    @classmethod
+    def identity(cls) -> Pose:
+        """The pose that leaves points where they are."""
+        return cls()
+
+    @classmethod
+    def from_xyz_yaw(cls, position: object, yaw: float = 0.0) -> Pose:
+        """An upright pose at ``position`` (m) turned by ``yaw`` (rad) about z."""
+        return cls(np.asarray(position, dtype=np.float64), rotation_about_z(float(yaw)))
+
+    @classmethod
+    def from_euler(cls, position: object, *, roll: float = 0.0, pitch: float = 0.0, yaw: float = 0.0) -> Pose:
+        """A pose at ``position`` (m) with rotation Rz(yaw) Ry(pitch) Rx(roll) (rad)."""
+        return cls(np.asarray(position, dtype=np.float64), rotation_from_euler(roll, pitch, yaw))
+
+    @classmethod
+    def from_quaternion(cls, position: object, quaternion_xyzw: object) -> Pose:
+        """A pose at ``position`` (m) with the rotation of the quaternion (x, y, z, w)."""
+        return cls(np.asarray(position, dtype=np.float64), rotation_from_quaternion(quaternion_xyzw))
+
+    @property
+    def yaw(self) -> float:
+        """Heading of the body's x axis about the parent z axis [rad] (see :func:`yaw_of`)."""
+        return yaw_of(self.rotation)
+
+    def inverse(self) -> Pose:
+        """The transform from the parent frame back into the body frame."""
+        rotation_t = self.rotation.T
+        return Pose(-(rotation_t @ self.position), rotation_t)
+
+    def compose(self, other: Pose) -> Pose:
+        """``self * other``: first ``other``, then ``self`` (``other`` is expressed in this pose's body frame)."""
+        return Pose(self.rotation @ other.position + self.position, self.rotation @ other.rotation)
+
+    def transform_points(self, points: np.ndarray) -> np.ndarray:
+        """Map (..., 3) points from the body frame into the parent frame [m]."""
+        return np.asarray(points, dtype=np.float64) @ self.rotation.T + self.position
+
+    def heading_frame(self) -> Pose:
+        """The upright frame at this pose's position that keeps only its yaw: tilt is left in the body."""
+        return Pose.from_xyz_yaw(self.position, self.yaw)

@@ -1,0 +1,239 @@
+"""Object-centric voxelization on the CPU (numpy, vectorised over the object's bounding window).
+
+A voxel is occupied when its centre lies inside the solid (``samples=1``), or, with supersampling, when
+at least ``fill_threshold`` of its ``samples**3`` sub-points do. Only the voxels under the object's
+bounding box are evaluated, which keeps a 100^3 pair at a few milliseconds on one core.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Literal
+
+import numpy as np
+
+from relvox._checks import positive_int, probability
+from relvox.features import mask_index_bounds
+from relvox.grid import Grid
+from relvox.pose import Pose
+from relvox.scene import SceneObject, transformed_bounds
+
+#: What to do with an object that extends past the grid: keep the part inside, or raise.
+Outside = Literal["clip", "error"]
+#: Channels of a pair grid, in order.
+PAIR_CHANNELS: tuple[str, ...] = ("both", "anchor", "referrant")
+#: Most objects a scene grid's uint8 id channel can hold (0 is empty space).
+MAX_SCENE_OBJECTS = 255
+
+
+def pose_in_grid(obj: SceneObject, grid: Grid) -> Pose:
+    """The object's body frame expressed in the grid frame."""
+    return grid.frame.inverse().compose(obj.pose)
+
+
+def index_window(
+    local_bounds: np.ndarray, pose: Pose, grid: Grid, *, outside: Outside, name: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel index range ``[lo, hi)`` (two (3,) int arrays) of the voxels that the posed box can touch.
+
+    Raises ``ValueError`` when the box leaves the grid and ``outside="error"``, or when it lies wholly
+    outside the grid.
+    """
+    if outside not in ("clip", "error"):
+        raise ValueError(f"outside must be 'clip' or 'error', got {outside!r}")
+    bounds = transformed_bounds(local_bounds, pose)
+    if outside == "error" and (np.any(bounds[0] < grid.lower) or np.any(bounds[1] > grid.upper)):
+        raise ValueError(
+            f"{name} extends outside the grid: its bounds {np.round(bounds, 4).tolist()} m are not within "
+            f"{np.round(grid.lower, 4).tolist()}..{np.round(grid.upper, 4).tolist()} m (pass outside='clip' to crop it)"
+        )
+    lo = np.floor((bounds[0] - grid.lower) / grid.voxel_size).astype(np.int64)
+    hi = np.floor((bounds[1] - grid.lower) / grid.voxel_size).astype(np.int64) + 1
+    dims = np.array(grid.shape)
+    lo, hi = np.clip(lo, 0, dims), np.clip(hi, 0, dims)
+    if np.any(hi <= lo):
+        raise ValueError(f"{name} lies entirely outside the grid (bounds {np.round(bounds, 4).tolist()} m)")
+    return lo, hi
+
+
+def body_coordinates(dx: Any, dy: Any, dz: Any, rotation: Sequence[Sequence[Any]]) -> tuple[Any, Any, Any]:
+    """Body-frame coordinates R^T (p - t) from per-axis offsets ``p - t`` that broadcast against each other.
+
+    ``rotation[a][i]`` holds entry (a, i) of R as a scalar or a broadcastable array. The products are
+    written out (no matmul) so that numpy and torch round identically: the CPU and batched paths give
+    the same grids bit for bit.
+    """
+    return tuple(dx * rotation[0][i] + dy * rotation[1][i] + dz * rotation[2][i] for i in range(3))
+
+
+def _window_occupancy(
+    obj: SceneObject, pose: Pose, grid: Grid, lo: np.ndarray, hi: np.ndarray, samples: int, fill_threshold: float
+) -> np.ndarray:
+    """Boolean occupancy of the voxels ``lo..hi`` (shape hi - lo)."""
+    rotation = pose.rotation.tolist()
+    offsets = ((np.arange(samples) + 0.5) / samples - 0.5) * grid.voxel_size
+    centres = [grid.axis_centers(a, int(lo[a]), int(hi[a])) - pose.position[a] for a in range(3)]
+    count = np.zeros(tuple(hi - lo), dtype=np.int32)
+    for ox in offsets:
+        dx = (centres[0] + ox)[:, None, None]
+        for oy in offsets:
+            dy = (centres[1] + oy)[None, :, None]
+            for oz in offsets:
+                dz = (centres[2] + oz)[None, None, :]
+                count += obj.shape.contains_xyz(*body_coordinates(dx, dy, dz, rotation))
+    return count >= fill_threshold * samples**3
+
+
+def voxelize(
+    obj: SceneObject,
+    grid: Grid,
+    *,
+    outside: Outside = "clip",
+    samples: int = 1,
+    fill_threshold: float = 0.5,
+    name: str = "object",
+) -> np.ndarray:
+    """Boolean (L, W, H) occupancy of ``obj`` on ``grid``.
+
+    Args:
+        obj: the object, posed in the world frame.
+        grid: the grid (its ``frame`` places it in the world).
+        outside: "clip" keeps the part inside the grid; "error" raises if any part is outside.
+        samples: sub-points per axis and voxel (1 = centre sampling).
+        fill_threshold: fraction of sub-points that must be inside for the voxel to count (0, 1].
+        name: how error messages call the object.
+
+    Raises:
+        ValueError: the object is outside the grid (see ``outside``) or occupies no voxel at all.
+    """
+    samples = positive_int("samples", samples)
+    if probability("fill_threshold", fill_threshold) == 0.0:
+        raise ValueError("fill_threshold must be in (0, 1], got 0")
+    pose = pose_in_grid(obj, grid)
+    lo, hi = index_window(obj.shape.local_bounds(), pose, grid, outside=outside, name=name)
+    block = _window_occupancy(obj, pose, grid, lo, hi, samples, fill_threshold)
+    if not block.any():
+        raise ValueError(
+            f"{name} occupies no voxel of the {grid.voxel_size} m grid (it is thinner than a voxel there); "
+            "use a finer grid, or samples > 1 with a lower fill_threshold"
+        )
+    out = np.zeros(grid.shape, dtype=bool)
+    out[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]] = block
+    return out
+
+
+def pair_frame(anchor: SceneObject) -> Pose:
+    """The anchor-centred frame of a pair: at the anchor's origin, upright, turned by the anchor's yaw."""
+    return anchor.pose.heading_frame()
+
+
+def pair_grid(
+    anchor: SceneObject,
+    referrant: SceneObject,
+    *,
+    grid: Grid | None = None,
+    outside: Outside = "clip",
+    samples: int = 1,
+    fill_threshold: float = 0.5,
+) -> np.ndarray:
+    """The relation input: a boolean (3, L, W, H) grid in the anchor-centred frame.
+
+    Channels follow :data:`PAIR_CHANNELS`: both masks, the anchor's, the referrant's. The anchor's origin
+    is at (0, 0, 0) of the grid frame and its yaw is removed, as in the paper's appendix.
+
+    Args:
+        grid: layout in the anchor frame (its ``frame`` is replaced); default the paper's 100^3 at 1 cm.
+        outside, samples, fill_threshold: see :func:`voxelize`.
+    """
+    layout = grid if grid is not None else Grid.centered()
+    placed = layout.with_frame(pair_frame(anchor))
+    options = {"outside": outside, "samples": samples, "fill_threshold": fill_threshold}
+    anchor_mask = voxelize(anchor, placed, name="anchor", **options)
+    referrant_mask = voxelize(referrant, placed, name="referrant", **options)
+    return np.stack([anchor_mask | referrant_mask, anchor_mask, referrant_mask])
+
+
+def scene_channels(
+    masks: np.ndarray,
+    *,
+    labels: Sequence[str | None] = (),
+    ids: bool = False,
+    label_names: Sequence[str] = (),
+) -> np.ndarray:
+    """Stack per-object masks into the baselines' scene input, a uint8 (C, L, W, H) array.
+
+    Channel 0 is occupancy (any object); with ``ids`` channel 1 holds 1-based object ids (0 = empty;
+    where masks overlap, the later object's id wins); then one mask channel per name in ``label_names``
+    for the objects whose label matches (e.g. knife / food / distractor, or the block to remove).
+
+    Args:
+        masks: boolean (N, L, W, H) object masks, ground truth or from the sensor.
+        labels: N labels (None for unlabelled objects); needed only with ``label_names``.
+    """
+    masks = np.asarray(masks)
+    if masks.ndim != 4 or masks.dtype != bool:
+        raise ValueError(f"masks must be a boolean (N, L, W, H) array, got {masks.dtype} {masks.shape}")
+    if len(masks) == 0:
+        raise ValueError("masks must hold at least one object")
+    if len(masks) > MAX_SCENE_OBJECTS:
+        raise ValueError(f"a scene grid holds at most {MAX_SCENE_OBJECTS} objects, got {len(masks)}")
+    if label_names and len(labels) != len(masks):
+        raise ValueError(f"labels must have one entry per mask ({len(masks)}), got {len(labels)}")
+    channels = [masks.any(axis=0).astype(np.uint8)]
+    if ids:
+        id_channel = np.zeros(masks.shape[1:], dtype=np.uint8)
+        for index, mask in enumerate(masks):
+            id_channel[mask] = index + 1
+        channels.append(id_channel)
+    for label_name in label_names:
+        selected = [mask for mask, label in zip(masks, labels, strict=True) if label == label_name]
+        channel = np.any(selected, axis=0) if selected else np.zeros(masks.shape[1:], dtype=bool)
+        channels.append(channel.astype(np.uint8))
+    return np.stack(channels)
+
+
+def scene_grid(
+    objects: Sequence[SceneObject],
+    grid: Grid,
+    *,
+    ids: bool = False,
+    label_names: Sequence[str] = (),
+    outside: Outside = "clip",
+) -> np.ndarray:
+    """Ground-truth scene input for the baselines: :func:`scene_channels` of each object's :func:`voxelize`."""
+    masks = np.stack([voxelize(obj, grid, outside=outside, name=f"object {i}") for i, obj in enumerate(objects)])
+    return scene_channels(masks, labels=[obj.label for obj in objects], ids=ids, label_names=label_names)
+
+
+def pair_grid_from_masks(
+    anchor_mask: np.ndarray,
+    referrant_mask: np.ndarray,
+    scene: Grid,
+    *,
+    grid: Grid | None = None,
+) -> np.ndarray:
+    """Relation input for objects known only as voxel masks (e.g. from the sensor), (3, L, W, H) bool.
+
+    The anchor's centre is taken as the middle of its voxel bounds and snapped to the scene's voxel
+    corners, so that the pair grid samples the scene exactly (nearest voxel, no blur). Voxels carry no
+    yaw, so the pair grid keeps the scene grid's axes.
+    """
+    for name, mask in (("anchor_mask", anchor_mask), ("referrant_mask", referrant_mask)):
+        scene.check_array(name, mask, leading=0)
+        if not mask.any():
+            raise ValueError(f"{name} is empty")
+    layout = grid if grid is not None else Grid.centered()
+    bounds = mask_index_bounds(anchor_mask)
+    centre_index = np.round(0.5 * (bounds[0] + bounds[1] + 1)).astype(np.int64)  # a voxel corner
+    centre = scene.lower + centre_index * scene.voxel_size
+    axes = []
+    for a in range(3):
+        points = centre[a] + layout.axis_centers(a)
+        axes.append(np.floor((points - scene.lower[a]) / scene.voxel_size).astype(np.int64))
+    inside = [(index >= 0) & (index < scene.shape[a]) for a, index in enumerate(axes)]
+    clipped = [np.clip(index, 0, scene.shape[a] - 1) for a, index in enumerate(axes)]
+    valid = inside[0][:, None, None] & inside[1][None, :, None] & inside[2][None, None, :]
+    out = []
+    for mask in (anchor_mask, referrant_mask):
+        out.append(mask[np.ix_(*clipped)] & valid)
+    return np.stack([out[0] | out[1], out[0], out[1]])

@@ -1,0 +1,209 @@
+"""Voxelization: volumes against rigorous bounds, pair-grid invariances, errors, scene channels."""
+
+import math
+
+import numpy as np
+import pytest
+from relvox import (
+    PAIR_CHANNELS,
+    Cuboid,
+    Cylinder,
+    Grid,
+    Knife,
+    MeshShape,
+    Pose,
+    SceneObject,
+    Sphere,
+    pair_grid,
+    pair_grid_from_masks,
+    sample_primitive,
+    scene_channels,
+    scene_grid,
+    voxelize,
+)
+from relvox.pose import rotation_about_z
+
+
+def volume_bounds(shape, delta):
+    """Exact bounds on the centre-sampled voxel volume of a convex solid.
+
+    Every voxel cube whose centre is inside K lies within K dilated by delta = sqrt(3)/2 h, and the union
+    of those cubes covers K eroded by delta (a point of the eroded body is within delta of the centre of
+    the cube holding it, so that centre is in K). Hence V(K - delta) <= N h^3 <= V(K + delta), with the
+    dilated volume from Steiner's formula V + S delta + M delta^2 + 4/3 pi delta^3.
+    """
+    if isinstance(shape, Cuboid):
+        a, b, c = shape.size
+        inner = max(a - 2 * delta, 0) * max(b - 2 * delta, 0) * max(c - 2 * delta, 0)
+        outer = a * b * c + 2 * (a * b + b * c + a * c) * delta + math.pi * (a + b + c) * delta**2
+    elif isinstance(shape, Cylinder):
+        r, h = shape.radius, shape.height
+        inner = math.pi * max(r - delta, 0) ** 2 * max(h - 2 * delta, 0)
+        outer = math.pi * r * r * h + 2 * math.pi * r * (r + h) * delta + (math.pi * h + math.pi**2 * r) * delta**2
+    else:
+        r = shape.radius
+        inner = 4 / 3 * math.pi * max(r - delta, 0) ** 3
+        outer = 4 / 3 * math.pi * r**3 + 4 * math.pi * r * r * delta + 4 * math.pi * r * delta**2
+    return inner, outer + 4 / 3 * math.pi * delta**3
+
+
+def random_pose(rng, *, tilt=True):
+    angles = rng.uniform(-math.pi, math.pi, 3) if tilt else (0.0, 0.0, rng.uniform(-math.pi, math.pi))
+    return Pose.from_euler(rng.uniform(-0.1, 0.1, 3), roll=angles[0], pitch=angles[1], yaw=angles[2])
+
+
+def test_voxel_volume_of_random_primitives_is_within_the_exact_bounds():
+    rng = np.random.default_rng(10)
+    grid = Grid.centered(60, 0.01)
+    relative_errors = []
+    for _ in range(60):
+        shape = sample_primitive(rng)
+        mask = voxelize(SceneObject(shape, random_pose(rng)), grid)
+        volume = mask.sum() * grid.voxel_size**3
+        low, high = volume_bounds(shape, math.sqrt(3) / 2 * grid.voxel_size)
+        assert low <= volume <= high, (shape, volume, low, high)
+        relative_errors.append(volume / shape.volume() - 1)
+    # Centre sampling is unbiased: the errors of a random sample average out far inside the worst case.
+    assert abs(np.mean(relative_errors)) < 0.02
+    assert np.std(relative_errors) < 0.08
+
+
+def test_finer_voxels_converge_to_the_analytic_volume():
+    shape = Sphere(radius=0.073)
+    obj = SceneObject(shape, Pose.from_xyz_yaw((0.0013, -0.0021, 0.0007)))
+    errors = []
+    for size in (0.02, 0.01, 0.005):
+        grid = Grid.centered(round(0.2 / size), size)
+        errors.append(abs(voxelize(obj, grid).sum() * size**3 / shape.volume() - 1))
+    assert errors[2] < errors[0] and errors[2] < 0.01
+
+
+def test_supersampling_keeps_thin_parts_that_centre_sampling_loses():
+    knife = SceneObject(Knife(blade_size=(0.12, 0.003, 0.03)), Pose.from_xyz_yaw((0.0, 0.010, 0.0)))
+    grid = Grid.centered(40, 0.01)
+    centre = voxelize(knife, grid)
+    conservative = voxelize(knife, grid, samples=4, fill_threshold=1 / 64)
+    blade = grid.axis_centers(0) > 0.0
+    assert not centre[blade].any()  # the 3 mm blade falls between voxel centres
+    assert conservative[blade].sum() >= 12 * 3  # 12 cm long, 3 cm tall: at least one voxel per column
+    with pytest.raises(ValueError, match="occupies no voxel"):
+        voxelize(SceneObject(Cuboid((0.003, 0.1, 0.1)), Pose.from_xyz_yaw((0.010, 0, 0))), grid)
+
+
+def test_mesh_shapes_voxelize_like_their_analytic_twins():
+    rng = np.random.default_rng(11)
+    grid = Grid.centered(30, 0.01)
+    for _ in range(3):
+        pose = random_pose(rng)
+        box = Cuboid(tuple(rng.uniform(0.05, 0.15, 3)))
+        analytic = voxelize(SceneObject(box, pose), grid)
+        meshed = voxelize(SceneObject(MeshShape.from_trimesh(box.mesh()), pose), grid)
+        assert np.array_equal(analytic, meshed)
+
+
+def test_pair_grid_layout_channels_and_anchor_centring():
+    anchor = SceneObject(Cuboid((0.1, 0.06, 0.08)), Pose.from_xyz_yaw((0.4, -0.2, 0.3), 0.0))
+    referrant = SceneObject(Sphere(0.05), Pose.from_xyz_yaw((0.55, -0.2, 0.3)))
+    grid = pair_grid(anchor, referrant)
+    assert grid.shape == (3, 100, 100, 100) and grid.dtype == bool
+    assert PAIR_CHANNELS == ("both", "anchor", "referrant")
+    assert np.array_equal(grid[0], grid[1] | grid[2])
+    assert not (grid[1] & grid[2]).any()
+    indices = np.argwhere(grid[1])
+    assert np.array_equal(indices.min(axis=0), [45, 47, 46]) and np.array_equal(indices.max(axis=0), [54, 52, 53])
+    # The referrant sits 15 cm along +x of the anchor.
+    assert np.argwhere(grid[2]).mean(axis=0) == pytest.approx([64.5, 49.5, 49.5])
+
+
+def test_pair_grid_removes_the_anchor_yaw():
+    anchor = SceneObject(Cuboid((0.12, 0.05, 0.05)), Pose.from_xyz_yaw((0, 0, 0), 0.0))
+    referrant = SceneObject(Cuboid((0.04, 0.04, 0.04)), Pose.from_xyz_yaw((0.2, 0.0, 0.0), 0.0))
+    small = Grid.centered(50, 0.01)
+    reference = pair_grid(anchor, referrant, grid=small)
+    turned_anchor = SceneObject(anchor.shape, Pose.from_xyz_yaw((0, 0, 0), math.pi / 2))
+    turned_referrant = SceneObject(referrant.shape, Pose.from_xyz_yaw((0.0, 0.2, 0.0), math.pi / 2))
+    assert np.array_equal(pair_grid(turned_anchor, turned_referrant, grid=small), reference)
+
+
+def test_pair_grid_is_invariant_to_moving_and_turning_the_pair_about_the_anchor_z_axis():
+    rng = np.random.default_rng(12)
+    layout = Grid.centered(64, 0.01)
+    for _ in range(12):
+        anchor = SceneObject(sample_primitive(rng), Pose.from_xyz_yaw(rng.uniform(-1, 1, 3), rng.uniform(-3, 3)))
+        offset = rng.uniform(-0.2, 0.2, 3)
+        referrant = SceneObject(
+            sample_primitive(rng),
+            Pose.from_euler(anchor.pose.position + offset, roll=rng.uniform(-0.5, 0.5), yaw=rng.uniform(-3, 3)),
+        )
+        reference = pair_grid(anchor, referrant, grid=layout)
+        turn = Pose(rng.uniform(-2, 2, 3), rotation_about_z(rng.uniform(-math.pi, math.pi)))
+        # Turn about the anchor's own vertical axis, then move: the whole pair as one rigid body.
+        about_anchor = (
+            Pose(anchor.pose.position, np.eye(3))
+            .compose(Pose(np.zeros(3), turn.rotation))
+            .compose(Pose(-anchor.pose.position, np.eye(3)))
+        )
+        motion = Pose(turn.position, np.eye(3)).compose(about_anchor)
+        moved = [SceneObject(o.shape, motion.compose(o.pose)) for o in (anchor, referrant)]
+        again = pair_grid(*moved, grid=layout)
+        # Rounding in the pose arithmetic (~1e-16 m) may flip a voxel whose centre lies on a surface.
+        assert np.count_nonzero(again != reference) <= 2
+        assert np.array_equal(again[0], again[1] | again[2])
+
+
+def test_outside_handling_and_bad_grids():
+    grid = Grid.centered(20, 0.01)  # +-0.1 m
+    partly = SceneObject(Cuboid((0.1, 0.1, 0.1)), Pose.from_xyz_yaw((0.08, 0, 0)))
+    assert voxelize(partly, grid).sum() == 7 * 10 * 10  # x in [0.03, 0.13] clipped at 0.1: 7 layers
+    with pytest.raises(ValueError, match="extends outside the grid"):
+        voxelize(partly, grid, outside="error")
+    far = SceneObject(Cuboid((0.1, 0.1, 0.1)), Pose.from_xyz_yaw((1.0, 0, 0)))
+    with pytest.raises(ValueError, match="referrant lies entirely outside the grid"):
+        pair_grid(SceneObject(Sphere(0.05)), far, grid=grid)
+    with pytest.raises(ValueError, match="outside must be 'clip' or 'error'"):
+        voxelize(partly, grid, outside="wrap")
+    for kwargs, field in (
+        ({"shape": (0, 10, 10), "voxel_size": 0.01, "origin": (0, 0, 0)}, "grid.shape"),
+        ({"shape": (10, 10, 10), "voxel_size": -0.01, "origin": (0, 0, 0)}, "grid.voxel_size"),
+        ({"shape": (10, 10, 10), "voxel_size": 0.01, "origin": (0, np.nan, 0)}, "grid.origin"),
+        ({"shape": (10, 10), "voxel_size": 0.01, "origin": (0, 0, 0)}, "grid.shape"),
+    ):
+        with pytest.raises(ValueError, match=field):
+            Grid(**kwargs)
+    with pytest.raises(ValueError, match="grid.upper must exceed grid.lower"):
+        Grid.from_bounds((0, 0, 0), (1, 0, 1), 0.01)
+    with pytest.raises(ValueError, match="samples"):
+        voxelize(partly, grid, samples=0)
+
+
+def test_scene_channels_ids_and_labels():
+    grid = Grid.from_bounds((-0.3, -0.3, 0.0), (0.3, 0.3, 0.3), 0.01)
+    objects = [
+        SceneObject(Knife(blade_size=(0.12, 0.012, 0.03)), Pose.from_xyz_yaw((-0.1, 0.0, 0.1)), label="knife"),
+        SceneObject(Sphere(0.05), Pose.from_xyz_yaw((0.1, 0.0, 0.05)), label="food"),
+        SceneObject(Cuboid((0.06, 0.06, 0.06)), Pose.from_xyz_yaw((0.0, 0.2, 0.03)), label="distractor"),
+    ]
+    masks = np.stack([voxelize(o, grid) for o in objects])
+    channels = scene_grid(objects, grid, ids=True, label_names=("knife", "food", "distractor"))
+    assert channels.shape == (5, *grid.shape) and channels.dtype == np.uint8
+    assert np.array_equal(channels[0], masks.any(axis=0))
+    for i in range(3):
+        assert np.array_equal(channels[1] == i + 1, masks[i])
+        assert np.array_equal(channels[2 + i].astype(bool), masks[i])
+    assert scene_grid(objects, grid).shape == (1, *grid.shape)
+    with pytest.raises(ValueError, match="at most 255 objects"):
+        scene_channels(np.zeros((256, 2, 2, 2), dtype=bool))
+    with pytest.raises(ValueError, match="labels must have one entry per mask"):
+        scene_channels(masks, labels=["knife"], label_names=("knife",))
+
+
+def test_pair_grid_from_masks_matches_the_object_pair_grid():
+    scene = Grid.from_bounds((-0.5, -0.5, 0.0), (0.5, 0.5, 0.5), 0.01)
+    anchor = SceneObject(Cuboid((0.1, 0.08, 0.06)), Pose.from_xyz_yaw((0.1, 0.2, 0.03)))
+    referrant = SceneObject(Cylinder(0.04, 0.1), Pose.from_xyz_yaw((0.25, 0.13, 0.05)))
+    from_masks = pair_grid_from_masks(voxelize(anchor, scene), voxelize(referrant, scene), scene, grid=Grid.centered(60, 0.01))
+    assert np.array_equal(from_masks, pair_grid(anchor, referrant, grid=Grid.centered(60, 0.01)))
+    with pytest.raises(ValueError, match="anchor_mask is empty"):
+        pair_grid_from_masks(np.zeros(scene.shape, bool), voxelize(referrant, scene), scene)
+    with pytest.raises(ValueError, match="referrant_mask must have shape"):
+        pair_grid_from_masks(voxelize(anchor, scene), np.zeros((3, 3, 3), bool), scene)
