@@ -86,16 +86,26 @@ def main() -> None:
                 return grids
 
             seconds = time_it(run, repeat=3 if device == "cpu" else 10)
+            # Check against the CPU path: float64 must agree bit for bit, float32 nearly.
+            checked = run()[:8].cpu().numpy()
+            wrong = sum(int((checked[i] != pair_grid(*chunk[i], grid=layout)).sum()) for i in range(len(checked)))
             name = "cpu (1 thread)" if device == "cpu" else torch.cuda.get_device_name(0)
             rows.append(
                 (
                     f"pair_grids_batch, torch {str(dtype).split('.')[-1]}",
                     name,
                     f"{args.grid}^3, batch {batch}",
-                    f"{batch / seconds:,.0f} pairs/s",
+                    f"{batch / seconds:,.0f} pairs/s; {wrong} voxels differ from the CPU path in {len(checked)} pairs",
                 )
             )
 
+    try:
+        import trimesh  # noqa: F401
+        import warp  # noqa: F401
+    except ImportError as missing:
+        rows.append(("sensor", "-", "-", f"skipped: {missing.name} is not installed"))
+        print_table(rows, torch.__version__)
+        return
     grid = workspace_grid()
     scenes = [sample_tabletop(np.random.default_rng(100 + i), 6) for i in range(args.scenes)]
     for device in ("cpu", "cuda:0"):
@@ -124,10 +134,13 @@ def main() -> None:
             )
         )
 
-    print(f"\nrelvox benchmark on {platform.node()} ({platform.machine()}, {os.cpu_count()} cores), torch {torch.__version__}")
-    widths = [max(len(row[i]) for row in rows) for i in range(4)]
+    print_table(rows, torch.__version__)
+
+
+def print_table(rows: list[tuple[str, str, str, str]], torch_version: str) -> None:
+    print(f"\nrelvox benchmark on {platform.node()} ({platform.machine()}, {os.cpu_count()} cores), torch {torch_version}")
     header = ("what", "device", "size", "throughput")
-    widths = [max(w, len(h)) for w, h in zip(widths, header, strict=True)]
+    widths = [max(len(h), *(len(row[i]) for row in rows)) for i, h in enumerate(header)]
     print("  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True)))
     for row in rows:
         print("  ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=True)))
