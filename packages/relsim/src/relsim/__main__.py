@@ -1,0 +1,7 @@
+"""``python -m relsim``."""
+
+import sys
+
+from relsim.cli import main
+
+sys.exit(main())

@@ -1,0 +1,205 @@
+"""``relsim`` command line: ``record`` a dataset, ``info`` about one, ``check`` one for damage."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from relsim.config import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig
+
+#: Scenes per batch when --worlds is not given: enough worlds to amortise launches on each device.
+DEFAULT_WORLDS = {"cpu": 512, "cuda": 8192}
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    value = _positive_int(str(int(text) + 1)) - 1 if text.lstrip("-").isdigit() else None
+    if value is None:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+def _fraction(text: str) -> float:
+    value = float(text) if text.replace(".", "", 1).isdigit() else -1.0
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be a number in [0, 1], got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="relsim", description="Pairwise object interactions, simulated in parallel, recorded to MCAP.")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    rec = commands.add_parser("record", help="simulate pair scenes and write them to an MCAP dataset")
+    rec.add_argument("out", type=Path, help="the dataset to write (.mcap)")
+    rec.add_argument("--scenes", type=_positive_int, default=1000, help="number of scenes (default 1000)")
+    rec.add_argument("--seed", type=_non_negative_int, default=0, help="master seed; scene i depends only on (seed, i) (default 0)")
+    rec.add_argument("--device", default="cpu", help="cpu or cuda:N (default cpu)")
+    rec.add_argument("--worlds", type=_positive_int, help="scenes simulated together, one world each (default 512 on cpu, 8192 on cuda)")
+    rec.add_argument("--workers", type=_positive_int, help="CPU worker processes (default one per core)")
+    rec.add_argument("--actions", type=int, choices=(18, 26), default=18, help="directions: 18 (paper) or 26 (+ 3-D diagonals)")
+    rec.add_argument("--no-adaptive", action="store_true", help="only fixed-magnitude actions (default: fixed and adaptive)")
+    rec.add_argument("--placement", choices=("mixed", "near", "uniform"), default="mixed", help="referrant placement (default mixed)")
+    rec.add_argument("--near-fraction", type=_fraction, default=0.7, help="share of near placements in mixed mode (default 0.7)")
+    rec.add_argument("--dt", type=_positive_float, default=0.004, help="time step [s] (default 0.004)")
+    rec.add_argument("--trajectories", action="store_true", help="also record the referrant pose every 25 steps")
+    rec.add_argument("--scenes-from", type=Path, help="simulate the scene specs of this JSON-lines file instead of sampling")
+    state = rec.add_mutually_exclusive_group()
+    state.add_argument("--resume", action="store_true", help="continue an interrupted recording of the same settings")
+    state.add_argument("--force", action="store_true", help="overwrite an existing file")
+    rec.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    info = commands.add_parser("info", help="schema version, counts, config and effect statistics of a dataset")
+    info.add_argument("file", type=Path)
+    check = commands.add_parser("check", help="verify every record; say exactly what is damaged or missing")
+    check.add_argument("file", type=Path)
+    return parser
+
+
+def _check_device(device: str) -> str:
+    if device == "cpu":
+        return "cpu"
+    if not device.startswith("cuda"):
+        raise ValueError(f"--device must be cpu or cuda:N, got {device!r}")
+    from relsim.physics import _warp_and_newton
+
+    wp, _ = _warp_and_newton()
+    count = wp.get_cuda_device_count()
+    index = int(device.split(":", 1)[1]) if ":" in device else 0
+    if index >= count:
+        raise ValueError(f"--device {device}: CUDA is not available here (warp sees {count} CUDA devices)")
+    return f"cuda:{index}"
+
+
+def run_record(args: argparse.Namespace) -> int:
+    from relsim.record import record, specs_digest
+    from relsim.scenes import read_scene_specs
+
+    device = _check_device(args.device)
+    actions = ActionConfig(directions=args.actions, adaptive=not args.no_adaptive)
+    explicit, digest = None, None
+    if args.scenes_from is not None:
+        explicit = read_scene_specs(args.scenes_from, actions=actions)
+        digest = specs_digest(args.scenes_from)
+    config = RecordConfig(
+        scenes=len(explicit) if explicit is not None else args.scenes,
+        seed=args.seed,
+        worlds=args.worlds or DEFAULT_WORLDS["cpu" if device == "cpu" else "cuda"],
+        scene=SceneConfig(placement=args.placement, near_fraction=args.near_fraction),
+        actions=actions,
+        physics=PhysicsConfig(dt=args.dt),
+        trajectories=args.trajectories,
+    )
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.scenes, unit="scene", desc="relsim record", dynamic_ncols=True)
+
+    def progress(done: int, total: int, rate: float) -> None:
+        if bar is not None:
+            bar.n = done
+            bar.set_postfix_str(f"{rate:,.0f} actions/s")
+            bar.refresh()
+
+    try:
+        result = record(
+            args.out, config, device=device, workers=args.workers, resume=args.resume, force=args.force,
+            scenes=explicit, scenes_from=digest, progress=progress,
+        )
+    except KeyboardInterrupt:
+        print(f"\nrelsim: interrupted; the finished batches are in {args.out}; rerun with --resume to complete it", file=sys.stderr)
+        return 130
+    finally:
+        if bar is not None:
+            bar.close()
+    kept = result.scenes - result.simulated
+    print(
+        f"wrote {result.path}: {result.scenes} scenes ({result.simulated} simulated, {kept} kept from before), "
+        f"{result.actions} actions in {result.seconds:.1f} s ({result.actions / max(result.seconds, 1e-9):,.0f} actions/s), "
+        f"contact in {100 * result.contact_fraction:.1f} % of actions"
+    )
+    return 0
+
+
+def run_info(args: argparse.Namespace) -> int:
+    from relsim.dataset import DatasetReader
+
+    with DatasetReader(args.file) as reader:
+        meta = reader.metadata
+        config = reader.config
+        effects = [e for record in reader for e in record.effects]
+        kinds = [a.kind for record in reader for a in record.scene.actions]
+    print(f"file: {args.file} ({args.file.stat().st_size:,} bytes){' [recovered: incomplete or damaged]' if reader.recovered else ''}")
+    print(f"schema: {meta.get('schema')} (version {meta['schema_version']}), written by {meta.get('writer')} on {meta.get('device')}")
+    print(f"source revision: {meta.get('source_revision')}; packages: {meta.get('packages')}")
+    print(f"scenes: {len(reader)} of {config['scenes']}; actions: {len(effects)}")
+    print(f"config: {json.dumps(config, sort_keys=True)}")
+    if effects:
+        contact = np.array([e.contact for e in effects])
+        moved = np.array([np.linalg.norm(e.delta_position) for e in effects])
+        turned = np.array([np.linalg.norm(e.delta_rotation) for e in effects])
+        penetration = np.array([e.peak_penetration for e in effects])
+        print("effects:")
+        for kind in ("fixed", "adaptive"):
+            chosen = np.array([k == kind for k in kinds])
+            if chosen.any():
+                print(
+                    f"  {kind:>8}: {chosen.sum()} actions, contact {100 * contact[chosen].mean():.1f} %, "
+                    f"|dp| median {np.median(moved[chosen]) * 1e3:.1f} mm, |dtheta| median {np.median(turned[chosen]):.4f} rad"
+                )
+        print(f"  peak penetration: median {np.median(penetration[contact]) * 1e3 if contact.any() else 0:.2f} mm, max {penetration.max() * 1e3:.2f} mm")
+    return 0
+
+
+def run_check(args: argparse.Namespace) -> int:
+    from relsim.dataset import check_dataset
+
+    report = check_dataset(args.file)
+    expected = "?" if report.expected is None else report.expected
+    if report.ok:
+        print(f"{args.file}: OK, {report.scenes} of {expected} scenes intact, {report.file_bytes:,} bytes")
+        return 0
+    print(f"{args.file}: DAMAGED or INCOMPLETE, {report.scenes} of {expected} scenes intact (first {report.intact_bytes:,} of {report.file_bytes:,} bytes)")
+    for problem in report.problems:
+        print(f"  - {problem}")
+    return 1
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    commands = {"record": run_record, "info": run_info, "check": run_check}
+    try:
+        return commands[args.command](args)
+    except ValueError as error:
+        print(f"relsim: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

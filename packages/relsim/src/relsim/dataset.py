@@ -1,0 +1,381 @@
+"""The relsim dataset: an MCAP file of ``relsim.v1.PairScene`` protobuf messages, one per scene.
+
+Layout: topic ``/relsim/scenes``; a scene's log time is its index in seconds (so viewers show scenes
+on a timeline and the chunk index gives random access); zstd chunks of 128 KiB; a metadata record
+``relsim`` with the schema version, the full config, package versions and the source revision. The
+writer closes and fsyncs a chunk after every batch, so a crash loses at most the batch in flight.
+
+The reader opens complete files through the MCAP summary (random access by scene index). A file
+without a valid summary (a crash, a truncation, a damaged chunk) is read with the stream reader up to
+the damage, with a :class:`DatasetRecoveredWarning`; ``relsim check`` says what is damaged.
+"""
+
+from __future__ import annotations
+
+import bisect
+import json
+import os
+import warnings
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import build_file_descriptor_set
+
+from relsim.physics import Effect
+from relsim.scenes import PairScene
+from relsim.schema import SCENE_MESSAGE, SCHEMA_VERSION, PairSceneMessage, decode_scene, encode_scene
+
+TOPIC = "/relsim/scenes"
+METADATA = "relsim"
+CHUNK_SIZE = 128 * 1024
+_NS = 1_000_000_000  # log time of scene i: i seconds
+
+
+class DatasetRecoveredWarning(UserWarning):
+    """A damaged or unfinished dataset was read up to the damage."""
+
+
+class DatasetFormatError(ValueError):
+    """The file is not a relsim dataset of this schema version (foreign, or written by another version)."""
+
+
+@dataclass(frozen=True)
+class SceneRecord:
+    """A scene and its effects, ``effects[i]`` for ``scene.actions[i]``."""
+
+    scene: PairScene
+    effects: list[Effect]
+
+
+class DatasetWriter:
+    """Writes scenes in index order to a new MCAP file.
+
+    Args:
+        path: the file to create (it must not exist, unless ``overwrite``).
+        metadata: string fields of the ``relsim`` metadata record (schema version added).
+    """
+
+    def __init__(self, path: Path, *, metadata: dict[str, str], overwrite: bool = False) -> None:
+        self.path = Path(path)
+        try:
+            self._stream: IO[bytes] = open(self.path, "wb" if overwrite else "xb")  # noqa: SIM115 - closed in close()
+        except FileExistsError:
+            raise ValueError(f"{self.path} exists") from None
+        except OSError as error:
+            raise ValueError(f"cannot write {self.path}: {error.strerror}") from None
+        self._writer = Writer(self._stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library="relsim")
+        schema = self._writer.register_schema(
+            name=SCENE_MESSAGE, encoding="protobuf", data=build_file_descriptor_set(PairSceneMessage).SerializeToString()
+        )
+        self._channel = self._writer.register_channel(TOPIC, "protobuf", schema, {"schema_version": str(SCHEMA_VERSION)})
+        self._writer.add_metadata(METADATA, {"schema_version": str(SCHEMA_VERSION), **metadata})
+        self.count = 0
+        self._closed = False
+
+    def write(self, scene: PairScene, effects: list[Effect]) -> None:
+        self.write_encoded(scene.index, encode_scene(scene, effects))
+
+    def write_encoded(self, index: int, data: bytes) -> None:
+        """Write an already encoded scene (from :func:`relsim.schema.encode_scene`)."""
+        self._writer.add_message(self._channel, log_time=index * _NS, data=data, publish_time=index * _NS, sequence=index)
+        self.count += 1
+
+    def sync(self) -> None:
+        """Close the chunk in progress and force it to disk: everything written so far survives a crash."""
+        self._writer.flush()
+        os.fsync(self._stream.fileno())
+
+    def close(self) -> None:
+        """Write the summary and close the file."""
+        if not self._closed:
+            self._writer.finish()
+            self._stream.flush()
+            os.fsync(self._stream.fileno())
+            self._stream.close()
+            self._closed = True
+
+    def __enter__(self) -> DatasetWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _metadata_of(records: Sequence[Metadata], path: Path) -> dict[str, str]:
+    for record in records:
+        if record.name == METADATA:
+            metadata = dict(record.metadata)
+            version = metadata.get("schema_version")
+            if version != str(SCHEMA_VERSION):
+                raise DatasetFormatError(
+                    f"{path} has relsim schema version {version}; this relsim reads version {SCHEMA_VERSION} "
+                    "(re-record it, or read it with the relsim that wrote it)"
+                )
+            return metadata
+    raise DatasetFormatError(f"{path} is an MCAP file but not a relsim dataset (no '{METADATA}' metadata record)")
+
+
+def _check_schema(schema: Schema | None, path: Path) -> None:
+    if schema is None or schema.name != SCENE_MESSAGE or schema.encoding != "protobuf":
+        name = None if schema is None else schema.name
+        raise DatasetFormatError(f"{path}: topic {TOPIC} has schema {name!r}, expected {SCENE_MESSAGE!r}")
+
+
+class DatasetReader:
+    """Random and batched access to the scenes of a relsim dataset.
+
+    ``len(reader)`` scenes; ``reader[i]`` is the i-th scene in index order (for a complete dataset that
+    is scene index i); ``reader.indices`` lists the scene indices present.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise ValueError(f"{self.path} does not exist or is not a file")
+        try:
+            self._file: IO[bytes] = open(self.path, "rb")  # noqa: SIM115 - closed in close()
+        except OSError as error:
+            raise ValueError(f"cannot read {self.path}: {error.strerror}") from None
+        if self._file.read(8) != b"\x89MCAP0\r\n":
+            self._file.close()
+            raise ValueError(f"{self.path} is not an MCAP file (bad magic)")
+        self._file.seek(0)
+        self.recovered = False
+        self._cache: dict[int, bytes] = {}
+        try:
+            self._open_indexed()
+        except DatasetFormatError:
+            self._file.close()
+            raise
+        except Exception as error:  # any damage (truncation, bad CRC, no summary): read the intact prefix
+            try:
+                self._open_recovering(error)
+            except DatasetFormatError:
+                self._file.close()
+                raise
+
+    def _open_indexed(self) -> None:
+        reader = make_reader(self._file)
+        summary = reader.get_summary()
+        if summary is None:
+            raise McapError("no summary section")
+        self.metadata = _metadata_of(list(reader.iter_metadata()), self.path)
+        channel = next((c for c in summary.channels.values() if c.topic == TOPIC), None)
+        if channel is None:
+            raise DatasetFormatError(f"{self.path}: not a relsim dataset (no {TOPIC} topic)")
+        _check_schema(summary.schemas.get(channel.schema_id), self.path)
+        self._reader = reader
+        count = summary.statistics.channel_message_counts.get(channel.id, 0) if summary.statistics else 0
+        times = [(c.message_start_time, c.message_end_time) for c in summary.chunk_indexes]
+        if count and times and times[0][0] == 0 and max(t[1] for t in times) == (count - 1) * _NS:
+            self.indices = list(range(count))  # the normal case: scenes 0..N-1 in order
+        else:
+            self.indices = [m.log_time // _NS for _, _, m in reader.iter_messages(topics=[TOPIC])]
+
+    def _open_recovering(self, cause: Exception) -> None:
+        self._file.seek(0)
+        metadata, schema, channel_schema = [], {}, {}
+        error: Exception | None = None
+        try:
+            for record in StreamReader(self._file, validate_crcs=True).records:
+                if isinstance(record, Metadata):
+                    metadata.append(record)
+                elif isinstance(record, Schema):
+                    schema[record.id] = record
+                elif isinstance(record, Channel):
+                    channel_schema[record.id] = record
+                elif isinstance(record, Message):
+                    channel = channel_schema.get(record.channel_id)
+                    if channel is not None and channel.topic == TOPIC:
+                        self._cache[record.log_time // _NS] = record.data
+        except Exception as exc:  # any damage ends the intact prefix
+            error = exc
+        self.metadata = _metadata_of(metadata, self.path)
+        for channel in channel_schema.values():
+            if channel.topic == TOPIC:
+                _check_schema(schema.get(channel.schema_id), self.path)
+        self.indices = sorted(self._cache)
+        self.recovered = True
+        reason = error or cause
+        warnings.warn(
+            f"{self.path} is incomplete or damaged ({type(reason).__name__}: {reason}); read the {len(self.indices)} intact "
+            "scenes before the damage. `relsim check` tells more; `relsim record --resume` completes it.",
+            DatasetRecoveredWarning,
+            stacklevel=3,
+        )
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """The record config the dataset was made with."""
+        return json.loads(self.metadata["config"])
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, position: int) -> SceneRecord:
+        if not -len(self) <= position < len(self):
+            raise IndexError(f"scene position {position} out of range for {len(self)} scenes")
+        return self.scene(self.indices[position])
+
+    def raw(self, index: int) -> bytes:
+        """The encoded message of scene ``index``."""
+        if self.recovered:
+            try:
+                return self._cache[index]
+            except KeyError:
+                raise KeyError(f"scene {index} is not in {self.path}") from None
+        for _, _, message in self._reader.iter_messages(topics=[TOPIC], start_time=index * _NS, end_time=index * _NS + 1):
+            return message.data
+        raise KeyError(f"scene {index} is not in {self.path}")
+
+    def scene(self, index: int) -> SceneRecord:
+        """The scene with dataset index ``index``."""
+        scene, effects = decode_scene(self.raw(index))
+        return SceneRecord(scene, effects)
+
+    def iter_raw(self, start: int = 0, stop: int | None = None) -> Iterator[tuple[int, bytes]]:
+        """(index, encoded message) of positions ``start..stop`` in order, one pass over the file."""
+        chosen = self.indices[start:stop]
+        if not chosen:
+            return
+        if self.recovered:
+            for index in chosen:
+                yield index, self._cache[index]
+            return
+        wanted = set(chosen)
+        iterator = self._reader.iter_messages(topics=[TOPIC], start_time=chosen[0] * _NS, end_time=chosen[-1] * _NS + 1)
+        for _, _, message in iterator:
+            index = message.log_time // _NS
+            if index in wanted:
+                yield index, message.data
+
+    def __iter__(self) -> Iterator[SceneRecord]:
+        for _, data in self.iter_raw():
+            yield SceneRecord(*decode_scene(data))
+
+    def iter_batches(self, batch_size: int, *, start: int = 0, stop: int | None = None) -> Iterator[list[SceneRecord]]:
+        """Scenes in lists of ``batch_size`` (the last may be shorter), in index order."""
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        batch: list[SceneRecord] = []
+        for _, data in self.iter_raw(start, stop):
+            batch.append(SceneRecord(*decode_scene(data)))
+            if len(batch) == batch_size:
+                yield batch
+                batch = []
+        if batch:
+            yield batch
+
+    def position_of(self, index: int) -> int:
+        """Position of scene ``index`` in this file."""
+        position = bisect.bisect_left(self.indices, index)
+        if position == len(self.indices) or self.indices[position] != index:
+            raise KeyError(f"scene {index} is not in {self.path}")
+        return position
+
+    def messages(self, topics: Sequence[str] | None = None) -> Iterator[tuple[str, int, bytes]]:
+        """(topic, log time [ns], raw bytes) of every message, optionally of the given topics only."""
+        if self.recovered:
+            for index in self.indices:
+                if topics is None or TOPIC in topics:
+                    yield TOPIC, index * _NS, self._cache[index]
+            return
+        for _, channel, message in self._reader.iter_messages(topics=list(topics) if topics is not None else None):
+            yield channel.topic, message.log_time, message.data
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> DatasetReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass
+class CheckReport:
+    """What ``relsim check`` found.
+
+    Attributes:
+        ok: the file is complete and undamaged and holds every scene its config names.
+        problems: human-readable findings, empty when ok.
+        scenes: intact scenes read.
+        expected: scenes the config asks for (None if unknown).
+        intact_bytes: offset of the end of the last intact record.
+        file_bytes: file size.
+    """
+
+    ok: bool
+    problems: list[str] = field(default_factory=list)
+    scenes: int = 0
+    expected: int | None = None
+    intact_bytes: int = 0
+    file_bytes: int = 0
+
+
+def check_dataset(path: Path) -> CheckReport:
+    """Read every record of ``path`` with CRC checks and report damage, gaps and an unfinished file."""
+    path = Path(path)
+    report = CheckReport(ok=False, file_bytes=path.stat().st_size if path.is_file() else 0)
+    if not path.is_file():
+        report.problems.append(f"{path} does not exist")
+        return report
+    metadata, indices, decode_errors = [], [], []
+    ended = False
+    with open(path, "rb") as stream:
+        if stream.read(8) != b"\x89MCAP0\r\n":
+            report.problems.append("not an MCAP file (bad magic)")
+            return report
+        stream.seek(0)
+        channels: dict[int, Channel] = {}
+        reader = StreamReader(stream, validate_crcs=True)
+        try:
+            for record in reader.records:
+                if isinstance(record, Metadata):
+                    metadata.append(record)
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Message) and channels.get(record.channel_id, None) and channels[record.channel_id].topic == TOPIC:
+                    index = record.log_time // _NS
+                    try:
+                        decode_scene(record.data)
+                        indices.append(index)
+                    except ValueError as error:
+                        decode_errors.append(f"scene {index}: {error}")
+                elif isinstance(record, (Chunk, DataEnd)):
+                    report.intact_bytes = stream.tell()
+                elif isinstance(record, Footer):
+                    ended = True
+                    report.intact_bytes = stream.tell()
+        except Exception as error:
+            report.problems.append(
+                f"damaged or truncated after byte {report.intact_bytes} of {report.file_bytes}: {type(error).__name__}: {error}"
+            )
+    if not ended and not report.problems:
+        report.problems.append("the file has no summary/footer: the recording did not finish")
+    try:
+        config = json.loads(_metadata_of(metadata, path)["config"])
+        report.expected = int(config["scenes"])
+    except (ValueError, KeyError) as error:
+        report.problems.append(str(error))
+    report.problems.extend(decode_errors)
+    report.scenes = len(indices)
+    duplicates = len(indices) - len(set(indices))
+    if duplicates:
+        report.problems.append(f"{duplicates} scene indices appear more than once")
+    if report.expected is not None:
+        missing = sorted(set(range(report.expected)) - set(indices))
+        if missing:
+            shown = ", ".join(map(str, missing[:10])) + (" ..." if len(missing) > 10 else "")
+            report.problems.append(f"{len(missing)} of {report.expected} scenes are missing: {shown}")
+    report.ok = not report.problems
+    return report

@@ -1,0 +1,411 @@
+"""Warp-parallel pairwise interactions with Newton's Steel solver: many independent worlds per launch.
+
+Each world holds one scene: the anchor as a static shape and the referrant on a D6 joint to the world,
+whose six drives are the paper's virtual robot (prismatic XYZ K = 100 N/m, C = 10 N s/m; revolute XYZ
+K = 10 N m/rad, C = 3 N m s/rad). For every action all worlds are reset to their initial state, the
+linear drive targets follow a minimum-jerk path to the commanded displacement while a feed-forward
+force carries the referrant's weight, and contacts are sampled every ``sample_every`` steps. The steps
+between samples are captured once as a warp graph and replayed (CPU and CUDA).
+
+Why Steel: on this project's measurements it matched an independent MuJoCo model best (contact stops,
+sticking under friction, no visible penetration), while XPBD's drive stiffness depended on its
+iteration count and SemiImplicit diverged at these gains (see the relsim README).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from relsim.config import PhysicsConfig
+from relsim.scenes import PairScene
+from relvox import Cuboid, Cylinder, Grid, Pose, Sphere
+from relvox.pose import rotation_from_quaternion
+
+#: Pair-grid layout used for the recorded voxel displacement (the paper's 1 cm grid).
+VOXEL_GRID = Grid.centered()
+
+
+@dataclass(frozen=True)
+class Effect:
+    """What one action did, all in the anchor frame unless a name says otherwise.
+
+    Attributes:
+        delta_position_world: (3,) change of the referrant centre in the world frame [m].
+        delta_position: (3,) the same change in the anchor frame [m].
+        delta_rotation: (3,) rotation vector of the referrant's change of orientation, anchor frame [rad].
+        voxel_displacement: (3,) int change of the voxel (1 cm pair grid) holding the referrant centre.
+        contact: whether the objects touched at any sample.
+        contact_points: (K, 3) touching contact points [m], reduced to at most ``max_contact_points``.
+        contact_normals: (K, 3) unit normals at those points, from the anchor towards the referrant.
+        contact_mean: (3,) mean of all touching contact samples [m] (zeros without contact).
+        contact_covariance: (3, 3) covariance of those samples [m^2] (zeros with fewer than two).
+        contact_samples: number of touching contact samples behind the mean.
+        peak_penetration: deepest interpenetration seen [m] (0 without contact).
+        trajectory: (T, 7) referrant pose (position [m], quaternion x y z w) at every sample, or (0, 7).
+    """
+
+    delta_position_world: np.ndarray
+    delta_position: np.ndarray
+    delta_rotation: np.ndarray
+    voxel_displacement: np.ndarray
+    contact: bool
+    contact_points: np.ndarray
+    contact_normals: np.ndarray
+    contact_mean: np.ndarray
+    contact_covariance: np.ndarray
+    contact_samples: int
+    peak_penetration: float
+    trajectory: np.ndarray
+
+
+def minimum_jerk(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Position fraction s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5 and ds/dtau, for tau clipped to [0, 1]."""
+    tau = np.clip(tau, 0.0, 1.0)
+    return 10 * tau**3 - 15 * tau**4 + 6 * tau**5, 30 * tau**2 - 60 * tau**3 + 30 * tau**4
+
+
+def solid_inertia(shape: Any, mass: float) -> np.ndarray:
+    """(3, 3) inertia [kg m^2] about the centre of a uniform solid primitive of ``mass``."""
+    if isinstance(shape, Cuboid):
+        a, b, c = shape.size
+        return np.diag([b * b + c * c, a * a + c * c, a * a + b * b]) * mass / 12.0
+    if isinstance(shape, Cylinder):
+        r, h = shape.radius, shape.height
+        side = mass * (3 * r * r + h * h) / 12.0
+        return np.diag([side, side, 0.5 * mass * r * r])
+    if isinstance(shape, Sphere):
+        return np.eye(3) * 0.4 * mass * shape.radius**2
+    raise ValueError(f"relsim simulates cuboids, cylinders and spheres, got {shape.kind!r}")
+
+
+def rotation_vector(rotation: np.ndarray) -> np.ndarray:
+    """(..., 3) axis-angle vectors of (..., 3, 3) rotation matrices [rad]."""
+    trace = np.trace(rotation, axis1=-2, axis2=-1)
+    angle = np.arccos(np.clip((trace - 1.0) / 2.0, -1.0, 1.0))
+    axis = np.stack(
+        [rotation[..., 2, 1] - rotation[..., 1, 2], rotation[..., 0, 2] - rotation[..., 2, 0], rotation[..., 1, 0] - rotation[..., 0, 1]],
+        axis=-1,
+    )
+    sine = np.sin(angle)
+    small = sine < 1e-6
+    scale = np.where(small, 0.5, angle / (2.0 * np.where(small, 1.0, sine)))
+    # Near pi the antisymmetric part vanishes; such turns cannot come from a stiff virtual robot.
+    return axis * scale[..., None]
+
+
+def quaternion_matrices(quaternions: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotation matrices of (N, 4) quaternions (x, y, z, w)."""
+    return np.stack([rotation_from_quaternion(q) for q in quaternions]) if len(quaternions) else np.zeros((0, 3, 3))
+
+
+def farthest_points(points: np.ndarray, count: int) -> np.ndarray:
+    """Indices of up to ``count`` points chosen by farthest-point sampling (deterministic: starts at point 0)."""
+    if len(points) <= count:
+        return np.arange(len(points))
+    chosen = [0]
+    distance = np.linalg.norm(points - points[0], axis=1)
+    for _ in range(count - 1):
+        index = int(np.argmax(distance))
+        chosen.append(index)
+        distance = np.minimum(distance, np.linalg.norm(points - points[index], axis=1))
+    return np.array(chosen)
+
+
+@functools.cache
+def _warp_and_newton() -> tuple[Any, Any]:
+    """warp (initialised quietly) and newton, imported on first use."""
+    from relvox.sensor.render import _warp
+
+    wp = _warp("cpu")
+    import newton
+
+    return wp, newton
+
+
+@functools.cache
+def _kernels() -> tuple[Any, Any]:
+    _warp_and_newton()
+    from relsim import _kernels as kernels
+
+    return kernels.drive_targets, kernels.advance
+
+
+class PairSimulator:
+    """Simulates batches of pair scenes, one scene per world, all actions of a scene in turn.
+
+    Args:
+        physics: the simulation settings.
+        device: warp device, "cpu" or "cuda:N".
+        use_graph: capture the steps between samples as a warp graph (faster; off for debugging).
+    """
+
+    def __init__(self, physics: PhysicsConfig, *, device: str = "cpu", use_graph: bool = True) -> None:
+        self.physics = physics
+        self.device = device
+        self.use_graph = use_graph
+        wp, _ = _warp_and_newton()
+        if device != "cpu" and (not device.startswith("cuda") or wp.get_cuda_device_count() == 0):
+            raise ValueError(f"device {device!r} is not available (warp sees {wp.get_cuda_device_count()} CUDA devices)")
+
+    def simulate(
+        self,
+        scenes: Sequence[PairScene],
+        *,
+        trajectories: bool = False,
+        on_action: Callable[[int, int], None] | None = None,
+    ) -> list[list[Effect]]:
+        """Effects of every action of every scene: ``result[scene][action]``.
+
+        Args:
+            scenes: the batch (one world each); scenes may have different action counts.
+            trajectories: record the referrant pose at every sample.
+            on_action: called as ``on_action(done, total)`` after each action step of the batch.
+        """
+        if not scenes:
+            return []
+        world = _BatchWorld(scenes, self.physics, self.device, self.use_graph)
+        most = max(len(s.actions) for s in scenes)
+        results: list[list[Effect]] = [[] for _ in scenes]
+        for action in range(most):
+            effects = world.run_action(action, trajectories=trajectories)
+            for index, scene in enumerate(scenes):
+                if action < len(scene.actions):
+                    results[index].append(effects[index])
+            if on_action is not None:
+                on_action(action + 1, most)
+        return results
+
+
+class _BatchWorld:
+    """The Newton model, solver and buffers of one batch."""
+
+    def __init__(self, scenes: Sequence[PairScene], physics: PhysicsConfig, device: str, use_graph: bool) -> None:
+        wp, newton = _warp_and_newton()
+        self.wp, self.scenes, self.physics, self.device = wp, scenes, physics, device
+        builder = newton.ModelBuilder(gravity=(0.0, 0.0, -physics.gravity))
+        shape_cfg = newton.ModelBuilder.ShapeConfig(mu=physics.friction, gap=physics.contact_gap, density=0.0, restitution=0.0)
+
+        def dof(axis: Any, stiffness: float, damping: float) -> Any:
+            return newton.ModelBuilder.JointDofConfig(axis=axis, target_ke=stiffness, target_kd=damping)
+
+        axes = (newton.Axis.X, newton.Axis.Y, newton.Axis.Z)
+        self.anchor_shapes, self.referrant_shapes = [], []
+        for scene in scenes:
+            builder.begin_world()
+            self.anchor_shapes.append(self._add_shape(builder, -1, scene.anchor.shape, scene.anchor.pose, shape_cfg))
+            pose = scene.referrant.pose
+            quaternion = _quaternion_xyzw(pose.rotation)
+            body = builder.add_link(
+                xform=wp.transform(wp.vec3(*pose.position), wp.quat(*quaternion)),
+                mass=physics.referrant_mass,
+                inertia=wp.mat33(*solid_inertia(scene.referrant.shape, physics.referrant_mass).ravel()),
+                lock_inertia=True,
+            )
+            self.referrant_shapes.append(self._add_shape(builder, body, scene.referrant.shape, None, shape_cfg))
+            # Joint axes are world axes at the initial position; the child frame carries the initial turn.
+            joint = builder.add_joint_d6(
+                -1,
+                body,
+                linear_axes=[dof(a, physics.linear_stiffness, physics.linear_damping) for a in axes],
+                angular_axes=[dof(a, physics.angular_stiffness, physics.angular_damping) for a in axes],
+                parent_xform=wp.transform(wp.vec3(*pose.position), wp.quat_identity()),
+                child_xform=wp.transform(wp.vec3(0.0, 0.0, 0.0), wp.quat_inverse(wp.quat(*quaternion))),
+            )
+            builder.add_articulation([joint])
+            builder.end_world()
+        self.model = builder.finalize(device=device)
+        model = self.model
+        self.solver = newton.solvers.SolverSteel(model, iterations=physics.solver_iterations)
+        self.pipeline = newton.CollisionPipeline(model, deterministic=True)
+        self.contacts = self.pipeline.contacts()
+        self.states = [model.state(), model.state()]
+        self.control = model.control()
+        self.dof_start = model.joint_qd_start.numpy()[: len(scenes)].astype(np.int32)
+        joint_f = np.zeros(model.joint_dof_count, dtype=np.float32)
+        joint_f[self.dof_start + 2] = physics.referrant_mass * physics.gravity  # the robot carries the weight
+        self.control.joint_f.assign(joint_f)
+        self.step_counter = wp.zeros(1, dtype=int, device=device)
+        self.displacement = wp.zeros(len(scenes), dtype=wp.vec3, device=device)
+        self.dof_start_device = wp.array(self.dof_start, dtype=int, device=device)
+        self.shape_world = model.shape_world.numpy()
+        self.initial_positions = np.array([s.referrant.pose.position for s in scenes])
+        self.initial_rotations = np.array([s.referrant.pose.rotation for s in scenes])
+        self.anchor_rotations = np.array([s.anchor.pose.rotation for s in scenes])
+        self.anchor_positions = np.array([s.anchor.pose.position for s in scenes])
+        self.frame_rotations = np.array([Pose.from_xyz_yaw((0, 0, 0), s.anchor.pose.yaw).rotation for s in scenes])
+        self.graph = None
+        if use_graph:
+            self._reset()
+            with wp.ScopedCapture(device=device) as capture:
+                self._steps()
+            self.graph = capture.graph
+
+    @staticmethod
+    def _add_shape(builder: Any, body: int, shape: Any, pose: Pose | None, cfg: Any) -> int:
+        wp = _warp_and_newton()[0]
+        xform = None if pose is None else wp.transform(wp.vec3(*pose.position), wp.quat(*_quaternion_xyzw(pose.rotation)))
+        if isinstance(shape, Cuboid):
+            hx, hy, hz = (0.5 * s for s in shape.size)
+            return builder.add_shape_box(body, xform=xform, hx=hx, hy=hy, hz=hz, cfg=cfg)
+        if isinstance(shape, Cylinder):
+            return builder.add_shape_cylinder(body, xform=xform, radius=shape.radius, half_height=0.5 * shape.height, cfg=cfg)
+        if isinstance(shape, Sphere):
+            return builder.add_shape_sphere(body, xform=xform, radius=shape.radius, cfg=cfg)
+        raise ValueError(f"relsim simulates cuboids, cylinders and spheres, got {shape.kind!r}")
+
+    def _steps(self) -> None:
+        """``sample_every`` steps; ends with the newest state in ``states[0]``."""
+        wp, _ = _warp_and_newton()
+        drive_targets, advance = _kernels()
+        physics = self.physics
+        control, model = self.control, self.model
+        for k in range(physics.sample_every):
+            current, following = self.states[k % 2], self.states[(k + 1) % 2]
+            wp.launch(
+                drive_targets,
+                dim=len(self.scenes),
+                inputs=[self.step_counter, physics.move_steps, physics.move_time, self.displacement, self.dof_start_device],
+                outputs=[control.joint_target_q, control.joint_target_qd],
+                device=self.device,
+            )
+            self.pipeline.collide(current, self.contacts)
+            self.solver.step(current, following, control, self.contacts, physics.dt)
+            wp.launch(advance, dim=1, inputs=[self.step_counter], device=self.device)
+        if physics.sample_every % 2:
+            last, first = self.states[1], self.states[0]
+            for name in ("joint_q", "joint_qd", "body_q", "body_qd"):
+                wp.copy(getattr(first, name), getattr(last, name))
+        del model
+
+    def _reset(self) -> None:
+        _, newton = _warp_and_newton()
+        state = self.states[0]
+        state.joint_q.zero_()
+        state.joint_qd.zero_()
+        newton.eval_fk(self.model, state.joint_q, state.joint_qd, state)
+        self.solver.reset(state)
+        self.step_counter.zero_()
+
+    def run_action(self, action: int, *, trajectories: bool) -> list[Effect]:
+        physics, scenes = self.physics, self.scenes
+        displacement = np.zeros((len(scenes), 3))
+        for index, scene in enumerate(scenes):
+            if action < len(scene.actions):
+                # Commanded in the anchor frame, driven along world axes.
+                displacement[index] = scene.anchor.pose.rotation @ scene.actions[action].displacement
+        self.displacement.assign(displacement.astype(np.float32))
+        self._reset()
+        samples = physics.steps // physics.sample_every
+        touching: list[list[np.ndarray]] = [[] for _ in scenes]
+        normals: list[list[np.ndarray]] = [[] for _ in scenes]
+        penetration = np.zeros(len(scenes))
+        poses = []
+        for _ in range(samples):
+            if self.graph is not None:
+                self.wp.capture_launch(self.graph)
+            else:
+                self._steps()
+            body_q = self.states[0].body_q.numpy().astype(np.float64)
+            self._sample_contacts(body_q, touching, normals, penetration)
+            if trajectories:
+                poses.append(body_q)
+        body_q = self.states[0].body_q.numpy().astype(np.float64)
+        if not np.all(np.isfinite(body_q)):
+            bad = sorted({int(i) for i in np.flatnonzero(~np.isfinite(body_q).all(axis=1))})
+            raise FloatingPointError(f"the simulation diverged (NaN) in scenes {[scenes[i].index for i in bad]}")
+        return self._effects(body_q, touching, normals, penetration, np.array(poses) if trajectories else None)
+
+    def _sample_contacts(self, body_q: np.ndarray, touching: list, normals: list, penetration: np.ndarray) -> None:
+        contacts = self.contacts
+        count = int(contacts.rigid_contact_count.numpy()[0])
+        if count == 0:
+            return
+        shape0 = contacts.rigid_contact_shape0.numpy()[:count]
+        shape1 = contacts.rigid_contact_shape1.numpy()[:count]
+        point0 = contacts.rigid_contact_point0.numpy()[:count].astype(np.float64)
+        point1 = contacts.rigid_contact_point1.numpy()[:count].astype(np.float64)
+        normal = contacts.rigid_contact_normal.numpy()[:count].astype(np.float64)
+        margin0 = contacts.rigid_contact_margin0.numpy()[:count].astype(np.float64)
+        margin1 = contacts.rigid_contact_margin1.numpy()[:count].astype(np.float64)
+        valid = shape0 >= 0
+        worlds = self.shape_world[np.maximum(shape0, 0)]
+        anchor_first = shape0 == np.array(self.anchor_shapes)[worlds]
+        # Body-frame points of the referrant (body index = world) to world; the anchor's are world already.
+        positions, quaternions = body_q[worlds, :3], body_q[worlds, 3:]
+        rotations = quaternion_matrices(quaternions)
+        moved0 = np.where(anchor_first[:, None], point0, np.einsum("nij,nj->ni", rotations, point0) + positions)
+        moved1 = np.where(anchor_first[:, None], np.einsum("nij,nj->ni", rotations, point1) + positions, point1)
+        gap = np.einsum("ni,ni->n", moved1 - moved0, normal) - (margin0 + margin1)
+        surface0 = moved0 + normal * margin0[:, None]
+        surface1 = moved1 - normal * margin1[:, None]
+        midpoint = 0.5 * (surface0 + surface1)
+        towards_referrant = np.where(anchor_first[:, None], normal, -normal)
+        for i in np.flatnonzero(valid & (gap <= self.physics.touch_tolerance)):
+            w = int(worlds[i])
+            touching[w].append(midpoint[i])
+            normals[w].append(towards_referrant[i])
+            penetration[w] = max(penetration[w], -gap[i])
+
+    def _effects(self, body_q: np.ndarray, touching: list, normals: list, penetration: np.ndarray, poses: np.ndarray | None) -> list[Effect]:
+        physics = self.physics
+        final_rotations = quaternion_matrices(body_q[:, 3:])
+        effects = []
+        for w in range(len(self.scenes)):
+            to_anchor = self.anchor_rotations[w].T
+            delta_world = body_q[w, :3] - self.initial_positions[w]
+            change = final_rotations[w] @ self.initial_rotations[w].T
+            start_index = VOXEL_GRID.index_of(self.frame_rotations[w].T @ (self.initial_positions[w] - self.anchor_positions[w]))
+            end_index = VOXEL_GRID.index_of(self.frame_rotations[w].T @ (body_q[w, :3] - self.anchor_positions[w]))
+            points = (np.array(touching[w]) - self.anchor_positions[w]) @ to_anchor.T if touching[w] else np.zeros((0, 3))
+            point_normals = np.array(normals[w]) @ to_anchor.T if normals[w] else np.zeros((0, 3))
+            keep = farthest_points(points, physics.max_contact_points)
+            mean = points.mean(axis=0) if len(points) else np.zeros(3)
+            covariance = np.cov(points.T, bias=True) if len(points) > 1 else np.zeros((3, 3))
+            if poses is not None:
+                local = poses[:, w, :3] - self.anchor_positions[w]
+                trajectory = np.concatenate([local @ to_anchor.T, poses[:, w, 3:]], axis=1)
+            else:
+                trajectory = np.zeros((0, 7))
+            effects.append(
+                Effect(
+                    delta_position_world=delta_world,
+                    delta_position=to_anchor @ delta_world,
+                    delta_rotation=to_anchor @ rotation_vector(change),
+                    voxel_displacement=(end_index - start_index).astype(np.int32),
+                    contact=bool(len(points)),
+                    contact_points=points[keep],
+                    contact_normals=point_normals[keep],
+                    contact_mean=mean,
+                    contact_covariance=covariance,
+                    contact_samples=len(points),
+                    peak_penetration=float(penetration[w]),
+                    trajectory=trajectory,
+                )
+            )
+        return effects
+
+
+def _quaternion_xyzw(rotation: np.ndarray) -> tuple[float, float, float, float]:
+    """Unit quaternion (x, y, z, w) of a rotation matrix (Shepperd's method)."""
+    m = rotation
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    if trace > 0:
+        s = 2.0 * math.sqrt(trace + 1.0)
+        q = ((m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s)
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = (0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s)
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = ((m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = ((m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s)
+    norm = math.sqrt(sum(v * v for v in q))
+    return tuple(v / norm for v in q)

@@ -1,0 +1,193 @@
+"""The relsim dataset schema (protobuf, version 1) and conversion to and from Python objects.
+
+One message per scene, ``relsim.v1.PairScene``: the two bodies (shape, pose) and one ``Effect`` per
+action. Poses and vectors use Foxglove's standard ``foxglove.Pose`` / ``foxglove.Vector3`` so that
+viewers draw them. The message classes are built from a descriptor at import, so no protoc step is
+needed; the descriptor travels inside every file (MCAP schema record).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from foxglove_schemas_protobuf import Pose_pb2, Vector3_pb2
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+from relsim.actions import Action
+from relsim.physics import Effect
+from relsim.scenes import PairScene
+from relvox import Cuboid, Cylinder, Pose, SceneObject, Sphere
+from relvox.pose import rotation_from_quaternion
+
+SCHEMA_VERSION = 1
+PACKAGE = f"relsim.v{SCHEMA_VERSION}"
+SCENE_MESSAGE = f"{PACKAGE}.PairScene"
+_FILE = f"relsim/v{SCHEMA_VERSION}/pair_scene.proto"
+
+_F = descriptor_pb2.FieldDescriptorProto
+_FIELDS: dict[str, list[tuple[str, int, int, str | None, bool]]] = {
+    # name: [(field, number, type, message type, repeated)]
+    "Shape": [("kind", 1, _F.TYPE_STRING, None, False), ("dims", 2, _F.TYPE_DOUBLE, None, True)],
+    "Body": [("shape", 1, _F.TYPE_MESSAGE, f".{PACKAGE}.Shape", False), ("pose", 2, _F.TYPE_MESSAGE, ".foxglove.Pose", False)],
+    "ContactPoint": [
+        ("position", 1, _F.TYPE_MESSAGE, ".foxglove.Vector3", False),
+        ("normal", 2, _F.TYPE_MESSAGE, ".foxglove.Vector3", False),
+    ],
+    "Effect": [
+        ("kind", 1, _F.TYPE_STRING, None, False),
+        ("direction", 2, _F.TYPE_MESSAGE, ".foxglove.Vector3", False),
+        ("magnitude", 3, _F.TYPE_DOUBLE, None, False),
+        ("delta_position", 4, _F.TYPE_MESSAGE, ".foxglove.Vector3", False),
+        ("delta_position_world", 5, _F.TYPE_MESSAGE, ".foxglove.Vector3", False),
+        ("delta_rotation", 6, _F.TYPE_MESSAGE, ".foxglove.Vector3", False),
+        ("voxel_displacement", 7, _F.TYPE_SINT32, None, True),
+        ("contact", 8, _F.TYPE_BOOL, None, False),
+        ("contacts", 9, _F.TYPE_MESSAGE, f".{PACKAGE}.ContactPoint", True),
+        ("contact_mean", 10, _F.TYPE_MESSAGE, ".foxglove.Vector3", False),
+        ("contact_covariance", 11, _F.TYPE_DOUBLE, None, True),
+        ("contact_samples", 12, _F.TYPE_UINT32, None, False),
+        ("peak_penetration", 13, _F.TYPE_DOUBLE, None, False),
+        ("trajectory", 14, _F.TYPE_MESSAGE, ".foxglove.Pose", True),
+    ],
+    "PairScene": [
+        ("index", 1, _F.TYPE_UINT64, None, False),
+        ("anchor", 2, _F.TYPE_MESSAGE, f".{PACKAGE}.Body", False),
+        ("referrant", 3, _F.TYPE_MESSAGE, f".{PACKAGE}.Body", False),
+        ("effects", 4, _F.TYPE_MESSAGE, f".{PACKAGE}.Effect", True),
+    ],
+}
+
+
+def _build_classes() -> dict[str, Any]:
+    pool = descriptor_pool.Default()
+    try:
+        file = pool.FindFileByName(_FILE)
+    except KeyError:
+        proto = descriptor_pb2.FileDescriptorProto(name=_FILE, package=PACKAGE, syntax="proto3")
+        proto.dependency.extend([Pose_pb2.DESCRIPTOR.name, Vector3_pb2.DESCRIPTOR.name])
+        for message, fields in _FIELDS.items():
+            descriptor = proto.message_type.add(name=message)
+            for name, number, kind, type_name, repeated in fields:
+                field = descriptor.field.add(name=name, number=number, type=kind)
+                field.label = _F.LABEL_REPEATED if repeated else _F.LABEL_OPTIONAL
+                if type_name:
+                    field.type_name = type_name
+        file = pool.Add(proto)
+        file = pool.FindFileByName(_FILE)
+    return {name: message_factory.GetMessageClass(file.message_types_by_name[name]) for name in _FIELDS}
+
+
+_CLASSES = _build_classes()
+PairSceneMessage = _CLASSES["PairScene"]
+
+
+def _vector(message: Any, values: np.ndarray) -> None:
+    message.x, message.y, message.z = (float(v) for v in values)
+
+
+def _array(message: Any) -> np.ndarray:
+    return np.array([message.x, message.y, message.z])
+
+
+def _pose(message: Any, pose: Pose) -> None:
+    _vector(message.position, pose.position)
+    from relsim.physics import _quaternion_xyzw
+
+    x, y, z, w = _quaternion_xyzw(pose.rotation)
+    message.orientation.x, message.orientation.y, message.orientation.z, message.orientation.w = x, y, z, w
+
+
+def _pose_from(message: Any) -> Pose:
+    q = message.orientation
+    return Pose(_array(message.position), rotation_from_quaternion([q.x, q.y, q.z, q.w]))
+
+
+def _shape_dims(shape: Any) -> tuple[str, list[float]]:
+    if isinstance(shape, Cuboid):
+        return "cuboid", list(shape.size)
+    if isinstance(shape, Cylinder):
+        return "cylinder", [shape.radius, shape.height]
+    if isinstance(shape, Sphere):
+        return "sphere", [shape.radius]
+    raise ValueError(f"the relsim schema stores cuboids, cylinders and spheres, got {shape.kind!r}")
+
+
+def _shape_from(message: Any) -> Any:
+    dims = list(message.dims)
+    try:
+        if message.kind == "cuboid":
+            return Cuboid(tuple(dims))
+        if message.kind == "cylinder":
+            return Cylinder(radius=dims[0], height=dims[1])
+        if message.kind == "sphere":
+            return Sphere(radius=dims[0])
+    except (IndexError, ValueError) as error:
+        raise ValueError(f"corrupt shape record ({message.kind} {dims}): {error}") from None
+    raise ValueError(f"unknown shape kind {message.kind!r} in the dataset")
+
+
+def encode_scene(scene: PairScene, effects: list[Effect]) -> bytes:
+    """Serialise a scene and its effects (one per action) to protobuf bytes."""
+    if len(effects) != len(scene.actions):
+        raise ValueError(f"scene {scene.index}: {len(effects)} effects for {len(scene.actions)} actions")
+    message = PairSceneMessage(index=scene.index)
+    for body, obj in ((message.anchor, scene.anchor), (message.referrant, scene.referrant)):
+        body.shape.kind, dims = _shape_dims(obj.shape)
+        body.shape.dims.extend(dims)
+        _pose(body.pose, obj.pose)
+    for action, effect in zip(scene.actions, effects, strict=True):
+        item = message.effects.add(kind=action.kind, magnitude=action.magnitude, contact=effect.contact)
+        _vector(item.direction, action.direction)
+        _vector(item.delta_position, effect.delta_position)
+        _vector(item.delta_position_world, effect.delta_position_world)
+        _vector(item.delta_rotation, effect.delta_rotation)
+        item.voxel_displacement.extend(int(v) for v in effect.voxel_displacement)
+        for point, normal in zip(effect.contact_points, effect.contact_normals, strict=True):
+            contact = item.contacts.add()
+            _vector(contact.position, point)
+            _vector(contact.normal, normal)
+        _vector(item.contact_mean, effect.contact_mean)
+        item.contact_covariance.extend(float(v) for v in np.asarray(effect.contact_covariance).ravel())
+        item.contact_samples = int(effect.contact_samples)
+        item.peak_penetration = float(effect.peak_penetration)
+        for row in effect.trajectory:
+            pose = item.trajectory.add()
+            _vector(pose.position, row[:3])
+            pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (float(v) for v in row[3:])
+    return message.SerializeToString(deterministic=True)
+
+
+def decode_scene(data: bytes) -> tuple[PairScene, list[Effect]]:
+    """Inverse of :func:`encode_scene`; raises ValueError on a damaged record."""
+    try:
+        message = PairSceneMessage.FromString(data)
+    except Exception as error:  # protobuf raises its own DecodeError
+        raise ValueError(f"damaged scene record: {error}") from None
+    anchor = SceneObject(_shape_from(message.anchor.shape), _pose_from(message.anchor.pose), name="anchor")
+    referrant = SceneObject(_shape_from(message.referrant.shape), _pose_from(message.referrant.pose), name="referrant")
+    actions, effects = [], []
+    for item in message.effects:
+        actions.append(Action(item.kind, _array(item.direction), item.magnitude))
+        points = np.array([_array(c.position) for c in item.contacts]).reshape(-1, 3)
+        normals = np.array([_array(c.normal) for c in item.contacts]).reshape(-1, 3)
+        trajectory = np.array(
+            [[p.position.x, p.position.y, p.position.z, p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w] for p in item.trajectory]
+        ).reshape(-1, 7)
+        effects.append(
+            Effect(
+                delta_position_world=_array(item.delta_position_world),
+                delta_position=_array(item.delta_position),
+                delta_rotation=_array(item.delta_rotation),
+                voxel_displacement=np.array(item.voxel_displacement, dtype=np.int32),
+                contact=item.contact,
+                contact_points=points,
+                contact_normals=normals,
+                contact_mean=_array(item.contact_mean),
+                contact_covariance=np.array(item.contact_covariance).reshape(3, 3),
+                contact_samples=item.contact_samples,
+                peak_penetration=item.peak_penetration,
+                trajectory=trajectory,
+            )
+        )
+    return PairScene(int(message.index), anchor, referrant, tuple(actions)), effects
