@@ -15,6 +15,7 @@ import platform
 import time
 
 import numpy as np
+
 from relvox import Grid, Pose, SceneObject, pair_grid, sample_primitive, sample_tabletop
 
 
@@ -51,6 +52,7 @@ def main() -> None:
     args = parser.parse_args()
 
     import torch
+
     from relvox.batch import pair_grids_batch
     from relvox.sensor import Sensor, SensorConfig, workspace_grid
 

@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
+
 from relvox import Cuboid, Grid, Knife, Pose, SceneObject, pair_grid, sample_primitive
 from relvox.batch import pair_grids_batch, voxelize_objects
 

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from relvox import (
     DISCRETE_REGIONS,
     Cuboid,

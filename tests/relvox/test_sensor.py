@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from relvox import Cuboid, Knife, Pose, SceneObject, voxelize
 from relvox.sensor import (
     NO_RETURN_ID,

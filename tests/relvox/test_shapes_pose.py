@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 import trimesh
+
 from relvox import Cuboid, Cylinder, Knife, MeshShape, Pose, SceneObject, Sphere, sample_primitive, shape_from_spec
 from relvox.pose import rotation_from_euler, rotation_from_quaternion, yaw_of
 

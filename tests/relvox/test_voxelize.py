@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+
 from relvox import (
     PAIR_CHANNELS,
     Cuboid,

@@ -28,9 +28,12 @@ def _positive_int(text: str) -> int:
 
 
 def _non_negative_int(text: str) -> int:
-    value = _positive_int(str(int(text) + 1)) - 1 if text.lstrip("-").isdigit() else None
-    if value is None:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}")
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
     return value
 
 
@@ -45,28 +48,41 @@ def _positive_float(text: str) -> float:
 
 
 def _fraction(text: str) -> float:
-    value = float(text) if text.replace(".", "", 1).isdigit() else -1.0
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
     if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be a number in [0, 1], got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be a number in [0, 1], got {text}")
     return value
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="relsim", description="Pairwise object interactions, simulated in parallel, recorded to MCAP.")
+    parser = argparse.ArgumentParser(
+        prog="relsim", description="Pairwise object interactions, simulated in parallel, recorded to MCAP."
+    )
     commands = parser.add_subparsers(dest="command", required=True)
 
     rec = commands.add_parser("record", help="simulate pair scenes and write them to an MCAP dataset")
     rec.add_argument("out", type=Path, help="the dataset to write (.mcap)")
     rec.add_argument("--scenes", type=_positive_int, default=1000, help="number of scenes (default 1000)")
-    rec.add_argument("--seed", type=_non_negative_int, default=0, help="master seed; scene i depends only on (seed, i) (default 0)")
+    rec.add_argument(
+        "--seed", type=_non_negative_int, default=0, help="master seed; scene i depends only on (seed, i) (default 0)"
+    )
     rec.add_argument("--device", default="cpu", help="cpu or cuda:N (default cpu)")
-    rec.add_argument("--worlds", type=_positive_int, help="scenes simulated together, one world each (default 512 on cpu, 8192 on cuda)")
+    rec.add_argument(
+        "--worlds", type=_positive_int, help="scenes simulated together, one world each (default 512 on cpu, 8192 on cuda)"
+    )
     rec.add_argument("--workers", type=_positive_int, help="CPU worker processes (default one per core)")
     rec.add_argument("--actions", type=int, choices=(18, 26), default=18, help="directions: 18 (paper) or 26 (+ 3-D diagonals)")
     rec.add_argument("--no-adaptive", action="store_true", help="only fixed-magnitude actions (default: fixed and adaptive)")
-    rec.add_argument("--placement", choices=("mixed", "near", "uniform"), default="mixed", help="referrant placement (default mixed)")
+    rec.add_argument(
+        "--placement", choices=("mixed", "near", "uniform"), default="mixed", help="referrant placement (default mixed)"
+    )
     rec.add_argument("--near-fraction", type=_fraction, default=0.7, help="share of near placements in mixed mode (default 0.7)")
     rec.add_argument("--dt", type=_positive_float, default=0.004, help="time step [s] (default 0.004)")
+    rec.add_argument("--move-time", type=_positive_float, default=0.5, help="duration of each action's motion [s] (default 0.5)")
+    rec.add_argument("--hold-time", type=_positive_float, default=0.5, help="hold after the motion [s] (default 0.5)")
     rec.add_argument("--trajectories", action="store_true", help="also record the referrant pose every 25 steps")
     rec.add_argument("--scenes-from", type=Path, help="simulate the scene specs of this JSON-lines file instead of sampling")
     state = rec.add_mutually_exclusive_group()
@@ -112,7 +128,7 @@ def run_record(args: argparse.Namespace) -> int:
         worlds=args.worlds or DEFAULT_WORLDS["cpu" if device == "cpu" else "cuda"],
         scene=SceneConfig(placement=args.placement, near_fraction=args.near_fraction),
         actions=actions,
-        physics=PhysicsConfig(dt=args.dt),
+        physics=PhysicsConfig(dt=args.dt, move_time=args.move_time, hold_time=args.hold_time),
         trajectories=args.trajectories,
     )
     bar = None
@@ -129,11 +145,20 @@ def run_record(args: argparse.Namespace) -> int:
 
     try:
         result = record(
-            args.out, config, device=device, workers=args.workers, resume=args.resume, force=args.force,
-            scenes=explicit, scenes_from=digest, progress=progress,
+            args.out,
+            config,
+            device=device,
+            workers=args.workers,
+            resume=args.resume,
+            force=args.force,
+            scenes=explicit,
+            scenes_from=digest,
+            progress=progress,
         )
     except KeyboardInterrupt:
-        print(f"\nrelsim: interrupted; the finished batches are in {args.out}; rerun with --resume to complete it", file=sys.stderr)
+        print(
+            f"\nrelsim: interrupted; the finished batches are in {args.out}; rerun with --resume to complete it", file=sys.stderr
+        )
         return 130
     finally:
         if bar is not None:
@@ -150,21 +175,26 @@ def run_record(args: argparse.Namespace) -> int:
 def run_info(args: argparse.Namespace) -> int:
     from relsim.dataset import DatasetReader
 
+    kinds, effects = [], []
     with DatasetReader(args.file) as reader:
-        meta = reader.metadata
-        config = reader.config
-        effects = [e for record in reader for e in record.effects]
-        kinds = [a.kind for record in reader for a in record.scene.actions]
-    print(f"file: {args.file} ({args.file.stat().st_size:,} bytes){' [recovered: incomplete or damaged]' if reader.recovered else ''}")
-    print(f"schema: {meta.get('schema')} (version {meta['schema_version']}), written by {meta.get('writer')} on {meta.get('device')}")
+        meta, config, recovered, count = reader.metadata, reader.config, reader.recovered, len(reader)
+        for record in reader:  # one pass over the file
+            kinds += [a.kind for a in record.scene.actions]
+            effects += record.effects
+    state = " [recovered: incomplete or damaged]" if recovered else ""
+    print(f"file: {args.file} ({args.file.stat().st_size:,} bytes){state}")
+    print(
+        f"schema: {meta.get('schema')} (version {meta['schema_version']}), "
+        f"written by {meta.get('writer')} on {meta.get('device')}"
+    )
     print(f"source revision: {meta.get('source_revision')}; packages: {meta.get('packages')}")
-    print(f"scenes: {len(reader)} of {config['scenes']}; actions: {len(effects)}")
+    print(f"scenes: {count} of {config['scenes']}; actions: {len(effects)}")
     print(f"config: {json.dumps(config, sort_keys=True)}")
     if effects:
         contact = np.array([e.contact for e in effects])
         moved = np.array([np.linalg.norm(e.delta_position) for e in effects])
         turned = np.array([np.linalg.norm(e.delta_rotation) for e in effects])
-        penetration = np.array([e.peak_penetration for e in effects])
+        penetration = np.array([e.peak_penetration for e in effects]) * 1e3
         print("effects:")
         for kind in ("fixed", "adaptive"):
             chosen = np.array([k == kind for k in kinds])
@@ -173,7 +203,8 @@ def run_info(args: argparse.Namespace) -> int:
                     f"  {kind:>8}: {chosen.sum()} actions, contact {100 * contact[chosen].mean():.1f} %, "
                     f"|dp| median {np.median(moved[chosen]) * 1e3:.1f} mm, |dtheta| median {np.median(turned[chosen]):.4f} rad"
                 )
-        print(f"  peak penetration: median {np.median(penetration[contact]) * 1e3 if contact.any() else 0:.2f} mm, max {penetration.max() * 1e3:.2f} mm")
+        touching = np.median(penetration[contact]) if contact.any() else 0.0
+        print(f"  peak penetration: median {touching:.2f} mm over contact actions, max {penetration.max():.2f} mm")
     return 0
 
 
@@ -185,7 +216,10 @@ def run_check(args: argparse.Namespace) -> int:
     if report.ok:
         print(f"{args.file}: OK, {report.scenes} of {expected} scenes intact, {report.file_bytes:,} bytes")
         return 0
-    print(f"{args.file}: DAMAGED or INCOMPLETE, {report.scenes} of {expected} scenes intact (first {report.intact_bytes:,} of {report.file_bytes:,} bytes)")
+    print(
+        f"{args.file}: DAMAGED or INCOMPLETE, {report.scenes} of {expected} scenes intact "
+        f"(first {report.intact_bytes:,} of {report.file_bytes:,} bytes)"
+    )
     for problem in report.problems:
         print(f"  - {problem}")
     return 1

@@ -84,7 +84,9 @@ class ActionConfig:
     def __post_init__(self) -> None:
         if self.directions not in (18, 26):
             raise ValueError(f"actions.directions must be 18 or 26, got {self.directions!r}")
-        object.__setattr__(self, "magnitude_range", _check_range("actions.magnitude_range", tuple(self.magnitude_range), low=1e-4))
+        object.__setattr__(
+            self, "magnitude_range", _check_range("actions.magnitude_range", tuple(self.magnitude_range), low=1e-4)
+        )
 
     @property
     def per_scene(self) -> int:
@@ -142,7 +144,9 @@ class PhysicsConfig:
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"physics.{name} must be an integer >= 1, got {value!r}")
         if self.steps % self.sample_every:
-            raise ValueError(f"physics: the episode's {self.steps} steps must be a multiple of sample_every ({self.sample_every})")
+            raise ValueError(
+                f"physics: the episode's {self.steps} steps must be a multiple of sample_every ({self.sample_every})"
+            )
 
     @property
     def steps(self) -> int:

@@ -42,6 +42,10 @@ class DatasetRecoveredWarning(UserWarning):
     """A damaged or unfinished dataset was read up to the damage."""
 
 
+class DatasetDamagedError(ValueError):
+    """A requested scene lies in a damaged part of the file."""
+
+
 class DatasetFormatError(ValueError):
     """The file is not a relsim dataset of this schema version (foreign, or written by another version)."""
 
@@ -65,7 +69,7 @@ class DatasetWriter:
     def __init__(self, path: Path, *, metadata: dict[str, str], overwrite: bool = False) -> None:
         self.path = Path(path)
         try:
-            self._stream: IO[bytes] = open(self.path, "wb" if overwrite else "xb")  # noqa: SIM115 - closed in close()
+            self._stream: IO[bytes] = open(self.path, "wb" if overwrite else "xb")
         except FileExistsError:
             raise ValueError(f"{self.path} exists") from None
         except OSError as error:
@@ -79,6 +83,7 @@ class DatasetWriter:
         self._writer.add_metadata(METADATA, {"schema_version": str(SCHEMA_VERSION), **metadata})
         self.count = 0
         self._closed = False
+        self.sync()  # from here on the file is a readable (empty) dataset, whatever happens
 
     def write(self, scene: PairScene, effects: list[Effect]) -> None:
         self.write_encoded(scene.index, encode_scene(scene, effects))
@@ -141,7 +146,7 @@ class DatasetReader:
         if not self.path.is_file():
             raise ValueError(f"{self.path} does not exist or is not a file")
         try:
-            self._file: IO[bytes] = open(self.path, "rb")  # noqa: SIM115 - closed in close()
+            self._file: IO[bytes] = open(self.path, "rb")
         except OSError as error:
             raise ValueError(f"cannot read {self.path}: {error.strerror}") from None
         if self._file.read(8) != b"\x89MCAP0\r\n":
@@ -150,6 +155,7 @@ class DatasetReader:
         self._file.seek(0)
         self.recovered = False
         self._cache: dict[int, bytes] = {}
+        self._cached_chunk: tuple[Any, dict[int, bytes]] | None = None
         try:
             self._open_indexed()
         except DatasetFormatError:
@@ -173,12 +179,15 @@ class DatasetReader:
             raise DatasetFormatError(f"{self.path}: not a relsim dataset (no {TOPIC} topic)")
         _check_schema(summary.schemas.get(channel.schema_id), self.path)
         self._reader = reader
+        # Scenes are written in index order, so chunks cover disjoint, increasing index ranges.
+        self._chunks = sorted(summary.chunk_indexes, key=lambda c: c.message_start_time)
+        self._chunk_starts = [c.message_start_time // _NS for c in self._chunks]
         count = summary.statistics.channel_message_counts.get(channel.id, 0) if summary.statistics else 0
-        times = [(c.message_start_time, c.message_end_time) for c in summary.chunk_indexes]
+        times = [(c.message_start_time, c.message_end_time) for c in self._chunks]
         if count and times and times[0][0] == 0 and max(t[1] for t in times) == (count - 1) * _NS:
             self.indices = list(range(count))  # the normal case: scenes 0..N-1 in order
         else:
-            self.indices = [m.log_time // _NS for _, _, m in reader.iter_messages(topics=[TOPIC])]
+            self.indices = sorted(index for chunk in self._chunks for index in self._chunk_scenes(chunk))
 
     def _open_recovering(self, cause: Exception) -> None:
         self._file.seek(0)
@@ -225,6 +234,26 @@ class DatasetReader:
             raise IndexError(f"scene position {position} out of range for {len(self)} scenes")
         return self.scene(self.indices[position])
 
+    def _chunk_scenes(self, chunk: Any) -> dict[int, bytes]:
+        """Scenes of one chunk; raises DatasetDamagedError if the chunk cannot be read."""
+        if self._cached_chunk is not None and self._cached_chunk[0] is chunk:
+            return self._cached_chunk[1]
+        try:
+            scenes = {
+                message.log_time // _NS: message.data
+                for _, _, message in self._reader.iter_messages(
+                    topics=[TOPIC], starting_at=chunk.message_start_time, ending_before=chunk.message_end_time + 1
+                )
+            }
+        except Exception as error:
+            first, last = chunk.message_start_time // _NS, chunk.message_end_time // _NS
+            raise DatasetDamagedError(
+                f"{self.path}: the chunk at byte {chunk.chunk_start_offset} (scenes {first}..{last}) is damaged "
+                f"({type(error).__name__}: {error}); `relsim check` lists every damaged part"
+            ) from None
+        self._cached_chunk = (chunk, scenes)
+        return scenes
+
     def raw(self, index: int) -> bytes:
         """The encoded message of scene ``index``."""
         if self.recovered:
@@ -232,8 +261,11 @@ class DatasetReader:
                 return self._cache[index]
             except KeyError:
                 raise KeyError(f"scene {index} is not in {self.path}") from None
-        for _, _, message in self._reader.iter_messages(topics=[TOPIC], start_time=index * _NS, end_time=index * _NS + 1):
-            return message.data
+        position = bisect.bisect_right(self._chunk_starts, index) - 1
+        if position >= 0:
+            data = self._chunk_scenes(self._chunks[position]).get(index)
+            if data is not None:
+                return data
         raise KeyError(f"scene {index} is not in {self.path}")
 
     def scene(self, index: int) -> SceneRecord:
@@ -251,11 +283,17 @@ class DatasetReader:
                 yield index, self._cache[index]
             return
         wanted = set(chosen)
-        iterator = self._reader.iter_messages(topics=[TOPIC], start_time=chosen[0] * _NS, end_time=chosen[-1] * _NS + 1)
-        for _, _, message in iterator:
-            index = message.log_time // _NS
-            if index in wanted:
-                yield index, message.data
+        for chunk in self._chunks:
+            if chunk.message_end_time < chosen[0] * _NS or chunk.message_start_time > chosen[-1] * _NS:
+                continue
+            try:
+                scenes = self._chunk_scenes(chunk)
+            except DatasetDamagedError as error:
+                warnings.warn(f"{error}; skipping its scenes", DatasetRecoveredWarning, stacklevel=2)
+                continue
+            for index in sorted(scenes):
+                if index in wanted:
+                    yield index, scenes[index]
 
     def __iter__(self) -> Iterator[SceneRecord]:
         for _, data in self.iter_raw():
@@ -323,8 +361,59 @@ class CheckReport:
 
 
 def check_dataset(path: Path) -> CheckReport:
-    """Read every record of ``path`` with CRC checks and report damage, gaps and an unfinished file."""
-    path = Path(path)
+    """Read every record of ``path`` with CRC checks and report damage, gaps and an unfinished file.
+
+    A file with a summary is checked chunk by chunk (a damaged chunk does not hide the ones after it);
+    one without (an unfinished recording) is read up to the first damage."""
+    report = _check_indexed(Path(path))
+    return report if report is not None else _check_stream(Path(path))
+
+
+def _check_indexed(path: Path) -> CheckReport | None:
+    """The chunk-by-chunk check, or None when the file has no usable summary."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DatasetRecoveredWarning)
+        try:
+            reader = DatasetReader(path)
+        except ValueError:
+            return None
+    with reader:
+        if reader.recovered:
+            return None
+        report = CheckReport(ok=False, file_bytes=path.stat().st_size, intact_bytes=path.stat().st_size)
+        indices = []
+        for chunk in reader._chunks:
+            try:
+                scenes = reader._chunk_scenes(chunk)
+            except DatasetDamagedError as error:
+                report.problems.append(str(error).split(": ", 1)[1])
+                continue
+            for index, data in scenes.items():
+                try:
+                    decode_scene(data)
+                    indices.append(index)
+                except ValueError as error:
+                    report.problems.append(f"scene {index}: {error}")
+        report.expected = int(reader.config["scenes"])
+    _finish_report(report, indices)
+    return report
+
+
+def _finish_report(report: CheckReport, indices: list[int]) -> None:
+    report.scenes = len(indices)
+    duplicates = len(indices) - len(set(indices))
+    if duplicates:
+        report.problems.append(f"{duplicates} scene indices appear more than once")
+    if report.expected is not None:
+        missing = sorted(set(range(report.expected)) - set(indices))
+        if missing:
+            shown = ", ".join(map(str, missing[:10])) + (" ..." if len(missing) > 10 else "")
+            report.problems.append(f"{len(missing)} of {report.expected} scenes are missing: {shown}")
+    report.ok = not report.problems
+
+
+def _check_stream(path: Path) -> CheckReport:
+    """Read the records in order up to the first damage."""
     report = CheckReport(ok=False, file_bytes=path.stat().st_size if path.is_file() else 0)
     if not path.is_file():
         report.problems.append(f"{path} does not exist")
@@ -344,7 +433,11 @@ def check_dataset(path: Path) -> CheckReport:
                     metadata.append(record)
                 elif isinstance(record, Channel):
                     channels[record.id] = record
-                elif isinstance(record, Message) and channels.get(record.channel_id, None) and channels[record.channel_id].topic == TOPIC:
+                elif (
+                    isinstance(record, Message)
+                    and channels.get(record.channel_id, None)
+                    and channels[record.channel_id].topic == TOPIC
+                ):
                     index = record.log_time // _NS
                     try:
                         decode_scene(record.data)
@@ -368,14 +461,5 @@ def check_dataset(path: Path) -> CheckReport:
     except (ValueError, KeyError) as error:
         report.problems.append(str(error))
     report.problems.extend(decode_errors)
-    report.scenes = len(indices)
-    duplicates = len(indices) - len(set(indices))
-    if duplicates:
-        report.problems.append(f"{duplicates} scene indices appear more than once")
-    if report.expected is not None:
-        missing = sorted(set(range(report.expected)) - set(indices))
-        if missing:
-            shown = ", ".join(map(str, missing[:10])) + (" ..." if len(missing) > 10 else "")
-            report.problems.append(f"{len(missing)} of {report.expected} scenes are missing: {shown}")
-    report.ok = not report.problems
+    _finish_report(report, indices)
     return report

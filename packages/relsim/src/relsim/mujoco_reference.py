@@ -59,8 +59,12 @@ def scene_xml(scene: PairScene, physics: PhysicsConfig) -> str:
     """The MJCF model of one scene (anchor frame = world frame of the model)."""
     anchor, referrant = scene.anchor, scene.referrant
     friction = f'friction="{physics.friction} 0.005 0.0001"'
-    slides = "".join(f'<joint name="{a}" type="slide" axis="{v}"/>' for a, v in zip("xyz", ("1 0 0", "0 1 0", "0 0 1"), strict=True))
-    hinges = "".join(f'<joint name="r{a}" type="hinge" axis="{v}"/>' for a, v in zip("xyz", ("1 0 0", "0 1 0", "0 0 1"), strict=True))
+    slides = "".join(
+        f'<joint name="{a}" type="slide" axis="{v}"/>' for a, v in zip("xyz", ("1 0 0", "0 1 0", "0 0 1"), strict=True)
+    )
+    hinges = "".join(
+        f'<joint name="r{a}" type="hinge" axis="{v}"/>' for a, v in zip("xyz", ("1 0 0", "0 1 0", "0 0 1"), strict=True)
+    )
     actuators = "".join(
         f'<position joint="{j}" kp="{physics.linear_stiffness}" kv="{physics.linear_damping}"/>' for j in "xyz"
     ) + "".join(f'<position joint="r{j}" kp="{physics.angular_stiffness}" kv="{physics.angular_damping}"/>' for j in "xyz")
@@ -72,7 +76,8 @@ def scene_xml(scene: PairScene, physics: PhysicsConfig) -> str:
     <geom {_geom(anchor.shape)} pos="{anchor_position}" quat="{_quat_wxyz(anchor.pose.rotation)}" {friction} margin="0"/>
     <body name="referrant" pos="{position}" gravcomp="1">
       {slides}{hinges}
-      <geom {_geom(referrant.shape)} quat="{_quat_wxyz(referrant.pose.rotation)}" mass="{physics.referrant_mass}" {friction} margin="0"/>
+      <geom {_geom(referrant.shape)} quat="{_quat_wxyz(referrant.pose.rotation)}" mass="{physics.referrant_mass}"
+            {friction} margin="0"/>
     </body>
   </worldbody>
   <actuator>{actuators}</actuator>

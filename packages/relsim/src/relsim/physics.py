@@ -89,7 +89,11 @@ def rotation_vector(rotation: np.ndarray) -> np.ndarray:
     trace = np.trace(rotation, axis1=-2, axis2=-1)
     angle = np.arccos(np.clip((trace - 1.0) / 2.0, -1.0, 1.0))
     axis = np.stack(
-        [rotation[..., 2, 1] - rotation[..., 1, 2], rotation[..., 0, 2] - rotation[..., 2, 0], rotation[..., 1, 0] - rotation[..., 0, 1]],
+        [
+            rotation[..., 2, 1] - rotation[..., 1, 2],
+            rotation[..., 0, 2] - rotation[..., 2, 0],
+            rotation[..., 1, 0] - rotation[..., 0, 1],
+        ],
         axis=-1,
     )
     sine = np.sin(angle)
@@ -327,7 +331,6 @@ class _BatchWorld:
         if count == 0:
             return
         shape0 = contacts.rigid_contact_shape0.numpy()[:count]
-        shape1 = contacts.rigid_contact_shape1.numpy()[:count]
         point0 = contacts.rigid_contact_point0.numpy()[:count].astype(np.float64)
         point1 = contacts.rigid_contact_point1.numpy()[:count].astype(np.float64)
         normal = contacts.rigid_contact_normal.numpy()[:count].astype(np.float64)
@@ -352,7 +355,9 @@ class _BatchWorld:
             normals[w].append(towards_referrant[i])
             penetration[w] = max(penetration[w], -gap[i])
 
-    def _effects(self, body_q: np.ndarray, touching: list, normals: list, penetration: np.ndarray, poses: np.ndarray | None) -> list[Effect]:
+    def _effects(
+        self, body_q: np.ndarray, touching: list, normals: list, penetration: np.ndarray, poses: np.ndarray | None
+    ) -> list[Effect]:
         physics = self.physics
         final_rotations = quaternion_matrices(body_q[:, 3:])
         effects = []

@@ -137,7 +137,7 @@ def _recover(path: Path, config: RecordConfig, metadata: dict[str, str]) -> dict
     import warnings
 
     kept: dict[int, bytes] = {}
-    for source in [p for p in [path, *_leftovers(path)] if p.is_file()]:
+    for source in [p for p in [path, *_leftovers(path)] if p.is_file() and p.stat().st_size > 0]:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", DatasetRecoveredWarning)
@@ -148,7 +148,10 @@ def _recover(path: Path, config: RecordConfig, metadata: dict[str, str]) -> dict
             continue  # an unreadable leftover adds nothing
         with reader:
             theirs = json.loads(reader.metadata.get("config", "{}"))
-            if theirs != json.loads(metadata["config"]) or reader.metadata.get("scenes_from_sha256", "") != metadata["scenes_from_sha256"]:
+            if (
+                theirs != json.loads(metadata["config"])
+                or reader.metadata.get("scenes_from_sha256", "") != metadata["scenes_from_sha256"]
+            ):
                 differing = sorted(k for k in set(theirs) | set(config.to_dict()) if theirs.get(k) != config.to_dict().get(k))
                 raise ValueError(
                     f"--resume: {source} was recorded with different settings ({', '.join(differing) or 'scene specs'}); "
@@ -198,7 +201,9 @@ def record(
     if path.exists() and not (resume or force):
         raise ValueError(f"{path} exists; pass --resume to continue it or --force to overwrite it")
     if _leftovers(path) and not (resume or force):
-        raise ValueError(f"{_leftovers(path)[0]} holds an interrupted resume of {path}; pass --resume to continue or --force to start over")
+        raise ValueError(
+            f"{_leftovers(path)[0]} holds an interrupted resume of {path}; pass --resume to continue or --force to start over"
+        )
     metadata = record_metadata(config, scenes_from=scenes_from, device=device)
     config_dict = config.to_dict()
     kept: dict[int, bytes] = {}
@@ -263,7 +268,9 @@ def _run_batches(
             yield _simulate_batch(config_dict, batch, scenes)
         return
     context = multiprocessing.get_context("spawn")  # warp and threads do not survive fork
-    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker, initargs=(config_dict, device)) as pool:
+    with concurrent.futures.ProcessPoolExecutor(
+        workers, mp_context=context, initializer=_init_worker, initargs=(config_dict, device)
+    ) as pool:
         window = 2 * workers  # bounded look-ahead keeps memory flat on long runs
         queue = iter(todo)
         running = set()

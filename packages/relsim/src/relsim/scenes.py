@@ -18,7 +18,7 @@ import numpy as np
 from relsim.actions import Action, action_directions, make_actions
 from relsim.config import ActionConfig, SceneConfig
 from relsim.placement import separation
-from relvox import Pose, SceneObject, sample_primitive, shape_from_spec
+from relvox import Pose, SceneObject, sample_primitive
 
 #: Smallest surface gap of a sampled placement [m]: the objects never start in contact.
 MIN_GAP = 0.002
@@ -56,7 +56,9 @@ def _random_direction(rng: np.random.Generator) -> np.ndarray:
     return vector / np.linalg.norm(vector)
 
 
-def _place_near(anchor: SceneObject, shape: Any, yaw: float, direction: np.ndarray, gap: float, limit: float) -> SceneObject | None:
+def _place_near(
+    anchor: SceneObject, shape: Any, yaw: float, direction: np.ndarray, gap: float, limit: float
+) -> SceneObject | None:
     """The referrant along ``direction`` from the anchor centre at surface gap ``gap`` (bisection), or None."""
 
     def at(distance: float) -> SceneObject:
@@ -94,7 +96,10 @@ def sample_scene(index: int, *, seed: int, scene: SceneConfig, actions: ActionCo
         if referrant is not None and np.linalg.norm(referrant.pose.position) <= scene.max_distance:
             distance = float(np.linalg.norm(referrant.pose.position))
             scene_actions = make_actions(
-                fixed_magnitude=fixed_magnitude, centre_distance=distance, directions=actions.directions, adaptive=actions.adaptive
+                fixed_magnitude=fixed_magnitude,
+                centre_distance=distance,
+                directions=actions.directions,
+                adaptive=actions.adaptive,
             )
             return PairScene(index, anchor, SceneObject(shape, referrant.pose, name="referrant"), tuple(scene_actions))
     raise ValueError(f"scene {index}: could not place the referrant within {scene.max_distance} m after {max_tries} tries")
@@ -134,7 +139,9 @@ def scene_from_spec(index: int, spec: dict[str, Any], *, actions: ActionConfig) 
                 raise ValueError(f"scene spec {index}, action {number}: direction must be 3 finite numbers, not all zero")
             if kind not in ("fixed", "adaptive") or not math.isfinite(magnitude) or magnitude <= 0:
                 raise ValueError(f"scene spec {index}, action {number}: kind must be fixed/adaptive and magnitude > 0")
-            scene_actions.append(Action(kind, direction / np.linalg.norm(direction), magnitude))
+            norm = float(np.linalg.norm(direction))
+            # Unit directions are kept bit for bit, so that specs round-trip exactly.
+            scene_actions.append(Action(kind, direction if abs(norm - 1.0) < 1e-12 else direction / norm, magnitude))
         if not scene_actions:
             raise ValueError(f"scene spec {index} has an empty action list")
     else:

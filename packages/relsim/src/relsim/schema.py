@@ -172,7 +172,10 @@ def decode_scene(data: bytes) -> tuple[PairScene, list[Effect]]:
         points = np.array([_array(c.position) for c in item.contacts]).reshape(-1, 3)
         normals = np.array([_array(c.normal) for c in item.contacts]).reshape(-1, 3)
         trajectory = np.array(
-            [[p.position.x, p.position.y, p.position.z, p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w] for p in item.trajectory]
+            [
+                [p.position.x, p.position.y, p.position.z, p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w]
+                for p in item.trajectory
+            ]
         ).reshape(-1, 7)
         effects.append(
             Effect(

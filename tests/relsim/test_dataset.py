@@ -1,0 +1,171 @@
+"""The MCAP dataset: round trip, random access, truncation recovery, damage reports, foreign files."""
+
+import json
+
+import numpy as np
+import pytest
+from mcap.writer import Writer
+
+from relsim import RecordConfig
+from relsim.dataset import (
+    DatasetDamagedError,
+    DatasetFormatError,
+    DatasetReader,
+    DatasetRecoveredWarning,
+    DatasetWriter,
+    check_dataset,
+)
+from relsim.record import record_metadata
+
+
+def write(path, records, *, sync_every=10, finish=True, metadata=None):
+    config = RecordConfig(scenes=len(records), worlds=sync_every)
+    writer = DatasetWriter(path, metadata=metadata or record_metadata(config, scenes_from=None, device="cpu"))
+    for number, (scene, effects) in enumerate(records, start=1):
+        writer.write(scene, effects)
+        if number % sync_every == 0:
+            writer.sync()
+    if finish:
+        writer.close()
+    return writer
+
+
+def assert_same(record, scene, effects):
+    assert record.scene.index == scene.index
+    np.testing.assert_allclose(record.scene.referrant.pose.position, scene.referrant.pose.position, rtol=0, atol=0)
+    np.testing.assert_allclose(record.scene.referrant.pose.rotation, scene.referrant.pose.rotation, atol=1e-15)
+    assert record.scene.referrant.shape.to_spec() == scene.referrant.shape.to_spec()
+    assert [a.kind for a in record.scene.actions] == [a.kind for a in scene.actions]
+    for got, want in zip(record.effects, effects, strict=True):
+        for name in (
+            "delta_position",
+            "delta_position_world",
+            "delta_rotation",
+            "voxel_displacement",
+            "contact_points",
+            "contact_normals",
+            "contact_mean",
+            "contact_covariance",
+            "trajectory",
+        ):
+            assert np.array_equal(getattr(got, name), getattr(want, name)), name
+        assert (got.contact, got.contact_samples, got.peak_penetration) == (
+            want.contact,
+            want.contact_samples,
+            want.peak_penetration,
+        )
+
+
+def test_round_trip_random_access_and_batches(tmp_path, synthetic_records):
+    path = tmp_path / "pairs.mcap"
+    write(path, synthetic_records)
+    with DatasetReader(path) as reader:
+        assert len(reader) == 40 and reader.indices == list(range(40)) and not reader.recovered
+        assert reader.config["scenes"] == 40 and reader.metadata["schema_version"] == "1"
+        for position in (0, 17, 39, -1):
+            scene, effects = synthetic_records[position]
+            assert_same(reader[position], scene, effects)
+        batches = list(reader.iter_batches(16))
+        assert [len(b) for b in batches] == [16, 16, 8]
+        for record, (scene, effects) in zip((r for b in batches for r in b), synthetic_records, strict=True):
+            assert_same(record, scene, effects)
+        assert [len(b) for b in reader.iter_batches(5, start=10, stop=20)] == [5, 5]
+        topics = {topic for topic, _, _ in reader.messages(topics=["/relsim/scenes"])}
+        assert topics == {"/relsim/scenes"} and list(reader.messages(topics=["/other"])) == []
+        with pytest.raises(IndexError):
+            reader[40]
+        with pytest.raises(KeyError, match="scene 99 is not in"):
+            reader.scene(99)
+    assert check_dataset(path).ok
+
+
+def test_a_truncated_file_is_read_up_to_the_damage(tmp_path, synthetic_records):
+    path = tmp_path / "pairs.mcap"
+    write(path, synthetic_records, sync_every=10)
+    data = path.read_bytes()
+    for cut in (len(data) // 2, len(data) - 50):
+        damaged = tmp_path / f"cut{cut}.mcap"
+        damaged.write_bytes(data[:cut])
+        with pytest.warns(DatasetRecoveredWarning, match="incomplete or damaged"):
+            reader = DatasetReader(damaged)
+        with reader:
+            assert reader.recovered and 0 < len(reader) <= 40
+            assert reader.indices == list(range(len(reader)))  # an intact prefix
+            for position in (0, len(reader) - 1):
+                assert_same(reader[position], *synthetic_records[position])
+        report = check_dataset(damaged)
+        assert not report.ok and report.scenes == len(reader) and report.expected == 40
+        assert any("missing" in p for p in report.problems) or any("truncated" in p or "damaged" in p for p in report.problems)
+
+
+def test_an_unfinished_recording_keeps_its_synced_batches(tmp_path, synthetic_records):
+    path = tmp_path / "crash.mcap"
+    writer = write(path, synthetic_records[:25], sync_every=10, finish=False)
+    # As after kill -9: the unsynced chunk in the writer's memory never reaches the file.
+    writer._stream.close()
+    with pytest.warns(DatasetRecoveredWarning):
+        reader = DatasetReader(path)
+    assert len(reader) >= 20  # the two synced batches; the batch in flight may be lost
+    report = check_dataset(path)
+    assert not report.ok and any("did not finish" in p or "truncated" in p for p in report.problems)
+    reader.close()
+
+
+def test_a_damaged_chunk_is_reported(tmp_path, synthetic_records):
+    path = tmp_path / "pairs.mcap"
+    write(path, synthetic_records, sync_every=10)
+    data = bytearray(path.read_bytes())
+    middle = len(data) // 2
+    data[middle : middle + 64] = bytes(64)
+    path.write_bytes(bytes(data))
+    report = check_dataset(path)
+    assert not report.ok and any("is damaged" in p for p in report.problems)
+    assert 20 <= report.scenes < 40  # only the damaged chunk's scenes are lost
+    with DatasetReader(path) as reader:
+        with pytest.warns(DatasetRecoveredWarning, match="skipping its scenes"):
+            intact = list(reader)
+        assert len(intact) == report.scenes
+        for record in intact:
+            assert_same(record, *synthetic_records[record.scene.index])
+        lost = sorted(set(range(40)) - {r.scene.index for r in intact})
+        with pytest.raises(DatasetDamagedError, match=f"scenes {lost[0]}..{lost[-1]}"):
+            reader.scene(lost[0])
+
+
+def test_other_schema_versions_and_foreign_files_are_refused(tmp_path, synthetic_records):
+    config = RecordConfig(scenes=2, worlds=2)
+    future = tmp_path / "future.mcap"
+    writer = DatasetWriter(future, metadata=record_metadata(config, scenes_from=None, device="cpu"))
+    writer._writer.add_metadata("relsim", {"schema_version": "2", "config": json.dumps(config.to_dict())})
+    writer.close()
+    # The first relsim record wins: rewrite it as version 2.
+    data = future.read_bytes().replace(b"schema_version\x01\x00\x00\x001", b"schema_version\x01\x00\x00\x002", 1)
+    future.write_bytes(data)
+    with pytest.raises(DatasetFormatError, match="schema version 2; this relsim reads version 1"):
+        DatasetReader(future)
+    foreign = tmp_path / "foreign.mcap"
+    with open(foreign, "wb") as stream:
+        other = Writer(stream)
+        other.start()
+        schema = other.register_schema("std_msgs/String", "ros2msg", b"string data")
+        channel = other.register_channel("/chatter", "cdr", schema)
+        other.add_message(channel, log_time=0, data=b"hi", publish_time=0)
+        other.finish()
+    with pytest.raises(DatasetFormatError, match="not a relsim dataset"):
+        DatasetReader(foreign)
+    text = tmp_path / "notes.mcap"
+    text.write_text("hello")
+    with pytest.raises(ValueError, match="not an MCAP file"):
+        DatasetReader(text)
+    with pytest.raises(ValueError, match="does not exist"):
+        DatasetReader(tmp_path / "missing.mcap")
+    assert not check_dataset(text).ok
+
+
+def test_the_writer_refuses_to_overwrite(tmp_path, synthetic_records):
+    path = tmp_path / "pairs.mcap"
+    write(path, synthetic_records[:2])
+    with pytest.raises(ValueError, match="exists"):
+        write(path, synthetic_records[:2])
+    with pytest.raises(ValueError, match="cannot write"):
+        write(tmp_path / "no" / "such" / "dir.mcap", synthetic_records[:2])

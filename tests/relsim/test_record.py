@@ -1,0 +1,138 @@
+"""Recording: determinism, crash safety and resume, explicit scene specs, the command line."""
+
+import json
+import subprocess
+import sys
+import time
+import warnings
+
+import pytest
+
+from relsim import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig, sample_scene
+from relsim.cli import main
+from relsim.dataset import DatasetReader, DatasetRecoveredWarning, check_dataset
+from relsim.record import record
+from relsim.scenes import scene_to_spec
+
+# Short episodes keep these tests quick; the physics tests use the paper's settings.
+FAST = PhysicsConfig(move_time=0.1, hold_time=0.1)
+FAST_FLAGS = ["--no-adaptive", "--move-time", "0.1", "--hold-time", "0.1", "--no-progress"]
+
+
+def fast_config(scenes, worlds, seed=0):
+    return RecordConfig(scenes=scenes, seed=seed, worlds=worlds, actions=ActionConfig(adaptive=False), physics=FAST)
+
+
+def raw_scenes(path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DatasetRecoveredWarning)
+        with DatasetReader(path) as reader:
+            return dict(reader.iter_raw())
+
+
+def test_same_seed_same_file_and_resume_of_a_complete_file(tmp_path):
+    first, second = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    result = record(first, fast_config(3, 2), workers=1)
+    record(second, fast_config(3, 2), workers=1)
+    assert first.read_bytes() == second.read_bytes()
+    assert result.scenes == result.simulated == 3 and result.actions == 3 * 18
+    again = record(first, fast_config(3, 2), workers=1, resume=True)
+    assert again.simulated == 0 and raw_scenes(first) == raw_scenes(second)
+    other = tmp_path / "c.mcap"
+    record(other, fast_config(3, 2, seed=1), workers=1)
+    assert raw_scenes(other) != raw_scenes(first)
+    with pytest.raises(ValueError, match="different settings"):
+        record(first, fast_config(3, 2, seed=1), workers=1, resume=True)
+    assert check_dataset(first).ok
+
+
+def test_kill_9_then_resume_gives_the_uninterrupted_dataset(tmp_path):
+    out, reference = tmp_path / "killed.mcap", tmp_path / "reference.mcap"
+    command = [
+        sys.executable,
+        "-m",
+        "relsim",
+        "record",
+        str(out),
+        "--scenes",
+        "6",
+        "--worlds",
+        "1",
+        "--workers",
+        "1",
+        *FAST_FLAGS,
+    ]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and process.poll() is None:
+        try:
+            if len(raw_scenes(out)) >= 2:
+                break
+        except ValueError:  # not created yet
+            pass
+        time.sleep(0.2)
+    assert process.poll() is None, process.stderr.read().decode()
+    process.kill()  # SIGKILL: no cleanup runs
+    process.wait()
+    process.stderr.close()
+    intact = raw_scenes(out)
+    assert 2 <= len(intact) < 6
+    assert not check_dataset(out).ok
+    resumed = subprocess.run([*command, "--resume"], capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"{6 - len(intact)} simulated, {len(intact)} kept" in resumed.stdout
+    with DatasetReader(out) as reader:
+        config = RecordConfig.from_dict(reader.config)
+    record(reference, config, workers=1)
+    assert raw_scenes(out) == raw_scenes(reference)
+    assert check_dataset(out).ok and not list(tmp_path.glob("*.resume*"))
+
+
+def test_parallel_workers_write_the_same_dataset(tmp_path):
+    one, two = tmp_path / "one.mcap", tmp_path / "two.mcap"
+    record(one, fast_config(4, 1), workers=1)
+    record(two, fast_config(4, 1), workers=2)
+    assert one.read_bytes() == two.read_bytes()
+
+
+def test_scenes_from_a_spec_file(tmp_path, capsys):
+    actions = ActionConfig(adaptive=False)
+    scenes = [sample_scene(i, seed=9, scene=SceneConfig(), actions=actions) for i in range(2)]
+    specs = tmp_path / "specs.jsonl"
+    specs.write_text("\n".join(json.dumps(scene_to_spec(s)) for s in scenes))
+    out = tmp_path / "specs.mcap"
+    assert main(["record", str(out), "--scenes-from", str(specs), "--worlds", "2", *FAST_FLAGS]) == 0
+    assert "2 scenes" in capsys.readouterr().out
+    with DatasetReader(out) as reader:
+        assert len(reader) == 2
+        for record_, scene in zip(reader, scenes, strict=True):
+            assert record_.scene.referrant.shape.to_spec() == scene.referrant.shape.to_spec()
+            assert [a.magnitude for a in record_.scene.actions] == [a.magnitude for a in scene.actions]
+        assert reader.metadata["scenes_from_sha256"]
+
+
+def test_command_line_errors_are_clear(tmp_path, capsys):
+    out = tmp_path / "x.mcap"
+    record(out, fast_config(1, 1), workers=1)
+    assert main(["record", str(out), "--scenes", "1", *FAST_FLAGS]) == 2
+    assert "exists; pass --resume" in capsys.readouterr().err
+    assert main(["record", str(tmp_path / "no" / "x.mcap"), *FAST_FLAGS]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["record", str(tmp_path / "y.mcap"), "--device", "cuda:0", *FAST_FLAGS]) == 2
+    assert "CUDA is not available" in capsys.readouterr().err
+    assert main(["record", str(tmp_path / "y.mcap"), "--scenes-from", str(tmp_path / "none.jsonl")]) == 2
+    assert "cannot read scene specs" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        main(["record", str(tmp_path / "y.mcap"), "--scenes", "0"])
+    assert exit_info.value.code == 2 and "must be >= 1" in capsys.readouterr().err
+    assert main(["info", str(tmp_path / "missing.mcap")]) == 2
+    notes = tmp_path / "notes.mcap"
+    notes.write_text("not mcap")
+    assert main(["info", str(notes)]) == 2 and "not an MCAP file" in capsys.readouterr().err
+    assert main(["check", str(notes)]) == 1 and "bad magic" in capsys.readouterr().out
+    assert main(["check", str(out)]) == 0 and "OK, 1 of 1" in capsys.readouterr().out
+    assert main(["info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "schema: relsim.v1.PairScene (version 1)" in text and "contact" in text
+    result = subprocess.run([sys.executable, "-m", "relsim", "record", str(out), "--seed", "-3"], capture_output=True, text=True)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
