@@ -15,7 +15,9 @@ iteration count and SemiImplicit diverged at these gains (see the relsim README)
 from __future__ import annotations
 
 import functools
+import itertools
 import math
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -25,7 +27,6 @@ import numpy as np
 from relsim.config import PhysicsConfig
 from relsim.scenes import PairScene
 from relvox import Cuboid, Cylinder, Grid, Pose, Sphere
-from relvox.pose import rotation_from_quaternion
 
 #: Pair-grid layout used for the recorded voxel displacement (the paper's 1 cm grid).
 VOXEL_GRID = Grid.centered()
@@ -104,8 +105,17 @@ def rotation_vector(rotation: np.ndarray) -> np.ndarray:
 
 
 def quaternion_matrices(quaternions: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) rotation matrices of (N, 4) quaternions (x, y, z, w)."""
-    return np.stack([rotation_from_quaternion(q) for q in quaternions]) if len(quaternions) else np.zeros((0, 3, 3))
+    """(N, 3, 3) rotation matrices of (N, 4) quaternions (x, y, z, w), normalised first."""
+    q = quaternions / np.linalg.norm(quaternions, axis=-1, keepdims=True)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1),
+        ],
+        axis=-2,
+    )
 
 
 def farthest_points(points: np.ndarray, count: int) -> np.ndarray:
@@ -153,6 +163,8 @@ class PairSimulator:
         self.physics = physics
         self.device = device
         self.use_graph = use_graph
+        #: Seconds of the last batch: "build" (model, solver, graph capture) and "step" (all actions).
+        self.last_seconds: dict[str, float] = {}
         wp, _ = _warp_and_newton()
         if device != "cpu" and (not device.startswith("cuda") or wp.get_cuda_device_count() == 0):
             raise ValueError(f"device {device!r} is not available (warp sees {wp.get_cuda_device_count()} CUDA devices)")
@@ -173,7 +185,9 @@ class PairSimulator:
         """
         if not scenes:
             return []
+        start = time.perf_counter()
         world = _BatchWorld(scenes, self.physics, self.device, self.use_graph)
+        built = time.perf_counter()
         most = max(len(s.actions) for s in scenes)
         results: list[list[Effect]] = [[] for _ in scenes]
         for action in range(most):
@@ -183,6 +197,7 @@ class PairSimulator:
                     results[index].append(effects[index])
             if on_action is not None:
                 on_action(action + 1, most)
+        self.last_seconds = {"build": built - start, "step": time.perf_counter() - built}
         return results
 
 
@@ -306,8 +321,7 @@ class _BatchWorld:
         self.displacement.assign(displacement.astype(np.float32))
         self._reset()
         samples = physics.steps // physics.sample_every
-        touching: list[list[np.ndarray]] = [[] for _ in scenes]
-        normals: list[list[np.ndarray]] = [[] for _ in scenes]
+        touching: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (worlds, points, normals) per sample
         penetration = np.zeros(len(scenes))
         poses = []
         for _ in range(samples):
@@ -316,20 +330,31 @@ class _BatchWorld:
             else:
                 self._steps()
             body_q = self.states[0].body_q.numpy().astype(np.float64)
-            self._sample_contacts(body_q, touching, normals, penetration)
+            sample = self._sample_contacts(body_q, penetration)
+            if sample is not None:
+                touching.append(sample)
             if trajectories:
                 poses.append(body_q)
         body_q = self.states[0].body_q.numpy().astype(np.float64)
         if not np.all(np.isfinite(body_q)):
             bad = sorted({int(i) for i in np.flatnonzero(~np.isfinite(body_q).all(axis=1))})
             raise FloatingPointError(f"the simulation diverged (NaN) in scenes {[scenes[i].index for i in bad]}")
-        return self._effects(body_q, touching, normals, penetration, np.array(poses) if trajectories else None)
+        if touching:
+            worlds, points, normals = (np.concatenate(parts) for parts in zip(*touching, strict=True))
+        else:
+            worlds, points, normals = np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+        # Group the samples by world, keeping their time order within each world.
+        order = np.argsort(worlds, kind="stable")
+        bounds = np.searchsorted(worlds[order], np.arange(len(scenes) + 1))
+        grouped = [(points[order[a:b]], normals[order[a:b]]) for a, b in itertools.pairwise(bounds)]
+        return self._effects(body_q, grouped, penetration, np.array(poses) if trajectories else None)
 
-    def _sample_contacts(self, body_q: np.ndarray, touching: list, normals: list, penetration: np.ndarray) -> None:
+    def _sample_contacts(self, body_q: np.ndarray, penetration: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(worlds, points, normals) of the touching contacts now, world frame; updates ``penetration``."""
         contacts = self.contacts
         count = int(contacts.rigid_contact_count.numpy()[0])
         if count == 0:
-            return
+            return None
         shape0 = contacts.rigid_contact_shape0.numpy()[:count]
         point0 = contacts.rigid_contact_point0.numpy()[:count].astype(np.float64)
         point1 = contacts.rigid_contact_point1.numpy()[:count].astype(np.float64)
@@ -349,48 +374,54 @@ class _BatchWorld:
         surface1 = moved1 - normal * margin1[:, None]
         midpoint = 0.5 * (surface0 + surface1)
         towards_referrant = np.where(anchor_first[:, None], normal, -normal)
-        for i in np.flatnonzero(valid & (gap <= self.physics.touch_tolerance)):
-            w = int(worlds[i])
-            touching[w].append(midpoint[i])
-            normals[w].append(towards_referrant[i])
-            penetration[w] = max(penetration[w], -gap[i])
+        touch = valid & (gap <= self.physics.touch_tolerance)
+        np.maximum.at(penetration, worlds[touch], -gap[touch])
+        return worlds[touch].astype(np.int64), midpoint[touch], towards_referrant[touch]
 
     def _effects(
-        self, body_q: np.ndarray, touching: list, normals: list, penetration: np.ndarray, poses: np.ndarray | None
+        self, body_q: np.ndarray, touching: list[tuple[np.ndarray, np.ndarray]], penetration: np.ndarray, poses: np.ndarray | None
     ) -> list[Effect]:
         physics = self.physics
-        final_rotations = quaternion_matrices(body_q[:, 3:])
+        # Everything per world at once; only the contact reduction needs the worlds one by one.
+        to_anchor = np.transpose(self.anchor_rotations, (0, 2, 1))
+        delta_world = body_q[:, :3] - self.initial_positions
+        delta_anchor = np.einsum("wij,wj->wi", to_anchor, delta_world)
+        change = np.einsum("wij,wkj->wik", quaternion_matrices(body_q[:, 3:]), self.initial_rotations)
+        delta_rotation = np.einsum("wij,wj->wi", to_anchor, rotation_vector(change))
+        to_frame = np.transpose(self.frame_rotations, (0, 2, 1))
+        start = VOXEL_GRID.index_of(np.einsum("wij,wj->wi", to_frame, self.initial_positions - self.anchor_positions))
+        end = VOXEL_GRID.index_of(np.einsum("wij,wj->wi", to_frame, body_q[:, :3] - self.anchor_positions))
+        voxels = (end - start).astype(np.int32)
+        if poses is not None:
+            local = np.einsum("wij,twj->twi", to_anchor, poses[:, :, :3] - self.anchor_positions)
+            trajectories = np.concatenate([local, poses[:, :, 3:]], axis=2)
+        no_points, no_covariance = np.zeros((0, 3)), np.zeros((3, 3))
         effects = []
         for w in range(len(self.scenes)):
-            to_anchor = self.anchor_rotations[w].T
-            delta_world = body_q[w, :3] - self.initial_positions[w]
-            change = final_rotations[w] @ self.initial_rotations[w].T
-            start_index = VOXEL_GRID.index_of(self.frame_rotations[w].T @ (self.initial_positions[w] - self.anchor_positions[w]))
-            end_index = VOXEL_GRID.index_of(self.frame_rotations[w].T @ (body_q[w, :3] - self.anchor_positions[w]))
-            points = (np.array(touching[w]) - self.anchor_positions[w]) @ to_anchor.T if touching[w] else np.zeros((0, 3))
-            point_normals = np.array(normals[w]) @ to_anchor.T if normals[w] else np.zeros((0, 3))
-            keep = farthest_points(points, physics.max_contact_points)
-            mean = points.mean(axis=0) if len(points) else np.zeros(3)
-            covariance = np.cov(points.T, bias=True) if len(points) > 1 else np.zeros((3, 3))
-            if poses is not None:
-                local = poses[:, w, :3] - self.anchor_positions[w]
-                trajectory = np.concatenate([local @ to_anchor.T, poses[:, w, 3:]], axis=1)
+            points, normals = touching[w]
+            if len(points):
+                points = (points - self.anchor_positions[w]) @ to_anchor[w].T
+                normals = normals @ to_anchor[w].T
+                keep = farthest_points(points, physics.max_contact_points)
+                mean = points.mean(axis=0)
+                covariance = np.cov(points.T, bias=True) if len(points) > 1 else no_covariance
+                kept_points, kept_normals = points[keep], normals[keep]
             else:
-                trajectory = np.zeros((0, 7))
+                mean, covariance, kept_points, kept_normals = np.zeros(3), no_covariance, no_points, no_points
             effects.append(
                 Effect(
-                    delta_position_world=delta_world,
-                    delta_position=to_anchor @ delta_world,
-                    delta_rotation=to_anchor @ rotation_vector(change),
-                    voxel_displacement=(end_index - start_index).astype(np.int32),
+                    delta_position_world=delta_world[w],
+                    delta_position=delta_anchor[w],
+                    delta_rotation=delta_rotation[w],
+                    voxel_displacement=voxels[w],
                     contact=bool(len(points)),
-                    contact_points=points[keep],
-                    contact_normals=point_normals[keep],
+                    contact_points=kept_points,
+                    contact_normals=kept_normals,
                     contact_mean=mean,
                     contact_covariance=covariance,
                     contact_samples=len(points),
-                    peak_penetration=float(penetration[w]),
-                    trajectory=trajectory,
+                    peak_penetration=float(max(penetration[w], 0.0)),
+                    trajectory=trajectories[:, w] if poses is not None else np.zeros((0, 7)),
                 )
             )
         return effects

@@ -67,7 +67,7 @@ def _place_near(
     low, high = 0.0, limit
     if separation(anchor, at(high)) < gap:
         return None
-    for _ in range(40):  # 0.5 m / 2^40: far below a micrometre
+    for _ in range(30):  # 0.5 m / 2^30: half a nanometre
         middle = 0.5 * (low + high)
         if separation(anchor, at(middle)) < gap:
             low = middle

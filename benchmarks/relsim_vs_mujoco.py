@@ -1,0 +1,123 @@
+"""relsim benchmark: actions per second of `relsim record` against a MuJoCo loop over the same scenes.
+
+    python benchmarks/relsim_vs_mujoco.py [--scenes 1024] [--worlds 512] [--workers 2] [--mujoco-scenes 200]
+    python benchmarks/relsim_vs_mujoco.py --device cuda:0 --worlds 4096 16384 --scenes 32768
+
+relsim runs the whole recording pipeline (sampling, simulation, encoding, crash-safe MCAP writing) with
+``--workers`` processes on the CPU (warp's CPU kernels use one thread each) or one process on CUDA.
+MuJoCo simulates the same scenes one after another on one core, with the same virtual robot, time step
+and episode; its rate per action does not depend on how many scenes it runs, so it may run a subset.
+Warp kernels are compiled (or loaded from the kernel cache) before timing. Prints one table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from relsim import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig, sample_scene
+from relsim.mujoco_reference import simulate_reference
+from relsim.physics import PairSimulator
+from relsim.record import record
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--scenes", type=int, default=1024, help="scenes recorded by relsim per world setting")
+    parser.add_argument("--worlds", type=int, nargs="+", default=[512], help="worlds per batch (several: one row each)")
+    parser.add_argument("--workers", type=int, default=os.cpu_count(), help="CPU worker processes")
+    parser.add_argument("--mujoco-scenes", type=int, default=200, help="scenes for the MuJoCo loop (0: skip)")
+    parser.add_argument("--dt", type=float, default=0.004)
+    parser.add_argument("--placements", action="store_true", help="also measure the contact fraction of each placement mode")
+    args = parser.parse_args()
+
+    physics = PhysicsConfig(dt=args.dt)
+    actions = ActionConfig()
+    rows = []
+    # Warm-up: compile or load the kernels, and measure the world-step rate of one batch alone.
+    warm = [sample_scene(i, seed=0, scene=SceneConfig(), actions=actions) for i in range(4)]
+    PairSimulator(physics, device=args.device).simulate(warm)
+
+    mujoco_rate = None
+    try:
+        import mujoco  # noqa: F401
+    except ImportError:
+        rows.append(("MuJoCo loop", "-", "-", "skipped: mujoco is not installed", "-", "-"))
+        args.mujoco_scenes = 0
+    if args.mujoco_scenes:
+        scenes = [sample_scene(i, seed=1, scene=SceneConfig(), actions=actions) for i in range(args.mujoco_scenes)]
+        start = time.perf_counter()
+        for scene in scenes:
+            simulate_reference(scene, physics)
+        seconds = time.perf_counter() - start
+        mujoco_rate = len(scenes) * actions.per_scene / seconds
+        rows.append(
+            ("MuJoCo loop, one scene after another", "cpu, 1 core", f"{len(scenes)} scenes", f"{mujoco_rate:,.0f}", "1.00", "-")
+        )
+
+    for worlds in args.worlds:
+        config = RecordConfig(scenes=args.scenes, seed=1, worlds=worlds, actions=actions, physics=physics)
+        with tempfile.TemporaryDirectory() as folder:
+            result = record(Path(folder) / "bench.mcap", config, device=args.device, workers=args.workers)
+        rate = result.actions / result.seconds
+        where = f"cpu, {min(args.workers, len(config.batches()))} processes" if args.device == "cpu" else args.device
+        ratio = f"{rate / mujoco_rate:.2f}" if mujoco_rate else "-"
+        world_steps = result.actions * physics.steps / result.seconds
+        rows.append(
+            (
+                f"relsim record, {worlds} worlds/batch",
+                where,
+                f"{args.scenes} scenes",
+                f"{rate:,.0f}",
+                ratio,
+                f"{world_steps / 1e6:.2f}M",
+            )
+        )
+        if args.device != "cpu":
+            # Where the time goes in one batch, and the paper-scale estimate.
+            simulator = PairSimulator(physics, device=args.device)
+            batch = [sample_scene(i, seed=2, scene=SceneConfig(), actions=actions) for i in range(worlds)]
+            simulator.simulate(batch)
+            build, step = simulator.last_seconds["build"], simulator.last_seconds["step"]
+            paper = 100_000 / worlds * (build + step)
+            rows.append(
+                (
+                    f"  one batch of {worlds}: build {build:.1f} s, step {step:.1f} s",
+                    args.device,
+                    "36 actions",
+                    "-",
+                    "-",
+                    f"100k scenes: {paper / 60:.1f} min",
+                )
+            )
+        rows.append((f"  contact in {100 * result.contact_fraction:.1f} % of actions", "", "", "", "", ""))
+
+    if args.placements:
+        for placement in ("uniform", "near", "mixed"):
+            scenes = [sample_scene(i, seed=3, scene=SceneConfig(placement=placement), actions=actions) for i in range(128)]
+            effects = PairSimulator(physics, device=args.device).simulate(scenes)
+            fraction = np.mean([e.contact for scene_effects in effects for e in scene_effects])
+            rows.append(
+                (f"contact fraction, placement={placement}", args.device, "128 scenes", f"{100 * fraction:.1f} %", "", "")
+            )
+
+    print(
+        f"\nrelsim benchmark on {platform.node()} ({platform.machine()}, {os.cpu_count()} cores); dt {physics.dt} s, "
+        f"{physics.steps} steps per action, {actions.per_scene} actions per scene"
+    )
+    header = ("what", "where", "size", "actions/s", "vs MuJoCo", "world-steps/s")
+    widths = [max(len(h), *(len(str(r[i])) for r in rows)) for i, h in enumerate(header)]
+    print("  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True)))
+    for row in rows:
+        print("  ".join(str(c).ljust(w) for c, w in zip(row, widths, strict=True)))
+
+
+if __name__ == "__main__":
+    main()
