@@ -38,6 +38,16 @@ def test_batched_pair_grids_equal_the_cpu_path_bit_for_bit():
         assert np.array_equal(grid.numpy(), pair_grid(anchor, referrant, grid=layout))
 
 
+def test_batched_supersampling_equals_the_cpu_path():
+    rng = np.random.default_rng(22)
+    layout = Grid.centered(24, 0.03)
+    pairs = random_pairs(rng, 6)
+    batched = pair_grids_batch(pairs, grid=layout, samples=2, fill_threshold=1 / 8)
+    for (anchor, referrant), grid in zip(pairs, batched, strict=True):
+        assert np.array_equal(grid.numpy(), pair_grid(anchor, referrant, grid=layout, samples=2, fill_threshold=1 / 8))
+    assert (batched.sum() > pair_grids_batch(pairs, grid=layout).sum()).item()  # "any sub-point" is conservative
+
+
 def test_batched_path_on_the_default_grid_and_float32():
     rng = np.random.default_rng(21)
     pairs = random_pairs(rng, 3)

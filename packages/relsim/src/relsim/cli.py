@@ -14,7 +14,7 @@ import numpy as np
 from relsim.config import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig
 
 #: Scenes per batch when --worlds is not given: enough worlds to amortise launches on each device.
-DEFAULT_WORLDS = {"cpu": 512, "cuda": 8192}
+DEFAULT_WORLDS = {"cpu": 1024, "cuda": 8192}
 
 
 def _positive_int(text: str) -> int:
@@ -71,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rec.add_argument("--device", default="cpu", help="cpu or cuda:N (default cpu)")
     rec.add_argument(
-        "--worlds", type=_positive_int, help="scenes simulated together, one world each (default 512 on cpu, 8192 on cuda)"
+        "--worlds", type=_positive_int, help="scenes simulated together, one world each (default 1024 on cpu, 8192 on cuda)"
     )
     rec.add_argument("--workers", type=_positive_int, help="CPU worker processes (default one per core)")
     rec.add_argument("--actions", type=int, choices=(18, 26), default=18, help="directions: 18 (paper) or 26 (+ 3-D diagonals)")

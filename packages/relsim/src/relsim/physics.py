@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import functools
 import itertools
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -27,6 +26,8 @@ import numpy as np
 from relsim.config import PhysicsConfig
 from relsim.scenes import PairScene
 from relvox import Cuboid, Cylinder, Grid, Pose, Sphere
+from relvox.pose import quaternion_from_rotation
+from relvox.warp_support import init_warp
 
 #: Pair-grid layout used for the recorded voxel displacement (the paper's 1 cm grid).
 VOXEL_GRID = Grid.centered()
@@ -134,9 +135,7 @@ def farthest_points(points: np.ndarray, count: int) -> np.ndarray:
 @functools.cache
 def _warp_and_newton() -> tuple[Any, Any]:
     """warp (initialised quietly) and newton, imported on first use."""
-    from relvox.sensor.render import _warp
-
-    wp = _warp("cpu")
+    wp = init_warp("cpu")
     import newton
 
     return wp, newton
@@ -219,7 +218,7 @@ class _BatchWorld:
             builder.begin_world()
             self.anchor_shapes.append(self._add_shape(builder, -1, scene.anchor.shape, scene.anchor.pose, shape_cfg))
             pose = scene.referrant.pose
-            quaternion = _quaternion_xyzw(pose.rotation)
+            quaternion = quaternion_from_rotation(pose.rotation)
             body = builder.add_link(
                 xform=wp.transform(wp.vec3(*pose.position), wp.quat(*quaternion)),
                 mass=physics.referrant_mass,
@@ -268,7 +267,7 @@ class _BatchWorld:
     @staticmethod
     def _add_shape(builder: Any, body: int, shape: Any, pose: Pose | None, cfg: Any) -> int:
         wp = _warp_and_newton()[0]
-        xform = None if pose is None else wp.transform(wp.vec3(*pose.position), wp.quat(*_quaternion_xyzw(pose.rotation)))
+        xform = None if pose is None else wp.transform(wp.vec3(*pose.position), wp.quat(*quaternion_from_rotation(pose.rotation)))
         if isinstance(shape, Cuboid):
             hx, hy, hz = (0.5 * s for s in shape.size)
             return builder.add_shape_box(body, xform=xform, hx=hx, hy=hy, hz=hz, cfg=cfg)
@@ -282,8 +281,7 @@ class _BatchWorld:
         """``sample_every`` steps; ends with the newest state in ``states[0]``."""
         wp, _ = _warp_and_newton()
         drive_targets, advance = _kernels()
-        physics = self.physics
-        control, model = self.control, self.model
+        physics, control = self.physics, self.control
         for k in range(physics.sample_every):
             current, following = self.states[k % 2], self.states[(k + 1) % 2]
             wp.launch(
@@ -300,7 +298,6 @@ class _BatchWorld:
             last, first = self.states[1], self.states[0]
             for name in ("joint_q", "joint_qd", "body_q", "body_qd"):
                 wp.copy(getattr(first, name), getattr(last, name))
-        del model
 
     def _reset(self) -> None:
         _, newton = _warp_and_newton()
@@ -425,23 +422,3 @@ class _BatchWorld:
                 )
             )
         return effects
-
-
-def _quaternion_xyzw(rotation: np.ndarray) -> tuple[float, float, float, float]:
-    """Unit quaternion (x, y, z, w) of a rotation matrix (Shepperd's method)."""
-    m = rotation
-    trace = m[0, 0] + m[1, 1] + m[2, 2]
-    if trace > 0:
-        s = 2.0 * math.sqrt(trace + 1.0)
-        q = ((m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s)
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = (0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s)
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = ((m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s)
-    else:
-        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = ((m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s)
-    norm = math.sqrt(sum(v * v for v in q))
-    return tuple(v / norm for v in q)

@@ -8,14 +8,13 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from relsim.actions import Action, action_directions, make_actions
+from relsim.actions import Action, make_actions
 from relsim.config import ActionConfig, SceneConfig
 from relsim.placement import separation
 from relvox import Pose, SceneObject, sample_primitive
@@ -187,11 +186,3 @@ def read_scene_specs(path: Path, *, actions: ActionConfig) -> list[PairScene]:
     if not scenes:
         raise ValueError(f"{path} holds no scene specs")
     return scenes
-
-
-def iter_sampled_scenes(indices: range, *, seed: int, scene: SceneConfig, actions: ActionConfig) -> Iterator[PairScene]:
-    for index in indices:
-        yield sample_scene(index, seed=seed, scene=scene, actions=actions)
-
-
-__all__ = ["PairScene", "action_directions", "read_scene_specs", "sample_scene", "scene_from_spec", "scene_rng", "scene_to_spec"]

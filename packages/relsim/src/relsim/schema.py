@@ -18,7 +18,7 @@ from relsim.actions import Action
 from relsim.physics import Effect
 from relsim.scenes import PairScene
 from relvox import Cuboid, Cylinder, Pose, SceneObject, Sphere
-from relvox.pose import rotation_from_quaternion
+from relvox.pose import quaternion_from_rotation, rotation_from_quaternion
 
 SCHEMA_VERSION = 1
 PACKAGE = f"relsim.v{SCHEMA_VERSION}"
@@ -92,9 +92,7 @@ def _array(message: Any) -> np.ndarray:
 
 def _pose(message: Any, pose: Pose) -> None:
     _vector(message.position, pose.position)
-    from relsim.physics import _quaternion_xyzw
-
-    x, y, z, w = _quaternion_xyzw(pose.rotation)
+    x, y, z, w = quaternion_from_rotation(pose.rotation)
     message.orientation.x, message.orientation.y, message.orientation.z, message.orientation.w = x, y, z, w
 
 

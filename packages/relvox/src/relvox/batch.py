@@ -56,6 +56,8 @@ def voxelize_objects(
     device: str = "cpu",
     dtype: Any = None,
     outside: Outside = "clip",
+    samples: int = 1,
+    fill_threshold: float = 0.5,
 ) -> torch.Tensor:
     """Boolean (B, L, W, H) occupancy of ``objects[b]`` on ``grids[b]`` (all grids share one layout).
 
@@ -63,12 +65,13 @@ def voxelize_objects(
         device: torch device to evaluate on.
         dtype: float dtype of the coordinates; float64 (the default) matches the CPU path bit for bit,
             float32 is faster on GPUs and may flip voxels whose centre lies within ~1e-7 m of a surface.
-        outside: see :func:`relvox.voxelize.voxelize`.
+        outside, samples, fill_threshold: see :func:`relvox.voxelize.voxelize`.
     """
     torch = _import_torch()
     layout = _common_layout(grids, len(objects))
     out = torch.zeros(len(objects), layout.num_voxels + 1, dtype=torch.bool, device=device)
-    _scatter_objects(objects, grids, out, torch.arange(len(objects), device=device), dtype=dtype, outside=outside)
+    rows = torch.arange(len(objects), device=device)
+    _scatter_objects(objects, grids, out, rows, dtype=dtype, outside=outside, samples=samples, fill_threshold=fill_threshold)
     return out[:, :-1].view(len(objects), *layout.shape)
 
 
@@ -89,6 +92,8 @@ def _scatter_objects(
     *,
     dtype: Any,
     outside: Outside,
+    samples: int = 1,
+    fill_threshold: float = 0.5,
 ) -> None:
     """Set the occupied voxels of ``objects[b]`` in row ``rows[b]`` of ``out`` ((R, L*W*H + 1) bool).
 
@@ -124,18 +129,26 @@ def _scatter_objects(
     rot = tensor(rotations)
     rotation = [[rot[:, a, i].view(batch, 1, 1, 1) for i in range(3)] for a in range(3)]
     index = [tensor(lows[:, a, None], torch.int64) + torch.arange(int(window[a]), device=device) for a in range(3)]
-    offsets = []
-    for a in range(3):
-        centres = layout.origin[a] + (index[a].to(dtype) + 0.5) * layout.voxel_size
-        offsets.append(along(a, centres - tensor(positions[:, a, None])))
-    x, y, z = body_coordinates(*offsets, rotation)
+    centres = [
+        layout.origin[a] + (index[a].to(dtype) + 0.5) * layout.voxel_size - tensor(positions[:, a, None]) for a in range(3)
+    ]
     p = [tensor(params[:, i]).view(batch, 1, 1, 1) for i in range(3)]
     code = tensor(codes, torch.int64).view(batch, 1, 1, 1)
-    inside = torch.where(
-        code == 0,
-        cuboid_inside(x, y, z, p[0], p[1], p[2]),
-        torch.where(code == 1, cylinder_inside(x, y, z, p[0], p[1]), sphere_inside(x, y, z, p[0])),
-    )
+    # Sub-point offsets and order as in the CPU path, so that both round identically.
+    sub = ((np.arange(samples) + 0.5) / samples - 0.5) * layout.voxel_size
+    count = None
+    for ox in sub:
+        for oy in sub:
+            for oz in sub:
+                offsets = [along(a, centres[a] + float(o)) for a, o in enumerate((ox, oy, oz))]
+                x, y, z = body_coordinates(*offsets, rotation)
+                hit = torch.where(
+                    code == 0,
+                    cuboid_inside(x, y, z, p[0], p[1], p[2]),
+                    torch.where(code == 1, cylinder_inside(x, y, z, p[0], p[1]), sphere_inside(x, y, z, p[0])),
+                ).to(torch.int32)
+                count = hit if count is None else count + hit
+    inside = count >= fill_threshold * samples**3
     for a in range(3):
         inside &= along(a, index[a] < tensor(highs[:, a, None], torch.int64))
     _, width, height = layout.shape
@@ -152,10 +165,13 @@ def pair_grids_batch(
     device: str = "cpu",
     dtype: Any = None,
     outside: Outside = "clip",
+    samples: int = 1,
+    fill_threshold: float = 0.5,
 ) -> torch.Tensor:
     """Boolean (B, 3, L, W, H) relation inputs of (anchor, referrant) pairs, as :func:`relvox.pair_grid` gives.
 
-    Raises ``ValueError`` if an object occupies no voxel, as the CPU path does.
+    ``samples`` / ``fill_threshold`` supersample as in :func:`relvox.voxelize.voxelize` (coarse grids need
+    it for small objects). Raises ``ValueError`` if an object occupies no voxel, as the CPU path does.
     """
     torch = _import_torch()
     layout = grid if grid is not None else Grid.centered()
@@ -166,7 +182,10 @@ def pair_grids_batch(
     objects = [obj for pair in pairs for obj in pair]
     # Row 3b + 1 holds anchor b, row 3b + 2 referrant b, row 3b their union.
     object_rows = torch.stack([rows + 1, rows + 2], dim=1).reshape(-1)
-    _scatter_objects(objects, [g for g in grids for _ in range(2)], out, object_rows, dtype=dtype, outside=outside)
+    object_grids = [g for g in grids for _ in range(2)]
+    _scatter_objects(
+        objects, object_grids, out, object_rows, dtype=dtype, outside=outside, samples=samples, fill_threshold=fill_threshold
+    )
     out = out[:, :, :-1]
     empty = ~out[:, 1:].any(dim=2)
     if bool(empty.any()):

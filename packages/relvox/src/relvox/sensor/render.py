@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import contextlib
 import functools
-import os
-import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -14,6 +11,7 @@ import numpy as np
 
 from relvox.scene import SceneObject
 from relvox.sensor.camera import Camera
+from relvox.warp_support import init_warp
 
 #: Instance id of pixels that hit the table; objects are 1..N; -1 is no return.
 TABLE_ID = 0
@@ -33,35 +31,6 @@ class DepthFrames:
     depth: np.ndarray
     ids: np.ndarray
     incidence: np.ndarray
-
-
-@functools.cache
-def _warp(device: str) -> Any:
-    """warp, initialised once (the first caller's device decides how)."""
-    import warp as wp
-
-    wp.config.log_level = wp.LOG_WARNING  # no start-up banner
-    if device == "cpu":
-        # On machines without a GPU warp's native library prints a CUDA-driver warning to the C stderr;
-        # CPU rendering needs no driver, so that line is only noise there. A CUDA device keeps it.
-        with _c_stderr_silenced():
-            wp.init()
-    else:
-        wp.init()
-    return wp
-
-
-@contextlib.contextmanager
-def _c_stderr_silenced() -> Iterator[None]:
-    sys.stderr.flush()
-    saved = os.dup(2)
-    try:
-        with open(os.devnull, "wb") as devnull:
-            os.dup2(devnull.fileno(), 2)
-        yield
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
 
 
 @functools.cache
@@ -114,7 +83,7 @@ def render(
         raise ValueError("render needs at least one object")
     if not cameras or any((c.width, c.height) != (cameras[0].width, cameras[0].height) for c in cameras):
         raise ValueError("render needs at least one camera, all of the same image size")
-    wp = _warp(device)
+    wp = init_warp(device)
     kernel = _cast_kernel()
     meshes = [obj.world_mesh() for obj in objects]
     vertices = np.concatenate([m.vertices for m in meshes]).astype(np.float32)

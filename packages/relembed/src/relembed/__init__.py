@@ -1,0 +1,24 @@
+"""relembed: relation encoders trained on simulated pair interactions with triplet and prediction losses."""
+
+from relembed.losses import LOSS_PRESETS, LossConfig, batch_all_triplet_loss, relation_losses, similarity_masks
+from relembed.models import ENCODERS, EffectHead, RelationEncoder, build_encoder
+from relembed.train import PRESETS, TrainConfig, evaluate, load_checkpoint, train
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ENCODERS",
+    "LOSS_PRESETS",
+    "PRESETS",
+    "EffectHead",
+    "LossConfig",
+    "RelationEncoder",
+    "TrainConfig",
+    "batch_all_triplet_loss",
+    "build_encoder",
+    "evaluate",
+    "load_checkpoint",
+    "relation_losses",
+    "similarity_masks",
+    "train",
+]

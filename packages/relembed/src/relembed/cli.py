@@ -1,0 +1,119 @@
+"""``relembed`` command line: ``train`` a relation encoder, ``embed`` scenes, ``eval`` a checkpoint."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from relembed.losses import LOSS_PRESETS
+from relembed.models import ENCODERS
+from relembed.train import PRESETS
+
+
+def _device(text: str) -> str:
+    import torch
+
+    if text == "cpu":
+        return text
+    if not text.startswith("cuda"):
+        raise ValueError(f"--device must be cpu or cuda:N, got {text!r}")
+    if not torch.cuda.is_available():
+        raise ValueError(f"--device {text}: CUDA is not available here")
+    return text
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="relembed", description="Relation embeddings learned from simulated pair interactions.")
+    commands = parser.add_subparsers(dest="command", required=True)
+    train = commands.add_parser("train", help="train the relation encoder on relsim datasets")
+    train.add_argument("--data", type=Path, nargs="+", required=True, help="relsim MCAP shards")
+    train.add_argument("--out", type=Path, required=True, help="run folder (checkpoint.pt, log.jsonl)")
+    train.add_argument(
+        "--preset", choices=sorted(PRESETS), default="paper", help="starting point of the options below (default paper)"
+    )
+    train.add_argument("--model", choices=ENCODERS)
+    train.add_argument("--grid", type=int, help="voxels per axis (the grid spans +-0.5 m)")
+    train.add_argument("--batch-size", type=int)
+    train.add_argument("--lr", type=float)
+    train.add_argument("--epochs", type=int)
+    train.add_argument("--losses", choices=sorted(LOSS_PRESETS), help="loss preset (ablations of the paper's Table 5)")
+    train.add_argument("--seed", type=int)
+    train.add_argument("--device", default="cpu")
+    train.add_argument("--resume", action="store_true", help="continue the run in --out")
+    train.add_argument("--no-progress", action="store_true")
+    for name in ("embed", "eval"):
+        sub = commands.add_parser(
+            name, help="write embeddings of every scene" if name == "embed" else "held-out errors and triplet accuracy"
+        )
+        sub.add_argument("--checkpoint", type=Path, required=True)
+        sub.add_argument("--data", type=Path, nargs="+", required=True)
+        sub.add_argument("--device", default="cpu")
+        if name == "embed":
+            sub.add_argument("--out", type=Path, required=True, help=".npz with embeddings (N, 256) and scene indices")
+    return parser
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from relembed.train import train
+
+    base = PRESETS[args.preset]
+    overrides = {
+        k: getattr(args, k)
+        for k in ("model", "grid", "batch_size", "lr", "epochs", "losses", "seed")
+        if getattr(args, k) is not None
+    }
+    config = dataclasses.replace(base, **overrides)
+    device = _device(args.device)
+
+    def report(metrics: dict[str, float]) -> None:
+        shown = {
+            k: round(v, 4)
+            for k, v in metrics.items()
+            if k in ("epoch", "total", "val_position_triplet_accuracy", "val_orientation_triplet_accuracy", "samples_per_second")
+        }
+        print(json.dumps(shown), flush=True)
+
+    run = train(args.data, args.out, config, device=device, resume=args.resume, progress=not args.no_progress, on_epoch=report)
+    print(f"trained {run.epoch} epochs ({run.step} steps); checkpoint {args.out / 'checkpoint.pt'}")
+    return 0
+
+
+def run_embed_or_eval(args: argparse.Namespace) -> int:
+    from relembed.data import load_scenes
+    from relembed.train import embed_table, evaluate, load_checkpoint
+
+    device = _device(args.device)
+    run = load_checkpoint(args.checkpoint, device=device)
+    table = load_scenes(args.data)
+    rows = np.arange(len(table))
+    if args.command == "embed":
+        embeddings = embed_table(run, table, rows, device=device).cpu().numpy()
+        np.savez_compressed(
+            args.out,
+            embeddings=embeddings,
+            shards=np.array([s for s, _ in table.sources]),
+            indices=np.array([i for _, i in table.sources]),
+        )
+        print(f"wrote {args.out}: {embeddings.shape[0]} embeddings of size {embeddings.shape[1]}")
+        return 0
+    print(json.dumps(evaluate(run, table, rows, device=device), indent=2))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return run_train(args) if args.command == "train" else run_embed_or_eval(args)
+    except ValueError as error:
+        print(f"relembed: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,164 @@
+"""Relation encoders (3D ResNet-10/18/34 without BatchNorm, the authors' small conv model) and the effect head.
+
+The ResNets follow Hara et al. (2018): conv1 with kernel 7, BasicBlocks of 64/128/256/512 channels with
+strides 1/2/2/2, with the paper's two changes: no BatchNorm anywhere and a first-conv stride of
+(2, 2, 2). The trunk ends in an explicit adaptive average pooling to ``pool`` cells, so the flattened
+size is 512 * prod(pool) whatever the grid (the paper reports 1536 = 512 * 3 for its input; with
+``pool=(3, 1, 1)`` the same size results). Then FC 512, ReLU, FC 256 = the relation embedding.
+
+Spatial sizes before pooling (conv1 stride 2, max-pool stride 2, then layers 2-4 stride 2):
+grid 100 -> 50 -> 25 -> 25 -> 13 -> 7 -> 4 (512 x 4^3); grid 50 -> 25 -> 13 -> 13 -> 7 -> 4 -> 2;
+grid 32 -> 16 -> 8 -> 8 -> 4 -> 2 -> 1. The small model has no padding: grid 50 -> 24 -> 10 -> 4 -> 2
+(16 x 2^3 = 128 features), grid 48 the same, grid 100 -> 49 -> 23 -> 11 -> 9 (11664); grids below 40 are too small for it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import nn
+
+#: Blocks per stage of each ResNet depth.
+RESNET_LAYERS: dict[str, tuple[int, int, int, int]] = {
+    "resnet10": (1, 1, 1, 1),
+    "resnet18": (2, 2, 2, 2),
+    "resnet34": (3, 4, 6, 3),
+}
+#: The encoder names :func:`build_encoder` knows.
+ENCODERS: tuple[str, ...] = (*RESNET_LAYERS, "small")
+EMBEDDING_SIZE = 256
+#: Action input of the effect head: displacement (direction x magnitude, in 10 cm) (3) and one-hot fixed / adaptive (2).
+ACTION_SIZE = 5
+#: Effect head output: voxel displacement (3), orientation change (3), contact mean (3).
+EFFECT_SIZE = 9
+
+
+class BasicBlock(nn.Module):
+    """Two 3x3x3 convolutions with a residual connection (no BatchNorm)."""
+
+    def __init__(self, channels_in: int, channels_out: int, stride: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv3d(channels_in, channels_out, 3, stride=stride, padding=1)
+        self.conv2 = nn.Conv3d(channels_out, channels_out, 3, padding=1)
+        self.relu = nn.ReLU(inplace=True)
+        self.shortcut = (
+            nn.Conv3d(channels_in, channels_out, 1, stride=stride)
+            if stride != 1 or channels_in != channels_out
+            else nn.Identity()
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out = self.relu(self.conv1(x))
+        return self.relu(self.conv2(out) + self.shortcut(x))
+
+
+class ResNet3D(nn.Module):
+    """The 3D ResNet trunk: (N, C, L, W, H) -> (N, 512 * prod(pool))."""
+
+    def __init__(self, layers: Sequence[int], *, in_channels: int = 3, pool: Sequence[int] = (1, 1, 1)) -> None:
+        super().__init__()
+        self.stem = nn.Sequential(
+            nn.Conv3d(in_channels, 64, 7, stride=2, padding=3), nn.ReLU(inplace=True), nn.MaxPool3d(3, stride=2, padding=1)
+        )
+        stages, channels = [], 64
+        for index, (count, width) in enumerate(zip(layers, (64, 128, 256, 512), strict=True)):
+            blocks = [BasicBlock(channels, width, 1 if index == 0 else 2)]
+            blocks += [BasicBlock(width, width, 1) for _ in range(count - 1)]
+            stages.append(nn.Sequential(*blocks))
+            channels = width
+        self.stages = nn.Sequential(*stages)
+        self.pool = nn.AdaptiveAvgPool3d(tuple(pool))
+        self.features = 512 * int(torch.tensor(pool).prod())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.flatten(self.pool(self.stages(self.stem(x))), 1)
+
+
+class SmallConv3D(nn.Module):
+    """The authors' own small encoder: Conv3d 3->64 k3 s2, 64->64 k5 s2, 64->32 k3 s2, 32->16 k3 s1, ReLUs."""
+
+    def __init__(self, *, grid: int, in_channels: int = 3) -> None:
+        super().__init__()
+        self.body = nn.Sequential(
+            nn.Conv3d(in_channels, 64, 3, stride=2),
+            nn.ReLU(inplace=True),
+            nn.Conv3d(64, 64, 5, stride=2),
+            nn.ReLU(inplace=True),
+            nn.Conv3d(64, 32, 3, stride=2),
+            nn.ReLU(inplace=True),
+            nn.Conv3d(32, 16, 3, stride=1),
+            nn.ReLU(inplace=True),
+        )
+        with torch.no_grad():
+            self.features = int(self.body(torch.zeros(1, in_channels, grid, grid, grid)).numel())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.flatten(self.body(x), 1)
+
+
+class RelationEncoder(nn.Module):
+    """f_rel: a (N, 3, L, W, H) pair grid -> (N, 256) relation embedding (trunk, FC 512, ReLU, FC 256)."""
+
+    def __init__(self, trunk: nn.Module) -> None:
+        super().__init__()
+        self.trunk = trunk
+        self.head = nn.Sequential(nn.Linear(trunk.features, 512), nn.ReLU(inplace=True), nn.Linear(512, EMBEDDING_SIZE))
+
+    def forward(self, grids: torch.Tensor) -> torch.Tensor:
+        return self.head(self.trunk(grids))
+
+
+class EffectHead(nn.Module):
+    """[embedding (256), action (5)] -> 128 -> 64 -> 9 effects (voxel displacement, orientation change, contact mean)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(EMBEDDING_SIZE + ACTION_SIZE, 128),
+            nn.ReLU(inplace=True),
+            nn.Linear(128, 64),
+            nn.ReLU(inplace=True),
+            nn.Linear(64, EFFECT_SIZE),
+        )
+
+    def forward(self, embedding: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """embedding (N, 256) and actions (N, A, 5) -> (N, A, 9)."""
+        expanded = embedding[:, None, :].expand(-1, actions.shape[1], -1)
+        return self.net(torch.cat([expanded, actions], dim=-1))
+
+
+def build_encoder(name: str, *, grid: int, pool: Sequence[int] = (1, 1, 1)) -> RelationEncoder:
+    """The relation encoder ``name`` (see :data:`ENCODERS`) for ``grid``^3 inputs; unknown names list the known ones."""
+    if name in RESNET_LAYERS:
+        return RelationEncoder(ResNet3D(RESNET_LAYERS[name], pool=pool))
+    if name == "small":
+        return RelationEncoder(SmallConv3D(grid=grid))
+    raise ValueError(f"unknown encoder {name!r}; known: {', '.join(ENCODERS)}")
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def conv_flops(module: nn.Module, grid: int, channels: int = 3) -> int:
+    """Multiply-accumulates x 2 of one forward pass of ``module`` on a (1, channels, grid^3) input (convs + linears)."""
+    total = 0
+
+    def conv_hook(layer: nn.Conv3d, _: Any, output: torch.Tensor) -> None:
+        nonlocal total
+        kernel = layer.kernel_size[0] * layer.kernel_size[1] * layer.kernel_size[2] * layer.in_channels // layer.groups
+        total += 2 * kernel * output.numel()
+
+    def linear_hook(layer: nn.Linear, _: Any, output: torch.Tensor) -> None:
+        nonlocal total
+        total += 2 * layer.in_features * output.numel()
+
+    hooks = [m.register_forward_hook(conv_hook) for m in module.modules() if isinstance(m, nn.Conv3d)]
+    hooks += [m.register_forward_hook(linear_hook) for m in module.modules() if isinstance(m, nn.Linear)]
+    with torch.no_grad():
+        module(torch.zeros(1, channels, grid, grid, grid))
+    for hook in hooks:
+        hook.remove()
+    return total

@@ -1,0 +1,323 @@
+"""Training, evaluation and embedding extraction of the relation encoder.
+
+A run lives in a folder: ``checkpoint.pt`` (encoder, effect head, optimiser, config, data fingerprint,
+epoch, step and the RNG state; written atomically after every epoch) and ``log.jsonl`` (one line per
+epoch). ``resume=True`` continues the same run exactly: the batch order of epoch e is drawn from
+(seed, e), so an interrupted run resumed at an epoch boundary repeats what the uninterrupted one did.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from relembed.data import SceneTable, data_fingerprint, load_scenes, make_batch, split_rows
+from relembed.losses import LOSS_PRESETS, LossConfig, comparable_actions, relation_losses, similarity_masks
+from relembed.models import EffectHead, RelationEncoder, build_encoder
+from relvox import Grid
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run; ``seed`` fixes initialisation, split and batch order.
+
+    Attributes:
+        model: "resnet18" (paper), "resnet10", "resnet34" or "small" (the authors' code).
+        grid: voxels per axis of the pair grid; ``extent`` is its half width [m] (paper: 100, 0.5 -> 1 cm).
+        voxel_samples, voxel_fill: supersampling of the voxelizer (coarse grids need it, or a 4 cm object can
+            fall between voxel centres): a voxel is full when ``voxel_fill`` of its ``voxel_samples^3`` sub-points are.
+        pool: adaptive average pooling cells of the ResNet trunk (features = 512 * prod(pool)).
+        losses: name of a loss preset (``relembed.losses.LOSS_PRESETS``).
+        bf16, channels_last: CUDA only.
+    """
+
+    model: str = "resnet18"
+    grid: int = 100
+    extent: float = 0.5
+    pool: tuple[int, int, int] = (1, 1, 1)
+    voxel_samples: int = 1
+    voxel_fill: float = 0.5
+    batch_size: int = 256
+    lr: float = 3e-4
+    epochs: int = 10
+    losses: str = "paper"
+    validation_fraction: float = 0.1
+    seed: int = 0
+    bf16: bool = True
+    channels_last: bool = True
+
+    def __post_init__(self) -> None:
+        if self.losses not in LOSS_PRESETS:
+            raise ValueError(f"unknown loss preset {self.losses!r}; known: {', '.join(LOSS_PRESETS)}")
+        for name in ("grid", "batch_size", "epochs"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        if self.batch_size < 2:
+            raise ValueError("batch_size must be >= 2: the triplet losses compare scenes within a batch")
+        if not math.isfinite(self.lr) or self.lr <= 0 or not math.isfinite(self.extent) or self.extent <= 0:
+            raise ValueError("lr and extent must be finite and > 0")
+
+    @property
+    def voxel_grid(self) -> Grid:
+        return Grid.centered(self.grid, 2 * self.extent / self.grid)
+
+    @property
+    def loss_config(self) -> LossConfig:
+        return LOSS_PRESETS[self.losses]
+
+
+#: Named starting points: the paper's setting, and one that trains in minutes on a laptop CPU.
+PRESETS: dict[str, TrainConfig] = {
+    "paper": TrainConfig(),
+    "cpu-small": TrainConfig(
+        model="small",
+        grid=48,
+        voxel_samples=2,
+        voxel_fill=0.125,
+        batch_size=32,
+        lr=1e-3,
+        epochs=15,
+        bf16=False,
+        channels_last=False,
+    ),
+}
+
+
+@dataclass
+class Run:
+    encoder: RelationEncoder
+    head: EffectHead
+    optimizer: torch.optim.Optimizer
+    config: TrainConfig
+    epoch: int = 0
+    step: int = 0
+    fingerprint: str = ""
+    history: list[dict[str, float]] = field(default_factory=list)
+
+
+def _seed_everything(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+
+
+def new_run(config: TrainConfig, *, fingerprint: str) -> Run:
+    _seed_everything(config.seed)
+    encoder = build_encoder(config.model, grid=config.grid, pool=config.pool)
+    head = EffectHead()
+    optimizer = torch.optim.Adam([*encoder.parameters(), *head.parameters()], lr=config.lr)
+    return Run(encoder, head, optimizer, config, fingerprint=fingerprint)
+
+
+def save_checkpoint(run: Run, path: Path) -> None:
+    """Write the run atomically (a crash mid-write leaves the previous checkpoint)."""
+    state = {
+        "format": "relembed-checkpoint-1",
+        "config": dataclasses.asdict(run.config),
+        "encoder": run.encoder.state_dict(),
+        "head": run.head.state_dict(),
+        "optimizer": run.optimizer.state_dict(),
+        "epoch": run.epoch,
+        "step": run.step,
+        "fingerprint": run.fingerprint,
+        "history": run.history,
+        "torch_rng": torch.get_rng_state(),
+    }
+    temporary = path.with_name(path.name + ".tmp")
+    torch.save(state, temporary)
+    os.replace(temporary, path)
+
+
+def load_checkpoint(path: Path, *, device: str = "cpu") -> Run:
+    """A run from ``save_checkpoint``; loads on any device (CUDA-trained checkpoints load on the CPU)."""
+    if not Path(path).is_file():
+        raise ValueError(f"checkpoint {path} does not exist")
+    try:
+        state = torch.load(path, map_location=device, weights_only=False)
+    except Exception as error:
+        raise ValueError(f"{path} is not a readable checkpoint: {error}") from None
+    if not isinstance(state, dict) or state.get("format") != "relembed-checkpoint-1":
+        raise ValueError(f"{path} is not a relembed checkpoint")
+    config = TrainConfig(**{k: tuple(v) if k == "pool" else v for k, v in state["config"].items()})
+    run = new_run(config, fingerprint=state["fingerprint"])
+    run.encoder.load_state_dict(state["encoder"])
+    run.head.load_state_dict(state["head"])
+    run.encoder.to(device)
+    run.head.to(device)
+    run.optimizer = torch.optim.Adam([*run.encoder.parameters(), *run.head.parameters()], lr=config.lr)
+    run.optimizer.load_state_dict(state["optimizer"])
+    run.epoch, run.step, run.history = state["epoch"], state["step"], state["history"]
+    torch.set_rng_state(state["torch_rng"])
+    return run
+
+
+def _autocast(config: TrainConfig, device: str) -> Any:
+    if device != "cpu" and config.bf16:
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return torch.autocast("cpu", enabled=False)
+
+
+def train(
+    data: Sequence[Path],
+    out: Path,
+    config: TrainConfig,
+    *,
+    device: str = "cpu",
+    resume: bool = False,
+    progress: bool = True,
+    on_epoch: Callable[[dict[str, float]], None] | None = None,
+) -> Run:
+    """Train on the shards ``data``; the run folder ``out`` holds the checkpoint and the log."""
+    out = Path(out)
+    checkpoint = out / "checkpoint.pt"
+    fingerprint = data_fingerprint(data)
+    if resume:
+        run = load_checkpoint(checkpoint, device=device)
+        if run.fingerprint != fingerprint:
+            raise ValueError(
+                f"--resume: {checkpoint} was trained on other data (fingerprint {run.fingerprint}, now {fingerprint})"
+            )
+        if dataclasses.replace(run.config, epochs=config.epochs) != config:
+            raise ValueError(
+                f"--resume: {checkpoint} was trained with another config; resume with the same options (only --epochs may grow)"
+            )
+        run.config = config
+    else:
+        if checkpoint.exists():
+            raise ValueError(f"{checkpoint} exists; pass --resume to continue that run or choose another --out")
+        out.mkdir(parents=True, exist_ok=True)
+        run = new_run(config, fingerprint=fingerprint)
+    run.encoder.to(device)
+    run.head.to(device)
+    if device != "cpu" and config.channels_last:
+        run.encoder.to(memory_format=torch.channels_last_3d)
+    table = load_scenes(data, progress=progress)
+    train_rows, validation_rows = split_rows(len(table), validation_fraction=config.validation_fraction, seed=config.seed)
+    if len(train_rows) < 2:
+        raise ValueError(f"need at least 2 training scenes, got {len(train_rows)}")
+    grid = config.voxel_grid
+    while run.epoch < config.epochs:
+        metrics = _train_epoch(run, table, train_rows, grid, device, progress)
+        if len(validation_rows) >= 2:
+            metrics.update({f"val_{k}": v for k, v in evaluate(run, table, validation_rows, device=device).items()})
+        run.epoch += 1
+        metrics["epoch"] = run.epoch
+        run.history.append(metrics)
+        save_checkpoint(run, checkpoint)
+        with open(out / "log.jsonl", "a") as log:
+            log.write(json.dumps(metrics) + "\n")
+        if on_epoch is not None:
+            on_epoch(metrics)
+    return run
+
+
+def _train_epoch(run: Run, table: SceneTable, rows: np.ndarray, grid: Grid, device: str, progress: bool) -> dict[str, float]:
+    config = run.config
+    run.encoder.train()
+    run.head.train()
+    order = np.random.default_rng(np.random.SeedSequence([config.seed, run.epoch])).permutation(rows)
+    batches = [order[i : i + config.batch_size] for i in range(0, len(order), config.batch_size)]
+    batches = [b for b in batches if len(b) >= 2]
+    totals: dict[str, float] = {}
+    wait = compute = 0.0
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(batches, desc=f"epoch {run.epoch + 1}/{config.epochs}", unit="batch", leave=False)
+    for batch_rows in bar if bar is not None else batches:
+        started = time.perf_counter()
+        batch = make_batch(
+            table,
+            batch_rows,
+            grid,
+            device=device,
+            channels_last=device != "cpu" and config.channels_last,
+            samples=config.voxel_samples,
+            fill_threshold=config.voxel_fill,
+        )
+        if device != "cpu":
+            torch.cuda.synchronize()
+        ready = time.perf_counter()
+        with _autocast(config, device):
+            embeddings = run.encoder(batch.grids)
+            predictions = run.head(embeddings, batch.actions)
+        loss, stats = relation_losses(embeddings.float(), predictions.float(), batch.targets, config.loss_config)
+        run.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        run.optimizer.step()
+        if device != "cpu":
+            torch.cuda.synchronize()
+        wait += ready - started
+        compute += time.perf_counter() - ready
+        run.step += 1
+        for key, value in stats.items():
+            totals[key] = totals.get(key, 0.0) + value
+        if bar is not None:
+            bar.set_postfix(
+                {k: f"{v:.3g}" for k, v in stats.items() if k in ("total", "position_triplet", "position_prediction")}
+            )
+    metrics = {k: v / max(len(batches), 1) for k, v in totals.items()}
+    metrics["data_wait_fraction"] = wait / max(wait + compute, 1e-9)
+    metrics["samples_per_second"] = len(rows) / max(wait + compute, 1e-9)
+    return metrics
+
+
+@torch.no_grad()
+def embed_table(run: Run, table: SceneTable, rows: np.ndarray, *, device: str, batch_size: int = 64) -> torch.Tensor:
+    """(len(rows), 256) float32 embeddings of a run's encoder, in eval mode, voxelized as in training."""
+    encoder, config = run.encoder, run.config
+    encoder.eval()
+    parts = []
+    for start in range(0, len(rows), batch_size):
+        chosen = rows[start : start + batch_size]
+        batch = make_batch(
+            table, chosen, config.voxel_grid, device=device, samples=config.voxel_samples, fill_threshold=config.voxel_fill
+        )
+        parts.append(encoder(batch.grids).float())
+    return torch.cat(parts)
+
+
+@torch.no_grad()
+def evaluate(run: Run, table: SceneTable, rows: np.ndarray, *, device: str, batch_size: int = 64) -> dict[str, float]:
+    """Held-out effect-prediction errors and triplet accuracy: the share of valid (a, p, n) triplets, on
+    the position and on the orientation criteria, with d(a, p) < d(a, n) (chance: 0.5)."""
+    run.encoder.eval()
+    run.head.eval()
+    embeddings = embed_table(run, table, rows, device=device, batch_size=batch_size)
+    actions = torch.as_tensor(table.actions[rows], device=device)
+    predictions = torch.cat(
+        [run.head(embeddings[i : i + batch_size], actions[i : i + batch_size]) for i in range(0, len(rows), batch_size)]
+    )
+    loss_config = run.config.loss_config
+
+    def t(array: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(array[rows], device=device)
+
+    comparable = comparable_actions(t(table.kinds), t(table.magnitudes), tolerance=loss_config.magnitude_tolerance)
+    distances = torch.cdist(embeddings, embeddings).pow(2)
+    result: dict[str, float] = {}
+    for name, values, similar, different in (
+        ("position", t(table.position_ratio), loss_config.position_similar, loss_config.position_different),
+        ("orientation", t(table.rotation), loss_config.orientation_similar, loss_config.orientation_different),
+    ):
+        same, other = similarity_masks(values, comparable, similar=similar, different=different)
+        valid = same[:, :, None] & other[:, None, :]
+        correct = (distances[:, :, None] < distances[:, None, :]) & valid
+        result[f"{name}_triplet_accuracy"] = float(correct.sum() / valid.sum()) if valid.any() else float("nan")
+        result[f"{name}_triplets"] = float(valid.sum())
+    contact = t(table.contact)
+    result["voxel_displacement_rmse"] = float((predictions[..., :3] - t(table.voxel_displacement)).pow(2).sum(-1).mean().sqrt())
+    result["orientation_mae"] = float((predictions[..., 3:6] - t(table.rotation)).abs().sum(-1).mean())
+    mean_error = (predictions[..., 6:9] - t(table.contact_mean)).pow(2).sum(-1)
+    result["contact_mean_rmse_m"] = float(((mean_error * contact).sum() / contact.sum().clamp(min=1)).sqrt())
+    return result

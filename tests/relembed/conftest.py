@@ -1,0 +1,22 @@
+"""A small relsim dataset shared by the relembed tests (simulated once per test session and worker)."""
+
+import pytest
+
+from relsim import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig
+from relsim.record import record
+
+
+@pytest.fixture(scope="session")
+def pairs(tmp_path_factory):
+    """240 scenes, 18 fixed actions each, near placement (contact-rich), short episodes."""
+    path = tmp_path_factory.mktemp("relembed") / "pairs.mcap"
+    config = RecordConfig(
+        scenes=240,
+        seed=5,
+        worlds=240,
+        scene=SceneConfig(placement="near"),
+        actions=ActionConfig(adaptive=False),
+        physics=PhysicsConfig(move_time=0.3, hold_time=0.2),
+    )
+    record(path, config, workers=1)
+    return path

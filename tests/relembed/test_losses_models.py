@@ -1,0 +1,164 @@
+"""Losses against brute force, known geometries and gradients; model shapes and parameter counts."""
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+
+from relembed.losses import (
+    LOSS_PRESETS,
+    EffectTargets,
+    LossConfig,
+    batch_all_triplet_loss,
+    comparable_actions,
+    relation_losses,
+    similarity_masks,
+)
+from relembed.models import EFFECT_SIZE, EffectHead, build_encoder, count_parameters
+
+
+def random_effects(rng, batch=9, actions=4):
+    """Effects clustered so that similar and different pairs both occur."""
+    centres = rng.normal(size=(3, actions, 3)) * 0.3
+    labels = rng.integers(0, 3, batch)
+    values = centres[labels] + rng.normal(size=(batch, actions, 3)) * 0.03
+    kinds = np.tile(np.array([0] * (actions // 2) + [1] * (actions - actions // 2)), (batch, 1))
+    magnitudes = np.where(kinds == 0, rng.choice([0.05, 0.07, 0.15], size=(batch, 1)), rng.uniform(0.1, 0.4, (batch, actions)))
+    return torch.tensor(values), torch.tensor(kinds), torch.tensor(magnitudes)
+
+
+def brute_force_masks(values, kinds, magnitudes, similar, different, tolerance):
+    batch, actions = kinds.shape
+    same, other = np.zeros((batch, batch), bool), np.zeros((batch, batch), bool)
+    for m, n in itertools.product(range(batch), repeat=2):
+        if m == n:
+            continue
+        compared = []
+        for i in range(actions):
+            if kinds[m, i] != kinds[n, i]:
+                continue
+            if kinds[m, i] == 0 and abs(magnitudes[m, i] - magnitudes[n, i]) >= tolerance:
+                continue
+            compared.append(float(np.linalg.norm(values[m, i] - values[n, i])))
+        if compared:
+            same[m, n] = all(d < similar for d in compared)
+            other[m, n] = any(d > different for d in compared)
+    return same, other
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_triplet_masks_and_loss_match_a_brute_force_loop(seed):
+    rng = np.random.default_rng(seed)
+    values, kinds, magnitudes = random_effects(rng)
+    comparable = comparable_actions(kinds, magnitudes, tolerance=0.04)
+    same, other = similarity_masks(values, comparable, similar=0.2, different=0.21)
+    want_same, want_other = brute_force_masks(values.numpy(), kinds.numpy(), magnitudes.numpy(), 0.2, 0.21, 0.04)
+    assert np.array_equal(same.numpy(), want_same) and np.array_equal(other.numpy(), want_other)
+    assert same.any() and other.any()
+    embeddings = torch.tensor(rng.normal(size=(len(kinds), 5)))
+    for average in ("positive", "all"):
+        loss, info = batch_all_triplet_loss(embeddings, same, other, margin=2.0, average=average)
+        terms = []
+        for a, p, n in itertools.product(range(len(kinds)), repeat=3):
+            if want_same[a, p] and want_other[a, n]:
+                d_ap = float(((embeddings[a] - embeddings[p]) ** 2).sum())
+                d_an = float(((embeddings[a] - embeddings[n]) ** 2).sum())
+                terms.append(max(d_ap - d_an + 2.0, 0.0))
+        positive = [t for t in terms if t > 0]
+        expected = sum(terms) / (len(positive) if average == "positive" else len(terms))
+        assert float(loss) == pytest.approx(expected, rel=1e-6)  # the loss works in float32
+        assert info["triplets"] == len(terms) and info["active_fraction"] == pytest.approx(len(positive) / len(terms))
+
+
+def test_a_known_embedding_geometry_gives_a_known_loss():
+    similar = torch.tensor([[False, True, False], [True, False, False], [False, False, False]])
+    different = torch.tensor([[False, False, True], [False, False, False], [False, False, False]])
+    for negative, expected in ((3.0, 0.0), (1.5, 0.75)):  # d(a,p) = 1; d(a,n) = 9 or 2.25; margin 2
+        embeddings = torch.tensor([[0.0], [1.0], [negative]])
+        loss, info = batch_all_triplet_loss(embeddings, similar, different, margin=2.0, average="all")
+        assert float(loss) == pytest.approx(expected) and info["triplets"] == 1
+    loss, info = batch_all_triplet_loss(torch.zeros(3, 1), torch.zeros(3, 3, dtype=bool), different, margin=2.0)
+    assert float(loss) == 0.0 and info["triplets"] == 0
+
+
+def synthetic_targets(rng, batch, actions=4):
+    values, kinds, magnitudes = random_effects(rng, batch, actions)
+    rotation = values * 0.02
+    return EffectTargets(
+        position_ratio=values.float(),
+        rotation=rotation.float(),
+        voxel_displacement=(values * 10).float(),
+        contact_mean=torch.tensor(rng.normal(size=(batch, actions, 3)) * 0.05).float(),
+        contact=torch.tensor(rng.random((batch, actions)) < 0.5),
+        kinds=kinds,
+        magnitudes=magnitudes.float(),
+    )
+
+
+def test_gradients_flow_through_every_loss_term():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(1)
+    encoder, head = build_encoder("small", grid=40), EffectHead()
+    grids = (torch.rand(9, 3, 40, 40, 40) < 0.1).float()
+    targets = synthetic_targets(rng, 9)
+    actions = torch.tensor(rng.normal(size=(9, 4, 5))).float()
+    names = ("position_triplet", "orientation_triplet", "position_prediction", "orientation_prediction", "contact_prediction")
+    for name in names:
+        config = LossConfig(**{n: (1.0 if n == name else 0.0) for n in names})
+        encoder.zero_grad()
+        head.zero_grad()
+        embeddings = encoder(grids)
+        loss, stats = relation_losses(embeddings, head(embeddings, actions), targets, config)
+        loss.backward()
+        grad = sum(float(p.grad.abs().sum()) for p in encoder.parameters() if p.grad is not None)
+        assert stats[name] > 0 and grad > 0, name
+
+
+def test_loss_presets_are_the_paper_and_its_ablations():
+    assert LOSS_PRESETS["paper"] == LossConfig()
+    assert (LOSS_PRESETS["contrastive-only"].position_triplet, LOSS_PRESETS["contrastive-only"].position_prediction) == (1.0, 0)
+    assert LOSS_PRESETS["predictive-only"].position_triplet == 0 and LOSS_PRESETS["no-contact-predictive"].contact_prediction == 0
+    with pytest.raises(ValueError, match="average"):
+        LossConfig(average="max")
+
+
+def conv(cin, cout, k):
+    return k**3 * cin * cout + cout
+
+
+def expected_resnet_parameters(layers):
+    """Parameters of the no-BatchNorm 3D ResNet + FC 512 + FC 256, counted from the architecture alone."""
+    total, channels = conv(3, 64, 7), 64
+    for index, (count, width) in enumerate(zip(layers, (64, 128, 256, 512), strict=True)):
+        for block in range(count):
+            stride = 1 if index == 0 or block > 0 else 2
+            cin = channels if block == 0 else width
+            total += conv(cin, width, 3) + conv(width, width, 3)
+            if block == 0 and (stride != 1 or cin != width):
+                total += conv(cin, width, 1)
+        channels = width
+    return total + (512 * 512 + 512) + (512 * 256 + 256)
+
+
+@pytest.mark.parametrize(("name", "layers"), [("resnet10", (1, 1, 1, 1)), ("resnet18", (2, 2, 2, 2)), ("resnet34", (3, 4, 6, 3))])
+def test_resnet_parameter_counts_shapes_and_no_batchnorm(name, layers):
+    encoder = build_encoder(name, grid=32)
+    assert count_parameters(encoder) == expected_resnet_parameters(layers)
+    assert not any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in encoder.modules())
+    assert encoder.trunk.stem[0].stride == (2, 2, 2)
+    if name == "resnet10":
+        for grid in (24, 32, 50):
+            assert encoder(torch.zeros(2, 3, grid, grid, grid)).shape == (2, 256)
+        pooled = build_encoder(name, grid=32, pool=(3, 1, 1))
+        assert pooled.trunk.features == 1536 and pooled(torch.zeros(1, 3, 32, 32, 32)).shape == (1, 256)
+
+
+def test_small_encoder_and_effect_head_shapes():
+    small = build_encoder("small", grid=50)
+    assert small.trunk.features == 16 * 2**3
+    embedding = small(torch.zeros(3, 3, 50, 50, 50))
+    assert embedding.shape == (3, 256)
+    assert EffectHead()(embedding, torch.zeros(3, 36, 5)).shape == (3, 36, EFFECT_SIZE)
+    with pytest.raises(ValueError, match="unknown encoder 'vgg'; known: resnet10, resnet18, resnet34, small"):
+        build_encoder("vgg", grid=50)

@@ -1,0 +1,78 @@
+"""Training from relsim data: the loss falls, held-out triplets beat chance; checkpoints and resume; the CLI."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from relembed.cli import main
+from relembed.data import load_scenes, split_rows
+from relembed.train import PRESETS, TrainConfig, load_checkpoint, train
+
+TINY = dataclasses.replace(PRESETS["cpu-small"], grid=40, batch_size=24, epochs=2, validation_fraction=0.2)
+
+
+def test_scenes_decode_with_consistent_targets(pairs):
+    table = load_scenes([pairs])
+    assert len(table) == 240 and table.actions.shape == (240, 18, 5)
+    np.testing.assert_allclose(np.linalg.norm(table.actions[..., :3], axis=-1) * 0.1, table.magnitudes, rtol=1e-5)
+    ratio = np.linalg.norm(table.position_ratio, axis=-1)
+    assert ratio.min() >= 0 and np.median(ratio) == pytest.approx(1.0, abs=0.05)  # most actions move freely
+    assert np.all(table.kinds == 0) and 0.0 < table.contact.mean() < 1.0
+    train_rows, held = split_rows(240, validation_fraction=0.2, seed=0)
+    assert len(held) == 48 and not set(train_rows) & set(held)
+    assert np.array_equal(split_rows(240, validation_fraction=0.2, seed=0)[1], held)
+
+
+@pytest.mark.slow
+def test_training_lowers_the_loss_and_beats_chance_on_held_out_triplets(pairs, tmp_path):
+    """48 steps of the CPU preset on 192 scenes (measured: position prediction 162 -> 150, held-out
+    position-triplet accuracy 0.81 on 74 triplets)."""
+    config = dataclasses.replace(TINY, epochs=6)
+    run = train([pairs], tmp_path / "run", config, progress=False)
+    first, last = run.history[0], run.history[-1]
+    assert last["position_prediction"] < 0.97 * first["position_prediction"]
+    assert last["val_voxel_displacement_rmse"] < first["val_voxel_displacement_rmse"]
+    # Chance is 0.5 (a collapsed embedding scores 0: ties count as wrong).
+    assert last["val_position_triplet_accuracy"] > 0.65
+    assert last["val_position_triplets"] >= 50
+
+
+def test_checkpoint_round_trip_and_resume_continue_the_same_run(pairs, tmp_path):
+    straight = train([pairs], tmp_path / "straight", TINY, progress=False)
+    once = train([pairs], tmp_path / "split", dataclasses.replace(TINY, epochs=1), progress=False)
+    assert once.epoch == 1
+    with pytest.raises(ValueError, match="another config"):
+        train([pairs], tmp_path / "split", dataclasses.replace(TINY, lr=1.0), resume=True, progress=False)
+    # Resuming with more epochs continues the 1-epoch run where it stopped.
+    resumed = train([pairs], tmp_path / "split", TINY, resume=True, progress=False)
+    assert resumed.epoch == 2 and resumed.step == straight.step
+    for a, b in zip(straight.encoder.state_dict().values(), resumed.encoder.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    loaded = load_checkpoint(tmp_path / "straight" / "checkpoint.pt")
+    assert loaded.config == TINY and loaded.history == straight.history
+    for a, b in zip(straight.encoder.state_dict().values(), loaded.encoder.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="exists; pass --resume"):
+        train([pairs], tmp_path / "straight", TINY, progress=False)
+
+
+def test_command_line(pairs, tmp_path, capsys):
+    out = tmp_path / "cli"
+    common = ["--preset", "cpu-small", "--grid", "40", "--epochs", "1", "--batch-size", "24", "--no-progress"]
+    assert main(["train", "--data", str(pairs), "--out", str(out), *common]) == 0
+    assert "trained 1 epochs" in capsys.readouterr().out
+    checkpoint = out / "checkpoint.pt"
+    assert main(["embed", "--checkpoint", str(checkpoint), "--data", str(pairs), "--out", str(tmp_path / "e.npz")]) == 0
+    saved = np.load(tmp_path / "e.npz")
+    assert saved["embeddings"].shape == (240, 256) and np.all(np.isfinite(saved["embeddings"]))
+    assert main(["eval", "--checkpoint", str(checkpoint), "--data", str(pairs)]) == 0
+    assert "position_triplet_accuracy" in capsys.readouterr().out
+    assert main(["train", "--data", str(pairs), "--out", str(out), "--device", "cuda:0", *common]) == 2
+    assert "CUDA is not available" in capsys.readouterr().err or torch.cuda.is_available()
+    assert main(["eval", "--checkpoint", str(tmp_path / "none.pt"), "--data", str(pairs)]) == 2
+    with pytest.raises(SystemExit):
+        main(["train", "--data", str(pairs), "--out", str(out), "--model", "vgg"])
+    with pytest.raises(ValueError, match="batch_size must be >= 2"):
+        TrainConfig(batch_size=1)
