@@ -22,9 +22,8 @@ import numpy as np
 import torch
 
 from relembed.data import load_scenes, make_batch
-from relembed.losses import relation_losses
 from relembed.models import conv_flops
-from relembed.train import PRESETS, _autocast, new_run
+from relembed.train import PRESETS, new_run, train_step
 from relsim import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig
 from relsim.record import record
 
@@ -69,13 +68,7 @@ def main() -> None:
         if cuda:
             torch.cuda.synchronize()
         ready = time.perf_counter()
-        with _autocast(train_config, args.device):
-            embeddings = run.encoder(batch.grids)
-            predictions = run.head(embeddings, batch.actions)
-        loss, _ = relation_losses(embeddings.float(), predictions.float(), batch.targets, train_config.loss_config)
-        run.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        run.optimizer.step()
+        train_step(run, batch, device=args.device)
         if cuda:
             torch.cuda.synchronize()
         if step >= 2:

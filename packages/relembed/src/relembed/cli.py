@@ -14,6 +14,7 @@ import numpy as np
 from relembed.losses import LOSS_PRESETS
 from relembed.models import ENCODERS
 from relembed.train import PRESETS
+from relvox.argtypes import bounded
 
 
 def _device(text: str) -> str:
@@ -38,12 +39,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--preset", choices=sorted(PRESETS), default="paper", help="starting point of the options below (default paper)"
     )
     train.add_argument("--model", choices=ENCODERS)
-    train.add_argument("--grid", type=int, help="voxels per axis (the grid spans +-0.5 m)")
-    train.add_argument("--batch-size", type=int)
-    train.add_argument("--lr", type=float)
-    train.add_argument("--epochs", type=int)
+    train.add_argument("--grid", type=bounded(int, minimum=8), help="voxels per axis (the grid spans +-0.5 m)")
+    train.add_argument("--batch-size", type=bounded(int, minimum=2))
+    train.add_argument("--lr", type=bounded(float, minimum=0, exclusive_minimum=True))
+    train.add_argument("--epochs", type=bounded(int, minimum=1))
     train.add_argument("--losses", choices=sorted(LOSS_PRESETS), help="loss preset (ablations of the paper's Table 5)")
-    train.add_argument("--seed", type=int)
+    train.add_argument("--seed", type=bounded(int, minimum=0))
     train.add_argument("--device", default="cpu")
     train.add_argument("--resume", action="store_true", help="continue the run in --out")
     train.add_argument("--no-progress", action="store_true")

@@ -141,22 +141,16 @@ def relation_losses(
     terms: dict[str, torch.Tensor] = {}
     stats: dict[str, float] = {}
     comparable = comparable_actions(targets.kinds, targets.magnitudes, tolerance=config.magnitude_tolerance)
-    if config.position_triplet > 0:
-        similar, different = similarity_masks(
-            targets.position_ratio, comparable, similar=config.position_similar, different=config.position_different
-        )
-        terms["position_triplet"], info = batch_all_triplet_loss(
-            embeddings, similar, different, margin=config.margin, average=config.average
-        )
-        stats["position_active"] = info["active_fraction"]
-    if config.orientation_triplet > 0:
-        similar, different = similarity_masks(
-            targets.rotation, comparable, similar=config.orientation_similar, different=config.orientation_different
-        )
-        terms["orientation_triplet"], info = batch_all_triplet_loss(
-            embeddings, similar, different, margin=config.margin, average=config.average
-        )
-        stats["orientation_active"] = info["active_fraction"]
+    for name, values, similar_below, different_above in (
+        ("position", targets.position_ratio, config.position_similar, config.position_different),
+        ("orientation", targets.rotation, config.orientation_similar, config.orientation_different),
+    ):
+        if getattr(config, f"{name}_triplet") > 0:
+            similar, different = similarity_masks(values, comparable, similar=similar_below, different=different_above)
+            terms[f"{name}_triplet"], info = batch_all_triplet_loss(
+                embeddings, similar, different, margin=config.margin, average=config.average
+            )
+            stats[f"{name}_active"] = info["active_fraction"]
     if predictions is not None:
         predictions = predictions.float()
         if config.position_prediction > 0:

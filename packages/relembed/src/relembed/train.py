@@ -220,6 +220,18 @@ def train(
     return run
 
 
+def train_step(run: Run, batch: Any, *, device: str) -> dict[str, float]:
+    """One optimiser step on a batch (forward in bf16 on CUDA when configured, losses in float32)."""
+    with _autocast(run.config, device):
+        embeddings = run.encoder(batch.grids)
+        predictions = run.head(embeddings, batch.actions)
+    loss, stats = relation_losses(embeddings.float(), predictions.float(), batch.targets, run.config.loss_config)
+    run.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    run.optimizer.step()
+    return stats
+
+
 def _train_epoch(run: Run, table: SceneTable, rows: np.ndarray, grid: Grid, device: str, progress: bool) -> dict[str, float]:
     config = run.config
     run.encoder.train()
@@ -248,13 +260,7 @@ def _train_epoch(run: Run, table: SceneTable, rows: np.ndarray, grid: Grid, devi
         if device != "cpu":
             torch.cuda.synchronize()
         ready = time.perf_counter()
-        with _autocast(config, device):
-            embeddings = run.encoder(batch.grids)
-            predictions = run.head(embeddings, batch.actions)
-        loss, stats = relation_losses(embeddings.float(), predictions.float(), batch.targets, config.loss_config)
-        run.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        run.optimizer.step()
+        stats = train_step(run, batch, device=device)
         if device != "cpu":
             torch.cuda.synchronize()
         wait += ready - started

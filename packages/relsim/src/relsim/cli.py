@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -12,49 +11,16 @@ from pathlib import Path
 import numpy as np
 
 from relsim.config import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig
+from relvox.argtypes import bounded
 
 #: Scenes per batch when --worlds is not given: enough worlds to amortise launches on each device.
 DEFAULT_WORLDS = {"cpu": 1024, "cuda": 8192}
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    return value
-
-
-def _fraction(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be a number in [0, 1], got {text}")
-    return value
+_positive_int = bounded(int, minimum=1)
+_non_negative_int = bounded(int, minimum=0)
+_positive_float = bounded(float, minimum=0, exclusive_minimum=True)
+_fraction = bounded(float, minimum=0, maximum=1)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -10,24 +10,14 @@ from pathlib import Path
 
 import numpy as np
 
+from relvox.argtypes import bounded
 from relvox.codec import pack_voxels
 from relvox.features import DISCRETE_REGIONS, discrete_relation, region_name
 from relvox.tabletop import sample_tabletop
 from relvox.voxelize import pair_grid, voxelize
 
-
-def _non_negative_float(text: str) -> float:
-    value = float(text)
-    if not np.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text}")
-    return value
+_non_negative_float = bounded(float, minimum=0)
+_positive_int = bounded(int, minimum=1)
 
 
 def build_parser() -> argparse.ArgumentParser:
