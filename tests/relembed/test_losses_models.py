@@ -15,7 +15,7 @@ from relembed.losses import (
     relation_losses,
     similarity_masks,
 )
-from relembed.models import EFFECT_SIZE, EffectHead, build_encoder, count_parameters
+from relembed.models import EFFECT_SIZE, EffectHead, build_encoder, count_parameters, embed
 
 
 def random_effects(rng, batch=9, actions=4):
@@ -162,3 +162,16 @@ def test_small_encoder_and_effect_head_shapes():
     assert EffectHead()(embedding, torch.zeros(3, 36, 5)).shape == (3, 36, EFFECT_SIZE)
     with pytest.raises(ValueError, match="unknown encoder 'vgg'; known: resnet10, resnet18, resnet34, small"):
         build_encoder("vgg", grid=50)
+
+
+def test_embed_is_batched_in_eval_mode_and_matches_one_pass():
+    torch.manual_seed(3)
+    encoder = build_encoder("resnet10", grid=24)
+    grids = torch.rand(7, 3, 24, 24, 24) < 0.2
+    encoder.train()
+    out = embed(encoder, grids, batch_size=3)
+    assert out.shape == (7, 256) and out.dtype == torch.float32 and encoder.training  # mode restored
+    with torch.no_grad():
+        np.testing.assert_allclose(out.numpy(), encoder.eval()(grids.float()).numpy(), rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match=r"pair_grids must have shape \(N, 3, L, W, H\)"):
+        embed(encoder, torch.zeros(2, 24, 24, 24))

@@ -23,4 +23,6 @@ def test_demo_rejects_bad_input_without_a_traceback(capsys, tmp_path):
     assert main(["demo", "--out", str(tmp_path / "missing" / "x.npz")]) == 2
     assert "does not exist" in capsys.readouterr().err
     result = subprocess.run([sys.executable, "-m", "relvox", "demo", "--noise", "-1"], capture_output=True, text=True)
-    assert result.returncode == 2 and "argument --noise: must be >= 0, got -1" in result.stderr and "Traceback" not in result.stderr
+    assert (
+        result.returncode == 2 and "argument --noise: must be >= 0, got -1" in result.stderr and "Traceback" not in result.stderr
+    )

@@ -1,7 +1,7 @@
 """relembed: relation encoders trained on simulated pair interactions with triplet and prediction losses."""
 
 from relembed.losses import LOSS_PRESETS, LossConfig, batch_all_triplet_loss, relation_losses, similarity_masks
-from relembed.models import ENCODERS, EffectHead, RelationEncoder, build_encoder
+from relembed.models import ENCODERS, EffectHead, RelationEncoder, build_encoder, embed
 from relembed.train import PRESETS, TrainConfig, evaluate, load_checkpoint, train
 
 __version__ = "0.1.0"
@@ -16,6 +16,7 @@ __all__ = [
     "TrainConfig",
     "batch_all_triplet_loss",
     "build_encoder",
+    "embed",
     "evaluate",
     "load_checkpoint",
     "relation_losses",

@@ -138,6 +138,26 @@ def build_encoder(name: str, *, grid: int, pool: Sequence[int] = (1, 1, 1)) -> R
     raise ValueError(f"unknown encoder {name!r}; known: {', '.join(ENCODERS)}")
 
 
+@torch.no_grad()
+def embed(encoder: RelationEncoder, pair_grids: torch.Tensor, *, batch_size: int = 64, device: str | None = None) -> torch.Tensor:
+    """(N, 256) float32 relation embeddings of (N, 3, L, W, H) pair grids (bool or float), in eval mode, in
+    batches of ``batch_size``, on ``device`` (default: where the encoder is); returned on that device."""
+    if pair_grids.ndim != 5 or pair_grids.shape[1] != 3:
+        raise ValueError(f"pair_grids must have shape (N, 3, L, W, H), got {tuple(pair_grids.shape)}")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    device = device or str(next(encoder.parameters()).device)
+    was_training = encoder.training
+    encoder.eval()
+    try:
+        parts = [
+            encoder(pair_grids[i : i + batch_size].to(device).float()).float() for i in range(0, len(pair_grids), batch_size)
+        ]
+    finally:
+        encoder.train(was_training)
+    return torch.cat(parts) if parts else torch.zeros(0, EMBEDDING_SIZE, device=device)
+
+
 def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 

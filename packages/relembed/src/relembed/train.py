@@ -23,7 +23,7 @@ import torch
 
 from relembed.data import SceneTable, data_fingerprint, load_scenes, make_batch, split_rows
 from relembed.losses import LOSS_PRESETS, LossConfig, comparable_actions, relation_losses, similarity_masks
-from relembed.models import EffectHead, RelationEncoder, build_encoder
+from relembed.models import EffectHead, RelationEncoder, build_encoder, embed
 from relvox import Grid
 
 
@@ -278,18 +278,16 @@ def _train_epoch(run: Run, table: SceneTable, rows: np.ndarray, grid: Grid, devi
     return metrics
 
 
-@torch.no_grad()
 def embed_table(run: Run, table: SceneTable, rows: np.ndarray, *, device: str, batch_size: int = 64) -> torch.Tensor:
-    """(len(rows), 256) float32 embeddings of a run's encoder, in eval mode, voxelized as in training."""
-    encoder, config = run.encoder, run.config
-    encoder.eval()
+    """(len(rows), 256) float32 embeddings of a run's encoder, voxelized as in training."""
+    config = run.config
     parts = []
     for start in range(0, len(rows), batch_size):
         chosen = rows[start : start + batch_size]
         batch = make_batch(
             table, chosen, config.voxel_grid, device=device, samples=config.voxel_samples, fill_threshold=config.voxel_fill
         )
-        parts.append(encoder(batch.grids).float())
+        parts.append(embed(run.encoder, batch.grids, batch_size=batch_size, device=device))
     return torch.cat(parts)
 
 
