@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -37,7 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rec.add_argument("--device", default="cpu", help="cpu or cuda:N (default cpu)")
     rec.add_argument(
-        "--worlds", type=_positive_int, help="scenes simulated together, one world each (default 1024 on cpu, 8192 on cuda)"
+        "--worlds",
+        type=_positive_int,
+        help="scenes simulated together, one world each "
+        "(default: 8192 on cuda; on cpu 1024, or fewer so that each worker gets a batch)",
     )
     rec.add_argument("--workers", type=_positive_int, help="CPU worker processes (default one per core)")
     rec.add_argument("--actions", type=int, choices=(18, 26), default=18, help="directions: 18 (paper) or 26 (+ 3-D diagonals)")
@@ -88,10 +93,16 @@ def run_record(args: argparse.Namespace) -> int:
     if args.scenes_from is not None:
         explicit = read_scene_specs(args.scenes_from, actions=actions)
         digest = specs_digest(args.scenes_from)
+    scenes = len(explicit) if explicit is not None else args.scenes
+    worlds = args.worlds
+    if worlds is None:
+        worlds = DEFAULT_WORLDS["cpu" if device == "cpu" else "cuda"]
+        if device == "cpu":  # at least one batch per worker process
+            worlds = max(1, min(worlds, math.ceil(scenes / (args.workers or os.cpu_count() or 1))))
     config = RecordConfig(
-        scenes=len(explicit) if explicit is not None else args.scenes,
+        scenes=scenes,
         seed=args.seed,
-        worlds=args.worlds or DEFAULT_WORLDS["cpu" if device == "cpu" else "cuda"],
+        worlds=worlds,
         scene=SceneConfig(placement=args.placement, near_fraction=args.near_fraction),
         actions=actions,
         physics=PhysicsConfig(dt=args.dt, move_time=args.move_time, hold_time=args.hold_time),
