@@ -12,22 +12,40 @@ from relsim.scenes import MIN_GAP, scene_from_spec, scene_to_spec
 from relvox import Cuboid, Cylinder, Pose, SceneObject, Sphere
 
 
+def _grid(low, high, spacing):
+    return np.linspace(low, high, max(2, int(np.ceil((high - low) / spacing)) + 1))
+
+
 def surface_samples(obj, spacing=0.002):
-    """Points on the surface of an upright primitive, for a brute-force distance."""
+    """Points on the surface of an upright primitive, every ``spacing`` at most, for a brute-force distance."""
     shape = obj.shape
     if isinstance(shape, Sphere):
-        n = int(4 * math.pi * shape.radius**2 / spacing**2)
+        n = int(4 * math.pi * shape.radius**2 / spacing**2) + 1
         i = np.arange(n) + 0.5
         phi, theta = np.arccos(1 - 2 * i / n), math.pi * (1 + 5**0.5) * i
         local = shape.radius * np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], axis=1)
+    elif isinstance(shape, Cylinder):
+        r, h = shape.radius, shape.height
+        angles = _grid(0, 2 * math.pi, spacing / r)
+        heights = _grid(-h / 2, h / 2, spacing)
+        a, z = np.meshgrid(angles, heights)
+        side = np.stack([r * np.cos(a).ravel(), r * np.sin(a).ravel(), z.ravel()], axis=1)
+        radii = _grid(0, r, spacing)
+        rr, aa = np.meshgrid(radii, angles)
+        disc = np.stack([(rr * np.cos(aa)).ravel(), (rr * np.sin(aa)).ravel()], axis=1)
+        caps = [np.column_stack([disc, np.full(len(disc), sign * h / 2)]) for sign in (-1, 1)]
+        local = np.concatenate([side, *caps])
     else:
-        mesh = shape.mesh()
-        import trimesh
-
-        local, _ = trimesh.sample.sample_surface_even(mesh, int(mesh.area / spacing**2), seed=0)
-        if isinstance(shape, Cuboid):  # the edges and corners, where boxes meet first
-            edges = np.concatenate([np.linspace(a, b, 60) for a, b in mesh.vertices[mesh.edges_unique]])
-            local = np.concatenate([local, edges])
+        half = 0.5 * np.array(shape.size)
+        faces = []
+        for axis in range(3):
+            u, v = [a for a in range(3) if a != axis]
+            gu, gv = np.meshgrid(_grid(-half[u], half[u], spacing), _grid(-half[v], half[v], spacing))
+            for sign in (-1, 1):
+                face = np.zeros((gu.size, 3))
+                face[:, u], face[:, v], face[:, axis] = gu.ravel(), gv.ravel(), sign * half[axis]
+                faces.append(face)
+        local = np.concatenate(faces)
     return obj.pose.transform_points(local)
 
 
