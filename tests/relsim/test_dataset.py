@@ -76,6 +76,9 @@ def test_round_trip_random_access_and_batches(tmp_path, synthetic_records):
             reader[40]
         with pytest.raises(KeyError, match="scene 99 is not in"):
             reader.scene(99)
+        assert reader.position_of(17) == 17
+        with pytest.raises(KeyError, match="scene 99 is not in"):
+            reader.position_of(99)
     assert check_dataset(path).ok
 
 

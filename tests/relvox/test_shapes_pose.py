@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from relvox import Cuboid, Cylinder, Knife, MeshShape, Pose, SceneObject, Sphere, sample_primitive, shape_from_spec
-from relvox.pose import rotation_from_euler, rotation_from_quaternion, yaw_of
+from relvox.pose import quaternion_from_rotation, rotation_from_euler, rotation_from_quaternion, yaw_of
 
 
 def test_pose_rejects_nan_and_non_rotations():
@@ -43,6 +43,14 @@ def test_quaternion_matches_euler():
     np.testing.assert_allclose(rotation_from_quaternion(quaternion), rotation_from_euler(0, 0, angle), atol=1e-12)
     with pytest.raises(ValueError, match="quaternion must not be zero"):
         rotation_from_quaternion([0, 0, 0, 0])
+    rng = np.random.default_rng(5)
+    for _ in range(10):  # matrix -> quaternion -> matrix over random rotations
+        rotation = Pose.from_euler(
+            (0, 0, 0), roll=rng.uniform(-3, 3), pitch=rng.uniform(-1.5, 1.5), yaw=rng.uniform(-3, 3)
+        ).rotation
+        pose = Pose.from_quaternion((1, 2, 3), quaternion_from_rotation(rotation))
+        np.testing.assert_allclose(pose.rotation, rotation, atol=1e-12)
+        assert pose.position.tolist() == [1, 2, 3]
 
 
 @pytest.mark.parametrize(
