@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -25,6 +24,7 @@ from relembed.data import SceneTable, data_fingerprint, load_scenes, make_batch,
 from relembed.losses import LOSS_PRESETS, LossConfig, comparable_actions, relation_losses, similarity_masks
 from relembed.models import EffectHead, RelationEncoder, build_encoder, embed
 from relvox import Grid
+from relvox.checks import positive, positive_int
 
 
 @dataclass(frozen=True)
@@ -59,13 +59,12 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.losses not in LOSS_PRESETS:
             raise ValueError(f"unknown loss preset {self.losses!r}; known: {', '.join(LOSS_PRESETS)}")
-        for name in ("grid", "batch_size", "epochs"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        for name in ("grid", "batch_size", "epochs", "voxel_samples"):
+            positive_int(name, getattr(self, name))
         if self.batch_size < 2:
             raise ValueError("batch_size must be >= 2: the triplet losses compare scenes within a batch")
-        if not math.isfinite(self.lr) or self.lr <= 0 or not math.isfinite(self.extent) or self.extent <= 0:
-            raise ValueError("lr and extent must be finite and > 0")
+        positive("lr", self.lr)
+        positive("extent", self.extent)
 
     @property
     def voxel_grid(self) -> Grid:

@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from relvox.checks import non_negative, positive, positive_int, probability
 from relvox.shapes import PRIMITIVE_KINDS
 
 Placement = Literal["uniform", "near", "mixed"]
@@ -20,11 +21,6 @@ def _check_range(name: str, value: tuple[float, float], *, low: float = 0.0) -> 
     if len(value) != 2 or not all(math.isfinite(v) for v in value) or value[0] < low or value[1] < value[0]:
         raise ValueError(f"{name} must be (low, high) with {low} <= low <= high, got {value!r}")
     return (float(value[0]), float(value[1]))
-
-
-def _check_positive(name: str, value: float) -> None:
-    if not math.isfinite(value) or value <= 0:
-        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -56,15 +52,13 @@ class SceneConfig:
             raise ValueError(f"scene.kinds must be a non-empty subset of {list(PRIMITIVE_KINDS)}, got {list(self.kinds)}")
         object.__setattr__(self, "kinds", tuple(self.kinds))
         object.__setattr__(self, "size_range", _check_range("scene.size_range", tuple(self.size_range), low=1e-3))
-        _check_positive("scene.max_distance", self.max_distance)
+        positive("scene.max_distance", self.max_distance)
         if not 0 <= self.yaw_range <= math.pi:
             raise ValueError(f"scene.yaw_range must be in [0, pi], got {self.yaw_range!r}")
         if self.placement not in ("uniform", "near", "mixed"):
             raise ValueError(f"scene.placement must be 'uniform', 'near' or 'mixed', got {self.placement!r}")
-        if not math.isfinite(self.near_gap) or self.near_gap < 0:
-            raise ValueError(f"scene.near_gap must be >= 0, got {self.near_gap!r}")
-        if not 0 <= self.near_fraction <= 1:
-            raise ValueError(f"scene.near_fraction must be in [0, 1], got {self.near_fraction!r}")
+        non_negative("scene.near_gap", self.near_gap)
+        probability("scene.near_fraction", self.near_fraction)
 
 
 @dataclass(frozen=True)
@@ -134,15 +128,11 @@ class PhysicsConfig:
 
     def __post_init__(self) -> None:
         for name in ("dt", "move_time", "linear_stiffness", "angular_stiffness", "referrant_mass"):
-            _check_positive(f"physics.{name}", getattr(self, name))
+            positive(f"physics.{name}", getattr(self, name))
         for name in ("hold_time", "linear_damping", "angular_damping", "friction", "contact_gap", "touch_tolerance", "gravity"):
-            value = getattr(self, name)
-            if not math.isfinite(value) or value < 0:
-                raise ValueError(f"physics.{name} must be finite and >= 0, got {value!r}")
+            non_negative(f"physics.{name}", getattr(self, name))
         for name in ("sample_every", "max_contact_points", "solver_iterations"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"physics.{name} must be an integer >= 1, got {value!r}")
+            positive_int(f"physics.{name}", getattr(self, name))
         if self.steps % self.sample_every:
             raise ValueError(
                 f"physics: the episode's {self.steps} steps must be a multiple of sample_every ({self.sample_every})"
@@ -179,10 +169,8 @@ class RecordConfig:
     trajectories: bool = False
 
     def __post_init__(self) -> None:
-        if not isinstance(self.scenes, int) or self.scenes < 1:
-            raise ValueError(f"scenes must be an integer >= 1, got {self.scenes!r}")
-        if not isinstance(self.worlds, int) or self.worlds < 1:
-            raise ValueError(f"worlds must be an integer >= 1, got {self.worlds!r}")
+        positive_int("scenes", self.scenes)
+        positive_int("worlds", self.worlds)
         if not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
 

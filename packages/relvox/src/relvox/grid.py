@@ -7,7 +7,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from relvox._checks import finite_array, positive, positive_int_triple
+from relvox.checks import finite_array, positive, positive_int_triple
 from relvox.pose import Pose
 
 #: The paper's relation grid: 100^3 voxels of 1 cm, centred on the anchor (+-0.5 m).

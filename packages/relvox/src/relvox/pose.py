@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from relvox._checks import finite_array
+from relvox.checks import finite_array
 
 _ORTHONORMAL_TOLERANCE = 1e-6
 

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from relvox._checks import finite_array, positive
+from relvox.checks import finite_array, positive
 
 if TYPE_CHECKING:  # trimesh is imported lazily: only meshes need it
     import trimesh

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from relvox._checks import positive
+from relvox.checks import positive
 from relvox.pose import Pose
 from relvox.scene import SceneObject
 from relvox.shapes import PRIMITIVE_KINDS, sample_primitive

@@ -12,7 +12,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from relvox._checks import positive_int, probability
+from relvox.checks import positive_int, probability
 from relvox.features import mask_index_bounds
 from relvox.grid import Grid
 from relvox.pose import Pose

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from relvox._checks import finite_array, non_negative, positive, positive_int
+from relvox.checks import finite_array, non_negative, positive, positive_int
 from relvox.pose import Pose, rotation_from_quaternion
 
 

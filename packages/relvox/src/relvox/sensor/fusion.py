@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from relvox._checks import positive
+from relvox.checks import positive
 from relvox.grid import Grid
 from relvox.sensor.camera import Camera
 from relvox.sensor.render import NO_RETURN_ID, DepthFrames

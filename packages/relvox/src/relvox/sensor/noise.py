@@ -13,7 +13,7 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from relvox._checks import non_negative, probability
+from relvox.checks import non_negative, probability
 from relvox.sensor.camera import Camera
 from relvox.sensor.render import NO_RETURN_ID, TABLE_ID, DepthFrames
 
