@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from relvox import Cuboid, Grid, Knife, Pose, SceneObject, pair_grid, sample_primitive
+from relvox import Cuboid, Grid, Knife, Pose, SceneObject, Sphere, pair_grid, sample_primitive
 from relvox.batch import pair_grids_batch, voxelize_objects
 
 
@@ -59,6 +59,20 @@ def test_batched_path_on_the_default_grid_and_float32():
     assert (single != exact).sum().item() <= 0.001 * exact.sum().item()
 
 
+def test_batched_referrants_past_the_grid_match_the_cpu_path():
+    layout = Grid.centered(30, 0.01)  # +-0.15 m
+    anchor = SceneObject(Cuboid((0.06, 0.06, 0.06)), Pose.from_xyz_yaw((0.2, 0.1, 0.3), 0.5))
+    pairs = [
+        (anchor, SceneObject(Sphere(0.04), Pose.from_xyz_yaw((0.36, 0.1, 0.3)))),  # partly past the +x face
+        (anchor, SceneObject(Sphere(0.04), Pose.from_xyz_yaw((0.9, 0.1, 0.3)))),  # wholly outside
+        (anchor, SceneObject(Cuboid((0.05,) * 3), Pose.from_xyz_yaw((0.2, 0.2, 0.3)))),
+    ]
+    batched = pair_grids_batch(pairs, grid=layout)
+    for (a, r), grid in zip(pairs, batched, strict=True):
+        assert np.array_equal(grid.numpy(), pair_grid(a, r, grid=layout))
+    assert batched[0, 2].any() and not batched[1, 2].any() and batched[1, 1].any()
+
+
 def test_batched_path_refuses_what_it_cannot_do():
     grid = Grid.centered(20, 0.01)
     with pytest.raises(ValueError, match="supports cuboid, cylinder, sphere; got 'knife'"):
@@ -69,7 +83,7 @@ def test_batched_path_refuses_what_it_cannot_do():
         voxelize_objects([], [])
     far = SceneObject(Cuboid((0.05,) * 3), Pose.from_xyz_yaw((5.0, 0, 0)))
     with pytest.raises(ValueError, match="entirely outside the grid"):
-        pair_grids_batch([(SceneObject(Cuboid((0.05,) * 3)), far)], grid=grid)
+        voxelize_objects([far], [grid])
     tiny = SceneObject(Cuboid((0.002, 0.002, 0.002)), Pose.from_xyz_yaw((0.0, 0.0, 0.0)))
     with pytest.raises(ValueError, match="anchor of pair 0 occupies no voxel"):
         pair_grids_batch([(tiny, SceneObject(Cuboid((0.05,) * 3)))], grid=grid)

@@ -15,6 +15,8 @@ from relvox import (
     Pose,
     SceneObject,
     Sphere,
+    anchor_centre,
+    pair_frame,
     pair_grid,
     pair_grid_from_masks,
     sample_primitive,
@@ -116,17 +118,31 @@ def test_pair_grid_layout_channels_and_anchor_centring():
     assert np.argwhere(grid[2]).mean(axis=0) == pytest.approx([64.5, 49.5, 49.5])
 
 
-def test_pair_grid_removes_the_anchor_yaw():
+def test_pair_grid_translates_only_unless_asked_to_remove_the_yaw():
     anchor = SceneObject(Cuboid((0.12, 0.05, 0.05)), Pose.from_xyz_yaw((0, 0, 0), 0.0))
     referrant = SceneObject(Cuboid((0.04, 0.04, 0.04)), Pose.from_xyz_yaw((0.2, 0.0, 0.0), 0.0))
     small = Grid.centered(50, 0.01)
     reference = pair_grid(anchor, referrant, grid=small)
     turned_anchor = SceneObject(anchor.shape, Pose.from_xyz_yaw((0, 0, 0), math.pi / 2))
     turned_referrant = SceneObject(referrant.shape, Pose.from_xyz_yaw((0.0, 0.2, 0.0), math.pi / 2))
-    assert np.array_equal(pair_grid(turned_anchor, turned_referrant, grid=small), reference)
+    assert np.array_equal(pair_grid(turned_anchor, turned_referrant, grid=small, remove_yaw=True), reference)
+    # The default (the paper's) keeps the world's axes: the turned pair shows the referrant along +y.
+    turned = pair_grid(turned_anchor, turned_referrant, grid=small)
+    assert np.argwhere(turned[2]).mean(axis=0) == pytest.approx([24.5, 44.5, 24.5])
+    assert np.array_equal(turned[1], np.swapaxes(reference[1], 0, 1))
+    assert pair_frame(turned_anchor).rotation.tolist() == np.eye(3).tolist()
 
 
-def test_pair_grid_is_invariant_to_moving_and_turning_the_pair_about_the_anchor_z_axis():
+def test_pair_grid_centres_the_anchor_bounding_box_not_its_origin():
+    # Origin where the blade meets the handle; the blade is thickened so that 1 cm voxels keep it.
+    knife = SceneObject(Knife(blade_size=(0.12, 0.012, 0.032)), Pose.from_xyz_yaw((0.3, -0.1, 0.2), 0.0))
+    np.testing.assert_allclose(anchor_centre(knife), [0.3 + 0.01, -0.1, 0.2])
+    grid = pair_grid(knife, SceneObject(Sphere(0.03), Pose.from_xyz_yaw((0.3, 0.1, 0.2))), grid=Grid.centered(40, 0.01))
+    bounds = np.argwhere(grid[1])
+    assert np.array_equal(bounds.min(axis=0) + bounds.max(axis=0), [39, 39, 39])  # symmetric about the centre
+
+
+def test_pair_grid_is_invariant_to_moving_the_pair_and_to_turning_it_with_remove_yaw():
     rng = np.random.default_rng(12)
     layout = Grid.centered(64, 0.01)
     for _ in range(12):
@@ -136,7 +152,7 @@ def test_pair_grid_is_invariant_to_moving_and_turning_the_pair_about_the_anchor_
             sample_primitive(rng),
             Pose.from_euler(anchor.pose.position + offset, roll=rng.uniform(-0.5, 0.5), yaw=rng.uniform(-3, 3)),
         )
-        reference = pair_grid(anchor, referrant, grid=layout)
+        reference = pair_grid(anchor, referrant, grid=layout, remove_yaw=True)
         turn = Pose(rng.uniform(-2, 2, 3), rotation_about_z(rng.uniform(-math.pi, math.pi)))
         # Turn about the anchor's own vertical axis, then move: the whole pair as one rigid body.
         about_anchor = (
@@ -146,10 +162,12 @@ def test_pair_grid_is_invariant_to_moving_and_turning_the_pair_about_the_anchor_
         )
         motion = Pose(turn.position, np.eye(3)).compose(about_anchor)
         moved = [SceneObject(o.shape, motion.compose(o.pose)) for o in (anchor, referrant)]
-        again = pair_grid(*moved, grid=layout)
+        again = pair_grid(*moved, grid=layout, remove_yaw=True)
         # Rounding in the pose arithmetic (~1e-16 m) may flip a voxel whose centre lies on a surface.
         assert np.count_nonzero(again != reference) <= 2
         assert np.array_equal(again[0], again[1] | again[2])
+        shifted = [SceneObject(o.shape, Pose(turn.position, np.eye(3)).compose(o.pose)) for o in (anchor, referrant)]
+        assert np.count_nonzero(pair_grid(*shifted, grid=layout) != pair_grid(anchor, referrant, grid=layout)) <= 2
 
 
 def test_outside_handling_and_bad_grids():
@@ -159,8 +177,18 @@ def test_outside_handling_and_bad_grids():
     with pytest.raises(ValueError, match="extends outside the grid"):
         voxelize(partly, grid, outside="error")
     far = SceneObject(Cuboid((0.1, 0.1, 0.1)), Pose.from_xyz_yaw((1.0, 0, 0)))
-    with pytest.raises(ValueError, match="referrant lies entirely outside the grid"):
-        pair_grid(SceneObject(Sphere(0.05)), far, grid=grid)
+    with pytest.raises(ValueError, match="lies entirely outside the grid"):
+        voxelize(far, grid)
+    # A pair farther apart than the grid spans: the referrant channel is empty and its coverage 0.
+    alone, coverage = pair_grid(SceneObject(Sphere(0.05)), far, grid=grid, return_coverage=True)
+    assert coverage == 0.0 and not alone[2].any() and alone[1].any()
+    with pytest.raises(ValueError, match="referrant extends outside the grid"):
+        pair_grid(SceneObject(Sphere(0.05)), far, grid=grid, outside="error")
+    half, coverage = pair_grid(SceneObject(Sphere(0.05)), partly, grid=grid, return_coverage=True)
+    assert coverage == pytest.approx(0.7) and half[2].sum() == 700
+    thin = SceneObject(Cuboid((0.002, 0.05, 0.05)), Pose.from_xyz_yaw((0.0523, 0.0, 0.0)))  # between voxel centres
+    with pytest.raises(ValueError, match="occupies no voxel"):
+        pair_grid(SceneObject(Sphere(0.03)), thin, grid=grid)
     with pytest.raises(ValueError, match="outside must be 'clip' or 'error'"):
         voxelize(partly, grid, outside="wrap")
     for kwargs, field in (
@@ -208,3 +236,25 @@ def test_pair_grid_from_masks_matches_the_object_pair_grid():
         pair_grid_from_masks(np.zeros(scene.shape, bool), voxelize(referrant, scene), scene)
     with pytest.raises(ValueError, match="referrant_mask must have shape"):
         pair_grid_from_masks(voxelize(anchor, scene), np.zeros((3, 3, 3), bool), scene)
+
+
+def test_simulated_and_sensed_pair_inputs_agree_for_turned_anchors_far_pairs_and_coarse_grids():
+    """One scene through both paths: exact shapes (simulation) and voxel masks (perception)."""
+    scene = Grid.from_bounds((-0.5, -0.5, 0.0), (0.5, 0.5, 0.5), 0.01)
+    turned = SceneObject(Cuboid((0.14, 0.06, 0.08)), Pose.from_xyz_yaw((-0.1, 0.0, 0.04), math.pi / 4))
+    beside = SceneObject(Cuboid((0.05, 0.05, 0.1)), Pose.from_xyz_yaw((0.02, 0.1, 0.05), 0.3))
+    edge = SceneObject(Sphere(0.06), Pose.from_xyz_yaw((0.32, 0.0, 0.06)))  # 42 cm away: across a 40 cm half-width
+    far = SceneObject(Sphere(0.04), Pose.from_xyz_yaw((0.45, 0.0, 0.3)))  # wholly past it
+    objects = {"turned": turned, "beside": beside, "edge": edge, "far": far}
+    masks = {name: voxelize(obj, scene) for name, obj in objects.items()}
+    for name in ("beside", "edge", "far"):
+        referrant = objects[name]
+        for layout, samples in ((Grid.centered(80, 0.01), 1), (Grid.centered(40, 0.02), 2)):
+            exact, exact_coverage = pair_grid(turned, referrant, grid=layout, samples=samples, return_coverage=True)
+            sensed, sensed_coverage = pair_grid_from_masks(
+                masks["turned"], masks[name], scene, grid=layout, samples=samples, return_coverage=True
+            )
+            assert np.array_equal(exact, sensed), (name, layout.shape)
+            assert exact_coverage == pytest.approx(sensed_coverage, abs=0.02)
+    coverages = [pair_grid(turned, objects[name], grid=Grid.centered(80, 0.01), return_coverage=True)[1] for name in objects]
+    assert coverages[1] == 1.0 and 0.0 < coverages[2] < 1.0 and coverages[3] == 0.0

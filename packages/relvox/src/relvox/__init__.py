@@ -34,6 +34,7 @@ from relvox.shapes import (
 from relvox.tabletop import sample_tabletop
 from relvox.voxelize import (
     PAIR_CHANNELS,
+    anchor_centre,
     pair_frame,
     pair_grid,
     pair_grid_from_masks,
@@ -59,6 +60,7 @@ __all__ = [
     "Shape",
     "SparseVoxels",
     "Sphere",
+    "anchor_centre",
     "centroid_box_features",
     "discrete_region_counts",
     "discrete_relation",

@@ -18,7 +18,7 @@ import numpy as np
 from relvox.grid import Grid
 from relvox.scene import SceneObject
 from relvox.shapes import Cuboid, Cylinder, Shape, Sphere, cuboid_inside, cylinder_inside, sphere_inside
-from relvox.voxelize import Outside, body_coordinates, index_window, pair_frame, pose_in_grid
+from relvox.voxelize import Outside, body_coordinates, index_window, overlaps_grid, pair_frame, pose_in_grid, within_grid
 
 if TYPE_CHECKING:
     import torch
@@ -94,10 +94,13 @@ def _scatter_objects(
     outside: Outside,
     samples: int = 1,
     fill_threshold: float = 0.5,
-) -> None:
+    may_leave: Sequence[bool] | None = None,
+) -> np.ndarray:
     """Set the occupied voxels of ``objects[b]`` in row ``rows[b]`` of ``out`` ((R, L*W*H + 1) bool).
 
     The last column of every row is a spare slot that absorbs the window positions outside the solid.
+    Objects flagged in ``may_leave`` may lie wholly outside their grid (their rows stay empty). Returns
+    the (B,) bool array of the objects that reach past their grid.
     """
     torch = _import_torch()
     layout = _common_layout(grids, len(objects))
@@ -110,12 +113,17 @@ def _scatter_objects(
     rotations = np.empty((batch, 3, 3))
     lows = np.empty((batch, 3), dtype=np.int64)
     highs = np.empty((batch, 3), dtype=np.int64)
+    reaching = np.zeros(batch, dtype=bool)
     for b, (obj, grid) in enumerate(zip(objects, grids, strict=True)):
         codes[b], params[b] = primitive_parameters(obj.shape)
         pose = pose_in_grid(obj, grid)
         positions[b], rotations[b] = pose.position, pose.rotation
+        reaching[b] = not within_grid(obj, grid)
+        if may_leave is not None and may_leave[b] and outside == "clip" and not overlaps_grid(obj, grid):
+            lows[b] = highs[b] = 0  # wholly outside: an empty window
+            continue
         lows[b], highs[b] = index_window(obj.shape.local_bounds(), pose, grid, outside=outside, name=f"object {b}")
-    window = (highs - lows).max(axis=0)
+    window = np.maximum((highs - lows).max(axis=0), 1)
 
     def tensor(array: np.ndarray, kind: Any = dtype) -> torch.Tensor:
         return torch.as_tensor(array, dtype=kind, device=device)
@@ -156,6 +164,7 @@ def _scatter_objects(
     flat = torch.where(inside, flat, torch.full_like(flat, layout.num_voxels))
     flat = flat + along(0, rows.view(batch, 1).to(torch.int64) * (layout.num_voxels + 1))
     out.view(-1).scatter_(0, flat.reshape(-1), inside.reshape(-1))
+    return reaching
 
 
 def pair_grids_batch(
@@ -168,10 +177,13 @@ def pair_grids_batch(
     samples: int = 1,
     fill_threshold: float = 0.5,
 ) -> torch.Tensor:
-    """Boolean (B, 3, L, W, H) relation inputs of (anchor, referrant) pairs, as :func:`relvox.pair_grid` gives.
+    """Boolean (B, 3, L, W, H) relation inputs of (anchor, referrant) pairs, as :func:`relvox.pair_grid` gives
+    (translation only, centred on the anchor's bounding box; a referrant wholly outside leaves its
+    channel empty).
 
     ``samples`` / ``fill_threshold`` supersample as in :func:`relvox.voxelize.voxelize` (coarse grids need
-    it for small objects). Raises ``ValueError`` if an object occupies no voxel, as the CPU path does.
+    it for small objects). Raises ``ValueError`` where the CPU path does: an anchor that occupies no
+    voxel, or a referrant that lies within the grid and occupies none.
     """
     torch = _import_torch()
     layout = grid if grid is not None else Grid.centered()
@@ -183,11 +195,21 @@ def pair_grids_batch(
     # Row 3b + 1 holds anchor b, row 3b + 2 referrant b, row 3b their union.
     object_rows = torch.stack([rows + 1, rows + 2], dim=1).reshape(-1)
     object_grids = [g for g in grids for _ in range(2)]
-    _scatter_objects(
-        objects, object_grids, out, object_rows, dtype=dtype, outside=outside, samples=samples, fill_threshold=fill_threshold
+    reaching = _scatter_objects(
+        objects,
+        object_grids,
+        out,
+        object_rows,
+        dtype=dtype,
+        outside=outside,
+        samples=samples,
+        fill_threshold=fill_threshold,
+        may_leave=[False, True] * batch,
     )
     out = out[:, :, :-1]
-    empty = ~out[:, 1:].any(dim=2)
+    # An empty channel is an error unless it is a referrant that reaches past the grid.
+    excused = torch.as_tensor(reaching.reshape(batch, 2) & np.array([False, True]), device=out.device)
+    empty = ~out[:, 1:].any(dim=2) & ~excused
     if bool(empty.any()):
         b, which = (int(v) for v in torch.nonzero(empty)[0])
         raise ValueError(f"{('anchor', 'referrant')[which]} of pair {b} occupies no voxel of the grid")

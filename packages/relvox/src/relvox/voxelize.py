@@ -7,6 +7,7 @@ bounding box are evaluated, which keeps a 100^3 pair at a few milliseconds on on
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from typing import Any, Literal
 
@@ -92,6 +93,7 @@ def voxelize(
     samples: int = 1,
     fill_threshold: float = 0.5,
     name: str = "object",
+    allow_empty: bool = False,
 ) -> np.ndarray:
     """Boolean (L, W, H) occupancy of ``obj`` on ``grid``.
 
@@ -102,17 +104,25 @@ def voxelize(
         samples: sub-points per axis and voxel (1 = centre sampling).
         fill_threshold: fraction of sub-points that must be inside for the voxel to count (0, 1].
         name: how error messages call the object.
+        allow_empty: with ``outside="clip"``, an object that reaches past the grid may leave it empty
+            (wholly outside, or only its empty bounding-box corner inside) instead of raising.
 
     Raises:
-        ValueError: the object is outside the grid (see ``outside``) or occupies no voxel at all.
+        ValueError: the object is outside the grid (see ``outside`` and ``allow_empty``) or, lying within
+            the grid, occupies no voxel at all (thinner than a voxel).
     """
     samples = positive_int("samples", samples)
     if probability("fill_threshold", fill_threshold) == 0.0:
         raise ValueError("fill_threshold must be in (0, 1], got 0")
     pose = pose_in_grid(obj, grid)
+    partly_outside = not within_grid(obj, grid)
+    if allow_empty and partly_outside and outside == "clip" and not overlaps_grid(obj, grid):
+        return np.zeros(grid.shape, dtype=bool)
     lo, hi = index_window(obj.shape.local_bounds(), pose, grid, outside=outside, name=name)
     block = _window_occupancy(obj, pose, grid, lo, hi, samples, fill_threshold)
     if not block.any():
+        if allow_empty and partly_outside:
+            return np.zeros(grid.shape, dtype=bool)
         raise ValueError(
             f"{name} occupies no voxel of the {grid.voxel_size} m grid (it is thinner than a voxel there); "
             "use a finer grid, or samples > 1 with a lower fill_threshold"
@@ -122,9 +132,48 @@ def voxelize(
     return out
 
 
-def pair_frame(anchor: SceneObject) -> Pose:
-    """The anchor-centred frame of a pair: at the anchor's origin, upright, turned by the anchor's yaw."""
-    return anchor.pose.heading_frame()
+def anchor_centre(anchor: SceneObject) -> np.ndarray:
+    """(3,) world-frame centre [m] of the anchor's axis-aligned bounding box: the point a pair grid is
+    centred on. For the primitives it is the body origin; for a knife it is not (its origin is where the
+    blade meets the handle). Sensed masks use the same point, the middle of the mask's voxel bounds."""
+    return transformed_bounds(anchor.shape.local_bounds(), anchor.pose).mean(axis=0)
+
+
+def pair_frame(anchor: SceneObject, *, remove_yaw: bool = False) -> Pose:
+    """The frame of a pair grid: at the centre of the anchor's bounding box, with the world's axes.
+
+    The paper only translates (the anchor "centered at (0, 0, 0)"), and voxel masks from a sensor carry
+    no heading, so translation-only is the default and the same rule serves simulated and sensed pairs.
+    ``remove_yaw`` turns the frame by the anchor's heading instead (about world z), centred on the
+    anchor's bounding box in that turned frame: an opt-in for yaw-invariant inputs.
+    """
+    if not remove_yaw:
+        return Pose(anchor_centre(anchor), np.eye(3))
+    heading = anchor.pose.heading_frame()
+    local = heading.inverse().compose(anchor.pose)
+    centre = transformed_bounds(anchor.shape.local_bounds(), local).mean(axis=0)
+    return Pose(heading.transform_points(centre), heading.rotation)
+
+
+def _lattice_window(obj: SceneObject, grid: Grid) -> Grid:
+    """A grid on ``grid``'s voxel lattice (same frame, voxel size and voxel positions) that covers ``obj``."""
+    bounds = transformed_bounds(obj.shape.local_bounds(), pose_in_grid(obj, grid))
+    lower = np.floor((bounds[0] - grid.lower) / grid.voxel_size) - 1
+    upper = np.ceil((bounds[1] - grid.lower) / grid.voxel_size) + 1
+    shape = tuple(int(n) for n in upper - lower)
+    return Grid(shape, grid.voxel_size, tuple(grid.lower + lower * grid.voxel_size), grid.frame)
+
+
+def overlaps_grid(obj: SceneObject, grid: Grid) -> bool:
+    """Whether the object's bounding box reaches into the grid at all."""
+    bounds = transformed_bounds(obj.shape.local_bounds(), pose_in_grid(obj, grid))
+    return bool(np.all(bounds[1] > grid.lower) and np.all(bounds[0] < grid.upper))
+
+
+def within_grid(obj: SceneObject, grid: Grid) -> bool:
+    """Whether the object's bounding box lies wholly inside the grid."""
+    bounds = transformed_bounds(obj.shape.local_bounds(), pose_in_grid(obj, grid))
+    return bool(np.all(bounds[0] >= grid.lower) and np.all(bounds[1] <= grid.upper))
 
 
 def pair_grid(
@@ -132,25 +181,40 @@ def pair_grid(
     referrant: SceneObject,
     *,
     grid: Grid | None = None,
+    remove_yaw: bool = False,
     outside: Outside = "clip",
     samples: int = 1,
     fill_threshold: float = 0.5,
-) -> np.ndarray:
-    """The relation input: a boolean (3, L, W, H) grid in the anchor-centred frame.
+    return_coverage: bool = False,
+) -> np.ndarray | tuple[np.ndarray, float]:
+    """The relation input: a boolean (3, L, W, H) grid centred on the anchor (see :func:`pair_frame`).
 
-    Channels follow :data:`PAIR_CHANNELS`: both masks, the anchor's, the referrant's. The anchor's origin
-    is at (0, 0, 0) of the grid frame and its yaw is removed, as in the paper's appendix.
+    Channels follow :data:`PAIR_CHANNELS`: both masks, the anchor's, the referrant's. A referrant that
+    reaches past the grid is clipped, and one wholly outside it leaves its channel empty (the pair is
+    farther apart than the grid spans); ``return_coverage`` also returns the fraction of the
+    referrant's voxels that lie inside the grid (1.0 all, 0.0 none), the flag downstream models use.
 
     Args:
-        grid: layout in the anchor frame (its ``frame`` is replaced); default the paper's 100^3 at 1 cm.
-        outside, samples, fill_threshold: see :func:`voxelize`.
+        grid: layout in the pair frame (its ``frame`` is replaced); default the paper's 100^3 at 1 cm.
+        remove_yaw: turn the grid by the anchor's heading (default: translation only, as the paper).
+        outside: "clip" (default) or "error": raise if either object reaches past the grid.
+        samples, fill_threshold: see :func:`voxelize`.
     """
     layout = grid if grid is not None else Grid.centered()
-    placed = layout.with_frame(pair_frame(anchor))
+    placed = layout.with_frame(pair_frame(anchor, remove_yaw=remove_yaw))
     options = {"outside": outside, "samples": samples, "fill_threshold": fill_threshold}
     anchor_mask = voxelize(anchor, placed, name="anchor", **options)
-    referrant_mask = voxelize(referrant, placed, name="referrant", **options)
-    return np.stack([anchor_mask | referrant_mask, anchor_mask, referrant_mask])
+    referrant_mask = voxelize(referrant, placed, name="referrant", allow_empty=True, **options)
+    stacked = np.stack([anchor_mask | referrant_mask, anchor_mask, referrant_mask])
+    if not return_coverage:
+        return stacked
+    inside = int(referrant_mask.sum())
+    total = int(
+        voxelize(
+            referrant, _lattice_window(referrant, placed), name="referrant", samples=samples, fill_threshold=fill_threshold
+        ).sum()
+    )
+    return stacked, inside / total
 
 
 def scene_channels(
@@ -211,13 +275,23 @@ def pair_grid_from_masks(
     scene: Grid,
     *,
     grid: Grid | None = None,
-) -> np.ndarray:
+    samples: int = 1,
+    fill_threshold: float = 0.5,
+    return_coverage: bool = False,
+) -> np.ndarray | tuple[np.ndarray, float]:
     """Relation input for objects known only as voxel masks (e.g. from the sensor), (3, L, W, H) bool.
 
-    The anchor's centre is taken as the middle of its voxel bounds and snapped to the scene's voxel
-    corners, so that the pair grid samples the scene exactly (nearest voxel, no blur). Voxels carry no
-    yaw, so the pair grid keeps the scene grid's axes.
+    The same rule as :func:`pair_grid`: translation only, centred on the anchor's bounding box, here the
+    middle of its voxel bounds, snapped to the scene's voxel corners, so that a pair grid of the scene's
+    voxel size samples the scene exactly (nearest voxel, no blur). Each pair voxel tests the scene voxels
+    under its ``samples**3`` sub-points and is occupied when ``fill_threshold`` of them are, the rule
+    :func:`voxelize` applies to exact shapes (so coarser pair grids match the simulated ones). Where the
+    pair grid reaches past the scene grid it is empty. ``return_coverage`` also returns the fraction of
+    the referrant's voxels inside the pair grid (1.0 all, 0.0 none), as :func:`pair_grid` does.
     """
+    samples = positive_int("samples", samples)
+    if probability("fill_threshold", fill_threshold) == 0.0:
+        raise ValueError("fill_threshold must be in (0, 1], got 0")
     for name, mask in (("anchor_mask", anchor_mask), ("referrant_mask", referrant_mask)):
         scene.check_array(name, mask, leading=0)
         if not mask.any():
@@ -226,14 +300,24 @@ def pair_grid_from_masks(
     bounds = mask_index_bounds(anchor_mask)
     centre_index = np.round(0.5 * (bounds[0] + bounds[1] + 1)).astype(np.int64)  # a voxel corner
     centre = scene.lower + centre_index * scene.voxel_size
-    axes = []
-    for a in range(3):
-        points = centre[a] + layout.axis_centers(a)
-        axes.append(np.floor((points - scene.lower[a]) / scene.voxel_size).astype(np.int64))
-    inside = [(index >= 0) & (index < scene.shape[a]) for a, index in enumerate(axes)]
-    clipped = [np.clip(index, 0, scene.shape[a] - 1) for a, index in enumerate(axes)]
-    valid = inside[0][:, None, None] & inside[1][None, :, None] & inside[2][None, None, :]
-    out = []
-    for mask in (anchor_mask, referrant_mask):
-        out.append(mask[np.ix_(*clipped)] & valid)
-    return np.stack([out[0] | out[1], out[0], out[1]])
+    offsets = ((np.arange(samples) + 0.5) / samples - 0.5) * layout.voxel_size
+    count = np.zeros((2, *layout.shape), dtype=np.int32)
+    for sub in itertools.product(offsets, repeat=3):
+        axes = [np.floor((centre[a] + layout.axis_centers(a) + sub[a] - scene.lower[a]) / scene.voxel_size) for a in range(3)]
+        inside = [(index >= 0) & (index < scene.shape[a]) for a, index in enumerate(axes)]
+        clipped = [np.clip(index, 0, scene.shape[a] - 1).astype(np.int64) for a, index in enumerate(axes)]
+        valid = inside[0][:, None, None] & inside[1][None, :, None] & inside[2][None, None, :]
+        for channel, mask in enumerate((anchor_mask, referrant_mask)):
+            count[channel] += mask[np.ix_(*clipped)] & valid
+    anchor_out, referrant_out = count >= fill_threshold * samples**3
+    stacked = np.stack([anchor_out | referrant_out, anchor_out, referrant_out])
+    if not return_coverage:
+        return stacked
+    return stacked, _mask_coverage(referrant_mask, scene, centre, layout)
+
+
+def _mask_coverage(mask: np.ndarray, scene: Grid, centre: np.ndarray, layout: Grid) -> float:
+    """Fraction of the occupied voxel centres of ``mask`` that lie inside ``layout`` placed at ``centre``."""
+    points = scene.index_to_points(np.argwhere(mask)) - centre
+    inside = np.all((points >= layout.lower) & (points < layout.upper), axis=1)
+    return float(inside.mean())
