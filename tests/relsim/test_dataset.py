@@ -8,12 +8,15 @@ from mcap.writer import Writer
 
 from relsim import RecordConfig
 from relsim.dataset import (
+    PAIR_FORMAT,
     DatasetDamagedError,
     DatasetFormatError,
     DatasetReader,
     DatasetRecoveredWarning,
     DatasetWriter,
+    SceneRecord,
     check_dataset,
+    detect_format,
 )
 from relsim.record import record_metadata
 
@@ -22,7 +25,7 @@ def write(path, records, *, sync_every=10, finish=True, metadata=None):
     config = RecordConfig(scenes=len(records), worlds=sync_every)
     writer = DatasetWriter(path, metadata=metadata or record_metadata(config, scenes_from=None, device="cpu"))
     for number, (scene, effects) in enumerate(records, start=1):
-        writer.write(scene, effects)
+        writer.write(SceneRecord(scene, effects))
         if number % sync_every == 0:
             writer.sync()
     if finish:
@@ -144,7 +147,7 @@ def test_other_schema_versions_and_foreign_files_are_refused(tmp_path, synthetic
     # The first relsim record wins: rewrite it as version 2.
     data = future.read_bytes().replace(b"schema_version\x01\x00\x00\x001", b"schema_version\x01\x00\x00\x002", 1)
     future.write_bytes(data)
-    with pytest.raises(DatasetFormatError, match="schema version 2; this relsim reads version 1"):
+    with pytest.raises(DatasetFormatError, match="schema version 2; this version reads 1"):
         DatasetReader(future)
     foreign = tmp_path / "foreign.mcap"
     with open(foreign, "wb") as stream:
@@ -154,8 +157,11 @@ def test_other_schema_versions_and_foreign_files_are_refused(tmp_path, synthetic
         channel = other.register_channel("/chatter", "cdr", schema)
         other.add_message(channel, log_time=0, data=b"hi", publish_time=0)
         other.finish()
-    with pytest.raises(DatasetFormatError, match="not a relsim dataset"):
+    with pytest.raises(DatasetFormatError, match="not a relsim pair dataset"):
         DatasetReader(foreign)
+    with pytest.raises(DatasetFormatError, match="no known dataset format"):
+        detect_format(foreign)
+    assert detect_format(future) is PAIR_FORMAT
     text = tmp_path / "notes.mcap"
     text.write_text("hello")
     with pytest.raises(ValueError, match="not an MCAP file"):

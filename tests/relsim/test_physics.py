@@ -1,5 +1,6 @@
 """Physics against analytic cases and against an independent MuJoCo model of the same scenes."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -7,11 +8,21 @@ import pytest
 
 from relsim import Action, ActionConfig, PairScene, PhysicsConfig, SceneConfig, action_directions, sample_scene
 from relsim.mujoco_reference import simulate_reference
-from relsim.physics import VOXEL_GRID, PairSimulator
-from relvox import Cuboid, Cylinder, Pose, SceneObject, Sphere
+from relsim.physics import VOXEL_GRID, PairSimulator, rotation_vector
+from relvox import Cuboid, Cylinder, Pose, SceneObject, Sphere, pair_frame
 
 PHYSICS = PhysicsConfig()
 X, Y, Z = np.eye(3)
+
+
+def rotation_matrix(vector):
+    """(3, 3) rotation of a rotation vector [rad] (Rodrigues)."""
+    angle = float(np.linalg.norm(vector))
+    if angle < 1e-12:
+        return np.eye(3)
+    x, y, z = np.asarray(vector) / angle
+    cross = np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
+    return np.eye(3) + math.sin(angle) * cross + (1 - math.cos(angle)) * cross @ cross
 
 
 def fixed(direction, magnitude):
@@ -107,19 +118,89 @@ def test_same_batch_same_effects(handmade):
             assert np.array_equal(a.delta_position, b.delta_position) and np.array_equal(a.contact_points, b.contact_points)
 
 
+def turned_anchor_scene():
+    """A box anchor away from the origin and turned by 0.7 rad, a cuboid turned by 0.2 rad (world) in free space."""
+    anchor = SceneObject(Cuboid((0.1, 0.08, 0.06)), Pose.from_xyz_yaw((0.3, -0.2, 0.1), 0.7), name="anchor")
+    referrant = SceneObject(Cuboid((0.05, 0.04, 0.03)), Pose.from_xyz_yaw((0.05, 0.3, 0.25), 0.2), name="referrant")
+    return PairScene(3, anchor, referrant, (fixed(X, 0.12), fixed(Y + Z, 0.1)))
+
+
 def test_trajectories_end_at_the_final_pose():
     scene = handmade_scenes()[1]
     scene = PairScene(scene.index, scene.anchor, scene.referrant, scene.actions[:2])
     effects = PairSimulator(PHYSICS).simulate([scene], trajectories=True)[0]
     for action, effect in zip(scene.actions, effects, strict=True):
-        assert effect.trajectory.shape == (PHYSICS.steps // PHYSICS.sample_every, 7)
+        assert effect.trajectory.shape == (PHYSICS.samples, 7) == (10, 7)
         np.testing.assert_allclose(effect.trajectory[-1, :3], scene.referrant.pose.position + effect.delta_position, atol=1e-6)
         assert np.linalg.norm(effect.trajectory[0, :3] - scene.referrant.pose.position) < action.magnitude
 
 
+def test_trajectories_of_a_turned_anchor_are_in_its_frame():
+    """Positions R_a^T (p - p_a) and orientations R_a^T R: a free referrant keeps its turn relative to the
+    anchor, -0.5 rad about z, not its world yaw 0.2; actions move it along the anchor's axes."""
+    scene = turned_anchor_scene()
+    anchor = scene.anchor.pose
+    start = anchor.rotation.T @ (scene.referrant.pose.position - anchor.position)
+    relative = anchor.rotation.T @ scene.referrant.pose.rotation
+    effects = PairSimulator(PHYSICS).simulate([scene], trajectories=True)[0]
+    for action, effect in zip(scene.actions, effects, strict=True):
+        assert not effect.contact
+        np.testing.assert_allclose(effect.delta_position, action.displacement, atol=0.02 * action.magnitude)
+        np.testing.assert_allclose(effect.delta_position_world, anchor.rotation @ effect.delta_position, atol=1e-9)
+        np.testing.assert_allclose(effect.trajectory[-1, :3], start + effect.delta_position, atol=1e-6)
+        final = Pose.from_quaternion((0, 0, 0), effect.trajectory[-1, 3:]).rotation
+        expected = rotation_matrix(effect.delta_rotation) @ relative  # the change, anchor frame, then the start
+        np.testing.assert_allclose(final, expected, atol=1e-5)
+        for row in effect.trajectory:
+            orientation = Pose.from_quaternion((0, 0, 0), row[3:]).rotation
+            assert np.linalg.norm(rotation_vector(orientation @ relative.T)) < 2e-3  # a free referrant does not turn
+        assert Pose.from_quaternion((0, 0, 0), effect.trajectory[0, 3:]).yaw == pytest.approx(-0.5, abs=2e-3)
+        # The voxel displacement is counted in relvox's pair frame of the anchor.
+        frame = pair_frame(scene.anchor)
+        world_start, world_end = scene.referrant.pose.position, scene.referrant.pose.position + effect.delta_position_world
+        voxels = VOXEL_GRID.index_of(frame.rotation.T @ (world_end - frame.position)) - VOXEL_GRID.index_of(
+            frame.rotation.T @ (world_start - frame.position)
+        )
+        assert np.array_equal(effect.voxel_displacement, voxels)
+
+
+def test_contact_flags_do_not_depend_on_the_time_step():
+    """Samples come every sample_period seconds (25 steps at 4 ms, 100 at 1 ms), so the same instants are
+    sampled at every dt and clear contact / no-contact actions keep their flags."""
+    scenes = [handmade_scenes()[0], handmade_scenes()[2]]
+    flags, counts = {}, {}
+    for dt in (0.004, 0.002, 0.001):
+        physics = PhysicsConfig(dt=dt)
+        assert physics.samples == 10 and physics.sample_steps == round(0.1 / dt)
+        effects = PairSimulator(physics).simulate(scenes, trajectories=True)
+        flags[dt] = [e.contact for scene_effects in effects for e in scene_effects]
+        counts[dt] = {len(e.trajectory) for scene_effects in effects for e in scene_effects}
+    assert flags[0.004] == flags[0.002] == flags[0.001] == [True, False, True, False, True, True, False]
+    assert counts[0.004] == counts[0.002] == counts[0.001] == {10}
+
+
+def test_the_sample_period_is_validated_and_old_configs_still_load():
+    assert PhysicsConfig().sample_steps == 25 and PhysicsConfig().samples == 10  # as sample_every = 25 was
+    assert PhysicsConfig(dt=0.001).sample_steps == 100
+    for build in (
+        lambda: PhysicsConfig(sample_period=0.03),  # 7.5 steps
+        lambda: PhysicsConfig(sample_period=0.3),  # 1 s is not a whole number of 0.3 s periods
+        lambda: PhysicsConfig(dt=0.003),  # 0.1 s is not a whole number of 3 ms steps
+        lambda: PhysicsConfig(sample_period=0.0),
+    ):
+        with pytest.raises(ValueError, match="physics.sample_period"):
+            build()
+    legacy = dataclasses.asdict(PhysicsConfig(dt=0.002))
+    del legacy["sample_period"], legacy["point_friction"]
+    old = PhysicsConfig.from_dict({**legacy, "sample_every": 50})
+    assert old.sample_period == pytest.approx(0.1) and old.sample_steps == 50 and old.point_friction is False
+
+
 def test_agrees_with_an_independent_mujoco_model():
-    """On scenes where the anchor is in reach, relsim and MuJoCo agree on which actions touch (measured
-    98.6 % on 12 scenes) and on delta p where the anchor mattered (measured median 3.1 mm)."""
+    """On scenes where the anchor is in reach, relsim and MuJoCo agree on which actions touch and on delta p
+    where the anchor mattered. Measured with point friction on these 6 scenes: contact agreement 98.1 %,
+    median |delta p| difference on the 50 contact actions 1.8 mm, free actions 0.009 mm (12 scenes:
+    98.6 % and 3.3 mm; friction patches gave 98.1 % and 1.8 mm here, 98.6 % and 3.3 mm on 12)."""
     scenes = [sample_scene(i, seed=11, scene=SceneConfig(placement="near"), actions=ActionConfig()) for i in range(6)]
     ours = PairSimulator(PHYSICS).simulate(scenes)
     differences, agree, free = [], [], []
@@ -135,9 +216,9 @@ def test_agrees_with_an_independent_mujoco_model():
 
 
 def test_cuda_requested_without_a_gpu_is_refused():
-    from relsim.physics import _warp_and_newton
+    from relsim.engine import warp_and_newton
 
-    if _warp_and_newton()[0].get_cuda_device_count() > 0:
+    if warp_and_newton()[0].get_cuda_device_count() > 0:
         pytest.skip("this machine has a CUDA device; the refusal is for machines without one")
     with pytest.raises(ValueError, match="not available"):
         PairSimulator(PHYSICS, device="cuda:0")

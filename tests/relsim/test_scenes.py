@@ -183,7 +183,7 @@ def test_configs_validate_and_round_trip():
         (lambda: SceneConfig(kinds=("torus",)), "scene.kinds"),
         (lambda: ActionConfig(directions=6), "actions.directions"),
         (lambda: PhysicsConfig(dt=0.0), "physics.dt"),
-        (lambda: PhysicsConfig(sample_every=7), "multiple of sample_every"),
+        (lambda: PhysicsConfig(sample_period=0.03), "physics.sample_period"),
         (lambda: RecordConfig(scenes=0), "scenes must be"),
         (lambda: RecordConfig(seed=-1), "seed must be"),
     ):

@@ -34,7 +34,8 @@ class Action:
 
     Attributes:
         kind: "fixed" (the scene's fixed magnitude) or "adaptive" (magnitude = centre distance).
-        direction: (3,) unit direction in the anchor frame.
+        direction: (3,) unit direction in the anchor frame: the anchor's rotation turns it into the world
+            frame (sampled scenes have an unrotated anchor, so there the two are the same).
         magnitude: commanded distance [m].
     """
 

@@ -51,10 +51,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--placement", choices=("mixed", "near", "uniform"), default="mixed", help="referrant placement (default mixed)"
     )
     rec.add_argument("--near-fraction", type=_fraction, default=0.7, help="share of near placements in mixed mode (default 0.7)")
-    rec.add_argument("--dt", type=_positive_float, default=0.004, help="time step [s] (default 0.004)")
+    rec.add_argument(
+        "--dt",
+        type=_positive_float,
+        default=0.004,
+        help=f"time step [s] (default 0.004); the {PhysicsConfig.sample_period} s sample period must be a whole number of steps",
+    )
     rec.add_argument("--move-time", type=_positive_float, default=0.5, help="duration of each action's motion [s] (default 0.5)")
     rec.add_argument("--hold-time", type=_positive_float, default=0.5, help="hold after the motion [s] (default 0.5)")
-    rec.add_argument("--trajectories", action="store_true", help="also record the referrant pose every 25 steps")
+    rec.add_argument(
+        "--trajectories",
+        action="store_true",
+        help=f"also record the referrant pose (anchor frame) every {PhysicsConfig.sample_period} s, the contact sample period",
+    )
     rec.add_argument("--scenes-from", type=Path, help="simulate the scene specs of this JSON-lines file instead of sampling")
     state = rec.add_mutually_exclusive_group()
     state.add_argument("--resume", action="store_true", help="continue an interrupted recording of the same settings")
@@ -73,9 +82,9 @@ def _check_device(device: str) -> str:
         return "cpu"
     if not device.startswith("cuda"):
         raise ValueError(f"--device must be cpu or cuda:N, got {device!r}")
-    from relsim.physics import _warp_and_newton
+    from relsim.engine import warp_and_newton
 
-    wp, _ = _warp_and_newton()
+    wp, _ = warp_and_newton()
     count = wp.get_cuda_device_count()
     index = int(device.split(":", 1)[1]) if ":" in device else 0
     if index >= count:

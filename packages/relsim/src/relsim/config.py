@@ -102,9 +102,19 @@ class PhysicsConfig:
         angular_stiffness, angular_damping: revolute XYZ drive gains [N m/rad], [N m s/rad] (paper: 10, 3).
         referrant_mass: mass of the referrant [kg]; its inertia is that of a uniform solid of that mass.
         friction: Coulomb friction coefficient of both objects.
+        point_friction: Steel's point friction (``friction_anchor_beta=0``: two coupled tangent rows at
+            every contact) instead of its persistent friction patches (friction at up to two anchors per
+            contact region). Point friction is the default because it puts friction where the normal
+            load is: a cuboid turned against the anchor's edge keeps the sideways tilt MuJoCo gives
+            (< 1 mrad) where patches tilt it 15-19 mrad, two to five times the 4 mrad orientation
+            threshold of the triplet loss; both match hand statics on an edge contact to 0.3 %; over 36
+            sampled scenes it is a little closer to MuJoCo in delta theta; and it steps about 2.8 times
+            faster on CPU. Its known flaw: sliding flat on a face it adds a torsion of up to 3 mrad about
+            the contact normal (see tests/relsim/test_friction.py).
         contact_gap: distance at which contacts are generated ahead of touching [m].
         touch_tolerance: a contact counts as touching when the surfaces are closer than this [m].
-        sample_every: steps between contact and trajectory samples.
+        sample_period: time between contact and trajectory samples [s]; a whole number of steps, and the
+            episode a whole number of samples (so a sample means the same instant at every ``dt``).
         max_contact_points: contact points kept per action (farthest-point reduction).
         solver_iterations: Gauss-Seidel iterations of the Steel solver.
         gravity: gravitational acceleration along -z [m/s^2].
@@ -119,9 +129,10 @@ class PhysicsConfig:
     angular_damping: float = 3.0
     referrant_mass: float = 0.5
     friction: float = 0.5
+    point_friction: bool = True
     contact_gap: float = 0.005
     touch_tolerance: float = 0.001
-    sample_every: int = 25
+    sample_period: float = 0.1
     max_contact_points: int = 16
     solver_iterations: int = 12
     gravity: float = 9.81
@@ -131,11 +142,19 @@ class PhysicsConfig:
             positive(f"physics.{name}", getattr(self, name))
         for name in ("hold_time", "linear_damping", "angular_damping", "friction", "contact_gap", "touch_tolerance", "gravity"):
             non_negative(f"physics.{name}", getattr(self, name))
-        for name in ("sample_every", "max_contact_points", "solver_iterations"):
+        for name in ("max_contact_points", "solver_iterations"):
             positive_int(f"physics.{name}", getattr(self, name))
-        if self.steps % self.sample_every:
+        if not isinstance(self.point_friction, bool):
+            raise ValueError(f"physics.point_friction must be true or false, got {self.point_friction!r}")
+        positive("physics.sample_period", self.sample_period)
+        ratio = self.sample_period / self.dt
+        # A relative tolerance: 0.1 / 0.004 is 25.000000000000004 in floating point.
+        if self.sample_steps < 1 or abs(ratio - self.sample_steps) > 1e-6 * max(ratio, 1.0):
+            raise ValueError(f"physics.sample_period ({self.sample_period} s) must be a whole number of steps of dt {self.dt} s")
+        if self.steps % self.sample_steps:
             raise ValueError(
-                f"physics: the episode's {self.steps} steps must be a multiple of sample_every ({self.sample_every})"
+                f"physics.sample_period: the episode ({self.steps} steps of {self.dt} s) must be a whole number of "
+                f"sample periods ({self.sample_steps} steps)"
             )
 
     @property
@@ -147,6 +166,100 @@ class PhysicsConfig:
     def move_steps(self) -> int:
         return round(self.move_time / self.dt)
 
+    @property
+    def sample_steps(self) -> int:
+        """Steps between two samples: ``sample_period / dt``."""
+        return round(self.sample_period / self.dt)
+
+    @property
+    def samples(self) -> int:
+        """Contact and trajectory samples per action, the last at the end of the hold."""
+        return self.steps // self.sample_steps
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PhysicsConfig:
+        """A config from :func:`dataclasses.asdict` output, also of datasets written before ``sample_period``
+        and ``point_friction`` existed: those sampled every ``sample_every`` steps and used friction patches."""
+        data = dict(data)
+        if "sample_every" in data and "sample_period" not in data:
+            data["sample_period"] = data.pop("sample_every") * data.get("dt", cls.dt)
+            data.setdefault("point_friction", False)
+        return cls(**data)
+
+
+@dataclass(frozen=True)
+class MultiBodyPhysics:
+    """Several free bodies on a table under gravity, and optionally a tool on the virtual robot.
+
+    The engine, the solver and the contact settings are the pair simulator's (:class:`PhysicsConfig`);
+    what differs is said here.
+
+    Attributes:
+        dt: time step [s].
+        gravity: gravitational acceleration along -z [m/s^2].
+        friction: Coulomb friction coefficient of every shape, the table's too.
+        contact_gap: distance at which contacts are generated ahead of touching [m].
+        table_height: z of the table plane [m] (an infinite plane), or None for no table.
+        solver_iterations: Gauss-Seidel iterations of the Steel solver.
+        point_friction: Steel's point friction instead of friction patches. Off by default, unlike the
+            pair simulator's: stacked blocks need static friction that holds without creep, which is what
+            patches give (an offset block on another creeps 0.3 to 2 mm in 2 s with point friction,
+            under 0.1 mm with patches), while nothing here depends on the sideways tilt that decided the
+            pair simulator's choice.
+        sample_period: time between samples of the body poses [s], a whole number of steps.
+        density: density of the bodies [kg/m^3] unless a body says otherwise (wood: 500-700).
+        tool_mass: mass of a driven tool [kg]; the robot carries its weight.
+        tool_linear_gains: (stiffness [N/m], damping [N s/m]) of the tool's prismatic drives; stiffer than
+            the pair simulator's virtual robot (a sweep pushes several objects, whose friction the paper's
+            100 N/m would turn into centimetres of lag), critically damped for ``tool_mass``.
+        tool_angular_gains: (stiffness [N m/rad], damping [N m s/rad]) of its revolute drives.
+    """
+
+    dt: float = 0.004
+    gravity: float = 9.81
+    friction: float = 0.5
+    contact_gap: float = 0.005
+    table_height: float | None = 0.0
+    solver_iterations: int = 16
+    point_friction: bool = False
+    sample_period: float = 0.1
+    density: float = 600.0
+    tool_mass: float = 1.0
+    tool_linear_gains: tuple[float, float] = (2000.0, 90.0)
+    tool_angular_gains: tuple[float, float] = (200.0, 10.0)
+
+    def __post_init__(self) -> None:
+        for name in ("dt", "sample_period", "density", "tool_mass"):
+            positive(f"multibody.{name}", getattr(self, name))
+        for name in ("gravity", "friction", "contact_gap"):
+            non_negative(f"multibody.{name}", getattr(self, name))
+        if self.table_height is not None and not math.isfinite(self.table_height):
+            raise ValueError(f"multibody.table_height must be finite or None, got {self.table_height!r}")
+        positive_int("multibody.solver_iterations", self.solver_iterations)
+        for name in ("tool_linear_gains", "tool_angular_gains"):
+            gains = tuple(getattr(self, name))
+            if len(gains) != 2:
+                raise ValueError(f"multibody.{name} must be (stiffness, damping), got {gains!r}")
+            object.__setattr__(
+                self, name, (positive(f"multibody.{name}[0]", gains[0]), non_negative(f"multibody.{name}[1]", gains[1]))
+            )
+        self.steps_of("multibody.sample_period", self.sample_period)
+
+    @property
+    def sample_steps(self) -> int:
+        """Steps between two samples."""
+        return round(self.sample_period / self.dt)
+
+    def steps_of(self, name: str, seconds: float) -> int:
+        """``seconds`` as a whole number of sample periods, in steps; raises ``ValueError`` naming ``name``."""
+        periods = seconds / self.sample_period
+        if seconds < 0 or abs(periods - round(periods)) > 1e-6 * max(periods, 1.0):
+            raise ValueError(f"{name} ({seconds} s) must be a whole number >= 0 of sample periods ({self.sample_period} s)")
+        steps = self.sample_period / self.dt
+        if abs(steps - round(steps)) > 1e-6 * max(steps, 1.0):
+            raise ValueError(f"multibody.sample_period ({self.sample_period} s) must be a whole number of steps of {self.dt} s")
+        return round(periods) * round(steps)
+
 
 @dataclass(frozen=True)
 class RecordConfig:
@@ -157,7 +270,7 @@ class RecordConfig:
         seed: master seed.
         worlds: scenes simulated together in one batch (one physics world each).
         scene: scene sampling; actions: the actions; physics: the simulation.
-        trajectories: also record the referrant's pose every ``sample_every`` steps.
+        trajectories: also record the referrant's pose (anchor frame) every ``physics.sample_period``.
     """
 
     scenes: int = 1000
@@ -186,7 +299,7 @@ class RecordConfig:
                 worlds=data["worlds"],
                 scene=SceneConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data["scene"].items()}),
                 actions=ActionConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data["actions"].items()}),
-                physics=PhysicsConfig(**data["physics"]),
+                physics=PhysicsConfig.from_dict(data["physics"]),
                 trajectories=data["trajectories"],
             )
         except (KeyError, TypeError) as error:

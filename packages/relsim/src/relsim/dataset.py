@@ -1,9 +1,14 @@
-"""The relsim dataset: an MCAP file of ``relsim.v1.PairScene`` protobuf messages, one per scene.
+"""relsim datasets: MCAP files of protobuf messages, one per scene, in a :class:`DatasetFormat`.
 
-Layout: topic ``/relsim/scenes``; a scene's log time is its index in seconds (so viewers show scenes
-on a timeline and the chunk index gives random access); zstd chunks of 128 KiB; a metadata record
-``relsim`` with the schema version, the full config, package versions and the source revision. The
-writer closes and fsyncs a chunk after every batch, so a crash loses at most the batch in flight.
+relsim's own format (:data:`PAIR_FORMAT`) holds ``relsim.v1.PairScene`` messages; other packages define
+formats of their own (relprecond's task scenes) and use the same writer, reader and checks, so every
+dataset of the workspace has the same layout, crash safety and damage handling.
+
+Layout: one topic (``/relsim/scenes`` for pairs); a scene's log time is its index in seconds (so viewers
+show scenes on a timeline and the chunk index gives random access); zstd chunks of 128 KiB; a metadata
+record (``relsim`` for pairs) with the schema version, the full config, package versions and the
+source revision. The writer closes and fsyncs a chunk after every batch, so a crash loses at most the
+batch in flight.
 
 The reader opens complete files through the MCAP summary (random access by scene index). A file
 without a valid summary (a crash, a truncation, a damaged chunk) is read with the stream reader up to
@@ -16,7 +21,7 @@ import bisect
 import json
 import os
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -32,8 +37,6 @@ from relsim.physics import Effect
 from relsim.scenes import PairScene
 from relsim.schema import SCENE_MESSAGE, SCHEMA_VERSION, PairSceneMessage, decode_scene, encode_scene
 
-TOPIC = "/relsim/scenes"
-METADATA = "relsim"
 CHUNK_SIZE = 128 * 1024
 _NS = 1_000_000_000  # log time of scene i: i seconds
 
@@ -58,16 +61,109 @@ class SceneRecord:
     effects: list[Effect]
 
 
+@dataclass(frozen=True)
+class DatasetFormat:
+    """What a kind of dataset holds and how its messages are made and read.
+
+    Attributes:
+        name: what to call such files in messages ("relsim pair dataset").
+        topic: the MCAP topic of the scene messages.
+        metadata_name: name of the metadata record (with "schema_version", "config", ...).
+        schema_version: the version this code writes and reads.
+        message_class: the protobuf message class (its descriptor is embedded in every file).
+        encode: record -> (scene index, message bytes).
+        decode: message bytes -> record; raises ``ValueError`` on a damaged message.
+        writer: the command that writes such files (for messages: "relsim record").
+    """
+
+    name: str
+    topic: str
+    metadata_name: str
+    schema_version: int
+    message_class: type
+    encode: Callable[[Any], tuple[int, bytes]]
+    decode: Callable[[bytes], Any]
+    writer: str
+
+    @property
+    def message_name(self) -> str:
+        """Full name of the protobuf message (the MCAP schema name)."""
+        return self.message_class.DESCRIPTOR.full_name
+
+
+def _encode_pair(record: SceneRecord) -> tuple[int, bytes]:
+    return record.scene.index, encode_scene(record.scene, record.effects)
+
+
+def _decode_pair(data: bytes) -> SceneRecord:
+    return SceneRecord(*decode_scene(data))
+
+
+#: relsim's pair scenes (``relsim record``).
+PAIR_FORMAT = DatasetFormat(
+    name="relsim pair dataset",
+    topic="/relsim/scenes",
+    metadata_name="relsim",
+    schema_version=SCHEMA_VERSION,
+    message_class=PairSceneMessage,
+    encode=_encode_pair,
+    decode=_decode_pair,
+    writer="relsim record",
+)
+assert PAIR_FORMAT.message_name == SCENE_MESSAGE
+#: The pair format's topic and metadata record name.
+TOPIC, METADATA = PAIR_FORMAT.topic, PAIR_FORMAT.metadata_name
+
+_FORMATS: dict[str, DatasetFormat] = {PAIR_FORMAT.metadata_name: PAIR_FORMAT}
+
+
+def register_format(dataset_format: DatasetFormat) -> None:
+    """Make ``dataset_format`` known to :func:`detect_format` (packages call this when imported)."""
+    known = _FORMATS.get(dataset_format.metadata_name)
+    if known is not None and known is not dataset_format and known.topic != dataset_format.topic:
+        raise ValueError(f"a dataset format with metadata record {dataset_format.metadata_name!r} is registered already")
+    _FORMATS[dataset_format.metadata_name] = dataset_format
+
+
+def detect_format(path: Path) -> DatasetFormat:
+    """The registered format of the MCAP file ``path``, from its metadata records (read in a stream, so
+    unfinished files work too); raises :class:`DatasetFormatError` for MCAP files of no known format."""
+    path = Path(path)
+    names = []
+    try:
+        with open(path, "rb") as stream:
+            if stream.read(8) != b"\x89MCAP0\r\n":
+                raise DatasetFormatError(f"{path} is not an MCAP file (bad magic)")
+            stream.seek(0)
+            for record in StreamReader(stream, validate_crcs=True).records:
+                if isinstance(record, Metadata):
+                    if record.name in _FORMATS:
+                        return _FORMATS[record.name]
+                    names.append(record.name)
+                elif isinstance(record, (Message, Chunk)):
+                    break  # metadata comes before the first chunk
+    except OSError as error:
+        raise ValueError(f"cannot read {path}: {error.strerror}") from None
+    except McapError:
+        pass  # damaged before any known metadata record
+    known = ", ".join(f"{f.name} ('{name}')" for name, f in _FORMATS.items())
+    raise DatasetFormatError(f"{path} is an MCAP file of no known dataset format (metadata {names}; known: {known})")
+
+
 class DatasetWriter:
     """Writes scenes in index order to a new MCAP file.
 
     Args:
         path: the file to create (it must not exist, unless ``overwrite``).
-        metadata: string fields of the ``relsim`` metadata record (schema version added).
+        metadata: string fields of the format's metadata record (schema version added).
+        format: the kind of dataset (default: relsim's pair scenes).
     """
 
-    def __init__(self, path: Path, *, metadata: dict[str, str], overwrite: bool = False) -> None:
+    def __init__(
+        self, path: Path, *, metadata: dict[str, str], overwrite: bool = False, format: DatasetFormat = PAIR_FORMAT
+    ) -> None:
         self.path = Path(path)
+        self.format = format
         try:
             self._stream: IO[bytes] = open(self.path, "wb" if overwrite else "xb")
         except FileExistsError:
@@ -77,16 +173,20 @@ class DatasetWriter:
         self._writer = Writer(self._stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="relsim")
         schema = self._writer.register_schema(
-            name=SCENE_MESSAGE, encoding="protobuf", data=build_file_descriptor_set(PairSceneMessage).SerializeToString()
+            name=format.message_name,
+            encoding="protobuf",
+            data=build_file_descriptor_set(format.message_class).SerializeToString(),
         )
-        self._channel = self._writer.register_channel(TOPIC, "protobuf", schema, {"schema_version": str(SCHEMA_VERSION)})
-        self._writer.add_metadata(METADATA, {"schema_version": str(SCHEMA_VERSION), **metadata})
+        version = str(format.schema_version)
+        self._channel = self._writer.register_channel(format.topic, "protobuf", schema, {"schema_version": version})
+        self._writer.add_metadata(format.metadata_name, {"schema_version": version, **metadata})
         self.count = 0
         self._closed = False
         self.sync()  # from here on the file is a readable (empty) dataset, whatever happens
 
-    def write(self, scene: PairScene, effects: list[Effect]) -> None:
-        self.write_encoded(scene.index, encode_scene(scene, effects))
+    def write(self, record: Any) -> None:
+        """Write one record of the format (for pairs a :class:`SceneRecord`)."""
+        self.write_encoded(*self.format.encode(record))
 
     def write_encoded(self, index: int, data: bytes) -> None:
         """Write an already encoded scene (from :func:`relsim.schema.encode_scene`)."""
@@ -114,35 +214,42 @@ class DatasetWriter:
         self.close()
 
 
-def _metadata_of(records: Sequence[Metadata], path: Path) -> dict[str, str]:
+def _metadata_of(records: Sequence[Metadata], path: Path, format: DatasetFormat) -> dict[str, str]:
     for record in records:
-        if record.name == METADATA:
+        if record.name == format.metadata_name:
             metadata = dict(record.metadata)
             version = metadata.get("schema_version")
-            if version != str(SCHEMA_VERSION):
+            if version != str(format.schema_version):
                 raise DatasetFormatError(
-                    f"{path} has relsim schema version {version}; this relsim reads version {SCHEMA_VERSION} "
-                    "(re-record it, or read it with the relsim that wrote it)"
+                    f"{path} has {format.name} schema version {version}; this version reads {format.schema_version} "
+                    f"(re-make it with `{format.writer}`, or read it with the version that wrote it)"
                 )
             return metadata
-    raise DatasetFormatError(f"{path} is an MCAP file but not a relsim dataset (no '{METADATA}' metadata record)")
+    others = [record.name for record in records]
+    other = next((f for f in _FORMATS.values() if f.metadata_name in others), None)
+    hint = f": it is a {other.name}" if other is not None else ""
+    raise DatasetFormatError(
+        f"{path} is an MCAP file but not a {format.name} (no '{format.metadata_name}' metadata record){hint}"
+    )
 
 
-def _check_schema(schema: Schema | None, path: Path) -> None:
-    if schema is None or schema.name != SCENE_MESSAGE or schema.encoding != "protobuf":
+def _check_schema(schema: Schema | None, path: Path, format: DatasetFormat) -> None:
+    if schema is None or schema.name != format.message_name or schema.encoding != "protobuf":
         name = None if schema is None else schema.name
-        raise DatasetFormatError(f"{path}: topic {TOPIC} has schema {name!r}, expected {SCENE_MESSAGE!r}")
+        raise DatasetFormatError(f"{path}: topic {format.topic} has schema {name!r}, expected {format.message_name!r}")
 
 
 class DatasetReader:
-    """Random and batched access to the scenes of a relsim dataset.
+    """Random and batched access to the scenes of a dataset (default: a relsim pair dataset).
 
     ``len(reader)`` scenes; ``reader[i]`` is the i-th scene in index order (for a complete dataset that
-    is scene index i); ``reader.indices`` lists the scene indices present.
+    is scene index i); ``reader.indices`` lists the scene indices present. Records are what the format
+    decodes (for pairs: :class:`SceneRecord`).
     """
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, *, format: DatasetFormat = PAIR_FORMAT) -> None:
         self.path = Path(path)
+        self.format = format
         if not self.path.is_file():
             raise ValueError(f"{self.path} does not exist or is not a file")
         try:
@@ -173,11 +280,12 @@ class DatasetReader:
         summary = reader.get_summary()
         if summary is None:
             raise McapError("no summary section")
-        self.metadata = _metadata_of(list(reader.iter_metadata()), self.path)
-        channel = next((c for c in summary.channels.values() if c.topic == TOPIC), None)
+        self.metadata = _metadata_of(list(reader.iter_metadata()), self.path, self.format)
+        topic = self.format.topic
+        channel = next((c for c in summary.channels.values() if c.topic == topic), None)
         if channel is None:
-            raise DatasetFormatError(f"{self.path}: not a relsim dataset (no {TOPIC} topic)")
-        _check_schema(summary.schemas.get(channel.schema_id), self.path)
+            raise DatasetFormatError(f"{self.path}: not a {self.format.name} (no {topic} topic)")
+        _check_schema(summary.schemas.get(channel.schema_id), self.path, self.format)
         self._reader = reader
         # Scenes are written in index order, so chunks cover disjoint, increasing index ranges.
         self._chunks = sorted(summary.chunk_indexes, key=lambda c: c.message_start_time)
@@ -203,33 +311,33 @@ class DatasetReader:
                     channel_schema[record.id] = record
                 elif isinstance(record, Message):
                     channel = channel_schema.get(record.channel_id)
-                    if channel is not None and channel.topic == TOPIC:
+                    if channel is not None and channel.topic == self.format.topic:
                         self._cache[record.log_time // _NS] = record.data
         except Exception as exc:  # any damage ends the intact prefix
             error = exc
-        self.metadata = _metadata_of(metadata, self.path)
+        self.metadata = _metadata_of(metadata, self.path, self.format)
         for channel in channel_schema.values():
-            if channel.topic == TOPIC:
-                _check_schema(schema.get(channel.schema_id), self.path)
+            if channel.topic == self.format.topic:
+                _check_schema(schema.get(channel.schema_id), self.path, self.format)
         self.indices = sorted(self._cache)
         self.recovered = True
         reason = error or cause
         warnings.warn(
             f"{self.path} is incomplete or damaged ({type(reason).__name__}: {reason}); read the {len(self.indices)} intact "
-            "scenes before the damage. `relsim check` tells more; `relsim record --resume` completes it.",
+            f"scenes before the damage. `relsim check` tells more; `{self.format.writer} --resume` completes it.",
             DatasetRecoveredWarning,
             stacklevel=3,
         )
 
     @property
     def config(self) -> dict[str, Any]:
-        """The record config the dataset was made with."""
+        """The config the dataset was made with."""
         return json.loads(self.metadata["config"])
 
     def __len__(self) -> int:
         return len(self.indices)
 
-    def __getitem__(self, position: int) -> SceneRecord:
+    def __getitem__(self, position: int) -> Any:
         if not -len(self) <= position < len(self):
             raise IndexError(f"scene position {position} out of range for {len(self)} scenes")
         return self.scene(self.indices[position])
@@ -242,7 +350,7 @@ class DatasetReader:
             scenes = {
                 message.log_time // _NS: message.data
                 for _, _, message in self._reader.iter_messages(
-                    topics=[TOPIC], starting_at=chunk.message_start_time, ending_before=chunk.message_end_time + 1
+                    topics=[self.format.topic], starting_at=chunk.message_start_time, ending_before=chunk.message_end_time + 1
                 )
             }
         except Exception as error:
@@ -268,10 +376,9 @@ class DatasetReader:
                 return data
         raise KeyError(f"scene {index} is not in {self.path}")
 
-    def scene(self, index: int) -> SceneRecord:
-        """The scene with dataset index ``index``."""
-        scene, effects = decode_scene(self.raw(index))
-        return SceneRecord(scene, effects)
+    def scene(self, index: int) -> Any:
+        """The record of the scene with dataset index ``index``."""
+        return self.format.decode(self.raw(index))
 
     def iter_raw(self, start: int = 0, stop: int | None = None) -> Iterator[tuple[int, bytes]]:
         """(index, encoded message) of positions ``start..stop`` in order, one pass over the file."""
@@ -295,17 +402,17 @@ class DatasetReader:
                 if index in wanted:
                     yield index, scenes[index]
 
-    def __iter__(self) -> Iterator[SceneRecord]:
+    def __iter__(self) -> Iterator[Any]:
         for _, data in self.iter_raw():
-            yield SceneRecord(*decode_scene(data))
+            yield self.format.decode(data)
 
-    def iter_batches(self, batch_size: int, *, start: int = 0, stop: int | None = None) -> Iterator[list[SceneRecord]]:
+    def iter_batches(self, batch_size: int, *, start: int = 0, stop: int | None = None) -> Iterator[list[Any]]:
         """Scenes in lists of ``batch_size`` (the last may be shorter), in index order."""
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        batch: list[SceneRecord] = []
+        batch: list[Any] = []
         for _, data in self.iter_raw(start, stop):
-            batch.append(SceneRecord(*decode_scene(data)))
+            batch.append(self.format.decode(data))
             if len(batch) == batch_size:
                 yield batch
                 batch = []
@@ -323,8 +430,8 @@ class DatasetReader:
         """(topic, log time [ns], raw bytes) of every message, optionally of the given topics only."""
         if self.recovered:
             for index in self.indices:
-                if topics is None or TOPIC in topics:
-                    yield TOPIC, index * _NS, self._cache[index]
+                if topics is None or self.format.topic in topics:
+                    yield self.format.topic, index * _NS, self._cache[index]
             return
         for _, channel, message in self._reader.iter_messages(topics=list(topics) if topics is not None else None):
             yield channel.topic, message.log_time, message.data
@@ -360,21 +467,21 @@ class CheckReport:
     file_bytes: int = 0
 
 
-def check_dataset(path: Path) -> CheckReport:
+def check_dataset(path: Path, *, format: DatasetFormat = PAIR_FORMAT) -> CheckReport:
     """Read every record of ``path`` with CRC checks and report damage, gaps and an unfinished file.
 
     A file with a summary is checked chunk by chunk (a damaged chunk does not hide the ones after it);
     one without (an unfinished recording) is read up to the first damage."""
-    report = _check_indexed(Path(path))
-    return report if report is not None else _check_stream(Path(path))
+    report = _check_indexed(Path(path), format)
+    return report if report is not None else _check_stream(Path(path), format)
 
 
-def _check_indexed(path: Path) -> CheckReport | None:
+def _check_indexed(path: Path, format: DatasetFormat) -> CheckReport | None:
     """The chunk-by-chunk check, or None when the file has no usable summary."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DatasetRecoveredWarning)
         try:
-            reader = DatasetReader(path)
+            reader = DatasetReader(path, format=format)
         except ValueError:
             return None
     with reader:
@@ -390,7 +497,7 @@ def _check_indexed(path: Path) -> CheckReport | None:
                 continue
             for index, data in scenes.items():
                 try:
-                    decode_scene(data)
+                    format.decode(data)
                     indices.append(index)
                 except ValueError as error:
                     report.problems.append(f"scene {index}: {error}")
@@ -412,7 +519,7 @@ def _finish_report(report: CheckReport, indices: list[int]) -> None:
     report.ok = not report.problems
 
 
-def _check_stream(path: Path) -> CheckReport:
+def _check_stream(path: Path, format: DatasetFormat) -> CheckReport:
     """Read the records in order up to the first damage."""
     report = CheckReport(ok=False, file_bytes=path.stat().st_size if path.is_file() else 0)
     if not path.is_file():
@@ -436,11 +543,11 @@ def _check_stream(path: Path) -> CheckReport:
                 elif (
                     isinstance(record, Message)
                     and channels.get(record.channel_id, None)
-                    and channels[record.channel_id].topic == TOPIC
+                    and channels[record.channel_id].topic == format.topic
                 ):
                     index = record.log_time // _NS
                     try:
-                        decode_scene(record.data)
+                        format.decode(record.data)
                         indices.append(index)
                     except ValueError as error:
                         decode_errors.append(f"scene {index}: {error}")
@@ -456,7 +563,7 @@ def _check_stream(path: Path) -> CheckReport:
     if not ended and not report.problems:
         report.problems.append("the file has no summary/footer: the recording did not finish")
     try:
-        config = json.loads(_metadata_of(metadata, path)["config"])
+        config = json.loads(_metadata_of(metadata, path, format)["config"])
         report.expected = int(config["scenes"])
     except (ValueError, KeyError) as error:
         report.problems.append(str(error))

@@ -4,17 +4,18 @@ Each world holds one scene: the anchor as a static shape and the referrant on a 
 whose six drives are the paper's virtual robot (prismatic XYZ K = 100 N/m, C = 10 N s/m; revolute XYZ
 K = 10 N m/rad, C = 3 N m s/rad). For every action all worlds are reset to their initial state, the
 linear drive targets follow a minimum-jerk path to the commanded displacement while a feed-forward
-force carries the referrant's weight, and contacts are sampled every ``sample_every`` steps. The steps
-between samples are captured once as a warp graph and replayed (CPU and CUDA).
+force carries the referrant's weight, and contacts (and trajectory poses) are sampled every
+``sample_period`` seconds, whatever the time step. The steps between samples are captured once as a warp
+graph and replayed (CPU and CUDA).
 
 Why Steel: on this project's measurements it matched an independent MuJoCo model best (contact stops,
 sticking under friction, no visible penetration), while XPBD's drive stiffness depended on its
-iteration count and SemiImplicit diverged at these gains (see the relsim README).
+iteration count and SemiImplicit diverged at these gains (see the relsim README). Friction is Steel's
+point friction by default (``PhysicsConfig.point_friction`` says why).
 """
 
 from __future__ import annotations
 
-import functools
 import itertools
 import time
 from collections.abc import Callable, Sequence
@@ -24,24 +25,38 @@ from typing import Any
 import numpy as np
 
 from relsim.config import PhysicsConfig
+from relsim.engine import (
+    Engine,
+    add_driven_body,
+    add_shape,
+    check_device,
+    check_finite,
+    kernels,
+    new_builder,
+    shape_config,
+    warp_and_newton,
+)
 from relsim.scenes import PairScene
-from relvox import Cuboid, Cylinder, Grid, Pose, Sphere
+from relvox import Cuboid, Cylinder, Grid, Sphere, pair_frame
 from relvox.pose import quaternion_from_rotation
-from relvox.warp_support import init_warp
 
-#: Pair-grid layout used for the recorded voxel displacement (the paper's 1 cm grid).
+#: Pair-grid layout used for the recorded voxel displacement (the paper's 1 cm grid), placed in the pair
+#: frame :func:`relvox.pair_frame` of the anchor, the frame of the relation input.
 VOXEL_GRID = Grid.centered()
 
 
 @dataclass(frozen=True)
 class Effect:
-    """What one action did, all in the anchor frame unless a name says otherwise.
+    """What one action did, all in the anchor frame (the anchor's pose: its position and full rotation)
+    unless a name says otherwise.
 
     Attributes:
         delta_position_world: (3,) change of the referrant centre in the world frame [m].
         delta_position: (3,) the same change in the anchor frame [m].
         delta_rotation: (3,) rotation vector of the referrant's change of orientation, anchor frame [rad].
-        voxel_displacement: (3,) int change of the voxel (1 cm pair grid) holding the referrant centre.
+        voxel_displacement: (3,) int change of the voxel holding the referrant centre, in the 1 cm pair grid
+            placed in :func:`relvox.pair_frame` of the anchor (the relation input's frame; for an anchor at
+            the world origin without rotation, as sampled scenes have, the anchor frame itself).
         contact: whether the objects touched at any sample.
         contact_points: (K, 3) touching contact points [m], reduced to at most ``max_contact_points``.
         contact_normals: (K, 3) unit normals at those points, from the anchor towards the referrant.
@@ -49,7 +64,9 @@ class Effect:
         contact_covariance: (3, 3) covariance of those samples [m^2] (zeros with fewer than two).
         contact_samples: number of touching contact samples behind the mean.
         peak_penetration: deepest interpenetration seen [m] (0 without contact).
-        trajectory: (T, 7) referrant pose (position [m], quaternion x y z w) at every sample, or (0, 7).
+        trajectory: (T, 7) referrant pose in the anchor frame at every sample (every ``sample_period``, the
+            last at the end of the hold), or (0, 7): position R_a^T (p - p_a) [m] and the quaternion
+            (x, y, z, w) of R_a^T R, where (p_a, R_a) is the anchor's pose and (p, R) the referrant's.
     """
 
     delta_position_world: np.ndarray
@@ -119,6 +136,21 @@ def quaternion_matrices(quaternions: np.ndarray) -> np.ndarray:
     )
 
 
+def quaternion_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(..., 4) Hamilton products a b of (..., 4) quaternions (x, y, z, w): the rotation b, then a."""
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        axis=-1,
+    )
+
+
 def farthest_points(points: np.ndarray, count: int) -> np.ndarray:
     """Indices of up to ``count`` points chosen by farthest-point sampling (deterministic: starts at point 0)."""
     if len(points) <= count:
@@ -130,23 +162,6 @@ def farthest_points(points: np.ndarray, count: int) -> np.ndarray:
         chosen.append(index)
         distance = np.minimum(distance, np.linalg.norm(points - points[index], axis=1))
     return np.array(chosen)
-
-
-@functools.cache
-def _warp_and_newton() -> tuple[Any, Any]:
-    """warp (initialised quietly) and newton, imported on first use."""
-    wp = init_warp("cpu")
-    import newton
-
-    return wp, newton
-
-
-@functools.cache
-def _kernels() -> tuple[Any, Any]:
-    _warp_and_newton()
-    from relsim import _kernels as kernels
-
-    return kernels.drive_targets, kernels.advance
 
 
 class PairSimulator:
@@ -164,9 +179,7 @@ class PairSimulator:
         self.use_graph = use_graph
         #: Seconds of the last batch: "build" (model, solver, graph capture) and "step" (all actions).
         self.last_seconds: dict[str, float] = {}
-        wp, _ = _warp_and_newton()
-        if device != "cpu" and (not device.startswith("cuda") or wp.get_cuda_device_count() == 0):
-            raise ValueError(f"device {device!r} is not available (warp sees {wp.get_cuda_device_count()} CUDA devices)")
+        check_device(device)
 
     def simulate(
         self,
@@ -201,112 +214,76 @@ class PairSimulator:
 
 
 class _BatchWorld:
-    """The Newton model, solver and buffers of one batch."""
+    """The Newton model of one batch (the anchor static, the referrant on the virtual robot) and its engine."""
 
     def __init__(self, scenes: Sequence[PairScene], physics: PhysicsConfig, device: str, use_graph: bool) -> None:
-        wp, newton = _warp_and_newton()
+        wp, _ = warp_and_newton()
         self.wp, self.scenes, self.physics, self.device = wp, scenes, physics, device
-        builder = newton.ModelBuilder(gravity=(0.0, 0.0, -physics.gravity))
-        shape_cfg = newton.ModelBuilder.ShapeConfig(mu=physics.friction, gap=physics.contact_gap, density=0.0, restitution=0.0)
-
-        def dof(axis: Any, stiffness: float, damping: float) -> Any:
-            return newton.ModelBuilder.JointDofConfig(axis=axis, target_ke=stiffness, target_kd=damping)
-
-        axes = (newton.Axis.X, newton.Axis.Y, newton.Axis.Z)
+        builder = new_builder(gravity=physics.gravity)
+        shape_cfg = shape_config(friction=physics.friction, contact_gap=physics.contact_gap)
         self.anchor_shapes, self.referrant_shapes = [], []
         for scene in scenes:
             builder.begin_world()
-            self.anchor_shapes.append(self._add_shape(builder, -1, scene.anchor.shape, scene.anchor.pose, shape_cfg))
-            pose = scene.referrant.pose
-            quaternion = quaternion_from_rotation(pose.rotation)
-            body = builder.add_link(
-                xform=wp.transform(wp.vec3(*pose.position), wp.quat(*quaternion)),
+            self.anchor_shapes.append(add_shape(builder, -1, scene.anchor.shape, scene.anchor.pose, shape_cfg))
+            body, _ = add_driven_body(
+                builder,
+                pose=scene.referrant.pose,
                 mass=physics.referrant_mass,
-                inertia=wp.mat33(*solid_inertia(scene.referrant.shape, physics.referrant_mass).ravel()),
-                lock_inertia=True,
+                inertia=solid_inertia(scene.referrant.shape, physics.referrant_mass),
+                linear_gains=(physics.linear_stiffness, physics.linear_damping),
+                angular_gains=(physics.angular_stiffness, physics.angular_damping),
             )
-            self.referrant_shapes.append(self._add_shape(builder, body, scene.referrant.shape, None, shape_cfg))
-            # Joint axes are world axes at the initial position; the child frame carries the initial turn.
-            joint = builder.add_joint_d6(
-                -1,
-                body,
-                linear_axes=[dof(a, physics.linear_stiffness, physics.linear_damping) for a in axes],
-                angular_axes=[dof(a, physics.angular_stiffness, physics.angular_damping) for a in axes],
-                parent_xform=wp.transform(wp.vec3(*pose.position), wp.quat_identity()),
-                child_xform=wp.transform(wp.vec3(0.0, 0.0, 0.0), wp.quat_inverse(wp.quat(*quaternion))),
-            )
-            builder.add_articulation([joint])
+            self.referrant_shapes.append(add_shape(builder, body, scene.referrant.shape, None, shape_cfg))
             builder.end_world()
-        self.model = builder.finalize(device=device)
-        model = self.model
-        self.solver = newton.solvers.SolverSteel(model, iterations=physics.solver_iterations)
-        self.pipeline = newton.CollisionPipeline(model, deterministic=True)
-        self.contacts = self.pipeline.contacts()
-        self.states = [model.state(), model.state()]
-        self.control = model.control()
+        model = builder.finalize(device=device)
+        self.model = model
         self.dof_start = model.joint_qd_start.numpy()[: len(scenes)].astype(np.int32)
-        joint_f = np.zeros(model.joint_dof_count, dtype=np.float32)
-        joint_f[self.dof_start + 2] = physics.referrant_mass * physics.gravity  # the robot carries the weight
-        self.control.joint_f.assign(joint_f)
-        self.step_counter = wp.zeros(1, dtype=int, device=device)
         self.displacement = wp.zeros(len(scenes), dtype=wp.vec3, device=device)
         self.dof_start_device = wp.array(self.dof_start, dtype=int, device=device)
-        self.shape_world = model.shape_world.numpy()
         self.initial_positions = np.array([s.referrant.pose.position for s in scenes])
         self.initial_rotations = np.array([s.referrant.pose.rotation for s in scenes])
         self.anchor_rotations = np.array([s.anchor.pose.rotation for s in scenes])
         self.anchor_positions = np.array([s.anchor.pose.position for s in scenes])
-        self.frame_rotations = np.array([Pose.from_xyz_yaw((0, 0, 0), s.anchor.pose.yaw).rotation for s in scenes])
-        self.graph = None
-        if use_graph:
-            self._reset()
-            with wp.ScopedCapture(device=device) as capture:
-                self._steps()
-            self.graph = capture.graph
+        # Conjugates of the anchor quaternions (x, y, z, w): q_a^* q is the referrant's turn in the anchor frame.
+        self.anchor_conjugates = np.array([quaternion_from_rotation(r) for r in self.anchor_rotations]) * [-1, -1, -1, 1]
+        # The voxel displacement is counted in relvox's pair frame, so that it stays the relation input's frame.
+        frames = [pair_frame(s.anchor) for s in scenes]
+        self.frame_rotations = np.array([f.rotation for f in frames])
+        self.frame_positions = np.array([f.position for f in frames])
+        self.engine = Engine(
+            model,
+            dt=physics.dt,
+            sample_steps=physics.sample_steps,
+            iterations=physics.solver_iterations,
+            point_friction=physics.point_friction,
+            device=device,
+            use_graph=use_graph,
+            before_step=self._drive,
+        )
+        joint_f = np.zeros(model.joint_dof_count, dtype=np.float32)
+        joint_f[self.dof_start + 2] = physics.referrant_mass * physics.gravity  # the robot carries the weight
+        self.engine.control.joint_f.assign(joint_f)
+        self.contacts, self.shape_world = self.engine.contacts, self.engine.shape_world
 
-    @staticmethod
-    def _add_shape(builder: Any, body: int, shape: Any, pose: Pose | None, cfg: Any) -> int:
-        wp = _warp_and_newton()[0]
-        xform = None if pose is None else wp.transform(wp.vec3(*pose.position), wp.quat(*quaternion_from_rotation(pose.rotation)))
-        if isinstance(shape, Cuboid):
-            hx, hy, hz = (0.5 * s for s in shape.size)
-            return builder.add_shape_box(body, xform=xform, hx=hx, hy=hy, hz=hz, cfg=cfg)
-        if isinstance(shape, Cylinder):
-            return builder.add_shape_cylinder(body, xform=xform, radius=shape.radius, half_height=0.5 * shape.height, cfg=cfg)
-        if isinstance(shape, Sphere):
-            return builder.add_shape_sphere(body, xform=xform, radius=shape.radius, cfg=cfg)
-        raise ValueError(f"relsim simulates cuboids, cylinders and spheres, got {shape.kind!r}")
-
-    def _steps(self) -> None:
-        """``sample_every`` steps; ends with the newest state in ``states[0]``."""
-        wp, _ = _warp_and_newton()
-        drive_targets, advance = _kernels()
-        physics, control = self.physics, self.control
-        for k in range(physics.sample_every):
-            current, following = self.states[k % 2], self.states[(k + 1) % 2]
-            wp.launch(
-                drive_targets,
-                dim=len(self.scenes),
-                inputs=[self.step_counter, physics.move_steps, physics.move_time, self.displacement, self.dof_start_device],
-                outputs=[control.joint_target_q, control.joint_target_qd],
-                device=self.device,
-            )
-            self.pipeline.collide(current, self.contacts)
-            self.solver.step(current, following, control, self.contacts, physics.dt)
-            wp.launch(advance, dim=1, inputs=[self.step_counter], device=self.device)
-        if physics.sample_every % 2:
-            last, first = self.states[1], self.states[0]
-            for name in ("joint_q", "joint_qd", "body_q", "body_qd"):
-                wp.copy(getattr(first, name), getattr(last, name))
-
-    def _reset(self) -> None:
-        _, newton = _warp_and_newton()
-        state = self.states[0]
-        state.joint_q.zero_()
-        state.joint_qd.zero_()
-        newton.eval_fk(self.model, state.joint_q, state.joint_qd, state)
-        self.solver.reset(state)
-        self.step_counter.zero_()
+    def _drive(self, engine: Engine) -> None:
+        """The minimum-jerk drive targets of every world's virtual robot at the coming step."""
+        physics, control = self.physics, engine.control
+        drive_targets, _ = kernels()
+        self.wp.launch(
+            drive_targets,
+            dim=len(self.scenes),
+            inputs=[
+                engine.step_counter,
+                0,
+                physics.move_steps,
+                physics.move_time,
+                self.displacement,
+                self.dof_start_device,  # D6 joints only: coordinates and degrees of freedom coincide
+                self.dof_start_device,
+            ],
+            outputs=[control.joint_target_q, control.joint_target_qd],
+            device=self.device,
+        )
 
     def run_action(self, action: int, *, trajectories: bool) -> list[Effect]:
         physics, scenes = self.physics, self.scenes
@@ -316,26 +293,21 @@ class _BatchWorld:
                 # Commanded in the anchor frame, driven along world axes.
                 displacement[index] = scene.anchor.pose.rotation @ scene.actions[action].displacement
         self.displacement.assign(displacement.astype(np.float32))
-        self._reset()
-        samples = physics.steps // physics.sample_every
+        self.engine.reset()
+        samples = physics.samples
         touching: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (worlds, points, normals) per sample
         penetration = np.zeros(len(scenes))
         poses = []
         for _ in range(samples):
-            if self.graph is not None:
-                self.wp.capture_launch(self.graph)
-            else:
-                self._steps()
-            body_q = self.states[0].body_q.numpy().astype(np.float64)
+            self.engine.advance()
+            body_q = self.engine.body_q()
             sample = self._sample_contacts(body_q, penetration)
             if sample is not None:
                 touching.append(sample)
             if trajectories:
                 poses.append(body_q)
-        body_q = self.states[0].body_q.numpy().astype(np.float64)
-        if not np.all(np.isfinite(body_q)):
-            bad = sorted({int(i) for i in np.flatnonzero(~np.isfinite(body_q).all(axis=1))})
-            raise FloatingPointError(f"the simulation diverged (NaN) in scenes {[scenes[i].index for i in bad]}")
+        body_q = self.engine.body_q()
+        check_finite(body_q, np.arange(len(scenes)), [s.index for s in scenes])  # body i is the referrant of world i
         if touching:
             worlds, points, normals = (np.concatenate(parts) for parts in zip(*touching, strict=True))
         else:
@@ -386,12 +358,13 @@ class _BatchWorld:
         change = np.einsum("wij,wkj->wik", quaternion_matrices(body_q[:, 3:]), self.initial_rotations)
         delta_rotation = np.einsum("wij,wj->wi", to_anchor, rotation_vector(change))
         to_frame = np.transpose(self.frame_rotations, (0, 2, 1))
-        start = VOXEL_GRID.index_of(np.einsum("wij,wj->wi", to_frame, self.initial_positions - self.anchor_positions))
-        end = VOXEL_GRID.index_of(np.einsum("wij,wj->wi", to_frame, body_q[:, :3] - self.anchor_positions))
+        start = VOXEL_GRID.index_of(np.einsum("wij,wj->wi", to_frame, self.initial_positions - self.frame_positions))
+        end = VOXEL_GRID.index_of(np.einsum("wij,wj->wi", to_frame, body_q[:, :3] - self.frame_positions))
         voxels = (end - start).astype(np.int32)
         if poses is not None:
             local = np.einsum("wij,twj->twi", to_anchor, poses[:, :, :3] - self.anchor_positions)
-            trajectories = np.concatenate([local, poses[:, :, 3:]], axis=2)
+            turns = quaternion_product(np.broadcast_to(self.anchor_conjugates, poses[:, :, 3:].shape), poses[:, :, 3:])
+            trajectories = np.concatenate([local, turns], axis=2)
         no_points, no_covariance = np.zeros((0, 3)), np.zeros((3, 3))
         effects = []
         for w in range(len(self.scenes)):

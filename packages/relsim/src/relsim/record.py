@@ -1,33 +1,25 @@
 """``relsim record``: simulate scenes in batches (one world per scene) and write them crash-safely.
 
-Batches are fixed by (scenes, worlds): batch b holds scenes [b W, (b + 1) W). Every batch is written in
-index order and synced to disk as it completes, so ``kill -9`` loses at most the batches in flight.
-``resume`` reads the intact scenes of the interrupted file (and of interrupted resumes), keeps every
-complete batch, simulates the others exactly as an uninterrupted run would, writes a new file beside the
-old one and only then replaces it: no step of a resume can lose what the earlier runs recorded.
-
-On the CPU several worker processes (warp runs its CPU kernels on one thread) simulate batches in
-parallel; on CUDA one process drives the GPU.
+Batches are fixed by (scenes, worlds): batch b holds scenes [b W, (b + 1) W). The writing, syncing,
+resuming and the worker processes are :mod:`relsim.batches`'; this module says what a batch is: sampled
+(or explicit) pair scenes, simulated by :class:`relsim.physics.PairSimulator` and encoded.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import hashlib
-import heapq
 import importlib.metadata
 import json
-import multiprocessing
 import os
 import subprocess
-import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from relsim.batches import BatchOutput, run_batches, write_batches
 from relsim.config import RecordConfig
-from relsim.dataset import DatasetReader, DatasetRecoveredWarning, DatasetWriter
+from relsim.dataset import PAIR_FORMAT
 from relsim.physics import PairSimulator
 from relsim.scenes import PairScene, sample_scene
 from relsim.schema import SCHEMA_VERSION, encode_scene
@@ -109,57 +101,17 @@ def _batch_scenes(config: RecordConfig, indices: range, explicit: Sequence[PairS
     return [sample_scene(i, seed=config.seed, scene=config.scene, actions=config.actions) for i in indices]
 
 
-def _simulate_batch(
-    config_dict: dict[str, Any],
-    indices: range,
-    explicit: Sequence[PairScene] | None,
-    on_action: Callable[[int, int], None] | None = None,
-) -> tuple[list[tuple[int, bytes]], int, int]:
-    """Encoded scenes of one batch, and (actions, actions with contact)."""
+def _simulate_batch(config_dict: dict[str, Any], explicit: Sequence[PairScene] | None, indices: range) -> BatchOutput:
+    """Encoded scenes of one batch, and the counters "actions" and "touched" (actions with contact)."""
     config = RecordConfig.from_dict(config_dict)
     assert _SIMULATOR is not None
     scenes = _batch_scenes(config, indices, explicit)
-    results = _SIMULATOR.simulate(scenes, trajectories=config.trajectories, on_action=on_action)
-    actions = sum(len(effects) for effects in results)
-    touched = sum(e.contact for effects in results for e in effects)
-    return [(s.index, encode_scene(s, effects)) for s, effects in zip(scenes, results, strict=True)], actions, touched
-
-
-# --- the writer side ---------------------------------------------------------------------------------
-
-
-def _leftovers(path: Path) -> list[Path]:
-    return sorted(path.parent.glob(path.name + ".resume*"))
-
-
-def _recover(path: Path, config: RecordConfig, metadata: dict[str, str]) -> dict[int, bytes]:
-    """Intact scenes of ``path`` and of earlier interrupted resumes, after checking they match ``config``."""
-    import warnings
-
-    kept: dict[int, bytes] = {}
-    for source in [p for p in [path, *_leftovers(path)] if p.is_file() and p.stat().st_size > 0]:
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", DatasetRecoveredWarning)
-                reader = DatasetReader(source)
-        except ValueError as error:
-            if source == path:
-                raise ValueError(f"--resume: {error}") from None
-            continue  # an unreadable leftover adds nothing
-        with reader:
-            theirs = json.loads(reader.metadata.get("config", "{}"))
-            if (
-                theirs != json.loads(metadata["config"])
-                or reader.metadata.get("scenes_from_sha256", "") != metadata["scenes_from_sha256"]
-            ):
-                differing = sorted(k for k in set(theirs) | set(config.to_dict()) if theirs.get(k) != config.to_dict().get(k))
-                raise ValueError(
-                    f"--resume: {source} was recorded with different settings ({', '.join(differing) or 'scene specs'}); "
-                    "rerun the original command with --resume, or pass --force to start over"
-                )
-            for index, data in reader.iter_raw():
-                kept.setdefault(index, data)
-    return kept
+    results = _SIMULATOR.simulate(scenes, trajectories=config.trajectories)
+    counters = {
+        "actions": sum(len(effects) for effects in results),
+        "touched": sum(e.contact for effects in results for e in effects),
+    }
+    return [(s.index, encode_scene(s, effects)) for s, effects in zip(scenes, results, strict=True)], counters
 
 
 def record(
@@ -188,100 +140,42 @@ def record(
     Raises:
         ValueError: with a message for the user (bad path, existing file, mismatched resume, ...).
     """
-    path = Path(path)
-    start = time.perf_counter()
     if scenes is not None and len(scenes) != config.scenes:
         raise ValueError(f"config.scenes is {config.scenes} but {len(scenes)} explicit scenes were given")
-    if path.is_dir():
-        raise ValueError(f"{path} is a directory")
-    if not path.parent.is_dir():
-        raise ValueError(f"folder {path.parent} does not exist")
-    if not os.access(path.parent, os.W_OK):
-        raise ValueError(f"folder {path.parent} is not writable")
-    if path.exists() and not (resume or force):
-        raise ValueError(f"{path} exists; pass --resume to continue it or --force to overwrite it")
-    if _leftovers(path) and not (resume or force):
-        raise ValueError(
-            f"{_leftovers(path)[0]} holds an interrupted resume of {path}; pass --resume to continue or --force to start over"
-        )
-    metadata = record_metadata(config, scenes_from=scenes_from, device=device)
     config_dict = config.to_dict()
-    kept: dict[int, bytes] = {}
-    if force:
-        for leftover in [path, *_leftovers(path)]:
-            leftover.unlink(missing_ok=True)
-    elif resume:
-        kept = _recover(path, config, metadata)
     batches = config.batches()
-    todo = [b for b in batches if not all(i in kept for i in b)]
-    target = path
-    if path.exists() or _leftovers(path):
-        number = 1
-        while (target := path.with_name(f"{path.name}.resume{number}")).exists():
-            number += 1
-    if device == "cpu":
-        workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
-    else:
-        workers = 1
-    writer = DatasetWriter(target, metadata=metadata)
-    simulated = actions = touched = 0
-    done = 0
-    try:
-        results = _run_batches(config_dict, todo, scenes, device, workers)
-        pending: list[tuple[int, list[tuple[int, bytes]]]] = []
-        todo_starts = {b.start for b in todo}
-        for batch in batches:
-            if batch.start in todo_starts:
-                while not pending or pending[0][0] != batch.start:
-                    encoded, batch_actions, batch_touched = next(results)
-                    heapq.heappush(pending, (encoded[0][0], encoded))
-                    actions += batch_actions
-                    touched += batch_touched
-                _, encoded = heapq.heappop(pending)
-                simulated += len(encoded)
-            else:
-                encoded = [(i, kept[i]) for i in batch]
-            for index, data in encoded:
-                writer.write_encoded(index, data)
-            writer.sync()
-            done += len(batch)
-            if progress is not None:
-                progress(done, config.scenes, actions / max(time.perf_counter() - start, 1e-9))
-    except BaseException:
-        writer.close()  # a valid file of the batches done so far; --resume continues it
-        raise
-    writer.close()
-    if target != path:
-        os.replace(target, path)
-        for leftover in _leftovers(path):
-            leftover.unlink(missing_ok=True)
-    return RecordResult(path, config.scenes, simulated, actions, touched / max(actions, 1), time.perf_counter() - start)
 
+    def compute(todo: list[range]) -> Iterator[BatchOutput]:
+        count = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1)) if device == "cpu" else 1
+        return run_batches(
+            _simulate_batch,
+            todo,
+            arguments=(config_dict, scenes),
+            initializer=_init_worker,
+            initargs=(config_dict, device),
+            workers=count,
+        )
 
-def _run_batches(
-    config_dict: dict[str, Any], todo: list[range], scenes: Sequence[PairScene] | None, device: str, workers: int
-) -> Iterator[tuple[list[tuple[int, bytes]], int, int]]:
-    """Results of the batches, in completion order (in order when one worker runs)."""
-    if workers == 1:
-        _init_worker(config_dict, device)
-        for batch in todo:
-            yield _simulate_batch(config_dict, batch, scenes)
-        return
-    context = multiprocessing.get_context("spawn")  # warp and threads do not survive fork
-    with concurrent.futures.ProcessPoolExecutor(
-        workers, mp_context=context, initializer=_init_worker, initargs=(config_dict, device)
-    ) as pool:
-        window = 2 * workers  # bounded look-ahead keeps memory flat on long runs
-        queue = iter(todo)
-        running = set()
-        for batch in queue:
-            running.add(pool.submit(_simulate_batch, config_dict, batch, scenes))
-            if len(running) >= window:
-                break
-        while running:
-            finished, running = concurrent.futures.wait(running, return_when=concurrent.futures.FIRST_COMPLETED)
-            for future in finished:
-                yield future.result()
-                following = next(queue, None)
-                if following is not None:
-                    running.add(pool.submit(_simulate_batch, config_dict, following, scenes))
+    def report(done: int, total: int, counters: dict[str, int], seconds: float) -> None:
+        if progress is not None:
+            progress(done, total, counters.get("actions", 0) / max(seconds, 1e-9))
+
+    result = write_batches(
+        Path(path),
+        format=PAIR_FORMAT,
+        metadata=record_metadata(config, scenes_from=scenes_from, device=device),
+        batches=batches,
+        compute=compute,
+        resume=resume,
+        force=force,
+        progress=report,
+    )
+    actions = result.counters.get("actions", 0)
+    return RecordResult(
+        result.path,
+        result.scenes,
+        result.computed,
+        actions,
+        result.counters.get("touched", 0) / max(actions, 1),
+        result.seconds,
+    )

@@ -1,4 +1,7 @@
-"""Pair scenes: an anchor at the origin, a referrant around it, and the actions to try.
+"""Pair scenes: an anchor, a referrant around it, and the actions to try.
+
+Poses are world poses. Sampled scenes put the anchor at the world origin without rotation, so there the
+anchor frame is the world frame; scenes from specs may place and turn the anchor anywhere.
 
 Every scene is a pure function of (seed, scene index), so any scene can be regenerated alone, a resumed
 recording repeats exactly the scenes it lost, and scenes do not depend on how they were batched.
@@ -27,11 +30,14 @@ MIN_GAP = 0.002
 class PairScene:
     """One anchor/referrant pair and its actions.
 
+    The anchor frame is the anchor's pose (its centre and its full rotation); effects are recorded in it.
+
     Attributes:
         index: scene index in the dataset.
-        anchor: the static anchor, centred at the origin of the anchor frame.
-        referrant: the moved object, in the anchor frame.
-        actions: the perturbations, each an independent rollout from this initial state.
+        anchor: the static anchor; its pose is a world pose (sampled scenes: the world origin, no rotation).
+        referrant: the moved object; its pose is a world pose too.
+        actions: the perturbations, each an independent rollout from this initial state; their directions
+            are in the anchor frame.
     """
 
     index: int
@@ -117,8 +123,12 @@ def scene_to_spec(scene: PairScene) -> dict[str, Any]:
 
 def scene_from_spec(index: int, spec: dict[str, Any], *, actions: ActionConfig) -> PairScene:
     """A scene from a spec: ``anchor`` and ``referrant`` as :meth:`relvox.SceneObject.to_spec` writes them
-    (``rotation`` may be replaced by ``yaw``), and either explicit ``actions`` (kind, direction, magnitude)
-    or a ``fixed_magnitude`` for the standard action set."""
+    (``rotation`` may be replaced by ``yaw`` [rad]; ``position`` [m] defaults to the origin), and either
+    explicit ``actions`` (kind, direction, magnitude [m]; an adaptive action without a magnitude gets the
+    centre distance) or a ``fixed_magnitude`` [m] for the standard action set.
+
+    Both poses are world poses; action directions are in the anchor frame, so the anchor's rotation turns
+    them (an anchor at the origin without rotation, as sampled scenes have, makes the two frames one)."""
     try:
         anchor = _object_from_spec(spec["anchor"], "anchor")
         referrant = _object_from_spec(spec["referrant"], "referrant")

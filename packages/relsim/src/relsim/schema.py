@@ -4,6 +4,11 @@ One message per scene, ``relsim.v1.PairScene``: the two bodies (shape, pose) and
 action. Poses and vectors use Foxglove's standard ``foxglove.Pose`` / ``foxglove.Vector3`` so that
 viewers draw them. The message classes are built from a descriptor at import, so no protoc step is
 needed; the descriptor travels inside every file (MCAP schema record).
+
+Frames: the body poses are world poses. An effect's vectors, contact points and normals, and its
+trajectory poses (position and orientation, the referrant's rotation relative to the anchor's, R_a^T R)
+are in the anchor frame; only ``delta_position_world`` is in the world frame. Sampled scenes have the
+anchor at the world origin without rotation, so for them the two frames coincide.
 """
 
 from __future__ import annotations
@@ -48,7 +53,7 @@ _FIELDS: dict[str, list[tuple[str, int, int, str | None, bool]]] = {
         ("contact_covariance", 11, _F.TYPE_DOUBLE, None, True),
         ("contact_samples", 12, _F.TYPE_UINT32, None, False),
         ("peak_penetration", 13, _F.TYPE_DOUBLE, None, False),
-        ("trajectory", 14, _F.TYPE_MESSAGE, ".foxglove.Pose", True),
+        ("trajectory", 14, _F.TYPE_MESSAGE, ".foxglove.Pose", True),  # referrant poses in the anchor frame
     ],
     "PairScene": [
         ("index", 1, _F.TYPE_UINT64, None, False),

@@ -1,0 +1,211 @@
+"""The simulation engine that relsim's simulators share: Newton's Steel solver stepping many worlds of one
+model, one scene per world.
+
+A simulator builds a model with the helpers here (shapes of every kind, compound bodies, the virtual
+robot's D6 drive), then hands it to :class:`Engine`, which owns the solver, the collision pipeline, the
+states and the step counter, resets every world to the model's initial joint state, and advances one
+sample period at a time: the steps of a period (the caller's drive kernels, collision, solve) are
+captured once as a warp graph and replayed, on the CPU and on CUDA.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from relvox import Cuboid, Cylinder, MeshShape, Pose, Shape, Sphere
+from relvox.pose import quaternion_from_rotation
+from relvox.warp_support import init_warp
+
+
+@functools.cache
+def warp_and_newton() -> tuple[Any, Any]:
+    """warp (initialised quietly) and newton, imported on first use."""
+    wp = init_warp("cpu")
+    import newton
+
+    return wp, newton
+
+
+@functools.cache
+def kernels() -> tuple[Any, Any]:
+    """relsim's warp kernels: (drive_targets, advance)."""
+    warp_and_newton()
+    from relsim import _kernels
+
+    return _kernels.drive_targets, _kernels.advance
+
+
+def check_device(device: str) -> None:
+    """Raise ``ValueError`` unless ``device`` is "cpu" or a CUDA device warp sees."""
+    wp, _ = warp_and_newton()
+    if device != "cpu" and (not device.startswith("cuda") or wp.get_cuda_device_count() == 0):
+        raise ValueError(f"device {device!r} is not available (warp sees {wp.get_cuda_device_count()} CUDA devices)")
+
+
+def transform(pose: Pose) -> Any:
+    """A warp transform of a relvox pose."""
+    wp, _ = warp_and_newton()
+    return wp.transform(wp.vec3(*pose.position), wp.quat(*quaternion_from_rotation(pose.rotation)))
+
+
+def new_builder(*, gravity: float) -> Any:
+    """A Newton model builder with gravity ``gravity`` [m/s^2] along -z."""
+    _, newton = warp_and_newton()
+    return newton.ModelBuilder(gravity=(0.0, 0.0, -gravity))
+
+
+def shape_config(*, friction: float, contact_gap: float, density: float = 0.0) -> Any:
+    """Shape settings: Coulomb ``friction``, contacts generated ``contact_gap`` [m] ahead of touching, no
+    restitution, and ``density`` [kg/m^3] (0: the body's mass is given explicitly)."""
+    _, newton = warp_and_newton()
+    return newton.ModelBuilder.ShapeConfig(mu=friction, gap=contact_gap, density=density, restitution=0.0)
+
+
+def add_shape(builder: Any, body: int, shape: Shape, pose: Pose | None, cfg: Any) -> int:
+    """Add ``shape`` to ``body`` (-1: static, in the current world) at ``pose`` in the body frame; returns
+    the shape index. Cuboids, cylinders and spheres are Newton primitives; a :class:`relvox.MeshShape`
+    becomes a triangle mesh."""
+    xform = None if pose is None else transform(pose)
+    if isinstance(shape, Cuboid):
+        hx, hy, hz = (0.5 * s for s in shape.size)
+        return builder.add_shape_box(body, xform=xform, hx=hx, hy=hy, hz=hz, cfg=cfg)
+    if isinstance(shape, Cylinder):
+        return builder.add_shape_cylinder(body, xform=xform, radius=shape.radius, half_height=0.5 * shape.height, cfg=cfg)
+    if isinstance(shape, Sphere):
+        return builder.add_shape_sphere(body, xform=xform, radius=shape.radius, cfg=cfg)
+    if isinstance(shape, MeshShape):
+        _, newton = warp_and_newton()
+        mesh = newton.Mesh(shape.vertices.astype(np.float32), shape.faces.astype(np.int32).ravel())
+        return builder.add_shape_mesh(body, xform=xform, mesh=mesh, cfg=cfg)
+    raise ValueError(f"relsim simulates cuboids, cylinders, spheres and meshes, got {shape.kind!r}")
+
+
+def add_driven_body(
+    builder: Any,
+    *,
+    pose: Pose,
+    mass: float,
+    inertia: np.ndarray,
+    linear_gains: tuple[float, float],
+    angular_gains: tuple[float, float],
+) -> tuple[int, int]:
+    """The virtual robot: a body at ``pose`` on a D6 joint to the world whose six drives are springs and
+    dampers ((stiffness [N/m], damping [N s/m]) linear, (stiffness [N m/rad], damping [N m s/rad])
+    angular) about the initial pose. Joint axes are world axes at the initial position; the child frame
+    carries the initial turn, so joint coordinates 0 are the initial pose. Returns (body, joint)."""
+    wp, newton = warp_and_newton()
+
+    def dof(axis: Any, gains: tuple[float, float]) -> Any:
+        return newton.ModelBuilder.JointDofConfig(axis=axis, target_ke=gains[0], target_kd=gains[1])
+
+    axes = (newton.Axis.X, newton.Axis.Y, newton.Axis.Z)
+    quaternion = quaternion_from_rotation(pose.rotation)
+    body = builder.add_link(
+        xform=wp.transform(wp.vec3(*pose.position), wp.quat(*quaternion)),
+        mass=mass,
+        inertia=wp.mat33(*np.asarray(inertia, dtype=np.float64).ravel()),
+        lock_inertia=True,
+    )
+    joint = builder.add_joint_d6(
+        -1,
+        body,
+        linear_axes=[dof(a, linear_gains) for a in axes],
+        angular_axes=[dof(a, angular_gains) for a in axes],
+        parent_xform=wp.transform(wp.vec3(*pose.position), wp.quat_identity()),
+        child_xform=wp.transform(wp.vec3(0.0, 0.0, 0.0), wp.quat_inverse(wp.quat(*quaternion))),
+    )
+    builder.add_articulation([joint])
+    return body, joint
+
+
+class Engine:
+    """Steel on a finalized model: reset, and advance one sample period of ``sample_steps`` steps.
+
+    Args:
+        model: the finalized Newton model (all worlds).
+        dt: time step [s]; sample_steps: steps per :meth:`advance`.
+        iterations: Gauss-Seidel iterations; point_friction: Steel's point friction instead of friction
+            patches (see :class:`relsim.config.PhysicsConfig`).
+        before_step: launches the caller's kernels before every step (drive targets); it is captured in
+            the graph, so it must only launch kernels on arrays that live as long as the engine.
+        device: warp device; use_graph: capture a period as a warp graph (off for debugging).
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        *,
+        dt: float,
+        sample_steps: int,
+        iterations: int,
+        point_friction: bool,
+        device: str,
+        use_graph: bool = True,
+        before_step: Callable[[Engine], None] | None = None,
+    ) -> None:
+        wp, newton = warp_and_newton()
+        self.wp, self.model, self.device = wp, model, device
+        self.dt, self.sample_steps, self.before_step = dt, sample_steps, before_step
+        self.solver = newton.solvers.SolverSteel(
+            model, iterations=iterations, friction_anchor_beta=0.0 if point_friction else None
+        )
+        self.pipeline = newton.CollisionPipeline(model, deterministic=True)
+        self.contacts = self.pipeline.contacts()
+        self.states = [model.state(), model.state()]
+        self.control = model.control()
+        self.step_counter = wp.zeros(1, dtype=int, device=device)
+        self.shape_world = model.shape_world.numpy()
+        self.graph = None
+        if use_graph:
+            self.reset()
+            with wp.ScopedCapture(device=device) as capture:
+                self._steps()
+            self.graph = capture.graph
+
+    def _steps(self) -> None:
+        """``sample_steps`` steps; ends with the newest state in ``states[0]``."""
+        wp = self.wp
+        _, advance = kernels()
+        for k in range(self.sample_steps):
+            current, following = self.states[k % 2], self.states[(k + 1) % 2]
+            if self.before_step is not None:
+                self.before_step(self)
+            self.pipeline.collide(current, self.contacts)
+            self.solver.step(current, following, self.control, self.contacts, self.dt)
+            wp.launch(advance, dim=1, inputs=[self.step_counter], device=self.device)
+        if self.sample_steps % 2:
+            last, first = self.states[1], self.states[0]
+            for name in ("joint_q", "joint_qd", "body_q", "body_qd"):
+                wp.copy(getattr(first, name), getattr(last, name))
+
+    def reset(self) -> None:
+        """Every world back to the model's initial joint coordinates, at rest, step counter 0."""
+        _, newton = warp_and_newton()
+        state = self.states[0]
+        self.wp.copy(state.joint_q, self.model.joint_q)
+        state.joint_qd.zero_()
+        newton.eval_fk(self.model, state.joint_q, state.joint_qd, state)
+        self.solver.reset(state)
+        self.step_counter.zero_()
+
+    def advance(self) -> None:
+        """One sample period."""
+        if self.graph is not None:
+            self.wp.capture_launch(self.graph)
+        else:
+            self._steps()
+
+    def body_q(self) -> np.ndarray:
+        """(bodies, 7) float64 poses now: position [m], quaternion x y z w."""
+        return self.states[0].body_q.numpy().astype(np.float64)
+
+
+def check_finite(body_q: np.ndarray, body_world: np.ndarray, scene_indices: Sequence[int]) -> None:
+    """Raise ``FloatingPointError`` naming the scenes whose bodies hold NaN or inf."""
+    if not np.all(np.isfinite(body_q)):
+        worlds = sorted({int(body_world[i]) for i in np.flatnonzero(~np.isfinite(body_q).all(axis=1))})
+        raise FloatingPointError(f"the simulation diverged (NaN) in scenes {[scene_indices[w] for w in worlds]}")
