@@ -11,7 +11,6 @@ from relembed.losses import (
     EffectTargets,
     LossConfig,
     batch_all_triplet_loss,
-    comparable_actions,
     relation_losses,
     similarity_masks,
 )
@@ -51,11 +50,24 @@ def brute_force_masks(values, kinds, magnitudes, similar, different, tolerance):
 def test_triplet_masks_and_loss_match_a_brute_force_loop(seed):
     rng = np.random.default_rng(seed)
     values, kinds, magnitudes = random_effects(rng)
-    comparable = comparable_actions(kinds, magnitudes, tolerance=0.04)
-    same, other = similarity_masks(values, comparable, similar=0.2, different=0.21)
+    same, other = similarity_masks(values, kinds, magnitudes, similar=0.2, different=0.21, tolerance=0.04)
     want_same, want_other = brute_force_masks(values.numpy(), kinds.numpy(), magnitudes.numpy(), 0.2, 0.21, 0.04)
     assert np.array_equal(same.numpy(), want_same) and np.array_equal(other.numpy(), want_other)
     assert same.any() and other.any()
+    # Against another set of scenes (the chunked evaluation), with the self pairs given explicitly.
+    rows = torch.arange(2, 6)
+    part_same, part_other = similarity_masks(
+        values[rows],
+        kinds[rows],
+        magnitudes[rows],
+        similar=0.2,
+        different=0.21,
+        tolerance=0.04,
+        others=(values, kinds, magnitudes),
+        self_pairs=rows[:, None] == torch.arange(len(values))[None, :],
+    )
+    assert np.array_equal(part_same.numpy(), want_same[2:6]) and np.array_equal(part_other.numpy(), want_other[2:6])
+
     embeddings = torch.tensor(rng.normal(size=(len(kinds), 5)))
     for average in ("positive", "all"):
         loss, info = batch_all_triplet_loss(embeddings, same, other, margin=2.0, average=average)

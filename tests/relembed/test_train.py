@@ -17,9 +17,17 @@ def test_scenes_decode_with_consistent_targets(pairs):
     table = load_scenes([pairs])
     assert len(table) == 240 and table.actions.shape == (240, 18, 5)
     np.testing.assert_allclose(np.linalg.norm(table.actions[..., :3], axis=-1) * 0.1, table.magnitudes, rtol=1e-5)
-    ratio = np.linalg.norm(table.position_ratio, axis=-1)
+    ratio = np.linalg.norm(table.position_ratio(), axis=-1)
     assert ratio.min() >= 0 and np.median(ratio) == pytest.approx(1.0, abs=0.05)  # most actions move freely
+    # The literal reading of the paper (desired = 1 for fixed actions): the raw displacement in metres.
+    np.testing.assert_allclose(table.position_ratio("literal"), table.delta_position)
     assert np.all(table.kinds == 0) and 0.0 < table.contact.mean() < 1.0
+    # Position-like targets in 1 cm voxels: free actions move by about the commanded voxels.
+    free = ~table.contact
+    assert np.median(np.abs(table.voxel_displacement - table.commanded_voxels)[free]) <= 1.0
+    touching = table.contact_mean[table.contact]
+    assert np.all(np.abs(touching) < 60) and np.abs(touching).max() > 2  # voxels of the 1 m grid, not metres
+    assert np.all(table.surface_gap >= 0) and np.all(table.centre_distance > table.surface_gap)
     train_rows, held = split_rows(240, validation_fraction=0.2, seed=0)
     assert len(held) == 48 and not set(train_rows) & set(held)
     assert np.array_equal(split_rows(240, validation_fraction=0.2, seed=0)[1], held)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from relembed.data import POSITION_RATIOS
 from relembed.losses import LOSS_PRESETS
 from relembed.models import ENCODERS
 from relembed.train import PRESETS
@@ -44,6 +45,23 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--lr", type=bounded(float, minimum=0, exclusive_minimum=True))
     train.add_argument("--epochs", type=bounded(int, minimum=1))
     train.add_argument("--losses", choices=sorted(LOSS_PRESETS), help="loss preset (ablations of the paper's Table 5)")
+    train.add_argument(
+        "--pool",
+        type=bounded(int, minimum=1),
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        help="ResNet trunk pooling cells (features = 512 x X x Y x Z; the paper preset's 3 1 1 gives its 1536)",
+    )
+    train.add_argument(
+        "--position-ratio",
+        choices=POSITION_RATIOS,
+        help="reading of the paper's position ratio: commanded (default) or literal (an ablation; see relembed.data)",
+    )
+    train.add_argument(
+        "--direct-displacement",
+        action="store_true",
+        help="predict the voxel displacement directly, as the paper, instead of as a correction of the commanded one",
+    )
     train.add_argument("--seed", type=bounded(int, minimum=0))
     train.add_argument("--device", default="cpu")
     train.add_argument("--resume", action="store_true", help="continue the run in --out")
@@ -57,6 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
         sub.add_argument("--device", default="cpu")
         if name == "embed":
             sub.add_argument("--out", type=Path, required=True, help=".npz with embeddings (N, 256) and scene indices")
+        else:
+            sub.add_argument("--json", type=Path, help="also write the table as JSON here")
     return parser
 
 
@@ -66,9 +86,13 @@ def run_train(args: argparse.Namespace) -> int:
     base = PRESETS[args.preset]
     overrides = {
         k: getattr(args, k)
-        for k in ("model", "grid", "batch_size", "lr", "epochs", "losses", "seed")
+        for k in ("model", "grid", "batch_size", "lr", "epochs", "losses", "seed", "position_ratio")
         if getattr(args, k) is not None
     }
+    if args.pool is not None:
+        overrides["pool"] = tuple(args.pool)
+    if args.direct_displacement:
+        overrides["residual"] = False
     config = dataclasses.replace(base, **overrides)
     device = _device(args.device)
 
@@ -86,8 +110,8 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def run_embed_or_eval(args: argparse.Namespace) -> int:
-    from relembed.data import load_scenes
-    from relembed.train import embed_table, evaluate, load_checkpoint
+    from relembed.data import data_fingerprint, load_scenes
+    from relembed.train import embed_table, evaluation_report, load_checkpoint
 
     device = _device(args.device)
     run = load_checkpoint(args.checkpoint, device=device)
@@ -103,7 +127,17 @@ def run_embed_or_eval(args: argparse.Namespace) -> int:
         )
         print(f"wrote {args.out}: {embeddings.shape[0]} embeddings of size {embeddings.shape[1]}")
         return 0
-    print(json.dumps(evaluate(run, table, rows, device=device), indent=2))
+    if data_fingerprint(args.data) == run.fingerprint:
+        print(
+            "relembed: warning: this is the data the checkpoint was trained on; the numbers below are not held-out",
+            file=sys.stderr,
+        )
+    report = evaluation_report(run, table, device=device)
+    print(f"held-out evaluation of {args.checkpoint} (epoch {run.epoch}, {run.config.model}, grid {run.config.grid})")
+    print(report.render())
+    if args.json is not None:
+        args.json.write_text(json.dumps(report.to_dict(), indent=2) + "\n")
+        print(f"wrote {args.json}")
     return 0
 
 

@@ -5,18 +5,25 @@ The scenes are decoded once into compact arrays (shapes, poses, per-action input
 voxelizer, which is far cheaper than storing grids. The split into train and validation is by scene
 and fixed by the seed.
 
+UNITS OF THE TARGETS. The voxel displacement and the contact mean are both in voxels of relsim's 1 cm
+pair grid (the contact mean relative to the anchor's centre), so that the two position-like prediction
+losses are on one scale; the orientation change is in radians.
+
 POSITION RATIO. The paper defines dp_r = observed / desired with "desired = 1 for normal actions" and
-the centre distance in voxels for adaptive ones, and calls two scenes similar when |dp_r| differs by
-< 0.2 for all actions and different when > 0.21. Read literally, the fixed-action ratio is a raw
-displacement, and with its 5-20 cm magnitudes no threshold of 0.2 separates anything (in voxels no two
-scenes are ever similar; in metres none are ever different). The thresholds only make sense for a
-dimensionless ratio, so here desired = the commanded magnitude: dp_r is the fraction of the commanded
-motion achieved (1 free, 0 blocked), for fixed and adaptive actions alike. Voxel displacement targets
-are relsim's (the 1 cm pair grid's voxels).
+the centre distance in voxels for adaptive ones, and calls two scenes similar when dp_r differs by
+< 0.2 for every action and different when by > 0.21. Read literally (``position_ratio="literal"``),
+the fixed actions' dp_r is the raw displacement in metres: with 5-20 cm commands two fixed actions
+practically never differ by 0.21 m and always by less than 0.2 m, so the fixed actions can make no
+pair "different" and only rarely stop a pair from being "similar", and the adaptive actions decide
+alone. The default (``"commanded"``) divides every action by its commanded magnitude (for adaptive
+actions that is the centre distance, as in the paper): dp_r is then the dimensionless fraction of the
+commanded motion achieved (1 free, 0 blocked) and the 0.2 / 0.21 thresholds mean the same for both
+kinds. Both readings are training options; the literal one is an ablation.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from collections.abc import Sequence
@@ -27,13 +34,15 @@ import numpy as np
 import torch
 
 from relembed.losses import EffectTargets
+from relembed.models import ACTION_SCALE, TARGET_VOXEL
 from relsim.dataset import DatasetReader
+from relsim.placement import separation
 from relsim.schema import decode_scene
 from relvox import Grid, SceneObject
 from relvox.batch import pair_grids_batch
 
-#: Unit of the action displacement fed to the effect head [m]: 10 cm, so that inputs are of order one.
-ACTION_SCALE = 0.1
+#: The readings of the paper's position ratio (see POSITION RATIO above).
+POSITION_RATIOS = ("commanded", "literal")
 #: Stream id of the split's generator under the run's seed (the batch order uses (seed, epoch)).
 _SPLIT_STREAM = 1
 
@@ -44,14 +53,16 @@ class SceneTable:
 
     anchors: list[SceneObject]
     referrants: list[SceneObject]
-    actions: np.ndarray  # (N, A, 5) displacement [m] and one-hot fixed/adaptive
+    actions: np.ndarray  # (N, A, 5) displacement [ACTION_SCALE m] and one-hot fixed/adaptive
     kinds: np.ndarray  # (N, A) 0 fixed, 1 adaptive
-    magnitudes: np.ndarray  # (N, A) [m]
-    position_ratio: np.ndarray  # (N, A, 3)
+    magnitudes: np.ndarray  # (N, A) commanded magnitudes [m]
+    delta_position: np.ndarray  # (N, A, 3) observed change of the referrant centre [m]
     rotation: np.ndarray  # (N, A, 3) [rad]
-    voxel_displacement: np.ndarray  # (N, A, 3)
-    contact_mean: np.ndarray  # (N, A, 3) [m]
+    voxel_displacement: np.ndarray  # (N, A, 3) [voxels of TARGET_VOXEL]
+    contact_mean: np.ndarray  # (N, A, 3) [voxels of TARGET_VOXEL], zeros without contact
     contact: np.ndarray  # (N, A) bool
+    centre_distance: np.ndarray  # (N,) distance between the object centres [m]
+    surface_gap: np.ndarray  # (N,) distance between the object surfaces [m]
     sources: list[tuple[str, int]]  # (shard, scene index) per row
 
     def __len__(self) -> int:
@@ -59,19 +70,27 @@ class SceneTable:
 
     def subset(self, rows: np.ndarray) -> SceneTable:
         pick = [int(r) for r in rows]
+        arrays = {
+            f.name: getattr(self, f.name)[rows] for f in dataclasses.fields(self) if isinstance(getattr(self, f.name), np.ndarray)
+        }
         return SceneTable(
-            [self.anchors[r] for r in pick],
-            [self.referrants[r] for r in pick],
-            self.actions[rows],
-            self.kinds[rows],
-            self.magnitudes[rows],
-            self.position_ratio[rows],
-            self.rotation[rows],
-            self.voxel_displacement[rows],
-            self.contact_mean[rows],
-            self.contact[rows],
-            [self.sources[r] for r in pick],
+            anchors=[self.anchors[r] for r in pick],
+            referrants=[self.referrants[r] for r in pick],
+            sources=[self.sources[r] for r in pick],
+            **arrays,
         )
+
+    def position_ratio(self, reading: str = "commanded") -> np.ndarray:
+        """(N, A, 3) dp_r = observed / desired change (see POSITION RATIO in this module's docstring)."""
+        if reading not in POSITION_RATIOS:
+            raise ValueError(f"position_ratio must be one of {', '.join(POSITION_RATIOS)}, got {reading!r}")
+        desired = self.magnitudes if reading == "commanded" else np.where(self.kinds == 1, self.magnitudes, 1.0)
+        return (self.delta_position / desired[..., None]).astype(np.float32)
+
+    @property
+    def commanded_voxels(self) -> np.ndarray:
+        """(N, A, 3) commanded displacements in voxels of TARGET_VOXEL (what free motion would give)."""
+        return self.actions[..., :3] * (ACTION_SCALE / TARGET_VOXEL)
 
 
 def data_fingerprint(paths: Sequence[Path]) -> str:
@@ -97,11 +116,13 @@ def load_scenes(paths: Sequence[Path], *, progress: bool = False) -> SceneTable:
             "actions",
             "kinds",
             "magnitudes",
-            "ratio",
+            "delta",
             "rotation",
             "voxels",
             "mean",
             "contact",
+            "distance",
+            "gap",
             "sources",
         )
     }
@@ -123,10 +144,6 @@ def load_scenes(paths: Sequence[Path], *, progress: bool = False) -> SceneTable:
                         f"{path}: scenes have different action counts {sorted(counts)}; use datasets of one action set"
                     )
                 kinds = np.array([0 if a.kind == "fixed" else 1 for a in scene.actions])
-                # dp_r = observed / desired, desired = the commanded magnitude (the centre distance for
-                # adaptive actions); see POSITION RATIO in the module docstring.
-                desired = np.array([a.magnitude for a in scene.actions])[:, None]
-                observed = np.array([e.delta_position for e in effects])
                 rows["anchors"].append(scene.anchor)
                 rows["referrants"].append(scene.referrant)
                 rows["actions"].append(
@@ -134,11 +151,13 @@ def load_scenes(paths: Sequence[Path], *, progress: bool = False) -> SceneTable:
                 )
                 rows["kinds"].append(kinds)
                 rows["magnitudes"].append(np.array([a.magnitude for a in scene.actions]))
-                rows["ratio"].append(observed / desired)
+                rows["delta"].append(np.array([e.delta_position for e in effects]))
                 rows["rotation"].append(np.array([e.delta_rotation for e in effects]))
                 rows["voxels"].append(np.array([e.voxel_displacement for e in effects], dtype=np.float64))
-                rows["mean"].append(np.array([e.contact_mean for e in effects]))
+                rows["mean"].append(np.array([e.contact_mean for e in effects]) / TARGET_VOXEL)
                 rows["contact"].append(np.array([e.contact for e in effects]))
+                rows["distance"].append(scene.centre_distance)
+                rows["gap"].append(_surface_gap(scene.anchor, scene.referrant))
                 rows["sources"].append((str(path), index))
                 if bar is not None:
                     bar.update()
@@ -151,18 +170,28 @@ def load_scenes(paths: Sequence[Path], *, progress: bool = False) -> SceneTable:
         raise ValueError("the datasets hold no scenes")
     f32 = np.float32
     return SceneTable(
-        rows["anchors"],
-        rows["referrants"],
-        np.array(rows["actions"], f32),
-        np.array(rows["kinds"]),
-        np.array(rows["magnitudes"], f32),
-        np.array(rows["ratio"], f32),
-        np.array(rows["rotation"], f32),
-        np.array(rows["voxels"], f32),
-        np.array(rows["mean"], f32),
-        np.array(rows["contact"]),
-        rows["sources"],
+        anchors=rows["anchors"],
+        referrants=rows["referrants"],
+        actions=np.array(rows["actions"], f32),
+        kinds=np.array(rows["kinds"]),
+        magnitudes=np.array(rows["magnitudes"], f32),
+        delta_position=np.array(rows["delta"], f32),
+        rotation=np.array(rows["rotation"], f32),
+        voxel_displacement=np.array(rows["voxels"], f32),
+        contact_mean=np.array(rows["mean"], f32),
+        contact=np.array(rows["contact"]),
+        centre_distance=np.array(rows["distance"], f32),
+        surface_gap=np.array(rows["gap"], f32),
+        sources=rows["sources"],
     )
+
+
+def _surface_gap(anchor: SceneObject, referrant: SceneObject) -> float:
+    """The exact gap between upright primitives [m], NaN for others (tilted ones from --scenes-from)."""
+    try:
+        return separation(anchor, referrant)
+    except ValueError:
+        return float("nan")
 
 
 def split_rows(count: int, *, validation_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -194,6 +223,7 @@ def make_batch(
     channels_last: bool = False,
     samples: int = 1,
     fill_threshold: float = 0.5,
+    position_ratio: str = "commanded",
 ) -> Batch:
     """Pair grids (voxelized on ``device``, float32 coordinates on GPUs) and targets of the scenes ``rows``."""
     pairs = [(table.anchors[r], table.referrants[r]) for r in rows]
@@ -206,7 +236,7 @@ def make_batch(
         return torch.as_tensor(array[rows], device=device)
 
     targets = EffectTargets(
-        position_ratio=tensor(table.position_ratio),
+        position_ratio=tensor(table.position_ratio(position_ratio)),
         rotation=tensor(table.rotation),
         voxel_displacement=tensor(table.voxel_displacement),
         contact_mean=tensor(table.contact_mean),

@@ -73,43 +73,104 @@ LOSS_PRESETS: dict[str, LossConfig] = {
 }
 
 
-def comparable_actions(kinds: torch.Tensor, magnitudes: torch.Tensor, *, tolerance: float) -> torch.Tensor:
-    """(B, B, A) bool: whether action i of scenes m and n may be compared.
+def comparable_actions(
+    kinds: torch.Tensor,
+    magnitudes: torch.Tensor,
+    *,
+    tolerance: float,
+    other_kinds: torch.Tensor | None = None,
+    other_magnitudes: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """(B, B', A) bool: whether action i of scene m (of ``kinds``) and of scene n (of ``other_kinds``,
+    default the same scenes) may be compared.
 
     Args:
         kinds: (B, A) 0 for fixed, 1 for adaptive actions.
         magnitudes: (B, A) commanded magnitudes [m].
+        other_kinds, other_magnitudes: (B', A), the scenes compared against.
     """
-    same_kind = kinds[:, None, :] == kinds[None, :, :]
-    close = (magnitudes[:, None, :] - magnitudes[None, :, :]).abs() < tolerance
+    other_kinds = kinds if other_kinds is None else other_kinds
+    other_magnitudes = magnitudes if other_magnitudes is None else other_magnitudes
+    same_kind = kinds[:, None, :] == other_kinds[None, :, :]
+    close = (magnitudes[:, None, :] - other_magnitudes[None, :, :]).abs() < tolerance
     return same_kind & ((kinds[:, None, :] == 1) | close)
 
 
 def similarity_masks(
-    values: torch.Tensor, comparable: torch.Tensor, *, similar: float, different: float
+    values: torch.Tensor,
+    kinds: torch.Tensor,
+    magnitudes: torch.Tensor,
+    *,
+    similar: float,
+    different: float,
+    tolerance: float,
+    others: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+    self_pairs: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(B, B) bool similar and different masks from per-action effect vectors ``values`` (B, A, 3)."""
-    distance = torch.linalg.vector_norm(values[:, None] - values[None, :], dim=-1)  # (B, B, A)
-    any_compared = comparable.any(dim=-1)
-    all_close = torch.where(comparable, distance < similar, torch.ones_like(comparable)).all(dim=-1) & any_compared
-    some_far = (comparable & (distance > different)).any(dim=-1)
-    eye = torch.eye(len(values), dtype=torch.bool, device=values.device)
-    return all_close & ~eye, some_far & ~eye
+    """(B, B') bool similar and different masks of scenes by their per-action effects.
+
+    Two scenes are similar when every comparable action's effects differ by less than ``similar`` and
+    different when some comparable action's differ by more than ``different``: both follow from the
+    largest difference over the comparable actions, which is built one action at a time so that memory
+    stays O(B B') (the evaluation compares thousands of scenes with thousands).
+
+    Args:
+        values: (B, A, 3) effect vectors; kinds, magnitudes: (B, A), see :func:`comparable_actions`.
+        others: (values, kinds, magnitudes) of the B' scenes compared against (default: the same B).
+        self_pairs: (B, B') the pairs of a scene with itself, which are neither (default: the diagonal).
+    """
+    other_values, other_kinds, other_magnitudes = (values, kinds, magnitudes) if others is None else others
+    # Squared distances against squared thresholds (no square roots); -1 where no action is comparable.
+    largest = torch.full((len(values), len(other_values)), -1.0, dtype=values.dtype, device=values.device)
+    columns = (kinds, magnitudes, other_kinds, other_magnitudes)
+    group: torch.Tensor | None = None  # the largest distance over the actions of the current group
+    count = values.shape[1]
+    for action in range(count):
+        squared = torch.zeros_like(largest)
+        for axis in range(3):  # the direct formula, written out, so that rounding cannot move a threshold
+            difference = values[:, action, axis, None] - other_values[None, :, action, axis]
+            squared.addcmul_(difference, difference)
+        group = squared if group is None else torch.maximum(group, squared, out=group)
+        # Actions whose kinds and magnitudes equal the next one's have the same comparable pairs (in
+        # sampled scenes: all fixed actions, and all adaptive ones), so the mask is applied per group.
+        if action + 1 < count and all(torch.equal(c[:, action], c[:, action + 1]) for c in columns):
+            continue
+        comparable = comparable_actions(
+            *(c[:, action : action + 1] for c in columns[:2]),
+            tolerance=tolerance,
+            other_kinds=other_kinds[:, action : action + 1],
+            other_magnitudes=other_magnitudes[:, action : action + 1],
+        )[..., 0]
+        torch.maximum(largest, group.masked_fill_(~comparable, -1.0), out=largest)
+        group = None
+    if self_pairs is None:
+        self_pairs = torch.eye(len(values), len(other_values), dtype=torch.bool, device=values.device)
+    return (largest >= 0) & (largest < similar**2) & ~self_pairs, (largest > different**2) & ~self_pairs
 
 
 def batch_all_triplet_loss(
     embeddings: torch.Tensor, similar: torch.Tensor, different: torch.Tensor, *, margin: float, average: str = "positive"
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """Batch-all triplet loss on squared L2 distances; returns (loss, {"triplets", "active_fraction"})."""
+    """Batch-all triplet loss on squared L2 distances.
+
+    Returns (loss, info) with info "triplets" (valid ones), "active_fraction" (share with a positive
+    loss), and the loss averaged both ways, "mean_active" and "mean_all", whichever ``average`` uses.
+    """
     distances = torch.cdist(embeddings.float(), embeddings.float()).pow(2)
     valid = similar[:, :, None] & different[:, None, :]  # (a, p, n)
     losses = torch.relu(distances[:, :, None] - distances[:, None, :] + margin) * valid
     count = int(valid.sum())
     active = int((losses > 1e-16).sum())
     if count == 0:
-        return embeddings.sum() * 0.0, {"triplets": 0, "active_fraction": 0.0}
-    denominator = max(active, 1) if average == "positive" else count
-    return losses.sum() / denominator, {"triplets": count, "active_fraction": active / count}
+        return embeddings.sum() * 0.0, {"triplets": 0, "active_fraction": 0.0, "mean_active": 0.0, "mean_all": 0.0}
+    total = losses.sum()
+    info = {
+        "triplets": count,
+        "active_fraction": active / count,
+        "mean_active": float(total.detach()) / max(active, 1),
+        "mean_all": float(total.detach()) / count,
+    }
+    return total / (max(active, 1) if average == "positive" else count), info
 
 
 @dataclass(frozen=True)
@@ -117,10 +178,10 @@ class EffectTargets:
     """Per scene and action (B, A, ...): what the losses compare.
 
     Attributes:
-        position_ratio: dp_r (observed voxels / desired), (B, A, 3).
+        position_ratio: dp_r (observed / desired change, see relembed.data), (B, A, 3).
         rotation: rotation vectors [rad], (B, A, 3).
-        voxel_displacement: (B, A, 3) float voxels.
-        contact_mean: (B, A, 3) [m]; contact: (B, A) bool.
+        voxel_displacement: (B, A, 3) float voxels (1 cm).
+        contact_mean: (B, A, 3) voxels (1 cm) from the anchor's centre; contact: (B, A) bool.
         kinds: (B, A) 0 fixed / 1 adaptive; magnitudes (B, A) [m].
     """
 
@@ -133,24 +194,33 @@ class EffectTargets:
     magnitudes: torch.Tensor
 
 
-def relation_losses(
+def loss_terms(
     embeddings: torch.Tensor, predictions: torch.Tensor | None, targets: EffectTargets, config: LossConfig
-) -> tuple[torch.Tensor, dict[str, float]]:
-    """The weighted total and each term (for logging). ``predictions`` (B, A, 9) may be None when no
-    prediction loss is on."""
+) -> tuple[dict[str, torch.Tensor], dict[str, float]]:
+    """Each switched-on term, unweighted, and statistics for logging (active triplet fractions, the
+    triplet losses averaged over all valid and over the active triplets). ``predictions`` (B, A, 9) may
+    be None when no prediction loss is on."""
     terms: dict[str, torch.Tensor] = {}
     stats: dict[str, float] = {}
-    comparable = comparable_actions(targets.kinds, targets.magnitudes, tolerance=config.magnitude_tolerance)
     for name, values, similar_below, different_above in (
         ("position", targets.position_ratio, config.position_similar, config.position_different),
         ("orientation", targets.rotation, config.orientation_similar, config.orientation_different),
     ):
         if getattr(config, f"{name}_triplet") > 0:
-            similar, different = similarity_masks(values, comparable, similar=similar_below, different=different_above)
+            similar, different = similarity_masks(
+                values,
+                targets.kinds,
+                targets.magnitudes,
+                similar=similar_below,
+                different=different_above,
+                tolerance=config.magnitude_tolerance,
+            )
             terms[f"{name}_triplet"], info = batch_all_triplet_loss(
                 embeddings, similar, different, margin=config.margin, average=config.average
             )
             stats[f"{name}_active"] = info["active_fraction"]
+            stats[f"{name}_triplet_mean_all"] = info["mean_all"]
+            stats[f"{name}_triplet_mean_active"] = info["mean_active"]
     if predictions is not None:
         predictions = predictions.float()
         if config.position_prediction > 0:
@@ -161,7 +231,20 @@ def relation_losses(
             mask = targets.contact
             error = (predictions[..., 6:9] - targets.contact_mean).pow(2).sum(-1)
             terms["contact_prediction"] = (error * mask).sum() / mask.sum().clamp(min=1)
-    total = sum((getattr(config, name) * value for name, value in terms.items()), embeddings.sum() * 0.0)
     stats.update({name: float(value.detach()) for name, value in terms.items()})
+    return terms, stats
+
+
+def weighted_total(terms: dict[str, torch.Tensor], config: LossConfig, like: torch.Tensor) -> torch.Tensor:
+    """The loss: each term times its weight in ``config`` (zero, on ``like``'s graph, when there is none)."""
+    return sum((getattr(config, name) * value for name, value in terms.items()), like.sum() * 0.0)
+
+
+def relation_losses(
+    embeddings: torch.Tensor, predictions: torch.Tensor | None, targets: EffectTargets, config: LossConfig
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """The weighted total of :func:`loss_terms` and its statistics (each term, and "total")."""
+    terms, stats = loss_terms(embeddings, predictions, targets, config)
+    total = weighted_total(terms, config, embeddings)
     stats["total"] = float(total.detach())
     return total, stats

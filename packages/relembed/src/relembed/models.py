@@ -20,6 +20,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from relsim.physics import VOXEL_GRID
+
 #: Blocks per stage of each ResNet depth.
 RESNET_LAYERS: dict[str, tuple[int, int, int, int]] = {
     "resnet10": (1, 1, 1, 1),
@@ -29,8 +31,12 @@ RESNET_LAYERS: dict[str, tuple[int, int, int, int]] = {
 #: The encoder names :func:`build_encoder` knows.
 ENCODERS: tuple[str, ...] = (*RESNET_LAYERS, "small")
 EMBEDDING_SIZE = 256
-#: Action input of the effect head: displacement (direction x magnitude, in 10 cm) (3) and one-hot fixed / adaptive (2).
+#: Action input of the effect head: displacement (direction x magnitude, in ACTION_SCALE) (3) and one-hot fixed / adaptive (2).
 ACTION_SIZE = 5
+#: Unit of the action displacement fed to the effect head [m]: 10 cm, so that inputs are of order one.
+ACTION_SCALE = 0.1
+#: Voxel [m] of the position-like targets (voxel displacement, contact mean): relsim's 1 cm pair grid.
+TARGET_VOXEL = VOXEL_GRID.voxel_size
 #: Effect head output: voxel displacement (3), orientation change (3), contact mean (3).
 EFFECT_SIZE = 9
 
@@ -111,10 +117,18 @@ class RelationEncoder(nn.Module):
 
 
 class EffectHead(nn.Module):
-    """[embedding (256), action (5)] -> 128 -> 64 -> 9 effects (voxel displacement, orientation change, contact mean)."""
+    """[embedding (256), action (5)] -> 128 -> 64 -> 9 effects: voxel displacement (voxels), orientation
+    change (rad), contact mean (voxels, relative to the anchor's centre).
 
-    def __init__(self) -> None:
+    With ``residual`` (the default) the network predicts the voxel displacement as a correction of the
+    commanded displacement (the action's own vector in voxels), so that an untrained head already says
+    "the referrant moves as commanded" and training spends its capacity on what the anchor changes. The
+    paper predicts the displacement directly (``residual=False``).
+    """
+
+    def __init__(self, *, residual: bool = True) -> None:
         super().__init__()
+        self.residual = residual
         self.net = nn.Sequential(
             nn.Linear(EMBEDDING_SIZE + ACTION_SIZE, 128),
             nn.ReLU(inplace=True),
@@ -126,7 +140,11 @@ class EffectHead(nn.Module):
     def forward(self, embedding: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """embedding (N, 256) and actions (N, A, 5) -> (N, A, 9)."""
         expanded = embedding[:, None, :].expand(-1, actions.shape[1], -1)
-        return self.net(torch.cat([expanded, actions], dim=-1))
+        out = self.net(torch.cat([expanded, actions], dim=-1))
+        if not self.residual:
+            return out
+        commanded = actions[..., :3].to(out.dtype) * (ACTION_SCALE / TARGET_VOXEL)
+        return torch.cat([out[..., :3] + commanded, out[..., 3:]], dim=-1)
 
 
 def build_encoder(name: str, *, grid: int, pool: Sequence[int] = (1, 1, 1)) -> RelationEncoder:

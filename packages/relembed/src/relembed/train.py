@@ -20,8 +20,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from relembed.data import SceneTable, data_fingerprint, load_scenes, make_batch, split_rows
-from relembed.losses import LOSS_PRESETS, LossConfig, comparable_actions, relation_losses, similarity_masks
+from relembed.data import POSITION_RATIOS, SceneTable, data_fingerprint, load_scenes, make_batch, split_rows
+from relembed.evaluation import EvaluationTable, effect_rmse, evaluation_table, triplet_counts
+from relembed.losses import LOSS_PRESETS, LossConfig, loss_terms, weighted_total
 from relembed.models import EffectHead, RelationEncoder, build_encoder, embed
 from relvox import Grid
 from relvox.checks import positive, positive_int
@@ -36,8 +37,13 @@ class TrainConfig:
         grid: voxels per axis of the pair grid; ``extent`` is its half width [m] (paper: 100, 0.5 -> 1 cm).
         voxel_samples, voxel_fill: supersampling of the voxelizer (coarse grids need it, or a 4 cm object can
             fall between voxel centres): a voxel is full when ``voxel_fill`` of its ``voxel_samples^3`` sub-points are.
-        pool: adaptive average pooling cells of the ResNet trunk (features = 512 * prod(pool)).
+        pool: adaptive average pooling cells of the ResNet trunk (features = 512 * prod(pool)); the paper's
+            1536 features are ``(3, 1, 1)`` at 100^3 (its ``paper`` preset).
         losses: name of a loss preset (``relembed.losses.LOSS_PRESETS``).
+        position_ratio: "commanded" (default) or "literal", the reading of the paper's position ratio
+            (see :mod:`relembed.data`).
+        residual: the effect head predicts the voxel displacement as a correction of the commanded one
+            (see :class:`relembed.models.EffectHead`).
         bf16, channels_last: CUDA only.
     """
 
@@ -53,12 +59,19 @@ class TrainConfig:
     losses: str = "paper"
     validation_fraction: float = 0.1
     seed: int = 0
+    position_ratio: str = "commanded"
+    residual: bool = True
     bf16: bool = True
     channels_last: bool = True
 
     def __post_init__(self) -> None:
         if self.losses not in LOSS_PRESETS:
             raise ValueError(f"unknown loss preset {self.losses!r}; known: {', '.join(LOSS_PRESETS)}")
+        if self.position_ratio not in POSITION_RATIOS:
+            raise ValueError(f"position_ratio must be one of {', '.join(POSITION_RATIOS)}, got {self.position_ratio!r}")
+        object.__setattr__(self, "pool", tuple(int(v) for v in self.pool))
+        if len(self.pool) != 3 or min(self.pool) < 1:
+            raise ValueError(f"pool must be three integers >= 1, got {self.pool!r}")
         for name in ("grid", "batch_size", "epochs", "voxel_samples"):
             positive_int(name, getattr(self, name))
         if self.batch_size < 2:
@@ -77,7 +90,7 @@ class TrainConfig:
 
 #: Named starting points: the paper's setting, and one that trains in minutes on a laptop CPU.
 PRESETS: dict[str, TrainConfig] = {
-    "paper": TrainConfig(),
+    "paper": TrainConfig(pool=(3, 1, 1)),
     "cpu-small": TrainConfig(
         model="small",
         grid=48,
@@ -112,7 +125,7 @@ def _seed_everything(seed: int) -> None:
 def new_run(config: TrainConfig, *, fingerprint: str) -> Run:
     _seed_everything(config.seed)
     encoder = build_encoder(config.model, grid=config.grid, pool=config.pool)
-    head = EffectHead()
+    head = EffectHead(residual=config.residual)
     optimizer = torch.optim.Adam([*encoder.parameters(), *head.parameters()], lr=config.lr)
     return Run(encoder, head, optimizer, config, fingerprint=fingerprint)
 
@@ -146,7 +159,7 @@ def load_checkpoint(path: Path, *, device: str = "cpu") -> Run:
         raise ValueError(f"{path} is not a readable checkpoint: {error}") from None
     if not isinstance(state, dict) or state.get("format") != "relembed-checkpoint-1":
         raise ValueError(f"{path} is not a relembed checkpoint")
-    config = TrainConfig(**{k: tuple(v) if k == "pool" else v for k, v in state["config"].items()})
+    config = TrainConfig(**state["config"])
     run = new_run(config, fingerprint=state["fingerprint"])
     run.encoder.load_state_dict(state["encoder"])
     run.head.load_state_dict(state["head"])
@@ -219,12 +232,28 @@ def train(
     return run
 
 
-def train_step(run: Run, batch: Any, *, device: str) -> dict[str, float]:
-    """One optimiser step on a batch (forward in bf16 on CUDA when configured, losses in float32)."""
+def train_step(run: Run, batch: Any, *, device: str, gradient_norms: bool = False) -> dict[str, float]:
+    """One optimiser step on a batch (forward in bf16 on CUDA when configured, losses in float32).
+
+    With ``gradient_norms`` the statistics also hold ``grad_<term>``: the L2 norm, over all parameters,
+    of the gradient of each weighted loss term alone (one extra backward pass per term), which shows
+    whether the terms pull on a comparable scale.
+    """
+    config = run.config.loss_config
     with _autocast(run.config, device):
         embeddings = run.encoder(batch.grids)
         predictions = run.head(embeddings, batch.actions)
-    loss, stats = relation_losses(embeddings.float(), predictions.float(), batch.targets, run.config.loss_config)
+    terms, stats = loss_terms(embeddings.float(), predictions.float(), batch.targets, config)
+    loss = weighted_total(terms, config, embeddings)
+    stats["total"] = float(loss.detach())
+    parameters = [p for p in (*run.encoder.parameters(), *run.head.parameters()) if p.requires_grad]
+    if gradient_norms:
+        for name, term in terms.items():
+            if term.requires_grad:
+                grads = torch.autograd.grad(getattr(config, name) * term, parameters, retain_graph=True, allow_unused=True)
+                stats[f"grad_{name}"] = float(
+                    torch.sqrt(sum((g.float().pow(2).sum() for g in grads if g is not None), torch.zeros(())))
+                )
     run.optimizer.zero_grad(set_to_none=True)
     loss.backward()
     run.optimizer.step()
@@ -245,6 +274,7 @@ def _train_epoch(run: Run, table: SceneTable, rows: np.ndarray, grid: Grid, devi
         from tqdm import tqdm
 
         bar = tqdm(batches, desc=f"epoch {run.epoch + 1}/{config.epochs}", unit="batch", leave=False)
+    sums: dict[str, float] = {}
     for batch_rows in bar if bar is not None else batches:
         started = time.perf_counter()
         batch = make_batch(
@@ -255,11 +285,13 @@ def _train_epoch(run: Run, table: SceneTable, rows: np.ndarray, grid: Grid, devi
             channels_last=device != "cpu" and config.channels_last,
             samples=config.voxel_samples,
             fill_threshold=config.voxel_fill,
+            position_ratio=config.position_ratio,
         )
         if device != "cpu":
             torch.cuda.synchronize()
         ready = time.perf_counter()
-        stats = train_step(run, batch, device=device)
+        # The gradient norm of each term, on the first batch of every epoch (they cost a backward pass each).
+        stats = train_step(run, batch, device=device, gradient_norms=batch_rows is batches[0])
         if device != "cpu":
             torch.cuda.synchronize()
         wait += ready - started
@@ -267,60 +299,98 @@ def _train_epoch(run: Run, table: SceneTable, rows: np.ndarray, grid: Grid, devi
         run.step += 1
         for key, value in stats.items():
             totals[key] = totals.get(key, 0.0) + value
+            sums[key] = sums.get(key, 0) + 1
         if bar is not None:
             bar.set_postfix(
                 {k: f"{v:.3g}" for k, v in stats.items() if k in ("total", "position_triplet", "position_prediction")}
             )
-    metrics = {k: v / max(len(batches), 1) for k, v in totals.items()}
+    metrics = {k: v / sums[k] for k, v in totals.items()}
     metrics["data_wait_fraction"] = wait / max(wait + compute, 1e-9)
     metrics["samples_per_second"] = len(rows) / max(wait + compute, 1e-9)
     return metrics
 
 
-def embed_table(run: Run, table: SceneTable, rows: np.ndarray, *, device: str, batch_size: int = 64) -> torch.Tensor:
-    """(len(rows), 256) float32 embeddings of a run's encoder, voxelized as in training."""
+def embed_table(
+    run: Run,
+    table: SceneTable,
+    rows: np.ndarray,
+    *,
+    device: str,
+    batch_size: int = 64,
+    encoders: Sequence[RelationEncoder] | None = None,
+) -> torch.Tensor | list[torch.Tensor]:
+    """(len(rows), 256) float32 embeddings of a run's encoder, voxelized as in training; with ``encoders``,
+    one such tensor per encoder, from one voxelization of each batch."""
     config = run.config
-    parts = []
+    chosen_encoders = [run.encoder] if encoders is None else list(encoders)
+    parts: list[list[torch.Tensor]] = [[] for _ in chosen_encoders]
     for start in range(0, len(rows), batch_size):
         chosen = rows[start : start + batch_size]
         batch = make_batch(
             table, chosen, config.voxel_grid, device=device, samples=config.voxel_samples, fill_threshold=config.voxel_fill
         )
-        parts.append(embed(run.encoder, batch.grids, batch_size=batch_size, device=device))
-    return torch.cat(parts)
+        for part, encoder in zip(parts, chosen_encoders, strict=True):
+            part.append(embed(encoder, batch.grids, batch_size=batch_size, device=device))
+    embeddings = [torch.cat(part) for part in parts]
+    return embeddings[0] if encoders is None else embeddings
+
+
+@torch.no_grad()
+def head_predictions(head: EffectHead, embeddings: torch.Tensor, actions: np.ndarray, *, batch_size: int = 256) -> np.ndarray:
+    """(N, A, 9) effect predictions of ``head`` for (N, 256) embeddings and (N, A, 5) actions, in eval mode."""
+    was_training = head.training
+    head.eval()
+    try:
+        device = embeddings.device
+        parts = [
+            head(embeddings[i : i + batch_size], torch.as_tensor(actions[i : i + batch_size], device=device)).float().cpu()
+            for i in range(0, len(embeddings), batch_size)
+        ]
+    finally:
+        head.train(was_training)
+    return torch.cat(parts).numpy()
 
 
 @torch.no_grad()
 def evaluate(run: Run, table: SceneTable, rows: np.ndarray, *, device: str, batch_size: int = 64) -> dict[str, float]:
     """Held-out effect-prediction errors and triplet accuracy: the share of valid (a, p, n) triplets, on
-    the position and on the orientation criteria, with d(a, p) < d(a, n) (chance: 0.5)."""
+    the position and on the orientation criteria, with d(a, p) < d(a, n) (chance: 0.5). Memory grows
+    as O(N) per anchor (see :func:`relembed.evaluation.triplet_accuracy`), so the paper's 10,000-scene
+    validation split fits."""
     run.encoder.eval()
     run.head.eval()
-    embeddings = embed_table(run, table, rows, device=device, batch_size=batch_size)
-    actions = torch.as_tensor(table.actions[rows], device=device)
-    predictions = torch.cat(
-        [run.head(embeddings[i : i + batch_size], actions[i : i + batch_size]) for i in range(0, len(rows), batch_size)]
-    )
-    loss_config = run.config.loss_config
-
-    def t(array: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(array[rows], device=device)
-
-    comparable = comparable_actions(t(table.kinds), t(table.magnitudes), tolerance=loss_config.magnitude_tolerance)
-    distances = torch.cdist(embeddings, embeddings).pow(2)
+    held = table.subset(rows)
+    embeddings = embed_table(run, held, np.arange(len(held)), device=device, batch_size=batch_size)
+    predictions = head_predictions(run.head, embeddings, held.actions)
+    counts = triplet_counts(held, run.config.loss_config, {"trained": embeddings}, position_ratio=run.config.position_ratio)
     result: dict[str, float] = {}
-    for name, values, similar, different in (
-        ("position", t(table.position_ratio), loss_config.position_similar, loss_config.position_different),
-        ("orientation", t(table.rotation), loss_config.orientation_similar, loss_config.orientation_different),
-    ):
-        same, other = similarity_masks(values, comparable, similar=similar, different=different)
-        valid = same[:, :, None] & other[:, None, :]
-        correct = (distances[:, :, None] < distances[:, None, :]) & valid
-        result[f"{name}_triplet_accuracy"] = float(correct.sum() / valid.sum()) if valid.any() else float("nan")
-        result[f"{name}_triplets"] = float(valid.sum())
-    contact = t(table.contact)
-    result["voxel_displacement_rmse"] = float((predictions[..., :3] - t(table.voxel_displacement)).pow(2).sum(-1).mean().sqrt())
-    result["orientation_mae"] = float((predictions[..., 3:6] - t(table.rotation)).abs().sum(-1).mean())
-    mean_error = (predictions[..., 6:9] - t(table.contact_mean)).pow(2).sum(-1)
-    result["contact_mean_rmse_m"] = float(((mean_error * contact).sum() / contact.sum().clamp(min=1)).sqrt())
+    for criterion, by_feature in counts.items():
+        correct, valid = by_feature["trained"]["all"]
+        result[f"{criterion}_triplet_accuracy"] = correct / valid if valid else float("nan")
+        result[f"{criterion}_triplets"] = float(valid)
+    errors = effect_rmse(predictions, held)
+    result["voxel_displacement_rmse"] = errors["voxel_displacement"]
+    result["orientation_rmse"] = errors["orientation"]
+    result["contact_mean_rmse"] = errors["contact_mean"]
     return result
+
+
+def evaluation_report(run: Run, table: SceneTable, *, device: str, batch_size: int = 64) -> EvaluationTable:
+    """The held-out comparison of :mod:`relembed.evaluation` for a run: its trained encoder and head, the
+    same architecture at its initialisation (same seed), the trivial features and the oracle."""
+    untrained = new_run(run.config, fingerprint=run.fingerprint)
+    untrained.encoder.to(device)
+    untrained.head.to(device)
+    candidates = {"trained": run, "untrained": untrained}
+    vectors = embed_table(
+        run, table, np.arange(len(table)), device=device, batch_size=batch_size, encoders=[c.encoder for c in candidates.values()]
+    )
+    embeddings = dict(zip(candidates, vectors, strict=True))
+    predictions = {name: head_predictions(c.head, embeddings[name], table.actions) for name, c in candidates.items()}
+    return evaluation_table(
+        table,
+        {name: e.cpu() for name, e in embeddings.items()},
+        predictions,
+        run.config.loss_config,
+        position_ratio=run.config.position_ratio,
+    )

@@ -1,0 +1,95 @@
+"""Does the relation encoder learn relations? Records pair data, trains an encoder, prints the held-out table.
+
+    python benchmarks/relembed_learning.py --train-scenes 8000 --held-scenes 2000 --epochs 12
+    python benchmarks/relembed_learning.py --train-data train.mcap --held-data held.mcap --preset paper --device cuda:0
+
+The held-out scenes come from another relsim seed than the training scenes (no scene in both). The table
+(`relembed eval`'s) compares the trained encoder with the same architecture untrained (same seed), the
+centre distance, the surface gap clipped at 0.2 m and the oracle (the effects themselves); the last
+column is the trained encoder's margin over the best trivial column. Wall times of every stage are
+printed, and the table is written as JSON with --json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from relembed.data import load_scenes
+from relembed.train import PRESETS, evaluation_report, train
+from relsim import RecordConfig
+from relsim.record import record
+
+
+def _record(path: Path, scenes: int, seed: int, device: str) -> float:
+    if path.exists():
+        return 0.0
+    start = time.perf_counter()
+    worlds = 8192 if device != "cpu" else max(1, min(1024, -(-scenes // (os.cpu_count() or 1))))
+    record(path, RecordConfig(scenes=scenes, seed=seed, worlds=worlds), device=device)
+    return time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--folder", type=Path, default=Path("runs/learning"), help="datasets and the run go here")
+    parser.add_argument("--train-data", type=Path, help="an existing training dataset (default: record one)")
+    parser.add_argument("--held-data", type=Path, help="an existing held-out dataset (default: record one)")
+    parser.add_argument("--train-scenes", type=int, default=8000)
+    parser.add_argument("--held-scenes", type=int, default=2000)
+    parser.add_argument("--preset", default="cpu-small", choices=sorted(PRESETS))
+    parser.add_argument("--epochs", type=int)
+    parser.add_argument("--batch-size", type=int)
+    parser.add_argument("--lr", type=float)
+    parser.add_argument("--grid", type=int)
+    parser.add_argument("--losses")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--json", type=Path, help="write the table here as JSON")
+    args = parser.parse_args()
+
+    args.folder.mkdir(parents=True, exist_ok=True)
+    seconds: dict[str, float] = {}
+    train_data = args.train_data or args.folder / f"train-{args.train_scenes}.mcap"
+    held_data = args.held_data or args.folder / f"held-{args.held_scenes}.mcap"
+    seconds["record train"] = _record(train_data, args.train_scenes, 0, args.device) if args.train_data is None else 0.0
+    seconds["record held-out"] = _record(held_data, args.held_scenes, 1, args.device) if args.held_data is None else 0.0
+    overrides = {k: getattr(args, k) for k in ("epochs", "batch_size", "lr", "grid", "losses") if getattr(args, k) is not None}
+    config = dataclasses.replace(PRESETS[args.preset], seed=args.seed, validation_fraction=0.05, **overrides)
+    name = f"{args.preset}-e{config.epochs}-b{config.batch_size}-lr{config.lr:g}-g{config.grid}-{config.losses}-s{args.seed}"
+    out = args.folder / name
+    start = time.perf_counter()
+    run = train([train_data], out, config, device=args.device, resume=(out / "checkpoint.pt").exists())
+    seconds["train"] = time.perf_counter() - start
+    start = time.perf_counter()
+    table = load_scenes([held_data])
+    report = evaluation_report(run, table, device=args.device)
+    seconds["evaluate"] = time.perf_counter() - start
+    device = torch.cuda.get_device_name(0) if args.device != "cpu" else f"{platform.machine()} CPU, {os.cpu_count()} cores"
+    print(f"\nrelembed learning benchmark on {device}, torch {torch.__version__}, python {sys.version.split()[0]}")
+    shape = f"{config.model} at {config.grid}^3, batch {config.batch_size}"
+    print(f"train: {train_data} ({run.epoch} epochs, {run.step} steps, {shape})")
+    print(f"held-out: {held_data} ({len(table):,} scenes, another seed)")
+    print(report.render())
+    print("wall time: " + ", ".join(f"{stage} {value:.0f} s" for stage, value in seconds.items()))
+    history = run.history
+    if history:
+        keys = [k for k in history[0] if k.endswith("_prediction") or k.endswith("_triplet") or k.startswith("grad_")]
+        print(
+            "loss terms (first epoch -> last epoch): "
+            + ", ".join(f"{k} {history[0][k]:.3g} -> {history[-1][k]:.3g}" for k in keys)
+        )
+    if args.json is not None:
+        args.json.write_text(json.dumps({"table": report.to_dict(), "seconds": seconds, "history": history}, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
