@@ -1,0 +1,7 @@
+"""``python -m relviz``."""
+
+import sys
+
+from relviz.cli import main
+
+sys.exit(main())

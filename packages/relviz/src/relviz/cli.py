@@ -1,0 +1,281 @@
+"""``relviz`` command line: ``replay`` any file of the workspace, ``embeddings``, ``raw`` MCAP conversion, ``screenshot``."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from relviz.detect import Detected, detect, refuse_not_yet
+from relviz.recording import Output, Recording, recording_id
+from relviz.selection import parse_selection
+from relviz.voxels import VoxelConfig
+from relvox.argtypes import bounded
+
+DEFAULT_PAIR_SCENES = "0:50"
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be WIDTHxHEIGHT, e.g. 1600x1000, got {text!r}") from None
+    if width < 64 or height < 64:
+        raise argparse.ArgumentTypeError(f"must be at least 64x64, got {text}")
+    return width, height
+
+
+def _time_point(text: str) -> tuple[str, int]:
+    name, _, value = text.partition("=")
+    try:
+        return name, int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be TIMELINE=INTEGER, e.g. action=40, got {text!r}") from None
+
+
+def _add_output(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("output (choose one)")
+    choice = group.add_mutually_exclusive_group(required=True)
+    choice.add_argument("--save", type=Path, metavar="OUT.rrd", help="write an .rrd file (no display needed)")
+    choice.add_argument(
+        "--serve-web", action="store_true", help="serve the web viewer (HTTP --web-port, data on gRPC --grpc-port) until Ctrl-C"
+    )
+    choice.add_argument("--spawn", action="store_true", help="open the native viewer on this machine (needs a display)")
+    group.add_argument("--web-port", type=bounded(int, minimum=1, maximum=65535), default=9090, help="HTTP port of --serve-web")
+    group.add_argument(
+        "--grpc-port",
+        type=bounded(int, minimum=1, maximum=65535),
+        default=9876,
+        help="data port of --serve-web, and the viewer's port for --spawn (a viewer already there is reused)",
+    )
+
+
+def _add_scenes(parser: argparse.ArgumentParser, default: str) -> None:
+    parser.add_argument(
+        "--scenes",
+        default=None,
+        metavar="SPEC",
+        help=f"scene indices: 7, 0:50, 0:1000:10, 3,8,20:25 (default {default})",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="relviz", description="Rerun views of relsim datasets, relembed runs and embeddings.")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    replay = commands.add_parser(
+        "replay",
+        help="show a file: relsim pairs .mcap, relembed checkpoint.pt / run folder / log.jsonl, embeddings .npz",
+    )
+    replay.add_argument("file", type=Path)
+    replay.add_argument("--predictions", type=Path, metavar="RESULTS.json", help="relprecond eval results to overlay")
+    _add_scenes(replay, f"{DEFAULT_PAIR_SCENES} for datasets, all for embeddings")
+    replay.add_argument("--voxels", choices=("boxes", "points", "off"), default="boxes", help="pair voxels (default boxes)")
+    replay.add_argument("--grid", type=bounded(int, minimum=2), default=100, help="pair grid voxels per axis (default 100)")
+    replay.add_argument(
+        "--extent",
+        type=bounded(float, minimum=0, exclusive_minimum=True),
+        default=0.5,
+        help="pair grid half width [m] (default 0.5)",
+    )
+    replay.add_argument("--voxel-samples", type=bounded(int, minimum=1), default=1, help="voxelizer sub-points per axis")
+    replay.add_argument(
+        "--voxel-fill",
+        type=bounded(float, minimum=0, maximum=1, exclusive_minimum=True),
+        default=0.5,
+        help="voxel fill threshold",
+    )
+    replay.add_argument("--no-trajectories", action="store_true", help="leave recorded trajectories out")
+    replay.add_argument("--allow-damaged", action="store_true", help="show the intact scenes of a damaged or unfinished dataset")
+    replay.add_argument("--data", type=Path, nargs="+", help="datasets of an embeddings .npz (default: the shards it names)")
+    replay.add_argument("--no-progress", action="store_true")
+    _add_output(replay)
+
+    embeddings = commands.add_parser("embeddings", help="3-D PCA of relation embeddings, coloured by effects")
+    source = embeddings.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", type=Path, help="a relembed checkpoint: embed --data with its encoder")
+    source.add_argument("--embeddings", type=Path, metavar="EMB.npz", help="`relembed embed` output")
+    embeddings.add_argument("--data", type=Path, nargs="+", help="relsim datasets (required with --checkpoint)")
+    _add_scenes(embeddings, "all")
+    embeddings.add_argument("--device", default="cpu", help="cpu or cuda:N (with --checkpoint)")
+    embeddings.add_argument("--no-progress", action="store_true")
+    _add_output(embeddings)
+
+    raw = commands.add_parser("raw", help="a relsim .mcap as Rerun's own MCAP importer reads it (rerun mcap convert, checked)")
+    raw.add_argument("file", type=Path)
+    raw.add_argument("--save", type=Path, required=True, metavar="OUT.rrd")
+    raw.add_argument("--timeout", type=bounded(float, minimum=1), default=120.0, help="seconds before the converter is stopped")
+
+    shot = commands.add_parser("screenshot", help="PNG of a saved .rrd in the headless viewer (needs Vulkan, no display)")
+    shot.add_argument("file", type=Path, metavar="FILE.rrd")
+    shot.add_argument("out", type=Path, metavar="OUT.png")
+    shot.add_argument("--size", type=_size, default=(1600, 1000), help="window size in points (default 1600x1000)")
+    shot.add_argument("--at", type=_time_point, metavar="TIMELINE=VALUE", help="time cursor, e.g. action=40 (default: the end)")
+    shot.add_argument("--timeout", type=bounded(float, minimum=1), default=120.0)
+    return parser
+
+
+def _output(args: argparse.Namespace) -> Output:
+    return Output(save=args.save, serve_web=args.serve_web, spawn=args.spawn, web_port=args.web_port, grpc_port=args.grpc_port)
+
+
+def _report(output: Output, what: str) -> None:
+    if output.save is not None:
+        print(f"relviz: wrote {output.save}: {what}", flush=True)
+    else:
+        print(f"relviz: logged {what}", flush=True)
+
+
+def _check_predictions(args: argparse.Namespace) -> None:
+    if args.predictions is None:
+        return
+    refuse_not_yet(Detected(detect(args.predictions).kind, args.predictions))
+    raise ValueError(f"--predictions {args.predictions} is not a relprecond evaluation result")
+
+
+def run_pairs(args: argparse.Namespace, detected: Detected) -> int:
+    from relviz.pairs import APPLICATION, PairViewConfig, choose_scenes, log_pairs, open_dataset, pairs_blueprint
+
+    selection = parse_selection(args.scenes or DEFAULT_PAIR_SCENES)
+    voxels = VoxelConfig(grid=args.grid, extent=args.extent, samples=args.voxel_samples, fill=args.voxel_fill, style=args.voxels)
+    config = PairViewConfig(voxels=voxels, trajectories=not args.no_trajectories)
+    output = _output(args)
+    with open_dataset(detected.path, allow_damaged=args.allow_damaged) as reader:
+        chosen = choose_scenes(reader, selection)
+        options = {
+            "scenes": chosen,
+            "voxels": dataclasses.asdict(voxels),
+            "trajectories": config.trajectories,
+            "allow_damaged": args.allow_damaged,
+        }
+        rid = recording_id("pairs", [detected.path], options)
+        with Recording(
+            APPLICATION, rid, output, pairs_blueprint(), name=f"{detected.path.name} scenes {selection.text}"
+        ) as stream:
+            summary = log_pairs(stream, reader, selection, config, skip_damaged=args.allow_damaged, progress=not args.no_progress)
+    what = f"{len(summary.scenes)} scenes, {summary.actions} actions, {summary.samples} trajectory samples"
+    for skipped in summary.skipped:
+        print(f"relviz: warning: left out {skipped}", flush=True)
+    if summary.skipped:
+        what += f"; left out {len(summary.skipped)} damaged scenes"
+    _report(output, what)
+    return 0
+
+
+def run_training(args: argparse.Namespace, detected: Detected) -> int:
+    from relviz.training import APPLICATION, load_checkpoint_run, load_log, log_training, metric_groups, training_blueprint
+
+    run = load_checkpoint_run(detected.path) if detected.kind == "checkpoint" else load_log(detected.path)
+    groups = metric_groups(run)
+    output = _output(args)
+    rid = recording_id("training", [detected.path], {})
+    with Recording(APPLICATION, rid, output, training_blueprint(groups), name=str(detected.path)) as stream:
+        log_training(stream, run)
+    _report(output, f"{len(run.history)} epochs, {sum(len(v) for v in groups.values())} metrics")
+    return 0
+
+
+def _show_embeddings(table: object, output: Output, selection_text: str, progress: bool) -> int:
+    from relviz.embeddings import APPLICATION, embeddings_blueprint, log_embeddings, project
+
+    coords, explained = project(table.embeddings)
+    rid = recording_id("embeddings", table.files, {"scenes": table.sources})
+    with Recording(APPLICATION, rid, output, embeddings_blueprint(), name=f"embeddings: {table.origin}") as stream:
+        log_embeddings(stream, table, coords, explained, progress=progress)
+    _report(output, f"{len(coords)} embeddings (--scenes {selection_text}), PCA explained variance {explained.sum():.3f}")
+    return 0
+
+
+def run_embeddings_file(args: argparse.Namespace, detected: Detected) -> int:
+    from relviz.embeddings import from_npz
+
+    selection = parse_selection(args.scenes or "0:")
+    table = from_npz(detected.path, args.data, selection)
+    return _show_embeddings(table, _output(args), selection.text, not args.no_progress)
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    detected = detect(args.file)
+    refuse_not_yet(detected)
+    _check_predictions(args)
+    if detected.kind == "pairs":
+        return run_pairs(args, detected)
+    if detected.kind in ("checkpoint", "training-log"):
+        return run_training(args, detected)
+    return run_embeddings_file(args, detected)
+
+
+def run_embeddings(args: argparse.Namespace) -> int:
+    selection = parse_selection(args.scenes or "0:")
+    if args.checkpoint is not None:
+        from relviz.embeddings import from_checkpoint
+
+        if not args.data:
+            raise ValueError("--checkpoint needs --data: the relsim datasets to embed")
+        for path in (args.checkpoint, *args.data):
+            if not Path(path).is_file():
+                raise ValueError(f"{path} does not exist")
+        table = from_checkpoint(args.checkpoint, args.data, selection, device=_device(args.device))
+    else:
+        from relviz.embeddings import from_npz
+
+        if not args.embeddings.is_file():
+            raise ValueError(f"{args.embeddings} does not exist")
+        table = from_npz(args.embeddings, args.data, selection)
+    return _show_embeddings(table, _output(args), selection.text, not args.no_progress)
+
+
+def _device(text: str) -> str:
+    if text == "cpu":
+        return text
+    import torch
+
+    if not text.startswith("cuda:") or not text[5:].isdigit():
+        raise ValueError(f"--device must be cpu or cuda:N, got {text!r}")
+    if not torch.cuda.is_available():
+        raise ValueError(f"--device {text}: CUDA is not available here")
+    return text
+
+
+def run_raw(args: argparse.Namespace) -> int:
+    from relviz.raw import convert_mcap
+
+    detected = detect(args.file)
+    if detected.kind != "pairs":
+        refuse_not_yet(detected)
+        raise ValueError(f"{args.file}: `relviz raw` converts relsim .mcap datasets; this is a {detected.kind} file")
+    if args.save.suffix != ".rrd":
+        raise ValueError(f"--save {args.save}: the file name must end in .rrd")
+    result = convert_mcap(detected.path, args.save, timeout=args.timeout)
+    print(f"relviz: wrote {result.path}: {result.scenes} scenes as Rerun's MCAP importer reads them", flush=True)
+    return 0
+
+
+def run_screenshot(args: argparse.Namespace) -> int:
+    from relviz.screenshot import screenshot
+
+    shot = screenshot(args.file, args.out, size=args.size, at=args.at, timeout=args.timeout)
+    where = f" at {shot.timeline}={shot.time}" if shot.timeline is not None else ""
+    print(f"relviz: wrote {shot.path}{where}: {len(shot.views)} views", flush=True)
+    for report in shot.reports:
+        print(f"relviz: warning: {report}", flush=True)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    handlers = {"replay": run_replay, "embeddings": run_embeddings, "raw": run_raw, "screenshot": run_screenshot}
+    try:
+        return handlers[args.command](args)
+    except ValueError as error:
+        print(f"relviz: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("relviz: interrupted (an --save file is not written)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

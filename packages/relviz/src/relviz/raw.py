@@ -1,0 +1,91 @@
+"""The raw route: a relsim MCAP file as Rerun itself reads it (``rerun mcap convert``), checked.
+
+Rerun's MCAP importer reflects the protobuf schema embedded in the file: ``/relsim/scenes`` gets one
+``relsim.v1.PairScene:message`` row per scene (the whole message as nested fields) on the
+``message_log_time`` timeline (scene i at i s after the epoch), ``/__mcap_metadata`` the ``relsim``
+metadata record, ``/__mcap_properties`` the file statistics, and the channel and schema records. It draws
+no geometry: the poses are fields of a custom message, not Foxglove scene messages.
+
+``rerun mcap convert`` (0.41) exits 0 even when it loaded nothing and never returns on a file damaged
+mid-chunk, so the file is first checked with relsim's reader and ``check_dataset`` (every record and
+CRC; damaged files are refused), the converter runs under a timeout in its own process group, and its
+output must hold exactly the file's scenes.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+
+from relsim.dataset import check_dataset
+from relviz.pairs import open_dataset
+from relviz.readback import read_recording
+from relviz.recording import recording_id, viewer_executable
+
+APPLICATION = "relviz-raw"
+SCENE_COMPONENT = "relsim.v1.PairScene:message"
+
+
+@dataclass(frozen=True)
+class ConvertResult:
+    """A finished conversion: the output file and the scenes it holds."""
+
+    path: Path
+    scenes: int
+
+
+def run_bounded(command: list[str], *, timeout: float) -> subprocess.CompletedProcess:
+    """Run ``command`` in its own process group; on timeout kill the whole group and raise ValueError."""
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        stdout, stderr = process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)
+        process.communicate()
+        raise ValueError(f"`{' '.join(command[:3])}` did not finish within {timeout:g} s and was stopped") from None
+    return subprocess.CompletedProcess(command, process.returncode, stdout, stderr)
+
+
+def convert_mcap(path: Path, out: Path, *, timeout: float = 120.0) -> ConvertResult:
+    """Convert a relsim dataset to ``out`` (.rrd) with Rerun's own importer, and check the result."""
+    path, out = Path(path), Path(out)
+    with open_dataset(path, allow_damaged=False) as reader:
+        expected = len(reader)
+    report = check_dataset(path)  # every record, CRCs included: the converter must never see a damaged chunk
+    if not report.ok:
+        raise ValueError(f"{path} is damaged: {'; '.join(report.problems[:2])} (`relsim check {path}` lists it all)")
+    if expected == 0:
+        raise ValueError(f"{path} holds no scenes: nothing to convert")
+    temporary = out.with_name(out.name + ".tmp")
+    temporary.unlink(missing_ok=True)
+    rid = recording_id("raw", [path], {})
+    command = [
+        viewer_executable(),
+        "mcap",
+        "convert",
+        str(path),
+        "-o",
+        str(temporary),
+        "--application-id",
+        APPLICATION,
+        "--recording-id",
+        rid,
+    ]
+    try:
+        result = run_bounded(command, timeout=timeout)
+        if result.returncode != 0:
+            tail = (result.stderr or result.stdout).strip().splitlines()[-3:]
+            raise ValueError(f"rerun mcap convert failed (exit {result.returncode}): {' | '.join(tail)}")
+        if not temporary.is_file() or temporary.stat().st_size == 0:
+            raise ValueError("rerun mcap convert exited 0 but wrote nothing")
+        contents = read_recording(temporary)
+        scenes = len(contents.rows("/relsim/scenes", SCENE_COMPONENT))
+        if scenes != expected:
+            raise ValueError(f"rerun mcap convert exited 0 but loaded {scenes} of the {expected} scenes of {path}")
+        os.replace(temporary, out)
+    finally:
+        temporary.unlink(missing_ok=True)
+    return ConvertResult(out, scenes)

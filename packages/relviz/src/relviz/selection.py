@@ -1,0 +1,56 @@
+"""Scene selections such as ``0:50``, ``7``, ``0:100:10`` or ``3,8,20:25`` (``--scenes``).
+
+Each part is a scene index or a Python-style slice ``start:stop[:step]`` over scene indices (the index
+relsim gives a scene, which is also its time in the file), so ``0:50`` means scenes 0..49 whichever of
+them the file holds. Negative numbers are not accepted: they would depend on the file's length.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class SceneSelection:
+    """A union of index ranges; ``text`` is what the user wrote."""
+
+    text: str
+    ranges: tuple[range, ...]
+
+    def pick(self, indices: Sequence[int]) -> list[int]:
+        """The selected ones of ``indices`` (sorted, each once)."""
+        return sorted(i for i in set(indices) if any(i in r for r in self.ranges))
+
+
+def _number(text: str, spec: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise ValueError(f"--scenes {spec!r}: {text!r} is not a scene index") from None
+    if value < 0:
+        raise ValueError(f"--scenes {spec!r}: scene indices are >= 0, got {value}")
+    return value
+
+
+def parse_selection(spec: str) -> SceneSelection:
+    """Parse a ``--scenes`` value; raises ValueError with the reason."""
+    ranges = []
+    for part in spec.split(","):
+        part = part.strip()
+        if not part:
+            raise ValueError(f"--scenes {spec!r}: empty part")
+        fields = part.split(":")
+        if len(fields) == 1:
+            index = _number(fields[0], spec)
+            ranges.append(range(index, index + 1))
+            continue
+        if len(fields) > 3:
+            raise ValueError(f"--scenes {spec!r}: {part!r} has more than start:stop:step")
+        start = _number(fields[0], spec) if fields[0] else 0
+        stop = _number(fields[1], spec) if fields[1] else 2**63
+        step = _number(fields[2], spec) if len(fields) == 3 and fields[2] else 1
+        if step == 0:
+            raise ValueError(f"--scenes {spec!r}: the step must be >= 1")
+        ranges.append(range(start, stop, step))
+    return SceneSelection(spec, tuple(ranges))
