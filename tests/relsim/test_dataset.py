@@ -1,6 +1,6 @@
 """The MCAP dataset: round trip, random access, truncation recovery, damage reports, foreign files."""
 
-import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -127,10 +127,12 @@ def test_a_damaged_chunk_is_reported(tmp_path, synthetic_records):
     report = check_dataset(path)
     assert not report.ok and any("is damaged" in p for p in report.problems)
     assert 20 <= report.scenes < 40  # only the damaged chunk's scenes are lost
-    with DatasetReader(path) as reader:
-        with pytest.warns(DatasetRecoveredWarning, match="skipping its scenes"):
-            intact = list(reader)
-        assert len(intact) == report.scenes
+    # Every chunk is checked when the file is opened: the loss is known (and warned about) before any read.
+    with pytest.warns(DatasetRecoveredWarning, match="is damaged"):
+        reader = DatasetReader(path)
+    with reader:
+        intact = list(reader)
+        assert len(intact) == len(reader) == report.scenes
         for record in intact:
             assert_same(record, *synthetic_records[record.scene.index])
         lost = sorted(set(range(40)) - {r.scene.index for r in intact})
@@ -141,12 +143,10 @@ def test_a_damaged_chunk_is_reported(tmp_path, synthetic_records):
 def test_other_schema_versions_and_foreign_files_are_refused(tmp_path, synthetic_records):
     config = RecordConfig(scenes=2, worlds=2)
     future = tmp_path / "future.mcap"
-    writer = DatasetWriter(future, metadata=record_metadata(config, scenes_from=None, device="cpu"))
-    writer._writer.add_metadata("relsim", {"schema_version": "2", "config": json.dumps(config.to_dict())})
-    writer.close()
-    # The first relsim record wins: rewrite it as version 2.
-    data = future.read_bytes().replace(b"schema_version\x01\x00\x00\x001", b"schema_version\x01\x00\x00\x002", 1)
-    future.write_bytes(data)
+    # Written by a later version (a metadata record edited by hand would fail its digest instead).
+    DatasetWriter(
+        future, metadata=record_metadata(config, scenes_from=None, device="cpu"), format=replace(PAIR_FORMAT, schema_version=2)
+    ).close()
     with pytest.raises(DatasetFormatError, match="schema version 2; this version reads 1"):
         DatasetReader(future)
     foreign = tmp_path / "foreign.mcap"

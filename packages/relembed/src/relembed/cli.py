@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import json
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -112,22 +113,29 @@ def run_train(args: argparse.Namespace) -> int:
 def run_embed_or_eval(args: argparse.Namespace) -> int:
     from relembed.data import data_fingerprint, load_scenes
     from relembed.train import embed_table, evaluation_report, load_checkpoint
+    from relsim.batches import check_writable, replace_when_complete
 
     device = _device(args.device)
+    # The outputs are checked before anything is computed, and written beside and renamed when complete.
+    if args.command == "embed":
+        check_writable(args.out, flag="--out")
+    elif args.json is not None:
+        check_writable(args.json, flag="--json")
     run = load_checkpoint(args.checkpoint, device=device)
     table = load_scenes(args.data)
     rows = np.arange(len(table))
     if args.command == "embed":
         embeddings = embed_table(run, table, rows, device=device).cpu().numpy()
-        np.savez_compressed(
-            args.out,
-            embeddings=embeddings,
-            shards=np.array([s for s, _ in table.sources]),
-            indices=np.array([i for _, i in table.sources]),
-        )
+        with replace_when_complete(args.out) as stream:
+            np.savez_compressed(
+                stream,
+                embeddings=embeddings,
+                shards=np.array([s for s, _ in table.sources]),
+                indices=np.array([i for _, i in table.sources]),
+            )
         print(f"wrote {args.out}: {embeddings.shape[0]} embeddings of size {embeddings.shape[1]}")
         return 0
-    if data_fingerprint(args.data) == run.fingerprint:
+    if run.fingerprint in (data_fingerprint(args.data), data_fingerprint(args.data, legacy=True)):
         print(
             "relembed: warning: this is the data the checkpoint was trained on; the numbers below are not held-out",
             file=sys.stderr,
@@ -136,18 +144,29 @@ def run_embed_or_eval(args: argparse.Namespace) -> int:
     print(f"held-out evaluation of {args.checkpoint} (epoch {run.epoch}, {run.config.model}, grid {run.config.grid})")
     print(report.render())
     if args.json is not None:
-        args.json.write_text(json.dumps(report.to_dict(), indent=2) + "\n")
+        with replace_when_complete(args.json) as stream:
+            stream.write((json.dumps(report.to_dict(), indent=2) + "\n").encode())
         print(f"wrote {args.json}")
     return 0
 
 
+def _show_warning(message: Warning | str, *_: object, **__: object) -> None:
+    print(f"relembed: warning: {message}", file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    from relsim.dataset import DatasetRecoveredWarning
+
     args = build_parser().parse_args(argv)
-    try:
-        return run_train(args) if args.command == "train" else run_embed_or_eval(args)
-    except ValueError as error:
-        print(f"relembed: error: {error}", file=sys.stderr)
-        return 2
+    with warnings.catch_warnings():
+        # Scenes lost to damage in a dataset are always said (once, in one line), never raised.
+        warnings.simplefilter("default", DatasetRecoveredWarning)
+        warnings.showwarning = _show_warning
+        try:
+            return run_train(args) if args.command == "train" else run_embed_or_eval(args)
+        except ValueError as error:
+            print(f"relembed: error: {error}", file=sys.stderr)
+            return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -93,14 +93,24 @@ class SceneTable:
         return self.actions[..., :3] * (ACTION_SCALE / TARGET_VOXEL)
 
 
-def data_fingerprint(paths: Sequence[Path]) -> str:
-    """A digest of the shards (name, size, scene count, record config) that a checkpoint remembers."""
+def data_fingerprint(paths: Sequence[Path], *, legacy: bool = False) -> str:
+    """A digest of the shards that a checkpoint remembers: SHA-256 of each shard's bytes, in order, so
+    that a renamed or moved copy is the same data and any changed byte is other data.
+
+    ``legacy``: the digest checkpoints stored before (shard names, sizes, scene counts and configs), so
+    that their runs still resume."""
     digest = hashlib.sha256()
     for path in paths:
-        with DatasetReader(path) as reader:
-            digest.update(
-                json.dumps([Path(path).name, Path(path).stat().st_size, len(reader), reader.config], sort_keys=True).encode()
-            )
+        if legacy:
+            with DatasetReader(path) as reader:
+                described = [Path(path).name, Path(path).stat().st_size, len(reader), reader.config]
+                digest.update(json.dumps(described, sort_keys=True).encode())
+            continue
+        try:
+            with open(path, "rb") as file:
+                digest.update(hashlib.file_digest(file, "sha256").digest())
+        except OSError as error:
+            raise ValueError(f"cannot read {path}: {error.strerror}") from None
     return digest.hexdigest()[:16]
 
 

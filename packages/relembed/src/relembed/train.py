@@ -1,16 +1,20 @@
 """Training, evaluation and embedding extraction of the relation encoder.
 
 A run lives in a folder: ``checkpoint.pt`` (encoder, effect head, optimiser, config, data fingerprint,
-epoch, step and the RNG state; written atomically after every epoch) and ``log.jsonl`` (one line per
-epoch). ``resume=True`` continues the same run exactly: the batch order of epoch e is drawn from
-(seed, e), so an interrupted run resumed at an epoch boundary repeats what the uninterrupted one did.
+epoch, step and the RNG state, as plain data and tensors sealed by a SHA-256 digest; written beside and
+renamed over the old one after every epoch) and ``log.jsonl`` (one line per epoch, rewritten the same
+way). A non-finite loss stops training before the step, keeping the last good checkpoint.
+``resume=True`` continues the same run exactly: the batch order of epoch e is drawn from (seed, e), so
+an interrupted run resumed at an epoch boundary repeats what the uninterrupted one did.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import io
 import json
-import os
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -23,9 +27,18 @@ import torch
 from relembed.data import POSITION_RATIOS, SceneTable, data_fingerprint, load_scenes, make_batch, split_rows
 from relembed.evaluation import EvaluationTable, effect_rmse, evaluation_table, triplet_counts
 from relembed.losses import LOSS_PRESETS, LossConfig, loss_terms, weighted_total
-from relembed.models import EffectHead, RelationEncoder, build_encoder, embed
+from relembed.models import ENCODERS, EffectHead, RelationEncoder, build_encoder, embed
+from relsim.batches import check_writable_folder, replace_when_complete
 from relvox import Grid
 from relvox.checks import positive, positive_int
+
+#: Layout of the state inside a checkpoint (what :func:`save_checkpoint` stores).
+CHECKPOINT_FORMAT = "relembed-checkpoint-1"
+#: A checkpoint file starts with this line and "sha256 <64 hex digits>\n", the digest of the rest: the
+#: state as written by ``torch.save`` (plain data and tensors only). Older checkpoints are bare torch.save files.
+CHECKPOINT_HEADER = b"relembed checkpoint 2\nsha256 "
+_HEADER_BYTES = len(CHECKPOINT_HEADER) + 64 + 1
+_STATE_KEYS = ("config", "encoder", "head", "optimizer", "epoch", "step", "fingerprint", "history", "torch_rng")
 
 
 @dataclass(frozen=True)
@@ -78,6 +91,14 @@ class TrainConfig:
             raise ValueError("batch_size must be >= 2: the triplet losses compare scenes within a batch")
         positive("lr", self.lr)
         positive("extent", self.extent)
+        if self.model not in ENCODERS:
+            raise ValueError(f"unknown model {self.model!r}; known: {', '.join(ENCODERS)}")
+        # The ResNets take any grid (padding, adaptive pooling); the small model's convolutions need room.
+        if self.model == "small" and not _grid_fits(self.model, self.grid):
+            smallest = next(g for g in range(self.grid + 1, 10 * self.grid + 64) if _grid_fits(self.model, g))
+            raise ValueError(
+                f"grid {self.grid} is too small for the {self.model} model: its convolutions need grid >= {smallest}"
+            )
 
     @property
     def voxel_grid(self) -> Grid:
@@ -86,6 +107,18 @@ class TrainConfig:
     @property
     def loss_config(self) -> LossConfig:
         return LOSS_PRESETS[self.losses]
+
+
+def _grid_fits(model: str, grid: int) -> bool:
+    """Whether ``model`` can take grid^3 inputs: the small model measures its output on a zero input when
+    built, which on PyTorch's meta device costs neither memory nor computation and fails if a kernel
+    is larger than its input."""
+    try:
+        with torch.device("meta"):
+            build_encoder(model, grid=grid)
+    except RuntimeError:
+        return False
+    return True
 
 
 #: Named starting points: the paper's setting, and one that trains in minutes on a laptop CPU.
@@ -131,9 +164,11 @@ def new_run(config: TrainConfig, *, fingerprint: str) -> Run:
 
 
 def save_checkpoint(run: Run, path: Path) -> None:
-    """Write the run atomically (a crash mid-write leaves the previous checkpoint)."""
+    """Write the run to ``path``: plain data and tensors only (so that loading runs no pickled code),
+    sealed by their SHA-256; written beside and renamed over ``path`` when complete, so a crash or a full
+    disk leaves the previous checkpoint."""
     state = {
-        "format": "relembed-checkpoint-1",
+        "format": CHECKPOINT_FORMAT,
         "config": dataclasses.asdict(run.config),
         "encoder": run.encoder.state_dict(),
         "head": run.head.state_dict(),
@@ -144,31 +179,128 @@ def save_checkpoint(run: Run, path: Path) -> None:
         "history": run.history,
         "torch_rng": torch.get_rng_state(),
     }
-    temporary = path.with_name(path.name + ".tmp")
-    torch.save(state, temporary)
-    os.replace(temporary, path)
+    with replace_when_complete(Path(path)) as stream:
+        stream.write(CHECKPOINT_HEADER + b"0" * 64 + b"\n")  # the digest goes here once the state is written
+        sealed = _HashingWriter(stream)
+        try:
+            torch.save(state, sealed)
+        except RuntimeError:
+            if sealed.error is not None:  # torch's zip writer hides a failed write (a full disk) behind its own error
+                raise sealed.error from None
+            raise
+        stream.seek(len(CHECKPOINT_HEADER))
+        stream.write(sealed.digest.hexdigest().encode())
+
+
+class _HashingWriter:
+    """A write-only stream that hashes what it passes on (torch.save only writes)."""
+
+    def __init__(self, stream: Any) -> None:
+        self._stream = stream
+        self.digest = hashlib.sha256()
+        self.error: OSError | None = None
+
+    def write(self, data: Any) -> int:
+        self.digest.update(data)
+        try:
+            return self._stream.write(data)
+        except OSError as error:
+            self.error = error
+            raise
+
+    def flush(self) -> None:
+        self._stream.flush()
+
+
+class _Window(io.RawIOBase):
+    """The bytes of a file from ``start`` on, as a file of their own (torch.load seeks in it)."""
+
+    def __init__(self, file: Any, start: int) -> None:
+        self._file, self._start = file, start
+        file.seek(start)
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        return self._file.seek(offset + (self._start if whence == io.SEEK_SET else 0), whence) - self._start
+
+    def tell(self) -> int:
+        return self._file.tell() - self._start
+
+    def readinto(self, buffer: Any) -> int:
+        data = self._file.read(len(buffer))
+        buffer[: len(data)] = data
+        return len(data)
+
+
+def _read_state(path: Path, device: str) -> dict[str, Any]:
+    """The state dict of a checkpoint, after checking its digest; only plain data and tensors are loaded
+    (``weights_only``), so a crafted file cannot run code."""
+    with open(path, "rb") as file:
+        head = file.read(_HEADER_BYTES)
+        if head.startswith(b"PK\x03\x04"):
+            start = 0  # a checkpoint of before the digest (a bare torch.save zip file): loaded unchecked
+        elif head.startswith(CHECKPOINT_HEADER) and len(head) == _HEADER_BYTES and head.endswith(b"\n"):
+            if hashlib.file_digest(file, "sha256").hexdigest().encode() != head[len(CHECKPOINT_HEADER) : -1]:
+                raise ValueError(
+                    f"{path} is damaged: its SHA-256 digest does not match its content (a changed bit, or a cut-off copy); "
+                    "use another checkpoint, or train again"
+                )
+            start = _HEADER_BYTES
+        else:
+            raise ValueError(f"{path} is not a relembed checkpoint")
+        try:
+            state = torch.load(_Window(file, start), map_location=device, weights_only=True)
+        except Exception as error:  # torch raises many kinds for damaged or foreign files
+            reason = str(error).strip().splitlines()[0] if str(error).strip() else ""
+            raise ValueError(f"{path} is not a readable relembed checkpoint ({type(error).__name__}: {reason:.200})") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not a relembed checkpoint")
+    missing = [key for key in _STATE_KEYS if key not in state]
+    if missing:
+        raise ValueError(f"{path} is not a complete relembed checkpoint: it lacks {', '.join(missing)}")
+    return state
+
+
+def _config_of(data: Any, path: Path) -> TrainConfig:
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: its config is not a mapping")
+    try:
+        return TrainConfig(**data)
+    except TypeError as error:
+        raise ValueError(f"{path}: its config does not fit this version of relembed ({error})") from None
+    except ValueError as error:
+        raise ValueError(f"{path}: its config is invalid: {error}") from None
 
 
 def load_checkpoint(path: Path, *, device: str = "cpu") -> Run:
-    """A run from ``save_checkpoint``; loads on any device (CUDA-trained checkpoints load on the CPU)."""
-    if not Path(path).is_file():
+    """A run from ``save_checkpoint``; loads on any device (CUDA-trained checkpoints load on the CPU).
+
+    Raises:
+        ValueError: a missing, damaged (digest), foreign, incomplete or unsafe (pickled code) file.
+    """
+    path = Path(path)
+    if not path.is_file():
         raise ValueError(f"checkpoint {path} does not exist")
+    state = _read_state(path, device)
+    config = _config_of(state["config"], path)
+    run = new_run(config, fingerprint=str(state["fingerprint"]))
     try:
-        state = torch.load(path, map_location=device, weights_only=False)
-    except Exception as error:
-        raise ValueError(f"{path} is not a readable checkpoint: {error}") from None
-    if not isinstance(state, dict) or state.get("format") != "relembed-checkpoint-1":
-        raise ValueError(f"{path} is not a relembed checkpoint")
-    config = TrainConfig(**state["config"])
-    run = new_run(config, fingerprint=state["fingerprint"])
-    run.encoder.load_state_dict(state["encoder"])
-    run.head.load_state_dict(state["head"])
-    run.encoder.to(device)
-    run.head.to(device)
-    run.optimizer = torch.optim.Adam([*run.encoder.parameters(), *run.head.parameters()], lr=config.lr)
-    run.optimizer.load_state_dict(state["optimizer"])
-    run.epoch, run.step, run.history = state["epoch"], state["step"], state["history"]
-    torch.set_rng_state(state["torch_rng"])
+        run.encoder.load_state_dict(state["encoder"])
+        run.head.load_state_dict(state["head"])
+        run.encoder.to(device)
+        run.head.to(device)
+        run.optimizer = torch.optim.Adam([*run.encoder.parameters(), *run.head.parameters()], lr=config.lr)
+        run.optimizer.load_state_dict(state["optimizer"])
+        run.epoch, run.step, run.history = int(state["epoch"]), int(state["step"]), list(state["history"])
+        torch.set_rng_state(state["torch_rng"].cpu())
+    except (RuntimeError, ValueError, TypeError, KeyError, AttributeError, IndexError) as error:
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise ValueError(f"{path}: its state does not fit the {config.model} model of its own config ({reason:.200})") from None
     return run
 
 
@@ -190,14 +322,16 @@ def train(
 ) -> Run:
     """Train on the shards ``data``; the run folder ``out`` holds the checkpoint and the log."""
     out = Path(out)
+    check_writable_folder(out, flag="--out")  # before any data is read
     checkpoint = out / "checkpoint.pt"
     fingerprint = data_fingerprint(data)
     if resume:
         run = load_checkpoint(checkpoint, device=device)
-        if run.fingerprint != fingerprint:
+        if run.fingerprint not in (fingerprint, data_fingerprint(data, legacy=True)):
             raise ValueError(
                 f"--resume: {checkpoint} was trained on other data (fingerprint {run.fingerprint}, now {fingerprint})"
             )
+        run.fingerprint = fingerprint
         if dataclasses.replace(run.config, epochs=config.epochs) != config:
             raise ValueError(
                 f"--resume: {checkpoint} was trained with another config; resume with the same options (only --epochs may grow)"
@@ -225,8 +359,8 @@ def train(
         metrics["epoch"] = run.epoch
         run.history.append(metrics)
         save_checkpoint(run, checkpoint)
-        with open(out / "log.jsonl", "a") as log:
-            log.write(json.dumps(metrics) + "\n")
+        with replace_when_complete(out / "log.jsonl") as log:  # the whole history: it matches the checkpoint
+            log.write("".join(json.dumps(line) + "\n" for line in run.history).encode())
         if on_epoch is not None:
             on_epoch(metrics)
     return run
@@ -246,6 +380,13 @@ def train_step(run: Run, batch: Any, *, device: str, gradient_norms: bool = Fals
     terms, stats = loss_terms(embeddings.float(), predictions.float(), batch.targets, config)
     loss = weighted_total(terms, config, embeddings)
     stats["total"] = float(loss.detach())
+    if not math.isfinite(stats["total"]):  # stop before the step spreads it into every weight
+        terms_shown = ", ".join(f"{k} {v:.4g}" for k, v in stats.items() if k in terms)
+        kept = f"the checkpoint of epoch {run.epoch} is kept" if run.epoch else "no checkpoint was written"
+        raise ValueError(
+            f"training stopped: the loss is {stats['total']} at epoch {run.epoch + 1}, step {run.step + 1} ({terms_shown}); "
+            f"{kept}. Lower --lr, or check the data"
+        )
     parameters = [p for p in (*run.encoder.parameters(), *run.head.parameters()) if p.requires_grad]
     if gradient_norms:
         for name, term in terms.items():

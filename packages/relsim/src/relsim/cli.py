@@ -5,18 +5,30 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from relsim.config import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig
+from relsim.config import MAX_SCENES, MAX_WORLDS, ActionConfig, PhysicsConfig, RecordConfig, SceneConfig
 from relvox.argtypes import bounded
 
-#: Scenes per batch when --worlds is not given: enough worlds to amortise launches on each device.
+#: Most scenes per batch when --worlds is not given: enough worlds to amortise launches on each device.
 DEFAULT_WORLDS = {"cpu": 1024, "cuda": 8192}
+#: Batches a default CPU recording is cut into at least (when it has that many scenes), so that up to
+#: this many worker processes share the work.
+CPU_BATCHES = 16
+
+
+def default_worlds(scenes: int, device: str) -> int:
+    """Scenes per batch when --worlds is not given. The worlds are part of the config (the batches fix
+    the file's chunks), so they depend only on the scene count and the device kind: never on this
+    machine's cores or --workers, so the same command writes the same bytes anywhere and resumes anywhere."""
+    if device != "cpu":
+        return DEFAULT_WORLDS["cuda"]
+    return max(1, min(DEFAULT_WORLDS["cpu"], math.ceil(scenes / CPU_BATCHES)))
 
 
 _positive_int = bounded(int, minimum=1)
@@ -33,16 +45,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     rec = commands.add_parser("record", help="simulate pair scenes and write them to an MCAP dataset")
     rec.add_argument("out", type=Path, help="the dataset to write (.mcap)")
-    rec.add_argument("--scenes", type=_positive_int, default=1000, help="number of scenes (default 1000)")
+    rec.add_argument(
+        "--scenes", type=bounded(int, minimum=1, maximum=MAX_SCENES), default=1000, help="number of scenes (default 1000)"
+    )
     rec.add_argument(
         "--seed", type=_non_negative_int, default=0, help="master seed; scene i depends only on (seed, i) (default 0)"
     )
     rec.add_argument("--device", default="cpu", help="cpu or cuda:N (default cpu)")
     rec.add_argument(
         "--worlds",
-        type=_positive_int,
-        help="scenes simulated together, one world each "
-        "(default: 8192 on cuda; on cpu 1024, or fewer so that each worker gets a batch)",
+        type=bounded(int, minimum=1, maximum=MAX_WORLDS),
+        help="scenes simulated together, one world each (default: 8192 on cuda; on cpu 1024, or fewer so that "
+        f"there are {CPU_BATCHES} batches; never dependent on this machine, so that the file is the same everywhere)",
     )
     rec.add_argument("--workers", type=_positive_int, help="CPU worker processes (default one per core)")
     rec.add_argument("--actions", type=int, choices=(18, 26), default=18, help="directions: 18 (paper) or 26 (+ 3-D diagonals)")
@@ -92,6 +106,13 @@ def _check_device(device: str) -> str:
     return f"cuda:{index}"
 
 
+def _physics(args: argparse.Namespace) -> PhysicsConfig:
+    try:
+        return PhysicsConfig(dt=args.dt, move_time=args.move_time, hold_time=args.hold_time)
+    except ValueError as error:
+        raise ValueError(f"{error} (flags --dt, --move-time, --hold-time)") from None
+
+
 def run_record(args: argparse.Namespace) -> int:
     from relsim.record import record, specs_digest
     from relsim.scenes import read_scene_specs
@@ -103,18 +124,14 @@ def run_record(args: argparse.Namespace) -> int:
         explicit = read_scene_specs(args.scenes_from, actions=actions)
         digest = specs_digest(args.scenes_from)
     scenes = len(explicit) if explicit is not None else args.scenes
-    worlds = args.worlds
-    if worlds is None:
-        worlds = DEFAULT_WORLDS["cpu" if device == "cpu" else "cuda"]
-        if device == "cpu":  # at least one batch per worker process
-            worlds = max(1, min(worlds, math.ceil(scenes / (args.workers or os.cpu_count() or 1))))
+    worlds = args.worlds if args.worlds is not None else default_worlds(scenes, device)
     config = RecordConfig(
         scenes=scenes,
         seed=args.seed,
         worlds=worlds,
         scene=SceneConfig(placement=args.placement, near_fraction=args.near_fraction),
         actions=actions,
-        physics=PhysicsConfig(dt=args.dt, move_time=args.move_time, hold_time=args.hold_time),
+        physics=_physics(args),
         trajectories=args.trajectories,
     )
     bar = None
@@ -163,18 +180,25 @@ def run_info(args: argparse.Namespace) -> int:
 
     kinds, effects = [], []
     with DatasetReader(args.file) as reader:
-        meta, config, recovered, count = reader.metadata, reader.config, reader.recovered, len(reader)
+        meta, config, recovered, count, damaged = reader.metadata, reader.config, reader.recovered, len(reader), reader.damaged
         for record in reader:  # one pass over the file
             kinds += [a.kind for a in record.scene.actions]
             effects += record.effects
     state = " [recovered: incomplete or damaged]" if recovered else ""
     print(f"file: {args.file} ({args.file.stat().st_size:,} bytes){state}")
+    for part in damaged:
+        print(f"  damaged: {part.describe()}")
     print(
-        f"schema: {meta.get('schema')} (version {meta['schema_version']}), "
+        f"schema: {meta.get('schema')} (version {meta.get('schema_version')}), "
         f"written by {meta.get('writer')} on {meta.get('device')}"
     )
     print(f"source revision: {meta.get('source_revision')}; packages: {meta.get('packages')}")
-    print(f"scenes: {count} of {config['scenes']}; actions: {len(effects)}")
+    lost = sum(len(part.scenes) for part in damaged)
+    print(
+        f"scenes: {count} of {config.get('scenes', '?')}"
+        + (f" ({lost} lost to damage)" if lost else "")
+        + f"; actions: {len(effects)}"
+    )
     print(f"config: {json.dumps(config, sort_keys=True)}")
     if effects:
         contact = np.array([e.contact for e in effects])
@@ -202,23 +226,35 @@ def run_check(args: argparse.Namespace) -> int:
     if report.ok:
         print(f"{args.file}: OK, {report.scenes} of {expected} scenes intact, {report.file_bytes:,} bytes")
         return 0
-    print(
-        f"{args.file}: DAMAGED or INCOMPLETE, {report.scenes} of {expected} scenes intact "
-        f"(first {report.intact_bytes:,} of {report.file_bytes:,} bytes)"
+    intact = (
+        f" (intact up to byte {report.intact_bytes:,} of {report.file_bytes:,})"
+        if report.intact_bytes < report.file_bytes
+        else ""
     )
+    print(f"{args.file}: DAMAGED or INCOMPLETE, {report.scenes} of {expected} scenes intact{intact}")
     for problem in report.problems:
         print(f"  - {problem}")
     return 1
 
 
+def _show_warning(message: Warning | str, *_: object, **__: object) -> None:
+    print(f"relsim: warning: {message}", file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    from relsim.dataset import DatasetRecoveredWarning
+
     args = build_parser().parse_args(argv)
     commands = {"record": run_record, "info": run_info, "check": run_check}
-    try:
-        return commands[args.command](args)
-    except ValueError as error:
-        print(f"relsim: error: {error}", file=sys.stderr)
-        return 2
+    with warnings.catch_warnings():
+        # A damaged file is always said (once, in one line), never raised.
+        warnings.simplefilter("default", DatasetRecoveredWarning)
+        warnings.showwarning = _show_warning
+        try:
+            return commands[args.command](args)
+        except ValueError as error:
+            print(f"relsim: error: {error}", file=sys.stderr)
+            return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

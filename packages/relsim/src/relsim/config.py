@@ -8,18 +8,41 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from relvox.checks import non_negative, positive, positive_int, probability
+from relvox.grid import RELATION_GRID_SHAPE, RELATION_VOXEL_SIZE
 from relvox.shapes import PRIMITIVE_KINDS
 
 Placement = Literal["uniform", "near", "mixed"]
 
+# What the pair grid and the simulation support; configs and scene specs beyond these bounds are refused.
+#: Smallest and largest object dimension (edge, diameter, height) [m]: one voxel of the 1 cm pair grid (a
+#: smaller object can vanish from it) and the grid's 1 m width (a larger one does not fit in it).
+MIN_DIMENSION = RELATION_VOXEL_SIZE
+MAX_DIMENSION = RELATION_GRID_SHAPE * RELATION_VOXEL_SIZE
+#: Farthest referrant centre from the anchor's centre along each axis [m]: the pair grid's half width.
+MAX_OFFSET = 0.5 * MAX_DIMENSION
+#: Largest action magnitude [m]: the pair grid's width, the range of the voxel displacement targets.
+MAX_MAGNITUDE = MAX_DIMENSION
+#: Farthest object position from the world origin along each axis [m]: the float32 simulation state
+#: resolves about 1 um there (at 1e6 m it resolves 6 cm).
+MAX_POSITION = 10.0
+#: Fewest steps of an action's motion (a coarser minimum-jerk path is no longer followed) and most steps
+#: of a whole action (a finer one runs for hours).
+MIN_MOVE_STEPS = 10
+MAX_STEPS = 100_000
+#: Most scenes of a recording (1e9 pair scenes are about 5 TB) and most worlds of one batch.
+MAX_SCENES = 10**9
+MAX_WORLDS = 65_536
 
-def _check_range(name: str, value: tuple[float, float], *, low: float = 0.0) -> tuple[float, float]:
-    if len(value) != 2 or not all(math.isfinite(v) for v in value) or value[0] < low or value[1] < value[0]:
-        raise ValueError(f"{name} must be (low, high) with {low} <= low <= high, got {value!r}")
+
+def _check_range(name: str, value: tuple[float, float], *, low: float, high: float) -> tuple[float, float]:
+    numeric = len(value) == 2 and all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in value)
+    if not numeric or not all(math.isfinite(v) for v in value) or not low <= value[0] <= value[1] <= high:
+        raise ValueError(f"{name} must be (low, high) with {low} <= low <= high <= {high} [m], got {value!r}")
     return (float(value[0]), float(value[1]))
 
 
@@ -51,13 +74,19 @@ class SceneConfig:
         if unknown or not self.kinds:
             raise ValueError(f"scene.kinds must be a non-empty subset of {list(PRIMITIVE_KINDS)}, got {list(self.kinds)}")
         object.__setattr__(self, "kinds", tuple(self.kinds))
-        object.__setattr__(self, "size_range", _check_range("scene.size_range", tuple(self.size_range), low=1e-3))
-        positive("scene.max_distance", self.max_distance)
+        object.__setattr__(
+            self, "size_range", _check_range("scene.size_range", tuple(self.size_range), low=MIN_DIMENSION, high=MAX_DIMENSION)
+        )
+        if not 0 < positive("scene.max_distance", self.max_distance) <= MAX_OFFSET:
+            raise ValueError(
+                f"scene.max_distance must be at most {MAX_OFFSET} m (the pair grid's half width), got {self.max_distance!r}"
+            )
         if not 0 <= self.yaw_range <= math.pi:
             raise ValueError(f"scene.yaw_range must be in [0, pi], got {self.yaw_range!r}")
         if self.placement not in ("uniform", "near", "mixed"):
             raise ValueError(f"scene.placement must be 'uniform', 'near' or 'mixed', got {self.placement!r}")
-        non_negative("scene.near_gap", self.near_gap)
+        if non_negative("scene.near_gap", self.near_gap) > MAX_OFFSET:
+            raise ValueError(f"scene.near_gap must be at most {MAX_OFFSET} m, got {self.near_gap!r}")
         probability("scene.near_fraction", self.near_fraction)
 
 
@@ -79,7 +108,9 @@ class ActionConfig:
         if self.directions not in (18, 26):
             raise ValueError(f"actions.directions must be 18 or 26, got {self.directions!r}")
         object.__setattr__(
-            self, "magnitude_range", _check_range("actions.magnitude_range", tuple(self.magnitude_range), low=1e-4)
+            self,
+            "magnitude_range",
+            _check_range("actions.magnitude_range", tuple(self.magnitude_range), low=1e-4, high=MAX_MAGNITUDE),
         )
 
     @property
@@ -147,6 +178,7 @@ class PhysicsConfig:
         if not isinstance(self.point_friction, bool):
             raise ValueError(f"physics.point_friction must be true or false, got {self.point_friction!r}")
         positive("physics.sample_period", self.sample_period)
+        self._check_steps()
         ratio = self.sample_period / self.dt
         # A relative tolerance: 0.1 / 0.004 is 25.000000000000004 in floating point.
         if self.sample_steps < 1 or abs(ratio - self.sample_steps) > 1e-6 * max(ratio, 1.0):
@@ -155,6 +187,20 @@ class PhysicsConfig:
             raise ValueError(
                 f"physics.sample_period: the episode ({self.steps} steps of {self.dt} s) must be a whole number of "
                 f"sample periods ({self.sample_steps} steps)"
+            )
+
+    def _check_steps(self) -> None:
+        """Refuse a ``dt`` too large for the motion (too few steps follow no path: at ``dt`` = 2 s an action
+        has no step at all) or so small that an action takes more than ``MAX_STEPS`` steps."""
+        if self.move_steps < MIN_MOVE_STEPS:
+            raise ValueError(
+                f"physics.dt ({self.dt} s) is too large: the {self.move_time} s motion of an action needs at least "
+                f"{MIN_MOVE_STEPS} steps (dt <= {self.move_time / MIN_MOVE_STEPS:g} s, or a longer physics.move_time)"
+            )
+        if self.steps > MAX_STEPS:
+            raise ValueError(
+                f"physics.dt ({self.dt} s) is too small for actions of {self.move_time + self.hold_time} s (move_time + "
+                f"hold_time): {self.steps:,} steps each, at most {MAX_STEPS:,}"
             )
 
     @property
@@ -213,6 +259,8 @@ class MultiBodyPhysics:
             the pair simulator's virtual robot (a sweep pushes several objects, whose friction the paper's
             100 N/m would turn into centimetres of lag), critically damped for ``tool_mass``.
         tool_angular_gains: (stiffness [N m/rad], damping [N m s/rad]) of its revolute drives.
+        tool_contact_rows: constraint rows of the tool (Steel's per-articulation limit): a sweep pushing six
+            objects needs about 40, more than Steel's default 32.
     """
 
     dt: float = 0.004
@@ -227,6 +275,7 @@ class MultiBodyPhysics:
     tool_mass: float = 1.0
     tool_linear_gains: tuple[float, float] = (2000.0, 90.0)
     tool_angular_gains: tuple[float, float] = (200.0, 10.0)
+    tool_contact_rows: int = 128
 
     def __post_init__(self) -> None:
         for name in ("dt", "sample_period", "density", "tool_mass"):
@@ -236,6 +285,7 @@ class MultiBodyPhysics:
         if self.table_height is not None and not math.isfinite(self.table_height):
             raise ValueError(f"multibody.table_height must be finite or None, got {self.table_height!r}")
         positive_int("multibody.solver_iterations", self.solver_iterations)
+        positive_int("multibody.tool_contact_rows", self.tool_contact_rows)
         for name in ("tool_linear_gains", "tool_angular_gains"):
             gains = tuple(getattr(self, name))
             if len(gains) != 2:
@@ -284,6 +334,9 @@ class RecordConfig:
     def __post_init__(self) -> None:
         positive_int("scenes", self.scenes)
         positive_int("worlds", self.worlds)
+        for name, most in (("scenes", MAX_SCENES), ("worlds", MAX_WORLDS)):
+            if getattr(self, name) > most:
+                raise ValueError(f"{name} must be at most {most:,}, got {getattr(self, name):,}")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
 

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from relvox import Cuboid, Cylinder, MeshShape, Pose, Shape, Sphere
+from relvox import Cuboid, Cylinder, Knife, MeshShape, Pose, Shape, Sphere
 from relvox.pose import quaternion_from_rotation
 from relvox.warp_support import init_warp
 
@@ -67,8 +67,12 @@ def shape_config(*, friction: float, contact_gap: float, density: float = 0.0) -
 
 def add_shape(builder: Any, body: int, shape: Shape, pose: Pose | None, cfg: Any) -> int:
     """Add ``shape`` to ``body`` (-1: static, in the current world) at ``pose`` in the body frame; returns
-    the shape index. Cuboids, cylinders and spheres are Newton primitives; a :class:`relvox.MeshShape`
-    becomes a triangle mesh."""
+    the (first) shape index. Cuboids, cylinders and spheres are Newton primitives; a knife is its two
+    boxes; a :class:`relvox.MeshShape` becomes a triangle mesh."""
+    if isinstance(shape, Knife):
+        frame = pose if pose is not None else Pose.identity()
+        indices = [add_shape(builder, body, box, frame.compose(Pose(centre, np.eye(3))), cfg) for centre, box in shape.boxes()]
+        return indices[0]
     xform = None if pose is None else transform(pose)
     if isinstance(shape, Cuboid):
         hx, hy, hz = (0.5 * s for s in shape.size)
@@ -81,7 +85,7 @@ def add_shape(builder: Any, body: int, shape: Shape, pose: Pose | None, cfg: Any
         _, newton = warp_and_newton()
         mesh = newton.Mesh(shape.vertices.astype(np.float32), shape.faces.astype(np.int32).ravel())
         return builder.add_shape_mesh(body, xform=xform, mesh=mesh, cfg=cfg)
-    raise ValueError(f"relsim simulates cuboids, cylinders, spheres and meshes, got {shape.kind!r}")
+    raise ValueError(f"relsim simulates cuboids, cylinders, spheres, knives and meshes, got {shape.kind!r}")
 
 
 def add_driven_body(
@@ -132,6 +136,8 @@ class Engine:
             patches (see :class:`relsim.config.PhysicsConfig`).
         before_step: launches the caller's kernels before every step (drive targets); it is captured in
             the graph, so it must only launch kernels on arrays that live as long as the engine.
+        articulation_rows: constraint rows per articulation (Steel's ``articulation_constraint_max``): a
+            driven body touching many objects at once needs more than the default 32.
         device: warp device; use_graph: capture a period as a warp graph (off for debugging).
     """
 
@@ -146,12 +152,16 @@ class Engine:
         device: str,
         use_graph: bool = True,
         before_step: Callable[[Engine], None] | None = None,
+        articulation_rows: int = 32,
     ) -> None:
         wp, newton = warp_and_newton()
         self.wp, self.model, self.device = wp, model, device
         self.dt, self.sample_steps, self.before_step = dt, sample_steps, before_step
         self.solver = newton.solvers.SolverSteel(
-            model, iterations=iterations, friction_anchor_beta=0.0 if point_friction else None
+            model,
+            iterations=iterations,
+            friction_anchor_beta=0.0 if point_friction else None,
+            articulation_constraint_max=articulation_rows,
         )
         self.pipeline = newton.CollisionPipeline(model, deterministic=True)
         self.contacts = self.pipeline.contacts()

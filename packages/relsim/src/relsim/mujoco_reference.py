@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from relsim.config import PhysicsConfig
+from relsim.config import MultiBodyPhysics, PhysicsConfig
+from relsim.multibody import MultiBodyScene
 from relsim.physics import minimum_jerk, rotation_vector
 from relsim.scenes import PairScene
 from relvox import Cuboid, Cylinder, Sphere
@@ -120,3 +121,44 @@ def simulate_reference(scene: PairScene, physics: PhysicsConfig) -> list[Referen
             ReferenceEffect(to_anchor @ (data.xpos[body] - start_position), to_anchor @ rotation_vector(change), contact)
         )
     return effects
+
+
+def multibody_xml(scene: MultiBodyScene, physics: MultiBodyPhysics) -> str:
+    """The MJCF model of a multi-body scene without a tool: free bodies of one part each, fixed shapes,
+    the table plane; masses from the physics' density."""
+    if scene.tool is not None:
+        raise ValueError("the MuJoCo reference of multi-body scenes simulates no tool")
+    friction = f'friction="{physics.friction} 0.005 0.0001"'
+    bodies = []
+    for number, body in enumerate(scene.bodies):
+        if len(body.parts) != 1:
+            raise ValueError("the MuJoCo reference simulates bodies of one part")
+        part = body.parts[0]
+        density = physics.density if body.density is None else body.density
+        position = " ".join(repr(float(v)) for v in part.pose.position)
+        bodies.append(
+            f'<body name="b{number}" pos="{position}" quat="{_quat_wxyz(part.pose.rotation)}"><freejoint/>'
+            f'<geom {_geom(part.shape)} density="{density}" {friction}/></body>'
+        )
+    fixed = "".join(
+        f'<geom {_geom(o.shape)} pos="{" ".join(repr(float(v)) for v in o.pose.position)}" '
+        f'quat="{_quat_wxyz(o.pose.rotation)}" {friction}/>'
+        for o in scene.fixed
+    )
+    table = (
+        "" if physics.table_height is None else f'<geom type="plane" size="0 0 1" pos="0 0 {physics.table_height}" {friction}/>'
+    )
+    return f"""<mujoco>
+  <option timestep="{physics.dt}" gravity="0 0 {-physics.gravity}" integrator="implicitfast" cone="elliptic" impratio="10"/>
+  <worldbody>{table}{fixed}{"".join(bodies)}</worldbody>
+</mujoco>"""
+
+
+def simulate_multibody_reference(scene: MultiBodyScene, physics: MultiBodyPhysics, *, duration: float) -> np.ndarray:
+    """(B, 3) final body positions [m] of a tool-less multi-body scene after ``duration`` seconds in MuJoCo."""
+    mujoco = _mujoco()
+    model = mujoco.MjModel.from_xml_string(multibody_xml(scene, physics))
+    data = mujoco.MjData(model)
+    for _ in range(round(duration / physics.dt)):
+        mujoco.mj_step(model, data)
+    return np.array([data.xpos[model.body(f"b{number}").id] for number in range(len(scene.bodies))])

@@ -276,6 +276,7 @@ class _MultiBodyWorld:
             device=device,
             use_graph=use_graph,
             before_step=self._drive if tools else None,
+            articulation_rows=physics.tool_contact_rows,
         )
         if tools:
             joint_f = np.zeros(model.joint_dof_count, dtype=np.float32)

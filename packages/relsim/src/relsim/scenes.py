@@ -18,12 +18,14 @@ from typing import Any
 import numpy as np
 
 from relsim.actions import Action, make_actions
-from relsim.config import ActionConfig, SceneConfig
-from relsim.placement import separation
-from relvox import Pose, SceneObject, sample_primitive
+from relsim.config import MAX_DIMENSION, MAX_MAGNITUDE, MAX_OFFSET, MAX_POSITION, MIN_DIMENSION, ActionConfig, SceneConfig
+from relsim.placement import is_upright, separation
+from relvox import Cuboid, Cylinder, Pose, SceneObject, Sphere, sample_primitive
 
 #: Smallest surface gap of a sampled placement [m]: the objects never start in contact.
 MIN_GAP = 0.002
+#: Overlap of the objects of a scene spec that is refused [m] (touching is fine; see :func:`overlapping`).
+OVERLAP_TOLERANCE = 0.001
 
 
 @dataclass(frozen=True)
@@ -128,60 +130,155 @@ def scene_from_spec(index: int, spec: dict[str, Any], *, actions: ActionConfig) 
     centre distance) or a ``fixed_magnitude`` [m] for the standard action set.
 
     Both poses are world poses; action directions are in the anchor frame, so the anchor's rotation turns
-    them (an anchor at the origin without rotation, as sampled scenes have, makes the two frames one)."""
-    try:
-        anchor = _object_from_spec(spec["anchor"], "anchor")
-        referrant = _object_from_spec(spec["referrant"], "referrant")
-    except KeyError as missing:
-        raise ValueError(f"scene spec {index} lacks the field {missing}") from None
+    them (an anchor at the origin without rotation, as sampled scenes have, makes the two frames one).
+
+    What the pair grid and the simulation cannot represent is refused with a ``ValueError`` naming the
+    field (see the bounds in :mod:`relsim.config`): dimensions outside ``MIN_DIMENSION..MAX_DIMENSION``,
+    positions beyond ``MAX_POSITION``, a referrant centre farther than ``MAX_OFFSET`` from the anchor's
+    along an axis, objects overlapping at the start, magnitudes that are not finite or above
+    ``MAX_MAGNITUDE``."""
+    if not isinstance(spec, dict):
+        raise ValueError(f"a scene spec must be a JSON object, got {type(spec).__name__} {spec!r:.60}")
+    for name in ("anchor", "referrant"):
+        if name not in spec:
+            raise ValueError(f"scene spec {index} lacks the field '{name}'")
+    anchor = _object_from_spec(spec["anchor"], "anchor")
+    referrant = _object_from_spec(spec["referrant"], "referrant")
+    _check_placement(anchor, referrant)
     distance = float(np.linalg.norm(referrant.pose.position - anchor.pose.position))
     if "actions" in spec:
-        scene_actions = []
-        for number, item in enumerate(spec["actions"]):
-            try:
-                direction = np.asarray(item["direction"], dtype=np.float64)
-                kind = item.get("kind", "fixed")
-                magnitude = float(item["magnitude"]) if "magnitude" in item else distance
-            except (KeyError, TypeError, ValueError) as error:
-                raise ValueError(f"scene spec {index}, action {number}: {error}") from None
-            if direction.shape != (3,) or not np.all(np.isfinite(direction)) or np.linalg.norm(direction) == 0:
-                raise ValueError(f"scene spec {index}, action {number}: direction must be 3 finite numbers, not all zero")
-            if kind not in ("fixed", "adaptive") or not math.isfinite(magnitude) or magnitude <= 0:
-                raise ValueError(f"scene spec {index}, action {number}: kind must be fixed/adaptive and magnitude > 0")
-            norm = float(np.linalg.norm(direction))
-            # Unit directions are kept bit for bit, so that specs round-trip exactly.
-            scene_actions.append(Action(kind, direction if abs(norm - 1.0) < 1e-12 else direction / norm, magnitude))
-        if not scene_actions:
-            raise ValueError(f"scene spec {index} has an empty action list")
+        scene_actions = _actions_from_spec(index, spec["actions"], distance)
     else:
         magnitude = spec.get("fixed_magnitude")
         if magnitude is None:
             raise ValueError(f"scene spec {index} needs 'actions' or 'fixed_magnitude'")
         scene_actions = make_actions(
-            fixed_magnitude=float(magnitude), centre_distance=distance, directions=actions.directions, adaptive=actions.adaptive
+            fixed_magnitude=_magnitude("fixed_magnitude", magnitude),
+            centre_distance=distance,
+            directions=actions.directions,
+            adaptive=actions.adaptive,
         )
     return PairScene(index, anchor, referrant, tuple(scene_actions))
 
 
-def _object_from_spec(spec: dict[str, Any], name: str) -> SceneObject:
+def _magnitude(name: str, value: Any) -> float:
+    """An action magnitude [m]: a finite number in (0, MAX_MAGNITUDE]; raises ValueError naming ``name``."""
+    try:
+        magnitude = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number [m], got {value!r}") from None
+    if not (math.isfinite(magnitude) and 0 < magnitude <= MAX_MAGNITUDE):
+        raise ValueError(f"{name} must be finite, > 0 and <= {MAX_MAGNITUDE} m (the pair grid's width), got {value!r}")
+    return magnitude
+
+
+def _actions_from_spec(index: int, items: Any, distance: float) -> list[Action]:
+    if not isinstance(items, list) or not items:
+        raise ValueError(f"scene spec {index}: actions must be a non-empty list of action objects, got {items!r:.60}")
+    scene_actions = []
+    for number, item in enumerate(items):
+        where = f"scene spec {index}, action {number}"
+        if not isinstance(item, dict):
+            raise ValueError(f"{where}: an action must be an object with direction and magnitude, got {item!r:.60}")
+        try:
+            direction = np.asarray(item.get("direction"), dtype=np.float64)
+        except (TypeError, ValueError):
+            direction = np.zeros(0)
+        if direction.shape != (3,) or not np.all(np.isfinite(direction)) or np.linalg.norm(direction) == 0:
+            raise ValueError(f"{where}: direction must be 3 finite numbers, not all zero")
+        kind = item.get("kind", "fixed")
+        if kind not in ("fixed", "adaptive"):
+            raise ValueError(f"{where}: kind must be fixed or adaptive, got {kind!r}")
+        magnitude = _magnitude(f"{where}: magnitude", item["magnitude"]) if "magnitude" in item else distance
+        norm = float(np.linalg.norm(direction))
+        # Unit directions are kept bit for bit, so that specs round-trip exactly.
+        scene_actions.append(Action(kind, direction if abs(norm - 1.0) < 1e-12 else direction / norm, magnitude))
+    return scene_actions
+
+
+def _object_from_spec(spec: Any, name: str) -> SceneObject:
     if not isinstance(spec, dict):
-        raise ValueError(f"{name} must be an object spec, got {spec!r}")
-    if "rotation" not in spec:
-        spec = {**spec, "rotation": Pose.from_xyz_yaw((0, 0, 0), float(spec.get("yaw", 0.0))).rotation.tolist()}
-    spec = {**spec, "position": spec.get("position", [0.0, 0.0, 0.0])}
-    obj = SceneObject.from_spec(spec)
+        raise ValueError(f"{name} must be an object spec, got {spec!r:.60}")
+    try:
+        if "rotation" not in spec:
+            yaw = spec.get("yaw", 0.0)
+            if not isinstance(yaw, (int, float)) or isinstance(yaw, bool) or not math.isfinite(yaw):
+                raise ValueError(f"yaw must be a finite number [rad], got {yaw!r}")
+            spec = {**spec, "rotation": Pose.from_xyz_yaw((0, 0, 0), float(yaw)).rotation.tolist()}
+        spec = {**spec, "position": spec.get("position", [0.0, 0.0, 0.0])}
+        obj = SceneObject.from_spec(spec)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{name}: {error}") from None
     if obj.shape.kind not in ("cuboid", "cylinder", "sphere"):
         raise ValueError(f"{name}: relsim simulates cuboids, cylinders and spheres, got {obj.shape.kind!r}")
+    extent = np.diff(obj.shape.local_bounds(), axis=0)[0]
+    if not np.all((extent >= MIN_DIMENSION) & (extent <= MAX_DIMENSION)):
+        raise ValueError(
+            f"{name}.shape: its dimensions {np.round(extent, 6).tolist()} m must lie in {MIN_DIMENSION}..{MAX_DIMENSION} m "
+            "(one voxel of the pair grid to its width)"
+        )
+    if np.max(np.abs(obj.pose.position)) > MAX_POSITION:
+        raise ValueError(
+            f"{name}.position {obj.pose.position.tolist()} m is beyond {MAX_POSITION} m of the origin along an axis "
+            "(the float32 simulation loses precision there)"
+        )
     return SceneObject(obj.shape, obj.pose, name=name)
 
 
+def _check_placement(anchor: SceneObject, referrant: SceneObject) -> None:
+    """The referrant's centre must lie in the pair grid around the anchor, and the objects must not overlap."""
+    offset = referrant.pose.position - anchor.world_bounds().mean(axis=0)
+    if np.max(np.abs(offset)) > MAX_OFFSET:
+        raise ValueError(
+            f"referrant.position: the referrant's centre is {np.round(offset, 6).tolist()} m from the anchor's, beyond the "
+            f"pair grid's {MAX_OFFSET} m along an axis"
+        )
+    if overlapping(anchor, referrant):
+        raise ValueError(
+            f"referrant.position: the referrant overlaps the anchor at the start (by more than {OVERLAP_TOLERANCE * 1e3:g} mm); "
+            "objects may touch but not interpenetrate"
+        )
+
+
+def _shrunk(obj: SceneObject, margin: float) -> SceneObject:
+    """The object with every surface moved inwards by ``margin`` [m] (smaller than half its dimensions)."""
+    shape = obj.shape
+    if isinstance(shape, Cuboid):
+        smaller: Any = Cuboid(tuple(np.asarray(shape.size) - 2 * margin))
+    elif isinstance(shape, Cylinder):
+        smaller = Cylinder(radius=shape.radius - margin, height=shape.height - 2 * margin)
+    else:
+        smaller = Sphere(radius=shape.radius - margin)
+    return SceneObject(smaller, obj.pose)
+
+
+def _lattice_inside(a: SceneObject, b: SceneObject, cells: int = 24) -> bool:
+    """Whether a point of a cells^3 lattice inside ``a`` (cell centres, so none on its surface) is inside ``b``."""
+    low, high = a.shape.local_bounds()
+    axes = [low[i] + (np.arange(cells) + 0.5) * (high[i] - low[i]) / cells for i in range(3)]
+    points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    world = a.pose.transform_points(points[a.shape.contains(points)])
+    return bool(np.any(b.shape.contains(b.pose.inverse().transform_points(world))))
+
+
+def overlapping(anchor: SceneObject, referrant: SceneObject) -> bool:
+    """Whether two primitives interpenetrate by more than about ``OVERLAP_TOLERANCE`` (touching is not
+    overlapping): exact for upright objects (both shrunk by half the tolerance must still be apart);
+    for turned ones a lattice test, which sees overlaps deeper than about 1/24 of the objects' size."""
+    if is_upright(anchor) and is_upright(referrant):
+        margin = 0.5 * OVERLAP_TOLERANCE
+        return separation(_shrunk(anchor, margin), _shrunk(referrant, margin)) == 0.0
+    return _lattice_inside(anchor, referrant) or _lattice_inside(referrant, anchor)
+
+
 def read_scene_specs(path: Path, *, actions: ActionConfig) -> list[PairScene]:
-    """Scenes from a JSON-lines file, one spec per line (blank lines and lines starting with # are skipped)."""
+    """Scenes from a JSON-lines file, one spec (a JSON object) per line (blank lines and lines starting with
+    # are skipped); a bad line raises ``ValueError`` naming the file, the line and the field."""
     scenes = []
     try:
         lines = Path(path).read_text().splitlines()
-    except OSError as error:
-        raise ValueError(f"cannot read scene specs {path}: {error.strerror}") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise ValueError(f"cannot read scene specs {path}: {getattr(error, 'strerror', None) or error}") from None
     for number, line in enumerate(lines, start=1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
@@ -189,6 +286,8 @@ def read_scene_specs(path: Path, *, actions: ActionConfig) -> list[PairScene]:
             spec = json.loads(line)
         except json.JSONDecodeError as error:
             raise ValueError(f"{path}:{number}: not valid JSON ({error.msg})") from None
+        except RecursionError:
+            raise ValueError(f"{path}:{number}: not valid JSON (nested too deeply)") from None
         try:
             scenes.append(scene_from_spec(len(scenes), spec, actions=actions))
         except ValueError as error:

@@ -13,6 +13,7 @@ anchor at the world origin without rotation, so for them the two frames coincide
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -64,26 +65,37 @@ _FIELDS: dict[str, list[tuple[str, int, int, str | None, bool]]] = {
 }
 
 
-def _build_classes() -> dict[str, Any]:
+def build_messages(
+    file: str, package: str, fields: dict[str, list[tuple[str, int, int, str | None, bool]]], dependencies: Sequence[Any]
+) -> dict[str, Any]:
+    """Protobuf message classes built from a field table at import (no protoc step), by message name.
+
+    Args:
+        file: the .proto file name the descriptor claims (unique per schema version).
+        package: the proto package, e.g. "relsim.v1".
+        fields: message name -> [(field name, number, FieldDescriptorProto type, message type name or
+            None, repeated)].
+        dependencies: the generated modules (``*_pb2``) whose messages the fields use.
+    """
     pool = descriptor_pool.Default()
     try:
-        file = pool.FindFileByName(_FILE)
+        found = pool.FindFileByName(file)
     except KeyError:
-        proto = descriptor_pb2.FileDescriptorProto(name=_FILE, package=PACKAGE, syntax="proto3")
-        proto.dependency.extend([Pose_pb2.DESCRIPTOR.name, Vector3_pb2.DESCRIPTOR.name])
-        for message, fields in _FIELDS.items():
+        proto = descriptor_pb2.FileDescriptorProto(name=file, package=package, syntax="proto3")
+        proto.dependency.extend([module.DESCRIPTOR.name for module in dependencies])
+        for message, message_fields in fields.items():
             descriptor = proto.message_type.add(name=message)
-            for name, number, kind, type_name, repeated in fields:
+            for name, number, kind, type_name, repeated in message_fields:
                 field = descriptor.field.add(name=name, number=number, type=kind)
                 field.label = _F.LABEL_REPEATED if repeated else _F.LABEL_OPTIONAL
                 if type_name:
                     field.type_name = type_name
-        file = pool.Add(proto)
-        file = pool.FindFileByName(_FILE)
-    return {name: message_factory.GetMessageClass(file.message_types_by_name[name]) for name in _FIELDS}
+        pool.Add(proto)
+        found = pool.FindFileByName(file)
+    return {name: message_factory.GetMessageClass(found.message_types_by_name[name]) for name in fields}
 
 
-_CLASSES = _build_classes()
+_CLASSES = build_messages(_FILE, PACKAGE, _FIELDS, (Pose_pb2, Vector3_pb2))
 PairSceneMessage = _CLASSES["PairScene"]
 
 

@@ -1,0 +1,106 @@
+"""Processes and concurrency: workers die with their parent, two runs never write one dataset, a forced
+rewrite keeps the old file until the new one is complete, the batching is the same on every machine."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from relsim.batches import _locked, write_batches
+from relsim.cli import CPU_BATCHES, build_parser, default_worlds
+from relsim.dataset import PAIR_FORMAT, check_dataset
+
+FAST_FLAGS = ["--no-adaptive", "--move-time", "0.1", "--hold-time", "0.1", "--no-progress"]
+
+
+def children(pid: int) -> list[int]:
+    """Live (not zombie) processes whose parent is ``pid`` (from /proc)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid and fields[0] != "Z":
+                found.append(int(entry.name))
+    return found
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the process table from /proc (Linux)")
+def test_workers_exit_when_the_parent_is_killed(tmp_path):
+    out = tmp_path / "orphans.mcap"
+    command = [sys.executable, "-m", "relsim", "record", str(out), "--scenes", "400", "--worlds", "1", "--workers", "2"]
+    process = subprocess.Popen([*command, *FAST_FLAGS], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    started: set[int] = set()
+    try:
+        deadline = time.monotonic() + 240
+        # Wait until both workers have simulated (so they are set up, mid-run, holding the result pipe).
+        while time.monotonic() < deadline and process.poll() is None:
+            started.update(children(process.pid))
+            if len(started) >= 2 and out.exists() and out.stat().st_size > 20_000:
+                break
+            time.sleep(0.2)
+        assert process.poll() is None, process.stderr.read().decode()
+        started.update(children(process.pid))  # the workers and multiprocessing's resource tracker
+        assert len(started) >= 2
+        process.kill()  # SIGKILL: the parent runs no cleanup at all
+        process.wait()
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and any(alive(pid) for pid in started):
+            time.sleep(0.2)
+        assert not [pid for pid in started if alive(pid)]
+    finally:
+        process.stderr.close()
+        for pid in started:  # only if the test failed: do not leave them running
+            if alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+def test_a_second_run_on_the_same_dataset_is_refused(tmp_path, reference):
+    path = tmp_path / "locked.mcap"
+    reference.write(path)
+    with _locked(path):  # as a concurrent `relsim record --resume` holds it
+        with pytest.raises(ValueError, match=rf"another run \(process {os.getpid()}\) is writing"):
+            reference.write(path, resume=True)
+    assert not path.with_name(path.name + ".lock").exists()
+    assert reference.write(path, resume=True).computed == 0 and check_dataset(path).ok
+
+
+def test_force_keeps_the_old_file_until_the_new_one_is_complete(tmp_path, reference):
+    path = tmp_path / "forced.mcap"
+    reference.write(path)
+
+    def failing(todo):
+        yield from reference.compute(todo[:2])
+        raise RuntimeError("simulated crash")
+
+    with pytest.raises(RuntimeError):
+        write_batches(
+            path, format=PAIR_FORMAT, metadata=reference.metadata, batches=reference.batches, compute=failing, force=True
+        )
+    assert path.read_bytes() == reference.data  # the old file is untouched
+    assert reference.write(path, force=True).computed == 12
+    assert path.read_bytes() == reference.data and not list(tmp_path.glob("*.resume*"))
+
+
+def test_the_default_batching_does_not_depend_on_the_machine():
+    """The worlds are in the config (the file's identity): --workers and the core count must not change them."""
+    parser = build_parser()
+    first = parser.parse_args(["record", "x.mcap", "--scenes", "60", "--workers", "1"])
+    second = parser.parse_args(["record", "x.mcap", "--scenes", "60", "--workers", "7"])
+    assert first.worlds is second.worlds is None
+    assert default_worlds(60, "cpu") == -(-60 // CPU_BATCHES) == 4  # 15 batches, whatever the machine
+    assert default_worlds(10**6, "cpu") == 1024 and default_worlds(60, "cuda:0") == 8192
