@@ -123,7 +123,11 @@ class EffectHead(nn.Module):
     With ``residual`` (the default) the network predicts the voxel displacement as a correction of the
     commanded displacement (the action's own vector in voxels), so that an untrained head already says
     "the referrant moves as commanded" and training spends its capacity on what the anchor changes. The
-    paper predicts the displacement directly (``residual=False``).
+    paper predicts the displacement directly (``residual=False``). The last layer starts near zero
+    (weights of standard deviation 1e-3, zero bias): an untrained head predicts about the trivial answer
+    (no turn, no contact offset, and with ``residual`` the commanded motion), from which training leads
+    away only by learning, instead of starting from random outputs whose L1 orientation error alone was
+    ten times that of predicting zero (0.143 against 0.012 rad on held-out scenes).
     """
 
     def __init__(self, *, residual: bool = True) -> None:
@@ -136,6 +140,8 @@ class EffectHead(nn.Module):
             nn.ReLU(inplace=True),
             nn.Linear(64, EFFECT_SIZE),
         )
+        nn.init.normal_(self.net[-1].weight, std=1e-3)
+        nn.init.zeros_(self.net[-1].bias)
 
     def forward(self, embedding: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """embedding (N, 256) and actions (N, A, 5) -> (N, A, 9)."""

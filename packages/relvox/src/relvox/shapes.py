@@ -205,6 +205,10 @@ class Knife(Shape):
         """(centre x, size) of the handle and the blade boxes."""
         return ((-0.5 * self.handle_size[0], self.handle_size), (0.5 * self.blade_size[0], self.blade_size))
 
+    def boxes(self) -> tuple[tuple[np.ndarray, Cuboid], ...]:
+        """The handle and the blade as ((3,) centre in the body frame [m], cuboid), for simulators."""
+        return tuple((np.array([centre, 0.0, 0.0]), Cuboid(size)) for centre, size in self._parts())
+
     def contains_xyz(self, x: Any, y: Any, z: Any) -> Any:
         (hc, hs), (bc, bs) = self._parts()
         handle = cuboid_inside(x - hc, y, z, 0.5 * hs[0], 0.5 * hs[1], 0.5 * hs[2])

@@ -1,0 +1,270 @@
+"""``relprecond`` command line: ``make-task`` generates a task dataset, ``info`` describes one."""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import sys
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+
+from relvox.argtypes import bounded
+
+_non_negative_int = bounded(int, minimum=0)
+_positive_int = bounded(int, minimum=1)
+_non_negative_float = bounded(float, minimum=0)
+_fraction = bounded(float, minimum=0, maximum=1)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from relprecond.tasks import FAMILIES, PARTS, TASKS
+
+    parser = argparse.ArgumentParser(prog="relprecond", description="Skill preconditions from object relations.")
+    commands = parser.add_subparsers(dest="command", required=True)
+    make = commands.add_parser(
+        "make-task", help="generate a task dataset (sweep, cut, unstack): physics or rules label, a noisy sensor sees"
+    )
+    make.add_argument("task", nargs="?", choices=sorted(TASKS), help="the task (not with --preset)")
+    target = make.add_mutually_exclusive_group(required=True)
+    target.add_argument("--out", type=Path, help="the dataset to write (.mcap)")
+    target.add_argument("--out-dir", type=Path, help="with --preset: write one dataset per task into this folder")
+    make.add_argument("--preset", choices=("paper", "quick", "tiny"), help="every pool of the paper's splits, for every task")
+    make.add_argument("--seed", type=_non_negative_int, default=0, help="master seed; scene i depends only on (seed, i)")
+    make.add_argument("--counts", type=_non_negative_int, nargs="+", help="object counts (distractors for cut) of the pools")
+    make.add_argument("--scenes", type=_positive_int, default=20, help="scenes per count (default 20)")
+    make.add_argument("--family", choices=FAMILIES, default="standard", help="shapes and sizes (default standard)")
+    make.add_argument("--part", choices=PARTS, default="train", help="which part of the splits the scenes are (default train)")
+    make.add_argument("--noise", type=_non_negative_float, default=1.0, help="sensor noise level: 0 perfect, 1 default")
+    make.add_argument("--positive-fraction", type=_fraction, default=0.5, help="share of positive scenes drawn (default 0.5)")
+    make.add_argument("--scenes-from", type=Path, help="label and sense the explicit scenes of this JSON-lines file")
+    make.add_argument("--device", default="cpu", help="warp device of the physics and the ray casting: cpu or cuda:N")
+    make.add_argument("--workers", type=_positive_int, help="CPU worker processes (default one per core)")
+    state = make.add_mutually_exclusive_group()
+    state.add_argument("--resume", action="store_true", help="continue an interrupted run of the same settings")
+    state.add_argument("--force", action="store_true", help="overwrite an existing file")
+    make.add_argument("--no-progress", action="store_true", help="no progress bar")
+    info = commands.add_parser("info", help="task, class balance per pool, sensor settings; trivial baselines per split")
+    info.add_argument("file", type=Path)
+    info.add_argument("--baselines", action="store_true", help="also the majority class and a logistic regression per split")
+    evaluate = commands.add_parser("eval", help="train a plugin's model on a split and score it on the split's test scenes")
+    evaluate.add_argument("--plugin", required=True, help="the model (`relprecond plugins` lists them)")
+    evaluate.add_argument("--task", type=Path, required=True, help="the task dataset (.mcap of relprecond make-task)")
+    evaluate.add_argument("--split", required=True, help="the split (e.g. 345-7; `relprecond info FILE` names the task's)")
+    evaluate.add_argument(
+        "--encoder", type=Path, help="relembed checkpoint (default: $RELPRECOND_ENCODER, runs/encoder/checkpoint.pt)"
+    )
+    evaluate.add_argument("--seeds", type=_positive_int, default=5, help="training runs with seeds 0..N-1 (default 5)")
+    evaluate.add_argument("--scale", choices=("paper", "quick"), default="paper", help="training settings (quick: for CPUs)")
+    evaluate.add_argument("--grid-pool", type=_positive_int, default=1, help="max-pool the CNN baselines' scene grid by this")
+    evaluate.add_argument("--device", default="cpu", help="torch device: cpu or cuda:N")
+    evaluate.add_argument("--out", type=Path, help="write the result (scores, predictions, fingerprints) as JSON here")
+    commands.add_parser("plugins", help="list the precondition models: name, plugin, distribution, version, inputs")
+    return parser
+
+
+def _configs(args: argparse.Namespace) -> list[tuple[Path, object]]:
+    """(output path, TaskDatasetConfig) of every dataset the command asks for."""
+    from relprecond.make import TaskDatasetConfig
+    from relprecond.splits import preset_pools
+    from relprecond.tasks import TASKS, GenerationConfig, Pool, SensingConfig
+
+    generation = GenerationConfig(
+        seed=args.seed, positive_fraction=args.positive_fraction, sensing=SensingConfig(noise=args.noise, device=args.device)
+    )
+    if args.preset is not None:
+        if args.out_dir is None:
+            raise ValueError("--preset writes one dataset per task: give --out-dir, not --out")
+        if args.counts or args.scenes_from:
+            raise ValueError("--preset defines the pools itself: leave out --counts and --scenes-from")
+        if not args.out_dir.is_dir():
+            raise ValueError(f"--out-dir: folder {args.out_dir} does not exist")
+        tasks = [args.task] if args.task else list(TASKS)
+        return [
+            (args.out_dir / f"{task}.mcap", TaskDatasetConfig(task, preset_pools(task, args.preset), generation))
+            for task in tasks
+        ]
+    if args.task is None:
+        raise ValueError("name the task (sweep, cut or unstack), or give --preset")
+    if args.out is None:
+        raise ValueError("--out-dir goes with --preset; give --out FILE.mcap")
+    if args.scenes_from is not None:
+        if args.counts:
+            raise ValueError("--scenes-from gives the scenes: leave out --counts")
+        pools = (Pool(0, args.family, args.part, 1),)  # replaced by the specs' own
+    else:
+        if not args.counts:
+            raise ValueError("give --counts (e.g. --counts 3 4), --scenes-from or --preset")
+        pools = tuple(Pool(count, args.family, args.part, args.scenes) for count in args.counts)
+    return [(args.out, TaskDatasetConfig(args.task, pools, generation))]
+
+
+def run_make(args: argparse.Namespace) -> int:
+    from relprecond.make import make_task
+
+    for path, config in _configs(args):
+        bar = None
+        if not args.no_progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=config.scenes, unit="scene", desc=f"make-task {config.task}", dynamic_ncols=True)
+
+        def progress(done: int, total: int, counters: dict[str, int], bar=bar) -> None:
+            if bar is not None:
+                bar.n = done
+                bar.set_postfix_str(f"{counters.get('candidates', 0)} candidates")
+                bar.refresh()
+
+        try:
+            result = make_task(
+                path,
+                config,
+                workers=args.workers,
+                resume=args.resume,
+                force=args.force,
+                specs=args.scenes_from,
+                progress=progress,
+            )
+        except KeyboardInterrupt:
+            print(f"\nrelprecond: interrupted; the finished batches are in {path}; rerun with --resume", file=sys.stderr)
+            return 130
+        finally:
+            if bar is not None:
+                bar.close()
+        counters = result.counters
+        print(
+            f"wrote {result.path}: {result.scenes} {config.task} scenes ({result.computed} made, "
+            f"{result.scenes - result.computed} kept) in {result.seconds:.1f} s; {counters.get('positive', 0)} of "
+            f"{result.computed} positive; {counters.get('candidates', 0)} candidates, {counters.get('unsettled', 0)} "
+            f"did not settle, {counters.get('label_misses', 0)} scenes missed their target label"
+        )
+    return 0
+
+
+def read_task_scenes(path: Path) -> tuple[dict[str, str], list]:
+    """(metadata, scenes) of a task dataset; a damaged file is read up to the damage, with a warning."""
+    from relprecond.schema import TASK_FORMAT
+    from relsim.dataset import DatasetReader, DatasetRecoveredWarning
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", DatasetRecoveredWarning)
+        with DatasetReader(path, format=TASK_FORMAT) as reader:
+            scenes = list(reader)
+            metadata = dict(reader.metadata)
+    for warning in caught:
+        print(f"relprecond: warning: {warning.message}", file=sys.stderr)
+    return metadata, scenes
+
+
+def run_info(args: argparse.Namespace) -> int:
+    import json
+
+    from relprecond.make import class_balance
+    from relprecond.splits import SPLITS
+    from relprecond.tasks import task_generator
+    from relprecond.trivial import trivial_baselines
+
+    metadata, scenes = read_task_scenes(args.file)
+    config = json.loads(metadata["config"])
+    task = config["task"]
+    print(
+        f"file: {args.file} ({args.file.stat().st_size:,} bytes), {metadata.get('schema')}, written by {metadata.get('writer')}"
+    )
+    print(f"task: {task}; scenes: {len(scenes)} of {config['scenes']}; {class_balance([s.label for s in scenes])}")
+    print(f"source revision: {metadata.get('source_revision')}")
+    groups = collections.defaultdict(list)
+    for scene in scenes:
+        groups[(scene.part, scene.family, scene.count)].append(scene.label)
+    noun = "distractors" if task == "cut" else "objects"
+    for (part, family, count), labels in sorted(groups.items()):
+        print(f"  {part:>5} {family:<9} {count} {noun}: {len(labels):>3} scenes, {class_balance(labels)}")
+    if scenes:
+        grid = scenes[0].grid
+        print(f"sensor: {json.dumps(scenes[0].sensor)} (seed per scene); grid {grid.shape} at {grid.voxel_size} m")
+    generation = config["generation"]
+    print(
+        f"generation: seed {generation['seed']}, settle {generation['settle_time']} s within {generation['settle_threshold']} m, "
+        f"up to {generation['max_attempts']} candidates per scene"
+    )
+    if args.baselines:
+        label_names = task_generator(task).label_names
+        print("trivial baselines (test F1 / weighted F1):")
+        for split in SPLITS.get(task, {}).values():
+            train = [s for s in scenes if split.is_train(s)]
+            test = [s for s in scenes if split.is_test(s)]
+            if not train or not test:
+                print(f"  {split.name:<9} {split.describe()}: not in this file")
+                continue
+            scores = trivial_baselines(train, test, label_names)
+            text = ", ".join(f"{name} {f1:.3f} / {weighted:.3f}" for name, (f1, weighted) in scores.items())
+            sizes = f"{len(train)} / {len(test)} scenes, test {class_balance([s.label for s in test])}"
+            print(f"  {split.name:<9} {split.describe()} ({sizes}): {text}")
+    return 0
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from relprecond.evaluate import EvalConfig, evaluate_plugin, format_table, write_result
+
+    if args.out is not None and not args.out.parent.is_dir():
+        raise ValueError(f"--out: folder {args.out.parent} does not exist")
+    if args.device != "cpu":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {args.device}: CUDA is not available here")
+    config = EvalConfig(
+        args.plugin,
+        args.task,
+        args.split,
+        args.encoder,
+        tuple(range(args.seeds)),
+        scale=args.scale,
+        grid_pool=args.grid_pool,
+        device=args.device,
+    )
+    result = evaluate_plugin(config, progress=True)
+    print(format_table([result]))
+    if args.out is not None:
+        write_result(result, args.out)
+        print(f"wrote {args.out}")
+    return 0
+
+
+def run_plugins(args: argparse.Namespace) -> int:
+    from relprecond.plugins import load_registry
+
+    registry = load_registry()
+    rows = [("name", "plugin", "distribution", "version", "consumes", "tasks", "description")]
+    for model in sorted(registry.models.values(), key=lambda m: m.name):
+        tasks = "all" if model.tasks is None else ",".join(sorted(model.tasks))
+        rows.append(
+            (
+                model.name,
+                model.source,
+                model.distribution,
+                model.version,
+                ",".join(sorted(model.consumes)) or "-",
+                tasks,
+                model.description,
+            )
+        )
+    widths = [max(len(row[i]) for row in rows) for i in range(6)]
+    for row in rows:
+        print("  ".join(cell.ljust(width) for cell, width in zip(row[:6], widths, strict=True)) + "  " + row[6])
+    for source, message in {**registry.failures, **registry.conflicts}.items():
+        print(f"relprecond: warning: plugin {source} {message}", file=sys.stderr)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    commands = {"make-task": run_make, "info": run_info, "eval": run_eval, "plugins": run_plugins}
+    try:
+        return commands[args.command](args)
+    except ValueError as error:
+        print(f"relprecond: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,273 @@
+"""What the precondition models read of a scene, computed from a task file once and on demand.
+
+A model sees the objects the sensor saw: objects whose sensed mask is empty are left out (N below counts
+the others). Per scene, any of :data:`INPUTS`:
+
+- ``relations``: (N, N, D) relation embeddings r(o_i, o_j) of every ordered pair (zeros on the diagonal)
+  from a frozen relembed encoder: the pair grid of each pair of sensed masks
+  (:func:`relvox.pair_grid_from_masks`, the encoder's grid and supersampling), embedded with
+  :func:`relembed.embed`. They are computed once per task file and encoder and cached beside the task
+  file (``FILE.mcap.relations-<digest>.npz``, keyed by the task file's and the checkpoint's digests).
+- ``coverage``: (N, N) the share of o_j's voxels inside the pair grid around o_i (1: all; pairs farther
+  apart than the grid spans have less, see :func:`relvox.pair_grid`).
+- ``discrete``: (N, N, 26) DiscreteRel one-hot relations (:func:`relvox.discrete_relation`).
+- ``centroids``: (N, 3) mean positions of the masks [m]; ``boxes``: (N, 9) centroid and voxel bounds [m].
+- ``distances``: (N, N) distance between the masks [m]: the smallest distance between the occupied voxel
+  centres of the two (0 for touching masks, whose voxels are neighbours: one voxel size apart).
+- ``grid``: (C, L, W, H) float32 scene grid of the 3-D CNN baselines: occupancy and the task's label
+  channels, max-pooled by the run's ``grid_pool`` factor.
+- ``scene``: the :class:`relprecond.schema.TaskScene` itself (ground truth is not to be used; Real2Sim
+  reads the sensed masks from it).
+
+Every scene also carries ``node_labels``: (N, L) one-hot task labels of the objects (knife / food /
+distractor for cutting, remove / block for unstacking, none for sweeping), the node information the
+relational models need to know which object is which.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from relprecond.schema import TaskScene
+from relvox import centroid_box_features, discrete_relation, pair_grid_from_masks
+
+INPUTS = ("relations", "coverage", "discrete", "centroids", "boxes", "distances", "grid", "scene")
+
+
+@dataclass
+class SceneInputs:
+    """A model's view of one scene (the fields it did not ask for are None).
+
+    Attributes:
+        index: the scene's index in its task file.
+        label: the ground-truth precondition (for training and metrics; models must not read it).
+        visible: (N,) indices into the scene's objects of the objects the sensor saw.
+        node_labels: (N, L) float32 one-hot task labels.
+    """
+
+    index: int
+    label: bool
+    visible: np.ndarray
+    node_labels: np.ndarray
+    relations: np.ndarray | None = None
+    coverage: np.ndarray | None = None
+    discrete: np.ndarray | None = None
+    centroids: np.ndarray | None = None
+    boxes: np.ndarray | None = None
+    distances: np.ndarray | None = None
+    grid: np.ndarray | None = None
+    scene: TaskScene | None = None
+
+    @property
+    def objects(self) -> int:
+        return len(self.visible)
+
+
+@dataclass(frozen=True)
+class Encoder:
+    """A frozen relation encoder: a relembed run loaded from ``path`` (digest: its bytes' SHA-256)."""
+
+    path: Path
+    digest: str
+    run: Any
+
+    @classmethod
+    def load(cls, path: Path, *, device: str = "cpu") -> Encoder:
+        from relembed.train import load_checkpoint
+
+        path = Path(path)
+        run = load_checkpoint(path, device=device)
+        return cls(path, file_digest(path), run)
+
+    @property
+    def embedding_size(self) -> int:
+        return int(self.run.encoder.head[-1].out_features)
+
+
+def file_digest(path: Path) -> str:
+    """SHA-256 of a file's bytes (hex)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def mask_distances(masks: Sequence[np.ndarray], voxel_size: float) -> np.ndarray:
+    """(N, N) smallest distance between the occupied voxel centres of every two masks [m]."""
+    from sklearn.neighbors import KDTree
+
+    points = [np.argwhere(m).astype(np.float64) * voxel_size for m in masks]
+    trees = [KDTree(p) for p in points]
+    count = len(masks)
+    distances = np.zeros((count, count))
+    for i in range(count):
+        for j in range(i + 1, count):
+            smaller, larger = (i, j) if len(points[i]) <= len(points[j]) else (j, i)
+            distances[i, j] = distances[j, i] = float(trees[larger].query(points[smaller], k=1)[0].min())
+    return distances
+
+
+def _pool(grid: np.ndarray, factor: int) -> np.ndarray:
+    """Max-pool the last three axes of (C, L, W, H) by ``factor`` (padding with zeros)."""
+    if factor == 1:
+        return grid
+    channels, *shape = grid.shape
+    padded = [(0, 0)] + [(0, (-n) % factor) for n in shape]
+    grid = np.pad(grid, padded)
+    length, width, height = (n // factor for n in grid.shape[1:])
+    return grid.reshape(channels, length, factor, width, factor, height, factor).max(axis=(2, 4, 6))
+
+
+def scene_grid_input(scene: TaskScene, label_names: Sequence[str], pool: int) -> np.ndarray:
+    """(1 + labels, L / pool, W / pool, H / pool) float32: occupancy and the task's label channels."""
+    names = ["occupancy", *label_names]
+    channels = [scene.channels.index(name) for name in names]
+    return _pool(scene.scene_grid[channels].astype(np.float32), pool)
+
+
+def relation_cache_path(task_file: Path, encoder: Encoder) -> Path:
+    return Path(f"{task_file}.relations-{encoder.digest[:16]}.npz")
+
+
+def compute_relations(
+    scenes: Sequence[TaskScene], encoder: Encoder, *, device: str = "cpu", batch_size: int = 64, progress: bool = False
+) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """{scene index: ((N, N, D) relations, (N, N) coverage)} of the visible objects of every scene."""
+    import torch
+
+    from relembed.models import embed
+
+    config = encoder.run.config
+    layout = config.voxel_grid
+    jobs: list[tuple[int, int, int]] = []
+    grids: list[np.ndarray] = []
+    coverage: dict[int, np.ndarray] = {}
+    visible_of = {}
+    for scene in scenes:
+        visible = visible_objects(scene)
+        visible_of[scene.index] = visible
+        coverage[scene.index] = np.ones((len(visible), len(visible)), dtype=np.float32)
+        for a, i in enumerate(visible):
+            for b, j in enumerate(visible):
+                if a != b:
+                    grid, covered = pair_grid_from_masks(
+                        scene.masks[i],
+                        scene.masks[j],
+                        scene.grid,
+                        grid=layout,
+                        samples=config.voxel_samples,
+                        fill_threshold=config.voxel_fill,
+                        return_coverage=True,
+                    )
+                    grids.append(grid)
+                    jobs.append((scene.index, a, b))
+                    coverage[scene.index][a, b] = covered
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(grids), unit="pair", desc="relation embeddings")
+    vectors = []
+    for start in range(0, len(grids), batch_size):
+        chunk = torch.as_tensor(np.stack(grids[start : start + batch_size]))
+        vectors.append(embed(encoder.run.encoder, chunk, batch_size=batch_size, device=device).cpu().numpy())
+        if bar is not None:
+            bar.update(len(chunk))
+    if bar is not None:
+        bar.close()
+    embedded = np.concatenate(vectors) if vectors else np.zeros((0, encoder.embedding_size), dtype=np.float32)
+    relations = {index: np.zeros((len(v), len(v), encoder.embedding_size), dtype=np.float32) for index, v in visible_of.items()}
+    for (index, a, b), vector in zip(jobs, embedded, strict=True):
+        relations[index][a, b] = vector
+    return {index: (relations[index], coverage[index]) for index in relations}
+
+
+def cached_relations(
+    task_file: Path,
+    task_digest: str,
+    scenes: Sequence[TaskScene],
+    encoder: Encoder,
+    *,
+    device: str = "cpu",
+    progress: bool = False,
+) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """:func:`compute_relations`, read from (or written to) the cache beside the task file."""
+    cache = relation_cache_path(task_file, encoder)
+    wanted = {s.index for s in scenes}
+    if cache.is_file():
+        try:
+            with np.load(cache, allow_pickle=False) as stored:
+                if str(stored["task_digest"]) == task_digest and str(stored["encoder_digest"]) == encoder.digest:
+                    found = {int(i): (stored[f"r{i}"], stored[f"c{i}"]) for i in stored["indices"]}
+                    if wanted <= set(found):
+                        return {i: found[i] for i in wanted}
+        except (OSError, ValueError, KeyError):
+            pass  # a damaged or foreign cache is recomputed
+    everything = compute_relations(scenes, encoder, device=device, progress=progress)
+    arrays: dict[str, Any] = {
+        "task_digest": task_digest,
+        "encoder_digest": encoder.digest,
+        "indices": np.array(sorted(everything)),
+    }
+    for index, (relations, coverage) in everything.items():
+        arrays[f"r{index}"], arrays[f"c{index}"] = relations, coverage
+    temporary = cache.with_name(cache.name + ".tmp.npz")
+    np.savez_compressed(temporary, **arrays)
+    os.replace(temporary, cache)  # written beside, replaced when complete
+    return everything
+
+
+def visible_objects(scene: TaskScene) -> np.ndarray:
+    """Indices of the objects whose sensed mask is not empty."""
+    return np.array([i for i, mask in enumerate(scene.masks) if mask.any()], dtype=np.int64)
+
+
+def build_inputs(
+    scenes: Sequence[TaskScene],
+    consumes: Iterable[str],
+    label_names: Sequence[str],
+    *,
+    relations: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+    grid_pool: int = 1,
+) -> list[SceneInputs]:
+    """The inputs ``consumes`` of every scene (``relations`` from :func:`cached_relations` when needed)."""
+    consumes = set(consumes)
+    if consumes & {"relations", "coverage"} and relations is None:
+        raise ValueError("relations are consumed but no encoder's relations were given")
+    result = []
+    for scene in scenes:
+        visible = visible_objects(scene)
+        labels = [scene.objects[i].label for i in visible]
+        node_labels = np.array([[float(label == name) for name in label_names] for label in labels], dtype=np.float32)
+        inputs = SceneInputs(scene.index, scene.label, visible, node_labels.reshape(len(visible), len(label_names)))
+        masks = [scene.masks[i] for i in visible]
+        if "relations" in consumes:
+            inputs.relations = relations[scene.index][0]
+        if "coverage" in consumes:
+            inputs.coverage = relations[scene.index][1]
+        if "discrete" in consumes:
+            discrete = np.zeros((len(visible), len(visible), 26), dtype=np.float32)
+            for a in range(len(visible)):
+                for b in range(len(visible)):
+                    if a != b:
+                        discrete[a, b] = discrete_relation(masks[a], masks[b])
+            inputs.discrete = discrete
+        if consumes & {"centroids", "boxes"}:
+            features = np.stack([centroid_box_features(m, scene.grid) for m in masks]) if masks else np.zeros((0, 9), np.float32)
+            inputs.centroids, inputs.boxes = features[:, :3], features
+        if "distances" in consumes:
+            inputs.distances = mask_distances(masks, scene.grid.voxel_size).astype(np.float32)
+        if "grid" in consumes:
+            inputs.grid = scene_grid_input(scene, label_names, grid_pool)
+        if "scene" in consumes:
+            inputs.scene = scene
+        result.append(inputs)
+    return result

@@ -1,0 +1,229 @@
+"""``relprecond make-task``: generate a task dataset, crash-safely, in batches of scenes.
+
+The pools of a dataset are laid out in order (pool 0's scenes first); scene i belongs to the pool that
+holds position i and depends only on (seed, i) (see :mod:`relprecond.tasks.common`). Batches of
+``batch_size`` scenes are computed by worker processes (candidates simulated together, then sensed) and
+written by relsim's crash-safe batch writer (:func:`relsim.batches.write_batches`): ``kill -9`` loses at
+most the batches in flight and ``--resume`` completes the file, byte for byte as an uninterrupted run.
+Explicit scenes (``--scenes-from``) are judged by the same ground truth and sensed the same way.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from relprecond.schema import SCHEMA_VERSION, TASK_FORMAT, encode_task_scene
+from relprecond.tasks import TASKS, task_generator
+from relprecond.tasks.common import (
+    Candidate,
+    GenerationConfig,
+    Pool,
+    SensingConfig,
+    TaskGenerator,
+    accept_candidates,
+    sense,
+    target_labels,
+)
+from relprecond.tasks.specs import candidate_from_spec, read_task_specs
+from relsim.batches import BatchOutput, WriteResult, run_batches, write_batches
+from relsim.config import MultiBodyPhysics
+from relsim.multibody import MultiBodySimulator
+from relsim.record import _source_revision, _versions
+
+
+@dataclass(frozen=True)
+class TaskDatasetConfig:
+    """One ``make-task`` run.
+
+    Attributes:
+        task: "sweep", "cut" or "unstack".
+        pools: the scene pools, in the file's order.
+        generation: seeds, acceptance, settle check, physics and sensor.
+        batch_size: scenes per batch (a worker's unit of work; it does not change the scenes).
+    """
+
+    task: str
+    pools: tuple[Pool, ...]
+    generation: GenerationConfig = field(default_factory=GenerationConfig)
+    batch_size: int = 16
+
+    def __post_init__(self) -> None:
+        if self.task not in TASKS:
+            raise ValueError(f"unknown task {self.task!r}; known tasks: {', '.join(TASKS)}")
+        object.__setattr__(self, "pools", tuple(self.pools))
+        if not self.pools:
+            raise ValueError("a task dataset needs at least one pool of scenes")
+        if isinstance(self.batch_size, bool) or not isinstance(self.batch_size, int) or self.batch_size < 1:
+            raise ValueError(f"batch_size must be an integer >= 1, got {self.batch_size!r}")
+
+    @property
+    def scenes(self) -> int:
+        return sum(pool.scenes for pool in self.pools)
+
+    def pool_of(self, index: int) -> tuple[int, Pool, int]:
+        """(pool number, pool, position in the pool) of scene ``index``."""
+        for number, pool in enumerate(self.pools):
+            if index < pool.scenes:
+                return number, pool, index
+            index -= pool.scenes
+        raise IndexError(f"scene index beyond the {self.scenes} scenes of the pools")
+
+    def target_label(self, index: int) -> bool:
+        """The label scene ``index`` is drawn to have (see :func:`relprecond.tasks.common.target_labels`)."""
+        number, pool, position = self.pool_of(index)
+        return bool(target_labels(self.generation.seed, number, pool.scenes, self.generation.positive_fraction)[position])
+
+    def batches(self) -> list[range]:
+        return [range(start, min(start + self.batch_size, self.scenes)) for start in range(0, self.scenes, self.batch_size)]
+
+    def identity(self) -> dict[str, Any]:
+        """What makes the dataset what it is (stored in the metadata; ``batch_size`` is not part of it)."""
+        generation = dataclasses.asdict(self.generation)
+        return {
+            "task": self.task,
+            "scenes": self.scenes,
+            "pools": [dataclasses.asdict(pool) for pool in self.pools],
+            "generation": generation,
+            "schema_version": SCHEMA_VERSION,
+        }
+
+    @classmethod
+    def from_identity(cls, data: dict[str, Any], *, batch_size: int = 16) -> TaskDatasetConfig:
+        """Inverse of :meth:`identity` (the config a dataset was made with)."""
+        try:
+            generation = dict(data["generation"])
+            physics = {k: tuple(v) if isinstance(v, list) else v for k, v in generation.pop("physics").items()}
+            sensing = generation.pop("sensing")
+            return cls(
+                task=data["task"],
+                pools=tuple(Pool(**pool) for pool in data["pools"]),
+                generation=GenerationConfig(physics=MultiBodyPhysics(**physics), sensing=SensingConfig(**sensing), **generation),
+                batch_size=batch_size,
+            )
+        except (KeyError, TypeError, AttributeError) as error:
+            raise ValueError(f"not a relprecond task config: {error}") from None
+
+
+def task_metadata(config: TaskDatasetConfig, *, scenes_from: str | None) -> dict[str, str]:
+    """The dataset's metadata record (no wall-clock time: equal runs write equal files)."""
+    return {
+        "config": json.dumps(config.identity(), sort_keys=True),
+        "task": config.task,
+        "scenes_from_sha256": scenes_from or "",
+        "packages": json.dumps(_versions(), sort_keys=True),
+        "source_revision": _source_revision(),
+        "writer": "relprecond make-task",
+        "schema": TASK_FORMAT.message_name,
+    }
+
+
+# --- the worker side ---------------------------------------------------------------------------------
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(identity: dict[str, Any]) -> None:
+    config = TaskDatasetConfig.from_identity(identity)
+    _WORKER["generator"] = task_generator(config.task)
+    _WORKER["simulator"] = MultiBodySimulator(config.generation.physics, device=config.generation.sensing.device)
+
+
+def _make_batch(identity: dict[str, Any], explicit: Sequence[tuple[Candidate, Pool]] | None, indices: range) -> BatchOutput:
+    """The encoded scenes of one batch and the counters of its candidate loop."""
+    config = TaskDatasetConfig.from_identity(identity)
+    generator: TaskGenerator = _WORKER["generator"]
+    simulator: MultiBodySimulator = _WORKER["simulator"]
+    generation = config.generation
+    if explicit is None:
+        pools = [config.pool_of(i)[1] for i in indices]
+        targets = [config.target_label(i) for i in indices]
+        accepted, stats = accept_candidates(generator, list(indices), pools, targets, generation, simulator)
+        counters = stats.as_counters()
+    else:
+        chosen = [explicit[i] for i in indices]
+        verdicts = generator.judge([c for c, _ in chosen], simulator, generation.settle_time)
+        for index, verdict in zip(indices, verdicts, strict=True):
+            if verdict.settle_displacement > generation.settle_threshold:
+                raise ValueError(
+                    f"scene spec {index + 1}: the objects do not rest: one moves {verdict.settle_displacement * 1e3:.1f} mm in "
+                    f"{generation.settle_time} s on its own (at most {generation.settle_threshold * 1e3:.1f} mm)"
+                )
+        accepted = {i: (c, v) for i, (c, _), v in zip(indices, chosen, verdicts, strict=True)}
+        pools = [pool for _, pool in chosen]
+        counters = {"candidates": len(chosen), "unsettled": 0, "label_misses": 0}
+    encoded = []
+    for index, pool in zip(indices, pools, strict=True):
+        candidate, verdict = accepted[index]
+        encoded.append(encode_task_scene(sense(generator, index, pool, candidate, verdict, generation)))
+        counters["positive"] = counters.get("positive", 0) + int(verdict.label)
+    return encoded, counters
+
+
+def make_task(
+    path: Path,
+    config: TaskDatasetConfig,
+    *,
+    workers: int | None = None,
+    resume: bool = False,
+    force: bool = False,
+    specs: Path | None = None,
+    progress: Callable[[int, int, dict[str, int]], None] | None = None,
+) -> WriteResult:
+    """Generate the task dataset ``path`` (or label the explicit scenes of the JSON-lines file ``specs``).
+
+    Raises:
+        ValueError: with a message for the user (bad specs, an existing file, a mismatched resume, ...).
+    """
+    explicit = None
+    digest = None
+    if specs is not None:
+        explicit = [candidate_from_spec(config.task, spec, line) for line, spec in read_task_specs(specs)]
+        digest = hashlib.sha256(Path(specs).read_bytes()).hexdigest()
+        pools = [pool for _, pool in explicit]
+        config = dataclasses.replace(config, pools=tuple(pools))
+    identity = config.identity()
+    batches = config.batches()
+    count = max(1, min(workers or os.cpu_count() or 1, len(batches)))
+    if config.generation.sensing.device != "cpu":
+        count = 1
+
+    def compute(todo: list[range]) -> Iterator[BatchOutput]:
+        return run_batches(
+            _make_batch,
+            todo,
+            arguments=(identity, explicit),
+            initializer=_init_worker,
+            initargs=(identity,),
+            workers=min(count, max(1, len(todo))),
+        )
+
+    def report(done: int, total: int, counters: dict[str, int], _seconds: float) -> None:
+        if progress is not None:
+            progress(done, total, counters)
+
+    return write_batches(
+        Path(path),
+        format=TASK_FORMAT,
+        metadata=task_metadata(config, scenes_from=digest),
+        batches=batches,
+        compute=compute,
+        resume=resume,
+        force=force,
+        progress=report,
+    )
+
+
+def class_balance(labels: Sequence[bool]) -> str:
+    """Counts of both classes, e.g. "12 positive / 13 negative (48 %)"."""
+    positive = int(np.sum(labels))
+    share = 100 * positive / max(len(labels), 1)
+    return f"{positive} positive / {len(labels) - positive} negative ({share:.0f} %)" if labels else "no scenes"

@@ -1,0 +1,138 @@
+"""Explicit task scenes (``make-task TASK --scenes-from specs.jsonl``): one JSON object per line.
+
+Every line holds ``objects``, a list of objects as :meth:`relvox.SceneObject.to_spec` writes them
+(``shape``, ``position`` [m] in the world frame, whose table is the plane z = 0, so a block rests on it
+when its centre z is half its height; ``rotation`` or, for upright objects, ``yaw`` [rad]; optional
+``name``), and the task's fields:
+
+- unstack: ``remove``, the index of the block to take away;
+- cut: ``knife`` and ``food``, the indices of the knife (a relvox knife shape) and of the food; every other
+  object is a distractor;
+- sweep: optionally ``tool_front_x``, ``tool_y``, ``tool_z`` (the stick's front and height [m]) and
+  ``travel`` [m]; each defaults to the paper's rule (front at min-x minus 2 cm, y and z at the median of
+  the object centres, travel to max-x plus 5 cm).
+
+Optional ``family`` ("standard" or "different") and ``part`` ("train" or "test", default "test") place
+the scene in the splits. Blank lines and lines starting with # are skipped. A bad line is refused with
+a message naming its number and field.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from relprecond.tasks.common import FAMILIES, PARTS, Candidate, Pool
+from relprecond.tasks.sweep import SweepConfig, tool_for
+from relvox import Knife, Pose, SceneObject
+
+
+def read_task_specs(path: Path) -> list[tuple[int, dict[str, Any]]]:
+    """(line number, spec) of every scene of a JSON-lines file."""
+    try:
+        lines = Path(path).read_text().splitlines()
+    except OSError as error:
+        raise ValueError(f"cannot read scene specs {path}: {error.strerror}") from None
+    specs = []
+    for number, line in enumerate(lines, start=1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        try:
+            spec = json.loads(line)
+        except json.JSONDecodeError as error:
+            raise ValueError(f"{path}:{number}: not valid JSON ({error.msg})") from None
+        if not isinstance(spec, dict):
+            raise ValueError(f"{path}:{number}: a scene spec must be a JSON object, got {type(spec).__name__}")
+        specs.append((number, spec))
+    if not specs:
+        raise ValueError(f"{path} holds no scene specs")
+    return specs
+
+
+def _index(spec: dict[str, Any], name: str, count: int, line: int) -> int:
+    value = spec.get(name)
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < count:
+        raise ValueError(f"line {line}: field {name!r} must be an object index in 0..{count - 1}, got {value!r}")
+    return value
+
+
+def _number(spec: dict[str, Any], name: str, line: int) -> float | None:
+    value = spec.get(name)
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"line {line}: field {name!r} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _objects(spec: dict[str, Any], line: int) -> list[SceneObject]:
+    items = spec.get("objects")
+    if not isinstance(items, list) or not items:
+        raise ValueError(f"line {line}: field 'objects' must be a non-empty list of object specs")
+    objects = []
+    for number, item in enumerate(items):
+        if not isinstance(item, dict):
+            raise ValueError(f"line {line}: objects[{number}] must be an object spec, got {item!r}")
+        item = dict(item)
+        if "rotation" not in item:
+            yaw = _number(item, "yaw", line) or 0.0
+            item["rotation"] = Pose.from_xyz_yaw((0, 0, 0), yaw).rotation.tolist()
+        try:
+            obj = SceneObject.from_spec(item)
+        except ValueError as error:
+            raise ValueError(f"line {line}: objects[{number}]: {error}") from None
+        if obj.world_bounds()[0, 2] < -1e-6 and not isinstance(obj.shape, Knife):
+            raise ValueError(f"line {line}: objects[{number}] reaches below the table (z = 0)")
+        objects.append(SceneObject(obj.shape, obj.pose, None, obj.name or f"object_{number}"))
+    return objects
+
+
+def candidate_from_spec(task: str, spec: dict[str, Any], line: int) -> tuple[Candidate, Pool]:
+    """The candidate and pool of one explicit scene of ``task``."""
+    objects = _objects(spec, line)
+    family, part = spec.get("family", "standard"), spec.get("part", "test")
+    if family not in FAMILIES or part not in PARTS:
+        raise ValueError(f"line {line}: 'family' must be one of {FAMILIES} and 'part' one of {PARTS}")
+    if task == "unstack":
+        remove = _index(spec, "remove", len(objects), line)
+        labelled = [SceneObject(o.shape, o.pose, "remove" if i == remove else "block", o.name) for i, o in enumerate(objects)]
+        candidate = Candidate(
+            labelled, list(range(len(objects))), {"remove": remove, "structure": "explicit"}, {"removed": remove}
+        )
+        return candidate, Pool(len(objects), family, part, 1)
+    if task == "cut":
+        knife, food = _index(spec, "knife", len(objects), line), _index(spec, "food", len(objects), line)
+        if knife == food or not isinstance(objects[knife].shape, Knife):
+            raise ValueError(f"line {line}: 'knife' must index a knife shape and differ from 'food'")
+        order = [knife, food] + [i for i in range(len(objects)) if i not in (knife, food)]
+        names = ["knife", "food"] + ["distractor"] * (len(objects) - 2)
+        labelled = [
+            SceneObject(objects[i].shape, objects[i].pose, label, objects[i].name) for i, label in zip(order, names, strict=True)
+        ]
+        skill = {"knife": 0, "food": 1, "perturbations": ["explicit"]}
+        return Candidate(labelled, list(range(1, len(labelled))), skill), Pool(len(objects) - 2, family, part, 1)
+    if task == "sweep":
+        config = SweepConfig()
+        tool, displacement, skill = tool_for(objects, config)
+        front = _number(spec, "tool_front_x", line)
+        y, z, travel = (_number(spec, name, line) for name in ("tool_y", "tool_z", "travel"))
+        position = tool.pose.position.copy()
+        if front is not None:
+            position[0] = front - 0.5 * config.tool_size[0]
+        position[1] = position[1] if y is None else y
+        position[2] = position[2] if z is None else z
+        if travel is not None:
+            if travel <= 0:
+                raise ValueError(f"line {line}: field 'travel' must be > 0, got {travel}")
+            displacement = np.array([travel, 0.0, 0.0])
+        tool = SceneObject(tool.shape, Pose(position, tool.pose.rotation), name="tool")
+        skill.update({"tool_start": position.tolist(), "tool_front_start": float(position[0] + 0.5 * config.tool_size[0])})
+        skill["travel"] = float(displacement[0])
+        return Candidate(objects, list(range(len(objects))), skill, {"tool": tool, "displacement": displacement}), Pool(
+            len(objects), family, part, 1
+        )
+    raise ValueError(f"unknown task {task!r}")

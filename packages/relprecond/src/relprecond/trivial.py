@@ -1,0 +1,74 @@
+"""Trivial baselines of a split: the majority class and a logistic regression on object centroids and sizes.
+
+If one of them comes near F1 = 1 a task tests nothing; the task datasets are tuned so that neither does.
+The regression sees what a model sees, the sensed masks: for every object its centroid and the extent
+of its voxel bounding box [m]. Scenes have different numbers of objects (and the splits test on
+other numbers than they train on), so the features are permutation-invariant summaries: the count of
+objects with a non-empty mask; the mean, standard deviation, minimum and maximum of the six numbers
+over all objects; and the mean of the six over the objects of each task label (knife, food, distractor;
+remove, block), zeros where there is none.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from relprecond.schema import TaskScene
+from relvox import centroid_box_features
+
+
+def scene_features(scene: TaskScene, label_names: Sequence[str]) -> np.ndarray:
+    """(1 + 24 + 6 x labels,) float features of one scene (see the module docstring)."""
+    rows, labels = [], []
+    for obj, mask in zip(scene.objects, scene.masks, strict=True):
+        if mask.any():
+            features = centroid_box_features(mask, scene.grid)
+            rows.append(np.concatenate([features[:3], features[6:9] - features[3:6]]))
+            labels.append(obj.label)
+    table = np.array(rows).reshape(-1, 6)
+    summary = [
+        np.array([len(rows)], dtype=np.float64),
+        *(f(table, axis=0) if len(rows) else np.zeros(6) for f in (np.mean, np.std, np.min, np.max)),
+    ]
+    for name in label_names:
+        chosen = table[[label == name for label in labels]] if len(rows) else table
+        summary.append(chosen.mean(axis=0) if len(chosen) else np.zeros(6))
+    return np.concatenate(summary)
+
+
+def f1_scores(truth: Sequence[bool], predicted: Sequence[bool]) -> tuple[float, float]:
+    """(F1 of the positive class, weighted F1) as scikit-learn computes them (zero_division=0)."""
+    from sklearn.metrics import f1_score
+
+    truth, predicted = np.asarray(truth, bool), np.asarray(predicted, bool)
+    return (
+        float(f1_score(truth, predicted, zero_division=0)),
+        float(f1_score(truth, predicted, average="weighted", zero_division=0)),
+    )
+
+
+def trivial_baselines(
+    train: Sequence[TaskScene], test: Sequence[TaskScene], label_names: Sequence[str], *, seed: int = 0
+) -> dict[str, tuple[float, float]]:
+    """(F1, weighted F1) on ``test`` of the majority class of ``train`` and of the logistic regression."""
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    if not train or not test:
+        raise ValueError(f"a split needs training and test scenes, got {len(train)} and {len(test)}")
+    y_train = np.array([s.label for s in train])
+    y_test = np.array([s.label for s in test])
+    majority = bool(y_train.mean() >= 0.5)
+    result = {"majority class": f1_scores(y_test, np.full(len(test), majority))}
+    if len(set(y_train.tolist())) < 2:
+        result["logistic regression"] = result["majority class"]  # one class only: nothing to fit
+        return result
+    x_train = np.stack([scene_features(s, label_names) for s in train])
+    x_test = np.stack([scene_features(s, label_names) for s in test])
+    model = make_pipeline(StandardScaler(), LogisticRegression(max_iter=2000, random_state=seed))
+    model.fit(x_train, y_train)
+    result["logistic regression"] = f1_scores(y_test, model.predict(x_test))
+    return result

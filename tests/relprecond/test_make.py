@@ -1,0 +1,156 @@
+"""make-task: determinism whatever the batching, the format's round trip and damage, noise, specs, the CLI."""
+
+import dataclasses
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+from relprecond.cli import main
+from relprecond.make import TaskDatasetConfig, make_task
+from relprecond.schema import TASK_FORMAT, decode_task_scene, encode_task_scene
+from relprecond.tasks import GenerationConfig, Pool, SensingConfig
+from relsim.dataset import DatasetReader, DatasetRecoveredWarning, check_dataset, detect_format
+from relvox import voxelize
+
+CONFIG = TaskDatasetConfig(
+    "cut",
+    (Pool(0, "standard", "train", 3), Pool(1, "standard", "test", 2)),
+    GenerationConfig(seed=4, max_attempts=12),
+    batch_size=1,
+)
+
+
+@pytest.fixture(scope="module")
+def cut_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("tasks") / "cut.mcap"
+    make_task(path, CONFIG, workers=1)
+    return path
+
+
+def scenes_of(path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DatasetRecoveredWarning)
+        with DatasetReader(path, format=TASK_FORMAT) as reader:
+            return list(reader)
+
+
+def test_a_task_file_holds_every_scene_with_its_pool_labels_masks_and_grid(cut_file):
+    scenes = scenes_of(cut_file)
+    assert [s.index for s in scenes] == list(range(5)) and detect_format(cut_file) is TASK_FORMAT
+    assert [(s.count, s.part) for s in scenes] == [(0, "train")] * 3 + [(1, "test")] * 2
+    assert sum(s.label for s in scenes[:3]) in (1, 2) and sum(s.label for s in scenes[3:]) == 1  # balanced pools
+    for scene in scenes:
+        assert [o.label for o in scene.objects][:2] == ["knife", "food"] and len(scene.objects) == 2 + scene.count
+        assert scene.masks.shape == (len(scene.objects), 100, 100, 50) and scene.masks[1].any()
+        assert scene.channels == ("occupancy", "ids", "knife", "food", "distractor")
+        assert scene.scene_grid.shape == (5, 100, 100, 50)
+        assert np.array_equal(scene.scene_grid[0].astype(bool), scene.masks.any(axis=0))
+        assert np.array_equal(scene.scene_grid[3].astype(bool), scene.masks[1])
+        rules = (scene.outcome["edge_contact"], scene.outcome["passes_through"], scene.outcome["stroke_clear"])
+        assert scene.label == all(rules) and scene.outcome["settle_displacement"] <= 0.002
+        assert scene.sensor["noise_level"] == 1.0 and "stroke" in scene.skill
+    assert check_dataset(cut_file, format=TASK_FORMAT).ok
+
+
+def raw_messages(path):
+    with DatasetReader(path, format=TASK_FORMAT) as reader:
+        return dict(reader.iter_raw())
+
+
+def test_the_same_seed_gives_the_same_scenes_whatever_the_batch_size(cut_file, tmp_path):
+    again = tmp_path / "again.mcap"
+    make_task(again, dataclasses.replace(CONFIG, batch_size=3), workers=1)
+    assert raw_messages(again) == raw_messages(cut_file)  # (the chunks differ: one per batch)
+    other = tmp_path / "other.mcap"
+    seed = dataclasses.replace(CONFIG.generation, seed=5)
+    make_task(other, dataclasses.replace(CONFIG, pools=(Pool(0, "standard", "train", 1),), generation=seed), workers=1)
+    assert raw_messages(other)[0] != raw_messages(cut_file)[0]
+
+
+def test_round_trip_and_damage(cut_file, tmp_path):
+    scene = scenes_of(cut_file)[3]
+    index, data = encode_task_scene(scene)
+    back = decode_task_scene(data)
+    assert index == 3 and encode_task_scene(back)[1] == data
+    assert back.objects[0].shape == scene.objects[0].shape and np.array_equal(back.masks, scene.masks)
+    with pytest.raises(ValueError, match="damaged task scene record"):
+        decode_task_scene(data[: len(data) // 2])
+    # A truncated file is read up to the damage, and --resume completes it to the same bytes.
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(cut_file.read_bytes()[: int(0.6 * cut_file.stat().st_size)])
+    assert 0 < len(scenes_of(cut)) < 5 and not check_dataset(cut, format=TASK_FORMAT).ok
+    result = make_task(cut, CONFIG, workers=1, resume=True)
+    assert result.computed < 5 and cut.read_bytes() == cut_file.read_bytes()
+    with pytest.raises(ValueError, match="exists; pass --resume"):
+        make_task(cut, CONFIG, workers=1)
+
+
+def test_the_sensor_is_noisy_at_the_default_level_and_exact_at_level_zero(cut_file):
+    scene = scenes_of(cut_file)[0]
+    truth = np.stack([voxelize(o, scene.grid) for o in scene.objects])
+    quiet = GenerationConfig(sensing=SensingConfig(noise=0.0)).sensing
+    noisy = GenerationConfig().sensing
+    exact = [quiet.sensor(seed).observe(scene.objects, scene.grid).masks for seed in (1, 2)]
+    assert np.array_equal(exact[0], exact[1])  # no noise: the seed changes nothing
+    rough = [noisy.sensor(seed).observe(scene.objects, scene.grid).masks for seed in (1, 2)]
+    assert not np.array_equal(rough[0], rough[1])
+    food = 1
+
+    def iou(a, b):
+        return (a & b).sum() / (a | b).sum()
+
+    assert iou(exact[0][food], truth[food]) > iou(rough[0][food], truth[food]) and iou(exact[0][food], truth[food]) > 0.85
+    assert not np.array_equal(scene.masks[food], truth[food])  # the stored masks are the noisy ones
+
+
+def test_explicit_scenes_are_judged_and_bad_specs_name_the_line(tmp_path, capsys):
+    specs = tmp_path / "stack.jsonl"
+    blocks = [
+        {"shape": {"kind": "cuboid", "size": [0.1, 0.05, 0.04]}, "position": [0, 0, 0.02]},
+        {"shape": {"kind": "cuboid", "size": [0.08, 0.05, 0.04]}, "position": [0.01, 0, 0.06]},
+    ]
+    specs.write_text(
+        "# a tower of two\n" + json.dumps({"objects": blocks, "remove": 0}) + "\n" + json.dumps({"objects": blocks, "remove": 1})
+    )
+    out = tmp_path / "stack.mcap"
+    assert main(["make-task", "unstack", "--scenes-from", str(specs), "--out", str(out), "--no-progress", "--noise", "0"]) == 0
+    scenes = scenes_of(out)
+    assert [s.label for s in scenes] == [False, True] and [s.objects[0].label for s in scenes] == ["remove", "block"]
+    bad = tmp_path / "bad.jsonl"
+    for line, message in (
+        ("[1, 2]", "must be a JSON object"),
+        (json.dumps({"objects": blocks, "remove": 5}), "line 1: field 'remove' must be an object index in 0..1"),
+        (json.dumps({"objects": [], "remove": 0}), "line 1: field 'objects' must be a non-empty list"),
+        (json.dumps({"objects": [{**blocks[0], "position": [0, 0, -0.1]}], "remove": 0}), "reaches below the table"),
+    ):
+        bad.write_text(line + "\n")
+        assert main(["make-task", "unstack", "--scenes-from", str(bad), "--out", str(tmp_path / "x.mcap"), "--no-progress"]) == 2
+        assert message in capsys.readouterr().err
+    floating = tmp_path / "floating.jsonl"
+    floating.write_text(json.dumps({"objects": [{**blocks[0], "position": [0, 0, 0.1]}, blocks[1]], "remove": 1}))
+    assert main(["make-task", "unstack", "--scenes-from", str(floating), "--out", str(tmp_path / "f.mcap"), "--no-progress"]) == 2
+    assert "do not rest" in capsys.readouterr().err
+
+
+def test_command_line_info_and_errors(cut_file, tmp_path, capsys):
+    assert main(["info", str(cut_file), "--baselines"]) == 0
+    text = capsys.readouterr().out
+    assert "task: cut; scenes: 5 of 5" in text and "train standard  0 distractors:   3 scenes" in text
+    assert "01-2" in text and "not in this file" in text  # the tiny file holds no 2-distractor test pool
+    for argv, message in (
+        (["make-task", "--out", str(tmp_path / "a.mcap")], "name the task"),
+        (["make-task", "cut", "--out", str(tmp_path / "a.mcap")], "give --counts"),
+        (
+            ["make-task", "cut", "--counts", "7", "--scenes", "1", "--out", str(tmp_path / "a.mcap"), "--no-progress"],
+            "0 to 4 distractors",
+        ),
+        (["make-task", "--preset", "tiny", "--out-dir", str(tmp_path / "missing")], "does not exist"),
+        (["make-task", "cut", "--counts", "1", "--out", str(tmp_path / "no" / "a.mcap")], "does not exist"),
+        (["info", str(tmp_path / "none.mcap")], "does not exist"),
+    ):
+        assert main(argv) == 2, argv
+        assert message in capsys.readouterr().err, argv
+    with pytest.raises(SystemExit):
+        main(["make-task", "juggle", "--out", str(tmp_path / "a.mcap")])

@@ -1,0 +1,109 @@
+"""Multi-body scenes: rest and falls against statics, a pushed block off an edge, agreement with MuJoCo."""
+
+import numpy as np
+import pytest
+
+from relsim.config import MultiBodyPhysics
+from relsim.mujoco_reference import simulate_multibody_reference
+from relsim.multibody import DrivenTool, MultiBodyScene, MultiBodySimulator, RigidBody
+from relvox import Cuboid, Cylinder, Pose, SceneObject, Sphere
+
+PHYSICS = MultiBodyPhysics()
+
+
+def box(size, position, yaw=0.0):
+    return SceneObject(Cuboid(size), Pose.from_xyz_yaw(position, yaw))
+
+
+def stack(offset, index=0, height=0.04):
+    """Two 10 cm blocks, the upper shifted by ``offset`` along x (it tips beyond 5 cm, half its length)."""
+    lower = box((0.1, 0.05, height), (0.0, 0.0, height / 2))
+    upper = box((0.1, 0.05, height), (offset, 0.0, 1.5 * height))
+    return MultiBodyScene(index, (RigidBody.of(lower), RigidBody.of(upper)))
+
+
+@pytest.fixture(scope="module")
+def simulator():
+    return MultiBodySimulator(PHYSICS)
+
+
+def test_objects_at_rest_stay_within_a_tenth_of_a_millimetre_for_two_seconds(simulator):
+    resting = [
+        box((0.08, 0.06, 0.05), (0.1, -0.2, 0.025), 0.4),
+        SceneObject(Cylinder(0.03, 0.09), Pose.from_xyz_yaw((-0.2, 0.1, 0.045))),
+        SceneObject(Sphere(0.04), Pose.from_xyz_yaw((0.0, 0.25, 0.04))),
+    ]
+    # An L-shaped body of two parts: its centre of mass lies over the footprint, so it rests too.
+    foot = box((0.12, 0.04, 0.03), (0.2, 0.2, 0.015))
+    post = box((0.04, 0.04, 0.06), (0.16, 0.2, 0.06))
+    scene = MultiBodyScene(0, (*(RigidBody.of(o) for o in resting), RigidBody((foot, post))))
+    result = simulator.simulate([scene, stack(0.0, 1)], duration=2.0)
+    assert result[0].times[-1] == pytest.approx(2.0) and result[0].poses.shape == (20, 4, 7)
+    assert result[0].largest_displacement().max() < 1e-4
+    assert result[1].largest_displacement().max() < 1e-4
+
+
+def test_an_offset_block_stays_while_its_centre_of_mass_is_over_the_support_and_falls_beyond(simulator):
+    offsets = (0.0, 0.02, 0.04, 0.046, 0.054, 0.07)  # the edge of support is at 0.05
+    results = simulator.simulate([stack(o, i) for i, o in enumerate(offsets)], duration=2.0)
+    moved = [float(r.largest_displacement()[1]) for r in results]
+    assert all(m < 0.001 for m in moved[:4]), moved
+    assert all(m > 0.01 for m in moved[4:]), moved  # tipped over the edge (centimetres, not microns)
+    assert results[5].final[1, 2] < 0.07  # the fallen block lies lower than it stood (centre at 0.06)
+
+
+def test_a_block_pushed_off_a_platform_edge_falls_to_the_table(simulator):
+    platform = box((0.2, 0.2, 0.1), (0.0, 0.0, 0.05))
+    block = box((0.05, 0.05, 0.05), (0.05, 0.0, 0.125))
+    tool = DrivenTool((box((0.02, 0.1, 0.03), (0.0, 0.0, 0.12)),), np.array([0.2, 0.0, 0.0]))
+    free = DrivenTool((box((0.02, 0.1, 0.03), (0.0, 0.5, 0.12)),), np.array([0.2, 0.0, 0.0]))
+    scenes = [
+        MultiBodyScene(0, (RigidBody.of(block),), fixed=(platform,), tool=tool),
+        MultiBodyScene(1, (RigidBody.of(block),), fixed=(platform,)),  # no tool: the block stays
+        MultiBodyScene(2, (), tool=free),  # the tool alone reaches its target
+    ]
+    results = simulator.simulate(scenes, duration=2.5, delay=0.5, move_time=1.0)
+    pushed, alone, empty = results
+    assert pushed.largest_displacement(until=0.5)[0] < 1e-4  # nothing moves before the skill starts
+    assert pushed.final[0, 0] > 0.1 and pushed.final[0, 2] == pytest.approx(0.025, abs=0.003)  # on the table
+    assert alone.largest_displacement()[0] < 1e-4
+    np.testing.assert_allclose(empty.tool[-1, :3], [0.2, 0.5, 0.12], atol=0.001)
+    assert np.linalg.norm(pushed.tool[4, :3] - [0.0, 0.0, 0.12]) < 1e-4  # still at rest at t = 0.5 s
+
+
+def test_a_scene_gives_the_same_result_alone_and_in_a_batch(simulator):
+    alone = simulator.simulate([stack(0.03)], duration=1.0)[0]
+    batch = simulator.simulate([stack(0.06, 0), stack(0.03, 1), stack(0.0, 2)], duration=1.0)[1]
+    assert np.array_equal(alone.poses, batch.poses)
+
+
+def test_stacks_agree_with_an_independent_mujoco_model(simulator):
+    """Stand or fall alike, and where they stand, within a millimetre."""
+    rng = np.random.default_rng(3)
+    scenes = []
+    for index in range(8):
+        offset = rng.uniform(0.0, 0.075)
+        lower = box((0.1, 0.05, 0.04), (0.0, 0.0, 0.02), rng.uniform(-0.3, 0.3))
+        upper = box((rng.uniform(0.06, 0.12), 0.05, 0.03), (offset, rng.uniform(-0.01, 0.01), 0.055), rng.uniform(-0.2, 0.2))
+        scenes.append(MultiBodyScene(index, (RigidBody.of(lower), RigidBody.of(upper))))
+    ours = simulator.simulate(scenes, duration=2.0)
+    verdicts = []
+    for scene, result in zip(scenes, ours, strict=True):
+        reference = simulate_multibody_reference(scene, PHYSICS, duration=2.0)
+        start = np.array([b.pose.position for b in scene.bodies])
+        theirs = np.linalg.norm(reference - start, axis=1).max()
+        mine = result.largest_displacement().max()
+        verdicts.append((mine > 0.005, theirs > 0.005))
+        if theirs < 0.001 and mine < 0.001:
+            np.testing.assert_allclose(result.final[:, :3], reference, atol=0.001)
+    assert all(a == b for a, b in verdicts), verdicts
+    assert any(a for a, _ in verdicts) and not all(a for a, _ in verdicts)  # both outcomes occur
+
+
+def test_bad_durations_and_bodies_are_refused(simulator):
+    with pytest.raises(ValueError, match="duration"):
+        simulator.simulate([stack(0.0)], duration=0.15)
+    with pytest.raises(ValueError, match="at least one part"):
+        RigidBody(())
+    with pytest.raises(ValueError, match="multibody.sample_period"):
+        MultiBodyPhysics(sample_period=0.05)
