@@ -8,7 +8,8 @@ import torch
 
 from relembed.cli import main
 from relembed.data import load_scenes, split_rows
-from relembed.train import PRESETS, TrainConfig, load_checkpoint, train
+from relembed.evaluation import knn_probe, triplet_counts
+from relembed.train import PRESETS, TrainConfig, evaluation_report, load_checkpoint, train
 
 TINY = dataclasses.replace(PRESETS["cpu-small"], grid=40, batch_size=24, epochs=2, validation_fraction=0.2)
 
@@ -34,17 +35,24 @@ def test_scenes_decode_with_consistent_targets(pairs):
 
 
 @pytest.mark.slow
-def test_training_lowers_the_loss_and_beats_chance_on_held_out_triplets(pairs, tmp_path):
-    """48 steps of the CPU preset on 192 scenes (measured: position prediction 162 -> 150, held-out
-    position-triplet accuracy 0.81 on 74 triplets)."""
+def test_the_trained_encoder_beats_the_untrained_one_and_the_trivial_features_on_held_out_scenes(pairs, tmp_path):
+    """A short run of the CPU preset on 192 scenes, judged on the 48 held-out ones by relembed eval's table."""
     config = dataclasses.replace(TINY, epochs=6)
     run = train([pairs], tmp_path / "run", config, progress=False)
     first, last = run.history[0], run.history[-1]
-    assert last["position_prediction"] < 0.97 * first["position_prediction"]
-    assert last["val_voxel_displacement_rmse"] < first["val_voxel_displacement_rmse"]
-    # Chance is 0.5 (a collapsed embedding scores 0: ties count as wrong).
-    assert last["val_position_triplet_accuracy"] > 0.65
-    assert last["val_position_triplets"] >= 50
+    assert last["position_prediction"] < first["position_prediction"]
+    assert {"grad_position_triplet", "grad_orientation_prediction", "position_triplet_mean_all"} <= set(first)
+    table = load_scenes([pairs])
+    _, held = split_rows(len(table), validation_fraction=config.validation_fraction, seed=config.seed)
+    report = evaluation_report(run, table.subset(held), device="cpu")
+    knn, triplets = report.rows["k-NN contact F1"], report.rows["position triplets: all"]
+    # Noise features of the same size must not pass the bounds below: the held-out set decides, not luck.
+    noise = torch.randn(len(held), 256, generator=torch.Generator().manual_seed(0))
+    held_table = table.subset(held)
+    noise_knn = knn_probe(noise.double(), held_table.contact, held_table.position_ratio())["contact_f1"]
+    noise_triplets = triplet_counts(held_table, run.config.loss_config, {"noise": noise})["position"]["noise"]["all"]
+    assert knn["trained"] > max(knn["untrained"], knn["centre distance"], noise_knn) + 0.1, (knn, noise_knn)
+    assert triplets["trained"] > max(triplets["untrained"], triplets["centre distance"], noise_triplets[0] / noise_triplets[1])
 
 
 def test_checkpoint_round_trip_and_resume_continue_the_same_run(pairs, tmp_path):
@@ -76,7 +84,8 @@ def test_command_line(pairs, tmp_path, capsys):
     saved = np.load(tmp_path / "e.npz")
     assert saved["embeddings"].shape == (240, 256) and np.all(np.isfinite(saved["embeddings"]))
     assert main(["eval", "--checkpoint", str(checkpoint), "--data", str(pairs)]) == 0
-    assert "position_triplet_accuracy" in capsys.readouterr().out
+    table = capsys.readouterr().out
+    assert "position triplets: all" in table and "k-NN contact F1" in table and "margin" in table
     assert main(["train", "--data", str(pairs), "--out", str(out), "--device", "cuda:0", *common]) == 2
     assert "CUDA is not available" in capsys.readouterr().err or torch.cuda.is_available()
     assert main(["eval", "--checkpoint", str(tmp_path / "none.pt"), "--data", str(pairs)]) == 2

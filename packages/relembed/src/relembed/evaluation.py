@@ -30,6 +30,7 @@ import torch
 
 from relembed.data import SceneTable
 from relembed.losses import LossConfig, similarity_masks
+from relembed.models import ROTATION_UNIT
 
 #: Surface-gap bands of the anchor scene: (name, upper bound of the gap [m]).
 BANDS: tuple[tuple[str, float], ...] = (("touching", 0.005), ("near", 0.05), ("far", math.inf))
@@ -134,13 +135,14 @@ def knn_probe(features: torch.Tensor, contact: np.ndarray, ratio: np.ndarray, k:
 
 
 def effect_rmse(predictions: np.ndarray, table: SceneTable) -> dict[str, float]:
-    """RMSE per target of (N, A, 9) effect predictions: voxel displacement [voxels], orientation [rad],
-    contact mean [voxels] over contact actions."""
+    """RMSE per target of (N, A, 9) effect-head outputs: voxel displacement [voxels], orientation [rad]
+    (the head predicts it in ROTATION_UNIT), contact mean [voxels] over contact actions."""
     contact = table.contact
     mean_error = ((predictions[..., 6:9] - table.contact_mean) ** 2).sum(-1)
+    rotation = predictions[..., 3:6] * ROTATION_UNIT
     return {
         "voxel_displacement": float(np.sqrt(((predictions[..., :3] - table.voxel_displacement) ** 2).sum(-1).mean())),
-        "orientation": float(np.sqrt(((predictions[..., 3:6] - table.rotation) ** 2).sum(-1).mean())),
+        "orientation": float(np.sqrt(((rotation - table.rotation) ** 2).sum(-1).mean())),
         "contact_mean": float(np.sqrt(mean_error[contact].mean())) if contact.any() else float("nan"),
     }
 

@@ -22,6 +22,8 @@ from typing import Literal
 
 import torch
 
+from relembed.models import ROTATION_UNIT
+
 
 @dataclass(frozen=True)
 class LossConfig:
@@ -226,7 +228,8 @@ def loss_terms(
         if config.position_prediction > 0:
             terms["position_prediction"] = (predictions[..., 0:3] - targets.voxel_displacement).pow(2).sum(-1).mean()
         if config.orientation_prediction > 0:
-            terms["orientation_prediction"] = (predictions[..., 3:6] - targets.rotation).abs().sum(-1).mean()
+            # Predicted in ROTATION_UNIT (0.01 rad), like the positions in voxels (see EffectHead).
+            terms["orientation_prediction"] = (predictions[..., 3:6] - targets.rotation / ROTATION_UNIT).abs().sum(-1).mean()
         if config.contact_prediction > 0:
             mask = targets.contact
             error = (predictions[..., 6:9] - targets.contact_mean).pow(2).sum(-1)

@@ -37,6 +37,8 @@ ACTION_SIZE = 5
 ACTION_SCALE = 0.1
 #: Voxel [m] of the position-like targets (voxel displacement, contact mean): relsim's 1 cm pair grid.
 TARGET_VOXEL = VOXEL_GRID.voxel_size
+#: Unit [rad] of the predicted orientation change: 0.01 rad, so that it is of order one like the voxels.
+ROTATION_UNIT = 0.01
 #: Effect head output: voxel displacement (3), orientation change (3), contact mean (3).
 EFFECT_SIZE = 9
 
@@ -118,7 +120,11 @@ class RelationEncoder(nn.Module):
 
 class EffectHead(nn.Module):
     """[embedding (256), action (5)] -> 128 -> 64 -> 9 effects: voxel displacement (voxels), orientation
-    change (rad), contact mean (voxels, relative to the anchor's centre).
+    change (in ROTATION_UNIT = 0.01 rad), contact mean (voxels, relative to the anchor's centre).
+
+    The orientation change is predicted in centiradians for the reason the positions are in voxels:
+    rotations of a few milliradians put the L1 term far below the others and below the output jitter of
+    an Adam step (a head predicting radians stayed 4 times worse than predicting no turn at all).
 
     With ``residual`` (the default) the network predicts the voxel displacement as a correction of the
     commanded displacement (the action's own vector in voxels), so that an untrained head already says
