@@ -261,6 +261,8 @@ class MultiBodyPhysics:
         tool_angular_gains: (stiffness [N m/rad], damping [N m s/rad]) of its revolute drives.
         tool_contact_rows: constraint rows of the tool (Steel's per-articulation limit): a sweep pushing six
             objects needs about 40, more than Steel's default 32.
+        body_contact_rows: constraint rows of a world's free bodies (Steel's limit): bodies of many boxes
+            (Real2Sim's voxel bodies) needed up to 534, more than Steel's default 512.
     """
 
     dt: float = 0.004
@@ -276,6 +278,7 @@ class MultiBodyPhysics:
     tool_linear_gains: tuple[float, float] = (2000.0, 90.0)
     tool_angular_gains: tuple[float, float] = (200.0, 10.0)
     tool_contact_rows: int = 128
+    body_contact_rows: int = 2048
 
     def __post_init__(self) -> None:
         for name in ("dt", "sample_period", "density", "tool_mass"):
@@ -286,6 +289,7 @@ class MultiBodyPhysics:
             raise ValueError(f"multibody.table_height must be finite or None, got {self.table_height!r}")
         positive_int("multibody.solver_iterations", self.solver_iterations)
         positive_int("multibody.tool_contact_rows", self.tool_contact_rows)
+        positive_int("multibody.body_contact_rows", self.body_contact_rows)
         for name in ("tool_linear_gains", "tool_angular_gains"):
             gains = tuple(getattr(self, name))
             if len(gains) != 2:

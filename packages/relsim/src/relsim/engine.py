@@ -138,6 +138,8 @@ class Engine:
             the graph, so it must only launch kernels on arrays that live as long as the engine.
         articulation_rows: constraint rows per articulation (Steel's ``articulation_constraint_max``): a
             driven body touching many objects at once needs more than the default 32.
+        free_body_rows: constraint rows of the free bodies of a world (Steel's ``free_body_constraint_max``):
+            bodies made of many boxes (Real2Sim's voxel bodies) touch in many places at once.
         device: warp device; use_graph: capture a period as a warp graph (off for debugging).
     """
 
@@ -153,6 +155,7 @@ class Engine:
         use_graph: bool = True,
         before_step: Callable[[Engine], None] | None = None,
         articulation_rows: int = 32,
+        free_body_rows: int = 512,
     ) -> None:
         wp, newton = warp_and_newton()
         self.wp, self.model, self.device = wp, model, device
@@ -162,6 +165,7 @@ class Engine:
             iterations=iterations,
             friction_anchor_beta=0.0 if point_friction else None,
             articulation_constraint_max=articulation_rows,
+            free_body_constraint_max=free_body_rows,
         )
         self.pipeline = newton.CollisionPipeline(model, deterministic=True)
         self.contacts = self.pipeline.contacts()

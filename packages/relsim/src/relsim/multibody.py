@@ -277,6 +277,7 @@ class _MultiBodyWorld:
             use_graph=use_graph,
             before_step=self._drive if tools else None,
             articulation_rows=physics.tool_contact_rows,
+            free_body_rows=physics.body_contact_rows,
         )
         if tools:
             joint_f = np.zeros(model.joint_dof_count, dtype=np.float32)

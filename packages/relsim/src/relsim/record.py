@@ -8,10 +8,8 @@ resuming and the worker processes are :mod:`relsim.batches`'; this module says w
 from __future__ import annotations
 
 import hashlib
-import importlib.metadata
 import json
 import os
-import subprocess
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +19,7 @@ from relsim.batches import BatchOutput, run_batches, write_batches
 from relsim.config import RecordConfig
 from relsim.dataset import PAIR_FORMAT
 from relsim.physics import PairSimulator
+from relsim.provenance import package_versions, source_revision
 from relsim.scenes import PairScene, sample_scene
 from relsim.schema import SCHEMA_VERSION, encode_scene
 
@@ -46,34 +45,14 @@ class RecordResult:
     seconds: float
 
 
-def _versions() -> dict[str, str]:
-    versions = {}
-    for name in ("relsim", "relvox", "newton", "warp-lang", "numpy", "mcap"):
-        try:
-            versions[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            versions[name] = "not installed"
-    return versions
-
-
-def _source_revision() -> str:
-    try:
-        result = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=10, check=True
-        )
-        return result.stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 def record_metadata(config: RecordConfig, *, scenes_from: str | None, device: str) -> dict[str, str]:
     """The ``relsim`` metadata record (no wall-clock time, so equal runs write equal files)."""
     return {
         "config": json.dumps(config.to_dict(), sort_keys=True),
         "scenes_from_sha256": scenes_from or "",
         "device": device,
-        "packages": json.dumps(_versions(), sort_keys=True),
-        "source_revision": _source_revision(),
+        "packages": json.dumps(package_versions(), sort_keys=True),
+        "source_revision": source_revision(),
         "writer": "relsim record",
         "schema": f"relsim.v{SCHEMA_VERSION}.PairScene",
     }
