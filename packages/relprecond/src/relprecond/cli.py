@@ -29,7 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
     target = make.add_mutually_exclusive_group(required=True)
     target.add_argument("--out", type=Path, help="the dataset to write (.mcap)")
     target.add_argument("--out-dir", type=Path, help="with --preset: write one dataset per task into this folder")
-    make.add_argument("--preset", choices=("paper", "quick", "tiny"), help="every pool of the paper's splits, for every task")
+    make.add_argument(
+        "--preset", choices=("paper", "quick", "demo", "tiny"), help="every pool of the paper's splits, for every task"
+    )
     make.add_argument("--seed", type=_non_negative_int, default=0, help="master seed; scene i depends only on (seed, i)")
     make.add_argument("--counts", type=_non_negative_int, nargs="+", help="object counts (distractors for cut) of the pools")
     make.add_argument("--scenes", type=_positive_int, default=20, help="scenes per count (default 20)")
@@ -55,11 +57,24 @@ def build_parser() -> argparse.ArgumentParser:
         "--encoder", type=Path, help="relembed checkpoint (default: $RELPRECOND_ENCODER, runs/encoder/checkpoint.pt)"
     )
     evaluate.add_argument("--seeds", type=_positive_int, default=5, help="training runs with seeds 0..N-1 (default 5)")
-    evaluate.add_argument("--scale", choices=("paper", "quick"), default="paper", help="training settings (quick: for CPUs)")
+    evaluate.add_argument(
+        "--scale",
+        choices=("paper", "quick", "demo"),
+        default="paper",
+        help="training settings (quick: for CPUs; demo: a few epochs)",
+    )
     evaluate.add_argument("--grid-pool", type=_positive_int, default=1, help="max-pool the CNN baselines' scene grid by this")
     evaluate.add_argument("--device", default="cpu", help="torch device: cpu or cuda:N")
     evaluate.add_argument("--out", type=Path, help="write the result (scores, predictions, fingerprints) as JSON here")
     commands.add_parser("plugins", help="list the precondition models: name, plugin, distribution, version, inputs")
+    again = commands.add_parser(
+        "reproduce", help="the whole pipeline: pairs, encoder, tasks, every plugin on every split, a report beside the paper's"
+    )
+    again.add_argument("--preset", choices=("demo", "quick", "paper"), default="demo", help="how big (default demo)")
+    again.add_argument("--out", type=Path, required=True, help="the folder of everything it makes (resumes what is there)")
+    again.add_argument("--plugins", nargs="+", help="only these plugins (default: every registered one)")
+    again.add_argument("--device", default="cpu", help="cpu or cuda:N (the paper preset wants a GPU)")
+    again.add_argument("--workers", type=_positive_int, help="CPU worker processes (default one per core)")
     return parser
 
 
@@ -256,9 +271,26 @@ def run_plugins(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_reproduce(args: argparse.Namespace) -> int:
+    from relprecond.reproduce import PRESETS, reproduce
+
+    if not args.out.parent.is_dir():
+        raise ValueError(f"--out: folder {args.out.parent} does not exist")
+    if args.plugins:
+        from relprecond.plugins import load_registry
+
+        registry = load_registry()
+        for name in args.plugins:
+            registry.get(name)  # unknown names fail now, with the known ones, not after hours of work
+    report = reproduce(args.out, PRESETS[args.preset], device=args.device, workers=args.workers, plugins=args.plugins)
+    print(report.read_text())
+    print(f"wrote {report}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    commands = {"make-task": run_make, "info": run_info, "eval": run_eval, "plugins": run_plugins}
+    commands = {"make-task": run_make, "info": run_info, "eval": run_eval, "plugins": run_plugins, "reproduce": run_reproduce}
     try:
         return commands[args.command](args)
     except ValueError as error:

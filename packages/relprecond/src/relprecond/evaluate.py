@@ -10,7 +10,6 @@ and the encoder checkpoint.
 
 from __future__ import annotations
 
-import importlib.metadata
 import json
 import os
 import time
@@ -28,6 +27,7 @@ from relprecond.schema import TASK_FORMAT, TaskScene
 from relprecond.splits import Split, split_named
 from relprecond.tasks import task_generator
 from relprecond.trivial import f1_scores
+from relsim.provenance import package_versions, source_revision
 
 RESULT_FORMAT = "relprecond-eval-1"
 #: Where the encoder is looked for when none is given: this variable, then this path (from the working folder).
@@ -41,7 +41,8 @@ class EvalConfig:
 
     Attributes:
         plugin: the model's registered name.
-        task_file: the task dataset; split: the name of one of its task's splits.
+        task_file: the task dataset; split: the name of one of its task's splits (:data:`relprecond.SPLITS`),
+            or a :class:`relprecond.Split` of one's own.
         encoder: the relembed checkpoint of the relation embeddings (see :func:`resolve_encoder`).
         seeds: one training run per seed.
         validation_fraction: share of the training scenes held out for model selection.
@@ -52,7 +53,7 @@ class EvalConfig:
 
     plugin: str
     task_file: Path
-    split: str
+    split: str | Split
     encoder: Path | None = None
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
     validation_fraction: float = 0.2
@@ -100,16 +101,6 @@ def validation_rows(labels: np.ndarray, fraction: float, seed: int) -> np.ndarra
     return np.sort(np.concatenate(chosen)) if chosen else np.zeros(0, dtype=np.int64)
 
 
-def _versions() -> dict[str, str]:
-    versions = {}
-    for name in ("relprecond", "relembed", "relsim", "relvox", "torch", "numpy", "scikit-learn"):
-        try:
-            versions[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            versions[name] = "not installed"
-    return versions
-
-
 def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = None, progress: bool = False) -> dict[str, Any]:
     """Run one evaluation; returns the result (JSON-compatible, see the module docstring)."""
     start = time.perf_counter()
@@ -117,7 +108,9 @@ def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = Non
     model = registry.get(config.plugin)
     metadata, scenes = read_task_file(config.task_file)
     task = json.loads(metadata["config"])["task"]
-    split: Split = split_named(task, config.split)
+    split = config.split if isinstance(config.split, Split) else split_named(task, config.split)
+    if split.task != task:
+        raise ValueError(f"split {split.name} is a split of {split.task}, but {config.task_file} holds {task} scenes")
     train = [s for s in scenes if split.is_train(s)]
     test = [s for s in scenes if split.is_test(s)]
     if not train or not test:
@@ -134,8 +127,9 @@ def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = Non
         "task_file": {"path": str(config.task_file), "sha256": task_digest, "scenes": len(scenes)},
         "train_scenes": len(train),
         "test_scenes": len(test),
-        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
-        "versions": _versions(),
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items() if k != "split"},
+        "versions": package_versions(("relprecond", "relembed", "relsim", "relvox", "torch", "numpy", "scikit-learn")),
+        "source_revision": source_revision(),
     }
     if not model.applies_to(task):
         result.update({"applicable": False, "f1": None, "weighted_f1": None, "runs": [], "predictions": []})
@@ -170,7 +164,11 @@ def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = Non
         probability = np.asarray(estimator.predict(test_inputs), dtype=np.float64)
         predicted = probability >= 0.5
         f1, weighted = f1_scores(truth, predicted)
-        runs.append({"seed": seed, "f1": f1, "weighted_f1": weighted})
+        run: dict[str, Any] = {"seed": seed, "f1": f1, "weighted_f1": weighted}
+        # What the model chose while training (its grid point, a threshold), where it says.
+        if callable(getattr(estimator, "report", None)):
+            run["model"] = estimator.report()
+        runs.append(run)
         predictions += [
             {"seed": seed, "scene": s.index, "truth": bool(t), "predicted": bool(p), "probability": float(q)}
             for s, t, p, q in zip(test, truth, predicted, probability, strict=True)

@@ -37,7 +37,7 @@ from relprecond.tasks.specs import candidate_from_spec, read_task_specs
 from relsim.batches import BatchOutput, WriteResult, run_batches, write_batches
 from relsim.config import MultiBodyPhysics
 from relsim.multibody import MultiBodySimulator
-from relsim.record import _source_revision, _versions
+from relsim.provenance import WORKSPACE_PACKAGES, package_versions, source_revision
 
 
 @dataclass(frozen=True)
@@ -119,8 +119,8 @@ def task_metadata(config: TaskDatasetConfig, *, scenes_from: str | None) -> dict
         "config": json.dumps(config.identity(), sort_keys=True),
         "task": config.task,
         "scenes_from_sha256": scenes_from or "",
-        "packages": json.dumps(_versions(), sort_keys=True),
-        "source_revision": _source_revision(),
+        "packages": json.dumps(package_versions(("relprecond", *WORKSPACE_PACKAGES)), sort_keys=True),
+        "source_revision": source_revision(),
         "writer": "relprecond make-task",
         "schema": TASK_FORMAT.message_name,
     }

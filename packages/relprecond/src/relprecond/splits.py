@@ -70,35 +70,41 @@ def split_named(task: str, name: str) -> Split:
     return SPLITS[task][name]
 
 
-def preset_pools(task: str, preset: str) -> tuple[Pool, ...]:
-    """The pools a preset generates for ``task``: every pool the task's splits use.
+#: Scenes per pool of each preset: (training pools, test pools); sweeping's 3- and 4-object training pools
+#: share the training size (the paper's 25 scenes: 13 and 12).
+PRESET_SIZES: dict[str, dict[str, tuple[int, int]]] = {
+    "paper": {"sweep": (25, 40), "cut": (20, 40), "unstack": (15, 30)},
+    "quick": {"sweep": (25, 20), "cut": (20, 20), "unstack": (15, 20)},
+    "demo": {"sweep": (10, 8), "cut": (8, 8), "unstack": (6, 8)},
+    "tiny": {"sweep": (4, 2), "cut": (2, 2), "unstack": (2, 2)},
+}
+
+
+def preset_pools(task: str, preset: str, *, splits: Sequence[str] | None = None) -> tuple[Pool, ...]:
+    """The pools a preset generates for ``task``: every pool the task's splits (or the given ``splits``) use.
 
     ``paper``: sizes like the paper's (sweeping: 25 training scenes; unstacking: 15 per block count;
     cutting: 20 per distractor count), test pools of 40 (unstacking 30); ``quick``: the same training
-    pools with test pools of 20, for the CPU pipeline; ``tiny``: a few scenes per pool, for tests.
+    pools with test pools of 20, for the CPU pipeline; ``demo`` and ``tiny``: a few scenes per pool.
     """
-    sizes = {
-        "paper": {"sweep": (13, 40), "cut": (20, 40), "unstack": (15, 30)},
-        "quick": {"sweep": (13, 20), "cut": (20, 20), "unstack": (15, 20)},
-        "tiny": {"sweep": (2, 2), "cut": (2, 2), "unstack": (2, 2)},
-    }
-    if preset not in sizes:
-        raise ValueError(f"unknown preset {preset!r}; known presets: {', '.join(sizes)}")
-    train, test = sizes[preset][task]
-    if task == "sweep" and preset != "tiny":
-        training = (Pool(3, S, "train", train), Pool(4, S, "train", 25 - train))  # the paper's 25 scenes
+    if preset not in PRESET_SIZES:
+        raise ValueError(f"unknown preset {preset!r}; known presets: {', '.join(PRESET_SIZES)}")
+    chosen = [split_named(task, name) for name in splits] if splits is not None else list(SPLITS[task].values())
+    train, test = PRESET_SIZES[preset][task]
+    if task == "sweep":
+        training = (Pool(3, S, "train", train - train // 2), Pool(4, S, "train", train // 2))
     else:
-        training = tuple(Pool(count, family, "train", train) for count, family in _pools(task, "train"))
-    pools = _pools(task, "test")
+        training = tuple(Pool(count, family, "train", train) for count, family in _pools(chosen, "train"))
+    pools = _pools(chosen, "test")
     different = sum(family != S for _, family in pools)  # the different-shapes test set is split over its pools
     testing = tuple(Pool(count, family, "test", test if family == S else max(1, test // different)) for count, family in pools)
     return training + testing
 
 
-def _pools(task: str, part: str) -> list[tuple[int, str]]:
-    """The (count, family) pools that the task's splits train (or test) on, in a fixed order."""
+def _pools(splits: Sequence[Split], part: str) -> list[tuple[int, str]]:
+    """The (count, family) pools that the splits train (or test) on, in a fixed order."""
     found: list[tuple[int, str]] = []
-    for split in SPLITS[task].values():
+    for split in splits:
         for pool in split.train if part == "train" else split.test:
             if pool not in found:
                 found.append(pool)

@@ -130,6 +130,15 @@ class TorchEstimator:
         assert best is not None
         self.module = best[0]
 
+    def report(self) -> dict[str, Any]:
+        """The grid's runs (learning rate, batch size, best epoch, best validation loss) and the chosen one."""
+        best = min(self.trials, key=lambda t: t[3]) if self.trials else None
+        keys = ("learning_rate", "batch_size", "epoch", "validation_loss")
+        return {
+            "chosen": dict(zip(keys, best, strict=True)) if best else None,
+            "trials": [dict(zip(keys, t, strict=True)) for t in self.trials],
+        }
+
     def predict(self, scenes: Sequence[SceneInputs]) -> np.ndarray:
         if self.module is None:
             raise ValueError("predict before fit")

@@ -45,7 +45,8 @@ class ModelContext:
         grid_channels: channels of the scene grid (with "grid"), else None.
         seed: the run's seed (a model draws its initialisation and shuffles from it).
         device: torch device, "cpu" or "cuda:N".
-        scale: "paper" (the paper's training settings) or "quick" (fewer epochs, coarser grids, for CPUs).
+        scale: "paper" (the paper's training settings), "quick" (fewer epochs, for CPUs) or "demo" (a few
+            epochs: shows the pipeline, measures nothing).
     """
 
     task: str

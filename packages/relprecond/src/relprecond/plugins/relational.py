@@ -160,7 +160,8 @@ class GraphNetwork(nn.Module):
 
 
 def _options(context: ModelContext) -> TrainOptions:
-    return TrainOptions(epochs=200 if context.scale == "paper" else 120, patience=40 if context.scale == "paper" else 25)
+    epochs, patience = {"paper": (200, 40), "quick": (120, 25)}.get(context.scale, (60, 15))
+    return TrainOptions(epochs=epochs, patience=patience)
 
 
 def _estimator(
