@@ -1,6 +1,8 @@
-"""A tiny relsim dataset with trajectories and a one-epoch relembed run, shared by the relviz tests."""
+"""A tiny relsim dataset with trajectories, a one-epoch relembed run and three small relprecond task files
+(from scene specs), shared by the relviz tests."""
 
 import dataclasses
+import json
 
 import pytest
 
@@ -34,6 +36,54 @@ def run_folder(pairs, tmp_path_factory):
     folder = tmp_path_factory.mktemp("relviz-run") / "run"
     train([pairs], folder, TINY, progress=False)
     return folder
+
+
+def _cut_specs():
+    """Two cutting scenes: a knife resting on a loaf with a cup in its stroke (scene 0), and without the cup."""
+    import numpy as np
+
+    from relprecond.tasks.cutting_rules import knife_pose_for_edge
+    from relvox import Knife, SceneObject
+
+    pose = knife_pose_for_edge(Knife(), yaw=0.0, roll=0.0, pitch=0.0, edge_middle=np.array([0.0, 0.0, 0.052]))
+    knife = {k: v for k, v in SceneObject(Knife(), pose, name="knife").to_spec().items() if k != "label"}
+    loaf = {"shape": {"kind": "cuboid", "size": [0.06, 0.06, 0.05]}, "position": [0, 0, 0.025], "name": "loaf"}
+    cup = {"shape": {"kind": "cylinder", "radius": 0.02, "height": 0.04}, "position": [0.09, 0, 0.02], "name": "cup"}
+    return [{"objects": [knife, loaf, cup], "knife": 0, "food": 1}, {"objects": [knife, loaf], "knife": 0, "food": 1}]
+
+
+def _unstack_specs():
+    """A tower of two blocks: taking the bottom one away (scene 0) fells the top one; taking the top one does not."""
+    blocks = [
+        {"shape": {"kind": "cuboid", "size": [0.1, 0.05, 0.04]}, "position": [0, 0, 0.02], "name": "base"},
+        {"shape": {"kind": "cuboid", "size": [0.08, 0.05, 0.04]}, "position": [0.01, 0, 0.06], "name": "top"},
+    ]
+    return [{"objects": blocks, "remove": 0}, {"objects": blocks, "remove": 1}]
+
+
+def _sweep_specs():
+    """A cube and a cylinder in a row, swept by the stick (the paper's tool rule)."""
+    row = [
+        {"shape": {"kind": "cuboid", "size": [0.05, 0.05, 0.05]}, "position": [0, 0, 0.025]},
+        {"shape": {"kind": "cylinder", "radius": 0.02, "height": 0.06}, "position": [0.08, 0.01, 0.03]},
+    ]
+    return [{"objects": row}]
+
+
+@pytest.fixture(scope="session")
+def task_files(tmp_path_factory):
+    """{task: path} of three relprecond task files made from scene specs (all scenes in the test part)."""
+    from relprecond.make import TaskDatasetConfig, make_task
+    from relprecond.tasks import Pool
+
+    folder = tmp_path_factory.mktemp("relviz-tasks")
+    files = {}
+    for task, specs in (("cut", _cut_specs()), ("unstack", _unstack_specs()), ("sweep", _sweep_specs())):
+        spec_file = folder / f"{task}.jsonl"
+        spec_file.write_text("".join(json.dumps(spec) + "\n" for spec in specs))
+        files[task] = folder / f"{task}.mcap"
+        make_task(files[task], TaskDatasetConfig(task, (Pool(0, "standard", "test", 1),)), workers=1, specs=spec_file)
+    return files
 
 
 @pytest.fixture

@@ -87,19 +87,21 @@ def test_selection_semantics():
     assert parse_selection(":2").pick([5, 1, 0, 1]) == [0, 1]
 
 
-def test_kinds_not_built_yet_say_so(pairs, tmp_path, relviz):
+def test_task_files_and_results_are_recognised_by_their_contents(pairs, tmp_path, relviz):
     out = tmp_path / "out.rrd"
-    task = _mcap_with_metadata(tmp_path / "task.mcap", "relprecond")
+    task = _mcap_with_metadata(tmp_path / "task.bin", "relprecond")  # no scenes; the name does not matter
     assert detect(task).kind == "task"
-    err = _error(relviz("replay", task, "--save", out))
-    assert "relprecond task dataset" in err and "cannot show yet" in err and "issue 9" in err
+    assert "selects none of the scenes" in _error(relviz("replay", task, "--save", out))
     results = tmp_path / "results.json"
     results.write_text(json.dumps({"format": "relprecond-eval-1", "predictions": []}))
     assert detect(results).kind == "predictions"
-    assert "relprecond evaluation result" in _error(relviz("replay", results, "--save", out))
-    err = _error(relviz("replay", pairs, "--predictions", results, "--save", out))
-    assert "cannot show yet" in err and "relviz.predictions" in err
-    assert "does not exist" in _error(relviz("replay", pairs, "--predictions", tmp_path / "none.json", "--save", out))
+    assert "give the task file it was evaluated on" in _error(relviz("replay", results, "--save", out))
+    assert "--predictions goes with the relprecond task dataset" in _error(
+        relviz("replay", pairs, "--predictions", results, "--save", out)
+    )
+    assert "does not exist" in _error(relviz("replay", task, "--predictions", tmp_path / "none.json", "--save", out))
+    (tmp_path / "specs.jsonl").write_text(json.dumps({"objects": [], "remove": 0}) + "\n")
+    assert "task scene specs" in _error(relviz("replay", tmp_path / "specs.jsonl", "--save", out))
     assert not out.exists()
 
 

@@ -15,6 +15,7 @@ from relviz.voxels import VoxelConfig
 from relvox.argtypes import bounded
 
 DEFAULT_PAIR_SCENES = "0:50"
+DEFAULT_TASK_SCENES = "0:50"
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -67,12 +68,26 @@ def build_parser() -> argparse.ArgumentParser:
 
     replay = commands.add_parser(
         "replay",
-        help="show a file: relsim pairs .mcap, relembed checkpoint.pt / run folder / log.jsonl, embeddings .npz",
+        help="show a file: relsim pairs .mcap, relprecond task .mcap (with --predictions: eval results), relembed "
+        "checkpoint.pt / run folder / log.jsonl, embeddings .npz",
     )
     replay.add_argument("file", type=Path)
-    replay.add_argument("--predictions", type=Path, metavar="RESULTS.json", help="relprecond eval results to overlay")
-    _add_scenes(replay, f"{DEFAULT_PAIR_SCENES} for datasets, all for embeddings")
-    replay.add_argument("--voxels", choices=("boxes", "points", "off"), default="boxes", help="pair voxels (default boxes)")
+    replay.add_argument(
+        "--predictions",
+        type=Path,
+        nargs="+",
+        action="extend",
+        metavar="RESULTS.json",
+        help="relprecond eval results (`relprecond eval --out`) of the task file: each test scene coloured by whether "
+        "each plugin was right, per plugin and split",
+    )
+    _add_scenes(replay, f"{DEFAULT_PAIR_SCENES} for datasets, the predicted scenes with --predictions, all for embeddings")
+    replay.add_argument(
+        "--voxels",
+        choices=("boxes", "points", "off"),
+        default="boxes",
+        help="pair voxels, or a task's sensed voxels (default boxes)",
+    )
     replay.add_argument("--grid", type=bounded(int, minimum=2), default=100, help="pair grid voxels per axis (default 100)")
     replay.add_argument(
         "--extent",
@@ -128,11 +143,96 @@ def _report(output: Output, what: str) -> None:
         print(f"relviz: logged {what}", flush=True)
 
 
-def _check_predictions(args: argparse.Namespace) -> None:
-    if args.predictions is None:
-        return
-    refuse_not_yet(Detected(detect(args.predictions).kind, args.predictions))
-    raise ValueError(f"--predictions {args.predictions} is not a relprecond evaluation result")
+def _prediction_files(args: argparse.Namespace, detected: Detected) -> list[Path]:
+    """The --predictions files, each checked to be a relprecond eval result; refused beside a file that is no task dataset."""
+    paths = list(args.predictions or [])
+    if paths and detected.kind not in ("task", "predictions"):
+        raise ValueError(
+            f"--predictions goes with the relprecond task dataset it was evaluated on; {detected.path} is a {detected.kind} file"
+        )
+    for path in paths:
+        kind = detect(path).kind
+        if kind != "predictions":
+            raise ValueError(f"--predictions {path} is not a relprecond evaluation result (it is a {kind} file)")
+    return paths
+
+
+def _task_file_of(result: Path) -> Path:
+    """The task file a result names (task_file.path, as given or beside the result), for `relviz replay RESULT.json`."""
+    import json
+
+    try:
+        named = json.loads(result.read_text()).get("task_file", {}).get("path")
+    except (OSError, ValueError, AttributeError):
+        named = None
+    named = named if isinstance(named, str) and named else None
+    candidates = [Path(named), result.parent / named, result.parent / Path(named).name] if named else []
+    for candidate in candidates:
+        if candidate.is_file():
+            return candidate
+    where = f" (it names {named}, which is not here)" if named else ""
+    raise ValueError(
+        f"{result} is a relprecond evaluation result; give the task file it was evaluated on{where}: "
+        f"relviz replay TASK.mcap --predictions {result}"
+    )
+
+
+def run_tasks(args: argparse.Namespace, task_file: Path, prediction_files: list[Path]) -> int:
+    from relviz.selection import SceneSelection, choose_scenes
+    from relviz.tasks import APPLICATION, TaskViewConfig, log_tasks, open_task_file, tasks_blueprint
+
+    config = TaskViewConfig(voxels=args.voxels)
+    output = _output(args)
+    with open_task_file(task_file, allow_damaged=args.allow_damaged) as reader:
+        results, overlay = [], None
+        application, kind, blueprint = APPLICATION, "tasks", tasks_blueprint()
+        if prediction_files:
+            from relviz import predictions
+
+            results = predictions.load_results(prediction_files, task_file, reader)
+            overlay = predictions.PredictionOverlay(results)
+            application, kind, blueprint = predictions.APPLICATION, "predictions", predictions.predictions_blueprint(results)
+            for result in results:
+                if not result.by_scene:
+                    why = "it does not apply to this task" if not result.applicable else "it holds no predictions"
+                    print(f"relviz: warning: {result.path}: {result.name} predicted no scene ({why})", flush=True)
+        predicted = predictions.predicted_scenes(results) if results else []
+        if args.scenes is None and predicted:
+            selection = SceneSelection("(the predicted scenes)", tuple(range(i, i + 1) for i in predicted))
+        else:
+            selection = parse_selection(args.scenes or DEFAULT_TASK_SCENES)
+        chosen = choose_scenes(reader, selection)
+        if results and not set(chosen) & set(predicted):
+            print(f"relviz: warning: --scenes {selection.text} selects none of the predicted (test) scenes", flush=True)
+        options = {"scenes": chosen, "voxels": config.voxels, "allow_damaged": args.allow_damaged}
+        rid = recording_id(kind, [task_file, *prediction_files], options)
+        name = f"{task_file.name} scenes {selection.text}" + (f" with {len(results)} results" if results else "")
+        with Recording(application, rid, output, blueprint, name=name) as stream:
+            if overlay is not None:
+                overlay.log_static(stream)
+            summary = log_tasks(
+                stream,
+                reader,
+                chosen,
+                selection,
+                config,
+                overlay=overlay,
+                skip_damaged=args.allow_damaged,
+                progress=not args.no_progress,
+            )
+    what = (
+        f"{len(summary.scenes)} {summary.task} scenes ({summary.positive} with the precondition), {summary.objects} objects, "
+        f"{summary.voxels} sensed voxels"
+    )
+    if overlay is not None:
+        scores = ", ".join(f"{name} right in {overlay.right[name]} of {count}" for name, count in overlay.shown.items())
+        what += f"; predictions (scenes right in every seed): {scores}"
+    for skipped in summary.skipped:
+        print(f"relviz: warning: left out {skipped}", flush=True)
+    if summary.skipped:
+        what += f"; left out {len(summary.skipped)} damaged scenes"
+    _report(output, what)
+    return 0
 
 
 def run_pairs(args: argparse.Namespace, detected: Detected) -> int:
@@ -199,7 +299,11 @@ def run_embeddings_file(args: argparse.Namespace, detected: Detected) -> int:
 def run_replay(args: argparse.Namespace) -> int:
     detected = detect(args.file)
     refuse_not_yet(detected)
-    _check_predictions(args)
+    prediction_files = _prediction_files(args, detected)
+    if detected.kind == "task":
+        return run_tasks(args, detected.path, prediction_files)
+    if detected.kind == "predictions":
+        return run_tasks(args, _task_file_of(detected.path), [detected.path, *prediction_files])
     if detected.kind == "pairs":
         return run_pairs(args, detected)
     if detected.kind in ("checkpoint", "training-log"):

@@ -19,6 +19,32 @@ NORMAL = (255, 255, 255, 255)
 PATH = (235, 190, 120, 255)
 HIGHLIGHT = (255, 255, 255, 255)
 GRID = (110, 110, 110, 255)
+TOOL = (200, 200, 210, 255)
+SKILL = (255, 230, 0, 255)
+OBSTACLE = (220, 50, 50, 255)
+#: Predictions: right in every seed, wrong in every seed, right in some.
+RIGHT = (60, 180, 90, 255)
+WRONG = (220, 50, 50, 255)
+MIXED = (240, 170, 40, 255)
+#: One colour per object of a task scene, by its index (no pure red or green: those mean wrong and right).
+OBJECTS = (
+    (90, 140, 200, 255),
+    (235, 140, 50, 255),
+    (150, 110, 200, 255),
+    (70, 190, 190, 255),
+    (225, 120, 180, 255),
+    (170, 170, 70, 255),
+    (160, 110, 80, 255),
+    (120, 200, 250, 255),
+    (250, 210, 120, 255),
+    (140, 140, 140, 255),
+)
+
+
+def object_color(index: int) -> tuple[int, int, int, int]:
+    """The colour of the ``index``-th object of a task scene (the palette repeats after 10)."""
+    return OBJECTS[index % len(OBJECTS)]
+
 
 _VIRIDIS = np.array(
     [

@@ -7,11 +7,12 @@
 - JSON: an evaluation result of relprecond (``format`` starting with ``relprecond``, or ``predictions`` /
   ``results`` fields);
 - JSON lines: a relembed ``log.jsonl`` (records with ``epoch``) or relsim scene specs (``anchor`` and
-  ``referrant``, the input of ``relsim record --scenes-from``);
+  ``referrant``, the input of ``relsim record --scenes-from``) or relprecond task scene specs (``objects``,
+  the input of ``relprecond make-task --scenes-from``), both refused with what to do instead;
 - a folder with ``checkpoint.pt``: a relembed run.
 
-Every kind is either shown by a module of its own (:data:`VIEWS`) or, where the file type did not exist
-when this relviz was written, refused with a message that says so (:data:`NOT_YET`).
+Every kind is shown by a module of its own (:data:`VIEWS`). :data:`NOT_YET` lists kinds that are
+recognised but not shown (a file type the workspace has before relviz can show it); it is empty now.
 """
 
 from __future__ import annotations
@@ -29,21 +30,12 @@ VIEWS = {
     "checkpoint": "relviz.training",
     "training-log": "relviz.training",
     "embeddings": "relviz.embeddings",
+    "task": "relviz.tasks",
+    "predictions": "relviz.predictions",
 }
 
-#: Kinds that exist in the design but not yet in the workspace: what they are and what adds them.
-NOT_YET = {
-    "task": (
-        "a relprecond task dataset",
-        "the task-dataset view (ground truth beside the sensed voxels, the skill, the label) of issue 9 comes in a "
-        "later relviz, as its own module relviz.tasks, once relprecond's make-task format exists",
-    ),
-    "predictions": (
-        "a relprecond evaluation result",
-        "the predictions view (every test scene with its ground truth and each plugin's prediction, per split) of "
-        "issue 9 comes in a later relviz, as its own module relviz.predictions, once relprecond's eval output exists",
-    ),
-}
+#: Kinds recognised but not shown yet: what they are and what adds them (none at present).
+NOT_YET: dict[str, tuple[str, str]] = {}
 
 
 class UnsupportedFileError(ValueError):
@@ -73,7 +65,7 @@ def _mcap_names(path: Path) -> tuple[set[str], set[str], set[str]]:
                     schemas.add(record.name)
                 elif isinstance(record, Channel):
                     topics.add(record.topic)
-                if "relsim" in metadata or number > 100_000:
+                if "relsim" in metadata or "relprecond" in metadata or number > 100_000:
                     break
         except Exception:  # damage: what was read before it is all there is
             pass
@@ -93,7 +85,7 @@ def _mcap_kind(path: Path) -> str:
     shown = ", ".join(sorted(metadata)) or "none"
     raise UnsupportedFileError(
         f"{path} is an MCAP file but not one of this workspace's (metadata records: {shown}; schemas: "
-        f"{', '.join(sorted(schemas)) or 'none'}): relviz reads relsim pair datasets"
+        f"{', '.join(sorted(schemas)) or 'none'}): relviz reads relsim pair datasets and relprecond task datasets"
     )
 
 
@@ -124,6 +116,11 @@ def _json_kind(path: Path, text: str) -> str:
     if isinstance(data, dict) and "anchor" in data and "referrant" in data:
         raise UnsupportedFileError(
             f"{path} holds relsim scene specs (the input of `relsim record --scenes-from`): record them, then replay the dataset"
+        )
+    if isinstance(data, dict) and isinstance(data.get("objects"), list) and "format" not in data:
+        raise UnsupportedFileError(
+            f"{path} holds relprecond task scene specs (the input of `relprecond make-task --scenes-from`): make the task "
+            "dataset, then replay it"
         )
     if isinstance(data, dict) and (
         str(data.get("format", "")).startswith("relprecond") or "predictions" in data or "results" in data
@@ -164,7 +161,8 @@ def detect(path: Path) -> Detected:
             raise UnsupportedFileError(f"{path} is not text (damaged JSON?)") from None
         return Detected(_json_kind(path, text), path)
     raise UnsupportedFileError(
-        f"{path} is not a file relviz knows (relsim .mcap, relembed checkpoint.pt, log.jsonl or embeddings .npz)"
+        f"{path} is not a file relviz knows (relsim or relprecond .mcap, relembed checkpoint.pt, log.jsonl or embeddings "
+        ".npz, relprecond eval result .json)"
     )
 
 

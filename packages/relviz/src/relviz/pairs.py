@@ -43,7 +43,7 @@ from relsim.physics import Effect
 from relsim.scenes import PairScene
 from relviz import colors
 from relviz.layout import PAIR_EYE, VOXEL_EYE, panels
-from relviz.selection import SceneSelection
+from relviz.selection import SceneSelection, choose_scenes
 from relviz.shapes import shape_archetypes, shape_summary, transform
 from relviz.voxels import VoxelConfig, pair_masks, voxel_archetype
 from relvox import Pose, pair_frame
@@ -359,15 +359,6 @@ def _send_scalars(stream: rr.RecordingStream, columns: dict[str, list]) -> None:
     ]
     for path in _SCALARS:
         stream.send_columns(path, indexes=indexes, columns=rr.Scalars.columns(scalars=np.array(columns[path], dtype=np.float64)))
-
-
-def choose_scenes(reader: DatasetReader, selection: SceneSelection) -> list[int]:
-    """The selected scene indices of the file; raises ValueError when there are none."""
-    chosen = selection.pick(reader.indices)
-    if not chosen:
-        shown = f"indices {reader.indices[0]}..{reader.indices[-1]}" if reader.indices else "no scenes"
-        raise ValueError(f"--scenes {selection.text} selects none of the scenes of {reader.path} (it holds {shown})")
-    return chosen
 
 
 def log_pairs(

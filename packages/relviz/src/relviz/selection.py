@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -54,3 +55,12 @@ def parse_selection(spec: str) -> SceneSelection:
             raise ValueError(f"--scenes {spec!r}: the step must be >= 1")
         ranges.append(range(start, stop, step))
     return SceneSelection(spec, tuple(ranges))
+
+
+def choose_scenes(reader: Any, selection: SceneSelection) -> list[int]:
+    """The selected scene indices of a dataset reader (relsim's, of any format); raises ValueError when there are none."""
+    chosen = selection.pick(reader.indices)
+    if not chosen:
+        shown = f"indices {reader.indices[0]}..{reader.indices[-1]}" if reader.indices else "no scenes"
+        raise ValueError(f"--scenes {selection.text} selects none of the scenes of {reader.path} (it holds {shown})")
+    return chosen

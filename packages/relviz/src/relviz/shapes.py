@@ -1,7 +1,8 @@
 """relvox objects as Rerun archetypes: the shape in its body frame, the pose as a Transform3D.
 
 Primitives become Rerun's own primitives (Boxes3D, Cylinders3D with the axis along body z, as relvox's
-cylinders, Ellipsoids3D for spheres); any other shape (knife, mesh) becomes a Mesh3D of its triangles.
+cylinders, Ellipsoids3D for spheres); a knife is its two boxes (handle and blade, :meth:`relvox.Knife.boxes`)
+as one Boxes3D of two instances; any other shape (a mesh) becomes a Mesh3D of its triangles.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
-from relvox import Cuboid, Cylinder, Pose, Sphere
+from relvox import Cuboid, Cylinder, Knife, Pose, Sphere
 
 Color = Sequence[int]
 
@@ -39,6 +40,15 @@ def shape_archetype(shape: Any, color: Color, *, fill_mode: str = "solid", label
         return rr.Cylinders3D(lengths=[shape.height], radii=[shape.radius], colors=[color], fill_mode=fill, labels=labels)
     if isinstance(shape, Sphere):
         return rr.Ellipsoids3D(half_sizes=[[shape.radius] * 3], colors=[color], fill_mode=fill, labels=labels)
+    if isinstance(shape, Knife):
+        parts = shape.boxes()
+        return rr.Boxes3D(
+            centers=[centre for centre, _ in parts],
+            half_sizes=[0.5 * np.array(box.size) for _, box in parts],
+            colors=[color],
+            fill_mode=fill,
+            labels=labels,
+        )
     mesh = shape.mesh()
     return rr.Mesh3D(
         vertex_positions=np.asarray(mesh.vertices, dtype=np.float32),
@@ -78,4 +88,6 @@ def shape_summary(shape: Any) -> str:
         return f"cylinder r {100 * shape.radius:.1f} cm, h {100 * shape.height:.1f} cm"
     if isinstance(shape, Sphere):
         return f"sphere r {100 * shape.radius:.1f} cm"
+    if isinstance(shape, Knife):
+        return f"knife: blade {100 * shape.blade_size[0]:.1f} cm, handle {100 * shape.handle_size[0]:.1f} cm"
     return str(getattr(shape, "kind", type(shape).__name__))
