@@ -52,8 +52,9 @@ def test_pickled_code_in_a_checkpoint_never_runs(tmp_path):
     marker.rmdir()
     for name, data in (("legacy.pt", crafted), ("sealed.pt", sealed(crafted))):  # bare torch.save, and a valid digest
         (tmp_path / name).write_bytes(data)
-        with pytest.raises(ValueError, match="not a readable relembed checkpoint"):
+        with pytest.raises(ValueError, match="never unpickles") as refused:
             load_checkpoint(tmp_path / name)
+        assert "weights_only=False" not in str(refused.value)  # torch's advice to do the unsafe thing is not passed on
         assert not marker.exists()
 
 

@@ -72,7 +72,7 @@ def test_every_bit_flip_is_detected_or_harmless_and_resume_repairs_it(tmp_path, 
             assert path.read_bytes() == data, f"bit {bit}"
     kinds = list(outcomes.values())
     print({kind: kinds.count(kind) for kind in set(kinds)})
-    assert "refused" not in kinds  # two metadata copies, a damaged magic read on: no single flip makes a file unreadable
+    assert "refused" not in kinds  # three metadata copies, a damaged magic read on: no single flip makes a file unreadable
     assert kinds.count("detected") > len(kinds) / 2, kinds  # most bits are checked (chunk CRCs, digests, summary CRC)
 
 
@@ -99,25 +99,42 @@ def test_truncation_at_every_record_boundary_reads_a_prefix_and_resumes_to_the_s
         assert path.read_bytes() == data and result.computed == 12 - count, cut
 
 
-def test_one_damaged_metadata_copy_is_replaced_by_the_other_and_two_are_refused(tmp_path, reference, quiet_reader):
+def test_damaged_metadata_copies_yield_to_an_intact_one_and_all_damaged_are_refused(tmp_path, reference, quiet_reader):
     data = bytearray(reference.data)
-    first = data.find(DIGEST_FIELD.encode())
-    second = data.find(DIGEST_FIELD.encode(), first + 1)
+    copies = [i for i in range(len(data)) if data.startswith(DIGEST_FIELD.encode(), i)]
+    assert len(copies) == 3 and copies[1] - copies[0] > 4096  # apart: behind the first chunk
     path = tmp_path / "meta.mcap"
-    one = data.copy()
-    one[first + 40] ^= 0x01  # inside the first copy's digest
-    path.write_bytes(bytes(one))
-    with pytest.warns(DatasetRecoveredWarning, match="metadata record is damaged"):
-        reader = DatasetReader(path)
-    with reader:
-        assert len(reader) == 12 and reader.metadata["config"] == reference.metadata["config"]
-        assert [p.scenes for p in reader.damaged] == [range(0)]
-    both = one.copy()
-    both[second + 40] ^= 0x01
-    path.write_bytes(bytes(both))
+    for spared in range(3):
+        damaged = data.copy()
+        for number, copy in enumerate(copies):
+            if number != spared:
+                damaged[copy + 40] ^= 0x01  # inside that copy's digest
+        path.write_bytes(bytes(damaged))
+        with pytest.warns(DatasetRecoveredWarning, match="metadata record is damaged"):
+            reader = DatasetReader(path)
+        with reader:
+            assert len(reader) == 12 and reader.metadata["config"] == reference.metadata["config"]
+            assert [p.scenes for p in reader.damaged] == [range(0), range(0)]
+    for copy in copies:
+        data[copy + 40] ^= 0x01
+    path.write_bytes(bytes(data))
     with pytest.raises(DatasetDamagedError, match="every copy of its 'relsim' metadata record is damaged"):
         DatasetReader(path)
     assert "every copy" in check_dataset(path).problems[0]
+
+
+def test_a_zeroed_stretch_over_the_start_keeps_a_file_readable_and_resumable(tmp_path, reference, quiet_reader):
+    """Once 4 KiB of zeros at byte 1024 took both metadata copies (then side by side) and the whole file."""
+    path = tmp_path / "zeroed.mcap"
+    for data in (reference.data, reference.data[: record_starts(reference.data)[-6]]):  # finished, unfinished
+        zeroed = bytearray(data)
+        zeroed[1024 : 1024 + 4096] = bytes(4096)
+        path.write_bytes(bytes(zeroed))
+        with quiet_reader(path) as reader:
+            assert reader.metadata == {**reference.metadata, "schema_version": "1"}
+            assert all(raw == reference.encoded[i] for i, raw in reader.iter_raw()) and len(reader) >= 6
+        reference.write(path, resume=True)
+        assert path.read_bytes() == reference.data
 
 
 def test_garbage_appended_and_a_zeroed_chunk_start_agree_in_reader_info_and_check(tmp_path, reference, quiet_reader, capsys):

@@ -96,6 +96,34 @@ def test_force_keeps_the_old_file_until_the_new_one_is_complete(tmp_path, refere
     assert path.read_bytes() == reference.data and not list(tmp_path.glob("*.resume*"))
 
 
+def test_an_interrupted_force_of_other_settings_is_finished_by_resume(tmp_path, reference):
+    """Once neither settings could --resume after a killed --force: each refusal blamed the other file."""
+    path = tmp_path / "forced.mcap"
+    old = {**reference.metadata, "config": reference.metadata["config"].replace('"seed": 4', '"seed": 5')}
+    assert old != reference.metadata
+    write_batches(path, format=PAIR_FORMAT, metadata=old, batches=reference.batches, compute=reference.compute)
+    before = path.read_bytes()
+    done = []
+
+    def failing(todo):
+        for output in reference.compute(todo[:2]):
+            done.append(output)
+            yield output
+        raise RuntimeError("simulated crash")
+
+    with pytest.raises(RuntimeError):  # the new settings, --force, killed after two batches
+        write_batches(
+            path, format=PAIR_FORMAT, metadata=reference.metadata, batches=reference.batches, compute=failing, force=True
+        )
+    assert path.read_bytes() == before and [p.name for p in tmp_path.glob("*.resume*")] == ["forced.mcap.resume1"]
+    with pytest.raises(
+        ValueError, match=r"forced.mcap.resume1 \(an interrupted --force or resume of .*seed is 4 in the file, 5 now"
+    ):
+        write_batches(path, format=PAIR_FORMAT, metadata=old, batches=reference.batches, compute=reference.compute, resume=True)
+    result = reference.write(path, resume=True)  # the forced run's settings: it is continued
+    assert result.computed == 12 - 6 and path.read_bytes() == reference.data and not list(tmp_path.glob("*.resume*"))
+
+
 def test_the_default_batching_does_not_depend_on_the_machine():
     """The worlds are in the config (the file's identity): --workers and the core count must not change them."""
     parser = build_parser()

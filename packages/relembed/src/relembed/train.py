@@ -15,6 +15,7 @@ import hashlib
 import io
 import json
 import math
+import pickle
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -255,6 +256,12 @@ def _read_state(path: Path, device: str) -> dict[str, Any]:
             raise ValueError(f"{path} is not a relembed checkpoint")
         try:
             state = torch.load(_Window(file, start), map_location=device, weights_only=True)
+        except pickle.UnpicklingError:
+            # torch's own message advises weights_only=False, which would run the file's code: never.
+            raise ValueError(
+                f"{path} is not a relembed checkpoint: it holds Python objects other than tensors and plain data, "
+                "which relembed never unpickles (they can run code)"
+            ) from None
         except Exception as error:  # torch raises many kinds for damaged or foreign files
             reason = str(error).strip().splitlines()[0] if str(error).strip() else ""
             raise ValueError(f"{path} is not a readable relembed checkpoint ({type(error).__name__}: {reason:.200})") from None

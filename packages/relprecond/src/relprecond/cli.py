@@ -71,7 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
         "reproduce", help="the whole pipeline: pairs, encoder, tasks, every plugin on every split, a report beside the paper's"
     )
     again.add_argument("--preset", choices=("demo", "quick", "paper"), default="demo", help="how big (default demo)")
-    again.add_argument("--out", type=Path, required=True, help="the folder of everything it makes (resumes what is there)")
+    again.add_argument(
+        "--out", type=Path, required=True, help="the folder of everything it makes, created if missing (resumes what is there)"
+    )
     again.add_argument("--plugins", nargs="+", help="only these plugins (default: every registered one)")
     again.add_argument("--device", default="cpu", help="cpu or cuda:N (the paper preset wants a GPU)")
     again.add_argument("--workers", type=_positive_int, help="CPU worker processes (default one per core)")
@@ -274,8 +276,8 @@ def run_plugins(args: argparse.Namespace) -> int:
 def run_reproduce(args: argparse.Namespace) -> int:
     from relprecond.reproduce import PRESETS, reproduce
 
-    if not args.out.parent.is_dir():
-        raise ValueError(f"--out: folder {args.out.parent} does not exist")
+    if args.out.exists() and not args.out.is_dir():
+        raise ValueError(f"--out: {args.out} exists and is not a folder")
     if args.plugins:
         from relprecond.plugins import load_registry
 

@@ -42,7 +42,8 @@ class ReproducePreset:
         encoder: relembed preset name; encoder_epochs: its epochs.
         task_preset: the pools of the task datasets (:data:`relprecond.splits.PRESET_SIZES`).
         splits: the splits evaluated, per task (None: all of the paper's).
-        seeds: training runs per cell; scale: "paper" or "quick" training; grid_pool: the CNNs' grid pooling.
+        seeds: training runs per cell; scale: the plugins' training scale ("paper", "quick" or "demo");
+        grid_pool: the CNNs' grid pooling.
         ablations: loss presets of extra encoders (Table 4), evaluated with ``ablation_plugins``.
     """
 
@@ -66,7 +67,8 @@ PRESETS: dict[str, ReproducePreset] = {
     "demo": ReproducePreset(
         "demo", 600, 300, "cpu-small", 4, "demo", {"sweep": ("34-4",), "cut": ("01-2",), "unstack": ("345-7",)}, 1, "demo", 4
     ),
-    "quick": ReproducePreset("quick", 3000, 1000, "cpu-small", 6, "quick", None, 2, "quick", 4),
+    # every split of the paper within about 30 minutes on two CPU cores: small pools, one seed, short training
+    "quick": ReproducePreset("quick", 1500, 500, "cpu-small", 4, "quick", None, 1, "quick", 4),
     "paper": ReproducePreset(
         "paper",
         100_000,
@@ -148,6 +150,7 @@ def _make_tasks(folder: Path, preset: ReproducePreset, device: str, workers: int
     from relprecond.schema import TASK_FORMAT
     from relsim.dataset import check_dataset
 
+    folder.mkdir(parents=True, exist_ok=True)
     files = {}
     for task in SPLITS:
         splits = preset.splits.get(task) if preset.splits is not None else None
@@ -187,13 +190,13 @@ def _score(result: dict[str, Any] | None) -> str:
     if not result.get("applicable", True):
         return "N/A"
     f1, weighted = result["f1"], result["weighted_f1"]
-    return f"{f1['mean']:.3f} +- {f1['std']:.3f} | {weighted['mean']:.3f} +- {weighted['std']:.3f}"
+    return f"{f1['mean']:.3f} +- {f1['std']:.3f} \\| {weighted['mean']:.3f} +- {weighted['std']:.3f}"
 
 
 def _paper(value: tuple[float, float] | None, present: bool) -> str:
     if not present:
         return "-"
-    return "N/A" if value is None else f"{value[0]:.3f} | {value[1]:.3f}"
+    return "N/A" if value is None else f"{value[0]:.3f} \\| {value[1]:.3f}"
 
 
 def write_report(

@@ -74,7 +74,7 @@ def split_named(task: str, name: str) -> Split:
 #: share the training size (the paper's 25 scenes: 13 and 12).
 PRESET_SIZES: dict[str, dict[str, tuple[int, int]]] = {
     "paper": {"sweep": (25, 40), "cut": (20, 40), "unstack": (15, 30)},
-    "quick": {"sweep": (25, 20), "cut": (20, 20), "unstack": (15, 20)},
+    "quick": {"sweep": (12, 12), "cut": (10, 12), "unstack": (8, 12)},
     "demo": {"sweep": (10, 8), "cut": (8, 8), "unstack": (6, 8)},
     "tiny": {"sweep": (4, 2), "cut": (2, 2), "unstack": (2, 2)},
 }
@@ -84,8 +84,9 @@ def preset_pools(task: str, preset: str, *, splits: Sequence[str] | None = None)
     """The pools a preset generates for ``task``: every pool the task's splits (or the given ``splits``) use.
 
     ``paper``: sizes like the paper's (sweeping: 25 training scenes; unstacking: 15 per block count;
-    cutting: 20 per distractor count), test pools of 40 (unstacking 30); ``quick``: the same training
-    pools with test pools of 20, for the CPU pipeline; ``demo`` and ``tiny``: a few scenes per pool.
+    cutting: 20 per distractor count), test pools of 40 (unstacking 30); ``quick``: about half of that
+    (sweeping 12 training scenes, cutting 10 and unstacking 8 per pool, test pools of 12), the CPU
+    pipeline of ``relprecond reproduce --preset quick``; ``demo`` and ``tiny``: a few scenes per pool.
     """
     if preset not in PRESET_SIZES:
         raise ValueError(f"unknown preset {preset!r}; known presets: {', '.join(PRESET_SIZES)}")

@@ -235,8 +235,10 @@ def _recover(path: Path, format: DatasetFormat, metadata: dict[str, str]) -> dic
     """Intact scenes of ``path`` and of earlier interrupted resumes, after checking their identity fields.
 
     Only scenes of intact (CRC-checked) chunks are kept: the reader skips damaged ones, so their scenes
-    are computed again."""
-    kept: dict[int, bytes] = {}
+    are computed again. A leftover of these settings beside a ``path`` of other settings is an interrupted
+    ``--force`` run: it is continued, and ``path`` is replaced when the new file is complete (as ``--force``
+    would have done)."""
+    found: list[tuple[Path, dict[int, bytes], str | None]] = []
     for source in [p for p in [path, *leftovers(path)] if p.is_file() and p.stat().st_size > 0]:
         try:
             with warnings.catch_warnings():
@@ -248,10 +250,24 @@ def _recover(path: Path, format: DatasetFormat, metadata: dict[str, str]) -> dic
             continue  # an unreadable leftover, or a file cut off before its metadata, adds nothing
         with reader:
             mismatch = _identity_mismatch(source, reader.metadata, metadata)
-            if mismatch is not None:
-                raise ValueError(mismatch)
-            for index, data in reader.iter_raw():
-                kept.setdefault(index, data)
+            found.append((source, {} if mismatch else dict(reader.iter_raw()), mismatch))
+    forced = any(source != path and mismatch is None for source, _, mismatch in found)
+    for source, _, mismatch in found:
+        if mismatch is None or (source == path and forced):
+            continue
+        if source == path:
+            raise ValueError(mismatch)
+        raise ValueError(
+            mismatch.replace(
+                f"--resume: {source} was made", f"--resume: {source} (an interrupted --force or resume of {path}) was made"
+            ).replace(
+                "rerun the original command with --resume", f"rerun that command with --resume to finish it, delete {source}"
+            )
+        )
+    kept: dict[int, bytes] = {}
+    for _, scenes, _ in found:
+        for index, data in scenes.items():
+            kept.setdefault(index, data)
     return kept
 
 

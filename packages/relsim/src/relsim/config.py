@@ -262,7 +262,8 @@ class MultiBodyPhysics:
         tool_contact_rows: constraint rows of the tool (Steel's per-articulation limit): a sweep pushing six
             objects needs about 40, more than Steel's default 32.
         body_contact_rows: constraint rows of a world's free bodies (Steel's limit): bodies of many boxes
-            (Real2Sim's voxel bodies) needed up to 534, more than Steel's default 512.
+            (Real2Sim's voxel bodies) needed up to 3305 (sweeps of several sensed objects), more than
+            Steel's default 512; rows past the limit are dropped with a warning.
     """
 
     dt: float = 0.004
@@ -278,7 +279,7 @@ class MultiBodyPhysics:
     tool_linear_gains: tuple[float, float] = (2000.0, 90.0)
     tool_angular_gains: tuple[float, float] = (200.0, 10.0)
     tool_contact_rows: int = 128
-    body_contact_rows: int = 2048
+    body_contact_rows: int = 6144
 
     def __post_init__(self) -> None:
         for name in ("dt", "sample_period", "density", "tool_mass"):

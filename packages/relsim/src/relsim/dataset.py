@@ -7,9 +7,11 @@ dataset of the workspace has the same layout, crash safety and damage handling.
 Layout: one topic (``/relsim/scenes`` for pairs); a scene's log time is its index in seconds (so viewers
 show scenes on a timeline); the schema and channel records first, outside any chunk (MCAP repeats them
 in the first chunk and in the summary); then the metadata record (``relsim`` for pairs: schema version,
-full config, package versions, source revision) twice, each copy sealed by a SHA-256 digest of its name
-and fields (``metadata_sha256``); then zstd chunks of 128 KiB, each with the CRC-32 of its content. The
-writer closes and fsyncs a chunk after every batch, so a crash loses at most the batch in flight.
+full config, package versions, source revision), sealed by a SHA-256 digest of its name and fields
+(``metadata_sha256``); then zstd chunks of at most 128 KiB, each with the CRC-32 of its content, with a
+second copy of the metadata record behind the first chunk and a third before the summary (apart, so
+that no one damaged stretch holds them all). The writer closes and fsyncs a chunk after every batch, so
+a crash loses at most the batch in flight.
 
 INTEGRITY. Opening a file reads every record once: each chunk's CRC is checked, and so are the
 summary's CRC and each metadata copy's digest. A record that cannot be read is skipped up to the next
@@ -74,8 +76,10 @@ CHUNK_SIZE = 128 * 1024
 _NS = 1_000_000_000  # log time of scene i: i seconds
 #: The metadata field that seals a metadata record: SHA-256 of its name and other fields (see :func:`metadata_digest`).
 DIGEST_FIELD = "metadata_sha256"
-#: Copies of the metadata record in every file, so that one damaged copy leaves the file readable.
-METADATA_COPIES = 2
+#: Copies of the metadata record in every finished file, so that one damaged copy leaves the file readable:
+#: at the start, after the first chunk of scenes and before the summary (apart, so that one damaged
+#: stretch of the disk cannot take them all; an unfinished file has the first two).
+METADATA_COPIES = 3
 _FOOTER_BYTES = 1 + 8 + 8 + 8 + 4  # opcode, length, summary start, summary offset start, CRC
 _MAX_CHUNK_BYTES = 1 << 30  # a larger uncompressed size is a damaged field, not a chunk this code wrote
 
@@ -390,6 +394,12 @@ class _Scanner:
                     end = index.chunk_start_offset + index.chunk_length
                     reason = f"the chunk at byte {index.chunk_start_offset}, listed in the summary, cannot be read"
                     layout.damage.append((index.chunk_start_offset, end, reason))
+        if any(unit.checked for unit in layout.units):
+            # A chunked file (ours) holds its messages in chunks only: a message record outside them carries
+            # no checksum and is damage (a flipped opcode turns a channel copy into one), not a scene.
+            for unit in [unit for unit in layout.units if not unit.checked]:
+                layout.units.remove(unit)
+                layout.damage.append((unit.offset, unit.end, "a message record outside any chunk (no checksum) is ignored"))
         layout.intact_bytes = min((start for start, _, _ in layout.damage), default=last_end)
         return layout
 
@@ -549,18 +559,20 @@ class DatasetWriter:
             version = str(format.schema_version)
             channel_metadata = {"schema_version": version}
             self._channel = self._writer.register_channel(format.topic, "protobuf", schema_id, channel_metadata)
-            # Copies outside any chunk (MCAP puts them in the first chunk and the summary): an unfinished
-            # file whose first chunk is damaged still says what its messages are.
+            # Copies outside any chunk (MCAP puts them in the first chunk and the summary), here and behind
+            # the first chunk: an unfinished file whose start is damaged still says what its messages are.
             builder = RecordBuilder()
             Schema(id=schema_id, name=format.message_name, encoding="protobuf", data=descriptor).write(builder)
             Channel(
                 id=self._channel, topic=format.topic, message_encoding="protobuf", metadata=channel_metadata, schema_id=schema_id
             ).write(builder)
-            self._stream.write(builder.end())
+            self._stream_records = builder.end()
+            self._stream.write(self._stream_records)
             fields = {"schema_version": version, **{k: v for k, v in metadata.items() if k != DIGEST_FIELD}}
             fields[DIGEST_FIELD] = metadata_digest(format.metadata_name, fields)
-            for _ in range(METADATA_COPIES):
-                self._writer.add_metadata(format.metadata_name, fields)
+            self._metadata = fields
+            self._metadata_copies = 1
+            self._writer.add_metadata(format.metadata_name, fields)
         self.sync()  # from here on the file is a readable (empty) dataset, whatever happens
 
     @contextmanager
@@ -588,13 +600,23 @@ class DatasetWriter:
         """Close the chunk in progress and force it to disk: everything written so far survives a crash."""
         with self._guard():
             self._writer.flush()
+            if self.count and self._metadata_copies == 1:  # behind the first chunk, away from the first copies
+                self._add_metadata_copy()  # first: after damage, reading resumes at a metadata record (or a chunk)
+                self._stream.write(self._stream_records)
             os.fsync(self._stream.fileno())
 
+    def _add_metadata_copy(self) -> None:
+        self._writer.add_metadata(self.format.metadata_name, self._metadata)
+        self._metadata_copies += 1
+
     def close(self) -> None:
-        """Write the summary and close the file."""
+        """Write the last metadata copies and the summary, and close the file."""
         if self._closed:
             return
         with self._guard():
+            self._writer.flush()
+            while self._metadata_copies < METADATA_COPIES:
+                self._add_metadata_copy()
             self._writer.finish()
             self._stream.flush()
             os.fsync(self._stream.fileno())

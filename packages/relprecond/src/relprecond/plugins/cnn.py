@@ -12,8 +12,9 @@
 The input is the scene grid with its occupancy channel and the task's label channels (knife / food /
 distractor; remove / block), the paper's second input format without object ids, which the paper
 found to generalise worse for unstacking. Training: the shared loop with the paper's grid of learning
-rates {1e-3, 1e-4} and batch sizes {4, 8, 16}; ``quick`` runs use one batch size and fewer epochs,
-``demo`` runs one learning rate for six epochs (to show the pipeline, not to measure it).
+rates {1e-3, 1e-4} and batch sizes {4, 8, 16}; ``quick`` runs one learning rate (1e-3) and one batch
+size (8) for at most 12 epochs (the CPU pipeline), ``demo`` six epochs (to show the pipeline, not to
+measure it).
 """
 
 from __future__ import annotations
@@ -74,7 +75,7 @@ def _options(context: ModelContext) -> TrainOptions:
     if context.scale == "paper":
         return TrainOptions(learning_rates=(1e-3, 1e-4), batch_sizes=(4, 8, 16), epochs=60, patience=15, lr_decay=1.0)
     if context.scale == "quick":
-        return TrainOptions(learning_rates=(1e-3, 1e-4), batch_sizes=(8,), epochs=25, patience=8, lr_decay=1.0)
+        return TrainOptions(learning_rates=(1e-3,), batch_sizes=(8,), epochs=12, patience=4, lr_decay=1.0)
     return TrainOptions(learning_rates=(1e-3,), batch_sizes=(8,), epochs=6, patience=3, lr_decay=1.0)
 
 

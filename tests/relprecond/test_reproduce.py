@@ -1,0 +1,60 @@
+"""``relprecond reproduce`` end to end on a tiny preset: every stage runs, the report holds our cells beside
+the paper's, and a second run recomputes nothing."""
+
+import importlib
+import json
+
+import pytest
+
+from relprecond.cli import main
+from relprecond.reproduce import ReproducePreset, reproduce
+
+#: 48 + 24 pair scenes, one epoch of the small encoder, the tiny unstacking pools of one split, one seed.
+TINY = ReproducePreset("tiny", 48, 24, "cpu-small", 1, "tiny", {"unstack": ("345-7",)}, 1, "demo", 4)
+
+
+@pytest.mark.slow
+def test_every_stage_runs_into_a_new_folder_and_a_second_run_recomputes_nothing(tmp_path, monkeypatch):
+    folder = tmp_path / "not" / "yet" / "there"
+    report = reproduce(folder, TINY, workers=1, plugins=["centroid", "gnn_sparse"], say=lambda message: None)
+    text = report.read_text()
+    assert "## unstack: train 3, 4, 5 -> test 7 (" in text
+    rows = [line for line in text.splitlines() if line.startswith("| ")]
+    ours = {row.split(" | ")[0][2:]: row.split(" | ")[1] for row in rows if " | " in row}
+    for name in ("centroid", "gnn_sparse"):
+        f1, weighted = (float(v.split("+-")[0]) for v in ours[name].split("\\|"))
+        assert 0.0 <= f1 <= 1.0 and 0.0 <= weighted <= 1.0
+    assert "| *majority class* (trivial) |" in text and "| *logistic regression* (trivial) |" in text
+    gnn_row = next(row for row in rows if row.startswith("| gnn_sparse |"))
+    assert gnn_row.endswith(" | 0.864 \\| 0.898 |")  # the paper's Table 2 beside ours
+    assert "Cells that failed" not in text
+    timings = json.loads((folder / "timings.json").read_text())
+    assert set(timings) >= {"record pairs", "train encoder", "evaluate encoder", "make tasks", "evaluate plugins"}
+    cells = sorted(p.name for p in (folder / "results" / "unstack" / "345-7").iterdir())
+    assert cells == ["centroid.json", "gnn_sparse.json"]
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a finished stage was recomputed")
+
+    for module, name in (
+        ("relsim.record", "record"),
+        ("relembed.train", "train"),  # (the package exports a function of the module's name)
+        ("relprecond.make", "make_task"),
+        ("relprecond.reproduce", "evaluate_plugin"),
+    ):
+        monkeypatch.setattr(importlib.import_module(module), name, refuse)
+    again = reproduce(folder, TINY, workers=1, plugins=["centroid", "gnn_sparse"], say=lambda message: None)
+    assert "Cells that failed" not in again.read_text()
+    assert [line for line in again.read_text().splitlines() if line.startswith("| centroid")] == [
+        line for line in text.splitlines() if line.startswith("| centroid")
+    ]
+
+
+def test_the_command_refuses_an_output_that_is_a_file_and_unknown_plugins(tmp_path, capsys):
+    afile = tmp_path / "a-file"
+    afile.write_text("")
+    assert main(["reproduce", "--out", str(afile)]) == 2
+    assert "exists and is not a folder" in capsys.readouterr().err
+    assert main(["reproduce", "--out", str(tmp_path / "new"), "--plugins", "no_such_model"]) == 2
+    assert "no_such_model" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()  # refused before anything was made
