@@ -93,3 +93,31 @@ def test_the_table_margin_is_against_the_best_trivial_column():
     assert table.margin("accuracy") == pytest.approx(0.1) and table.margin("rmse") == pytest.approx(1.0)
     text = table.render()
     assert "+0.100" in text and "oracle" in text.splitlines()[0]
+
+
+def test_effect_errors_against_a_direct_computation():
+    """RMSE per target and the orientation's mean L1 (the paper's loss), by loops over actions."""
+    from types import SimpleNamespace
+
+    from relembed.evaluation import effect_rmse
+    from relembed.models import ROTATION_UNIT
+
+    rng = np.random.default_rng(3)
+    n, a = 5, 4
+    table = SimpleNamespace(
+        voxel_displacement=rng.normal(size=(n, a, 3)),
+        rotation=rng.normal(size=(n, a, 3)) * 0.01,
+        contact_mean=rng.normal(size=(n, a, 3)),
+        contact=rng.random((n, a)) < 0.5,
+    )
+    predictions = rng.normal(size=(n, a, 9))
+    errors = effect_rmse(predictions, table)
+    cells = [(i, j) for i in range(n) for j in range(a)]
+    squared = [sum((predictions[i, j, k] - table.voxel_displacement[i, j, k]) ** 2 for k in range(3)) for i, j in cells]
+    assert errors["voxel_displacement"] == pytest.approx(math.sqrt(sum(squared) / len(cells)))
+    turns = [[predictions[i, j, 3 + k] * ROTATION_UNIT - table.rotation[i, j, k] for k in range(3)] for i, j in cells]
+    assert errors["orientation"] == pytest.approx(math.sqrt(sum(sum(e * e for e in t) for t in turns) / len(cells)))
+    assert errors["orientation_l1"] == pytest.approx(sum(sum(abs(e) for e in t) for t in turns) / len(cells))
+    touching = [(i, j) for i, j in cells if table.contact[i, j]]
+    means = [sum((predictions[i, j, 6 + k] - table.contact_mean[i, j, k]) ** 2 for k in range(3)) for i, j in touching]
+    assert errors["contact_mean"] == pytest.approx(math.sqrt(sum(means) / len(touching)))

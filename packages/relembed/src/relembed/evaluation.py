@@ -15,8 +15,9 @@ same way on the same held-out scenes:
   contact flag (F1 over all actions, contact = positive) and position ratio (RMSE of the 3-vectors)
   predicted as the vote and the mean of its neighbours' same action;
 - the effect head: RMSE per target (voxel displacement and contact mean in 1 cm voxels, the contact
-  mean over contact actions only; orientation change in rad), against predicting the commanded
-  displacement (zero rotation and contact mean) and against predicting zero.
+  mean over contact actions only; orientation change in rad) and the orientation's mean L1 error (the
+  paper's loss for it), against predicting the commanded displacement (zero rotation and contact mean)
+  and against predicting zero.
 """
 
 from __future__ import annotations
@@ -136,13 +137,16 @@ def knn_probe(features: torch.Tensor, contact: np.ndarray, ratio: np.ndarray, k:
 
 def effect_rmse(predictions: np.ndarray, table: SceneTable) -> dict[str, float]:
     """RMSE per target of (N, A, 9) effect-head outputs: voxel displacement [voxels], orientation [rad]
-    (the head predicts it in ROTATION_UNIT), contact mean [voxels] over contact actions."""
+    (the head predicts it in ROTATION_UNIT), contact mean [voxels] over contact actions; and
+    ``orientation_l1``, the mean L1 norm of the orientation error [rad]: the paper's orientation loss,
+    whose best constant is the median (zero for most actions), where RMSE rewards the mean."""
     contact = table.contact
     mean_error = ((predictions[..., 6:9] - table.contact_mean) ** 2).sum(-1)
     rotation = predictions[..., 3:6] * ROTATION_UNIT
     return {
         "voxel_displacement": float(np.sqrt(((predictions[..., :3] - table.voxel_displacement) ** 2).sum(-1).mean())),
         "orientation": float(np.sqrt(((rotation - table.rotation) ** 2).sum(-1).mean())),
+        "orientation_l1": float(np.abs(rotation - table.rotation).sum(-1).mean()),
         "contact_mean": float(np.sqrt(mean_error[contact].mean())) if contact.any() else float("nan"),
     }
 
@@ -301,6 +305,7 @@ def evaluation_table(
     errors = {name: effect_rmse(p, table) for name, p in {**effect_predictions, **trivial_effect_predictions(table)}.items()}
     for target, unit in (("voxel_displacement", "voxels"), ("orientation", "rad"), ("contact_mean", "voxels")):
         result.add(f"head {target} RMSE [{unit}]", {n: e[target] for n, e in errors.items()}, higher_better=False)
+    result.add("head orientation mean L1 [rad]", {n: e["orientation_l1"] for n, e in errors.items()}, higher_better=False)
     contact_share = float(table.contact.mean())
     result.notes.append(
         f"{len(table):,} held-out scenes, {table.contact.size:,} actions, contact in {100 * contact_share:.1f} %; "
