@@ -33,11 +33,12 @@ from relprecond.tasks.common import (
     sense,
     target_labels,
 )
-from relprecond.tasks.specs import candidate_from_spec, read_task_specs
+from relprecond.tasks.specs import candidate_from_spec
 from relsim.batches import BatchOutput, WriteResult, run_batches, write_batches
 from relsim.config import MultiBodyPhysics
 from relsim.multibody import MultiBodySimulator
 from relsim.provenance import WORKSPACE_PACKAGES, package_versions, source_revision
+from relsim.scenes import read_spec_lines
 
 
 @dataclass(frozen=True)
@@ -186,7 +187,7 @@ def make_task(
     explicit = None
     digest = None
     if specs is not None:
-        explicit = [candidate_from_spec(config.task, spec, line) for line, spec in read_task_specs(specs)]
+        explicit = [candidate_from_spec(config.task, spec, line) for line, spec in read_spec_lines(specs)]
         digest = hashlib.sha256(Path(specs).read_bytes()).hexdigest()
         pools = [pool for _, pool in explicit]
         config = dataclasses.replace(config, pools=tuple(pools))

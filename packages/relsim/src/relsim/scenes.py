@@ -271,14 +271,15 @@ def overlapping(anchor: SceneObject, referrant: SceneObject) -> bool:
     return _lattice_inside(anchor, referrant) or _lattice_inside(referrant, anchor)
 
 
-def read_scene_specs(path: Path, *, actions: ActionConfig) -> list[PairScene]:
-    """Scenes from a JSON-lines file, one spec (a JSON object) per line (blank lines and lines starting with
-    # are skipped); a bad line raises ``ValueError`` naming the file, the line and the field."""
-    scenes = []
+def read_spec_lines(path: Path) -> list[tuple[int, dict[str, Any]]]:
+    """(line number, spec) of every spec of a JSON-lines file: one JSON object per line, blank lines and
+    lines starting with # skipped. A file that cannot be read, a line that is not a JSON object and a
+    file without specs raise ``ValueError`` naming the file and the line. Shared by every ``--scenes-from``."""
     try:
         lines = Path(path).read_text().splitlines()
     except (OSError, UnicodeDecodeError) as error:
         raise ValueError(f"cannot read scene specs {path}: {getattr(error, 'strerror', None) or error}") from None
+    specs = []
     for number, line in enumerate(lines, start=1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
@@ -288,10 +289,21 @@ def read_scene_specs(path: Path, *, actions: ActionConfig) -> list[PairScene]:
             raise ValueError(f"{path}:{number}: not valid JSON ({error.msg})") from None
         except RecursionError:
             raise ValueError(f"{path}:{number}: not valid JSON (nested too deeply)") from None
+        if not isinstance(spec, dict):
+            raise ValueError(f"{path}:{number}: a scene spec must be a JSON object, got {type(spec).__name__} {spec!r:.60}")
+        specs.append((number, spec))
+    if not specs:
+        raise ValueError(f"{path} holds no scene specs")
+    return specs
+
+
+def read_scene_specs(path: Path, *, actions: ActionConfig) -> list[PairScene]:
+    """Pair scenes from a JSON-lines file of specs (:func:`read_spec_lines`); a bad spec raises
+    ``ValueError`` naming the file, the line and the field."""
+    scenes = []
+    for number, spec in read_spec_lines(path):
         try:
             scenes.append(scene_from_spec(len(scenes), spec, actions=actions))
         except ValueError as error:
             raise ValueError(f"{path}:{number}: {error}") from None
-    if not scenes:
-        raise ValueError(f"{path} holds no scene specs")
     return scenes

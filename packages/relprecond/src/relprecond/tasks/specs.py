@@ -19,9 +19,7 @@ a message naming its number and field.
 
 from __future__ import annotations
 
-import json
 import math
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -29,28 +27,6 @@ import numpy as np
 from relprecond.tasks.common import FAMILIES, PARTS, Candidate, Pool
 from relprecond.tasks.sweep import SweepConfig, tool_for
 from relvox import Knife, Pose, SceneObject
-
-
-def read_task_specs(path: Path) -> list[tuple[int, dict[str, Any]]]:
-    """(line number, spec) of every scene of a JSON-lines file."""
-    try:
-        lines = Path(path).read_text().splitlines()
-    except OSError as error:
-        raise ValueError(f"cannot read scene specs {path}: {error.strerror}") from None
-    specs = []
-    for number, line in enumerate(lines, start=1):
-        if not line.strip() or line.lstrip().startswith("#"):
-            continue
-        try:
-            spec = json.loads(line)
-        except json.JSONDecodeError as error:
-            raise ValueError(f"{path}:{number}: not valid JSON ({error.msg})") from None
-        if not isinstance(spec, dict):
-            raise ValueError(f"{path}:{number}: a scene spec must be a JSON object, got {type(spec).__name__}")
-        specs.append((number, spec))
-    if not specs:
-        raise ValueError(f"{path} holds no scene specs")
-    return specs
 
 
 def _index(spec: dict[str, Any], name: str, count: int, line: int) -> int:
