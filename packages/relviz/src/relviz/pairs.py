@@ -43,7 +43,7 @@ from relsim.physics import Effect
 from relsim.scenes import PairScene
 from relviz import colors
 from relviz.layout import PAIR_EYE, VOXEL_EYE, panels
-from relviz.selection import SceneSelection, choose_scenes
+from relviz.selection import SceneSelection, choose_scenes, iter_scenes
 from relviz.shapes import shape_archetypes, shape_summary, transform
 from relviz.voxels import VoxelConfig, pair_masks, voxel_archetype
 from relvox import Pose, pair_frame
@@ -386,20 +386,11 @@ def log_pairs(
     )
     columns: dict[str, list] = {"time": [], **{path: [] for path in _SCALARS}}
     clock = _Clock()
-    from tqdm import tqdm
-
-    for index in tqdm(chosen, desc="logging scenes", unit="scene", disable=not progress, leave=False):
-        try:
-            record = reader.scene(index)
-        except (KeyError, ValueError) as error:
-            if not skip_damaged:
-                raise ValueError(f"{reader.path}: scene {index}: {error} (pass --allow-damaged to leave it out)") from None
-            summary.skipped.append(f"scene {index}: {error}")
-            continue
+    for record in iter_scenes(reader, chosen, skip_damaged=skip_damaged, skipped=summary.skipped, progress=progress):
         actions, samples = _log_scene(stream, record, clock, config, columns)
         _send_scalars(stream, columns)  # per scene, so that a viewer streaming it in plots as it goes
         columns = {key: [] for key in columns}
-        summary.scenes.append(index)
+        summary.scenes.append(record.scene.index)
         summary.actions += actions
         summary.samples += samples
     if not summary.scenes:

@@ -7,7 +7,7 @@ them the file holds. Negative numbers are not accepted: they would depend on the
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -64,3 +64,21 @@ def choose_scenes(reader: Any, selection: SceneSelection) -> list[int]:
         shown = f"indices {reader.indices[0]}..{reader.indices[-1]}" if reader.indices else "no scenes"
         raise ValueError(f"--scenes {selection.text} selects none of the scenes of {reader.path} (it holds {shown})")
     return chosen
+
+
+def iter_scenes(
+    reader: Any, chosen: Sequence[int], *, skip_damaged: bool, skipped: list[str], progress: bool
+) -> Iterator[Any]:
+    """The chosen scenes of a dataset reader in order, under a progress bar. A scene that cannot be read
+    is an error, or with ``skip_damaged`` left out and named in ``skipped``."""
+    from tqdm import tqdm
+
+    for index in tqdm(chosen, desc="logging scenes", unit="scene", disable=not progress, leave=False):
+        try:
+            scene = reader.scene(index)
+        except (KeyError, ValueError) as error:
+            if not skip_damaged:
+                raise ValueError(f"{reader.path}: scene {index}: {error} (pass --allow-damaged to leave it out)") from None
+            skipped.append(f"scene {index}: {error}")
+            continue
+        yield scene

@@ -41,7 +41,7 @@ import rerun.blueprint as rrb
 
 from relviz import colors
 from relviz.layout import panels
-from relviz.selection import SceneSelection
+from relviz.selection import SceneSelection, iter_scenes
 from relviz.shapes import shape_archetypes, shape_summary, transform
 from relviz.voxels import VoxelStyle, voxel_archetype
 from relvox import Cuboid, Cylinder, Grid, Knife, Pose, SceneObject, Sphere
@@ -458,7 +458,6 @@ def log_tasks(
         ValueError: a chosen scene is damaged (with ``skip_damaged`` it is left out and listed instead), or none
             could be read.
     """
-    from tqdm import tqdm
 
     summary = TaskLogSummary(task=str(reader.metadata.get("task", "")))
     stream.log("scene", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -466,14 +465,7 @@ def log_tasks(
         "text/dataset", rr.TextDocument(_dataset_text(reader, chosen, selection), media_type=rr.MediaType.MARKDOWN), static=True
     )
     tracker = EntityTracker(stream)
-    for index in tqdm(chosen, desc="logging scenes", unit="scene", disable=not progress, leave=False):
-        try:
-            scene = reader.scene(index)
-        except (KeyError, ValueError) as error:
-            if not skip_damaged:
-                raise ValueError(f"{reader.path}: scene {index}: {error} (pass --allow-damaged to leave it out)") from None
-            summary.skipped.append(f"scene {index}: {error}")
-            continue
+    for scene in iter_scenes(reader, chosen, skip_damaged=skip_damaged, skipped=summary.skipped, progress=progress):
         stream.set_time("scene", sequence=scene.index)
         summary.voxels += log_task_scene(tracker, scene, config)
         if overlay is not None:
