@@ -28,7 +28,6 @@ row carries all three, so each timeline shows the whole picture at its own step 
 
 from __future__ import annotations
 
-import json
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -43,7 +42,7 @@ from relsim.physics import Effect
 from relsim.scenes import PairScene
 from relviz import colors
 from relviz.layout import PAIR_EYE, VOXEL_EYE, panels
-from relviz.selection import SceneSelection, choose_scenes, iter_scenes
+from relviz.selection import SceneSelection, choose_scenes, dataset_text, iter_scenes
 from relviz.shapes import shape_archetypes, shape_summary, transform
 from relviz.voxels import VoxelConfig, pair_masks, voxel_archetype
 from relvox import Pose, pair_frame
@@ -172,24 +171,6 @@ def _action_text(scene: PairScene, number: int, effect: Effect) -> str:
     if len(effect.trajectory):
         lines.append(f"- trajectory: {len(effect.trajectory)} samples")
     return "\n".join(lines)
-
-
-def _dataset_text(path: Path, reader: DatasetReader, chosen: Sequence[int], selection: SceneSelection) -> str:
-    config = reader.config
-    metadata = {k: v for k, v in reader.metadata.items() if k not in ("config", "packages")}
-    return "\n".join(
-        [
-            f"### {path.name}",
-            "",
-            f"relsim pair dataset, schema version {reader.metadata.get('schema_version')}: {len(reader)} scenes"
-            + (" (damaged file: intact scenes only)" if reader.recovered else "")
-            + f"; showing {len(chosen)} (--scenes {selection.text})",
-            "",
-            "```json",
-            json.dumps({"metadata": metadata, "config": config}, indent=1, sort_keys=True),
-            "```",
-        ]
-    )
 
 
 class _Clock:
@@ -381,7 +362,17 @@ def log_pairs(
     _log_static(stream)
     stream.log(
         "text/dataset",
-        rr.TextDocument(_dataset_text(Path(reader.path), reader, chosen, selection), media_type=rr.MediaType.MARKDOWN),
+        rr.TextDocument(
+            dataset_text(
+                reader,
+                chosen,
+                selection,
+                kind=f"relsim pair dataset, schema version {reader.metadata.get('schema_version')}",
+                config=reader.config,
+                hidden=("config", "packages"),
+            ),
+            media_type=rr.MediaType.MARKDOWN,
+        ),
         static=True,
     )
     columns: dict[str, list] = {"time": [], **{path: [] for path in _SCALARS}}

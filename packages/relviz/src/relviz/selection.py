@@ -7,8 +7,10 @@ them the file holds. Negative numbers are not accepted: they would depend on the
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 
@@ -66,9 +68,7 @@ def choose_scenes(reader: Any, selection: SceneSelection) -> list[int]:
     return chosen
 
 
-def iter_scenes(
-    reader: Any, chosen: Sequence[int], *, skip_damaged: bool, skipped: list[str], progress: bool
-) -> Iterator[Any]:
+def iter_scenes(reader: Any, chosen: Sequence[int], *, skip_damaged: bool, skipped: list[str], progress: bool) -> Iterator[Any]:
     """The chosen scenes of a dataset reader in order, under a progress bar. A scene that cannot be read
     is an error, or with ``skip_damaged`` left out and named in ``skipped``."""
     from tqdm import tqdm
@@ -82,3 +82,24 @@ def iter_scenes(
             skipped.append(f"scene {index}: {error}")
             continue
         yield scene
+
+
+def dataset_text(
+    reader: Any, chosen: Sequence[int], selection: SceneSelection, *, kind: str, config: Any, hidden: Sequence[str]
+) -> str:
+    """The markdown of a dataset's text panel: ``kind`` (what the file is), the scene counts, and its
+    metadata (without the ``hidden`` fields) and ``config`` as JSON."""
+    metadata = {k: v for k, v in reader.metadata.items() if k not in hidden}
+    return "\n".join(
+        [
+            f"### {Path(reader.path).name}",
+            "",
+            f"{kind}: {len(reader)} scenes"
+            + (" (damaged file: intact scenes only)" if reader.recovered else "")
+            + f"; showing {len(chosen)} (--scenes {selection.text})",
+            "",
+            "```json",
+            json.dumps({"metadata": metadata, "config": config}, indent=1, sort_keys=True),
+            "```",
+        ]
+    )

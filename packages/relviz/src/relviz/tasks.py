@@ -41,7 +41,7 @@ import rerun.blueprint as rrb
 
 from relviz import colors
 from relviz.layout import panels
-from relviz.selection import SceneSelection, iter_scenes
+from relviz.selection import SceneSelection, dataset_text, iter_scenes
 from relviz.shapes import shape_archetypes, shape_summary, transform
 from relviz.voxels import VoxelStyle, voxel_archetype
 from relvox import Cuboid, Cylinder, Grid, Knife, Pose, SceneObject, Sphere
@@ -392,25 +392,15 @@ def scene_text(scene: Any) -> str:
 
 
 def _dataset_text(reader: Any, chosen: Sequence[int], selection: SceneSelection) -> str:
-    metadata = {k: v for k, v in reader.metadata.items() if k not in ("config", "packages", "schema")}
     try:
         config = reader.config
     except ValueError:
         config = None
-    return "\n".join(
-        [
-            f"### {Path(reader.path).name}",
-            "",
-            f"relprecond task dataset, schema version {reader.metadata.get('schema_version')}, task "
-            f"{reader.metadata.get('task', '?')}: {len(reader)} scenes"
-            + (" (damaged file: intact scenes only)" if reader.recovered else "")
-            + f"; showing {len(chosen)} (--scenes {selection.text})",
-            "",
-            "```json",
-            json.dumps({"metadata": metadata, "config": config}, indent=1, sort_keys=True),
-            "```",
-        ]
+    kind = (
+        f"relprecond task dataset, schema version {reader.metadata.get('schema_version')}, "
+        f"task {reader.metadata.get('task', '?')}"
     )
+    return dataset_text(reader, chosen, selection, kind=kind, config=config, hidden=("config", "packages", "schema"))
 
 
 def log_task_scene(tracker: EntityTracker, scene: Any, config: TaskViewConfig) -> int:
