@@ -44,6 +44,22 @@ def saved(state) -> bytes:
     return buffer.getvalue()
 
 
+def checkpoint_state(run, *, epoch: int, step: int, history: list) -> dict:
+    """The plain-data state a relembed checkpoint holds, of ``run`` (TINY, fingerprint "0123")."""
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "config": dataclasses.asdict(TINY),
+        "encoder": run.encoder.state_dict(),
+        "head": run.head.state_dict(),
+        "optimizer": run.optimizer.state_dict(),
+        "epoch": epoch,
+        "step": step,
+        "fingerprint": "0123",
+        "history": history,
+        "torch_rng": torch.get_rng_state(),
+    }
+
+
 def test_pickled_code_in_a_checkpoint_never_runs(tmp_path):
     marker = tmp_path / "ran"
     crafted = saved({"format": CHECKPOINT_FORMAT, "config": Payload(marker)})
@@ -81,17 +97,8 @@ def test_every_changed_bit_of_a_checkpoint_is_refused(tmp_path):
 
 def test_incomplete_and_mismatched_checkpoints_are_named(tmp_path):
     run = new_run(TINY, fingerprint="0123")
-    state = {
-        "format": CHECKPOINT_FORMAT,
-        "config": dataclasses.asdict(TINY),
-        "encoder": run.encoder.state_dict(),
-        "head": run.head.state_dict(),
-        "epoch": 1,
-        "step": 2,
-        "fingerprint": "0123",
-        "history": [],
-        "torch_rng": torch.get_rng_state(),
-    }
+    state = checkpoint_state(run, epoch=1, step=2, history=[])
+    del state["optimizer"]
     path = tmp_path / "checkpoint.pt"
     path.write_bytes(sealed(saved(state)))
     with pytest.raises(ValueError, match="not a complete relembed checkpoint: it lacks optimizer"):
@@ -151,18 +158,7 @@ def test_the_data_fingerprint_follows_the_bytes_not_the_file_name(tmp_path, refe
 def test_checkpoints_of_before_the_digest_still_load(tmp_path):
     """The earlier format (a bare torch.save of the same state) loads, with weights_only like any other."""
     run = new_run(TINY, fingerprint="0123")
-    state = {
-        "format": CHECKPOINT_FORMAT,
-        "config": dataclasses.asdict(TINY),
-        "encoder": run.encoder.state_dict(),
-        "head": run.head.state_dict(),
-        "optimizer": run.optimizer.state_dict(),
-        "epoch": 3,
-        "step": 9,
-        "fingerprint": "0123",
-        "history": [{"epoch": 1.0, "total": float("nan")}],
-        "torch_rng": torch.get_rng_state(),
-    }
+    state = checkpoint_state(run, epoch=3, step=9, history=[{"epoch": 1.0, "total": float("nan")}])
     torch.save(state, tmp_path / "old.pt")
     loaded = load_checkpoint(tmp_path / "old.pt")
     assert (loaded.epoch, loaded.step, loaded.config) == (3, 9, TINY) and loaded.history[0]["epoch"] == 1.0
