@@ -150,3 +150,32 @@ def test_a_selection_points_and_no_trajectories(pairs, records, tmp_path, relviz
     start = records[2].scene.referrant.pose.position
     np.testing.assert_allclose(ends[0], [start + records[2].effects[0].delta_position], atol=1e-6)
     assert contents.values("/scene/anchor_frame/actions/paths", "LineStrips3D:strips") == [[], []]
+
+
+def test_a_sharded_recording_replays_as_the_one_file(pairs, saved, tmp_path, relviz):
+    """The manifest of a torchrun recording (its shards hold the same scenes) replays as the one file does."""
+    import json
+
+    from relsim.dataset import SHARD_FIELD, DatasetWriter
+    from relsim.shards import Manifest, ShardEntry, manifest_path, shard_path, write_manifest
+
+    with DatasetReader(pairs) as reader:
+        metadata, scenes = reader.metadata, dict(reader.iter_raw())
+    entries = []
+    for rank, (first, stop) in enumerate([(0, 4), (4, 6)]):
+        shard = shard_path(tmp_path / "pairs.mcap", rank, 2)
+        fields = {**metadata, SHARD_FIELD: json.dumps({"rank": rank, "ranks": 2, "first": first, "stop": stop})}
+        with DatasetWriter(shard, metadata=fields) as writer:
+            for index in range(first, stop):
+                writer.write_encoded(index, scenes[index])
+        entries.append(ShardEntry(shard.name, first, stop))
+    manifest = manifest_path(tmp_path / "pairs.mcap")
+    write_manifest(manifest, Manifest("relsim pair dataset", 6, tuple(entries)))
+    again = tmp_path / "sharded.rrd"
+    code, out, err = relviz("replay", manifest, "--save", again, "--no-progress")
+    assert code == 0, err
+    assert "6 scenes, 216 actions, 2160 trajectory samples" in out
+    one, sharded = read_recording(saved).comparable(), read_recording(again).comparable()
+    panel = ("/text/dataset", "TextDocument:text")
+    assert "### pairs.shards.json" in sharded.pop(panel)[0][1][0] and "### pairs.mcap" in one.pop(panel)[0][1][0]
+    assert one == sharded  # everything but the dataset's name

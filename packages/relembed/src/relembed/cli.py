@@ -83,6 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run_train(args: argparse.Namespace) -> int:
     from relembed.train import train
+    from relsim.distributed import shutdown, torchrun_launch
 
     base = PRESETS[args.preset]
     overrides = {
@@ -105,8 +106,24 @@ def run_train(args: argparse.Namespace) -> int:
         }
         print(json.dumps(shown), flush=True)
 
-    run = train(args.data, args.out, config, device=device, resume=args.resume, progress=not args.no_progress, on_epoch=report)
-    print(f"trained {run.epoch} epochs ({run.step} steps); checkpoint {args.out / 'checkpoint.pt'}")
+    launch = torchrun_launch()  # under torchrun: data-parallel, rank 0 reports
+    try:
+        run = train(
+            args.data,
+            args.out,
+            config,
+            device=device,
+            resume=args.resume,
+            progress=not args.no_progress,
+            on_epoch=report,
+            launch=launch,
+        )
+    finally:
+        if launch is not None:
+            shutdown()
+    if launch is None or launch.is_main:
+        ranks = f" on {launch.ranks} ranks" if launch is not None else ""
+        print(f"trained {run.epoch} epochs ({run.step} steps){ranks}; checkpoint {args.out / 'checkpoint.pt'}")
     return 0
 
 

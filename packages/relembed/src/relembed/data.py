@@ -38,6 +38,7 @@ from relembed.models import ACTION_SCALE, TARGET_VOXEL
 from relsim.dataset import DatasetReader
 from relsim.placement import separation
 from relsim.schema import decode_scene
+from relsim.shards import dataset_files
 from relvox import Grid, SceneObject
 from relvox.batch import pair_grids_batch
 
@@ -100,7 +101,8 @@ def data_fingerprint(paths: Sequence[Path], *, legacy: bool = False) -> str:
     ``legacy``: the digest checkpoints stored before (shard names, sizes, scene counts and configs), so
     that their runs still resume."""
     digest = hashlib.sha256()
-    for path in paths:
+    # A sharded dataset (a manifest or a folder) is the bytes of its shards.
+    for path in [file for given in paths for file in (dataset_files(Path(given)) if not legacy else [Path(given)])]:
         if legacy:
             with DatasetReader(path) as reader:
                 described = [Path(path).name, Path(path).stat().st_size, len(reader), reader.config]
@@ -241,11 +243,17 @@ def make_batch(
     grids = pair_grids_batch(pairs, grid=grid, device=device, dtype=dtype, samples=samples, fill_threshold=fill_threshold).float()
     if channels_last:
         grids = grids.contiguous(memory_format=torch.channels_last_3d)
+    actions = torch.as_tensor(table.actions[rows], device=device)
+    return Batch(grids, actions, batch_targets(table, rows, device=device, position_ratio=position_ratio))
+
+
+def batch_targets(table: SceneTable, rows: np.ndarray, *, device: str, position_ratio: str = "commanded") -> EffectTargets:
+    """The effect targets of the scenes ``rows`` on ``device`` (cheap: no voxelization)."""
 
     def tensor(array: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(array[rows], device=device)
 
-    targets = EffectTargets(
+    return EffectTargets(
         position_ratio=tensor(table.position_ratio(position_ratio)),
         rotation=tensor(table.rotation),
         voxel_displacement=tensor(table.voxel_displacement),
@@ -254,4 +262,3 @@ def make_batch(
         kinds=tensor(table.kinds),
         magnitudes=tensor(table.magnitudes),
     )
-    return Batch(grids, tensor(table.actions), targets)

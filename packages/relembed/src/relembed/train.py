@@ -6,6 +6,9 @@ renamed over the old one after every epoch) and ``log.jsonl`` (one line per epoc
 way). A non-finite loss stops training before the step, keeping the last good checkpoint.
 ``resume=True`` continues the same run exactly: the batch order of epoch e is drawn from (seed, e), so
 an interrupted run resumed at an epoch boundary repeats what the uninterrupted one did.
+
+Under ``torchrun`` the same run is trained data-parallel (see :mod:`relembed.ddp`): the ranks share each
+global batch and take the step one process would take; rank 0 evaluates and writes the checkpoint and log.
 """
 
 from __future__ import annotations
@@ -25,11 +28,22 @@ from typing import Any
 import numpy as np
 import torch
 
-from relembed.data import POSITION_RATIOS, SceneTable, data_fingerprint, load_scenes, make_batch, split_rows
+from relembed.data import (
+    POSITION_RATIOS,
+    Batch,
+    SceneTable,
+    batch_targets,
+    data_fingerprint,
+    load_scenes,
+    make_batch,
+    split_rows,
+)
+from relembed.ddp import DataParallel, wrap
 from relembed.evaluation import EvaluationTable, effect_rmse, evaluation_table, triplet_counts
 from relembed.losses import LOSS_PRESETS, LossConfig, loss_terms, weighted_total
 from relembed.models import ENCODERS, EffectHead, RelationEncoder, build_encoder, embed
 from relsim.batches import check_writable_folder, replace_when_complete
+from relsim.distributed import Launch, rank_device, torchrun_launch
 from relvox import Grid
 from relvox.checks import positive, positive_int
 
@@ -326,8 +340,19 @@ def train(
     resume: bool = False,
     progress: bool = True,
     on_epoch: Callable[[dict[str, float]], None] | None = None,
+    launch: Launch | None = None,
 ) -> Run:
-    """Train on the shards ``data``; the run folder ``out`` holds the checkpoint and the log."""
+    """Train on the datasets ``data`` (files, shard manifests or folders); the run folder ``out`` holds
+    the checkpoint and the log.
+
+    ``launch``: this process's place in a torchrun job (default: from the environment); with several
+    ranks the run is trained data-parallel, ``device="cuda"`` meaning each rank's own GPU, and only rank 0
+    evaluates, writes and calls ``on_epoch``.
+    """
+    launch = launch if launch is not None else torchrun_launch()
+    device = rank_device(device, launch)
+    main_rank = launch is None or launch.is_main
+    progress = progress and main_rank
     out = Path(out)
     check_writable_folder(out, flag="--out")  # before any data is read
     checkpoint = out / "checkpoint.pt"
@@ -357,34 +382,51 @@ def train(
     train_rows, validation_rows = split_rows(len(table), validation_fraction=config.validation_fraction, seed=config.seed)
     if len(train_rows) < 2:
         raise ValueError(f"need at least 2 training scenes, got {len(train_rows)}")
+    parallel = wrap(run.encoder, run.head, launch, device=device) if launch is not None else None
     grid = config.voxel_grid
     while run.epoch < config.epochs:
-        metrics = _train_epoch(run, table, train_rows, grid, device, progress)
-        if len(validation_rows) >= 2:
-            metrics.update({f"val_{k}": v for k, v in evaluate(run, table, validation_rows, device=device).items()})
+        metrics = _train_epoch(run, table, train_rows, grid, device, progress, parallel)
         run.epoch += 1
-        metrics["epoch"] = run.epoch
-        run.history.append(metrics)
-        save_checkpoint(run, checkpoint)
-        with replace_when_complete(out / "log.jsonl") as log:  # the whole history: it matches the checkpoint
-            log.write("".join(json.dumps(line) + "\n" for line in run.history).encode())
-        if on_epoch is not None:
-            on_epoch(metrics)
+        if main_rank:
+            if len(validation_rows) >= 2:
+                metrics.update({f"val_{k}": v for k, v in evaluate(run, table, validation_rows, device=device).items()})
+            metrics["epoch"] = run.epoch
+            run.history.append(metrics)
+            save_checkpoint(run, checkpoint)
+            with replace_when_complete(out / "log.jsonl") as log:  # the whole history: it matches the checkpoint
+                log.write("".join(json.dumps(line) + "\n" for line in run.history).encode())
+            if on_epoch is not None:
+                on_epoch(metrics)
+        if parallel is not None:
+            parallel.barrier()
     return run
 
 
-def train_step(run: Run, batch: Any, *, device: str, gradient_norms: bool = False) -> dict[str, float]:
+def train_step(
+    run: Run, batch: Any, *, device: str, gradient_norms: bool = False, parallel: DataParallel | None = None
+) -> dict[str, float]:
     """One optimiser step on a batch (forward in bf16 on CUDA when configured, losses in float32).
 
     With ``gradient_norms`` the statistics also hold ``grad_<term>``: the L2 norm, over all parameters,
     of the gradient of each weighted loss term alone (one extra backward pass per term), which shows
-    whether the terms pull on a comparable scale.
+    whether the terms pull on a comparable scale (not under ``parallel``, where they would be one rank's).
+
+    ``parallel``: under torchrun, ``batch`` holds this rank's grids and actions and the targets of the
+    whole global batch (see :mod:`relembed.ddp`).
     """
     config = run.config.loss_config
     with _autocast(run.config, device):
-        embeddings = run.encoder(batch.grids)
-        predictions = run.head(embeddings, batch.actions)
-    terms, stats = loss_terms(embeddings.float(), predictions.float(), batch.targets, config)
+        if parallel is None:
+            embeddings = run.encoder(batch.grids)
+            predictions = run.head(embeddings, batch.actions)
+        else:
+            embeddings, predictions = parallel.model(batch.grids, batch.actions)
+    embeddings, predictions = embeddings.float(), predictions.float()
+    if parallel is not None:
+        sizes = parallel.sizes(len(batch.targets.kinds))
+        embeddings, predictions = parallel.gather(embeddings, sizes), parallel.gather(predictions, sizes)
+        gradient_norms = False
+    terms, stats = loss_terms(embeddings, predictions, batch.targets, config)
     loss = weighted_total(terms, config, embeddings)
     stats["total"] = float(loss.detach())
     if not math.isfinite(stats["total"]):  # stop before the step spreads it into every weight
@@ -403,18 +445,21 @@ def train_step(run: Run, batch: Any, *, device: str, gradient_norms: bool = Fals
                     torch.sqrt(sum((g.float().pow(2).sum() for g in grads if g is not None), torch.zeros(())))
                 )
     run.optimizer.zero_grad(set_to_none=True)
-    loss.backward()
+    (loss * parallel.loss_scale if parallel is not None else loss).backward()
     run.optimizer.step()
     return stats
 
 
-def _train_epoch(run: Run, table: SceneTable, rows: np.ndarray, grid: Grid, device: str, progress: bool) -> dict[str, float]:
+def _train_epoch(
+    run: Run, table: SceneTable, rows: np.ndarray, grid: Grid, device: str, progress: bool, parallel: DataParallel | None
+) -> dict[str, float]:
     config = run.config
     run.encoder.train()
     run.head.train()
     order = np.random.default_rng(np.random.SeedSequence([config.seed, run.epoch])).permutation(rows)
     batches = [order[i : i + config.batch_size] for i in range(0, len(order), config.batch_size)]
-    batches = [b for b in batches if len(b) >= 2]
+    # Under torchrun a last batch smaller than the number of ranks is skipped (a rank would get no rows).
+    batches = [b for b in batches if len(b) >= max(2, parallel.launch.ranks if parallel is not None else 1)]
     totals: dict[str, float] = {}
     wait = compute = 0.0
     bar = None
@@ -427,7 +472,7 @@ def _train_epoch(run: Run, table: SceneTable, rows: np.ndarray, grid: Grid, devi
         started = time.perf_counter()
         batch = make_batch(
             table,
-            batch_rows,
+            parallel.rows(batch_rows) if parallel is not None else batch_rows,
             grid,
             device=device,
             channels_last=device != "cpu" and config.channels_last,
@@ -435,11 +480,14 @@ def _train_epoch(run: Run, table: SceneTable, rows: np.ndarray, grid: Grid, devi
             fill_threshold=config.voxel_fill,
             position_ratio=config.position_ratio,
         )
+        if parallel is not None:  # the losses see the whole global batch
+            targets = batch_targets(table, batch_rows, device=device, position_ratio=config.position_ratio)
+            batch = Batch(batch.grids, batch.actions, targets)
         if device != "cpu":
             torch.cuda.synchronize()
         ready = time.perf_counter()
         # The gradient norm of each term, on the first batch of every epoch (they cost a backward pass each).
-        stats = train_step(run, batch, device=device, gradient_norms=batch_rows is batches[0])
+        stats = train_step(run, batch, device=device, gradient_norms=batch_rows is batches[0], parallel=parallel)
         if device != "cpu":
             torch.cuda.synchronize()
         wait += ready - started

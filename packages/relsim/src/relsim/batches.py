@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from relsim.dataset import (
+    SHARD_FIELD,
     DatasetFormat,
     DatasetReader,
     DatasetRecoveredWarning,
@@ -47,7 +48,7 @@ from relsim.dataset import (
 #: What a batch function returns: the encoded scenes [(index, bytes)] and counters to add up.
 BatchOutput = tuple[list[tuple[int, bytes]], dict[str, int]]
 #: The metadata fields that make a dataset what it is: a resume must find them equal.
-IDENTITY_FIELDS = ("config", "scenes_from_sha256")
+IDENTITY_FIELDS = ("config", "scenes_from_sha256", SHARD_FIELD)
 #: How often a worker checks that its parent is alive where no parent-death signal exists [s].
 PARENT_POLL_SECONDS = 1.0
 
@@ -223,7 +224,11 @@ def _identity_mismatch(source: Path, theirs: dict[str, str], ours: dict[str, str
             reasons = _differences(json.loads(theirs.get("config") or "{}"), json.loads(ours.get("config") or "{}"))
         except json.JSONDecodeError:
             reasons = ["config"]
-    reasons += ["the scene specs (another file, or the file changed)" for name in differing if name != "config"]
+    other = {
+        "scenes_from_sha256": "the scene specs (another file, or the file changed)",
+        SHARD_FIELD: "the shard's scenes (another number of torchrun processes, or not a shard)",
+    }
+    reasons += [other[name] for name in differing if name != "config"]
     shown = "; ".join(reasons[:4]) + ("; ..." if len(reasons) > 4 else "")
     return (
         f"--resume: {source} was made with different settings ({shown}); "

@@ -114,10 +114,12 @@ def _physics(args: argparse.Namespace) -> PhysicsConfig:
 
 
 def run_record(args: argparse.Namespace) -> int:
+    from relsim.distributed import rank_device, shutdown, torchrun_launch
     from relsim.record import record, specs_digest
     from relsim.scenes import read_scene_specs
 
-    device = _check_device(args.device)
+    launch = torchrun_launch()  # under torchrun: this rank writes its shard (relsim.shards)
+    device = _check_device(rank_device(args.device, launch))
     actions = ActionConfig(directions=args.actions, adaptive=not args.no_adaptive)
     explicit, digest = None, None
     if args.scenes_from is not None:
@@ -135,10 +137,15 @@ def run_record(args: argparse.Namespace) -> int:
         trajectories=args.trajectories,
     )
     bar = None
-    if not args.no_progress:
+    main_rank = launch is None or launch.is_main
+    if not args.no_progress and main_rank:
         from tqdm import tqdm
 
-        bar = tqdm(total=config.scenes, unit="scene", desc="relsim record", dynamic_ncols=True)
+        from relsim.shards import split_batches
+
+        shown = config.scenes if launch is None else sum(len(b) for b in split_batches(config.batches(), launch.ranks)[0])
+        desc = "relsim record" if launch is None else f"relsim record (rank 0 of {launch.ranks})"
+        bar = tqdm(total=shown, unit="scene", desc=desc, dynamic_ncols=True)
 
     def progress(done: int, total: int, rate: float) -> None:
         if bar is not None:
@@ -157,6 +164,7 @@ def run_record(args: argparse.Namespace) -> int:
             scenes=explicit,
             scenes_from=digest,
             progress=progress,
+            launch=launch,
         )
     except KeyboardInterrupt:
         print(
@@ -166,6 +174,10 @@ def run_record(args: argparse.Namespace) -> int:
     finally:
         if bar is not None:
             bar.close()
+        if launch is not None:
+            shutdown()
+    if not main_rank:
+        return 0
     kept = result.scenes - result.simulated
     print(
         f"wrote {result.path}: {result.scenes} scenes ({result.simulated} simulated, {kept} kept from before), "
@@ -177,6 +189,7 @@ def run_record(args: argparse.Namespace) -> int:
 
 def run_info(args: argparse.Namespace) -> int:
     from relsim.dataset import DatasetReader
+    from relsim.shards import dataset_size
 
     kinds, effects = [], []
     with DatasetReader(args.file) as reader:
@@ -185,7 +198,7 @@ def run_info(args: argparse.Namespace) -> int:
             kinds += [a.kind for a in record.scene.actions]
             effects += record.effects
     state = " [recovered: incomplete or damaged]" if recovered else ""
-    print(f"file: {args.file} ({args.file.stat().st_size:,} bytes){state}")
+    print(f"file: {args.file} ({dataset_size(args.file):,} bytes){state}")
     for part in damaged:
         print(f"  damaged: {part.describe()}")
     print(

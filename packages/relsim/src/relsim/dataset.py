@@ -82,6 +82,9 @@ DIGEST_FIELD = "metadata_sha256"
 METADATA_COPIES = 3
 _FOOTER_BYTES = 1 + 8 + 8 + 8 + 4  # opcode, length, summary start, summary offset start, CRC
 _MAX_CHUNK_BYTES = 1 << 30  # a larger uncompressed size is a damaged field, not a chunk this code wrote
+#: Metadata field of a shard of a sharded recording (see :mod:`relsim.shards`): JSON
+#: ``{"rank": r, "ranks": W, "first": i, "stop": j}``, the shard holding scenes ``i..j-1`` of the dataset.
+SHARD_FIELD = "shard"
 
 
 class DatasetRecoveredWarning(UserWarning):
@@ -512,6 +515,10 @@ def detect_format(path: Path) -> DatasetFormat:
     """The registered format of the MCAP file ``path``, from its metadata records (read in a stream, so
     unfinished files work too); raises :class:`DatasetFormatError` for MCAP files of no known format."""
     path = Path(path)
+    from relsim.shards import dataset_files, is_sharded
+
+    if is_sharded(path):
+        return detect_format(dataset_files(path)[0])
     try:
         with open(path, "rb") as file:
             layout = _read_layout(file, path, list(_FORMATS), metadata_only=True)
@@ -659,10 +666,12 @@ class DamagedPart:
     end: int
     scenes: range
     reason: str
+    file: str = ""  # the shard it is in, for a sharded dataset
 
     @property
     def where(self) -> str:
-        return f"bytes {self.offset:,}..{self.end:,}" if self.end > self.offset else f"at byte {self.offset:,}"
+        where = f"bytes {self.offset:,}..{self.end:,}" if self.end > self.offset else f"at byte {self.offset:,}"
+        return f"{self.file}, {where}" if self.file else where
 
     def describe(self) -> str:
         lost = f"; scenes {self.scenes.start}..{self.scenes.stop - 1} lost" if self.scenes else "; no scene lost"
@@ -679,6 +688,15 @@ class DatasetReader:
     ``reader.recovered`` says whether there is any, in which case a :class:`DatasetRecoveredWarning`
     was issued; ``reader.duplicates`` lists scene indices found more than once (the first copy is read).
     """
+
+    def __new__(cls, path: Path, *, format: DatasetFormat = PAIR_FORMAT) -> DatasetReader:
+        # A manifest or a folder of shards is read as one dataset (relsim.shards.ShardedReader).
+        if cls is DatasetReader:
+            from relsim.shards import ShardedReader, is_sharded
+
+            if is_sharded(Path(path)):
+                return super().__new__(ShardedReader)
+        return super().__new__(cls)
 
     def __init__(self, path: Path, *, format: DatasetFormat = PAIR_FORMAT) -> None:
         self.path = Path(path)
@@ -769,14 +787,14 @@ class DatasetReader:
         """Each damaged byte range and the scenes lost there: those between the intact scenes around it."""
         by_offset = sorted(self._units, key=lambda unit: unit.offset)
         offsets = [unit.offset for unit in by_offset]
-        expected = self.expected
+        expected = self.expected_indices
         parts = []
         for start, end, reason in _merged(layout.damage):
             position = bisect.bisect_left(offsets, start)
             before = by_offset[position - 1] if position > 0 else None
             after = next((unit for unit in by_offset[position:] if unit.offset >= end), None)
-            low = before.last + 1 if before is not None else 0
-            high = after.first if after is not None else (expected if expected is not None else low)
+            low = before.last + 1 if before is not None else (expected.start if expected is not None else 0)
+            high = after.first if after is not None else (expected.stop if expected is not None else low)
             parts.append(DamagedPart(start, end, range(low, max(low, high)), reason))
         return parts
 
@@ -794,13 +812,23 @@ class DatasetReader:
         return config
 
     @property
-    def expected(self) -> int | None:
-        """Scenes the config asks for (None when the config does not say, or there is no config)."""
+    def expected_indices(self) -> range | None:
+        """The scene indices this file should hold: the config's ``0..scenes-1``, or a shard's part of
+        them (None when the config does not say, or there is no config)."""
+        shard = shard_range(self.metadata, self.path)
+        if shard is not None:
+            return shard
         try:
             scenes = self.config.get("scenes")
         except DatasetFormatError:
             return None
-        return scenes if isinstance(scenes, int) and not isinstance(scenes, bool) else None
+        return range(scenes) if isinstance(scenes, int) and not isinstance(scenes, bool) else None
+
+    @property
+    def expected(self) -> int | None:
+        """How many scenes this file should hold (see :attr:`expected_indices`)."""
+        indices = self.expected_indices
+        return None if indices is None else len(indices)
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -920,6 +948,24 @@ class DatasetReader:
         self.close()
 
 
+def shard_range(metadata: dict[str, str], path: Path) -> range | None:
+    """The scenes of a shard (its :data:`SHARD_FIELD`), or None for a file that is not a shard."""
+    text = metadata.get(SHARD_FIELD)
+    if not text:
+        return None
+    try:
+        shard = json.loads(text)
+        first, stop, rank, ranks = (shard[key] for key in ("first", "stop", "rank", "ranks"))
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in (first, stop, rank, ranks)):
+            raise TypeError
+        if not (0 <= first <= stop and 0 <= rank < ranks):
+            raise ValueError
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+        shown = text[:200]
+        raise DatasetFormatError(f"{path}: its metadata field '{SHARD_FIELD}' is not a shard description: {shown!r}") from None
+    return range(first, stop)
+
+
 def _index_units(units: list[_Unit], channels: set[int]) -> tuple[list[_Unit], list[int]]:
     """The units holding scenes of ``channels``, sorted by first scene, with their scene indices set
     (a range when contiguous); and the indices that appear more than once (only the first copy is kept)."""
@@ -974,8 +1020,10 @@ class CheckReport:
 def check_dataset(path: Path, *, format: DatasetFormat = PAIR_FORMAT) -> CheckReport:
     """Read every record of ``path`` as :class:`DatasetReader` does (CRCs and digests checked), decode
     every scene, and report damage, gaps, out-of-range and repeated scenes, and an unfinished file."""
+    from relsim.shards import dataset_size
+
     path = Path(path)
-    report = CheckReport(ok=False, file_bytes=path.stat().st_size if path.is_file() else 0)
+    report = CheckReport(ok=False, file_bytes=dataset_size(path))
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DatasetRecoveredWarning)
@@ -1000,13 +1048,14 @@ def check_dataset(path: Path, *, format: DatasetFormat = PAIR_FORMAT) -> CheckRe
         if reader.duplicates:
             report.problems.append(f"{len(reader.duplicates)} scene indices appear more than once: {_shown(reader.duplicates)}")
         report.expected = reader.expected
+        expected = reader.expected_indices
     report.scenes = len(indices)
-    if report.expected is not None:
-        outside = [index for index in indices if not 0 <= index < report.expected]
+    if expected is not None:
+        outside = [index for index in indices if index not in expected]
         if outside:
-            last = report.expected - 1
-            report.problems.append(f"{len(outside)} scene indices are outside the config's 0..{last}: {_shown(outside)}")
-        missing = sorted(set(range(report.expected)) - set(indices))
+            span = f"{expected.start}..{expected.stop - 1}"
+            report.problems.append(f"{len(outside)} scene indices are outside the config's {span}: {_shown(outside)}")
+        missing = sorted(set(expected) - set(indices))
         if missing:
             report.problems.append(f"{len(missing)} of {report.expected} scenes are missing: {_shown(missing)}")
     report.ok = not report.problems

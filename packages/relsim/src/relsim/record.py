@@ -3,6 +3,11 @@
 Batches are fixed by (scenes, worlds): batch b holds scenes [b W, (b + 1) W). The writing, syncing,
 resuming and the worker processes are :mod:`relsim.batches`'; this module says what a batch is: sampled
 (or explicit) pair scenes, simulated by :class:`relsim.physics.PairSimulator` and encoded.
+
+Under ``torchrun`` with several processes each rank records a contiguous run of those same batches on
+its own device into its own shard, and rank 0 writes the manifest once all are complete (see
+:mod:`relsim.shards`): the dataset equals the one-process recording scene for scene, and ``--resume``
+continues each shard.
 """
 
 from __future__ import annotations
@@ -17,11 +22,13 @@ from typing import Any
 
 from relsim.batches import BatchOutput, run_batches, write_batches
 from relsim.config import RecordConfig
-from relsim.dataset import PAIR_FORMAT
+from relsim.dataset import PAIR_FORMAT, SHARD_FIELD
+from relsim.distributed import Launch, sum_over_ranks, torchrun_launch
 from relsim.physics import PairSimulator
 from relsim.provenance import package_versions, source_revision
 from relsim.scenes import PairScene, sample_scene
 from relsim.schema import SCHEMA_VERSION, encode_scene
+from relsim.shards import Manifest, ShardEntry, manifest_path, shard_field, shard_path, split_batches, write_manifest
 
 
 @dataclass(frozen=True)
@@ -29,10 +36,10 @@ class RecordResult:
     """What a recording did.
 
     Attributes:
-        path: the dataset.
+        path: the dataset (a sharded recording's manifest).
         scenes: scenes in the dataset.
         simulated: scenes simulated by this run (the others were kept from an interrupted run).
-        actions: actions simulated by this run.
+        actions: actions simulated by this run (all ranks').
         contact_fraction: share of this run's actions in which the objects touched.
         seconds: wall time of this run.
     """
@@ -104,17 +111,21 @@ def record(
     scenes: Sequence[PairScene] | None = None,
     scenes_from: str | None = None,
     progress: Callable[[int, int, float], None] | None = None,
+    launch: Launch | None = None,
 ) -> RecordResult:
     """Record ``config.scenes`` scenes (or the given explicit ``scenes``) to ``path``.
 
     Args:
         device: "cpu" or "cuda:N".
-        workers: CPU worker processes (default: one per core, at most one per batch); CUDA uses one.
+        workers: CPU worker processes (default: one per core, at most one per batch; under torchrun the
+            host's cores shared by its ranks); CUDA uses one.
         resume: continue an interrupted recording of the same settings.
         force: overwrite an existing file.
         scenes: explicit scenes (from ``--scenes-from``); then ``config.scenes`` must equal their number.
         scenes_from: digest of the spec file the explicit scenes came from.
-        progress: called as ``progress(scenes_done, scenes_total, actions_per_second)``.
+        progress: called as ``progress(scenes_done, scenes_total, actions_per_second)`` (of this rank's shard).
+        launch: this process's place in a torchrun job (default: read from the environment); with
+            several ranks, this rank writes its shard of ``path`` and rank 0 the manifest.
 
     Raises:
         ValueError: with a message for the user (bad path, existing file, mismatched resume, ...).
@@ -122,10 +133,19 @@ def record(
     if scenes is not None and len(scenes) != config.scenes:
         raise ValueError(f"config.scenes is {config.scenes} but {len(scenes)} explicit scenes were given")
     config_dict = config.to_dict()
+    launch = launch if launch is not None else torchrun_launch()
     batches = config.batches()
+    target = Path(path)
+    metadata = record_metadata(config, scenes_from=scenes_from, device=device)
+    cores = max(1, (os.cpu_count() or 1) // (launch.local_ranks if launch is not None else 1))
+    if launch is not None:
+        _check_manifest(manifest_path(path), resume=resume, force=force)
+        batches = split_batches(batches, launch.ranks)[launch.rank]
+        target = shard_path(path, launch.rank, launch.ranks)
+        metadata[SHARD_FIELD] = shard_field(launch.rank, launch.ranks, batches)
 
     def compute(todo: list[range]) -> Iterator[BatchOutput]:
-        count = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1)) if device == "cpu" else 1
+        count = max(1, min(workers or cores, len(todo) or 1)) if device == "cpu" else 1
         return run_batches(
             _simulate_batch,
             todo,
@@ -140,21 +160,37 @@ def record(
             progress(done, total, counters.get("actions", 0) / max(seconds, 1e-9))
 
     result = write_batches(
-        Path(path),
+        target,
         format=PAIR_FORMAT,
-        metadata=record_metadata(config, scenes_from=scenes_from, device=device),
+        metadata=metadata,
         batches=batches,
         compute=compute,
         resume=resume,
         force=force,
         progress=report,
     )
-    actions = result.counters.get("actions", 0)
-    return RecordResult(
-        result.path,
-        result.scenes,
-        result.computed,
-        actions,
-        result.counters.get("touched", 0) / max(actions, 1),
-        result.seconds,
-    )
+    counts = [result.scenes, result.computed, result.counters.get("actions", 0), result.counters.get("touched", 0)]
+    final = Path(path)
+    if launch is not None:
+        counts = sum_over_ranks(counts)  # also waits for every shard to be complete
+        final = manifest_path(path)
+        if launch.is_main:
+            write_manifest(final, _manifest(config, path, launch.ranks))
+        sum_over_ranks([0])  # no rank returns before the manifest is there
+    scenes_total, computed, actions, touched = counts
+    return RecordResult(final, scenes_total, computed, actions, touched / max(actions, 1), result.seconds)
+
+
+def _manifest(config: RecordConfig, path: Path, ranks: int) -> Manifest:
+    """The manifest of a sharded recording (each rank's batches, as :func:`record` splits them)."""
+    shards = []
+    for rank, batches in enumerate(split_batches(config.batches(), ranks)):
+        first = batches[0].start if batches else 0
+        shards.append(ShardEntry(shard_path(path, rank, ranks).name, first, batches[-1].stop if batches else first))
+    return Manifest(PAIR_FORMAT.name, config.scenes, tuple(shards))
+
+
+def _check_manifest(manifest: Path, *, resume: bool, force: bool) -> None:
+    """Refuse to write over the manifest of an earlier recording unless asked to (as for the shards)."""
+    if manifest.exists() and not (resume or force):
+        raise ValueError(f"{manifest} exists; pass --resume to continue that recording or --force to overwrite it")

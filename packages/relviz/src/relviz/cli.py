@@ -319,7 +319,7 @@ def run_embeddings(args: argparse.Namespace) -> int:
         if not args.data:
             raise ValueError("--checkpoint needs --data: the relsim datasets to embed")
         for path in (args.checkpoint, *args.data):
-            if not Path(path).is_file():
+            if not Path(path).exists():
                 raise ValueError(f"{path} does not exist")
         table = from_checkpoint(args.checkpoint, args.data, selection, device=_device(args.device))
     else:

@@ -22,6 +22,8 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from relsim.shards import MANIFEST_SUFFIX, dataset_files
+
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 #: Kinds relviz shows, and the module that does.
@@ -144,6 +146,12 @@ def detect(path: Path) -> Detected:
         raise UnsupportedFileError(f"{path} does not exist")
     if not path.is_file():
         raise UnsupportedFileError(f"{path} is not a regular file")
+    if path.name.endswith(MANIFEST_SUFFIX):  # a sharded recording (torchrun): the kind of its shards
+        try:
+            first = dataset_files(path)[0]
+        except (ValueError, IndexError) as error:
+            raise UnsupportedFileError(f"{path}: {error or 'a shard manifest without shards'}") from None
+        return Detected(_mcap_kind(first), path)
     with open(path, "rb") as stream:
         head = stream.read(8)
     if not head:
