@@ -7,6 +7,11 @@
 #            a small CUDA-trained checkpoint written to $OUT to be loaded on a CPU
 #   tasks:   make-task on CUDA (physics and ray casting) for the cutting and unstacking paper presets
 #   bench:   the relsim recording benchmark (8192 worlds) and the relembed training benchmark
+#   scale:   the batched voxelizer; relembed training speed-ups one by one (cudnn benchmark, fused Adam,
+#            torch.compile) and embedding rates; a CUDA-trained checkpoint for the CPU; two torchrun ranks
+#            recording shards on the one GPU against one process (DATA: a relsim dataset to train on)
+#   learn:   issue 12's held-out table for the small model trained long on CUDA-recorded scenes
+#            (HELD: the held-out dataset; SCENES, EPOCHS)
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 out=${OUT:-/tmp/out}
@@ -31,5 +36,40 @@ case "${1:-encoder}" in
   bench)
     timeout 300 python3 benchmarks/relsim_vs_mujoco.py --device cuda:0 --worlds 8192 --scenes 16384 --mujoco-scenes 0 2>&1 | tee "$out/relsim_gpu.txt"
     timeout 200 python3 benchmarks/relembed_train.py --device cuda:0 --model resnet18 --grid 100 --batch-size 256 --steps 20 2>&1 | tee "$out/relembed_gpu.txt"
+    ;;
+  scale)
+    nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader | tee "$out/card.txt"
+    python3 -c "import torch, warp, newton; print('torch', torch.__version__, 'warp', warp.__version__, 'newton', newton.__version__)" 2>&1 | tee -a "$out/card.txt"
+    nproc | tee -a "$out/card.txt"
+    timeout 150 python3 benchmarks/relvox_voxels.py --grid 100 --pairs 20 --batch 256 1024 --scenes 0 2>&1 | tee "$out/voxels.txt"
+    timeout 300 python3 benchmarks/relembed_train.py --device cuda:0 --data "$DATA" --variants baseline,cudnn,fused,prefetch,compile \
+      --steps 10 --json "$out/train.json" 2>&1 | grep -v "^W1\|warn" | tail -20 | tee "$out/train.txt"
+    timeout 90 python3 -m relembed train --data "$DATA" --out /tmp/gpu/small --preset cpu-small --epochs 1 --device cuda:0 \
+      --no-progress 2>&1 | tail -3 | tee "$out/small.txt"
+    cp /tmp/gpu/small/checkpoint.pt "$out/cuda_small_checkpoint.pt"
+    flags="--scenes 4096 --worlds 1024 --device cuda:0 --no-progress"
+    ( time timeout 150 python3 -m torch.distributed.run --standalone --nproc-per-node 2 -m relsim record /tmp/gpu/sh.mcap $flags ) 2>&1 | tail -6 | tee "$out/shards.txt"
+    ( time timeout 150 python3 -m relsim record /tmp/gpu/one.mcap $flags ) 2>&1 | tail -5 | tee -a "$out/shards.txt"
+    python3 -m relsim check /tmp/gpu/sh.shards.json 2>&1 | tee -a "$out/shards.txt"
+    python3 -c "
+from relsim.dataset import DatasetReader
+a = dict(DatasetReader('/tmp/gpu/sh.shards.json').iter_raw()); b = dict(DatasetReader('/tmp/gpu/one.mcap').iter_raw())
+print('scenes', len(a), len(b), 'byte-identical scenes', sum(a[i] == b.get(i) for i in a))" 2>&1 | tee -a "$out/shards.txt"
+    ;;
+  probe)
+    timeout 100 python3 benchmarks/relembed_train.py --device cuda:0 --data "$DATA" --variants baseline,prefetch --steps 8 \
+      --embed-batch 256 --contiguous 2>&1 | grep "^|\|embed" | tee "$out/train_ncdhw.txt"
+    timeout 100 python3 benchmarks/relembed_train.py --device cuda:0 --data "$DATA" --variants prefetch --steps 8 \
+      --batch-size 128 --embed-batch 0 2>&1 | grep "^|" | tee "$out/train_b128.txt"
+    for run in a b; do timeout 60 python3 -m relsim record /tmp/gpu/det_$run.mcap --scenes 1024 --worlds 1024 --device cuda:0 --no-progress; done
+    python3 -c "
+from relsim.dataset import DatasetReader
+a = dict(DatasetReader('/tmp/gpu/det_a.mcap').iter_raw()); b = dict(DatasetReader('/tmp/gpu/det_b.mcap').iter_raw())
+print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 'of', len(a), 'scenes byte-identical')" 2>&1 | tee "$out/cuda_determinism.txt"
+    ;;
+  learn)
+    timeout 560 python3 benchmarks/relembed_learning.py --folder /tmp/gpu/learn --held-data "$HELD" --train-scenes "${SCENES:-16000}" \
+      --preset cpu-small --epochs "${EPOCHS:-20}" --device cuda:0 --json "$out/learn_table.json" 2>&1 | grep -v "it/s\|batch/s\|scene/s" | tee "$out/learn.txt"
+    cp /tmp/gpu/learn/*/checkpoint.pt "$out/learn_checkpoint.pt" 2>/dev/null
     ;;
 esac

@@ -1,18 +1,25 @@
-"""relembed benchmark: training samples per second, the share of time spent waiting for data, FLOPs.
+"""relembed benchmark: training and embedding samples per second, data wait, FLOPs, and what each speed-up buys.
 
     python benchmarks/relembed_train.py --device cuda:0 [--model resnet18 --grid 100 --batch-size 256]
-    python benchmarks/relembed_train.py --device cpu --batch-size 4 --steps 3
+    python benchmarks/relembed_train.py --device cuda:0 --variants baseline,cudnn,fused,compile --data pairs.mcap
+    python benchmarks/relembed_train.py --device cpu --batch-size 4 --steps 3 --variants baseline
 
-A small relsim dataset is recorded first (on the same device); every step voxelizes its batch on the
-training device (the data pipeline) and runs forward, backward and Adam (bf16 autocast and channels-last
-on CUDA). FLOPs per sample count the convolutions and linear layers of the forward pass, times 3 for
-training. Prints one table.
+The scenes come from ``--data`` (a relsim dataset) or a small dataset recorded first on the same device.
+Every step voxelizes its batch on the training device (the data pipeline, timed apart as "data") and
+runs forward, backward and Adam (bf16 autocast and channels-last on CUDA). The variants add one change
+each to the one before (same seed, same batches): ``cudnn`` cudnn.benchmark mode, ``fused`` the fused
+Adam, ``prefetch`` the next batch voxelized while this one trains (``relembed.prefetch``, as ``relembed
+train`` does), ``compile`` torch.compile of the encoder. FLOPs per sample count the convolutions and linear
+layers of the forward pass, times 3 for training. ``embed`` rows time ``relembed.models.embed`` (eval
+mode) on pre-voxelized grids, in float32 and under bf16 autocast. Prints one table (and writes it as
+JSON with ``--json``).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import platform
 import tempfile
 import time
@@ -22,23 +29,19 @@ import numpy as np
 import torch
 
 from relembed.data import load_scenes, make_batch
-from relembed.models import conv_flops
+from relembed.models import conv_flops, embed
+from relembed.prefetch import prefetched
 from relembed.train import PRESETS, new_run, train_step
 from relsim import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig
 from relsim.record import record
 
+#: Each variant adds one change to the previous one.
+VARIANTS = ("baseline", "cudnn", "fused", "prefetch", "compile")
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--model", default="resnet18")
-    parser.add_argument("--grid", type=int, default=100)
-    parser.add_argument("--batch-size", type=int, default=256)
-    parser.add_argument("--steps", type=int, default=20)
-    parser.add_argument("--scenes", type=int, default=512, help="scenes of the recorded dataset")
-    parser.add_argument("--peak-tflops", type=float, default=989.0, help="the card's dense bf16 rate (H100/H200 SXM: 989)")
-    args = parser.parse_args()
 
+def _scenes(args: argparse.Namespace):
+    if args.data is not None:
+        return load_scenes([args.data])
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "pairs.mcap"
         config = RecordConfig(
@@ -49,54 +52,135 @@ def main() -> None:
             actions=ActionConfig(),
             physics=PhysicsConfig(move_time=0.3, hold_time=0.2),
         )
-        record(path, config, device=args.device if args.device != "cpu" else "cpu", workers=1)
-        table = load_scenes([path])
-    train_config = dataclasses.replace(PRESETS["paper"], model=args.model, grid=args.grid, batch_size=args.batch_size)
+        record(path, config, device=args.device, workers=1)
+        return load_scenes([path])
+
+
+def _sync(device: str) -> None:
+    if device != "cpu":
+        torch.cuda.synchronize()
+
+
+def _train_variant(name: str, table, args: argparse.Namespace, train_config, flops: int) -> dict[str, float]:
+    cuda = args.device != "cpu"
+    channels_last = cuda and not args.contiguous
+    chosen = VARIANTS[: VARIANTS.index(name) + 1]
+    torch.backends.cudnn.benchmark = "cudnn" in chosen
     run = new_run(train_config, fingerprint="benchmark")
-    flops = 3 * conv_flops(run.encoder, min(args.grid, 100))
     run.encoder.to(args.device)
     run.head.to(args.device)
-    cuda = args.device != "cpu"
-    if cuda:
+    if channels_last:
         run.encoder.to(memory_format=torch.channels_last_3d)
+    if "fused" in chosen:
+        run.optimizer = torch.optim.Adam([*run.encoder.parameters(), *run.head.parameters()], lr=train_config.lr, fused=True)
+    setup = 0.0
+    if "compile" in chosen:
+        run.encoder = torch.compile(run.encoder)
     rng = np.random.default_rng(0)
     wait = compute = 0.0
-    for step in range(args.steps + 2):  # two warm-up steps
-        rows = rng.choice(len(table), size=args.batch_size, replace=len(table) < args.batch_size)
+    warm = 3
+    chosen_rows = [
+        rng.choice(len(table), size=args.batch_size, replace=len(table) < args.batch_size) for _ in range(args.steps + warm)
+    ]
+
+    def batch_of(rows: np.ndarray):
+        return make_batch(table, rows, train_config.voxel_grid, device=args.device, channels_last=channels_last)
+
+    made = prefetched(batch_of, chosen_rows, device=args.device, ahead="prefetch" in chosen)
+    for step in range(args.steps + warm):
         started = time.perf_counter()
-        batch = make_batch(table, rows, train_config.voxel_grid, device=args.device, channels_last=cuda)
-        if cuda:
-            torch.cuda.synchronize()
+        batch = next(made)
+        _sync(args.device)
         ready = time.perf_counter()
         train_step(run, batch, device=args.device)
-        if cuda:
-            torch.cuda.synchronize()
-        if step >= 2:
+        _sync(args.device)
+        if step >= warm:
             wait += ready - started
             compute += time.perf_counter() - ready
+        else:
+            setup += time.perf_counter() - ready
     samples = args.steps * args.batch_size
-    rate = samples / (wait + compute)
-    achieved = rate * flops / 1e12
+    return {
+        "samples_per_second": samples / (wait + compute),
+        "compute_samples_per_second": samples / compute,
+        "data_wait_fraction": wait / (wait + compute),
+        "tflops": samples / compute * flops / 1e12,
+        "warmup_seconds": setup,
+    }
+
+
+def _embed_rates(table, args: argparse.Namespace, train_config) -> dict[str, float]:
+    cuda = args.device != "cpu"
+    run = new_run(train_config, fingerprint="benchmark")
+    run.encoder.to(args.device)
+    if cuda:
+        run.encoder.to(memory_format=torch.channels_last_3d)
+    rows = np.arange(min(len(table), args.embed_batch))
+    grids = make_batch(table, rows, train_config.voxel_grid, device=args.device, channels_last=cuda).grids
+    rates = {}
+    modes = [("float32", torch.autocast("cpu", enabled=False))]
+    if cuda:
+        modes.append(("bf16", torch.autocast("cuda", dtype=torch.bfloat16)))
+    for label, context in modes:
+        with context:
+            embed(run.encoder, grids, batch_size=args.embed_batch)  # warm-up
+            _sync(args.device)
+            started = time.perf_counter()
+            for _ in range(args.embed_repeats):
+                embed(run.encoder, grids, batch_size=args.embed_batch)
+            _sync(args.device)
+        rates[label] = args.embed_repeats * len(rows) / (time.perf_counter() - started)
+    return rates
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--model", default="resnet18")
+    parser.add_argument("--grid", type=int, default=100)
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--steps", type=int, default=20)
+    parser.add_argument("--scenes", type=int, default=512, help="scenes of the recorded dataset (without --data)")
+    parser.add_argument("--data", type=Path, help="a relsim dataset to take the scenes from instead of recording")
+    parser.add_argument("--variants", default="baseline,cudnn", help=f"comma-separated, of {', '.join(VARIANTS)}")
+    parser.add_argument("--embed-batch", type=int, default=256, help="pairs per embed call (0: no embed rows)")
+    parser.add_argument("--embed-repeats", type=int, default=5)
+    parser.add_argument("--peak-tflops", type=float, default=989.0, help="the card's dense bf16 rate (H100/H200 SXM: 989)")
+    parser.add_argument("--json", type=Path, help="also write the results here")
+    parser.add_argument("--contiguous", action="store_true", help="on CUDA: NCDHW tensors instead of channels-last")
+    args = parser.parse_args()
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        parser.error(f"unknown variants {unknown}; known: {', '.join(VARIANTS)}")
+
+    table = _scenes(args)
+    train_config = dataclasses.replace(PRESETS["paper"], model=args.model, grid=args.grid, batch_size=args.batch_size)
+    flops = 3 * conv_flops(new_run(train_config, fingerprint="").encoder, min(args.grid, 100))
+    cuda = args.device != "cpu"
     device_name = torch.cuda.get_device_name(0) if cuda else f"{platform.machine()} cpu ({torch.get_num_threads()} threads)"
+    results: dict[str, dict[str, float]] = {}
+    for name in variants:
+        results[name] = _train_variant(name, table, args, train_config, flops)
+        print(f"{name}: {json.dumps({k: round(v, 3) for k, v in results[name].items()})}", flush=True)
+    embed_rates = _embed_rates(table, args, train_config) if args.embed_batch > 0 else {}
+
+    precision = (" / bf16, NCDHW" if args.contiguous else " / bf16, channels-last") if cuda else " / fp32"
     print(f"\nrelembed training benchmark on {device_name}, torch {torch.__version__}")
-    rows_out = [
-        (
-            "model / grid / batch",
-            f"{args.model} / {args.grid}^3 / {args.batch_size}" + (" / bf16, channels-last" if cuda else " / fp32"),
-        ),
-        ("training FLOPs per sample", f"{flops / 1e9:.1f} GFLOP (3 x forward)"),
-        ("samples/s", f"{rate:,.1f}"),
-        ("data wait (voxelizing on the device)", f"{100 * wait / (wait + compute):.1f} % of step time"),
-        (
-            "achieved",
-            f"{achieved:.1f} TFLOP/s"
-            + (f" = {100 * achieved / args.peak_tflops:.1f} % of {args.peak_tflops:.0f} bf16" if cuda else ""),
-        ),
-        ("one epoch of 100,000 scenes", f"{100_000 / rate / 60:.1f} min"),
-    ]
-    width = max(len(r[0]) for r in rows_out)
-    for name, value in rows_out:
-        print(f"{name.ljust(width)}  {value}")
+    print(f"{args.model} / {args.grid}^3 / batch {args.batch_size}{precision}; {flops / 1e9:.1f} GFLOP per training sample")
+    print("| variant (each adds one) | samples/s | compute only | data wait | TFLOP/s (compute) | 100k-scene epoch | warm-up |")
+    print("|---|---|---|---|---|---|---|")
+    for name, r in results.items():
+        share = f" ({100 * r['tflops'] / args.peak_tflops:.1f} % of {args.peak_tflops:.0f})" if cuda else ""
+        print(
+            f"| {name} | {r['samples_per_second']:,.1f} | {r['compute_samples_per_second']:,.1f} | "
+            f"{100 * r['data_wait_fraction']:.1f} % | {r['tflops']:.1f}{share} | "
+            f"{100_000 / r['samples_per_second'] / 60:.1f} min | {r['warmup_seconds']:.1f} s |"
+        )
+    for label, rate in embed_rates.items():
+        print(f"embed ({label}, batch {args.embed_batch}, grids ready on the device): {rate:,.0f} pairs/s")
+    if args.json is not None:
+        args.json.write_text(json.dumps({"device": device_name, "train": results, "embed": embed_rates}, indent=1))
 
 
 if __name__ == "__main__":

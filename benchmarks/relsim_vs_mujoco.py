@@ -5,14 +5,21 @@
 
 relsim runs the whole recording pipeline (sampling, simulation, encoding, crash-safe MCAP writing) with
 ``--workers`` processes on the CPU (warp's CPU kernels use one thread each) or one process on CUDA.
-MuJoCo simulates the same scenes one after another on one core, with the same virtual robot, time step
-and episode; its rate per action does not depend on how many scenes it runs, so it may run a subset.
-Warp kernels are compiled (or loaded from the kernel cache) before timing. Prints one table.
+MuJoCo (C, through its Python bindings) simulates the same kind of scenes with the same virtual robot,
+time step and episode, one scene after another per process: on one core, and in a pool of
+``--workers`` processes, the fair peer of relsim's CPU row (the same number of cores) and of its CUDA
+row (all the host's cores, the default). The ratio column compares each relsim row with the MuJoCo pool
+on that many cores. MuJoCo's rate per action does not depend on how many scenes it runs, so it may run
+a subset. Warp kernels are compiled (or loaded from the kernel cache) and the pool's processes started
+before timing. Prints one table.
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
+import itertools
+import multiprocessing
 import os
 import platform
 import tempfile
@@ -27,13 +34,39 @@ from relsim.physics import PairSimulator
 from relsim.record import record
 
 
+def _mujoco_scenes(indices: range, physics: PhysicsConfig) -> int:
+    """Simulate the scenes ``indices`` (seed 1) in MuJoCo, one after another; the number of actions."""
+    actions = ActionConfig()
+    for index in indices:
+        simulate_reference(sample_scene(index, seed=1, scene=SceneConfig(), actions=actions), physics)
+    return len(indices) * actions.per_scene
+
+
+def _mujoco_rate(scenes: int, workers: int, physics: PhysicsConfig) -> float:
+    """Actions per second of ``workers`` MuJoCo processes sharing ``scenes`` scenes (timed after start-up)."""
+    if workers == 1:
+        start = time.perf_counter()
+        count = _mujoco_scenes(range(scenes), physics)
+        return count / (time.perf_counter() - start)
+    bounds = np.linspace(0, scenes, workers + 1).astype(int)
+    chunks = [range(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
+    context = multiprocessing.get_context("spawn")  # warp is initialised in this process: no fork
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
+        list(pool.map(_mujoco_scenes, [range(i, i + 1) for i in range(workers)], [physics] * workers))  # start-up
+        start = time.perf_counter()
+        count = sum(pool.map(_mujoco_scenes, chunks, [physics] * workers))
+        return count / (time.perf_counter() - start)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--scenes", type=int, default=1024, help="scenes recorded by relsim per world setting")
     parser.add_argument("--worlds", type=int, nargs="+", default=[512], help="worlds per batch (several: one row each)")
-    parser.add_argument("--workers", type=int, default=os.cpu_count(), help="CPU worker processes")
-    parser.add_argument("--mujoco-scenes", type=int, default=200, help="scenes for the MuJoCo loop (0: skip)")
+    parser.add_argument("--workers", type=int, default=os.cpu_count(), help="CPU worker processes (relsim and MuJoCo)")
+    parser.add_argument(
+        "--mujoco-scenes", type=int, default=200, help="scenes for each MuJoCo row, at least one per worker (0: skip)"
+    )
     parser.add_argument("--dt", type=float, default=0.004)
     parser.add_argument("--placements", action="store_true", help="also measure the contact fraction of each placement mode")
     args = parser.parse_args()
@@ -52,15 +85,22 @@ def main() -> None:
         rows.append(("MuJoCo loop", "-", "-", "skipped: mujoco is not installed", "-", "-"))
         args.mujoco_scenes = 0
     if args.mujoco_scenes:
-        scenes = [sample_scene(i, seed=1, scene=SceneConfig(), actions=actions) for i in range(args.mujoco_scenes)]
-        start = time.perf_counter()
-        for scene in scenes:
-            simulate_reference(scene, physics)
-        seconds = time.perf_counter() - start
-        mujoco_rate = len(scenes) * actions.per_scene / seconds
-        rows.append(
-            ("MuJoCo loop, one scene after another", "cpu, 1 core", f"{len(scenes)} scenes", f"{mujoco_rate:,.0f}", "1.00", "-")
-        )
+        one_core = _mujoco_rate(args.mujoco_scenes, 1, physics)
+        size = f"{args.mujoco_scenes} scenes"
+        rows.append(("MuJoCo C, one scene after another", "cpu, 1 core", size, f"{one_core:,.0f}", "-", "-"))
+        mujoco_rate = one_core
+        if args.workers > 1:
+            mujoco_rate = _mujoco_rate(max(args.mujoco_scenes, args.workers), args.workers, physics)
+            rows.append(
+                (
+                    "MuJoCo C, process pool (the peer)",
+                    f"cpu, {args.workers} processes",
+                    f"{max(args.mujoco_scenes, args.workers)} scenes",
+                    f"{mujoco_rate:,.0f}",
+                    "1.00",
+                    "-",
+                )
+            )
 
     for worlds in args.worlds:
         config = RecordConfig(scenes=args.scenes, seed=1, worlds=worlds, actions=actions, physics=physics)
@@ -112,7 +152,7 @@ def main() -> None:
         f"\nrelsim benchmark on {platform.node()} ({platform.machine()}, {os.cpu_count()} cores); dt {physics.dt} s, "
         f"{physics.steps} steps per action, {actions.per_scene} actions per scene"
     )
-    header = ("what", "where", "size", "actions/s", "vs MuJoCo", "world-steps/s")
+    header = ("what", "where", "size", "actions/s", f"vs MuJoCo on {args.workers} cores", "world-steps/s")
     widths = [max(len(h), *(len(str(r[i])) for r in rows)) for i, h in enumerate(header)]
     print("  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True)))
     for row in rows:

@@ -1,9 +1,12 @@
 """relvox benchmark: pair voxelization throughput (CPU path, batched torch path) and sensor seconds per scene.
 
-    python benchmarks/relvox_voxels.py [--grid 100] [--pairs 200] [--batch 256] [--scenes 5]
+    python benchmarks/relvox_voxels.py [--grid 100] [--pairs 200] [--batch 256 1024] [--cpu-batch 16] [--scenes 5]
 
 Prints one table. The CPU path is timed on one core (torch limited to one thread; numpy's elementwise
 kernels are single-threaded). CUDA rows appear when torch sees a GPU; the sensor's CUDA row when warp does.
+Rows of the batched path split a batch's time into its host half (numpy: poses, windows, buckets, packed
+per-axis arrays) and its device half (torch: evaluation, scatter, the occupancy check), each timed
+between device synchronisations.
 """
 
 from __future__ import annotations
@@ -31,13 +34,15 @@ def random_pairs(rng: np.random.Generator, count: int) -> list[tuple[SceneObject
     return pairs
 
 
-def time_it(function, repeat: int) -> float:
-    """Median seconds of ``repeat`` calls after one warm-up."""
+def time_it(function, repeat: int, synchronize=lambda: None) -> float:
+    """Median seconds of ``repeat`` calls after one warm-up, each between two ``synchronize()`` calls."""
     function()
     times = []
     for _ in range(repeat):
+        synchronize()
         start = time.perf_counter()
         function()
+        synchronize()
         times.append(time.perf_counter() - start)
     return float(np.median(times))
 
@@ -46,14 +51,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--grid", type=int, default=100, help="voxels per axis of the pair grid (default 100)")
     parser.add_argument("--pairs", type=int, default=200, help="pairs for the CPU path (default 200)")
-    parser.add_argument("--batch", type=int, default=256, help="pairs per batch for the batched path (default 256)")
+    parser.add_argument(
+        "--batch",
+        type=int,
+        nargs="+",
+        default=[256, 1024],
+        help="pairs per batch for the batched path on CUDA (default 256 1024)",
+    )
     parser.add_argument("--cpu-batch", type=int, default=16, help="pairs per batch for the batched path on the CPU (default 16)")
     parser.add_argument("--scenes", type=int, default=5, help="6-object scenes through the sensor (default 5)")
     args = parser.parse_args()
 
     import torch
 
-    from relvox.batch import pair_grids_batch
     from relvox.sensor import Sensor, SensorConfig, workspace_grid
 
     torch.set_num_threads(1)
@@ -75,37 +85,18 @@ def main() -> None:
         )
     )
 
-    devices = ["cpu"] + (["cuda:0"] if torch.cuda.is_available() else [])
-    for device in devices:
-        batch = args.cpu_batch if device == "cpu" else args.batch
-        chunk = random_pairs(rng, batch)
-        for dtype in (torch.float64, torch.float32):
-
-            def run(chunk=chunk, dtype=dtype, device=device):
-                grids = pair_grids_batch(chunk, grid=layout, device=device, dtype=dtype)
-                if device != "cpu":
-                    torch.cuda.synchronize()
-                return grids
-
-            seconds = time_it(run, repeat=3 if device == "cpu" else 10)
-            # Check against the CPU path: float64 must agree bit for bit, float32 nearly.
-            checked = run()[:8].cpu().numpy()
-            wrong = sum(int((checked[i] != pair_grid(*chunk[i], grid=layout)).sum()) for i in range(len(checked)))
-            name = "cpu (1 thread)" if device == "cpu" else torch.cuda.get_device_name(0)
-            rows.append(
-                (
-                    f"pair_grids_batch, torch {str(dtype).split('.')[-1]}",
-                    name,
-                    f"{args.grid}^3, batch {batch}",
-                    f"{batch / seconds:,.0f} pairs/s; {wrong} voxels differ from the CPU path in {len(checked)} pairs",
-                )
-            )
+    runs = [("cpu", args.cpu_batch)] + ([("cuda:0", b) for b in args.batch] if torch.cuda.is_available() else [])
+    for device, batch in runs:
+        rows += batched_rows(layout, random_pairs(rng, batch), device)
 
     try:
         import trimesh  # noqa: F401
         import warp  # noqa: F401
     except ImportError as missing:
         rows.append(("sensor", "-", "-", f"skipped: {missing.name} is not installed"))
+        print_table(rows, torch.__version__)
+        return
+    if args.scenes == 0:
         print_table(rows, torch.__version__)
         return
     grid = workspace_grid()
@@ -137,6 +128,43 @@ def main() -> None:
         )
 
     print_table(rows, torch.__version__)
+
+
+def batched_rows(layout: Grid, chunk: list[tuple[SceneObject, SceneObject]], device: str) -> list[tuple[str, str, str, str]]:
+    """One row per coordinate dtype: pairs/s of ``pair_grids_batch``, its host and device time per batch,
+    and how many voxels of the first 8 pairs differ from the CPU path (float64 must give none)."""
+    import torch
+
+    from relvox.batch import _plan_pairs, _run, _zeros, pair_grids_batch
+
+    cuda = device != "cpu"
+    synchronize = torch.cuda.synchronize if cuda else lambda: None
+    repeat = 10 if cuda else 3
+    options = {"outside": "clip", "samples": 1, "fill_threshold": 0.5}
+    name = torch.cuda.get_device_name(0) if cuda else "cpu (1 thread)"
+    size = 3 * len(chunk) * layout.num_voxels  # output voxels
+    rows = []
+    for dtype in (torch.float64, torch.float32):
+        seconds = time_it(
+            lambda dtype=dtype: pair_grids_batch(chunk, grid=layout, device=device, dtype=dtype), repeat, synchronize
+        )
+        # The two halves of pair_grids_batch: the host builds a plan (numpy), the device runs it (torch) into
+        # a zeroed output (whose memset pair_grids_batch queues before planning, so that the two overlap).
+        host = time_it(lambda: _plan_pairs(chunk, layout, device=device, **options), repeat, synchronize)
+        plan = _plan_pairs(chunk, layout, device=device, **options)
+        on_device = time_it(lambda plan=plan, dtype=dtype: _run(plan, _zeros(size, device), dtype=dtype), repeat, synchronize)
+        checked = pair_grids_batch(chunk, grid=layout, device=device, dtype=dtype)[:8].cpu().numpy()
+        wrong = sum(int((grid != pair_grid(*pair, grid=layout)).sum()) for grid, pair in zip(checked, chunk, strict=False))
+        rows.append(
+            (
+                f"pair_grids_batch, torch {str(dtype).split('.')[-1]}",
+                name,
+                f"{layout.shape[0]}^3, batch {len(chunk)}",
+                f"{len(chunk) / seconds:,.0f} pairs/s; per batch host {host * 1e3:.1f} ms + device {on_device * 1e3:.1f} ms; "
+                f"{wrong} voxels differ from the CPU path in {len(checked)} pairs",
+            )
+        )
+    return rows
 
 
 def print_table(rows: list[tuple[str, str, str, str]], torch_version: str) -> None:

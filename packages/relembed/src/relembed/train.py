@@ -42,6 +42,7 @@ from relembed.ddp import DataParallel, wrap
 from relembed.evaluation import EvaluationTable, effect_rmse, evaluation_table, triplet_counts
 from relembed.losses import LOSS_PRESETS, LossConfig, loss_terms, weighted_total
 from relembed.models import ENCODERS, EffectHead, RelationEncoder, build_encoder, embed
+from relembed.prefetch import prefetched
 from relsim.batches import check_writable_folder, replace_when_complete
 from relsim.distributed import Launch, rank_device, torchrun_launch
 from relvox import Grid
@@ -466,10 +467,10 @@ def _train_epoch(
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(batches, desc=f"epoch {run.epoch + 1}/{config.epochs}", unit="batch", leave=False)
+        bar = tqdm(total=len(batches), desc=f"epoch {run.epoch + 1}/{config.epochs}", unit="batch", leave=False)
     sums: dict[str, float] = {}
-    for batch_rows in bar if bar is not None else batches:
-        started = time.perf_counter()
+
+    def batch_of(batch_rows: np.ndarray) -> Batch:
         batch = make_batch(
             table,
             parallel.rows(batch_rows) if parallel is not None else batch_rows,
@@ -483,23 +484,37 @@ def _train_epoch(
         if parallel is not None:  # the losses see the whole global batch
             targets = batch_targets(table, batch_rows, device=device, position_ratio=config.position_ratio)
             batch = Batch(batch.grids, batch.actions, targets)
-        if device != "cpu":
-            torch.cuda.synchronize()
-        ready = time.perf_counter()
-        # The gradient norm of each term, on the first batch of every epoch (they cost a backward pass each).
-        stats = train_step(run, batch, device=device, gradient_norms=batch_rows is batches[0], parallel=parallel)
-        if device != "cpu":
-            torch.cuda.synchronize()
-        wait += ready - started
-        compute += time.perf_counter() - ready
-        run.step += 1
-        for key, value in stats.items():
-            totals[key] = totals.get(key, 0.0) + value
-            sums[key] = sums.get(key, 0) + 1
-        if bar is not None:
-            bar.set_postfix(
-                {k: f"{v:.3g}" for k, v in stats.items() if k in ("total", "position_triplet", "position_prediction")}
-            )
+        return batch
+
+    # On CUDA the next batch is voxelized while this one trains (relembed.prefetch).
+    made = prefetched(batch_of, batches, device=device)
+    try:
+        for position in range(len(batches)):
+            started = time.perf_counter()
+            batch = next(made)
+            if device != "cpu":
+                torch.cuda.synchronize()
+            ready = time.perf_counter()
+            # The gradient norm of each term, on the first batch of every epoch (they cost a backward pass each).
+            stats = train_step(run, batch, device=device, gradient_norms=position == 0, parallel=parallel)
+            if device != "cpu":
+                torch.cuda.synchronize()
+            wait += ready - started
+            compute += time.perf_counter() - ready
+            if bar is not None:
+                bar.update()
+            run.step += 1
+            for key, value in stats.items():
+                totals[key] = totals.get(key, 0.0) + value
+                sums[key] = sums.get(key, 0) + 1
+            if bar is not None:
+                bar.set_postfix(
+                    {k: f"{v:.3g}" for k, v in stats.items() if k in ("total", "position_triplet", "position_prediction")}
+                )
+    finally:
+        made.close()  # stops the prefetching thread when a step raises
+    if bar is not None:
+        bar.close()
     metrics = {k: v / sums[k] for k, v in totals.items()}
     metrics["data_wait_fraction"] = wait / max(wait + compute, 1e-9)
     metrics["samples_per_second"] = len(rows) / max(wait + compute, 1e-9)

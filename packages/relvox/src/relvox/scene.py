@@ -67,7 +67,26 @@ class SceneObject:
 
 
 def transformed_bounds(local_bounds: np.ndarray, pose: Pose) -> np.ndarray:
-    """(2, 3) axis-aligned bounds, in the parent frame, of a (2, 3) local box moved by ``pose`` [m]."""
-    corners = np.array(np.meshgrid(*local_bounds.T, indexing="ij")).reshape(3, -1).T
-    moved = pose.transform_points(corners)
-    return np.stack([moved.min(axis=0), moved.max(axis=0)])
+    """(2, 3) axis-aligned bounds, in the parent frame, of a (2, 3) local box moved by ``pose`` [m].
+
+    It is :func:`transformed_bounds_array` for one box, so the CPU voxelizer and the batched one round alike.
+    """
+    return transformed_bounds_array(np.asarray(local_bounds, dtype=np.float64), pose.position, pose.rotation)
+
+
+def transformed_bounds_array(local_bounds: np.ndarray, positions: np.ndarray, rotations: np.ndarray) -> np.ndarray:
+    """(..., 2, 3) parent-frame axis-aligned bounds [m] of (..., 2, 3) local boxes [min, max] [m] moved by
+    poses given as positions (..., 3) [m] and rotations (..., 3, 3); the leading dimensions broadcast.
+
+    Bound i is the min (max) over the 8 corners of ``R[i, 0] c0 + R[i, 1] c1 + R[i, 2] c2 + t[i]``, summed in
+    that order with elementwise products: no matmul, whose BLAS kernels may fuse (FMA) or reorder the
+    terms, and may do so differently for one matrix and a stack, so one box and a batch of boxes give the
+    same bits. Rounded addition is monotone, so that min over corners is exactly the sum of the per-term
+    minima, which is what is computed (no corner is formed).
+    """
+    # (..., 3 parent axes i, 3 body axes j): R[i, j] * min_j and R[i, j] * max_j.
+    at_min, at_max = (rotations * local_bounds[..., None, end, :] for end in (0, 1))
+    ends = []
+    for terms in (np.minimum(at_min, at_max), np.maximum(at_min, at_max)):  # lowest / highest term
+        ends.append(terms[..., 0] + terms[..., 1] + terms[..., 2] + positions)
+    return np.stack(ends, axis=-2)
