@@ -179,3 +179,15 @@ def test_a_shard_alone_checks_against_its_own_scenes(sharded):
     shard = manifest.parent / "data-00002-of-00003.mcap"
     report = check_dataset(shard)
     assert report.ok and report.scenes == 10 and report.expected == 10
+
+
+def test_resuming_with_another_number_of_processes_is_refused(sharded):
+    from relsim.record import _check_manifest
+
+    manifest, _ = sharded  # 3 shards
+    _check_manifest(manifest, resume=True, force=False, ranks=3)
+    _check_manifest(manifest, resume=False, force=True, ranks=2)
+    with pytest.raises(ValueError, match="recorded by 3 processes, this run has 2; resume with --nproc-per-node 3"):
+        _check_manifest(manifest, resume=True, force=False, ranks=2)
+    with pytest.raises(ValueError, match="exists; pass --resume"):
+        _check_manifest(manifest, resume=False, force=False, ranks=3)

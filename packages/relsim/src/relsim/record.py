@@ -28,7 +28,16 @@ from relsim.physics import PairSimulator
 from relsim.provenance import package_versions, source_revision
 from relsim.scenes import PairScene, sample_scene
 from relsim.schema import SCHEMA_VERSION, encode_scene
-from relsim.shards import Manifest, ShardEntry, manifest_path, shard_field, shard_path, split_batches, write_manifest
+from relsim.shards import (
+    Manifest,
+    ShardEntry,
+    manifest_path,
+    read_manifest,
+    shard_field,
+    shard_path,
+    split_batches,
+    write_manifest,
+)
 
 
 @dataclass(frozen=True)
@@ -139,7 +148,7 @@ def record(
     metadata = record_metadata(config, scenes_from=scenes_from, device=device)
     cores = max(1, (os.cpu_count() or 1) // (launch.local_ranks if launch is not None else 1))
     if launch is not None:
-        _check_manifest(manifest_path(path), resume=resume, force=force)
+        _check_manifest(manifest_path(path), resume=resume, force=force, ranks=launch.ranks)
         batches = split_batches(batches, launch.ranks)[launch.rank]
         target = shard_path(path, launch.rank, launch.ranks)
         metadata[SHARD_FIELD] = shard_field(launch.rank, launch.ranks, batches)
@@ -190,7 +199,16 @@ def _manifest(config: RecordConfig, path: Path, ranks: int) -> Manifest:
     return Manifest(PAIR_FORMAT.name, config.scenes, tuple(shards))
 
 
-def _check_manifest(manifest: Path, *, resume: bool, force: bool) -> None:
-    """Refuse to write over the manifest of an earlier recording unless asked to (as for the shards)."""
-    if manifest.exists() and not (resume or force):
+def _check_manifest(manifest: Path, *, resume: bool, force: bool, ranks: int) -> None:
+    """Refuse to write over the manifest of an earlier recording unless asked to (as for the shards), and
+    to resume one that was cut into another number of shards."""
+    if not manifest.exists() or force:
+        return
+    if not resume:
         raise ValueError(f"{manifest} exists; pass --resume to continue that recording or --force to overwrite it")
+    before = len(read_manifest(manifest).shards)
+    if before != ranks:
+        raise ValueError(
+            f"--resume: {manifest} was recorded by {before} processes, this run has {ranks}; resume with "
+            f"--nproc-per-node {before} (or as many processes in all), or pass --force to start over"
+        )
