@@ -71,7 +71,11 @@ def test_nearest_neighbours_and_the_knn_probe_against_brute_force():
     assert np.array_equal(np.sort(neighbours, axis=1), np.sort(np.argsort(distances, axis=1)[:, :5], axis=1))
     contact = rng.random((30, 4)) < 0.4
     ratio = rng.normal(size=(30, 4, 3))
-    probe = knn_probe(features, contact, ratio, k=5)
+    rotation = rng.normal(size=(30, 4, 3)) * 0.01
+    probe = knn_probe(features, contact, ratio, k=5, rotation=rotation)
+    assert probe["rotation_rmse"] == pytest.approx(
+        math.sqrt(sum(((rotation[neighbours[i]].mean(0) - rotation[i]) ** 2).sum() for i in range(30)) / (30 * 4))
+    )
     votes = contact[neighbours].mean(axis=1) >= 0.5
     assert probe["contact_f1"] == pytest.approx(f1_score(contact, votes))
     assert probe["ratio_rmse"] == pytest.approx(math.sqrt(((ratio[neighbours].mean(1) - ratio) ** 2).sum(-1).mean()))

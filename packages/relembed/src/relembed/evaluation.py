@@ -124,15 +124,26 @@ def f1_score(truth: np.ndarray, predicted: np.ndarray) -> float:
     return 2 * tp / denominator if denominator else float("nan")
 
 
-def knn_probe(features: torch.Tensor, contact: np.ndarray, ratio: np.ndarray, k: int = NEIGHBOURS) -> dict[str, float]:
-    """Leave-one-out k-NN predictions of each action's contact flag (F1) and position ratio (RMSE)."""
+def knn_probe(
+    features: torch.Tensor,
+    contact: np.ndarray,
+    ratio: np.ndarray,
+    k: int = NEIGHBOURS,
+    *,
+    rotation: np.ndarray | None = None,
+) -> dict[str, float]:
+    """Leave-one-out k-NN predictions of each action's contact flag (F1) and position ratio (RMSE), and
+    with ``rotation`` ((N, A, 3) [rad]) of its orientation change (RMSE [rad], the neighbours' mean)."""
     neighbours = nearest_neighbours(features, k).numpy()
     votes = contact[neighbours].mean(axis=1)  # (N, A)
     predicted_ratio = ratio[neighbours].mean(axis=1)  # (N, A, 3)
-    return {
+    probe = {
         "contact_f1": f1_score(contact, votes >= 0.5),
         "ratio_rmse": float(np.sqrt(((predicted_ratio - ratio) ** 2).sum(-1).mean())),
     }
+    if rotation is not None:
+        probe["rotation_rmse"] = float(np.sqrt(((rotation[neighbours].mean(axis=1) - rotation) ** 2).sum(-1).mean()))
+    return probe
 
 
 def effect_rmse(predictions: np.ndarray, table: SceneTable) -> dict[str, float]:
@@ -192,11 +203,14 @@ class EvaluationTable:
         lines = []
         for row, values in self.rows.items():
             cells = [row]
+            # Rows of small numbers (orientations in rad) get more places, so that their margins show.
+            finite = [abs(v) for v in values.values() if not math.isnan(v)]
+            places = 5 if finite and max(finite) < 0.1 else 3
             for column in self.columns:
                 value = values.get(column)
-                cells.append("-" if value is None or math.isnan(value) else f"{value:.3f}")
+                cells.append("-" if value is None or math.isnan(value) else f"{value:.{places}f}")
             margin = self.margin(row)
-            cells.append("-" if math.isnan(margin) else f"{margin:+.3f}")
+            cells.append("-" if math.isnan(margin) else f"{margin:+.{places}f}")
             lines.append(cells)
         widths = [max(len(line[i]) for line in [header, *lines]) for i in range(len(header))]
         text = [
@@ -299,9 +313,18 @@ def evaluation_table(
             )
             result.notes.append(f"{criterion} triplets, {band}: {valid:,} valid triplets from {anchors:,} anchor scenes")
     knn_features = {**embeddings, **trivial, "oracle": torch.as_tensor(ratio.reshape(len(table), -1), dtype=torch.float64)}
-    probes = {name: knn_probe(features.cpu(), table.contact, ratio) for name, features in knn_features.items()}
+    probes = {
+        name: knn_probe(features.cpu(), table.contact, ratio, rotation=table.rotation) for name, features in knn_features.items()
+    }
     result.add("k-NN contact F1", {n: p["contact_f1"] for n, p in probes.items()}, higher_better=True)
     result.add("k-NN position ratio RMSE", {n: p["ratio_rmse"] for n, p in probes.items()}, higher_better=False)
+    # Whether the embedding holds the orientation change, which the head's L1 output (a median) hides.
+    no_turn = float(np.sqrt((table.rotation.astype(np.float64) ** 2).sum(-1).mean()))
+    result.add(
+        "k-NN orientation RMSE [rad]",
+        {**{n: p["rotation_rmse"] for n, p in probes.items() if n != "oracle"}, "zero": no_turn},
+        higher_better=False,
+    )
     errors = {name: effect_rmse(p, table) for name, p in {**effect_predictions, **trivial_effect_predictions(table)}.items()}
     for target, unit in (("voxel_displacement", "voxels"), ("orientation", "rad"), ("contact_mean", "voxels")):
         result.add(f"head {target} RMSE [{unit}]", {n: e[target] for n, e in errors.items()}, higher_better=False)
