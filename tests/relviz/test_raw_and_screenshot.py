@@ -91,7 +91,7 @@ def test_serve_web_serves_until_interrupted(pairs):
         while "press Ctrl-C" not in out:  # all data logged: from here on it only serves
             out += lines.get(timeout=max(deadline - time.monotonic(), 0.1))
         process.send_signal(signal.SIGINT)
-        process.wait(timeout=30)
+        process.wait(timeout=90)  # well under a second alone; a loaded 2-core machine once took longer than 30 s
         reader.join(timeout=10)  # the pipe is at its end
         while not lines.empty():
             out += lines.get()

@@ -176,8 +176,8 @@ class Recording:
         try:
             stream.flush(timeout_sec=_FLUSH_SECONDS if self.output.spawn else 1e38)
             if kind is None and self.output.serve_web:
-                print("relviz: all data is logged; press Ctrl-C to stop serving", flush=True)
-                try:
+                try:  # the message inside: a Ctrl-C right after it is the ordinary way to stop too
+                    print("relviz: all data is logged; press Ctrl-C to stop serving", flush=True)
                     while True:
                         time.sleep(3600)
                 except KeyboardInterrupt:
