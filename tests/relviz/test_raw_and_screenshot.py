@@ -73,7 +73,12 @@ def test_a_screenshot_shows_the_pair(pairs, tmp_path, relviz):
 def test_serve_web_serves_until_interrupted(pairs):
     """`python -m relviz replay --serve-web`: the web viewer answers over HTTP; Ctrl-C ends it cleanly."""
     web, grpc = _free_port(), _free_port()
-    argv = [sys.executable, "-m", "relviz", "replay", str(pairs), "--scenes", "0", "--serve-web", "--no-progress"]
+    # Ctrl-C as at a terminal: the child gets Python's SIGINT handler even where this test process was
+    # started, or made by a library it ran, with SIGINT ignored (which a child inherits across exec, and with
+    # it Python then installs no handler: seen in full-suite runs, where the child slept through SIGINT).
+    start = "import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); sys.argv[0] = 'relviz'; "
+    start += "runpy.run_module('relviz', run_name='__main__')"
+    argv = [sys.executable, "-c", start, "replay", str(pairs), "--scenes", "0", "--serve-web", "--no-progress"]
     # faulthandler: should the process hang, SIGABRT below prints every thread's stack into the report.
     env = {**os.environ, "PYTHONFAULTHANDLER": "1"}
     process = subprocess.Popen(
@@ -96,13 +101,7 @@ def test_serve_web_serves_until_interrupted(pairs):
         while "press Ctrl-C" not in out:  # all data logged: from here on it only serves
             out += lines.get(timeout=max(deadline - time.monotonic(), 0.1))
         process.send_signal(signal.SIGINT)
-        try:
-            process.wait(timeout=30)  # well under a second, alone or beside busy processes
-        except subprocess.TimeoutExpired:
-            # In two full-suite runs on 2 cores the exit did not come within 30 s (never reproduced alone, not
-            # understood); a user presses Ctrl-C again, and so does this test: it must end the process.
-            process.send_signal(signal.SIGINT)
-            process.wait(timeout=30)
+        process.wait(timeout=30)  # well under a second, alone or beside busy processes
         reader.join(timeout=10)  # the pipe is at its end
         while not lines.empty():
             out += lines.get()
@@ -115,7 +114,7 @@ def test_serve_web_serves_until_interrupted(pairs):
                 process.kill()
                 process.wait()
         process.stdout.close()
-    assert process.returncode in (0, 130)  # 130: the second Ctrl-C, during the shutdown
+    assert process.returncode == 0
     assert f"http://localhost:{web}/?url=rerun%2Bhttp%3A%2F%2Flocalhost%3A{grpc}%2Fproxy" in out and "logged 1 scenes" in out
 
 

@@ -12,6 +12,7 @@ import hashlib
 import json
 import os
 import shutil
+import signal
 import socket
 import sys
 import time
@@ -178,6 +179,8 @@ class Recording:
             if kind is None and self.output.serve_web:
                 try:  # the message inside: a Ctrl-C right after it is the ordinary way to stop too
                     print("relviz: all data is logged; press Ctrl-C to stop serving", flush=True)
+                    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:  # a background job, as shells start them
+                        print(f"relviz: this process ignores Ctrl-C (SIGINT); stop it with `kill {os.getpid()}`", flush=True)
                     while True:
                         time.sleep(3600)
                 except KeyboardInterrupt:
