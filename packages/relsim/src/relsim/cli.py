@@ -141,9 +141,9 @@ def run_record(args: argparse.Namespace) -> int:
     if not args.no_progress and main_rank:
         from tqdm import tqdm
 
-        from relsim.shards import split_batches
+        from relsim.shards import batches_span, split_batches
 
-        shown = config.scenes if launch is None else sum(len(b) for b in split_batches(config.batches(), launch.ranks)[0])
+        shown = config.scenes if launch is None else len(batches_span(split_batches(config.batches(), launch.ranks)[0]))
         desc = "relsim record" if launch is None else f"relsim record (rank 0 of {launch.ranks})"
         bar = tqdm(total=shown, unit="scene", desc=desc, dynamic_ncols=True)
 

@@ -31,6 +31,7 @@ from relsim.schema import SCHEMA_VERSION, encode_scene
 from relsim.shards import (
     Manifest,
     ShardEntry,
+    batches_span,
     manifest_path,
     read_manifest,
     shard_field,
@@ -194,8 +195,8 @@ def _manifest(config: RecordConfig, path: Path, ranks: int) -> Manifest:
     """The manifest of a sharded recording (each rank's batches, as :func:`record` splits them)."""
     shards = []
     for rank, batches in enumerate(split_batches(config.batches(), ranks)):
-        first = batches[0].start if batches else 0
-        shards.append(ShardEntry(shard_path(path, rank, ranks).name, first, batches[-1].stop if batches else first))
+        span = batches_span(batches)
+        shards.append(ShardEntry(shard_path(path, rank, ranks).name, span.start, span.stop))
     return Manifest(PAIR_FORMAT.name, config.scenes, tuple(shards))
 
 

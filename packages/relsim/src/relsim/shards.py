@@ -93,11 +93,15 @@ def split_batches(batches: Sequence[range], ranks: int) -> list[list[range]]:
     return groups
 
 
+def batches_span(batches: Sequence[range]) -> range:
+    """The scenes of contiguous ``batches`` (empty for none)."""
+    return range(batches[0].start, batches[-1].stop) if batches else range(0)
+
+
 def shard_field(rank: int, ranks: int, batches: Sequence[range]) -> str:
     """The :data:`SHARD_FIELD` metadata of shard ``rank`` holding ``batches`` (contiguous)."""
-    first = batches[0].start if batches else 0
-    stop = batches[-1].stop if batches else first
-    return json.dumps({"rank": rank, "ranks": ranks, "first": first, "stop": stop}, sort_keys=True)
+    span = batches_span(batches)
+    return json.dumps({"rank": rank, "ranks": ranks, "first": span.start, "stop": span.stop}, sort_keys=True)
 
 
 def _digest(fields: dict[str, Any]) -> str:
