@@ -10,6 +10,10 @@
 #   scale:   the batched voxelizer; relembed training speed-ups one by one (cudnn benchmark, fused Adam,
 #            torch.compile) and embedding rates; a CUDA-trained checkpoint for the CPU; two torchrun ranks
 #            recording shards on the one GPU against one process (DATA: a relsim dataset to train on)
+#   record:  relsim record on CUDA: the pipeline against the plain path and MuJoCo C on all host cores (16,384
+#            scenes, 8,192 worlds), then the paper's 100,000 scenes by the command itself, killed after 40 s
+#            and finished with --resume, then checked
+#   mjwarp:  relsim against MuJoCo Warp (Newton's SolverMuJoCo) on the same cuboid scenes and card
 #   learn:   issue 12's held-out table for the small model trained long on CUDA-recorded scenes
 #            (HELD: the held-out dataset; SCENES, EPOCHS)
 set -uo pipefail
@@ -67,9 +71,24 @@ from relsim.dataset import DatasetReader
 a = dict(DatasetReader('/tmp/gpu/det_a.mcap').iter_raw()); b = dict(DatasetReader('/tmp/gpu/det_b.mcap').iter_raw())
 print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 'of', len(a), 'scenes byte-identical')" 2>&1 | tee "$out/cuda_determinism.txt"
     ;;
+  record)
+    nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader | tee "$out/card.txt"
+    python3 -c "import torch, warp, newton; print('torch', torch.__version__, 'warp', warp.__version__, 'newton', newton.__version__)" 2>&1 | tee -a "$out/card.txt"
+    nproc | tee -a "$out/card.txt"
+    timeout 330 python3 benchmarks/relsim_vs_mujoco.py --device cuda:0 --worlds 8192 --scenes 16384 --workers "$(nproc)" \
+      --mujoco-scenes 64 2>&1 | grep -v "Warning: Steel" | tee "$out/relsim_record.txt"
+    ( time timeout -s KILL 40 python3 -m relsim record /tmp/gpu/paper.mcap --scenes 100000 --device cuda:0 --no-progress ) 2>&1 | tail -4 | tee "$out/paper.txt"
+    ( time timeout 200 python3 -m relsim record /tmp/gpu/paper.mcap --scenes 100000 --device cuda:0 --no-progress --resume ) 2>&1 | tail -6 | tee -a "$out/paper.txt"
+    timeout 60 python3 -m relsim check /tmp/gpu/paper.mcap 2>&1 | tail -3 | tee -a "$out/paper.txt"
+    ;;
+  mjwarp)
+    timeout 500 python3 benchmarks/relsim_vs_mujoco_warp.py --device cuda:0 --worlds 1024 8192 --actions 4 \
+      --json "$out/mjwarp.json" 2>&1 | grep -v "Warning" | tee "$out/mjwarp.txt"
+    tar -czf "$out/warp-cache.tgz" -C ~/.cache warp
+    ;;
   learn)
-    timeout 560 python3 benchmarks/relembed_learning.py --folder /tmp/gpu/learn --held-data "$HELD" --train-scenes "${SCENES:-16000}" \
-      --preset cpu-small --epochs "${EPOCHS:-20}" --device cuda:0 --json "$out/learn_table.json" 2>&1 | grep -v "it/s\|batch/s\|scene/s" | tee "$out/learn.txt"
+    timeout 560 python3 benchmarks/relembed_learning.py --folder /tmp/gpu/learn ${HELD:+--held-data "$HELD"} --train-scenes "${SCENES:-16000}" \
+      --preset cpu-small --epochs "${EPOCHS:-20}" --orientation-loss "${ORIENTATION:-l1}" --device cuda:0 --json "$out/learn_table.json" 2>&1 | grep -v "it/s\|batch/s\|scene/s" | tee "$out/learn.txt"
     cp /tmp/gpu/learn/*/checkpoint.pt "$out/learn_checkpoint.pt" 2>/dev/null
     ;;
 esac

@@ -51,6 +51,7 @@ def main() -> None:
     parser.add_argument("--lr", type=float)
     parser.add_argument("--grid", type=int)
     parser.add_argument("--losses")
+    parser.add_argument("--orientation-loss", choices=("l1", "l2"))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--json", type=Path, help="write the table here as JSON")
@@ -62,9 +63,16 @@ def main() -> None:
     held_data = args.held_data or args.folder / f"held-{args.held_scenes}.mcap"
     seconds["record train"] = _record(train_data, args.train_scenes, 0, args.device) if args.train_data is None else 0.0
     seconds["record held-out"] = _record(held_data, args.held_scenes, 1, args.device) if args.held_data is None else 0.0
-    overrides = {k: getattr(args, k) for k in ("epochs", "batch_size", "lr", "grid", "losses") if getattr(args, k) is not None}
+    overrides = {
+        k: getattr(args, k)
+        for k in ("epochs", "batch_size", "lr", "grid", "losses", "orientation_loss")
+        if getattr(args, k) is not None
+    }
     config = dataclasses.replace(PRESETS[args.preset], seed=args.seed, validation_fraction=0.05, **overrides)
-    name = f"{args.preset}-e{config.epochs}-b{config.batch_size}-lr{config.lr:g}-g{config.grid}-{config.losses}-s{args.seed}"
+    name = (
+        f"{args.preset}-e{config.epochs}-b{config.batch_size}-lr{config.lr:g}-g{config.grid}-{config.losses}"
+        f"-o{config.orientation_loss}-s{args.seed}"
+    )
     out = args.folder / name
     start = time.perf_counter()
     run = train([train_data], out, config, device=args.device, resume=(out / "checkpoint.pt").exists())

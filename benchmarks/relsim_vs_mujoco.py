@@ -4,7 +4,10 @@
     python benchmarks/relsim_vs_mujoco.py --device cuda:0 --worlds 4096 16384 --scenes 32768
 
 relsim runs the whole recording pipeline (sampling, simulation, encoding, crash-safe MCAP writing) with
-``--workers`` processes on the CPU (warp's CPU kernels use one thread each) or one process on CUDA.
+``--workers`` processes on the CPU (warp's CPU kernels use one thread each). On CUDA it runs two ways on
+the same scenes: the pipeline (one process steps a model built once and rewritten per batch while
+``--workers`` - 1 host processes sample and encode) and the plain path it replaced (one process does
+everything and builds a model per batch). Each row is followed by its time per phase.
 MuJoCo (C, through its Python bindings) simulates the same kind of scenes with the same virtual robot,
 time step and episode, one scene after another per process: on one core, and in a pool of
 ``--workers`` processes, the fair peer of relsim's CPU row (the same number of cores) and of its CUDA
@@ -68,6 +71,13 @@ def main() -> None:
         "--mujoco-scenes", type=int, default=200, help="scenes for each MuJoCo row, at least one per worker (0: skip)"
     )
     parser.add_argument("--dt", type=float, default=0.004)
+    parser.add_argument(
+        "--paths",
+        nargs="+",
+        choices=("pipeline", "plain"),
+        default=["pipeline", "plain"],
+        help="CUDA recordings to run (see below)",
+    )
     parser.add_argument("--placements", action="store_true", help="also measure the contact fraction of each placement mode")
     args = parser.parse_args()
 
@@ -102,38 +112,33 @@ def main() -> None:
                 )
             )
 
+    # On CUDA each world setting runs as many recordings as --paths names, on the same scenes: "pipeline"
+    # (one process steps a reused model; workers sample and encode) and "plain" (before: one process
+    # does everything and builds a model per batch).
+    paths = {"pipeline": dict(pipeline=True, reuse_models=True), "plain": dict(pipeline=False, reuse_models=False, workers=1)}
     for worlds in args.worlds:
         config = RecordConfig(scenes=args.scenes, seed=1, worlds=worlds, actions=actions, physics=physics)
-        with tempfile.TemporaryDirectory() as folder:
-            result = record(Path(folder) / "bench.mcap", config, device=args.device, workers=args.workers)
-        rate = result.actions / result.seconds
-        where = f"cpu, {min(args.workers, len(config.batches()))} processes" if args.device == "cpu" else args.device
-        ratio = f"{rate / mujoco_rate:.2f}" if mujoco_rate else "-"
-        world_steps = result.actions * physics.steps / result.seconds
-        rows.append(
-            (
-                f"relsim record, {worlds} worlds/batch",
-                where,
-                f"{args.scenes} scenes",
-                f"{rate:,.0f}",
-                ratio,
-                f"{world_steps / 1e6:.2f}M",
-            )
-        )
-        if args.device != "cpu":
-            # Where the time goes in one batch, and the paper-scale estimate.
-            simulator = PairSimulator(physics, device=args.device)
-            batch = [sample_scene(i, seed=2, scene=SceneConfig(), actions=actions) for i in range(worlds)]
-            simulator.simulate(batch)
-            build, step = simulator.last_seconds["build"], simulator.last_seconds["step"]
-            paper = 100_000 / worlds * (build + step)
+        for name in args.paths if args.device != "cpu" else ["cpu"]:
+            options = {"workers": args.workers} if name == "cpu" else {"workers": max(1, args.workers - 1), **paths[name]}
+            with tempfile.TemporaryDirectory() as folder:
+                result = record(Path(folder) / "bench.mcap", config, device=args.device, **options)
+            rate = result.actions / result.seconds
+            where = f"cpu, {min(args.workers, len(config.batches()))} processes" if args.device == "cpu" else args.device
+            if name == "pipeline":
+                where += f" + {options['workers']} host processes"
+            ratio = f"{rate / mujoco_rate:.2f}" if mujoco_rate else "-"
+            world_steps = result.actions * physics.steps / result.seconds
+            label = f"relsim record, {worlds} worlds/batch" + ("" if name == "cpu" else f", {name}")
+            rows.append((label, where, f"{args.scenes} scenes", f"{rate:,.0f}", ratio, f"{world_steps / 1e6:.2f}M"))
+            phases = ", ".join(f"{k} {v:.1f}" for k, v in result.phases.items())
+            paper = 100_000 * actions.per_scene / rate
             rows.append(
                 (
-                    f"  one batch of {worlds}: build {build:.1f} s, step {step:.1f} s",
-                    args.device,
-                    "36 actions",
-                    "-",
-                    "-",
+                    f"  wall {result.seconds:.1f} s; by phase (s, summed over processes): {phases}",
+                    "",
+                    "",
+                    "",
+                    "",
                     f"100k scenes: {paper / 60:.1f} min",
                 )
             )

@@ -8,7 +8,7 @@ import pytest
 
 from relsim import Action, ActionConfig, PairScene, PhysicsConfig, SceneConfig, action_directions, sample_scene
 from relsim.mujoco_reference import simulate_reference
-from relsim.physics import VOXEL_GRID, PairSimulator, rotation_vector
+from relsim.physics import VOXEL_GRID, Effect, PairSimulator, rotation_vector
 from relvox import Cuboid, Cylinder, Pose, SceneObject, Sphere, pair_frame
 
 PHYSICS = PhysicsConfig()
@@ -118,6 +118,52 @@ def test_same_batch_same_effects(handmade):
             assert np.array_equal(a.delta_position, b.delta_position) and np.array_equal(a.contact_points, b.contact_points)
 
 
+def test_a_batch_cut_into_parts_has_the_effects_of_the_whole():
+    """A GPU process hands the effects of a simulated batch to host workers in parts of its worlds: the
+    parts' effects must be the whole batch's, bit for bit (contacts and trajectories included)."""
+    scenes = handmade_scenes()
+    batch = PairSimulator(PHYSICS).run(scenes)
+    whole = batch.effects(trajectories=True)
+    assert any(e.contact for effects in whole for e in effects)
+    for parts in (2, 3, 5):
+        pieces = batch.split(parts)
+        assert [len(p.scenes) for p in pieces] == ([2, 1] if parts == 2 else [1, 1, 1])
+        joined = [effects for piece in pieces for effects in piece.effects(trajectories=True)]
+        for first, second in zip(whole, joined, strict=True):
+            for a, b in zip(first, second, strict=True):
+                for field in dataclasses.fields(Effect):
+                    assert np.array_equal(getattr(a, field.name), getattr(b, field.name)), field.name
+
+
+def test_a_reused_model_gives_the_effects_of_a_new_one():
+    """Batches of primitives reuse one model per size, rewritten in place: the rewritten model must hold
+    what a new one of the same scenes holds (every array), and give the same effects, bit for bit."""
+    from relsim.pair_world import PairWorld
+
+    actions = ActionConfig(adaptive=False)
+    first = [sample_scene(i, seed=1, scene=SceneConfig(), actions=actions) for i in range(6)]
+    second = [
+        dataclasses.replace(s, actions=s.actions[:4])
+        for s in (sample_scene(i, seed=2, scene=SceneConfig(), actions=actions) for i in range(6))
+    ]
+    assert {type(s.anchor.shape) for s in first} != {type(s.anchor.shape) for s in second} or any(
+        type(a.referrant.shape) is not type(b.referrant.shape) for a, b in zip(first, second, strict=True)
+    )  # the kinds change between the batches
+    simulator = PairSimulator(PHYSICS)
+    simulator.run([dataclasses.replace(s, actions=s.actions[:1]) for s in first])  # builds the model
+    reused = simulator.simulate(second, trajectories=True)  # rewrites it
+    new = PairSimulator(PHYSICS, reuse=False).simulate(second, trajectories=True)
+    for first_effects, second_effects in zip(reused, new, strict=True):
+        for a, b in zip(first_effects, second_effects, strict=True):
+            for field in dataclasses.fields(Effect):
+                assert np.array_equal(getattr(a, field.name), getattr(b, field.name)), field.name
+    loaded = simulator._reusable[6].model
+    built = PairWorld(second, PHYSICS, device="cpu", use_graph=False, reuse=True).model
+    for name, value in vars(built).items():
+        if hasattr(value, "numpy") and not name.startswith("bvh_"):  # the ray-casting BVH is filled per state
+            assert np.array_equal(getattr(loaded, name).numpy(), value.numpy()), name
+
+
 def turned_anchor_scene():
     """A box anchor away from the origin and turned by 0.7 rad, a cuboid turned by 0.2 rad (world) in free space."""
     anchor = SceneObject(Cuboid((0.1, 0.08, 0.06)), Pose.from_xyz_yaw((0.3, -0.2, 0.1), 0.7), name="anchor")
@@ -225,7 +271,8 @@ def test_cuda_requested_without_a_gpu_is_refused():
 
 
 def test_inertia_of_the_solids():
-    from relsim.physics import rotation_vector, solid_inertia
+    from relsim.pair_world import solid_inertia
+    from relsim.physics import rotation_vector
 
     np.testing.assert_allclose(solid_inertia(Sphere(0.1), 2.0), np.eye(3) * 0.008)
     np.testing.assert_allclose(np.diag(solid_inertia(Cuboid((0.1, 0.2, 0.3)), 12.0)), [0.13, 0.1, 0.05])

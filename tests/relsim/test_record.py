@@ -1,5 +1,6 @@
 """Recording: determinism, crash safety and resume, explicit scene specs, the command line."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -93,6 +94,22 @@ def test_parallel_workers_write_the_same_dataset(tmp_path):
     record(one, fast_config(4, 1), workers=1)
     record(two, fast_config(4, 1), workers=2)
     assert one.read_bytes() == two.read_bytes()
+
+
+def test_the_gpu_pipeline_writes_the_bytes_of_the_plain_recording(tmp_path):
+    """The pipeline (this process steps, workers sample, compute the effects of batches cut into parts and
+    encode) is what CUDA runs; on the CPU it must write the plain path's bytes, sampled or explicit."""
+    config = dataclasses.replace(fast_config(5, 3), trajectories=True)  # batches of 3 and 2 worlds, cut in 2
+    plain, piped = tmp_path / "plain.mcap", tmp_path / "piped.mcap"
+    record(plain, config, workers=1, pipeline=False)
+    result = record(piped, config, workers=2, pipeline=True)
+    assert piped.read_bytes() == plain.read_bytes()
+    assert result.phases["step"] > 0 and result.phases["sample"] > 0 and result.phases["encode"] > 0
+    explicit = [sample_scene(i, seed=4, scene=SceneConfig(), actions=config.actions) for i in range(3)]
+    config = dataclasses.replace(config, scenes=3)
+    record(plain, config, workers=1, pipeline=False, scenes=explicit, scenes_from="x", force=True)
+    record(piped, config, workers=3, pipeline=True, scenes=explicit, scenes_from="x", force=True)
+    assert piped.read_bytes() == plain.read_bytes()
 
 
 def test_scenes_from_a_spec_file(tmp_path, capsys):

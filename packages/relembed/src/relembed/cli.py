@@ -59,6 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="reading of the paper's position ratio: commanded (default) or literal (an ablation; see relembed.data)",
     )
     train.add_argument(
+        "--orientation-loss",
+        choices=("l1", "l2"),
+        help="norm of the orientation prediction loss: l1 (the paper, default) or l2 (predicts the mean turn)",
+    )
+    train.add_argument(
         "--direct-displacement",
         action="store_true",
         help="predict the voxel displacement directly, as the paper, instead of as a correction of the commanded one",
@@ -88,7 +93,7 @@ def run_train(args: argparse.Namespace) -> int:
     base = PRESETS[args.preset]
     overrides = {
         k: getattr(args, k)
-        for k in ("model", "grid", "batch_size", "lr", "epochs", "losses", "seed", "position_ratio")
+        for k in ("model", "grid", "batch_size", "lr", "epochs", "losses", "seed", "position_ratio", "orientation_loss")
         if getattr(args, k) is not None
     }
     if args.pool is not None:

@@ -32,6 +32,7 @@ class LossConfig:
     Attributes:
         position_triplet, orientation_triplet: weights of the two triplet losses (0 switches off).
         position_prediction, orientation_prediction, contact_prediction: weights of the prediction losses.
+        orientation_norm: "l1" (the paper) or "l2" for the orientation prediction loss.
     """
 
     position_triplet: float = 2.0
@@ -46,6 +47,7 @@ class LossConfig:
     orientation_different: float = 0.008
     magnitude_tolerance: float = 0.04
     average: Literal["positive", "all"] = "positive"
+    orientation_norm: Literal["l1", "l2"] = "l1"
 
     def __post_init__(self) -> None:
         for name in (
@@ -59,6 +61,8 @@ class LossConfig:
                 raise ValueError(f"loss.{name} must be >= 0, got {getattr(self, name)}")
         if self.position_different < self.position_similar or self.orientation_different < self.orientation_similar:
             raise ValueError("loss: the 'different' thresholds must not be below the 'similar' ones")
+        if self.orientation_norm not in ("l1", "l2"):
+            raise ValueError(f"loss.orientation_norm must be 'l1' or 'l2', got {self.orientation_norm!r}")
         if self.average not in ("positive", "all"):
             raise ValueError(f"loss.average must be 'positive' or 'all', got {self.average!r}")
 
@@ -228,8 +232,12 @@ def loss_terms(
         if config.position_prediction > 0:
             terms["position_prediction"] = (predictions[..., 0:3] - targets.voxel_displacement).pow(2).sum(-1).mean()
         if config.orientation_prediction > 0:
-            # Predicted in ROTATION_UNIT (0.01 rad), like the positions in voxels (see EffectHead).
-            terms["orientation_prediction"] = (predictions[..., 3:6] - targets.rotation / ROTATION_UNIT).abs().sum(-1).mean()
+            # Predicted in ROTATION_UNIT (0.01 rad), like the positions in voxels (see EffectHead). The paper's
+            # L1 makes the head predict the median turn, which is about zero for most actions (they turn the
+            # referrant by less than the 4 mrad similarity threshold); L2 predicts the mean (an option).
+            error = predictions[..., 3:6] - targets.rotation / ROTATION_UNIT
+            norm = error.abs() if config.orientation_norm == "l1" else error.pow(2)
+            terms["orientation_prediction"] = norm.sum(-1).mean()
         if config.contact_prediction > 0:
             mask = targets.contact
             error = (predictions[..., 6:9] - targets.contact_mean).pow(2).sum(-1)

@@ -74,6 +74,8 @@ class TrainConfig:
         residual: the effect head predicts the voxel displacement as a correction of the commanded one
             (see :class:`relembed.models.EffectHead`).
         bf16, channels_last: CUDA only.
+        orientation_loss: norm of the orientation prediction loss, "l1" (the paper) or "l2" (see
+            :class:`relembed.losses.LossConfig`).
     """
 
     model: str = "resnet18"
@@ -92,10 +94,13 @@ class TrainConfig:
     residual: bool = True
     bf16: bool = True
     channels_last: bool = True
+    orientation_loss: str = "l1"
 
     def __post_init__(self) -> None:
         if self.losses not in LOSS_PRESETS:
             raise ValueError(f"unknown loss preset {self.losses!r}; known: {', '.join(LOSS_PRESETS)}")
+        if self.orientation_loss not in ("l1", "l2"):
+            raise ValueError(f"orientation_loss must be 'l1' (the paper) or 'l2', got {self.orientation_loss!r}")
         if self.position_ratio not in POSITION_RATIOS:
             raise ValueError(f"position_ratio must be one of {', '.join(POSITION_RATIOS)}, got {self.position_ratio!r}")
         object.__setattr__(self, "pool", tuple(int(v) for v in self.pool))
@@ -122,7 +127,7 @@ class TrainConfig:
 
     @property
     def loss_config(self) -> LossConfig:
-        return LOSS_PRESETS[self.losses]
+        return dataclasses.replace(LOSS_PRESETS[self.losses], orientation_norm=self.orientation_loss)
 
 
 def _grid_fits(model: str, grid: int) -> bool:

@@ -36,3 +36,43 @@ def drive_targets(
 def advance(step: wp.array(dtype=int)):
     """Count one step (inside the captured graph, so replays keep time)."""
     step[0] = step[0] + 1
+
+
+@wp.kernel
+def append_contacts(
+    count: wp.array(dtype=wp.int32),
+    cursor: wp.array(dtype=int),
+    shape0: wp.array(dtype=wp.int32),
+    point0: wp.array(dtype=wp.vec3),
+    point1: wp.array(dtype=wp.vec3),
+    normal: wp.array(dtype=wp.vec3),
+    margin0: wp.array(dtype=float),
+    margin1: wp.array(dtype=float),
+    out_shape0: wp.array(dtype=wp.int32),
+    out_point0: wp.array(dtype=wp.vec3),
+    out_point1: wp.array(dtype=wp.vec3),
+    out_normal: wp.array(dtype=wp.vec3),
+    out_margin0: wp.array(dtype=float),
+    out_margin1: wp.array(dtype=float),
+):
+    """Copy the ``count[0]`` contacts of this sample (at most the buffer's capacity) behind the
+    ``cursor[0]`` contacts of the earlier samples of the action."""
+    i = wp.tid()
+    if i < wp.min(count[0], shape0.shape[0]):
+        j = cursor[0] + i
+        out_shape0[j] = shape0[i]
+        out_point0[j] = point0[i]
+        out_point1[j] = point1[i]
+        out_normal[j] = normal[i]
+        out_margin0[j] = margin0[i]
+        out_margin1[j] = margin1[i]
+
+
+@wp.kernel
+def count_appended(
+    count: wp.array(dtype=wp.int32), sample: int, capacity: int, cursor: wp.array(dtype=int), counts: wp.array(dtype=int)
+):
+    """After :func:`append_contacts`: note the sample's contact count and move the cursor behind them."""
+    n = wp.min(int(count[0]), capacity)
+    counts[sample] = n
+    cursor[0] = cursor[0] + n

@@ -424,10 +424,8 @@ def run_batches(
 ) -> Iterator[BatchOutput]:
     """``function(*arguments, batch)`` of every batch, in completion order (in order with one worker).
 
-    With several workers the batches run in spawned processes (warp and threads do not survive fork),
-    each set up once by ``initializer(*initargs)``, with a bounded look-ahead that keeps memory flat.
-    The workers exit when this process dies (on Linux the signal follows the thread that starts the
-    pool, so call this from one that outlives it, as the main thread does).
+    With several workers the batches run in a :func:`host_pool`, with a bounded look-ahead that keeps
+    memory flat.
     """
     if workers == 1:
         if initializer is not None:
@@ -435,9 +433,7 @@ def run_batches(
         for batch in todo:
             yield function(*arguments, batch)
         return
-    context = multiprocessing.get_context("spawn")
-    setup = (os.getpid(), initializer, initargs)
-    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, initializer=_start_worker, initargs=setup) as pool:
+    with host_pool(workers, initializer=initializer, initargs=initargs) as pool:
         window = 2 * workers
         queue = iter(todo)
         running = set()
@@ -452,3 +448,14 @@ def run_batches(
                 following = next(queue, None)
                 if following is not None:
                     running.add(pool.submit(function, *arguments, following))
+
+
+def host_pool(
+    workers: int, *, initializer: Callable[..., None] | None = None, initargs: tuple[Any, ...] = ()
+) -> concurrent.futures.ProcessPoolExecutor:
+    """A pool of ``workers`` spawned processes (warp and threads do not survive fork), each set up once by
+    ``initializer(*initargs)`` and tied to this process: they exit when it dies, however it dies (on
+    Linux the signal follows the thread that starts the pool, so start it from one that outlives it)."""
+    context = multiprocessing.get_context("spawn")
+    setup = (os.getpid(), initializer, initargs)
+    return concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, initializer=_start_worker, initargs=setup)

@@ -58,7 +58,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="scenes simulated together, one world each (default: 8192 on cuda; on cpu 1024, or fewer so that "
         f"there are {CPU_BATCHES} batches; never dependent on this machine, so that the file is the same everywhere)",
     )
-    rec.add_argument("--workers", type=_positive_int, help="CPU worker processes (default one per core)")
+    rec.add_argument(
+        "--workers",
+        type=_positive_int,
+        help="worker processes: on cpu each simulates whole batches (default one per core); on cuda they sample "
+        "and encode while the main process steps (default one per core but one)",
+    )
     rec.add_argument("--actions", type=int, choices=(18, 26), default=18, help="directions: 18 (paper) or 26 (+ 3-D diagonals)")
     rec.add_argument("--no-adaptive", action="store_true", help="only fixed-magnitude actions (default: fixed and adaptive)")
     rec.add_argument(
@@ -184,6 +189,8 @@ def run_record(args: argparse.Namespace) -> int:
         f"{result.actions} actions in {result.seconds:.1f} s ({result.actions / max(result.seconds, 1e-9):,.0f} actions/s), "
         f"contact in {100 * result.contact_fraction:.1f} % of actions"
     )
+    if result.simulated:
+        print("time by phase (s, summed over processes): " + ", ".join(f"{k} {v:.1f}" for k, v in result.phases.items()))
     return 0
 
 

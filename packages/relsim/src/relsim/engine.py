@@ -140,6 +140,7 @@ class Engine:
             driven body touching many objects at once needs more than the default 32.
         free_body_rows: constraint rows of the free bodies of a world (Steel's ``free_body_constraint_max``):
             bodies made of many boxes (Real2Sim's voxel bodies) touch in many places at once.
+        rigid_contact_max: contact capacity of the collision pipeline (default: Newton's estimate).
         device: warp device; use_graph: capture a period as a warp graph (off for debugging).
     """
 
@@ -156,6 +157,7 @@ class Engine:
         before_step: Callable[[Engine], None] | None = None,
         articulation_rows: int = 32,
         free_body_rows: int = 512,
+        rigid_contact_max: int | None = None,
     ) -> None:
         wp, newton = warp_and_newton()
         self.wp, self.model, self.device = wp, model, device
@@ -167,7 +169,7 @@ class Engine:
             articulation_constraint_max=articulation_rows,
             free_body_constraint_max=free_body_rows,
         )
-        self.pipeline = newton.CollisionPipeline(model, deterministic=True)
+        self.pipeline = newton.CollisionPipeline(model, deterministic=True, rigid_contact_max=rigid_contact_max)
         self.contacts = self.pipeline.contacts()
         self.states = [model.state(), model.state()]
         self.control = model.control()

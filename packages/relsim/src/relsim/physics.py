@@ -6,7 +6,8 @@ K = 10 N m/rad, C = 3 N m s/rad). For every action all worlds are reset to their
 linear drive targets follow a minimum-jerk path to the commanded displacement while a feed-forward
 force carries the referrant's weight, and contacts (and trajectory poses) are sampled every
 ``sample_period`` seconds, whatever the time step. The steps between samples are captured once as a warp
-graph and replayed (CPU and CUDA).
+graph and replayed (CPU and CUDA). The model of a batch, the stepping and the read-back are
+:mod:`relsim.pair_world`'s; this module turns what was read back into :class:`Effect` s.
 
 Why Steel: on this project's measurements it matched an independent MuJoCo model best (contact stops,
 sticking under friction, no visible penetration), while XPBD's drive stiffness depended on its
@@ -20,24 +21,14 @@ import itertools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from relsim.config import PhysicsConfig
-from relsim.engine import (
-    Engine,
-    add_driven_body,
-    add_shape,
-    check_device,
-    check_finite,
-    kernels,
-    new_builder,
-    shape_config,
-    warp_and_newton,
-)
+from relsim.engine import check_device
+from relsim.pair_world import CONTACT_FIELDS, BatchLayout, PairWorld, RawAction, RawContacts, reusable
 from relsim.scenes import PairScene
-from relvox import Cuboid, Cylinder, Grid, Sphere, pair_frame
+from relvox import Grid, pair_frame
 from relvox.pose import quaternion_from_rotation
 
 #: Pair-grid layout used for the recorded voxel displacement (the paper's 1 cm grid), placed in the pair
@@ -87,20 +78,6 @@ def minimum_jerk(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Position fraction s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5 and ds/dtau, for tau clipped to [0, 1]."""
     tau = np.clip(tau, 0.0, 1.0)
     return 10 * tau**3 - 15 * tau**4 + 6 * tau**5, 30 * tau**2 - 60 * tau**3 + 30 * tau**4
-
-
-def solid_inertia(shape: Any, mass: float) -> np.ndarray:
-    """(3, 3) inertia [kg m^2] about the centre of a uniform solid primitive of ``mass``."""
-    if isinstance(shape, Cuboid):
-        a, b, c = shape.size
-        return np.diag([b * b + c * c, a * a + c * c, a * a + b * b]) * mass / 12.0
-    if isinstance(shape, Cylinder):
-        r, h = shape.radius, shape.height
-        side = mass * (3 * r * r + h * h) / 12.0
-        return np.diag([side, side, 0.5 * mass * r * r])
-    if isinstance(shape, Sphere):
-        return np.eye(3) * 0.4 * mass * shape.radius**2
-    raise ValueError(f"relsim simulates cuboids, cylinders and spheres, got {shape.kind!r}")
 
 
 def rotation_vector(rotation: np.ndarray) -> np.ndarray:
@@ -167,17 +144,26 @@ def farthest_points(points: np.ndarray, count: int) -> np.ndarray:
 class PairSimulator:
     """Simulates batches of pair scenes, one scene per world, all actions of a scene in turn.
 
+    :meth:`simulate` gives the effects; :meth:`run` only steps and reads back the raw samples
+    (:class:`BatchRun`), whose effects any process can compute later (:meth:`BatchRun.effects`, numpy
+    only), so that a GPU process can hand that work to host processes and go on stepping.
+
     Args:
         physics: the simulation settings.
         device: warp device, "cpu" or "cuda:N".
         use_graph: capture the steps between samples as a warp graph (faster; off for debugging).
     """
 
-    def __init__(self, physics: PhysicsConfig, *, device: str = "cpu", use_graph: bool = True) -> None:
+    def __init__(self, physics: PhysicsConfig, *, device: str = "cpu", use_graph: bool = True, reuse: bool = True) -> None:
         self.physics = physics
         self.device = device
         self.use_graph = use_graph
-        #: Seconds of the last batch: "build" (model, solver, graph capture) and "step" (all actions).
+        #: Build one model per number of worlds and rewrite it for every batch of primitives (see
+        #: :mod:`relsim.pair_world`); off: a new model for every batch (the same effects, slower).
+        self.reuse = reuse
+        self._reusable: dict[int, PairWorld] = {}
+        #: Seconds of the last batch: "build" (model, solver, graph capture), "step" (all actions, stepping
+        #: and read-back), "read" (the read-back's share of "step") and, from :meth:`simulate`, "effects".
         self.last_seconds: dict[str, float] = {}
         check_device(device)
 
@@ -197,49 +183,110 @@ class PairSimulator:
         """
         if not scenes:
             return []
+        batch = self.run(scenes, on_action=on_action)
         start = time.perf_counter()
-        world = _BatchWorld(scenes, self.physics, self.device, self.use_graph)
+        effects = batch.effects(trajectories=trajectories)
+        self.last_seconds["effects"] = time.perf_counter() - start
+        return effects
+
+    def run(self, scenes: Sequence[PairScene], *, on_action: Callable[[int, int], None] | None = None) -> BatchRun:
+        """Step every action of every scene and read back its samples; raises ``FloatingPointError``
+        naming the scenes whose simulation diverged."""
+        start = time.perf_counter()
+        world = self._world(scenes)
         built = time.perf_counter()
-        most = max(len(s.actions) for s in scenes)
-        results: list[list[Effect]] = [[] for _ in scenes]
+        most = max((len(s.actions) for s in scenes), default=0)
+        read, actions = world.read_seconds, []
         for action in range(most):
-            effects = world.run_action(action, trajectories=trajectories)
-            for index, scene in enumerate(scenes):
-                if action < len(scene.actions):
-                    results[index].append(effects[index])
+            actions.append(world.run_action(action))
             if on_action is not None:
                 on_action(action + 1, most)
-        self.last_seconds = {"build": built - start, "step": time.perf_counter() - built}
+        self.last_seconds = {"build": built - start, "step": time.perf_counter() - built, "read": world.read_seconds - read}
+        return BatchRun(tuple(scenes), self.physics, world.layout(), tuple(actions))
+
+    def _world(self, scenes: Sequence[PairScene]) -> PairWorld:
+        """The model of this batch: the reusable one of its size with the scenes loaded, or a new one."""
+        if not (self.reuse and reusable(scenes)):
+            return PairWorld(scenes, self.physics, device=self.device, use_graph=self.use_graph, reuse=False)
+        world = self._reusable.get(len(scenes))
+        if world is None:
+            # A recording has at most two batch sizes (the last batch may be smaller): keep two models.
+            if len(self._reusable) >= 2:
+                self._reusable.pop(next(iter(self._reusable)))
+            world = PairWorld(scenes, self.physics, device=self.device, use_graph=self.use_graph, reuse=True)
+            self._reusable[len(scenes)] = world
+        else:
+            world.load(scenes)
+        return world
+
+
+@dataclass(frozen=True)
+class BatchRun:
+    """A simulated batch before its effects are computed: picklable, numpy only."""
+
+    scenes: tuple[PairScene, ...]
+    physics: PhysicsConfig
+    layout: BatchLayout
+    actions: tuple[RawAction, ...]
+
+    def split(self, parts: int) -> list[BatchRun]:
+        """The batch as up to ``parts`` runs of consecutive worlds (to compute their effects in parallel):
+        the effects of the parts, concatenated, are the effects of the whole, bit for bit."""
+        worlds = len(self.scenes)
+        edges = np.linspace(0, worlds, min(max(parts, 1), max(worlds, 1)) + 1).round().astype(int)
+        if len(edges) <= 2:
+            return [self]
+        pieces: list[list[RawAction]] = [[] for _ in edges[1:]]
+        for raw in self.actions:
+            cut = [_world_order(contacts, self.layout, edges) for contacts in raw.contacts]
+            for part, (low, high) in enumerate(itertools.pairwise(edges)):
+                contacts = tuple(
+                    None if c is None else _contacts_part(c, order[bounds[part] : bounds[part + 1]])
+                    for c, (order, bounds) in zip(raw.contacts, cut, strict=True)
+                )
+                pieces[part].append(RawAction(raw.body_q[:, low:high], contacts))
+        return [
+            BatchRun(
+                self.scenes[low:high],
+                self.physics,
+                BatchLayout(self.layout.anchor_shapes[low:high], self.layout.shape_world - low),
+                tuple(actions),
+            )
+            for (low, high), actions in zip(itertools.pairwise(edges), pieces, strict=True)
+        ]
+
+    def effects(self, *, trajectories: bool = False) -> list[list[Effect]]:
+        """Effects of every action of every scene, ``result[scene][action]`` (see :class:`Effect`)."""
+        frames = _Frames(self.scenes)
+        results: list[list[Effect]] = [[] for _ in self.scenes]
+        for action, raw in enumerate(self.actions):
+            effects = _action_effects(frames, self.layout, raw, self.physics, trajectories=trajectories)
+            for index, scene in enumerate(self.scenes):
+                if action < len(scene.actions):
+                    results[index].append(effects[index])
         return results
 
 
-class _BatchWorld:
-    """The Newton model of one batch (the anchor static, the referrant on the virtual robot) and its engine."""
+def _world_order(contacts: RawContacts | None, layout: BatchLayout, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The contacts ordered by world (stably: their order within a world is kept) and where each world
+    range [edges[i], edges[i + 1]) starts in that order. Unused slots (shape -1) go with world 0."""
+    if contacts is None:
+        return np.zeros(0, dtype=np.int64), np.zeros(len(edges), dtype=np.int64)
+    worlds = layout.shape_world[np.maximum(contacts.shape0, 0)]
+    order = np.argsort(worlds, kind="stable")
+    return order, np.searchsorted(worlds[order], edges)
 
-    def __init__(self, scenes: Sequence[PairScene], physics: PhysicsConfig, device: str, use_graph: bool) -> None:
-        wp, _ = warp_and_newton()
-        self.wp, self.scenes, self.physics, self.device = wp, scenes, physics, device
-        builder = new_builder(gravity=physics.gravity)
-        shape_cfg = shape_config(friction=physics.friction, contact_gap=physics.contact_gap)
-        self.anchor_shapes, self.referrant_shapes = [], []
-        for scene in scenes:
-            builder.begin_world()
-            self.anchor_shapes.append(add_shape(builder, -1, scene.anchor.shape, scene.anchor.pose, shape_cfg))
-            body, _ = add_driven_body(
-                builder,
-                pose=scene.referrant.pose,
-                mass=physics.referrant_mass,
-                inertia=solid_inertia(scene.referrant.shape, physics.referrant_mass),
-                linear_gains=(physics.linear_stiffness, physics.linear_damping),
-                angular_gains=(physics.angular_stiffness, physics.angular_damping),
-            )
-            self.referrant_shapes.append(add_shape(builder, body, scene.referrant.shape, None, shape_cfg))
-            builder.end_world()
-        model = builder.finalize(device=device)
-        self.model = model
-        self.dof_start = model.joint_qd_start.numpy()[: len(scenes)].astype(np.int32)
-        self.displacement = wp.zeros(len(scenes), dtype=wp.vec3, device=device)
-        self.dof_start_device = wp.array(self.dof_start, dtype=int, device=device)
+
+def _contacts_part(contacts: RawContacts, rows: np.ndarray) -> RawContacts | None:
+    if not len(rows):
+        return None
+    return RawContacts(*(getattr(contacts, name)[rows] for name in CONTACT_FIELDS))
+
+
+class _Frames:
+    """The per-world frames of a batch that effects are expressed in (all numpy, (worlds, ...))."""
+
+    def __init__(self, scenes: Sequence[PairScene]) -> None:
         self.initial_positions = np.array([s.referrant.pose.position for s in scenes])
         self.initial_rotations = np.array([s.referrant.pose.rotation for s in scenes])
         self.anchor_rotations = np.array([s.anchor.pose.rotation for s in scenes])
@@ -250,148 +297,109 @@ class _BatchWorld:
         frames = [pair_frame(s.anchor) for s in scenes]
         self.frame_rotations = np.array([f.rotation for f in frames])
         self.frame_positions = np.array([f.position for f in frames])
-        self.engine = Engine(
-            model,
-            dt=physics.dt,
-            sample_steps=physics.sample_steps,
-            iterations=physics.solver_iterations,
-            point_friction=physics.point_friction,
-            device=device,
-            use_graph=use_graph,
-            before_step=self._drive,
-        )
-        joint_f = np.zeros(model.joint_dof_count, dtype=np.float32)
-        joint_f[self.dof_start + 2] = physics.referrant_mass * physics.gravity  # the robot carries the weight
-        self.engine.control.joint_f.assign(joint_f)
-        self.contacts, self.shape_world = self.engine.contacts, self.engine.shape_world
 
-    def _drive(self, engine: Engine) -> None:
-        """The minimum-jerk drive targets of every world's virtual robot at the coming step."""
-        physics, control = self.physics, engine.control
-        drive_targets, _ = kernels()
-        self.wp.launch(
-            drive_targets,
-            dim=len(self.scenes),
-            inputs=[
-                engine.step_counter,
-                0,
-                physics.move_steps,
-                physics.move_time,
-                self.displacement,
-                self.dof_start_device,  # D6 joints only: coordinates and degrees of freedom coincide
-                self.dof_start_device,
-            ],
-            outputs=[control.joint_target_q, control.joint_target_qd],
-            device=self.device,
-        )
 
-    def run_action(self, action: int, *, trajectories: bool) -> list[Effect]:
-        physics, scenes = self.physics, self.scenes
-        displacement = np.zeros((len(scenes), 3))
-        for index, scene in enumerate(scenes):
-            if action < len(scene.actions):
-                # Commanded in the anchor frame, driven along world axes.
-                displacement[index] = scene.anchor.pose.rotation @ scene.actions[action].displacement
-        self.displacement.assign(displacement.astype(np.float32))
-        self.engine.reset()
-        samples = physics.samples
-        touching: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (worlds, points, normals) per sample
-        penetration = np.zeros(len(scenes))
-        poses = []
-        for _ in range(samples):
-            self.engine.advance()
-            body_q = self.engine.body_q()
-            sample = self._sample_contacts(body_q, penetration)
-            if sample is not None:
-                touching.append(sample)
-            if trajectories:
-                poses.append(body_q)
-        body_q = self.engine.body_q()
-        check_finite(body_q, np.arange(len(scenes)), [s.index for s in scenes])  # body i is the referrant of world i
-        if touching:
-            worlds, points, normals = (np.concatenate(parts) for parts in zip(*touching, strict=True))
+def _touching(
+    raw: RawContacts, body_q: np.ndarray, layout: BatchLayout, touch_tolerance: float, penetration: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(worlds, points, normals) of one sample's touching contacts, world frame; updates ``penetration``."""
+    shape0 = raw.shape0
+    point0, point1 = raw.point0.astype(np.float64), raw.point1.astype(np.float64)
+    normal = raw.normal.astype(np.float64)
+    margin0, margin1 = raw.margin0.astype(np.float64), raw.margin1.astype(np.float64)
+    valid = shape0 >= 0
+    worlds = layout.shape_world[np.maximum(shape0, 0)]
+    anchor_first = shape0 == layout.anchor_shapes[worlds]
+    # Body-frame points of the referrant (body index = world) to world; the anchor's are world already.
+    positions, quaternions = body_q[worlds, :3], body_q[worlds, 3:]
+    rotations = quaternion_matrices(quaternions)
+    moved0 = np.where(anchor_first[:, None], point0, np.einsum("nij,nj->ni", rotations, point0) + positions)
+    moved1 = np.where(anchor_first[:, None], np.einsum("nij,nj->ni", rotations, point1) + positions, point1)
+    gap = np.einsum("ni,ni->n", moved1 - moved0, normal) - (margin0 + margin1)
+    surface0 = moved0 + normal * margin0[:, None]
+    surface1 = moved1 - normal * margin1[:, None]
+    midpoint = 0.5 * (surface0 + surface1)
+    towards_referrant = np.where(anchor_first[:, None], normal, -normal)
+    touch = valid & (gap <= touch_tolerance)
+    np.maximum.at(penetration, worlds[touch], -gap[touch])
+    return worlds[touch].astype(np.int64), midpoint[touch], towards_referrant[touch]
+
+
+def _action_effects(
+    frames: _Frames, layout: BatchLayout, raw: RawAction, physics: PhysicsConfig, *, trajectories: bool
+) -> list[Effect]:
+    """The effects of one action in every world."""
+    worlds_count = raw.body_q.shape[1]
+    poses = raw.body_q.astype(np.float64)
+    penetration = np.zeros(worlds_count)
+    touching = [
+        _touching(contacts, body_q, layout, physics.touch_tolerance, penetration)
+        for contacts, body_q in zip(raw.contacts, poses, strict=True)
+        if contacts is not None
+    ]
+    if touching:
+        worlds, points, normals = (np.concatenate(parts) for parts in zip(*touching, strict=True))
+    else:
+        worlds, points, normals = np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+    # Group the samples by world, keeping their time order within each world.
+    order = np.argsort(worlds, kind="stable")
+    bounds = np.searchsorted(worlds[order], np.arange(worlds_count + 1))
+    grouped = [(points[order[a:b]], normals[order[a:b]]) for a, b in itertools.pairwise(bounds)]
+    return _effects(frames, physics, poses[-1], grouped, penetration, poses if trajectories else None)
+
+
+def _effects(
+    frames: _Frames,
+    physics: PhysicsConfig,
+    body_q: np.ndarray,
+    touching: list[tuple[np.ndarray, np.ndarray]],
+    penetration: np.ndarray,
+    poses: np.ndarray | None,
+) -> list[Effect]:
+    """The :class:`Effect` of every world from its final pose ``body_q`` (worlds, 7), its touching contact
+    samples (world frame, time order), its deepest ``penetration`` and, for trajectories, its ``poses``
+    (samples, worlds, 7)."""
+    # Everything per world at once; only the contact reduction needs the worlds one by one.
+    to_anchor = np.transpose(frames.anchor_rotations, (0, 2, 1))
+    delta_world = body_q[:, :3] - frames.initial_positions
+    delta_anchor = np.einsum("wij,wj->wi", to_anchor, delta_world)
+    change = np.einsum("wij,wkj->wik", quaternion_matrices(body_q[:, 3:]), frames.initial_rotations)
+    delta_rotation = np.einsum("wij,wj->wi", to_anchor, rotation_vector(change))
+    to_frame = np.transpose(frames.frame_rotations, (0, 2, 1))
+    start = VOXEL_GRID.index_of(np.einsum("wij,wj->wi", to_frame, frames.initial_positions - frames.frame_positions))
+    end = VOXEL_GRID.index_of(np.einsum("wij,wj->wi", to_frame, body_q[:, :3] - frames.frame_positions))
+    voxels = (end - start).astype(np.int32)
+    if poses is not None:
+        local = np.einsum("wij,twj->twi", to_anchor, poses[:, :, :3] - frames.anchor_positions)
+        turns = quaternion_product(np.broadcast_to(frames.anchor_conjugates, poses[:, :, 3:].shape), poses[:, :, 3:])
+        trajectories = np.concatenate([local, turns], axis=2)
+    no_points, no_covariance = np.zeros((0, 3)), np.zeros((3, 3))
+    effects = []
+    for w in range(len(touching)):
+        points, normals = touching[w]
+        if len(points):
+            points = (points - frames.anchor_positions[w]) @ to_anchor[w].T
+            normals = normals @ to_anchor[w].T
+            keep = farthest_points(points, physics.max_contact_points)
+            mean = points.mean(axis=0)
+            covariance = np.cov(points.T, bias=True) if len(points) > 1 else no_covariance
+            kept_points, kept_normals = points[keep], normals[keep]
         else:
-            worlds, points, normals = np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3))
-        # Group the samples by world, keeping their time order within each world.
-        order = np.argsort(worlds, kind="stable")
-        bounds = np.searchsorted(worlds[order], np.arange(len(scenes) + 1))
-        grouped = [(points[order[a:b]], normals[order[a:b]]) for a, b in itertools.pairwise(bounds)]
-        return self._effects(body_q, grouped, penetration, np.array(poses) if trajectories else None)
-
-    def _sample_contacts(self, body_q: np.ndarray, penetration: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """(worlds, points, normals) of the touching contacts now, world frame; updates ``penetration``."""
-        contacts = self.contacts
-        count = int(contacts.rigid_contact_count.numpy()[0])
-        if count == 0:
-            return None
-        shape0 = contacts.rigid_contact_shape0.numpy()[:count]
-        point0 = contacts.rigid_contact_point0.numpy()[:count].astype(np.float64)
-        point1 = contacts.rigid_contact_point1.numpy()[:count].astype(np.float64)
-        normal = contacts.rigid_contact_normal.numpy()[:count].astype(np.float64)
-        margin0 = contacts.rigid_contact_margin0.numpy()[:count].astype(np.float64)
-        margin1 = contacts.rigid_contact_margin1.numpy()[:count].astype(np.float64)
-        valid = shape0 >= 0
-        worlds = self.shape_world[np.maximum(shape0, 0)]
-        anchor_first = shape0 == np.array(self.anchor_shapes)[worlds]
-        # Body-frame points of the referrant (body index = world) to world; the anchor's are world already.
-        positions, quaternions = body_q[worlds, :3], body_q[worlds, 3:]
-        rotations = quaternion_matrices(quaternions)
-        moved0 = np.where(anchor_first[:, None], point0, np.einsum("nij,nj->ni", rotations, point0) + positions)
-        moved1 = np.where(anchor_first[:, None], np.einsum("nij,nj->ni", rotations, point1) + positions, point1)
-        gap = np.einsum("ni,ni->n", moved1 - moved0, normal) - (margin0 + margin1)
-        surface0 = moved0 + normal * margin0[:, None]
-        surface1 = moved1 - normal * margin1[:, None]
-        midpoint = 0.5 * (surface0 + surface1)
-        towards_referrant = np.where(anchor_first[:, None], normal, -normal)
-        touch = valid & (gap <= self.physics.touch_tolerance)
-        np.maximum.at(penetration, worlds[touch], -gap[touch])
-        return worlds[touch].astype(np.int64), midpoint[touch], towards_referrant[touch]
-
-    def _effects(
-        self, body_q: np.ndarray, touching: list[tuple[np.ndarray, np.ndarray]], penetration: np.ndarray, poses: np.ndarray | None
-    ) -> list[Effect]:
-        physics = self.physics
-        # Everything per world at once; only the contact reduction needs the worlds one by one.
-        to_anchor = np.transpose(self.anchor_rotations, (0, 2, 1))
-        delta_world = body_q[:, :3] - self.initial_positions
-        delta_anchor = np.einsum("wij,wj->wi", to_anchor, delta_world)
-        change = np.einsum("wij,wkj->wik", quaternion_matrices(body_q[:, 3:]), self.initial_rotations)
-        delta_rotation = np.einsum("wij,wj->wi", to_anchor, rotation_vector(change))
-        to_frame = np.transpose(self.frame_rotations, (0, 2, 1))
-        start = VOXEL_GRID.index_of(np.einsum("wij,wj->wi", to_frame, self.initial_positions - self.frame_positions))
-        end = VOXEL_GRID.index_of(np.einsum("wij,wj->wi", to_frame, body_q[:, :3] - self.frame_positions))
-        voxels = (end - start).astype(np.int32)
-        if poses is not None:
-            local = np.einsum("wij,twj->twi", to_anchor, poses[:, :, :3] - self.anchor_positions)
-            turns = quaternion_product(np.broadcast_to(self.anchor_conjugates, poses[:, :, 3:].shape), poses[:, :, 3:])
-            trajectories = np.concatenate([local, turns], axis=2)
-        no_points, no_covariance = np.zeros((0, 3)), np.zeros((3, 3))
-        effects = []
-        for w in range(len(self.scenes)):
-            points, normals = touching[w]
-            if len(points):
-                points = (points - self.anchor_positions[w]) @ to_anchor[w].T
-                normals = normals @ to_anchor[w].T
-                keep = farthest_points(points, physics.max_contact_points)
-                mean = points.mean(axis=0)
-                covariance = np.cov(points.T, bias=True) if len(points) > 1 else no_covariance
-                kept_points, kept_normals = points[keep], normals[keep]
-            else:
-                mean, covariance, kept_points, kept_normals = np.zeros(3), no_covariance, no_points, no_points
-            effects.append(
-                Effect(
-                    delta_position_world=delta_world[w],
-                    delta_position=delta_anchor[w],
-                    delta_rotation=delta_rotation[w],
-                    voxel_displacement=voxels[w],
-                    contact=bool(len(points)),
-                    contact_points=kept_points,
-                    contact_normals=kept_normals,
-                    contact_mean=mean,
-                    contact_covariance=covariance,
-                    contact_samples=len(points),
-                    peak_penetration=float(max(penetration[w], 0.0)),
-                    trajectory=trajectories[:, w] if poses is not None else np.zeros((0, 7)),
-                )
+            mean, covariance, kept_points, kept_normals = np.zeros(3), no_covariance, no_points, no_points
+        effects.append(
+            Effect(
+                delta_position_world=delta_world[w],
+                delta_position=delta_anchor[w],
+                delta_rotation=delta_rotation[w],
+                voxel_displacement=voxels[w],
+                contact=bool(len(points)),
+                contact_points=kept_points,
+                contact_normals=kept_normals,
+                contact_mean=mean,
+                contact_covariance=covariance,
+                contact_samples=len(points),
+                peak_penetration=float(max(penetration[w], 0.0)),
+                trajectory=trajectories[:, w] if poses is not None else np.zeros((0, 7)),
             )
-        return effects
+        )
+    return effects

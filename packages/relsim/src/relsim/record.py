@@ -12,19 +12,23 @@ continues each shard.
 
 from __future__ import annotations
 
+import collections
+import concurrent.futures
 import hashlib
+import itertools
 import json
 import os
+import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from relsim.batches import BatchOutput, run_batches, write_batches
+from relsim.batches import BatchOutput, host_pool, run_batches, write_batches
 from relsim.config import RecordConfig
 from relsim.dataset import PAIR_FORMAT, SHARD_FIELD
 from relsim.distributed import Launch, sum_over_ranks, torchrun_launch
-from relsim.physics import PairSimulator
+from relsim.physics import BatchRun, Effect, PairSimulator
 from relsim.provenance import package_versions, source_revision
 from relsim.scenes import PairScene, sample_scene
 from relsim.schema import SCHEMA_VERSION, encode_scene
@@ -52,6 +56,7 @@ class RecordResult:
         actions: actions simulated by this run (all ranks').
         contact_fraction: share of this run's actions in which the objects touched.
         seconds: wall time of this run.
+        phases: seconds spent per phase by this rank, summed over its processes (see :data:`PHASES`).
     """
 
     path: Path
@@ -60,6 +65,17 @@ class RecordResult:
     actions: int
     contact_fraction: float
     seconds: float
+    phases: dict[str, float] = field(default_factory=dict)
+
+
+#: The phases of a recording whose times :func:`record` adds up ("wait": the stepping process waiting for
+#: the workers of the pipeline; "read": the device-to-host copies, a part of "step").
+PHASES = ("sample", "build", "step", "read", "encode", "wait")
+
+
+def _timed(counters: dict[str, int], phase: str, seconds: float) -> None:
+    """Add ``seconds`` of ``phase`` to the (integer) counters of a batch, in microseconds."""
+    counters[f"{phase}_us"] = counters.get(f"{phase}_us", 0) + round(seconds * 1e6)
 
 
 def record_metadata(config: RecordConfig, *, scenes_from: str | None, device: str) -> dict[str, str]:
@@ -85,10 +101,10 @@ def specs_digest(path: Path) -> str:
 _SIMULATOR: PairSimulator | None = None
 
 
-def _init_worker(config_dict: dict[str, Any], device: str) -> None:
+def _init_worker(config_dict: dict[str, Any], device: str, reuse: bool) -> None:
     global _SIMULATOR
     config = RecordConfig.from_dict(config_dict)
-    _SIMULATOR = PairSimulator(config.physics, device=device)
+    _SIMULATOR = PairSimulator(config.physics, device=device, reuse=reuse)
 
 
 def _batch_scenes(config: RecordConfig, indices: range, explicit: Sequence[PairScene] | None) -> list[PairScene]:
@@ -101,13 +117,114 @@ def _simulate_batch(config_dict: dict[str, Any], explicit: Sequence[PairScene] |
     """Encoded scenes of one batch, and the counters "actions" and "touched" (actions with contact)."""
     config = RecordConfig.from_dict(config_dict)
     assert _SIMULATOR is not None
+    start = time.perf_counter()
     scenes = _batch_scenes(config, indices, explicit)
-    results = _SIMULATOR.simulate(scenes, trajectories=config.trajectories)
+    sampled = time.perf_counter()
+    run = _SIMULATOR.run(scenes)
+    simulated = time.perf_counter()
+    output = _encoded(scenes, run.effects(trajectories=config.trajectories))
+    _timed(output[1], "sample", sampled - start)
+    for phase in ("build", "step", "read"):
+        _timed(output[1], phase, _SIMULATOR.last_seconds[phase])
+    _timed(output[1], "encode", time.perf_counter() - simulated)
+    return output
+
+
+def _sample_part(config_dict: dict[str, Any], indices: range) -> list[PairScene]:
+    """Sampled scenes ``indices`` (a host worker's share of a batch) and the seconds it took."""
+    start = time.perf_counter()
+    return _batch_scenes(RecordConfig.from_dict(config_dict), indices, None), time.perf_counter() - start
+
+
+def _encode_part(config_dict: dict[str, Any], run: BatchRun) -> BatchOutput:
+    """The effects of a simulated part of a batch, encoded, and its counters (a host worker's share)."""
+    start = time.perf_counter()
+    config = RecordConfig.from_dict(config_dict)
+    output = _encoded(run.scenes, run.effects(trajectories=config.trajectories))
+    _timed(output[1], "encode", time.perf_counter() - start)
+    return output
+
+
+def _encoded(scenes: Sequence[PairScene], results: list[list[Effect]]) -> BatchOutput:
     counters = {
         "actions": sum(len(effects) for effects in results),
         "touched": sum(e.contact for effects in results for e in effects),
     }
     return [(s.index, encode_scene(s, effects)) for s, effects in zip(scenes, results, strict=True)], counters
+
+
+def _merged(parts: list[BatchOutput]) -> BatchOutput:
+    """One batch's output from its parts' (in order)."""
+    counters: dict[str, int] = {}
+    for _, part_counters in parts:
+        for key, value in part_counters.items():
+            counters[key] = counters.get(key, 0) + value
+    return [item for encoded, _ in parts for item in encoded], counters
+
+
+def _pipelined_batches(
+    config_dict: dict[str, Any],
+    explicit: Sequence[PairScene] | None,
+    todo: list[range],
+    *,
+    device: str,
+    workers: int,
+    reuse: bool = True,
+) -> Iterator[BatchOutput]:
+    """Every batch of ``todo`` with this process only stepping (the GPU path): ``workers`` host processes
+    sample the scenes of the coming batches and compute and encode the effects of the simulated ones,
+    each batch cut into ``workers`` parts, while this process steps the next batch. At most two batches
+    are sampled ahead and two simulated batches are being encoded (double buffering), so memory stays
+    flat."""
+    config = RecordConfig.from_dict(config_dict)
+    simulator = PairSimulator(config.physics, device=device, reuse=reuse)
+    ahead: collections.deque[tuple[range, list[concurrent.futures.Future]]] = collections.deque()
+    encoding: collections.deque[tuple[list[concurrent.futures.Future], dict[str, int]]] = collections.deque()
+    queue = collections.deque(todo)
+    pool = host_pool(workers)
+
+    def sample_ahead() -> None:
+        while queue and len(ahead) < 2:
+            batch = queue.popleft()
+            parts = [] if explicit is not None else [pool.submit(_sample_part, config_dict, r) for r in _cut(batch, workers)]
+            ahead.append((batch, parts))
+
+    def encoded_parts() -> int:
+        return sum(not f.done() for parts, _ in encoding for f in parts)
+
+    try:
+        sample_ahead()
+        while ahead or encoding:
+            while encoding and (all(f.done() for f in encoding[0][0]) or not ahead or encoded_parts() >= 2 * workers):
+                start = time.perf_counter()
+                parts, batch_counters = encoding.popleft()
+                outputs = [f.result() for f in parts]
+                _timed(batch_counters, "wait", time.perf_counter() - start)
+                yield _merged([([], batch_counters), *outputs])
+            if ahead:
+                batch, parts = ahead.popleft()
+                sample_ahead()
+                batch_counters = {}
+                start = time.perf_counter()
+                sampled = [f.result() for f in parts]
+                _timed(batch_counters, "wait", time.perf_counter() - start)
+                for _, seconds in sampled:
+                    _timed(batch_counters, "sample", seconds)
+                scenes = [explicit[i] for i in batch] if explicit is not None else [s for part, _ in sampled for s in part]
+                run = simulator.run(scenes)
+                for phase in ("build", "step", "read"):
+                    _timed(batch_counters, phase, simulator.last_seconds[phase])
+                parts = [pool.submit(_encode_part, config_dict, part) for part in run.split(workers)]
+                encoding.append((parts, batch_counters))
+    finally:
+        # On an error or an interrupt nothing queued is worth waiting for (the batches written are kept).
+        pool.shutdown(wait=not (ahead or encoding), cancel_futures=True)
+
+
+def _cut(batch: range, parts: int) -> list[range]:
+    """``batch`` as up to ``parts`` consecutive ranges of nearly equal size."""
+    edges = [batch.start + round(k * len(batch) / parts) for k in range(parts + 1)]
+    return [range(a, b) for a, b in itertools.pairwise(edges) if b > a]
 
 
 def record(
@@ -122,13 +239,17 @@ def record(
     scenes_from: str | None = None,
     progress: Callable[[int, int, float], None] | None = None,
     launch: Launch | None = None,
+    pipeline: bool | None = None,
+    reuse_models: bool = True,
 ) -> RecordResult:
     """Record ``config.scenes`` scenes (or the given explicit ``scenes``) to ``path``.
 
     Args:
         device: "cpu" or "cuda:N".
-        workers: CPU worker processes (default: one per core, at most one per batch; under torchrun the
-            host's cores shared by its ranks); CUDA uses one.
+        workers: worker processes (default: one per core, at most one per batch; under torchrun the
+            host's cores shared by its ranks). On CPU each simulates whole batches; on CUDA (the pipeline)
+            they sample scenes and compute and encode effects while this process steps (default: one per
+            core but one).
         resume: continue an interrupted recording of the same settings.
         force: overwrite an existing file.
         scenes: explicit scenes (from ``--scenes-from``); then ``config.scenes`` must equal their number.
@@ -136,6 +257,10 @@ def record(
         progress: called as ``progress(scenes_done, scenes_total, actions_per_second)`` (of this rank's shard).
         launch: this process's place in a torchrun job (default: read from the environment); with
             several ranks, this rank writes its shard of ``path`` and rank 0 the manifest.
+        pipeline: step in this process and leave sampling and encoding to the workers (default: on
+            CUDA only); the bytes written are the same either way.
+        reuse_models: build one model per batch size and rewrite it for every batch of primitives
+            (:mod:`relsim.pair_world`); off: a new model per batch. The same bytes either way.
 
     Raises:
         ValueError: with a message for the user (bad path, existing file, mismatched resume, ...).
@@ -155,13 +280,16 @@ def record(
         metadata[SHARD_FIELD] = shard_field(launch.rank, launch.ranks, batches)
 
     def compute(todo: list[range]) -> Iterator[BatchOutput]:
-        count = max(1, min(workers or cores, len(todo) or 1)) if device == "cpu" else 1
+        if pipeline if pipeline is not None else device != "cpu":
+            count = workers or max(1, cores - 1)  # this process steps
+            return _pipelined_batches(config_dict, scenes, todo, device=device, workers=count, reuse=reuse_models)
+        count = max(1, min(workers or cores, len(todo) or 1))
         return run_batches(
             _simulate_batch,
             todo,
             arguments=(config_dict, scenes),
             initializer=_init_worker,
-            initargs=(config_dict, device),
+            initargs=(config_dict, device, reuse_models),
             workers=count,
         )
 
@@ -188,7 +316,8 @@ def record(
             write_manifest(final, _manifest(config, path, launch.ranks))
         sum_over_ranks([0])  # no rank returns before the manifest is there
     scenes_total, computed, actions, touched = counts
-    return RecordResult(final, scenes_total, computed, actions, touched / max(actions, 1), result.seconds)
+    phases = {phase: result.counters.get(f"{phase}_us", 0) / 1e6 for phase in PHASES}
+    return RecordResult(final, scenes_total, computed, actions, touched / max(actions, 1), result.seconds, phases)
 
 
 def _manifest(config: RecordConfig, path: Path, ranks: int) -> Manifest:

@@ -1,0 +1,424 @@
+"""The Newton model of a batch of pair scenes and its engine: one world per scene, the anchor a static
+shape, the referrant on the virtual robot's D6 joint; rolling out an action and reading back its samples.
+
+Two layouts of a world:
+
+- **built for the batch** (any shapes: primitives, knives, meshes): Newton's builder makes the model of
+  exactly the batch's shapes; a new model per batch.
+- **reusable** (cuboids, cylinders and spheres: every sampled scene): each world holds one shape of each
+  of the three kinds for each object; the two kinds the scene does not use are small and parked far
+  away, where they touch nothing. The model is built once per number of worlds; every batch then
+  rewrites in place what differs between batches (shape sizes and transforms, the referrant's initial
+  pose, inertia and joint frames, and the collision data Newton derives from sizes) and notifies the
+  solver (:meth:`PairWorld.load`). Building costs seconds of host Python per batch at GPU batch sizes
+  (8,192 worlds); the rewrite is a few array copies.
+
+  Why parking rather than one model per (anchor kind, referrant kind) group: the kinds are drawn per
+  scene, so the groups have other sizes in every batch, and nine models of about 900 worlds each use a
+  GPU worse than one of 8,192; a parked shape costs only broad-phase work. Both layouts give the same
+  effects bit for bit on the CPU (tests/relsim/test_physics.py), so which one ran does not show in a
+  dataset.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from relsim.config import PhysicsConfig
+from relsim.engine import Engine, add_driven_body, add_shape, check_finite, kernels, new_builder, shape_config, warp_and_newton
+from relsim.scenes import PairScene
+from relvox import Cuboid, Cylinder, Pose, Sphere
+from relvox.pose import quaternion_from_rotation
+
+#: The kinds of the reusable layout, in slot order, and the small shape each slot holds while parked.
+REUSABLE_KINDS = (Cuboid, Cylinder, Sphere)
+_PARKED = (Cuboid((0.01, 0.01, 0.01)), Cylinder(0.005, 0.01), Sphere(0.005))
+#: Where parked shapes wait [m]: the anchors' below the world origin (static), the referrant's above its
+#: body (they move with it, by at most a metre). Scenes lie within 10 m of the origin (relsim.config).
+_PARKED_ANCHOR_Z, _PARKED_REFERRANT_Z = -100.0, 100.0
+
+
+def solid_inertia(shape: Any, mass: float) -> np.ndarray:
+    """(3, 3) inertia [kg m^2] about the centre of a uniform solid primitive of ``mass``."""
+    if isinstance(shape, Cuboid):
+        a, b, c = shape.size
+        return np.diag([b * b + c * c, a * a + c * c, a * a + b * b]) * mass / 12.0
+    if isinstance(shape, Cylinder):
+        r, h = shape.radius, shape.height
+        side = mass * (3 * r * r + h * h) / 12.0
+        return np.diag([side, side, 0.5 * mass * r * r])
+    if isinstance(shape, Sphere):
+        return np.eye(3) * 0.4 * mass * shape.radius**2
+    raise ValueError(f"relsim simulates cuboids, cylinders and spheres, got {shape.kind!r}")
+
+
+def reusable(scenes: Sequence[PairScene]) -> bool:
+    """Whether every object of the scenes is a primitive of the reusable layout."""
+    return all(type(o.shape) in REUSABLE_KINDS for s in scenes for o in (s.anchor, s.referrant))
+
+
+@dataclass(frozen=True)
+class RawContacts:
+    """The contacts of one sample as the collision pipeline left them (float32), touching or not.
+
+    Attributes:
+        shape0: (n,) first shape of each contact (-1: unused slot).
+        point0, point1: (n, 3) contact points in the frame of their shape's body (world for static shapes) [m].
+        normal: (n, 3) unit normals from shape 0 towards shape 1, world frame.
+        margin0, margin1: (n,) surface margins of the two shapes [m].
+    """
+
+    shape0: np.ndarray
+    point0: np.ndarray
+    point1: np.ndarray
+    normal: np.ndarray
+    margin0: np.ndarray
+    margin1: np.ndarray
+
+
+#: The contact arrays read back (``rigid_contact_<name>``), in the order of :class:`RawContacts`' fields.
+CONTACT_FIELDS = ("shape0", "point0", "point1", "normal", "margin0", "margin1")
+
+
+@dataclass(frozen=True)
+class RawAction:
+    """What one action's rollout left, read back from the device.
+
+    Attributes:
+        body_q: (samples, worlds, 7) float32 referrant pose (position [m], quaternion x y z w) at every
+            sample, world frame; the last sample is the end of the hold.
+        contacts: per sample, its contacts, or None where there were none.
+    """
+
+    body_q: np.ndarray
+    contacts: tuple[RawContacts | None, ...]
+
+
+@dataclass(frozen=True)
+class BatchLayout:
+    """Where a batch's shapes are in the model: ``anchor_shapes`` (worlds,) the anchor's (first) shape of
+    every world, ``shape_world`` (shapes,) every shape's world."""
+
+    anchor_shapes: np.ndarray
+    shape_world: np.ndarray
+
+
+def build_model(
+    scenes: Sequence[PairScene], physics: PhysicsConfig, *, device: str, reuse: bool
+) -> tuple[Any, list[list[int]], list[list[int]]]:
+    """The finalized Newton model of a batch, one world per scene (the built layout, or with ``reuse`` the
+    reusable one), and the shapes of every world's anchor and referrant slots: (model, anchors, referrants).
+    Body i is world i's referrant on its D6 joint."""
+    builder = new_builder(gravity=physics.gravity)
+    shape_cfg = shape_config(friction=physics.friction, contact_gap=physics.contact_gap)
+    anchor_slots, referrant_slots = [], []
+    for scene in scenes:
+        builder.begin_world()
+        anchors = [scene.anchor.shape] if not reuse else [_slot_shape(scene.anchor.shape, k) for k in range(3)]
+        poses = [scene.anchor.pose] if not reuse else [_anchor_slot_pose(scene.anchor, k) for k in range(3)]
+        anchor_slots.append([add_shape(builder, -1, shape, pose, shape_cfg) for shape, pose in zip(anchors, poses, strict=True)])
+        body, _ = add_driven_body(
+            builder,
+            pose=scene.referrant.pose,
+            mass=physics.referrant_mass,
+            inertia=solid_inertia(scene.referrant.shape, physics.referrant_mass),
+            linear_gains=(physics.linear_stiffness, physics.linear_damping),
+            angular_gains=(physics.angular_stiffness, physics.angular_damping),
+        )
+        referrants = [scene.referrant.shape] if not reuse else [_slot_shape(scene.referrant.shape, k) for k in range(3)]
+        poses = [None] if not reuse else [_referrant_slot_pose(scene.referrant.shape, k) for k in range(3)]
+        referrant_slots.append(
+            [add_shape(builder, body, shape, pose, shape_cfg) for shape, pose in zip(referrants, poses, strict=True)]
+        )
+        builder.end_world()
+    return builder.finalize(device=device), anchor_slots, referrant_slots
+
+
+class PairWorld:
+    """The model of a batch of pair scenes, its engine and the read-back of its samples.
+
+    Args:
+        scenes: the batch (one world each).
+        physics: the simulation settings.
+        device: warp device; use_graph: capture a sample period as a warp graph.
+        reuse: build the reusable layout (only primitives; see the module docstring), so that
+            :meth:`load` can put other scenes of the same number in it.
+    """
+
+    def __init__(self, scenes: Sequence[PairScene], physics: PhysicsConfig, *, device: str, use_graph: bool, reuse: bool) -> None:
+        wp, _ = warp_and_newton()
+        self.wp, self.physics, self.device, self.reuse = wp, physics, device, reuse
+        model, self.anchor_slots, self.referrant_slots = build_model(scenes, physics, device=device, reuse=reuse)
+        self.model, self.worlds = model, len(scenes)
+        self.dof_start = model.joint_qd_start.numpy()[: self.worlds].astype(np.int32)
+        self.displacement = wp.zeros(self.worlds, dtype=wp.vec3, device=device)
+        self.dof_start_device = wp.array(self.dof_start, dtype=int, device=device)
+        self.engine = Engine(
+            model,
+            dt=physics.dt,
+            sample_steps=physics.sample_steps,
+            iterations=physics.solver_iterations,
+            point_friction=physics.point_friction,
+            device=device,
+            use_graph=use_graph,
+            before_step=self._drive,
+            # The built layout's capacity (one shape pair per world): parked pairs never touch.
+            rigid_contact_max=_contact_capacity(self.worlds) if reuse else None,
+        )
+        joint_f = np.zeros(model.joint_dof_count, dtype=np.float32)
+        joint_f[self.dof_start + 2] = physics.referrant_mass * physics.gravity  # the robot carries the weight
+        self.engine.control.joint_f.assign(joint_f)
+        self.contacts, self.shape_world = self.engine.contacts, self.engine.shape_world
+        self.read_seconds = 0.0
+        # The contacts of every sample of an action are appended on the device to these buffers (a sample
+        # holds at most ``capacity``) and read back once per action: a few host synchronisations per
+        # action instead of eight per sample, and only the contacts there are.
+        samples, self.capacity = physics.samples, self.contacts.rigid_contact_shape0.shape[0]
+        self.sampled = {
+            name: wp.empty(samples * self.capacity, dtype=getattr(self.contacts, f"rigid_contact_{name}").dtype, device=device)
+            for name in CONTACT_FIELDS
+        }
+        self.sampled_counts = wp.zeros(samples, dtype=int, device=device)
+        self.cursor = wp.zeros(1, dtype=int, device=device)
+        self.sampled_body_q = wp.empty(samples * model.body_count, dtype=self.engine.states[0].body_q.dtype, device=device)
+        self.scenes: tuple[PairScene, ...] = tuple(scenes)
+        # Each world's (anchor, referrant) slot in use: 0 in the built layout (one shape each).
+        self.kinds = (
+            np.array([[_kind(s.anchor.shape), _kind(s.referrant.shape)] for s in scenes])
+            if reuse
+            else np.zeros((self.worlds, 2), dtype=np.int64)
+        )
+        if reuse:
+            self._slots = np.array(self.anchor_slots), np.array(self.referrant_slots)
+            self._types = model.shape_type.numpy()
+            # Every slot parked; load() puts each world's two shapes in.
+            self._parked_transforms = np.zeros((model.shape_count, 7), dtype=np.float32)
+            self._parked_scales = np.zeros((model.shape_count, 3), dtype=np.float32)
+            for k, shape in enumerate(_PARKED):
+                self._parked_transforms[self._slots[0][:, k]] = _transform_values(
+                    Pose.from_xyz_yaw((0.0, 0.0, _PARKED_ANCHOR_Z - k))
+                )
+                self._parked_transforms[self._slots[1][:, k]] = _transform_values(
+                    Pose.from_xyz_yaw((0.0, 0.0, _PARKED_REFERRANT_Z + k))
+                )
+                self._parked_scales[self._slots[0][:, k]] = self._parked_scales[self._slots[1][:, k]] = _scale(shape)
+
+    def layout(self) -> BatchLayout:
+        """Where this batch's shapes are (the anchors' slots in use)."""
+        anchors = np.array([slots[k] for slots, k in zip(self.anchor_slots, self.kinds[:, 0], strict=True)], dtype=np.int64)
+        return BatchLayout(anchors, np.asarray(self.shape_world, dtype=np.int64))
+
+    def load(self, scenes: Sequence[PairScene]) -> None:
+        """Put ``scenes`` (as many as worlds, primitives only) into the reusable model, in place."""
+        if not self.reuse or len(scenes) != self.worlds or not reusable(scenes):
+            raise ValueError(f"load needs {self.worlds} scenes of cuboids, cylinders and spheres and a reusable model")
+        _, newton = warp_and_newton()
+        model, physics = self.model, self.physics
+        self.scenes = tuple(scenes)
+        self.kinds = np.array([[_kind(s.anchor.shape), _kind(s.referrant.shape)] for s in scenes], dtype=np.int64)
+        anchor_slots, referrant_slots = self._slots
+        worlds = np.arange(self.worlds)
+        active_anchor = anchor_slots[worlds, self.kinds[:, 0]]
+        active_referrant = referrant_slots[worlds, self.kinds[:, 1]]
+        transforms, scales = self._parked_transforms.copy(), self._parked_scales.copy()
+        transforms[active_anchor] = [_transform_values(s.anchor.pose) for s in scenes]
+        transforms[active_referrant] = _transform_values(Pose.identity())
+        scales[active_anchor] = [_scale(s.anchor.shape) for s in scenes]
+        scales[active_referrant] = [_scale(s.referrant.shape) for s in scenes]
+        derived = [_derived(int(t), tuple(float(v) for v in s)) for t, s in zip(self._types, scales, strict=True)]
+        model.shape_transform.assign(transforms)
+        model.shape_scale.assign(scales)
+        model.shape_collision_radius.assign(np.array([d[0] for d in derived], dtype=np.float32))
+        model.shape_collision_aabb_lower.assign(np.array([d[1] for d in derived], dtype=np.float32))
+        model.shape_collision_aabb_upper.assign(np.array([d[2] for d in derived], dtype=np.float32))
+        model._shape_voxel_resolution.assign(np.array([d[3] for d in derived], dtype=np.int32))
+        # The referrant: body i is world i's (its initial pose, inertia and D6 joint frames, as built).
+        inertia = [solid_inertia(s.referrant.shape, physics.referrant_mass) for s in scenes]
+        model.body_inertia.assign(np.array(inertia, dtype=np.float32))
+        model.body_inv_inertia.assign(np.array([_inverse_inertia(i) for i in inertia], dtype=np.float32))
+        quaternions = np.array([quaternion_from_rotation(s.referrant.pose.rotation) for s in scenes], dtype=np.float32)
+        positions = np.array([s.referrant.pose.position for s in scenes], dtype=np.float32)
+        model.body_q.assign(np.concatenate([positions, quaternions], axis=1))
+        model.joint_X_p.assign(np.concatenate([positions, np.tile(np.float32([0, 0, 0, 1]), (self.worlds, 1))], axis=1))
+        model.joint_X_c.assign(np.concatenate([np.zeros_like(positions), quaternions * np.float32([-1, -1, -1, 1])], axis=1))
+        # Steel refreshes what it derives from these into buffers of its own, at fixed addresses: the graph
+        # captured when the model was built replays the rewritten model as it is.
+        flags = newton.ModelFlags
+        self.engine.solver.notify_model_changed(
+            flags.SHAPE_PROPERTIES | flags.BODY_PROPERTIES | flags.BODY_INERTIAL_PROPERTIES | flags.JOINT_PROPERTIES
+        )
+
+    def _drive(self, engine: Engine) -> None:
+        """The minimum-jerk drive targets of every world's virtual robot at the coming step."""
+        physics, control = self.physics, engine.control
+        drive_targets, _ = kernels()
+        self.wp.launch(
+            drive_targets,
+            dim=self.worlds,
+            inputs=[
+                engine.step_counter,
+                0,
+                physics.move_steps,
+                physics.move_time,
+                self.displacement,
+                self.dof_start_device,  # D6 joints only: coordinates and degrees of freedom coincide
+                self.dof_start_device,
+            ],
+            outputs=[control.joint_target_q, control.joint_target_qd],
+            device=self.device,
+        )
+
+    def run_action(self, action: int) -> RawAction:
+        """Roll out action ``action`` of every scene (worlds whose scene has fewer actions stay still)."""
+        wp, scenes, contacts, samples = self.wp, self.scenes, self.contacts, self.physics.samples
+        displacement = np.zeros((self.worlds, 3))
+        for index, scene in enumerate(scenes):
+            if action < len(scene.actions):
+                # Commanded in the anchor frame, driven along world axes.
+                displacement[index] = scene.anchor.pose.rotation @ scene.actions[action].displacement
+        self.displacement.assign(displacement.astype(np.float32))
+        self.engine.reset()
+        self.cursor.zero_()
+        append, count_appended = _append_kernels()
+        bodies = self.model.body_count
+        sources = [getattr(contacts, f"rigid_contact_{name}") for name in CONTACT_FIELDS]
+        for sample in range(samples):
+            self.engine.advance()
+            wp.launch(
+                append,
+                dim=self.capacity,
+                inputs=[contacts.rigid_contact_count, self.cursor, *sources],
+                outputs=[self.sampled[name] for name in CONTACT_FIELDS],
+                device=self.device,
+            )
+            wp.launch(
+                count_appended,
+                dim=1,
+                inputs=[contacts.rigid_contact_count, sample, self.capacity],
+                outputs=[self.cursor, self.sampled_counts],
+                device=self.device,
+            )
+            wp.copy(self.sampled_body_q, self.engine.states[0].body_q, dest_offset=sample * bodies)
+        start = time.perf_counter()
+        counts = self.sampled_counts.numpy()
+        ends = np.cumsum(counts)
+        fields = {name: _host_copy(self.sampled[name][: int(ends[-1])]) for name in CONTACT_FIELDS} if ends[-1] else {}
+        poses = _host_copy(self.sampled_body_q).reshape(samples, bodies, 7)
+        self.read_seconds += time.perf_counter() - start
+        per_sample = tuple(
+            RawContacts(*(fields[name][end - count : end] for name in CONTACT_FIELDS)) if count else None
+            for count, end in zip(counts, ends, strict=True)
+        )
+        check_finite(poses[-1], np.arange(self.worlds), [s.index for s in scenes])  # body i is the referrant of world i
+        return RawAction(poses, per_sample)
+
+
+def _host_copy(array: Any) -> np.ndarray:
+    """A host copy of a warp array (``numpy()`` of a CPU array is a view of memory the next step overwrites)."""
+    return array.numpy().copy() if array.device.is_cpu else array.numpy()
+
+
+@functools.cache
+def _append_kernels() -> tuple[Any, Any]:
+    warp_and_newton()
+    from relsim import _kernels
+
+    return _kernels.append_contacts, _kernels.count_appended
+
+
+def _contact_capacity(worlds: int) -> int:
+    """Newton's contact capacity of the built layout (one primitive pair per world: 5 contacts, at least
+    1,000 in all), which the reusable layout keeps: its parked pairs never touch."""
+    from newton._src.sim import collide
+
+    return max(collide._RIGID_CONTACT_MIN_CAPACITY, collide._RIGID_CONTACTS_PER_PRIMITIVE_PAIR * worlds)
+
+
+def _kind(shape: Any) -> int:
+    return REUSABLE_KINDS.index(type(shape))
+
+
+def _slot_shape(shape: Any, slot: int) -> Any:
+    """What slot ``slot`` of an object holds: its shape if of that kind, else the parked one."""
+    return shape if _kind(shape) == slot else _PARKED[slot]
+
+
+def _anchor_slot_pose(anchor: Any, slot: int) -> Pose:
+    return anchor.pose if _kind(anchor.shape) == slot else Pose.from_xyz_yaw((0.0, 0.0, _PARKED_ANCHOR_Z - slot))
+
+
+def _referrant_slot_pose(shape: Any, slot: int) -> Pose:
+    """In the referrant's body frame: the identity for its own shape."""
+    return Pose.identity() if _kind(shape) == slot else Pose.from_xyz_yaw((0.0, 0.0, _PARKED_REFERRANT_Z + slot))
+
+
+def _transform_values(pose: Pose) -> np.ndarray:
+    """(7,) float32 of the warp transform the builder makes of ``pose`` (position, quaternion x y z w)."""
+    return np.concatenate([np.float32(pose.position), np.float32(quaternion_from_rotation(pose.rotation))])
+
+
+def _scale(shape: Any) -> tuple[float, float, float]:
+    """Newton's ``shape_scale`` of a primitive: box half extents, (radius, half height, 0), (radius, 0, 0)."""
+    if isinstance(shape, Cuboid):
+        return tuple(0.5 * s for s in shape.size)
+    if isinstance(shape, Cylinder):
+        return (shape.radius, 0.5 * shape.height, 0.0)
+    return (shape.radius, 0.0, 0.0)
+
+
+@functools.cache
+def _derived(shape_type: int, scale: tuple[float, float, float]) -> tuple[float, tuple, tuple, tuple]:
+    """What ``ModelBuilder.finalize`` derives from a primitive's float32 scale: the broad-phase radius, the
+    local bounds and the contact-reduction voxel resolution (the same expressions, for boxes, cylinders
+    and spheres)."""
+    _, newton = warp_and_newton()
+    from newton._src.geometry.contact_reduction import NUM_VOXEL_DEPTH_SLOTS
+    from newton._src.geometry.utils import compute_shape_radius
+
+    geo = newton.GeoType
+    if shape_type == geo.BOX:
+        half = np.array(scale)
+    elif shape_type == geo.CYLINDER:
+        half = np.array([scale[0], scale[0], scale[1]])
+    elif shape_type == geo.SPHERE:
+        half = np.array([scale[0]] * 3)
+    else:
+        raise ValueError(f"the reusable layout holds boxes, cylinders and spheres, not shape type {shape_type}")
+    return (
+        compute_shape_radius(shape_type, scale, None),
+        tuple(-half),
+        tuple(half),
+        _voxel_resolution(-half, half, NUM_VOXEL_DEPTH_SLOTS),
+    )
+
+
+def _voxel_resolution(lower: np.ndarray, upper: np.ndarray, budget: int) -> tuple[int, int, int]:
+    """Newton's contact-reduction voxel grid of local bounds (``finalize``'s own rule): cubic voxels within
+    ``budget``, the largest axis reduced first."""
+    size = np.maximum(upper - lower, 1e-6)
+    v = max((size[0] * size[1] * size[2] / budget) ** (1.0 / 3.0), 1e-6)
+    nx, ny, nz = (max(1, round(s / v)) for s in size)
+    while nx * ny * nz > budget:
+        if nx >= ny and nx >= nz and nx > 1:
+            nx -= 1
+        elif ny >= nz and ny > 1:
+            ny -= 1
+        elif nz > 1:
+            nz -= 1
+        else:
+            break
+    return nx, ny, nz
+
+
+def _inverse_inertia(inertia: np.ndarray) -> np.ndarray:
+    """The builder's inverse of a body inertia (its own function, on its float32 matrix)."""
+    wp, _ = warp_and_newton()
+    from newton._src.sim.builder import _inverse_inertia as newton_inverse
+
+    return np.array(newton_inverse(wp.mat33(*np.asarray(inertia, dtype=np.float64).ravel())), dtype=np.float32).reshape(3, 3)
