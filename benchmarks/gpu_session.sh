@@ -11,8 +11,8 @@
 #            torch.compile) and embedding rates; a CUDA-trained checkpoint for the CPU; two torchrun ranks
 #            recording shards on the one GPU against one process (DATA: a relsim dataset to train on)
 #   record:  relsim record on CUDA: the pipeline against the plain path and MuJoCo C on all host cores (16,384
-#            scenes, 8,192 worlds), then the paper's 100,000 scenes by the command itself, killed after 40 s
-#            and finished with --resume, then checked
+#            scenes, 8,192 worlds)
+#   paper:   the paper's 100,000 scenes by the command itself, killed after 40 s, finished with --resume, checked
 #   mjwarp:  relsim against MuJoCo Warp (Newton's SolverMuJoCo) on the same cuboid scenes and card
 #   learn:   issue 12's held-out table for the small model trained long on CUDA-recorded scenes
 #            (HELD: the held-out dataset; SCENES, EPOCHS)
@@ -77,8 +77,10 @@ print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 
     nproc | tee -a "$out/card.txt"
     timeout 330 python3 benchmarks/relsim_vs_mujoco.py --device cuda:0 --worlds 8192 --scenes 16384 --workers "$(nproc)" \
       --mujoco-scenes 64 2>&1 | grep -v "Warning: Steel" | tee "$out/relsim_record.txt"
+    ;;
+  paper)
     ( time timeout -s KILL 40 python3 -m relsim record /tmp/gpu/paper.mcap --scenes 100000 --device cuda:0 --no-progress ) 2>&1 | tail -4 | tee "$out/paper.txt"
-    ( time timeout 200 python3 -m relsim record /tmp/gpu/paper.mcap --scenes 100000 --device cuda:0 --no-progress --resume ) 2>&1 | tail -6 | tee -a "$out/paper.txt"
+    ( time timeout 480 python3 -m relsim record /tmp/gpu/paper.mcap --scenes 100000 --device cuda:0 --no-progress --resume ) 2>&1 | tail -6 | tee -a "$out/paper.txt"
     timeout 60 python3 -m relsim check /tmp/gpu/paper.mcap 2>&1 | tail -3 | tee -a "$out/paper.txt"
     ;;
   mjwarp)

@@ -68,8 +68,10 @@ def _place_near(
 ) -> SceneObject | None:
     """The referrant along ``direction`` from the anchor centre at surface gap ``gap`` (bisection), or None."""
 
+    rotation = Pose.from_xyz_yaw(np.zeros(3), yaw).rotation  # checked once; the probes below share it
+
     def at(distance: float) -> SceneObject:
-        return SceneObject(shape, Pose.from_xyz_yaw(distance * direction, yaw))
+        return SceneObject(shape, Pose.trusted(np.asarray(distance * direction, dtype=np.float64), rotation))
 
     low, high = 0.0, limit
     if separation(anchor, at(high)) < gap:
@@ -80,7 +82,7 @@ def _place_near(
             low = middle
         else:
             high = middle
-    return at(high)
+    return SceneObject(shape, Pose.from_xyz_yaw(high * direction, yaw))
 
 
 def sample_scene(index: int, *, seed: int, scene: SceneConfig, actions: ActionConfig, max_tries: int = 1000) -> PairScene:

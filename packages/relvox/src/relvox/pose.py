@@ -102,6 +102,18 @@ class Pose:
         object.__setattr__(self, "rotation", rotation)
 
     @classmethod
+    def trusted(cls, position: np.ndarray, rotation: np.ndarray) -> Pose:
+        """A pose of a float64 (3,) position and a (3, 3) rotation already known to be valid (made by this
+        module), without the checks: for inner loops such as a placement bisection, which builds
+        thousands of poses per scene. The arrays are taken as they are and made read-only."""
+        position.setflags(write=False)
+        rotation.setflags(write=False)
+        pose = object.__new__(cls)
+        object.__setattr__(pose, "position", position)
+        object.__setattr__(pose, "rotation", rotation)
+        return pose
+
+    @classmethod
     def identity(cls) -> Pose:
         """The pose that leaves points where they are."""
         return cls()
