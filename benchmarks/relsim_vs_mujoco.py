@@ -61,6 +61,38 @@ def _mujoco_rate(scenes: int, workers: int, physics: PhysicsConfig) -> float:
         return count / (time.perf_counter() - start)
 
 
+def _one_batch_profile(worlds: int, physics: PhysicsConfig, device: str) -> list[tuple[str, ...]]:
+    """Where one action's time goes in one batch: the solver's stepping alone (the captured steps of every
+    sample period, replayed back to back and synchronised once) against a whole action as relsim runs it
+    (drive targets, reset, the contact gathering on the device, the one read-back per action)."""
+    from relsim.engine import warp_and_newton
+    from relsim.pair_world import PairWorld
+
+    wp, _ = warp_and_newton()
+    scenes = [sample_scene(i, seed=2, scene=SceneConfig(), actions=ActionConfig()) for i in range(worlds)]
+    world = PairWorld(scenes, physics, device=device, use_graph=True, reuse=True)
+    world.run_action(0)  # warm
+    wp.synchronize_device(device)
+    start = time.perf_counter()
+    for _ in range(physics.samples):
+        world.engine.advance()
+    wp.synchronize_device(device)
+    stepping = time.perf_counter() - start
+    start = time.perf_counter()
+    world.run_action(1)
+    action = time.perf_counter() - start
+    start = time.perf_counter()
+    world.load(scenes)
+    load = time.perf_counter() - start
+    rate = worlds * physics.steps / stepping
+    alone = f"  one action of {worlds} worlds: stepping alone {stepping * 1e3:.0f} ms"
+    whole = f"  the whole action {action * 1e3:.0f} ms; rewriting the model for a batch {load * 1e3:.0f} ms"
+    return [
+        (alone, device, "", f"{worlds / stepping:,.0f}", "", f"{rate / 1e6:.2f}M"),
+        (whole, device, "", f"{worlds / action:,.0f}", "", ""),
+    ]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu")
@@ -143,6 +175,8 @@ def main() -> None:
                 )
             )
         rows.append((f"  contact in {100 * result.contact_fraction:.1f} % of actions", "", "", "", "", ""))
+        if args.device != "cpu":
+            rows.extend(_one_batch_profile(worlds, physics, args.device))
 
     if args.placements:
         for placement in ("uniform", "near", "mixed"):
