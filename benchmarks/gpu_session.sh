@@ -10,8 +10,8 @@
 #   scale:   the batched voxelizer; relembed training speed-ups one by one (cudnn benchmark, fused Adam,
 #            torch.compile) and embedding rates; a CUDA-trained checkpoint for the CPU; two torchrun ranks
 #            recording shards on the one GPU against one process (DATA: a relsim dataset to train on)
-#   record:  relsim record on CUDA: the pipeline against the plain path and MuJoCo C on all host cores (16,384
-#            scenes, 8,192 worlds)
+#   record:  relsim record on CUDA: the pipeline (16,384 scenes, 8,192 worlds) against MuJoCo C on all host cores,
+#            and the plain path it replaced (one batch of 8,192: it is slow)
 #   paper:   the paper's 100,000 scenes by the command itself, killed after 40 s, finished with --resume, checked
 #   mjwarp:  relsim against MuJoCo Warp (Newton's SolverMuJoCo) on the same cuboid scenes and card
 #   learn:   issue 12's held-out table for the small model trained long on CUDA-recorded scenes
@@ -75,16 +75,18 @@ print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 
     nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader | tee "$out/card.txt"
     python3 -c "import torch, warp, newton; print('torch', torch.__version__, 'warp', warp.__version__, 'newton', newton.__version__)" 2>&1 | tee -a "$out/card.txt"
     nproc | tee -a "$out/card.txt"
-    timeout 330 python3 benchmarks/relsim_vs_mujoco.py --device cuda:0 --worlds 8192 --scenes 16384 --workers "$(nproc)" \
-      --mujoco-scenes 64 2>&1 | grep -v "Warning: Steel" | tee "$out/relsim_record.txt"
+    timeout 190 python3 benchmarks/relsim_vs_mujoco.py --device cuda:0 --worlds 8192 --scenes 16384 --workers "$(nproc)" \
+      --mujoco-scenes 64 --paths pipeline 2>&1 | grep -v "Warning: Steel" | tee "$out/relsim_record.txt"
+    timeout 110 python3 benchmarks/relsim_vs_mujoco.py --device cuda:0 --worlds 8192 --scenes 8192 --workers "$(nproc)" \
+      --mujoco-scenes 0 --paths plain 2>&1 | grep -v "Warning: Steel" | tail -4 | tee -a "$out/relsim_record.txt"
     ;;
   paper)
     ( time timeout -s KILL 40 python3 -m relsim record /tmp/gpu/paper.mcap --scenes 100000 --device cuda:0 --no-progress ) 2>&1 | tail -4 | tee "$out/paper.txt"
-    ( time timeout 480 python3 -m relsim record /tmp/gpu/paper.mcap --scenes 100000 --device cuda:0 --no-progress --resume ) 2>&1 | tail -6 | tee -a "$out/paper.txt"
+    ( time timeout 240 python3 -m relsim record /tmp/gpu/paper.mcap --scenes 100000 --device cuda:0 --no-progress --resume ) 2>&1 | tail -6 | tee -a "$out/paper.txt"
     timeout 60 python3 -m relsim check /tmp/gpu/paper.mcap 2>&1 | tail -3 | tee -a "$out/paper.txt"
     ;;
   mjwarp)
-    timeout 500 python3 benchmarks/relsim_vs_mujoco_warp.py --device cuda:0 --worlds 1024 8192 --actions 4 \
+    timeout 500 python3 benchmarks/relsim_vs_mujoco_warp.py --device cuda:0 --worlds 8192 --actions 2 \
       --json "$out/mjwarp.json" 2>&1 | grep -v "Warning" | tee "$out/mjwarp.txt"
     tar -czf "$out/warp-cache.tgz" -C ~/.cache warp
     ;;
