@@ -85,6 +85,14 @@ print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 
     ( time timeout 240 python3 -m relsim record /tmp/gpu/paper.mcap --scenes 100000 --device cuda:0 --no-progress --resume ) 2>&1 | tail -6 | tee -a "$out/paper.txt"
     timeout 60 python3 -m relsim check /tmp/gpu/paper.mcap 2>&1 | tail -3 | tee -a "$out/paper.txt"
     ;;
+  quick)
+    # When little device time is left: the paper-scale command (killed and resumed), then the plain path on
+    # one batch of the same size for comparison, with the one-batch profile.
+    nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/card.txt"; nproc | tee -a "$out/card.txt"
+    bash "$0" paper
+    timeout 110 python3 benchmarks/relsim_vs_mujoco.py --device cuda:0 --worlds 8192 --scenes 8192 --workers "$(nproc)" \
+      --mujoco-scenes 32 --paths plain 2>&1 | grep -v "Warning: Steel" | tail -8 | tee "$out/relsim_record.txt"
+    ;;
   mjwarp)
     timeout 500 python3 benchmarks/relsim_vs_mujoco_warp.py --device cuda:0 --worlds 8192 --actions 2 \
       --json "$out/mjwarp.json" 2>&1 | grep -v "Warning" | tee "$out/mjwarp.txt"
