@@ -93,6 +93,13 @@ print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 
     timeout 110 python3 benchmarks/relsim_vs_mujoco.py --device cuda:0 --worlds 8192 --scenes 8192 --workers "$(nproc)" \
       --mujoco-scenes 32 --paths plain 2>&1 | grep -v "Warning: Steel" | tail -8 | tee "$out/relsim_record.txt"
     ;;
+  tiny)
+    # Least device time: the pipeline on two batches by the command itself (its phase line), and the
+    # one-batch profile.
+    nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/card.txt"; nproc | tee -a "$out/card.txt"
+    ( time timeout 150 python3 -m relsim record /tmp/gpu/two.mcap --scenes 16384 --device cuda:0 --no-progress ) 2>&1 \
+      | grep -v "Warning: Steel" | tail -6 | tee "$out/tiny.txt"
+    ;;
   mjwarp)
     timeout 500 python3 benchmarks/relsim_vs_mujoco_warp.py --device cuda:0 --worlds 8192 --actions 2 \
       --json "$out/mjwarp.json" 2>&1 | grep -v "Warning" | tee "$out/mjwarp.txt"
