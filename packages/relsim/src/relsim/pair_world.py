@@ -372,7 +372,7 @@ def _scale(shape: Any) -> tuple[float, float, float]:
     return (shape.radius, 0.0, 0.0)
 
 
-@functools.cache
+@functools.lru_cache(maxsize=4096)  # the parked shapes hit it every batch; the scenes' sizes are all new
 def _derived(shape_type: int, scale: tuple[float, float, float]) -> tuple[float, tuple, tuple, tuple]:
     """What ``ModelBuilder.finalize`` derives from a primitive's float32 scale: the broad-phase radius, the
     local bounds and the contact-reduction voxel resolution (the same expressions, for boxes, cylinders
