@@ -90,7 +90,7 @@ class MujocoWarpWorld:
     def _steps(self) -> None:
         """One sample period: drive targets, step, count; ends with the newest state in ``states[0]``."""
         wp, physics = self.wp, self.physics
-        drive_targets, advance = kernels()
+        drive_targets, advance = kernels().drive_targets, kernels().advance
         for k in range(physics.sample_steps):
             current, following = self.states[k % 2], self.states[(k + 1) % 2]
             wp.launch(

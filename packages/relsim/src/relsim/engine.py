@@ -31,12 +31,12 @@ def warp_and_newton() -> tuple[Any, Any]:
 
 
 @functools.cache
-def kernels() -> tuple[Any, Any]:
-    """relsim's warp kernels: (drive_targets, advance)."""
+def kernels() -> Any:
+    """The module of relsim's warp kernels (``relsim._kernels``), imported once warp is initialised."""
     warp_and_newton()
     from relsim import _kernels
 
-    return _kernels.drive_targets, _kernels.advance
+    return _kernels
 
 
 def check_device(device: str) -> None:
@@ -185,7 +185,7 @@ class Engine:
     def _steps(self) -> None:
         """``sample_steps`` steps; ends with the newest state in ``states[0]``."""
         wp = self.wp
-        _, advance = kernels()
+        advance = kernels().advance
         for k in range(self.sample_steps):
             current, following = self.states[k % 2], self.states[(k + 1) % 2]
             if self.before_step is not None:

@@ -285,7 +285,7 @@ class _MultiBodyWorld:
             self.engine.control.joint_f.assign(joint_f)
 
     def _drive(self, engine: Engine) -> None:
-        drive_targets, _ = kernels()
+        drive_targets = kernels().drive_targets
         control = engine.control
         self.wp.launch(
             drive_targets,

@@ -154,7 +154,9 @@ class PairWorld:
     def __init__(self, scenes: Sequence[PairScene], physics: PhysicsConfig, *, device: str, use_graph: bool, reuse: bool) -> None:
         wp, _ = warp_and_newton()
         self.wp, self.physics, self.device, self.reuse = wp, physics, device, reuse
-        model, self.anchor_slots, self.referrant_slots = build_model(scenes, physics, device=device, reuse=reuse)
+        model, anchor_slots, referrant_slots = build_model(scenes, physics, device=device, reuse=reuse)
+        #: (worlds, slots) shape indices of every world's anchor and referrant slots (one slot when built).
+        self.anchor_slots, self.referrant_slots = np.array(anchor_slots), np.array(referrant_slots)
         self.model, self.worlds = model, len(scenes)
         self.dof_start = model.joint_qd_start.numpy()[: self.worlds].astype(np.int32)
         self.displacement = wp.zeros(self.worlds, dtype=wp.vec3, device=device)
@@ -189,29 +191,24 @@ class PairWorld:
         self.sampled_body_q = wp.empty(samples * model.body_count, dtype=self.engine.states[0].body_q.dtype, device=device)
         self.scenes: tuple[PairScene, ...] = tuple(scenes)
         # Each world's (anchor, referrant) slot in use: 0 in the built layout (one shape each).
-        self.kinds = (
-            np.array([[_kind(s.anchor.shape), _kind(s.referrant.shape)] for s in scenes])
-            if reuse
-            else np.zeros((self.worlds, 2), dtype=np.int64)
-        )
+        self.kinds = _kinds(scenes) if reuse else np.zeros((self.worlds, 2), dtype=np.int64)
         if reuse:
-            self._slots = np.array(self.anchor_slots), np.array(self.referrant_slots)
             self._types = model.shape_type.numpy()
             # Every slot parked; load() puts each world's two shapes in.
             self._parked_transforms = np.zeros((model.shape_count, 7), dtype=np.float32)
             self._parked_scales = np.zeros((model.shape_count, 3), dtype=np.float32)
             for k, shape in enumerate(_PARKED):
-                self._parked_transforms[self._slots[0][:, k]] = _transform_values(
+                self._parked_transforms[self.anchor_slots[:, k]] = _transform_values(
                     Pose.from_xyz_yaw((0.0, 0.0, _PARKED_ANCHOR_Z - k))
                 )
-                self._parked_transforms[self._slots[1][:, k]] = _transform_values(
+                self._parked_transforms[self.referrant_slots[:, k]] = _transform_values(
                     Pose.from_xyz_yaw((0.0, 0.0, _PARKED_REFERRANT_Z + k))
                 )
-                self._parked_scales[self._slots[0][:, k]] = self._parked_scales[self._slots[1][:, k]] = _scale(shape)
+                self._parked_scales[self.anchor_slots[:, k]] = self._parked_scales[self.referrant_slots[:, k]] = _scale(shape)
 
     def layout(self) -> BatchLayout:
         """Where this batch's shapes are (the anchors' slots in use)."""
-        anchors = np.array([slots[k] for slots, k in zip(self.anchor_slots, self.kinds[:, 0], strict=True)], dtype=np.int64)
+        anchors = self.anchor_slots[np.arange(self.worlds), self.kinds[:, 0]].astype(np.int64)
         return BatchLayout(anchors, np.asarray(self.shape_world, dtype=np.int64))
 
     def load(self, scenes: Sequence[PairScene]) -> None:
@@ -221,11 +218,10 @@ class PairWorld:
         _, newton = warp_and_newton()
         model, physics = self.model, self.physics
         self.scenes = tuple(scenes)
-        self.kinds = np.array([[_kind(s.anchor.shape), _kind(s.referrant.shape)] for s in scenes], dtype=np.int64)
-        anchor_slots, referrant_slots = self._slots
+        self.kinds = _kinds(scenes)
         worlds = np.arange(self.worlds)
-        active_anchor = anchor_slots[worlds, self.kinds[:, 0]]
-        active_referrant = referrant_slots[worlds, self.kinds[:, 1]]
+        active_anchor = self.anchor_slots[worlds, self.kinds[:, 0]]
+        active_referrant = self.referrant_slots[worlds, self.kinds[:, 1]]
         transforms, scales = self._parked_transforms.copy(), self._parked_scales.copy()
         transforms[active_anchor] = [_transform_values(s.anchor.pose) for s in scenes]
         transforms[active_referrant] = _transform_values(Pose.identity())
@@ -257,7 +253,7 @@ class PairWorld:
     def _drive(self, engine: Engine) -> None:
         """The minimum-jerk drive targets of every world's virtual robot at the coming step."""
         physics, control = self.physics, engine.control
-        drive_targets, _ = kernels()
+        drive_targets = kernels().drive_targets
         self.wp.launch(
             drive_targets,
             dim=self.worlds,
@@ -285,7 +281,7 @@ class PairWorld:
         self.displacement.assign(displacement.astype(np.float32))
         self.engine.reset()
         self.cursor.zero_()
-        append, count_appended = _append_kernels()
+        append, count_appended = kernels().append_contacts, kernels().count_appended
         bodies = self.model.body_count
         sources = [getattr(contacts, f"rigid_contact_{name}") for name in CONTACT_FIELDS]
         for sample in range(samples):
@@ -324,14 +320,6 @@ def _host_copy(array: Any) -> np.ndarray:
     return array.numpy().copy() if array.device.is_cpu else array.numpy()
 
 
-@functools.cache
-def _append_kernels() -> tuple[Any, Any]:
-    warp_and_newton()
-    from relsim import _kernels
-
-    return _kernels.append_contacts, _kernels.count_appended
-
-
 def _contact_capacity(worlds: int) -> int:
     """Newton's contact capacity of the built layout (one primitive pair per world: 5 contacts, at least
     1,000 in all), which the reusable layout keeps: its parked pairs never touch."""
@@ -342,6 +330,11 @@ def _contact_capacity(worlds: int) -> int:
 
 def _kind(shape: Any) -> int:
     return REUSABLE_KINDS.index(type(shape))
+
+
+def _kinds(scenes: Sequence[PairScene]) -> np.ndarray:
+    """(worlds, 2) the slots of each scene's anchor and referrant kinds in the reusable layout."""
+    return np.array([[_kind(s.anchor.shape), _kind(s.referrant.shape)] for s in scenes], dtype=np.int64)
 
 
 def _slot_shape(shape: Any, slot: int) -> Any:

@@ -152,6 +152,7 @@ class PairSimulator:
         physics: the simulation settings.
         device: warp device, "cpu" or "cuda:N".
         use_graph: capture the steps between samples as a warp graph (faster; off for debugging).
+        reuse: keep a model per batch size and rewrite it for the next batch of primitives.
     """
 
     def __init__(self, physics: PhysicsConfig, *, device: str = "cpu", use_graph: bool = True, reuse: bool = True) -> None:
@@ -232,11 +233,11 @@ class BatchRun:
     def split(self, parts: int) -> list[BatchRun]:
         """The batch as up to ``parts`` runs of consecutive worlds (to compute their effects in parallel):
         the effects of the parts, concatenated, are the effects of the whole, bit for bit."""
-        worlds = len(self.scenes)
-        edges = np.linspace(0, worlds, min(max(parts, 1), max(worlds, 1)) + 1).round().astype(int)
-        if len(edges) <= 2:
+        ranges = consecutive_parts(len(self.scenes), parts)
+        if len(ranges) <= 1:
             return [self]
-        pieces: list[list[RawAction]] = [[] for _ in edges[1:]]
+        edges = np.array([r.start for r in ranges] + [ranges[-1].stop])
+        pieces: list[list[RawAction]] = [[] for _ in ranges]
         for raw in self.actions:
             cut = [_world_order(contacts, self.layout, edges) for contacts in raw.contacts]
             for part, (low, high) in enumerate(itertools.pairwise(edges)):
@@ -265,6 +266,12 @@ class BatchRun:
                 if action < len(scene.actions):
                     results[index].append(effects[index])
         return results
+
+
+def consecutive_parts(count: int, parts: int) -> list[range]:
+    """``range(count)`` as up to ``parts`` consecutive, non-empty ranges of nearly equal size."""
+    edges = [round(k * count / max(parts, 1)) for k in range(max(parts, 1) + 1)]
+    return [range(a, b) for a, b in itertools.pairwise(edges) if b > a]
 
 
 def _world_order(contacts: RawContacts | None, layout: BatchLayout, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -15,7 +15,6 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import hashlib
-import itertools
 import json
 import os
 import time
@@ -28,7 +27,7 @@ from relsim.batches import BatchOutput, host_pool, run_batches, write_batches
 from relsim.config import RecordConfig
 from relsim.dataset import PAIR_FORMAT, SHARD_FIELD
 from relsim.distributed import Launch, sum_over_ranks, torchrun_launch
-from relsim.physics import BatchRun, Effect, PairSimulator
+from relsim.physics import BatchRun, Effect, PairSimulator, consecutive_parts
 from relsim.provenance import package_versions, source_revision
 from relsim.scenes import PairScene, sample_scene
 from relsim.schema import SCHEMA_VERSION, encode_scene
@@ -186,7 +185,14 @@ def _pipelined_batches(
     def sample_ahead() -> None:
         while queue and len(ahead) < 2:
             batch = queue.popleft()
-            parts = [] if explicit is not None else [pool.submit(_sample_part, config_dict, r) for r in _cut(batch, workers)]
+            parts = (
+                []
+                if explicit is not None
+                else [
+                    pool.submit(_sample_part, config_dict, batch[r.start : r.stop])
+                    for r in consecutive_parts(len(batch), workers)
+                ]
+            )
             ahead.append((batch, parts))
 
     def encoded_parts() -> int:
@@ -219,12 +225,6 @@ def _pipelined_batches(
     finally:
         # On an error or an interrupt nothing queued is worth waiting for (the batches written are kept).
         pool.shutdown(wait=not (ahead or encoding), cancel_futures=True)
-
-
-def _cut(batch: range, parts: int) -> list[range]:
-    """``batch`` as up to ``parts`` consecutive ranges of nearly equal size."""
-    edges = [batch.start + round(k * len(batch) / parts) for k in range(parts + 1)]
-    return [range(a, b) for a, b in itertools.pairwise(edges) if b > a]
 
 
 def record(
