@@ -22,7 +22,6 @@ Two layouts of a world:
 
 from __future__ import annotations
 
-import functools
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -227,17 +226,17 @@ class PairWorld:
         transforms[active_referrant] = _transform_values(Pose.identity())
         scales[active_anchor] = [_scale(s.anchor.shape) for s in scenes]
         scales[active_referrant] = [_scale(s.referrant.shape) for s in scenes]
-        derived = [_derived(int(t), tuple(float(v) for v in s)) for t, s in zip(self._types, scales, strict=True)]
+        radius, half, voxels = _derived(self._types, scales)
         model.shape_transform.assign(transforms)
         model.shape_scale.assign(scales)
-        model.shape_collision_radius.assign(np.array([d[0] for d in derived], dtype=np.float32))
-        model.shape_collision_aabb_lower.assign(np.array([d[1] for d in derived], dtype=np.float32))
-        model.shape_collision_aabb_upper.assign(np.array([d[2] for d in derived], dtype=np.float32))
-        model._shape_voxel_resolution.assign(np.array([d[3] for d in derived], dtype=np.int32))
+        model.shape_collision_radius.assign(radius)
+        model.shape_collision_aabb_lower.assign(-half)
+        model.shape_collision_aabb_upper.assign(half)
+        model._shape_voxel_resolution.assign(voxels)
         # The referrant: body i is world i's (its initial pose, inertia and D6 joint frames, as built).
-        inertia = [solid_inertia(s.referrant.shape, physics.referrant_mass) for s in scenes]
-        model.body_inertia.assign(np.array(inertia, dtype=np.float32))
-        model.body_inv_inertia.assign(np.array([_inverse_inertia(i) for i in inertia], dtype=np.float32))
+        inertia = np.array([solid_inertia(s.referrant.shape, physics.referrant_mass) for s in scenes], dtype=np.float32)
+        model.body_inertia.assign(inertia)
+        model.body_inv_inertia.assign(_inverse_inertia(inertia))
         quaternions = np.array([quaternion_from_rotation(s.referrant.pose.rotation) for s in scenes], dtype=np.float32)
         positions = np.array([s.referrant.pose.position for s in scenes], dtype=np.float32)
         model.body_q.assign(np.concatenate([positions, quaternions], axis=1))
@@ -365,53 +364,61 @@ def _scale(shape: Any) -> tuple[float, float, float]:
     return (shape.radius, 0.0, 0.0)
 
 
-@functools.lru_cache(maxsize=4096)  # the parked shapes hit it every batch; the scenes' sizes are all new
-def _derived(shape_type: int, scale: tuple[float, float, float]) -> tuple[float, tuple, tuple, tuple]:
-    """What ``ModelBuilder.finalize`` derives from a primitive's float32 scale: the broad-phase radius, the
-    local bounds and the contact-reduction voxel resolution (the same expressions, for boxes, cylinders
-    and spheres)."""
+def _derived(shape_types: np.ndarray, scales: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What ``ModelBuilder.finalize`` derives from primitives' float32 scales (shapes (n,) and (n, 3)), for
+    all of a batch's shapes at once: the broad-phase radius (n,) float32, the local half extents (n, 3)
+    float32 (the bounds are -half, +half) and the contact-reduction voxel resolution (n, 3) int32.
+
+    The same expressions as Newton's ``compute_shape_radius`` and ``finalize``, in the same float64
+    arithmetic, element by element (the reusable-model test compares every array with a built model's);
+    one shape at a time they cost about a second per 8,192 worlds on the stepping process."""
     _, newton = warp_and_newton()
     from newton._src.geometry.contact_reduction import NUM_VOXEL_DEPTH_SLOTS
-    from newton._src.geometry.utils import compute_shape_radius
 
     geo = newton.GeoType
-    if shape_type == geo.BOX:
-        half = np.array(scale)
-    elif shape_type == geo.CYLINDER:
-        half = np.array([scale[0], scale[0], scale[1]])
-    elif shape_type == geo.SPHERE:
-        half = np.array([scale[0]] * 3)
-    else:
-        raise ValueError(f"the reusable layout holds boxes, cylinders and spheres, not shape type {shape_type}")
-    return (
-        compute_shape_radius(shape_type, scale, None),
-        tuple(-half),
-        tuple(half),
-        _voxel_resolution(-half, half, NUM_VOXEL_DEPTH_SLOTS),
-    )
+    scale = np.asarray(scales, dtype=np.float32).astype(np.float64)
+    box, cylinder, sphere = (shape_types == geo.BOX), (shape_types == geo.CYLINDER), (shape_types == geo.SPHERE)
+    if not np.all(box | cylinder | sphere):
+        odd = sorted({int(t) for t in shape_types[~(box | cylinder | sphere)]})
+        raise ValueError(f"the reusable layout holds boxes, cylinders and spheres, not shape types {odd}")
+    r, h = np.abs(scale[:, 0]), np.abs(scale[:, 1])
+    # compute_shape_radius: |r| (sphere), |r| + |h| (cylinder), the norm of the half extents (box).
+    radius = np.where(sphere, r, np.where(cylinder, r + h, np.sqrt((scale * scale).sum(axis=1))))
+    half = np.where(box[:, None], scale, np.where(cylinder[:, None], scale[:, [0, 0, 1]], scale[:, [0, 0, 0]]))
+    return radius.astype(np.float32), half.astype(np.float32), _voxel_resolution(-half, half, NUM_VOXEL_DEPTH_SLOTS)
 
 
-def _voxel_resolution(lower: np.ndarray, upper: np.ndarray, budget: int) -> tuple[int, int, int]:
-    """Newton's contact-reduction voxel grid of local bounds (``finalize``'s own rule): cubic voxels within
-    ``budget``, the largest axis reduced first."""
+def _voxel_resolution(lower: np.ndarray, upper: np.ndarray, budget: int) -> np.ndarray:
+    """Newton's contact-reduction voxel grids (``finalize``'s own rule) of (n, 3) local bounds: cubic voxels
+    within ``budget``, the largest axis reduced first, one voxel at a time; (n, 3) int32."""
     size = np.maximum(upper - lower, 1e-6)
-    v = max((size[0] * size[1] * size[2] / budget) ** (1.0 / 3.0), 1e-6)
-    nx, ny, nz = (max(1, round(s / v)) for s in size)
-    while nx * ny * nz > budget:
-        if nx >= ny and nx >= nz and nx > 1:
-            nx -= 1
-        elif ny >= nz and ny > 1:
-            ny -= 1
-        elif nz > 1:
-            nz -= 1
-        else:
+    v = np.maximum((size[:, 0] * size[:, 1] * size[:, 2] / budget) ** (1.0 / 3.0), 1e-6)
+    # np.rint rounds half to even, as Python's round does.
+    counts = np.maximum(1, np.rint(size / v[:, None])).astype(np.int64)
+    while True:
+        nx, ny, nz = counts.T
+        over = nx * ny * nz > budget
+        if not over.any():
             break
-    return nx, ny, nz
+        reduce_x = over & (nx >= ny) & (nx >= nz) & (nx > 1)
+        reduce_y = over & ~reduce_x & (ny >= nz) & (ny > 1)
+        reduce_z = over & ~reduce_x & ~reduce_y & (nz > 1)
+        if not (reduce_x | reduce_y | reduce_z).any():
+            break  # all ones: within any budget >= 1
+        counts[:, 0] -= reduce_x
+        counts[:, 1] -= reduce_y
+        counts[:, 2] -= reduce_z
+    return counts.astype(np.int32)
 
 
 def _inverse_inertia(inertia: np.ndarray) -> np.ndarray:
-    """The builder's inverse of a body inertia (its own function, on its float32 matrix)."""
-    wp, _ = warp_and_newton()
-    from newton._src.sim.builder import _inverse_inertia as newton_inverse
+    """The builder's inverses of (n, 3, 3) body inertias: its rule (float64 inverse of the float32 matrix,
+    zero for a singular one), for all bodies at once; (n, 3, 3) float32."""
+    matrices = np.asarray(inertia, dtype=np.float32).astype(np.float64)
+    try:
+        return np.linalg.inv(matrices).astype(np.float32)
+    except np.linalg.LinAlgError:  # some matrix is singular: invert one at a time, as the builder does
+        wp, _ = warp_and_newton()
+        from newton._src.sim.builder import _inverse_inertia as newton_inverse
 
-    return np.array(newton_inverse(wp.mat33(*np.asarray(inertia, dtype=np.float64).ravel())), dtype=np.float32).reshape(3, 3)
+        return np.array([np.array(newton_inverse(wp.mat33(*m.ravel()))) for m in matrices], dtype=np.float32).reshape(-1, 3, 3)
