@@ -164,6 +164,29 @@ def test_a_reused_model_gives_the_effects_of_a_new_one():
             assert np.array_equal(getattr(loaded, name).numpy(), value.numpy()), name
 
 
+def test_a_rewritten_model_derives_newtons_collision_data_for_many_shapes():
+    """The rewrite computes the broad-phase radii, local bounds, contact-reduction voxel grids and inverse
+    inertias of all shapes at once; on 400 scenes of every kind and size they must equal what Newton's
+    builder derives for the same scenes, value for value."""
+    from relsim.pair_world import PairWorld
+
+    first = [sample_scene(i, seed=3, scene=SceneConfig(), actions=ActionConfig()) for i in range(400)]
+    second = [sample_scene(i, seed=4, scene=SceneConfig(), actions=ActionConfig()) for i in range(400)]
+    world = PairWorld(first, PHYSICS, device="cpu", use_graph=False, reuse=True)
+    world.load(second)
+    built = PairWorld(second, PHYSICS, device="cpu", use_graph=False, reuse=True).model
+    for name in (
+        "shape_scale",
+        "shape_collision_radius",
+        "shape_collision_aabb_lower",
+        "shape_collision_aabb_upper",
+        "_shape_voxel_resolution",
+        "body_inertia",
+        "body_inv_inertia",
+    ):
+        assert np.array_equal(getattr(world.model, name).numpy(), getattr(built, name).numpy()), name
+
+
 def turned_anchor_scene():
     """A box anchor away from the origin and turned by 0.7 rad, a cuboid turned by 0.2 rad (world) in free space."""
     anchor = SceneObject(Cuboid((0.1, 0.08, 0.06)), Pose.from_xyz_yaw((0.3, -0.2, 0.1), 0.7), name="anchor")
