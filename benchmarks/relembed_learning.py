@@ -1,9 +1,11 @@
 """Does the relation encoder learn relations? Records pair data, trains an encoder, prints the held-out table.
 
-    python benchmarks/relembed_learning.py --train-scenes 8000 --held-scenes 2000 --epochs 12
+    python benchmarks/relembed_learning.py --train-scenes 8000 --held-scenes 8000 --epochs 12
     python benchmarks/relembed_learning.py --train-data train.mcap --held-data held.mcap --preset paper --device cuda:0
 
-The held-out scenes come from another relsim seed than the training scenes (no scene in both). The table
+The held-out scenes come from another relsim seed than the training scenes (no scene in both). The
+default of 8,000 gives the "touching" band (surface gap within 5 mm) about 370 anchor scenes: with 2,000
+(about 97) its orientation row moved by several points from one training run to the next. The table
 (`relembed eval`'s) compares the trained encoder with the same architecture untrained (same seed), the
 centre distance, the surface gap clipped at 0.2 m and the oracle (the effects themselves); the last
 column is the trained encoder's margin over the best trivial column. Wall times of every stage are
@@ -44,7 +46,7 @@ def main() -> None:
     parser.add_argument("--train-data", type=Path, help="an existing training dataset (default: record one)")
     parser.add_argument("--held-data", type=Path, help="an existing held-out dataset (default: record one)")
     parser.add_argument("--train-scenes", type=int, default=8000)
-    parser.add_argument("--held-scenes", type=int, default=2000)
+    parser.add_argument("--held-scenes", type=int, default=8000)
     parser.add_argument("--preset", default="cpu-small", choices=sorted(PRESETS))
     parser.add_argument("--epochs", type=int)
     parser.add_argument("--batch-size", type=int)
@@ -52,6 +54,7 @@ def main() -> None:
     parser.add_argument("--grid", type=int)
     parser.add_argument("--losses")
     parser.add_argument("--orientation-loss", choices=("l1", "l2"))
+    parser.add_argument("--head-epochs", type=int, help="fit the head alone after training (relembed train --head-epochs)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--json", type=Path, help="write the table here as JSON")
@@ -65,7 +68,7 @@ def main() -> None:
     seconds["record held-out"] = _record(held_data, args.held_scenes, 1, args.device) if args.held_data is None else 0.0
     overrides = {
         k: getattr(args, k)
-        for k in ("epochs", "batch_size", "lr", "grid", "losses", "orientation_loss")
+        for k in ("epochs", "batch_size", "lr", "grid", "losses", "orientation_loss", "head_epochs")
         if getattr(args, k) is not None
     }
     config = dataclasses.replace(PRESETS[args.preset], seed=args.seed, validation_fraction=0.05, **overrides)
@@ -90,11 +93,14 @@ def main() -> None:
     print("wall time: " + ", ".join(f"{stage} {value:.0f} s" for stage, value in seconds.items()))
     history = run.history
     if history:
-        keys = [k for k in history[0] if k.endswith("_prediction") or k.endswith("_triplet") or k.startswith("grad_")]
+        epochs = [line for line in history if "head_epochs" not in line]
+        keys = [k for k in epochs[0] if k.endswith("_prediction") or k.endswith("_triplet") or k.startswith("grad_")]
         print(
-            "loss terms (first epoch -> last epoch): "
-            + ", ".join(f"{k} {history[0][k]:.3g} -> {history[-1][k]:.3g}" for k in keys)
+            "loss terms (first epoch -> last epoch): " + ", ".join(f"{k} {epochs[0][k]:.3g} -> {epochs[-1][k]:.3g}" for k in keys)
         )
+        if "head_epochs" in history[-1]:
+            head = {k: v for k, v in history[-1].items() if k.startswith("head_")}
+            print("effect head fitted alone: " + ", ".join(f"{k} {v:.4g}" for k, v in head.items()))
     if args.json is not None:
         args.json.write_text(json.dumps({"table": report.to_dict(), "seconds": seconds, "history": history}, indent=2) + "\n")
 

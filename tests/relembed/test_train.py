@@ -8,8 +8,18 @@ import torch
 
 from relembed.cli import main
 from relembed.data import load_scenes, split_rows
-from relembed.evaluation import knn_probe, triplet_counts
-from relembed.train import PRESETS, TrainConfig, evaluation_report, load_checkpoint, train
+from relembed.evaluation import effect_rmse, knn_probe, triplet_counts
+from relembed.train import (
+    PRESETS,
+    TrainConfig,
+    embed_table,
+    evaluation_report,
+    fit_head,
+    head_predictions,
+    load_checkpoint,
+    new_run,
+    train,
+)
 
 TINY = dataclasses.replace(PRESETS["cpu-small"], grid=40, batch_size=24, epochs=2, validation_fraction=0.2)
 
@@ -93,3 +103,41 @@ def test_command_line(pairs, tmp_path, capsys):
         main(["train", "--data", str(pairs), "--out", str(out), "--model", "vgg"])
     with pytest.raises(ValueError, match="batch_size must be >= 2"):
         TrainConfig(batch_size=1)
+
+
+def test_the_effect_head_fitted_alone_learns_and_leaves_the_encoder(pairs, tmp_path):
+    """fit_head: the head's errors on its scenes fall, the encoder is untouched, the same seed gives the
+    same head; in train() it is the run's last history line, made once (again only for another count)."""
+    table = load_scenes([pairs])
+    rows, _ = split_rows(len(table), validation_fraction=0.2, seed=0)
+    scenes = table.subset(rows)
+    config = dataclasses.replace(TINY, head_epochs=30)
+
+    def errors(run):
+        embeddings = embed_table(run, table, rows, device="cpu")
+        return effect_rmse(head_predictions(run.head, embeddings, scenes.actions), scenes)
+
+    run = new_run(config, fingerprint="")
+    encoder = {k: v.clone() for k, v in run.encoder.state_dict().items()}
+    before = errors(run)
+    metrics = fit_head(run, table, rows, device="cpu")
+    after = errors(run)
+    assert all(torch.equal(v, run.encoder.state_dict()[k]) for k, v in encoder.items())
+    assert after["voxel_displacement"] < 0.98 * before["voxel_displacement"], (before, after)
+    assert after["contact_mean"] < 0.98 * before["contact_mean"], (before, after)
+    assert after["orientation"] < before["orientation"], (before, after)
+    assert metrics["head_epochs"] == 30 and {"head_position_prediction", "head_orientation_prediction"} <= set(metrics)
+    again = new_run(config, fingerprint="")
+    fit_head(again, table, rows, device="cpu")
+    assert all(torch.equal(v, again.head.state_dict()[k]) for k, v in run.head.state_dict().items())
+
+    one = dataclasses.replace(config, epochs=1, head_epochs=2)
+    trained = train([pairs], tmp_path / "run", one, progress=False)
+    assert len(trained.history) == 2 and trained.history[-1]["head_epochs"] == 2 and "head_epochs" not in trained.history[0]
+    assert load_checkpoint(tmp_path / "run" / "checkpoint.pt").history == trained.history
+    same = train([pairs], tmp_path / "run", one, resume=True, progress=False)
+    assert len(same.history) == 2  # nothing left to do
+    more = train([pairs], tmp_path / "run", dataclasses.replace(one, head_epochs=3), resume=True, progress=False)
+    assert len(more.history) == 3 and more.history[-1]["head_epochs"] == 3
+    with pytest.raises(ValueError, match="needs a prediction loss"):
+        dataclasses.replace(one, losses="contrastive-only")

@@ -64,6 +64,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="norm of the orientation prediction loss: l1 (the paper, default) or l2 (predicts the mean turn)",
     )
     train.add_argument(
+        "--head-epochs",
+        type=bounded(int, minimum=0),
+        help="after the epochs, fit the effect head alone for this many epochs on the frozen embeddings "
+        "(L2 on every target; default 0, the paper; with --resume also on a finished run)",
+    )
+    train.add_argument(
         "--direct-displacement",
         action="store_true",
         help="predict the voxel displacement directly, as the paper, instead of as a correction of the commanded one",
@@ -93,7 +99,18 @@ def run_train(args: argparse.Namespace) -> int:
     base = PRESETS[args.preset]
     overrides = {
         k: getattr(args, k)
-        for k in ("model", "grid", "batch_size", "lr", "epochs", "losses", "seed", "position_ratio", "orientation_loss")
+        for k in (
+            "model",
+            "grid",
+            "batch_size",
+            "lr",
+            "epochs",
+            "losses",
+            "seed",
+            "position_ratio",
+            "orientation_loss",
+            "head_epochs",
+        )
         if getattr(args, k) is not None
     }
     if args.pool is not None:
@@ -107,7 +124,16 @@ def run_train(args: argparse.Namespace) -> int:
         shown = {
             k: round(v, 4)
             for k, v in metrics.items()
-            if k in ("epoch", "total", "val_position_triplet_accuracy", "val_orientation_triplet_accuracy", "samples_per_second")
+            if k
+            in (
+                "epoch",
+                "total",
+                "head_epochs",
+                "val_position_triplet_accuracy",
+                "val_orientation_triplet_accuracy",
+                "val_orientation_rmse",
+                "samples_per_second",
+            )
         }
         print(json.dumps(shown), flush=True)
 

@@ -334,4 +334,8 @@ def evaluation_table(
         f"{len(table):,} held-out scenes, {table.contact.size:,} actions, contact in {100 * contact_share:.1f} %; "
         f"k-NN: k = {NEIGHBOURS}, leave-one-out; oracle: the effects themselves (not a competitor)"
     )
+    result.notes.append(
+        "head orientation mean L1: the paper's loss, whose best answer is the median turn (zero for most actions); "
+        "a head trained or fitted with L2 (relembed train --head-epochs) predicts the mean, which RMSE measures"
+    )
     return result

@@ -40,7 +40,7 @@ from relembed.data import (
 )
 from relembed.ddp import DataParallel, wrap
 from relembed.evaluation import EvaluationTable, effect_rmse, evaluation_table, triplet_counts
-from relembed.losses import LOSS_PRESETS, LossConfig, loss_terms, weighted_total
+from relembed.losses import LOSS_PRESETS, EffectTargets, LossConfig, loss_terms, weighted_total
 from relembed.models import ENCODERS, EffectHead, RelationEncoder, build_encoder, embed
 from relembed.prefetch import prefetched
 from relsim.batches import check_writable_folder, replace_when_complete
@@ -76,6 +76,9 @@ class TrainConfig:
         bf16, channels_last: CUDA only.
         orientation_loss: norm of the orientation prediction loss, "l1" (the paper) or "l2" (see
             :class:`relembed.losses.LossConfig`).
+        head_epochs: after the joint epochs, epochs of fitting the effect head alone on the trained
+            encoder's frozen embeddings of the training scenes, L2 on every target (0, the paper: none;
+            see :func:`fit_head`).
     """
 
     model: str = "resnet18"
@@ -95,6 +98,7 @@ class TrainConfig:
     bf16: bool = True
     channels_last: bool = True
     orientation_loss: str = "l1"
+    head_epochs: int = 0
 
     def __post_init__(self) -> None:
         if self.losses not in LOSS_PRESETS:
@@ -108,6 +112,12 @@ class TrainConfig:
             raise ValueError(f"pool must be three integers >= 1, got {self.pool!r}")
         for name in ("grid", "batch_size", "epochs", "voxel_samples"):
             positive_int(name, getattr(self, name))
+        if self.head_epochs < 0:
+            raise ValueError(f"head_epochs must be >= 0, got {self.head_epochs}")
+        if self.head_epochs and not any(
+            getattr(LOSS_PRESETS[self.losses], f"{name}_prediction") for name in ("position", "orientation", "contact")
+        ):
+            raise ValueError(f"head_epochs needs a prediction loss, and the {self.losses!r} losses have none")
         if self.batch_size < 2:
             raise ValueError("batch_size must be >= 2: the triplet losses compare scenes within a batch")
         positive("lr", self.lr)
@@ -370,9 +380,10 @@ def train(
                 f"--resume: {checkpoint} was trained on other data (fingerprint {run.fingerprint}, now {fingerprint})"
             )
         run.fingerprint = fingerprint
-        if dataclasses.replace(run.config, epochs=config.epochs) != config:
+        if dataclasses.replace(run.config, epochs=config.epochs, head_epochs=config.head_epochs) != config:
             raise ValueError(
-                f"--resume: {checkpoint} was trained with another config; resume with the same options (only --epochs may grow)"
+                f"--resume: {checkpoint} was trained with another config; resume with the same options"
+                " (only --epochs may grow, and --head-epochs change)"
             )
         run.config = config
     else:
@@ -405,7 +416,74 @@ def train(
                 on_epoch(metrics)
         if parallel is not None:
             parallel.barrier()
+    # The head fit is one step of the run after its last epoch (the history's last line says it was made,
+    # and for how many epochs: another --head-epochs on --resume fits again).
+    fitted = run.history[-1].get("head_epochs") if run.history else None
+    if main_rank and config.head_epochs and fitted != config.head_epochs:
+        metrics = fit_head(run, table, train_rows, device=device, progress=progress)
+        if len(validation_rows) >= 2:
+            metrics.update({f"val_{k}": v for k, v in evaluate(run, table, validation_rows, device=device).items()})
+        metrics["epoch"] = run.epoch
+        run.history.append(metrics)
+        save_checkpoint(run, checkpoint)
+        with replace_when_complete(out / "log.jsonl") as log:
+            log.write("".join(json.dumps(line) + "\n" for line in run.history).encode())
+        if on_epoch is not None:
+            on_epoch(metrics)
     return run
+
+
+def fit_head(run: Run, table: SceneTable, rows: np.ndarray, *, device: str, progress: bool = False) -> dict[str, float]:
+    """Fit the effect head alone, ``run.config.head_epochs`` epochs, on the frozen embeddings of the scenes
+    ``rows`` (voxelized as in training, embedded once in eval mode), with the run's prediction-loss weights
+    and L2 on every target (no triplet loss: the encoder does not change); a fresh Adam at the run's
+    learning rate, batches of ``batch_size`` scenes in an order drawn from (seed, epoch). Returns the last
+    epoch's mean of every term (``head_<term>``), ``head_epochs`` and ``head_seconds``.
+
+    Why: the paper trains the head jointly, as a way to shape the embedding, and with an L1 orientation
+    loss, whose best answer is the median turn: zero for most actions. Its orientation output stays at
+    "no turn" (tied with zero on held-out scenes) while the embedding holds the turns (its neighbours
+    predict them). This fit reads the effects out of the finished embedding as their mean, which is what
+    the held-out RMSE measures; the joint L1 term has done its part, shaping the embedding, by then."""
+    config = run.config
+    started = time.perf_counter()
+    loss_config = dataclasses.replace(config.loss_config, position_triplet=0.0, orientation_triplet=0.0, orientation_norm="l2")
+    embeddings = embed_table(run, table, rows, device=device)
+    targets = batch_targets(table, rows, device=device, position_ratio=config.position_ratio)
+    actions = torch.as_tensor(table.actions[rows], device=device)
+    optimizer = torch.optim.Adam(run.head.parameters(), lr=config.lr)
+    run.head.train()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.head_epochs, desc="fitting the effect head", unit="epoch", leave=False)
+    for epoch in range(config.head_epochs):
+        order = np.random.default_rng(np.random.SeedSequence([config.seed, run.epoch, epoch, 1])).permutation(len(rows))
+        sums: dict[str, float] = {}
+        batches = 0
+        for start in range(0, len(order), config.batch_size):
+            pick = torch.as_tensor(order[start : start + config.batch_size], device=device)
+            chosen = EffectTargets(**{f.name: getattr(targets, f.name)[pick] for f in dataclasses.fields(targets)})
+            predictions = run.head(embeddings[pick], actions[pick]).float()
+            terms, _ = loss_terms(embeddings[pick], predictions, chosen, loss_config)
+            loss = weighted_total(terms, loss_config, predictions)
+            if not math.isfinite(float(loss.detach())):
+                raise ValueError(f"fitting the effect head stopped: the loss is {float(loss)}; lower --lr")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            for name, value in terms.items():
+                sums[name] = sums.get(name, 0.0) + float(value.detach())
+            batches += 1
+        if bar is not None:
+            bar.update()
+    if bar is not None:
+        bar.close()
+    metrics = {f"head_{name}": value / max(batches, 1) for name, value in sums.items()}
+    metrics["head_epochs"] = float(config.head_epochs)
+    metrics["head_seconds"] = time.perf_counter() - started
+    return metrics
 
 
 def train_step(
