@@ -12,7 +12,8 @@
 #            recording shards on the one GPU against one process (DATA: a relsim dataset to train on)
 #   record:  relsim record on CUDA: the pipeline (16,384 scenes, 8,192 worlds) against MuJoCo C on all host cores,
 #            and the plain path it replaced (one batch of 8,192: it is slow)
-#   paper:   the paper's 100,000 scenes by the command itself, killed after 40 s, finished with --resume, checked
+#   paper:   the paper's 100,000 scenes by the command itself, killed after 75 s (the first batch is written at
+#            about 45 s on an H100), finished with --resume, checked
 #   mjwarp:  relsim against MuJoCo Warp (Newton's SolverMuJoCo) on the same cuboid scenes and card
 #   learn:   issue 12's held-out table for the small model trained long on CUDA-recorded scenes
 #            (HELD: the held-out dataset; SCENES, EPOCHS)
@@ -81,9 +82,9 @@ print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 
       --mujoco-scenes 0 --paths plain 2>&1 | grep -v "Warning: Steel" | tail -4 | tee -a "$out/relsim_record.txt"
     ;;
   paper)
-    ( time timeout -s KILL 40 python3 -m relsim record /tmp/gpu/paper.mcap --scenes 100000 --device cuda:0 --no-progress ) 2>&1 | tail -4 | tee "$out/paper.txt"
+    ( time timeout -s KILL 75 python3 -m relsim record /tmp/gpu/paper.mcap --scenes 100000 --device cuda:0 --no-progress ) 2>&1 | tail -4 | tee "$out/paper.txt"
     ( time timeout 240 python3 -m relsim record /tmp/gpu/paper.mcap --scenes 100000 --device cuda:0 --no-progress --resume ) 2>&1 | tail -6 | tee -a "$out/paper.txt"
-    timeout 60 python3 -m relsim check /tmp/gpu/paper.mcap 2>&1 | tail -3 | tee -a "$out/paper.txt"
+    timeout 150 python3 -m relsim check /tmp/gpu/paper.mcap 2>&1 | tail -3 | tee -a "$out/paper.txt"
     ;;
   quick)
     # When little device time is left: the paper-scale command (killed and resumed), then the plain path on
