@@ -60,6 +60,11 @@ def action_rows(table: SceneTable) -> np.ndarray:
     return per_action.reshape(count * actions, -1)
 
 
+def anchor_rotations(table: SceneTable) -> np.ndarray:
+    """(N, 3, 3) each anchor's rotation (anchor frame -> world)."""
+    return np.stack([a.pose.rotation for a in table.anchors])
+
+
 def action_frames(table: SceneTable) -> np.ndarray:
     """(N, A, 3, 3) rows: each action's horizontal direction (world), the horizontal axis across it, and up.
 
@@ -67,8 +72,7 @@ def action_frames(table: SceneTable) -> np.ndarray:
     which trees, splitting on one feature at a time, cannot form from the world-frame displacement (in the
     world frame the same regressor gained a third as much over "zero"); the referrant's offset in this
     frame is given to it as well."""
-    rotation = np.stack([a.pose.rotation for a in table.anchors])  # anchor frame -> world
-    direction = np.einsum("nij,naj->nai", rotation, table.actions[..., :3].astype(np.float64))
+    direction = np.einsum("nij,naj->nai", anchor_rotations(table), table.actions[..., :3].astype(np.float64))
     direction[..., 2] = 0.0
     length = np.linalg.norm(direction, axis=-1, keepdims=True)
     along = np.where(length > 1e-9, direction / np.maximum(length, 1e-12), np.array([1.0, 0.0, 0.0]))
@@ -111,9 +115,10 @@ def main() -> None:
     contact = train.contact.reshape(-1)
     predicted = np.zeros((x_held.shape[0], 9), dtype=np.float32)
     predicted[:, 0:3] = fit_predict(x_train, y_train[:, 0:3], x_held, seed=args.seed)
-    turn_train = np.einsum("naij,naj->nai", frames_train, train.rotation).reshape(-1, 3)
+    # The frames are world axes and the rotation vectors anchor-frame ones: R_a takes them to the world.
+    turn_train = np.einsum("naij,njk,nak->nai", frames_train, anchor_rotations(train), train.rotation).reshape(-1, 3)
     turn_held = fit_predict(x_train, turn_train, x_held, seed=args.seed).reshape(*shape, 3)
-    predicted[:, 3:6] = np.einsum("naji,naj->nai", frames_held, turn_held).reshape(-1, 3)
+    predicted[:, 3:6] = np.einsum("nkj,naik,nai->naj", anchor_rotations(held), frames_held, turn_held).reshape(-1, 3)
     # The contact mean is a target only where there is contact (as in the loss and the metric).
     predicted[:, 6:9] = fit_predict(x_train[contact], y_train[contact, 6:9], x_held, seed=args.seed)
     predicted[:, 3:6] /= ROTATION_UNIT  # effect_rmse reads the orientation in the head's unit (ROTATION_UNIT)

@@ -74,7 +74,7 @@ def main() -> None:
     config = dataclasses.replace(PRESETS[args.preset], seed=args.seed, validation_fraction=0.05, **overrides)
     name = (
         f"{args.preset}-e{config.epochs}-b{config.batch_size}-lr{config.lr:g}-g{config.grid}-{config.losses}"
-        f"-o{config.orientation_loss}-s{args.seed}"
+        f"-o{config.orientation_loss}-s{args.seed}" + (f"-h{config.head_epochs}" if config.head_epochs else "")
     )
     out = args.folder / name
     start = time.perf_counter()

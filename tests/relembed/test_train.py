@@ -137,7 +137,15 @@ def test_the_effect_head_fitted_alone_learns_and_leaves_the_encoder(pairs, tmp_p
     assert load_checkpoint(tmp_path / "run" / "checkpoint.pt").history == trained.history
     same = train([pairs], tmp_path / "run", one, resume=True, progress=False)
     assert len(same.history) == 2  # nothing left to do
+    # Another count fits again from the jointly trained head: as a run fitted with that count at once.
     more = train([pairs], tmp_path / "run", dataclasses.replace(one, head_epochs=3), resume=True, progress=False)
+    at_once = train([pairs], tmp_path / "once", dataclasses.replace(one, head_epochs=3), progress=False)
     assert len(more.history) == 3 and more.history[-1]["head_epochs"] == 3
+    assert all(torch.equal(v, at_once.head.state_dict()[k]) for k, v in more.head.state_dict().items())
+    # More joint epochs start from the joint head too: a 2-epoch run without a fit, exactly.
+    longer = train([pairs], tmp_path / "run", dataclasses.replace(one, epochs=2, head_epochs=0), resume=True, progress=False)
+    straight = train([pairs], tmp_path / "straight", dataclasses.replace(one, epochs=2, head_epochs=0), progress=False)
+    assert all(torch.equal(v, straight.head.state_dict()[k]) for k, v in longer.head.state_dict().items())
+    assert all(torch.equal(v, straight.encoder.state_dict()[k]) for k, v in longer.encoder.state_dict().items())
     with pytest.raises(ValueError, match="needs a prediction loss"):
         dataclasses.replace(one, losses="contrastive-only")

@@ -40,6 +40,15 @@ def test_log_jsonl_and_an_empty_log(run_folder, tmp_path, relviz):
     (tmp_path / "empty").mkdir()
     code, _, err = relviz("replay", tmp_path / "empty", "--save", out)
     assert code == 2 and "without a checkpoint.pt" in err
+    # A head fit's line (relembed train --head-epochs) is no epoch: it goes into the run's text.
+    fitted = tmp_path / "fitted.jsonl"
+    head = {"head_position_prediction": 3.5, "head_epochs": 4, "val_voxel_displacement_rmse": 2.0, "epoch": 1}
+    fitted.write_text((run_folder / "log.jsonl").read_text() + json.dumps(head) + "\n")
+    code, _, _ = relviz("replay", fitted, "--save", out)
+    contents = read_recording(out)
+    assert code == 0 and contents.values("/training/loss/total", "Scalars:scalars") == [[pytest.approx(total)]]
+    assert "/training/loss/head_position_prediction" not in contents.entities
+    assert "effect head fitted alone: head_position_prediction 3.5" in contents.values("/text/run", "TextDocument:text")[0][0]
 
 
 @pytest.fixture(scope="module")

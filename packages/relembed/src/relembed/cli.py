@@ -67,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--head-epochs",
         type=bounded(int, minimum=0),
         help="after the epochs, fit the effect head alone for this many epochs on the frozen embeddings "
-        "(L2 on every target; default 0, the paper; with --resume also on a finished run)",
+        "(L2 on every target; default 0, the paper; with --resume also on a finished run, from its joint head)",
     )
     train.add_argument(
         "--direct-displacement",
@@ -117,6 +117,14 @@ def run_train(args: argparse.Namespace) -> int:
         overrides["pool"] = tuple(args.pool)
     if args.direct_displacement:
         overrides["residual"] = False
+    saved = Path(args.out) / "checkpoint.pt"
+    if args.resume and saved.is_file():
+        # Not given on --resume: the run's own epochs and head fit, not the preset's.
+        from relembed.train import load_checkpoint
+
+        own = load_checkpoint(saved).config  # a damaged one: main() reports it
+        for name in ("epochs", "head_epochs"):
+            overrides.setdefault(name, getattr(own, name))
     config = dataclasses.replace(base, **overrides)
     device = _device(args.device)
 

@@ -2,8 +2,9 @@
 
 A run lives in a folder: ``checkpoint.pt`` (encoder, effect head, optimiser, config, data fingerprint,
 epoch, step and the RNG state, as plain data and tensors sealed by a SHA-256 digest; written beside and
-renamed over the old one after every epoch) and ``log.jsonl`` (one line per epoch, rewritten the same
-way). A non-finite loss stops training before the step, keeping the last good checkpoint.
+renamed over the old one after every epoch) and ``log.jsonl`` (one line per epoch, and a last one for a
+head fit (``--head-epochs``, :func:`fit_head`), rewritten the same way). A non-finite loss stops
+training before the step, keeping the last good checkpoint.
 ``resume=True`` continues the same run exactly: the batch order of epoch e is drawn from (seed, e), so
 an interrupted run resumed at an epoch boundary repeats what the uninterrupted one did.
 
@@ -112,8 +113,8 @@ class TrainConfig:
             raise ValueError(f"pool must be three integers >= 1, got {self.pool!r}")
         for name in ("grid", "batch_size", "epochs", "voxel_samples"):
             positive_int(name, getattr(self, name))
-        if self.head_epochs < 0:
-            raise ValueError(f"head_epochs must be >= 0, got {self.head_epochs}")
+        if isinstance(self.head_epochs, bool) or not isinstance(self.head_epochs, int) or self.head_epochs < 0:
+            raise ValueError(f"head_epochs must be an integer >= 0, got {self.head_epochs!r}")
         if self.head_epochs and not any(
             getattr(LOSS_PRESETS[self.losses], f"{name}_prediction") for name in ("position", "orientation", "contact")
         ):
@@ -179,6 +180,9 @@ class Run:
     step: int = 0
     fingerprint: str = ""
     history: list[dict[str, float]] = field(default_factory=list)
+    #: After a head fit (:func:`fit_head`): the jointly trained head's state, which more joint epochs or
+    #: another fit start from (``head`` holds the fitted one).
+    joint_head: dict[str, torch.Tensor] | None = None
 
 
 def _seed_everything(seed: int) -> None:
@@ -209,6 +213,7 @@ def save_checkpoint(run: Run, path: Path) -> None:
         "fingerprint": run.fingerprint,
         "history": run.history,
         "torch_rng": torch.get_rng_state(),
+        "joint_head": run.joint_head,
     }
     with replace_when_complete(Path(path)) as stream:
         stream.write(CHECKPOINT_HEADER + b"0" * 64 + b"\n")  # the digest goes here once the state is written
@@ -334,6 +339,9 @@ def load_checkpoint(path: Path, *, device: str = "cpu") -> Run:
         run.optimizer = torch.optim.Adam([*run.encoder.parameters(), *run.head.parameters()], lr=config.lr)
         run.optimizer.load_state_dict(state["optimizer"])
         run.epoch, run.step, run.history = int(state["epoch"]), int(state["step"]), list(state["history"])
+        if state.get("joint_head") is not None:  # absent from checkpoints of before the head fit
+            EffectHead(residual=config.residual).load_state_dict(state["joint_head"])  # it fits the head
+            run.joint_head = {k: v.to(device) for k, v in state["joint_head"].items()}
         torch.set_rng_state(state["torch_rng"].cpu())
     except (RuntimeError, ValueError, TypeError, KeyError, AttributeError, IndexError) as error:
         reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
@@ -391,6 +399,13 @@ def train(
             raise ValueError(f"{checkpoint} exists; pass --resume to continue that run or choose another --out")
         out.mkdir(parents=True, exist_ok=True)
         run = new_run(config, fingerprint=fingerprint)
+    fitted = run.history[-1].get("head_epochs") if run.history else None
+    fit_needed = bool(config.head_epochs) and (run.epoch < config.epochs or fitted != config.head_epochs)
+    if run.joint_head is not None and (run.epoch < config.epochs or fit_needed):
+        # More joint epochs, or another fit: both start from the jointly trained head (whose moments the
+        # optimiser holds), as if the earlier fit had not been made.
+        run.head.load_state_dict(run.joint_head)
+        run.joint_head = None
     run.encoder.to(device)
     run.head.to(device)
     if device != "cpu" and config.channels_last:
@@ -417,10 +432,11 @@ def train(
         if parallel is not None:
             parallel.barrier()
     # The head fit is one step of the run after its last epoch (the history's last line says it was made,
-    # and for how many epochs: another --head-epochs on --resume fits again).
-    fitted = run.history[-1].get("head_epochs") if run.history else None
-    if main_rank and config.head_epochs and fitted != config.head_epochs:
+    # and for how many epochs: another --head-epochs on --resume fits again, from the joint head).
+    if main_rank and fit_needed:
+        joint = {k: v.detach().clone() for k, v in run.head.state_dict().items()}
         metrics = fit_head(run, table, train_rows, device=device, progress=progress)
+        run.joint_head = joint
         if len(validation_rows) >= 2:
             metrics.update({f"val_{k}": v for k, v in evaluate(run, table, validation_rows, device=device).items()})
         metrics["epoch"] = run.epoch

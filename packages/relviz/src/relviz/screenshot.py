@@ -152,6 +152,20 @@ def wait_loaded(client: Any, *, timeout: float) -> Any:
         time.sleep(0.2)
 
 
+def _settled_screenshot(client: Any, *, timeout: float, pause: float = 0.5) -> bytes:
+    """A screenshot once the picture stops changing: two in a row, ``pause`` seconds apart, alike. A
+    fixed wait was too short on a loaded machine (the software renderer had not painted every view)."""
+    deadline = time.monotonic() + timeout
+    time.sleep(pause)
+    previous = client.take_screenshot()
+    while True:
+        time.sleep(pause)
+        png = client.take_screenshot()
+        if png == previous or time.monotonic() > deadline:
+            return png
+        previous = png
+
+
 def screenshot(
     recording: Path,
     out: Path,
@@ -183,9 +197,8 @@ def screenshot(
             if value is None:
                 value = next((t.end for t in current.timelines if t.name == timeline), None)
             client.set_time(timeline, sequence=int(value), play_state="paused")
-        time.sleep(0.5)  # let it paint the new time
+        png = _settled_screenshot(client, timeout=timeout)
         state = client.get_state()
-        png = client.take_screenshot()
     if not png:
         raise ValueError("the viewer returned an empty screenshot")
     out.write_bytes(png)

@@ -82,6 +82,17 @@ def group_of(name: str) -> str:
     return "other"
 
 
+def _without_head_fit(history: list[dict[str, Any]], info: dict[str, Any]) -> list[dict[str, Any]]:
+    """The epochs of a history; the line of relembed's head fit (``head_epochs``, after the last epoch)
+    goes into ``info`` instead of being plotted as a second point of that epoch."""
+    epochs = [m for m in history if "head_epochs" not in m]
+    for line in history:
+        if "head_epochs" in line:
+            shown = ", ".join(f"{k} {v:.4g}" for k, v in line.items() if k != "epoch" and _numeric(v))
+            info["effect head fitted alone"] = shown
+    return epochs
+
+
 def load_checkpoint_run(path: Path) -> TrainingRun:
     """The history of a relembed checkpoint (through relembed's public loader)."""
     from relembed.train import load_checkpoint
@@ -89,7 +100,8 @@ def load_checkpoint_run(path: Path) -> TrainingRun:
     run = load_checkpoint(Path(path))
     config = dataclasses.asdict(run.config) if dataclasses.is_dataclass(run.config) else dict(run.config)
     info = {"epochs": run.epoch, "steps": run.step, "fingerprint": run.fingerprint}
-    return TrainingRun([dict(m) for m in run.history], Path(path), config, info)
+    history = _without_head_fit([dict(m) for m in run.history], info)
+    return TrainingRun(history, Path(path), config, info)
 
 
 def load_log(path: Path) -> TrainingRun:
@@ -105,7 +117,9 @@ def load_log(path: Path) -> TrainingRun:
         if not isinstance(metrics, dict) or "epoch" not in metrics:
             raise ValueError(f"{path}, line {number}: not a relembed epoch record (no 'epoch' field)")
         history.append(metrics)
-    return TrainingRun(history, Path(path), {}, {"epochs": len(history)})
+    info: dict[str, Any] = {}
+    history = _without_head_fit(history, info)
+    return TrainingRun(history, Path(path), {}, {"epochs": len(history), **info})
 
 
 def _numeric(value: Any) -> bool:
