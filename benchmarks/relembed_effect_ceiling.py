@@ -111,16 +111,15 @@ def main() -> None:
     x_held = np.concatenate([action_rows(held), offsets_in_action_frames(held, frames_held)], axis=1)
     shape = held.kinds.shape
     # Targets in the head's own units: voxels, rad (effect_rmse converts the head's 0.01 rad), voxels.
-    y_train = np.concatenate([train.voxel_displacement, train.rotation, train.contact_mean], axis=-1).reshape(-1, 9)
     contact = train.contact.reshape(-1)
     predicted = np.zeros((x_held.shape[0], 9), dtype=np.float32)
-    predicted[:, 0:3] = fit_predict(x_train, y_train[:, 0:3], x_held, seed=args.seed)
+    predicted[:, 0:3] = fit_predict(x_train, train.voxel_displacement.reshape(-1, 3), x_held, seed=args.seed)
     # The frames are world axes and the rotation vectors anchor-frame ones: R_a takes them to the world.
     turn_train = np.einsum("naij,njk,nak->nai", frames_train, anchor_rotations(train), train.rotation).reshape(-1, 3)
     turn_held = fit_predict(x_train, turn_train, x_held, seed=args.seed).reshape(*shape, 3)
     predicted[:, 3:6] = np.einsum("nkj,naik,nai->naj", anchor_rotations(held), frames_held, turn_held).reshape(-1, 3)
     # The contact mean is a target only where there is contact (as in the loss and the metric).
-    predicted[:, 6:9] = fit_predict(x_train[contact], y_train[contact, 6:9], x_held, seed=args.seed)
+    predicted[:, 6:9] = fit_predict(x_train[contact], train.contact_mean.reshape(-1, 3)[contact], x_held, seed=args.seed)
     predicted[:, 3:6] /= ROTATION_UNIT  # effect_rmse reads the orientation in the head's unit (ROTATION_UNIT)
     regressor = predicted.reshape(*shape, 9)
     size_train = np.linalg.norm(train.rotation, axis=-1).reshape(-1, 1)

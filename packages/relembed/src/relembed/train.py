@@ -420,15 +420,7 @@ def train(
         metrics = _train_epoch(run, table, train_rows, grid, device, progress, parallel)
         run.epoch += 1
         if main_rank:
-            if len(validation_rows) >= 2:
-                metrics.update({f"val_{k}": v for k, v in evaluate(run, table, validation_rows, device=device).items()})
-            metrics["epoch"] = run.epoch
-            run.history.append(metrics)
-            save_checkpoint(run, checkpoint)
-            with replace_when_complete(out / "log.jsonl") as log:  # the whole history: it matches the checkpoint
-                log.write("".join(json.dumps(line) + "\n" for line in run.history).encode())
-            if on_epoch is not None:
-                on_epoch(metrics)
+            _record_step(run, metrics, table, validation_rows, out, device=device, on_epoch=on_epoch)
         if parallel is not None:
             parallel.barrier()
     # The head fit is one step of the run after its last epoch (the history's last line says it was made,
@@ -437,16 +429,30 @@ def train(
         joint = {k: v.detach().clone() for k, v in run.head.state_dict().items()}
         metrics = fit_head(run, table, train_rows, device=device, progress=progress)
         run.joint_head = joint
-        if len(validation_rows) >= 2:
-            metrics.update({f"val_{k}": v for k, v in evaluate(run, table, validation_rows, device=device).items()})
-        metrics["epoch"] = run.epoch
-        run.history.append(metrics)
-        save_checkpoint(run, checkpoint)
-        with replace_when_complete(out / "log.jsonl") as log:
-            log.write("".join(json.dumps(line) + "\n" for line in run.history).encode())
-        if on_epoch is not None:
-            on_epoch(metrics)
+        _record_step(run, metrics, table, validation_rows, out, device=device, on_epoch=on_epoch)
     return run
+
+
+def _record_step(
+    run: Run,
+    metrics: dict[str, float],
+    table: SceneTable,
+    validation_rows: np.ndarray,
+    out: Path,
+    *,
+    device: str,
+    on_epoch: Callable[[dict[str, float]], None] | None,
+) -> None:
+    """After an epoch or the head fit: the validation metrics, a history line, the checkpoint and the log."""
+    if len(validation_rows) >= 2:
+        metrics.update({f"val_{k}": v for k, v in evaluate(run, table, validation_rows, device=device).items()})
+    metrics["epoch"] = run.epoch
+    run.history.append(metrics)
+    save_checkpoint(run, out / "checkpoint.pt")
+    with replace_when_complete(out / "log.jsonl") as log:  # the whole history: it matches the checkpoint
+        log.write("".join(json.dumps(line) + "\n" for line in run.history).encode())
+    if on_epoch is not None:
+        on_epoch(metrics)
 
 
 def fit_head(run: Run, table: SceneTable, rows: np.ndarray, *, device: str, progress: bool = False) -> dict[str, float]:
