@@ -15,6 +15,9 @@
 #   paper:   the paper's 100,000 scenes by the command itself, killed after 75 s (the first batch is written at
 #            about 45 s on an H100), finished with --resume, checked
 #   mjwarp:  relsim against MuJoCo Warp (Newton's SolverMuJoCo) on the same cuboid scenes and card
+#   full:    the paper's 100,000 scenes by the command itself, uninterrupted, and checked
+#   resume:  40,000 scenes killed after 45 s, resumed, checked (crash safety on CUDA)
+#   train:   ResNet-18 at 100^3 with the stem fed 8 channels, a profile of the step, embedding rates (DATA)
 #   learn:   issue 12's held-out table for the small model trained long on CUDA-recorded scenes
 #            (HELD: the held-out dataset; SCENES, EPOCHS)
 set -uo pipefail
@@ -100,6 +103,27 @@ print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 
     nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/card.txt"; nproc | tee -a "$out/card.txt"
     ( time timeout 150 python3 -m relsim record /tmp/gpu/two.mcap --scenes 16384 --device cuda:0 --no-progress ) 2>&1 \
       | grep -v "Warning: Steel" | tail -6 | tee "$out/tiny.txt"
+    ;;
+  full)
+    # The paper's 100,000 scenes by the command itself, uninterrupted (its phase line), then checked.
+    ( time timeout 300 python3 -m relsim record /tmp/gpu/full.mcap --scenes 100000 --device cuda:0 --no-progress ) 2>&1 \
+      | grep -v "Warning: Steel" | tail -6 | tee "$out/full.txt"
+    ( time timeout 200 python3 -m relsim check /tmp/gpu/full.mcap ) 2>&1 | tail -4 | tee -a "$out/full.txt"
+    ;;
+  resume)
+    # Crash safety on CUDA: 40,000 scenes killed after 45 s (batches written by then), resumed, checked.
+    ( time timeout -s KILL 45 python3 -m relsim record /tmp/gpu/cut.mcap --scenes 40000 --device cuda:0 --no-progress ) 2>&1 | tail -4 | tee "$out/resume.txt"
+    ( time timeout 200 python3 -m relsim record /tmp/gpu/cut.mcap --scenes 40000 --device cuda:0 --no-progress --resume ) 2>&1 \
+      | grep -v "Warning: Steel" | tail -6 | tee -a "$out/resume.txt"
+    timeout 100 python3 -m relsim check /tmp/gpu/cut.mcap 2>&1 | tail -3 | tee -a "$out/resume.txt"
+    ;;
+  train)
+    # ResNet-18 at 100^3: the stem fed 8 channels against 3, a profile of the training step, embedding rates
+    # (DATA: a relsim dataset, e.g. the 16,384 scenes of `tiny`).
+    timeout 280 python3 benchmarks/relembed_train.py --device cuda:0 --data "${DATA:-/tmp/gpu/two.mcap}" --variants prefetch,stem8 \
+      --steps 10 --profile 3 --json "$out/train256.json" 2>&1 | grep -v "^W1\|warn" | tee "$out/train256.txt"
+    timeout 200 python3 benchmarks/relembed_train.py --device cuda:0 --data "${DATA:-/tmp/gpu/two.mcap}" --variants prefetch,stem8 \
+      --steps 10 --batch-size 128 --embed-batch 0 --json "$out/train128.json" 2>&1 | grep "^|" | tee "$out/train128.txt"
     ;;
   mjwarp)
     timeout 500 python3 benchmarks/relsim_vs_mujoco_warp.py --device cuda:0 --worlds 8192 --actions 2 \

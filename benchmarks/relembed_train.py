@@ -9,10 +9,14 @@ Every step voxelizes its batch on the training device (the data pipeline, timed 
 runs forward, backward and Adam (bf16 autocast and channels-last on CUDA). The variants add one change
 each to the one before (same seed, same batches): ``cudnn`` cudnn.benchmark mode, ``fused`` the fused
 Adam, ``prefetch`` the next batch voxelized while this one trains (``relembed.prefetch``, as ``relembed
-train`` does), ``compile`` torch.compile of the encoder. FLOPs per sample count the convolutions and linear
-layers of the forward pass, times 3 for training. ``embed`` rows time ``relembed.models.embed`` (eval
-mode) on pre-voxelized grids, in float32 and under bf16 autocast. Prints one table (and writes it as
-JSON with ``--json``).
+train`` does), ``stem8`` the ResNet's first convolution fed 8 input channels (the pair grid's 3 and 5 of
+zeros, with zero weights that get no gradient: the same function; cuDNN's tensor-core kernels want channel
+counts that are multiples of 8), ``compile`` torch.compile of the encoder. ``--profile N`` profiles N
+more steps of the last variant and prints the operators that took the most device time. FLOPs per
+sample count the convolutions and linear layers of the forward pass, times 3 for training. ``embed``
+rows time ``relembed.models.embed`` (eval mode) on pre-voxelized grids, in float32 and under bf16
+autocast (also with the stem fed 8 channels when ``stem8`` is among the variants). Prints one table
+(and writes it as JSON with ``--json``).
 """
 
 from __future__ import annotations
@@ -36,7 +40,23 @@ from relsim import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig
 from relsim.record import record
 
 #: Each variant adds one change to the previous one.
-VARIANTS = ("baseline", "cudnn", "fused", "prefetch", "compile")
+VARIANTS = ("baseline", "cudnn", "fused", "prefetch", "stem8", "compile")
+
+
+class ChannelPaddedConv3d(torch.nn.Module):
+    """``conv`` with its input channels zero-padded to a multiple of 8, and its weights to match (zeros, whose
+    gradient is not kept): the same function as ``conv``, through other kernels."""
+
+    def __init__(self, conv: torch.nn.Conv3d) -> None:
+        super().__init__()
+        self.conv = conv
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        extra = -x.shape[1] % 8
+        layout = torch.channels_last_3d if x.is_contiguous(memory_format=torch.channels_last_3d) else torch.contiguous_format
+        padded = torch.nn.functional.pad(x, (0, 0, 0, 0, 0, 0, 0, extra)).contiguous(memory_format=layout)
+        weight = torch.nn.functional.pad(self.conv.weight, (0, 0, 0, 0, 0, 0, 0, extra)).contiguous(memory_format=layout)
+        return torch.nn.functional.conv3d(padded, weight, self.conv.bias, self.conv.stride, self.conv.padding)
 
 
 def _scenes(args: argparse.Namespace):
@@ -74,13 +94,16 @@ def _train_variant(name: str, table, args: argparse.Namespace, train_config, flo
     if "fused" in chosen:
         run.optimizer = torch.optim.Adam([*run.encoder.parameters(), *run.head.parameters()], lr=train_config.lr, fused=True)
     setup = 0.0
+    if "stem8" in chosen:
+        run.encoder.trunk.stem[0] = ChannelPaddedConv3d(run.encoder.trunk.stem[0])
     if "compile" in chosen:
         run.encoder = torch.compile(run.encoder)
     rng = np.random.default_rng(0)
     wait = compute = 0.0
     warm = 3
     chosen_rows = [
-        rng.choice(len(table), size=args.batch_size, replace=len(table) < args.batch_size) for _ in range(args.steps + warm)
+        rng.choice(len(table), size=args.batch_size, replace=len(table) < args.batch_size)
+        for _ in range(args.steps + warm + args.profile)
     ]
 
     def batch_of(rows: np.ndarray):
@@ -99,6 +122,8 @@ def _train_variant(name: str, table, args: argparse.Namespace, train_config, flo
             compute += time.perf_counter() - ready
         else:
             setup += time.perf_counter() - ready
+    if args.profile and name == args.variants.split(",")[-1].strip():
+        _profile(run, [next(made) for _ in range(args.profile)], args.device)
     samples = args.steps * args.batch_size
     return {
         "samples_per_second": samples / (wait + compute),
@@ -109,12 +134,28 @@ def _train_variant(name: str, table, args: argparse.Namespace, train_config, flo
     }
 
 
-def _embed_rates(table, args: argparse.Namespace, train_config) -> dict[str, float]:
+def _profile(run, batches, device: str) -> None:
+    """Train on ``batches`` under torch.profiler and print the operators by device time."""
+    from torch.profiler import ProfilerActivity, profile
+
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device != "cpu" else [])
+    with profile(activities=activities, record_shapes=True) as profiler:
+        for batch in batches:
+            train_step(run, batch, device=device)
+        _sync(device)
+    key = "self_cuda_time_total" if device != "cpu" else "self_cpu_time_total"
+    print(f"\nprofile of {len(batches)} training steps, by {key}:")
+    print(profiler.key_averages(group_by_input_shape=True).table(sort_by=key, row_limit=16, max_name_column_width=48))
+
+
+def _embed_rates(table, args: argparse.Namespace, train_config, *, stem8: bool = False) -> dict[str, float]:
     cuda = args.device != "cpu"
     run = new_run(train_config, fingerprint="benchmark")
     run.encoder.to(args.device)
     if cuda:
         run.encoder.to(memory_format=torch.channels_last_3d)
+    if stem8:
+        run.encoder.trunk.stem[0] = ChannelPaddedConv3d(run.encoder.trunk.stem[0])
     rows = np.arange(min(len(table), args.embed_batch))
     grids = make_batch(table, rows, train_config.voxel_grid, device=args.device, channels_last=cuda).grids
     rates = {}
@@ -129,7 +170,7 @@ def _embed_rates(table, args: argparse.Namespace, train_config) -> dict[str, flo
             for _ in range(args.embed_repeats):
                 embed(run.encoder, grids, batch_size=args.embed_batch)
             _sync(args.device)
-        rates[label] = args.embed_repeats * len(rows) / (time.perf_counter() - started)
+        rates[label + (", stem8" if stem8 else "")] = args.embed_repeats * len(rows) / (time.perf_counter() - started)
     return rates
 
 
@@ -148,6 +189,7 @@ def main() -> None:
     parser.add_argument("--peak-tflops", type=float, default=989.0, help="the card's dense bf16 rate (H100/H200 SXM: 989)")
     parser.add_argument("--json", type=Path, help="also write the results here")
     parser.add_argument("--contiguous", action="store_true", help="on CUDA: NCDHW tensors instead of channels-last")
+    parser.add_argument("--profile", type=int, default=0, help="profile this many more steps of the last variant")
     args = parser.parse_args()
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     unknown = [v for v in variants if v not in VARIANTS]
@@ -164,6 +206,8 @@ def main() -> None:
         results[name] = _train_variant(name, table, args, train_config, flops)
         print(f"{name}: {json.dumps({k: round(v, 3) for k, v in results[name].items()})}", flush=True)
     embed_rates = _embed_rates(table, args, train_config) if args.embed_batch > 0 else {}
+    if args.embed_batch > 0 and "stem8" in variants:
+        embed_rates |= _embed_rates(table, args, train_config, stem8=True)
 
     precision = (" / bf16, NCDHW" if args.contiguous else " / bf16, channels-last") if cuda else " / fp32"
     print(f"\nrelembed training benchmark on {device_name}, torch {torch.__version__}")

@@ -9,7 +9,7 @@ import pytest
 from relsim import Action, ActionConfig, PairScene, PhysicsConfig, SceneConfig, action_directions, sample_scene
 from relsim.mujoco_reference import simulate_reference
 from relsim.physics import VOXEL_GRID, Effect, PairSimulator, rotation_vector
-from relvox import Cuboid, Cylinder, Pose, SceneObject, Sphere, pair_frame
+from relvox import Cuboid, Cylinder, Knife, Pose, SceneObject, Sphere, pair_frame
 
 PHYSICS = PhysicsConfig()
 X, Y, Z = np.eye(3)
@@ -162,6 +162,53 @@ def test_a_reused_model_gives_the_effects_of_a_new_one():
     for name, value in vars(built).items():
         if hasattr(value, "numpy") and not name.startswith("bvh_"):  # the ray-casting BVH is filled per state
             assert np.array_equal(getattr(loaded, name).numpy(), value.numpy()), name
+
+
+def assert_same_effects(first, second):
+    for first_effects, second_effects in zip(first, second, strict=True):
+        assert len(first_effects) == len(second_effects)
+        for a, b in zip(first_effects, second_effects, strict=True):
+            for field in dataclasses.fields(Effect):
+                assert np.array_equal(getattr(a, field.name), getattr(b, field.name)), field.name
+
+
+def test_a_small_batch_stepped_in_a_larger_model_gives_its_own_effects():
+    """On the GPU the last, smaller batch of a recording is stepped in the kept model of the full batch
+    size, its spare worlds repeating its scenes: the effects must be those of a model of its own size."""
+    actions = ActionConfig(adaptive=False)
+    full = [sample_scene(i, seed=5, scene=SceneConfig(), actions=actions) for i in range(7)]
+    small = [dataclasses.replace(s, actions=s.actions[:3]) for s in full[:3]]
+    small[1] = dataclasses.replace(small[1], actions=small[1].actions[:2])  # the action counts differ
+    padding = PairSimulator(PHYSICS, pad=True)
+    padding.run([dataclasses.replace(s, actions=s.actions[:1]) for s in full])
+    padded = padding.run(small)
+    assert list(padding._reusable) == [7]  # no model was built for 3 worlds
+    assert [len(a.body_q[0]) for a in padded.actions] == [3, 3, 3] and len(padded.layout.anchor_shapes) == 3
+    alone = PairSimulator(PHYSICS, pad=False)
+    assert_same_effects(padded.effects(trajectories=True), alone.simulate(small, trajectories=True))
+    assert list(alone._reusable) == [3]
+
+
+def test_scene_arrays_of_parts_join_into_those_of_the_batch():
+    """The pipeline's workers make the arrays of parts of a batch; joined they must be the batch's, also
+    when the parts' scenes have different numbers of actions or other shapes than primitives."""
+    from relsim.pair_world import SceneArrays, scene_arrays
+
+    scenes = [sample_scene(i, seed=6, scene=SceneConfig(), actions=ActionConfig()) for i in range(5)]
+    scenes[3] = dataclasses.replace(scenes[3], actions=scenes[3].actions[:2])
+    whole = scene_arrays(scenes, PHYSICS)
+    joined = SceneArrays.concatenate([scene_arrays(scenes[:3], PHYSICS), scene_arrays(scenes[3:], PHYSICS)])
+    for field in dataclasses.fields(SceneArrays):
+        assert np.array_equal(getattr(whole, field.name), getattr(joined, field.name)), field.name
+    assert whole.action_counts.tolist() == [len(s.actions) for s in scenes]
+    assert np.all(whole.displacements[3, 2:] == 0)
+    np.testing.assert_allclose(
+        whole.displacements[0, 0], scenes[0].anchor.pose.rotation @ scenes[0].actions[0].displacement, rtol=1e-6
+    )
+    assert np.array_equal(whole.take(np.array([4, 0, 4])).indices, [4, 0, 4])
+    knife = dataclasses.replace(scenes[0], anchor=dataclasses.replace(scenes[0].anchor, shape=Knife()))
+    mixed = SceneArrays.concatenate([scene_arrays([knife], PHYSICS), scene_arrays(scenes[1:], PHYSICS)])
+    assert mixed.kinds is None and mixed.anchor_scales is None and len(mixed) == 5
 
 
 def test_a_rewritten_model_derives_newtons_collision_data_for_many_shapes():

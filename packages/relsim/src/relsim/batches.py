@@ -358,7 +358,8 @@ def _write_all(
     progress: Callable[[int, int, dict[str, int], float], None] | None,
     start: float,
 ) -> tuple[dict[str, int], int]:
-    """Write every batch in order (kept or computed), syncing after each; (counters, scenes computed)."""
+    """Write every batch in order (kept or computed), syncing after each; (counters, scenes computed). The
+    counter "write_us" is the time spent writing and syncing [us]."""
     total = sum(len(b) for b in batches)
     counters: dict[str, int] = {}
     computed = done = 0
@@ -376,9 +377,11 @@ def _write_all(
             computed += len(encoded)
         else:
             encoded = [(i, kept[i]) for i in batch]
+        written = time.perf_counter()
         for index, data in encoded:
             writer.write_encoded(index, data)
         writer.sync()
+        counters["write_us"] = counters.get("write_us", 0) + round((time.perf_counter() - written) * 1e6)
         done += len(batch)
         if progress is not None:
             progress(done, total, counters, time.perf_counter() - start)

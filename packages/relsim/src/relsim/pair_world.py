@@ -11,7 +11,9 @@ Two layouts of a world:
   rewrites in place what differs between batches (shape sizes and transforms, the referrant's initial
   pose, inertia and joint frames, and the collision data Newton derives from sizes) and notifies the
   solver (:meth:`PairWorld.load`). Building costs seconds of host Python per batch at GPU batch sizes
-  (8,192 worlds); the rewrite is a few array copies.
+  (8,192 worlds); the rewrite is a few array copies. A reusable model depends only on its number of
+  worlds (:meth:`PairWorld.reusable`), and a rewrite needs only :class:`SceneArrays`, which host
+  processes make from the scenes: the process that steps need not hold a batch's scenes as objects.
 
   Why parking rather than one model per (anchor kind, referrant kind) group: the kinds are drawn per
   scene, so the groups have other sizes in every batch, and nine models of about 900 worlds each use a
@@ -24,7 +26,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import numpy as np
@@ -32,7 +34,7 @@ import numpy as np
 from relsim.config import PhysicsConfig
 from relsim.engine import Engine, add_driven_body, add_shape, check_finite, kernels, new_builder, shape_config, warp_and_newton
 from relsim.scenes import PairScene
-from relvox import Cuboid, Cylinder, Pose, Sphere
+from relvox import Cuboid, Cylinder, Pose, SceneObject, Sphere
 from relvox.pose import quaternion_from_rotation
 
 #: The kinds of the reusable layout, in slot order, and the small shape each slot holds while parked.
@@ -60,6 +62,93 @@ def solid_inertia(shape: Any, mass: float) -> np.ndarray:
 def reusable(scenes: Sequence[PairScene]) -> bool:
     """Whether every object of the scenes is a primitive of the reusable layout."""
     return all(type(o.shape) in REUSABLE_KINDS for s in scenes for o in (s.anchor, s.referrant))
+
+
+@dataclass(frozen=True)
+class SceneArrays:
+    """What stepping a batch of ``n`` scenes needs of them, as a few numpy arrays.
+
+    :func:`scene_arrays` makes it from the scenes (a Python loop over scenes, best run where cores are
+    free); it is cheap to send between processes, where the scenes themselves are not (8,192 scenes as
+    objects take seconds of the receiver's time to unpickle, these arrays milliseconds).
+
+    Attributes:
+        indices: (n,) the scenes' indices.
+        action_counts: (n,) actions of each scene.
+        displacements: (n, actions, 3) float32 commanded displacement of every action in world axes [m]
+            (zero past a scene's last action).
+        kinds: (n, 2) the slots of each anchor's and referrant's kind in the reusable layout; None when a
+            scene has another shape (then so are the fields below: only a model built for the batch fits).
+        anchor_transforms: (n, 7) float32 anchor poses, world frame (position [m], quaternion x y z w).
+        anchor_scales, referrant_scales: (n, 3) float32 Newton shape scales [m].
+        referrant_inertia: (n, 3, 3) float32 inertia about the referrant's centre [kg m^2].
+        referrant_positions: (n, 3) float32 initial referrant positions [m];
+        referrant_quaternions: (n, 4) float32 initial orientations (x y z w).
+    """
+
+    indices: np.ndarray
+    action_counts: np.ndarray
+    displacements: np.ndarray
+    kinds: np.ndarray | None = None
+    anchor_transforms: np.ndarray | None = None
+    anchor_scales: np.ndarray | None = None
+    referrant_scales: np.ndarray | None = None
+    referrant_inertia: np.ndarray | None = None
+    referrant_positions: np.ndarray | None = None
+    referrant_quaternions: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def take(self, rows: np.ndarray) -> SceneArrays:
+        """The scenes ``rows`` (indices into this batch, repeats allowed)."""
+        chosen = {f.name: getattr(self, f.name) for f in fields(self)}
+        return replace(self, **{name: value[rows] for name, value in chosen.items() if value is not None})
+
+    @staticmethod
+    def concatenate(parts: Sequence[SceneArrays]) -> SceneArrays:
+        """The batch of the parts' scenes, in order."""
+        most = max(p.displacements.shape[1] for p in parts)
+        padded = [np.pad(p.displacements, ((0, 0), (0, most - p.displacements.shape[1]), (0, 0))) for p in parts]
+        joined = {"displacements": np.concatenate(padded)}
+        for f in fields(SceneArrays):
+            values = [getattr(p, f.name) for p in parts]
+            if f.name != "displacements":
+                joined[f.name] = None if any(v is None for v in values) else np.concatenate(values)
+        if joined["kinds"] is None:  # one part has other shapes: the whole batch needs a built model
+            joined.update({f.name: None for f in fields(SceneArrays) if f.default is None})
+        return SceneArrays(**joined)
+
+
+def scene_arrays(scenes: Sequence[PairScene], physics: PhysicsConfig) -> SceneArrays:
+    """The :class:`SceneArrays` of ``scenes`` (the values a model built for them holds, bit for bit)."""
+    most = max((len(s.actions) for s in scenes), default=0)
+    displacements = np.zeros((len(scenes), most, 3))
+    for index, scene in enumerate(scenes):
+        for action, command in enumerate(scene.actions):
+            # Commanded in the anchor frame, driven along world axes.
+            displacements[index, action] = scene.anchor.pose.rotation @ command.displacement
+    base = SceneArrays(
+        indices=np.array([s.index for s in scenes], dtype=np.int64),
+        action_counts=np.array([len(s.actions) for s in scenes], dtype=np.int64),
+        displacements=displacements.astype(np.float32),
+    )
+    if not reusable(scenes):
+        return base
+    return replace(
+        base,
+        kinds=_kinds(scenes),
+        anchor_transforms=np.array([_transform_values(s.anchor.pose) for s in scenes], dtype=np.float32).reshape(-1, 7),
+        anchor_scales=np.array([_scale(s.anchor.shape) for s in scenes], dtype=np.float32).reshape(-1, 3),
+        referrant_scales=np.array([_scale(s.referrant.shape) for s in scenes], dtype=np.float32).reshape(-1, 3),
+        referrant_inertia=np.array(
+            [solid_inertia(s.referrant.shape, physics.referrant_mass) for s in scenes], dtype=np.float32
+        ).reshape(-1, 3, 3),
+        referrant_positions=np.array([s.referrant.pose.position for s in scenes], dtype=np.float32).reshape(-1, 3),
+        referrant_quaternions=np.array(
+            [quaternion_from_rotation(s.referrant.pose.rotation) for s in scenes], dtype=np.float32
+        ).reshape(-1, 4),
+    )
 
 
 @dataclass(frozen=True)
@@ -188,9 +277,10 @@ class PairWorld:
         self.sampled_counts = wp.zeros(samples, dtype=int, device=device)
         self.cursor = wp.zeros(1, dtype=int, device=device)
         self.sampled_body_q = wp.empty(samples * model.body_count, dtype=self.engine.states[0].body_q.dtype, device=device)
-        self.scenes: tuple[PairScene, ...] = tuple(scenes)
+        #: The batch in the model.
+        self.arrays = scene_arrays(scenes, physics)
         # Each world's (anchor, referrant) slot in use: 0 in the built layout (one shape each).
-        self.kinds = _kinds(scenes) if reuse else np.zeros((self.worlds, 2), dtype=np.int64)
+        self.kinds = self.arrays.kinds if reuse else np.zeros((self.worlds, 2), dtype=np.int64)
         if reuse:
             self._types = model.shape_type.numpy()
             # Every slot parked; load() puts each world's two shapes in.
@@ -210,22 +300,30 @@ class PairWorld:
         anchors = self.anchor_slots[np.arange(self.worlds), self.kinds[:, 0]].astype(np.int64)
         return BatchLayout(anchors, np.asarray(self.shape_world, dtype=np.int64))
 
-    def load(self, scenes: Sequence[PairScene]) -> None:
-        """Put ``scenes`` (as many as worlds, primitives only) into the reusable model, in place."""
-        if not self.reuse or len(scenes) != self.worlds or not reusable(scenes):
+    @classmethod
+    def reusable(cls, worlds: int, physics: PhysicsConfig, *, device: str, use_graph: bool) -> PairWorld:
+        """An empty reusable model of ``worlds`` worlds (what it holds until :meth:`load`: parked shapes)."""
+        parked = SceneObject(_PARKED[0], Pose.identity())
+        placeholder = PairScene(0, parked, replace(parked, pose=Pose.from_xyz_yaw((0.0, 0.0, 1.0))), ())
+        return cls([placeholder] * worlds, physics, device=device, use_graph=use_graph, reuse=True)
+
+    def load(self, batch: Sequence[PairScene] | SceneArrays) -> None:
+        """Put a batch (scenes or their :class:`SceneArrays`; as many as worlds, primitives only) into the
+        reusable model, in place."""
+        arrays = batch if isinstance(batch, SceneArrays) else scene_arrays(batch, self.physics)
+        if not self.reuse or len(arrays) != self.worlds or arrays.kinds is None:
             raise ValueError(f"load needs {self.worlds} scenes of cuboids, cylinders and spheres and a reusable model")
         _, newton = warp_and_newton()
-        model, physics = self.model, self.physics
-        self.scenes = tuple(scenes)
-        self.kinds = _kinds(scenes)
+        model = self.model
+        self.arrays, self.kinds = arrays, arrays.kinds
         worlds = np.arange(self.worlds)
         active_anchor = self.anchor_slots[worlds, self.kinds[:, 0]]
         active_referrant = self.referrant_slots[worlds, self.kinds[:, 1]]
         transforms, scales = self._parked_transforms.copy(), self._parked_scales.copy()
-        transforms[active_anchor] = [_transform_values(s.anchor.pose) for s in scenes]
+        transforms[active_anchor] = arrays.anchor_transforms
         transforms[active_referrant] = _transform_values(Pose.identity())
-        scales[active_anchor] = [_scale(s.anchor.shape) for s in scenes]
-        scales[active_referrant] = [_scale(s.referrant.shape) for s in scenes]
+        scales[active_anchor] = arrays.anchor_scales
+        scales[active_referrant] = arrays.referrant_scales
         radius, half, voxels = _derived(self._types, scales)
         model.shape_transform.assign(transforms)
         model.shape_scale.assign(scales)
@@ -234,11 +332,9 @@ class PairWorld:
         model.shape_collision_aabb_upper.assign(half)
         model._shape_voxel_resolution.assign(voxels)
         # The referrant: body i is world i's (its initial pose, inertia and D6 joint frames, as built).
-        inertia = np.array([solid_inertia(s.referrant.shape, physics.referrant_mass) for s in scenes], dtype=np.float32)
-        model.body_inertia.assign(inertia)
-        model.body_inv_inertia.assign(_inverse_inertia(inertia))
-        quaternions = np.array([quaternion_from_rotation(s.referrant.pose.rotation) for s in scenes], dtype=np.float32)
-        positions = np.array([s.referrant.pose.position for s in scenes], dtype=np.float32)
+        model.body_inertia.assign(arrays.referrant_inertia)
+        model.body_inv_inertia.assign(_inverse_inertia(arrays.referrant_inertia))
+        quaternions, positions = arrays.referrant_quaternions, arrays.referrant_positions
         model.body_q.assign(np.concatenate([positions, quaternions], axis=1))
         model.joint_X_p.assign(np.concatenate([positions, np.tile(np.float32([0, 0, 0, 1]), (self.worlds, 1))], axis=1))
         model.joint_X_c.assign(np.concatenate([np.zeros_like(positions), quaternions * np.float32([-1, -1, -1, 1])], axis=1))
@@ -271,13 +367,9 @@ class PairWorld:
 
     def run_action(self, action: int) -> RawAction:
         """Roll out action ``action`` of every scene (worlds whose scene has fewer actions stay still)."""
-        wp, scenes, contacts, samples = self.wp, self.scenes, self.contacts, self.physics.samples
-        displacement = np.zeros((self.worlds, 3))
-        for index, scene in enumerate(scenes):
-            if action < len(scene.actions):
-                # Commanded in the anchor frame, driven along world axes.
-                displacement[index] = scene.anchor.pose.rotation @ scene.actions[action].displacement
-        self.displacement.assign(displacement.astype(np.float32))
+        wp, contacts, samples = self.wp, self.contacts, self.physics.samples
+        commanded = self.arrays.displacements
+        self.displacement.assign(commanded[:, action] if action < commanded.shape[1] else np.zeros((self.worlds, 3), np.float32))
         self.engine.reset()
         self.cursor.zero_()
         append, count_appended = kernels().append_contacts, kernels().count_appended
@@ -310,7 +402,7 @@ class PairWorld:
             RawContacts(*(fields[name][end - count : end] for name in CONTACT_FIELDS)) if count else None
             for count, end in zip(counts, ends, strict=True)
         )
-        check_finite(poses[-1], np.arange(self.worlds), [s.index for s in scenes])  # body i is the referrant of world i
+        check_finite(poses[-1], np.arange(self.worlds), self.arrays.indices.tolist())  # body i is the referrant of world i
         return RawAction(poses, per_sample)
 
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from relsim.config import PhysicsConfig
 from relsim.engine import check_device
-from relsim.pair_world import CONTACT_FIELDS, BatchLayout, PairWorld, RawAction, RawContacts, reusable
+from relsim.pair_world import CONTACT_FIELDS, BatchLayout, PairWorld, RawAction, RawContacts, SceneArrays, scene_arrays
 from relsim.scenes import PairScene
 from relvox import Grid, pair_frame
 from relvox.pose import quaternion_from_rotation
@@ -146,25 +146,40 @@ class PairSimulator:
 
     :meth:`simulate` gives the effects; :meth:`run` only steps and reads back the raw samples
     (:class:`BatchRun`), whose effects any process can compute later (:meth:`BatchRun.effects`, numpy
-    only), so that a GPU process can hand that work to host processes and go on stepping.
+    only), so that a GPU process can hand that work to host processes and go on stepping; :meth:`step`
+    does the same from the batch's :class:`relsim.pair_world.SceneArrays`, which host processes make.
 
     Args:
         physics: the simulation settings.
         device: warp device, "cpu" or "cuda:N".
         use_graph: capture the steps between samples as a warp graph (faster; off for debugging).
         reuse: keep a model per batch size and rewrite it for the next batch of primitives.
+        pad: step a batch smaller than a kept model in that model, its spare worlds repeating the
+            batch's scenes (their results dropped), instead of building a model of its size. Default: on
+            CUDA, where stepping more worlds costs little and a new model costs a build and a graph
+            capture; on the CPU stepping costs per world. The same effects either way.
     """
 
-    def __init__(self, physics: PhysicsConfig, *, device: str = "cpu", use_graph: bool = True, reuse: bool = True) -> None:
+    def __init__(
+        self,
+        physics: PhysicsConfig,
+        *,
+        device: str = "cpu",
+        use_graph: bool = True,
+        reuse: bool = True,
+        pad: bool | None = None,
+    ) -> None:
         self.physics = physics
         self.device = device
         self.use_graph = use_graph
         #: Build one model per number of worlds and rewrite it for every batch of primitives (see
         #: :mod:`relsim.pair_world`); off: a new model for every batch (the same effects, slower).
         self.reuse = reuse
+        self.pad = pad if pad is not None else not device.startswith("cpu")
         self._reusable: dict[int, PairWorld] = {}
-        #: Seconds of the last batch: "build" (model, solver, graph capture), "step" (all actions, stepping
-        #: and read-back), "read" (the read-back's share of "step") and, from :meth:`simulate`, "effects".
+        #: Seconds of the last batch: "build" (model, solver, graph capture, rewrite), "step" (all actions,
+        #: stepping and read-back), "read" (the read-back's share of "step") and, from :meth:`simulate`,
+        #: "effects".
         self.last_seconds: dict[str, float] = {}
         check_device(device)
 
@@ -193,31 +208,53 @@ class PairSimulator:
     def run(self, scenes: Sequence[PairScene], *, on_action: Callable[[int, int], None] | None = None) -> BatchRun:
         """Step every action of every scene and read back its samples; raises ``FloatingPointError``
         naming the scenes whose simulation diverged."""
+        layout, actions = self.step(scene_arrays(scenes, self.physics), scenes=scenes, on_action=on_action)
+        return BatchRun(tuple(scenes), self.physics, layout, actions)
+
+    def step(
+        self,
+        arrays: SceneArrays,
+        *,
+        scenes: Sequence[PairScene] | None = None,
+        on_action: Callable[[int, int], None] | None = None,
+    ) -> tuple[BatchLayout, tuple[RawAction, ...]]:
+        """:meth:`run` of the batch ``arrays`` describes: its layout and every action's samples, for
+        ``BatchRun(scenes, physics, *result)``. ``scenes`` (the same batch) is needed only where a model
+        must be built for them (not only primitives, or ``reuse`` off)."""
         start = time.perf_counter()
-        world = self._world(scenes)
+        world = self._world(arrays, scenes)
         built = time.perf_counter()
-        most = max((len(s.actions) for s in scenes), default=0)
         read, actions = world.read_seconds, []
+        most = int(arrays.action_counts.max(initial=0))
         for action in range(most):
             actions.append(world.run_action(action))
             if on_action is not None:
                 on_action(action + 1, most)
         self.last_seconds = {"build": built - start, "step": time.perf_counter() - built, "read": world.read_seconds - read}
-        return BatchRun(tuple(scenes), self.physics, world.layout(), tuple(actions))
+        layout = world.layout()
+        if world.worlds == len(arrays):
+            return layout, tuple(actions)
+        return split_worlds(layout, tuple(actions), [range(len(arrays))])[0]  # drop the spare worlds
 
-    def _world(self, scenes: Sequence[PairScene]) -> PairWorld:
-        """The model of this batch: the reusable one of its size with the scenes loaded, or a new one."""
-        if not (self.reuse and reusable(scenes)):
+    def _world(self, arrays: SceneArrays, scenes: Sequence[PairScene] | None) -> PairWorld:
+        """The model of this batch: a reusable one with the batch loaded, or a new one built for it."""
+        if not self.reuse or arrays.kinds is None:
+            if scenes is None:
+                raise ValueError("a batch of other shapes than cuboids, cylinders and spheres needs its scenes to build a model")
             return PairWorld(scenes, self.physics, device=self.device, use_graph=self.use_graph, reuse=False)
-        world = self._reusable.get(len(scenes))
+        count = len(arrays)
+        larger = [worlds for worlds in self._reusable if worlds > count]
+        if count not in self._reusable and self.pad and larger:
+            count = min(larger)
+            arrays = arrays.take(np.arange(count) % len(arrays))
+        world = self._reusable.get(count)
         if world is None:
             # A recording has at most two batch sizes (the last batch may be smaller): keep two models.
             if len(self._reusable) >= 2:
                 self._reusable.pop(next(iter(self._reusable)))
-            world = PairWorld(scenes, self.physics, device=self.device, use_graph=self.use_graph, reuse=True)
-            self._reusable[len(scenes)] = world
-        else:
-            world.load(scenes)
+            world = PairWorld.reusable(count, self.physics, device=self.device, use_graph=self.use_graph)
+            self._reusable[count] = world
+        world.load(arrays)
         return world
 
 
@@ -236,25 +273,8 @@ class BatchRun:
         ranges = consecutive_parts(len(self.scenes), parts)
         if len(ranges) <= 1:
             return [self]
-        edges = np.array([r.start for r in ranges] + [ranges[-1].stop])
-        pieces: list[list[RawAction]] = [[] for _ in ranges]
-        for raw in self.actions:
-            cut = [_world_order(contacts, self.layout, edges) for contacts in raw.contacts]
-            for part, (low, high) in enumerate(itertools.pairwise(edges)):
-                contacts = tuple(
-                    None if c is None else _contacts_part(c, order[bounds[part] : bounds[part + 1]])
-                    for c, (order, bounds) in zip(raw.contacts, cut, strict=True)
-                )
-                pieces[part].append(RawAction(raw.body_q[:, low:high], contacts))
-        return [
-            BatchRun(
-                self.scenes[low:high],
-                self.physics,
-                BatchLayout(self.layout.anchor_shapes[low:high], self.layout.shape_world - low),
-                tuple(actions),
-            )
-            for (low, high), actions in zip(itertools.pairwise(edges), pieces, strict=True)
-        ]
+        pieces = split_worlds(self.layout, self.actions, ranges)
+        return [BatchRun(self.scenes[r.start : r.stop], self.physics, *piece) for r, piece in zip(ranges, pieces, strict=True)]
 
     def effects(self, *, trajectories: bool = False) -> list[list[Effect]]:
         """Effects of every action of every scene, ``result[scene][action]`` (see :class:`Effect`)."""
@@ -266,6 +286,27 @@ class BatchRun:
                 if action < len(scene.actions):
                     results[index].append(effects[index])
         return results
+
+
+def split_worlds(
+    layout: BatchLayout, actions: Sequence[RawAction], ranges: Sequence[range]
+) -> list[tuple[BatchLayout, tuple[RawAction, ...]]]:
+    """The layout and samples of the consecutive world ranges ``ranges`` (from world 0 on, in order; worlds
+    after the last range are dropped), each as if it were a batch of its own."""
+    edges = np.array([r.start for r in ranges] + [ranges[-1].stop])
+    pieces: list[list[RawAction]] = [[] for _ in ranges]
+    for raw in actions:
+        cut = [_world_order(contacts, layout, edges) for contacts in raw.contacts]
+        for part, (low, high) in enumerate(itertools.pairwise(edges)):
+            contacts = tuple(
+                None if c is None else _contacts_part(c, order[bounds[part] : bounds[part + 1]])
+                for c, (order, bounds) in zip(raw.contacts, cut, strict=True)
+            )
+            pieces[part].append(RawAction(raw.body_q[:, low:high], contacts))
+    return [
+        (BatchLayout(layout.anchor_shapes[low:high], layout.shape_world - low), tuple(actions))
+        for (low, high), actions in zip(itertools.pairwise(edges), pieces, strict=True)
+    ]
 
 
 def consecutive_parts(count: int, parts: int) -> list[range]:

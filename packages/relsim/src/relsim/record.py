@@ -17,6 +17,8 @@ import concurrent.futures
 import hashlib
 import json
 import os
+import pickle
+import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -27,7 +29,8 @@ from relsim.batches import BatchOutput, host_pool, run_batches, write_batches
 from relsim.config import RecordConfig
 from relsim.dataset import PAIR_FORMAT, SHARD_FIELD
 from relsim.distributed import Launch, sum_over_ranks, torchrun_launch
-from relsim.physics import BatchRun, Effect, PairSimulator, consecutive_parts
+from relsim.pair_world import BatchLayout, RawAction, SceneArrays, scene_arrays
+from relsim.physics import BatchRun, Effect, PairSimulator, consecutive_parts, split_worlds
 from relsim.provenance import package_versions, source_revision
 from relsim.scenes import PairScene, sample_scene
 from relsim.schema import SCHEMA_VERSION, encode_scene
@@ -68,8 +71,9 @@ class RecordResult:
 
 
 #: The phases of a recording whose times :func:`record` adds up ("wait": the stepping process waiting for
-#: the workers of the pipeline; "read": the device-to-host copies, a part of "step").
-PHASES = ("sample", "build", "step", "read", "encode", "wait")
+#: the workers of the pipeline; "read": the device-to-host copies, a part of "step"; "split": the stepping
+#: process cutting a simulated batch into the workers' parts; "write": writing and syncing the file).
+PHASES = ("sample", "build", "step", "read", "split", "encode", "write", "wait")
 
 
 def _timed(counters: dict[str, int], phase: str, seconds: float) -> None:
@@ -129,16 +133,31 @@ def _simulate_batch(config_dict: dict[str, Any], explicit: Sequence[PairScene] |
     return output
 
 
-def _sample_part(config_dict: dict[str, Any], indices: range) -> list[PairScene]:
-    """Sampled scenes ``indices`` (a host worker's share of a batch) and the seconds it took."""
-    start = time.perf_counter()
-    return _batch_scenes(RecordConfig.from_dict(config_dict), indices, None), time.perf_counter() - start
-
-
-def _encode_part(config_dict: dict[str, Any], run: BatchRun) -> BatchOutput:
-    """The effects of a simulated part of a batch, encoded, and its counters (a host worker's share)."""
+def _sample_part(config_dict: dict[str, Any], indices: range) -> tuple[SceneArrays, bytes, float]:
+    """A host worker's share of a batch: the sampled scenes ``indices`` as the stepping process needs them
+    (:class:`SceneArrays`) and pickled for the worker that will encode them (the stepping process only
+    passes the bytes on: unpickling thousands of scenes there would hold its GIL for seconds per batch),
+    and the seconds it took."""
     start = time.perf_counter()
     config = RecordConfig.from_dict(config_dict)
+    scenes = _batch_scenes(config, indices, None)
+    arrays = scene_arrays(scenes, config.physics)
+    return arrays, pickle.dumps(scenes, protocol=pickle.HIGHEST_PROTOCOL), time.perf_counter() - start
+
+
+def _encode_part(
+    config_dict: dict[str, Any],
+    scenes: bytes | Sequence[PairScene],
+    layout: BatchLayout,
+    actions: tuple[RawAction, ...],
+) -> BatchOutput:
+    """The effects of a simulated part of a batch, encoded, and its counters (a host worker's share).
+    ``scenes``: the part's scenes, or the bytes :func:`_sample_part` made of them in this recording."""
+    start = time.perf_counter()
+    config = RecordConfig.from_dict(config_dict)
+    # The bytes come from this recording's own sampling worker (as everything the pool hands over), never from a user.
+    scenes = pickle.loads(scenes) if isinstance(scenes, bytes) else scenes
+    run = BatchRun(tuple(scenes), config.physics, layout, actions)
     output = _encoded(run.scenes, run.effects(trajectories=config.trajectories))
     _timed(output[1], "encode", time.perf_counter() - start)
     return output
@@ -172,12 +191,13 @@ def _pipelined_batches(
 ) -> Iterator[BatchOutput]:
     """Every batch of ``todo`` with this process only stepping (the GPU path): ``workers`` host processes
     sample the scenes of the coming batches and compute and encode the effects of the simulated ones,
-    each batch cut into ``workers`` parts, while this process steps the next batch. At most two batches
-    are sampled ahead and two simulated batches are being encoded (double buffering), so memory stays
-    flat."""
+    each batch cut into the same ``workers`` parts for both, while this process steps the next batch. At
+    most two batches are sampled ahead and two simulated batches are being encoded (double buffering), so
+    memory stays flat. Scenes reach this process only as :class:`SceneArrays`: it holds the GIL for
+    little but launching and copying (the pool's threads pickle and unpickle beside it)."""
     config = RecordConfig.from_dict(config_dict)
     simulator = PairSimulator(config.physics, device=device, reuse=reuse)
-    ahead: collections.deque[tuple[range, list[concurrent.futures.Future]]] = collections.deque()
+    ahead: collections.deque[tuple[range, list[Any]]] = collections.deque()
     encoding: collections.deque[tuple[list[concurrent.futures.Future], dict[str, int]]] = collections.deque()
     queue = collections.deque(todo)
     pool = host_pool(workers)
@@ -185,19 +205,21 @@ def _pipelined_batches(
     def sample_ahead() -> None:
         while queue and len(ahead) < 2:
             batch = queue.popleft()
-            parts = (
-                []
-                if explicit is not None
-                else [
-                    pool.submit(_sample_part, config_dict, batch[r.start : r.stop])
-                    for r in consecutive_parts(len(batch), workers)
-                ]
-            )
-            ahead.append((batch, parts))
+            parts = consecutive_parts(len(batch), workers)
+            if explicit is None:
+                ahead.append((batch, [pool.submit(_sample_part, config_dict, batch[r.start : r.stop]) for r in parts]))
+            else:  # the scenes are here already
+                scenes = [[explicit[i] for i in batch[r.start : r.stop]] for r in parts]
+                ahead.append((batch, [(scene_arrays(part, config.physics), part, 0.0) for part in scenes]))
 
     def encoded_parts() -> int:
         return sum(not f.done() for parts, _ in encoding for f in parts)
 
+    # The pool's threads (pickling work out, unpickling results) share this process's GIL with the loop
+    # that launches the steps: hand it over every 0.5 ms rather than every 5 ms, so that the launches wait
+    # less for it.
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(min(switch, 0.0005))
     try:
         sample_ahead()
         while ahead or encoding:
@@ -212,17 +234,28 @@ def _pipelined_batches(
                 sample_ahead()
                 batch_counters = {}
                 start = time.perf_counter()
-                sampled = [f.result() for f in parts]
+                sampled = [part if isinstance(part, tuple) else part.result() for part in parts]
                 _timed(batch_counters, "wait", time.perf_counter() - start)
-                for _, seconds in sampled:
+                for _, _, seconds in sampled:
                     _timed(batch_counters, "sample", seconds)
-                scenes = [explicit[i] for i in batch] if explicit is not None else [s for part, _ in sampled for s in part]
-                run = simulator.run(scenes)
+                arrays = SceneArrays.concatenate([part_arrays for part_arrays, _, _ in sampled])
+                scenes = None
+                if arrays.kinds is None or not reuse:  # a model is built for these scenes: they are needed here
+                    scenes = [s for _, part, _ in sampled for s in (pickle.loads(part) if isinstance(part, bytes) else part)]
+                layout, actions = simulator.step(arrays, scenes=scenes)
                 for phase in ("build", "step", "read"):
                     _timed(batch_counters, phase, simulator.last_seconds[phase])
-                parts = [pool.submit(_encode_part, config_dict, part) for part in run.split(workers)]
+                start = time.perf_counter()
+                ranges = consecutive_parts(len(batch), workers)
+                pieces = split_worlds(layout, actions, ranges) if len(ranges) > 1 else [(layout, actions)]
+                parts = [
+                    pool.submit(_encode_part, config_dict, part_scenes, *piece)
+                    for (_, part_scenes, _), piece in zip(sampled, pieces, strict=True)
+                ]
+                _timed(batch_counters, "split", time.perf_counter() - start)
                 encoding.append((parts, batch_counters))
     finally:
+        sys.setswitchinterval(switch)
         # On an error or an interrupt nothing queued is worth waiting for (the batches written are kept).
         pool.shutdown(wait=not (ahead or encoding), cancel_futures=True)
 
