@@ -18,6 +18,7 @@
 #   full:    the paper's 100,000 scenes by the command itself, uninterrupted, and checked
 #   resume:  40,000 scenes killed after 45 s, resumed, checked (crash safety on CUDA)
 #   train:   ResNet-18 at 100^3 with the stem fed 8 channels, a profile of the step, embedding rates (DATA)
+#   s2d:     ResNet-18 at 100^3 with the stem as a space-to-depth convolution against the plain one
 #   learn:   issue 12's held-out table for the small model trained long on CUDA-recorded scenes
 #            (HELD: the held-out dataset; SCENES, EPOCHS)
 set -uo pipefail
@@ -124,6 +125,11 @@ print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 
       --steps 10 --profile 3 --json "$out/train256.json" 2>&1 | grep -v "^W1\|warn" | tee "$out/train256.txt"
     timeout 200 python3 benchmarks/relembed_train.py --device cuda:0 --data "${DATA:-/tmp/gpu/two.mcap}" --variants prefetch,stem8 \
       --steps 10 --batch-size 128 --embed-batch 0 --json "$out/train128.json" 2>&1 | grep "^|" | tee "$out/train128.txt"
+    ;;
+  s2d)
+    # The ResNet stem as a space-to-depth convolution against the plain one (512 scenes recorded first).
+    timeout 240 python3 benchmarks/relembed_train.py --device cuda:0 --scenes 512 --variants prefetch,s2d --steps 8 \
+      --embed-batch 256 --embed-repeats 3 --json "$out/s2d.json" 2>&1 | grep -v "^W1\|warn\|Warning" | tee "$out/s2d.txt"
     ;;
   mjwarp)
     timeout 500 python3 benchmarks/relsim_vs_mujoco_warp.py --device cuda:0 --worlds 8192 --actions 2 \
