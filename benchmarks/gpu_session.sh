@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Every GPU measurement of one lease, in parts (one device call each, each under 10 minutes).
-# Usage on the GPU machine, after installing the wheels (../shared/tools/gpu-wheels; see benchmarks/README):
+# Usage on the GPU machine, after installing the wheels (../shared/tools/gpu-wheels; README.md, "Speed on the GPU"):
 #   bash benchmarks/gpu_session.sh PART
 #   encoder: card facts; 20,000 + 2,000 pair scenes recorded on CUDA; the paper preset (ResNet-18, 100^3,
 #            pool 3x1x1, batch 256, bf16) trained for a few epochs; the held-out table of relembed eval;

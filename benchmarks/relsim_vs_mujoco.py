@@ -66,7 +66,7 @@ def _one_batch_profile(worlds: int, physics: PhysicsConfig, device: str) -> list
     sample period, replayed back to back and synchronised once) against a whole action as relsim runs it
     (drive targets, reset, the contact gathering on the device, the one read-back per action)."""
     from relsim.engine import warp_and_newton
-    from relsim.pair_world import PairWorld
+    from relsim.pair_world import PairWorld, scene_arrays
 
     wp, _ = warp_and_newton()
     scenes = [sample_scene(i, seed=2, scene=SceneConfig(), actions=ActionConfig()) for i in range(worlds)]
@@ -82,11 +82,17 @@ def _one_batch_profile(worlds: int, physics: PhysicsConfig, device: str) -> list
     world.run_action(1)
     action = time.perf_counter() - start
     start = time.perf_counter()
-    world.load(scenes)
+    arrays = scene_arrays(scenes, physics)  # in a recording, the host workers' share
+    prepare = time.perf_counter() - start
+    start = time.perf_counter()
+    world.load(arrays)
     load = time.perf_counter() - start
     rate = worlds * physics.steps / stepping
     alone = f"  one action of {worlds} worlds: stepping alone {stepping * 1e3:.0f} ms"
-    whole = f"  the whole action {action * 1e3:.0f} ms; rewriting the model for a batch {load * 1e3:.0f} ms"
+    whole = (
+        f"  the whole action {action * 1e3:.0f} ms; rewriting the model for a batch {load * 1e3:.0f} ms "
+        f"(its SceneArrays, made on a host worker: {prepare * 1e3:.0f} ms)"
+    )
     return [
         (alone, device, "", f"{worlds / stepping:,.0f}", "", f"{rate / 1e6:.2f}M"),
         (whole, device, "", f"{worlds / action:,.0f}", "", ""),
@@ -163,7 +169,10 @@ def main() -> None:
             label = f"relsim record, {worlds} worlds/batch" + ("" if name == "cpu" else f", {name}")
             rows.append((label, where, f"{args.scenes} scenes", f"{rate:,.0f}", ratio, f"{world_steps / 1e6:.2f}M"))
             phases = ", ".join(f"{k} {v:.1f}" for k, v in result.phases.items())
+            # 100,000 scenes at this run's rate, and for the pipeline (one reused model) with its build paid once.
             paper = 100_000 * actions.per_scene / rate
+            built = result.phases["build"] + (result.seconds - result.phases["build"]) * 100_000 / args.scenes
+            once = f" ({built / 60:.1f} with one build)" if name == "pipeline" else ""
             rows.append(
                 (
                     f"  wall {result.seconds:.1f} s; by phase (s, summed over processes): {phases}",
@@ -171,7 +180,7 @@ def main() -> None:
                     "",
                     "",
                     "",
-                    f"100k scenes: {paper / 60:.1f} min",
+                    f"100k scenes: {paper / 60:.1f} min{once}",
                 )
             )
         rows.append((f"  contact in {100 * result.contact_fraction:.1f} % of actions", "", "", "", "", ""))

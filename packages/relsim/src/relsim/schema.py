@@ -183,9 +183,17 @@ def decode_scene(data: bytes) -> tuple[PairScene, list[Effect]]:
     referrant = SceneObject(_shape_from(message.referrant.shape), _pose_from(message.referrant.pose), name="referrant")
     actions, effects = [], []
     for item in message.effects:
-        actions.append(Action(item.kind, _array(item.direction), item.magnitude))
-        points = np.array([_array(c.position) for c in item.contacts]).reshape(-1, 3)
-        normals = np.array([_array(c.normal) for c in item.contacts]).reshape(-1, 3)
+        # One array per kind of value rather than one per vector: a scene holds hundreds of vectors, and
+        # making arrays is most of the decoding time (datasets of 100,000 scenes are decoded whole).
+        vectors = np.array(
+            [
+                [v.x, v.y, v.z]
+                for v in (item.direction, item.delta_position_world, item.delta_position, item.delta_rotation, item.contact_mean)
+            ]
+        )
+        actions.append(Action(item.kind, vectors[0], item.magnitude))
+        points = np.array([[c.position.x, c.position.y, c.position.z] for c in item.contacts]).reshape(-1, 3)
+        normals = np.array([[c.normal.x, c.normal.y, c.normal.z] for c in item.contacts]).reshape(-1, 3)
         trajectory = np.array(
             [
                 [p.position.x, p.position.y, p.position.z, p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w]
@@ -194,14 +202,14 @@ def decode_scene(data: bytes) -> tuple[PairScene, list[Effect]]:
         ).reshape(-1, 7)
         effects.append(
             Effect(
-                delta_position_world=_array(item.delta_position_world),
-                delta_position=_array(item.delta_position),
-                delta_rotation=_array(item.delta_rotation),
+                delta_position_world=vectors[1],
+                delta_position=vectors[2],
+                delta_rotation=vectors[3],
                 voxel_displacement=np.array(item.voxel_displacement, dtype=np.int32),
                 contact=item.contact,
                 contact_points=points,
                 contact_normals=normals,
-                contact_mean=_array(item.contact_mean),
+                contact_mean=vectors[4],
                 contact_covariance=np.array(item.contact_covariance).reshape(3, 3),
                 contact_samples=item.contact_samples,
                 peak_penetration=item.peak_penetration,
