@@ -51,7 +51,7 @@ class ChannelPaddedConv3d(torch.nn.Module):
 
     def __init__(self, conv: torch.nn.Conv3d) -> None:
         super().__init__()
-        self.conv = conv
+        self.conv = _plain(conv)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         extra = -x.shape[1] % 8
@@ -91,7 +91,7 @@ class SpaceToDepthConv3d(torch.nn.Module):
 
     def __init__(self, conv: torch.nn.Conv3d) -> None:
         super().__init__()
-        self.conv = conv
+        self.conv = _plain(conv, cubic=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         conv = self.conv
@@ -108,6 +108,16 @@ class SpaceToDepthConv3d(torch.nn.Module):
         return torch.nn.functional.conv3d(x, weight, conv.bias)
 
 
+def _plain(conv: torch.nn.Conv3d, *, cubic: bool = False) -> torch.nn.Conv3d:
+    """``conv``, after checking it is what the rewrites above assume: no dilation or groups, zero padding
+    (and with ``cubic`` the same kernel size, stride and padding on every axis)."""
+    if conv.dilation != (1, 1, 1) or conv.groups != 1 or conv.padding_mode != "zeros" or isinstance(conv.padding, str):
+        raise ValueError(f"{conv}: only undilated, ungrouped, zero-padded convolutions can be rewritten")
+    if cubic and any(len(set(values)) > 1 for values in (conv.kernel_size, conv.stride, conv.padding)):
+        raise ValueError(f"{conv}: space to depth needs the same kernel size, stride and padding on every axis")
+    return conv
+
+
 def _to_depth(x: torch.Tensor, s: int) -> torch.Tensor:
     """(N, C, s D, s H, s W) -> (N, C s^3, D, H, W): each s^3 block's values become channels (c, i, j, k)."""
     n, c, d, h, w = x.shape
@@ -115,7 +125,7 @@ def _to_depth(x: torch.Tensor, s: int) -> torch.Tensor:
     return x.permute(0, 1, 3, 5, 7, 2, 4, 6).reshape(n, c * s**3, d // s, h // s, w // s)
 
 
-def _train_variant(name: str, table, args: argparse.Namespace, train_config, flops: int) -> dict[str, float]:
+def _train_variant(name: str, table, args: argparse.Namespace, train_config, flops: int, *, last: bool) -> dict[str, float]:
     cuda = args.device != "cpu"
     channels_last = cuda and not args.contiguous
     chosen = VARIANTS[: VARIANTS.index(name) + 1]
@@ -158,7 +168,7 @@ def _train_variant(name: str, table, args: argparse.Namespace, train_config, flo
             compute += time.perf_counter() - ready
         else:
             setup += time.perf_counter() - ready
-    if args.profile and name == args.variants.split(",")[-1].strip():
+    if args.profile and last:
         _profile(run, [next(made) for _ in range(args.profile)], args.device)
     samples = args.steps * args.batch_size
     return {
@@ -240,7 +250,7 @@ def main() -> None:
     device_name = torch.cuda.get_device_name(0) if cuda else f"{platform.machine()} cpu ({torch.get_num_threads()} threads)"
     results: dict[str, dict[str, float]] = {}
     for name in variants:
-        results[name] = _train_variant(name, table, args, train_config, flops)
+        results[name] = _train_variant(name, table, args, train_config, flops, last=name == variants[-1])
         print(f"{name}: {json.dumps({k: round(v, 3) for k, v in results[name].items()})}", flush=True)
     embed_rates = _embed_rates(table, args, train_config) if args.embed_batch > 0 else {}
     for stem in ("stem8", "s2d"):

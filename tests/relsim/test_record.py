@@ -112,6 +112,27 @@ def test_the_gpu_pipeline_writes_the_bytes_of_the_plain_recording(tmp_path):
     assert piped.read_bytes() == plain.read_bytes()
 
 
+def test_the_gpu_pipeline_with_padded_batches_writes_the_same_bytes(tmp_path, monkeypatch):
+    """On CUDA the pipeline steps the last, smaller batch in the kept model (padding); forced on the CPU,
+    the file must still be the plain path's, byte for byte, and the run must build one model only."""
+    import relsim.record
+
+    built = []
+
+    class Padding(relsim.record.PairSimulator):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **{**kwargs, "pad": True})
+            built.append(self)
+
+    config = fast_config(5, 3)  # batches of 3 and 2 worlds
+    plain, piped = tmp_path / "plain.mcap", tmp_path / "piped.mcap"
+    record(plain, config, workers=1, pipeline=False)
+    monkeypatch.setattr(relsim.record, "PairSimulator", Padding)
+    record(piped, config, workers=2, pipeline=True)
+    assert piped.read_bytes() == plain.read_bytes()
+    assert [list(simulator._reusable) for simulator in built] == [[3]]
+
+
 def test_scenes_from_a_spec_file(tmp_path, capsys):
     actions = ActionConfig(adaptive=False)
     scenes = [sample_scene(i, seed=9, scene=SceneConfig(), actions=actions) for i in range(2)]

@@ -366,25 +366,32 @@ def _write_all(
     results = compute(todo)
     pending: list[tuple[int, list[tuple[int, bytes]]]] = []
     todo_starts = {b.start for b in todo}
-    for batch in batches:
-        if batch.start in todo_starts:
-            while not pending or pending[0][0] != batch.start:
-                encoded, batch_counters = next(results)
-                heapq.heappush(pending, (encoded[0][0], encoded))
-                for key, value in batch_counters.items():
-                    counters[key] = counters.get(key, 0) + value
-            _, encoded = heapq.heappop(pending)
-            computed += len(encoded)
-        else:
-            encoded = [(i, kept[i]) for i in batch]
-        written = time.perf_counter()
-        for index, data in encoded:
-            writer.write_encoded(index, data)
-        writer.sync()
-        counters["write_us"] = counters.get("write_us", 0) + round((time.perf_counter() - written) * 1e6)
-        done += len(batch)
-        if progress is not None:
-            progress(done, total, counters, time.perf_counter() - start)
+    try:
+        for batch in batches:
+            if batch.start in todo_starts:
+                while not pending or pending[0][0] != batch.start:
+                    encoded, batch_counters = next(results)
+                    heapq.heappush(pending, (encoded[0][0], encoded))
+                    for key, value in batch_counters.items():
+                        counters[key] = counters.get(key, 0) + value
+                _, encoded = heapq.heappop(pending)
+                computed += len(encoded)
+            else:
+                encoded = [(i, kept[i]) for i in batch]
+            written = time.perf_counter()
+            for index, data in encoded:
+                writer.write_encoded(index, data)
+            writer.sync()
+            counters["write_us"] = counters.get("write_us", 0) + round((time.perf_counter() - written) * 1e6)
+            done += len(batch)
+            if progress is not None:
+                progress(done, total, counters, time.perf_counter() - start)
+    finally:
+        # Close the batch generator now, on success or error, not when it is collected: its pool stops
+        # and what it set for the run (the pipeline's GIL switch interval) is restored before we return.
+        close = getattr(results, "close", None)
+        if close is not None:
+            close()
     return counters, computed
 
 

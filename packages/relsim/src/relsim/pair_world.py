@@ -107,7 +107,7 @@ class SceneArrays:
 
     @staticmethod
     def concatenate(parts: Sequence[SceneArrays]) -> SceneArrays:
-        """The batch of the parts' scenes, in order."""
+        """The batch of the parts' scenes, in order (at least one part)."""
         most = max(p.displacements.shape[1] for p in parts)
         padded = [np.pad(p.displacements, ((0, 0), (0, most - p.displacements.shape[1]), (0, 0))) for p in parts]
         joined = {"displacements": np.concatenate(padded)}
@@ -425,7 +425,7 @@ def _kind(shape: Any) -> int:
 
 def _kinds(scenes: Sequence[PairScene]) -> np.ndarray:
     """(worlds, 2) the slots of each scene's anchor and referrant kinds in the reusable layout."""
-    return np.array([[_kind(s.anchor.shape), _kind(s.referrant.shape)] for s in scenes], dtype=np.int64)
+    return np.array([[_kind(s.anchor.shape), _kind(s.referrant.shape)] for s in scenes], dtype=np.int64).reshape(-1, 2)
 
 
 def _slot_shape(shape: Any, slot: int) -> Any:

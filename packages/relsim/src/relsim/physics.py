@@ -221,6 +221,8 @@ class PairSimulator:
         """:meth:`run` of the batch ``arrays`` describes: its layout and every action's samples, for
         ``BatchRun(scenes, physics, *result)``. ``scenes`` (the same batch) is needed only where a model
         must be built for them (not only primitives, or ``reuse`` off)."""
+        if not len(arrays):
+            raise ValueError("a batch to step needs at least one scene")
         start = time.perf_counter()
         world = self._world(arrays, scenes)
         built = time.perf_counter()

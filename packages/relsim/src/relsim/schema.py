@@ -191,6 +191,7 @@ def decode_scene(data: bytes) -> tuple[PairScene, list[Effect]]:
                 for v in (item.direction, item.delta_position_world, item.delta_position, item.delta_rotation, item.contact_mean)
             ]
         )
+        vectors.flags.writeable = False  # its rows are five fields: an edit in place of one must not change another
         actions.append(Action(item.kind, vectors[0], item.magnitude))
         points = np.array([[c.position.x, c.position.y, c.position.z] for c in item.contacts]).reshape(-1, 3)
         normals = np.array([[c.normal.x, c.normal.y, c.normal.z] for c in item.contacts]).reshape(-1, 3)
