@@ -85,6 +85,32 @@ def test_round_trip_random_access_and_batches(tmp_path, synthetic_records):
     assert check_dataset(path).ok
 
 
+def test_check_gives_the_same_report_with_worker_processes(tmp_path, synthetic_records, monkeypatch):
+    """``relsim check`` decodes in a process pool: records that pass their CRC but do not decode, a
+    damaged chunk and missing scenes must be reported exactly as one process reports them."""
+    import relsim.dataset
+
+    path = tmp_path / "pairs.mcap"
+    config = RecordConfig(scenes=44, worlds=10)
+    writer = DatasetWriter(path, metadata=record_metadata(config, scenes_from=None, device="cpu"))
+    for number, (scene, effects) in enumerate(synthetic_records, start=1):
+        if scene.index in (3, 31):
+            writer.write_encoded(scene.index, b"\x0a\xff not a scene")  # intact bytes, no valid message
+        else:
+            writer.write(SceneRecord(scene, effects))
+        if number % 10 == 0:
+            writer.sync()
+    writer.close()
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2 : len(data) // 2 + 64] = bytes(64)
+    path.write_bytes(bytes(data))
+    monkeypatch.setattr(relsim.dataset, "CHECK_CHUNK", 3)  # many pieces of work, out of step with the chunks
+    one, pool = check_dataset(path, workers=1), check_dataset(path, workers=2)
+    assert not one.ok and one.problems == pool.problems and one.scenes == pool.scenes
+    assert [p.split(":")[0] for p in one.problems if p.startswith("scene ")] == ["scene 3", "scene 31"]
+    assert any("is damaged" in p for p in one.problems) and any("missing" in p for p in one.problems)
+
+
 def test_a_truncated_file_is_read_up_to_the_damage(tmp_path, synthetic_records):
     path = tmp_path / "pairs.mcap"
     write(path, synthetic_records, sync_every=10)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import warnings
 from collections.abc import Sequence
@@ -93,6 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     info.add_argument("file", type=Path)
     check = commands.add_parser("check", help="verify every record; say exactly what is damaged or missing")
     check.add_argument("file", type=Path)
+    check.add_argument("--workers", type=int, default=0, help="processes decoding the scenes (default: one per core)")
     return parser
 
 
@@ -241,7 +243,7 @@ def run_info(args: argparse.Namespace) -> int:
 def run_check(args: argparse.Namespace) -> int:
     from relsim.dataset import check_dataset
 
-    report = check_dataset(args.file)
+    report = check_dataset(args.file, workers=args.workers or os.cpu_count() or 1)
     expected = "?" if report.expected is None else report.expected
     if report.ok:
         print(f"{args.file}: OK, {report.scenes} of {expected} scenes intact, {report.file_bytes:,} bytes")

@@ -28,8 +28,11 @@ read too, but their messages carry no checksum.
 from __future__ import annotations
 
 import bisect
+import collections
+import concurrent.futures
 import hashlib
 import io
+import itertools
 import json
 import mmap
 import os
@@ -1017,9 +1020,47 @@ class CheckReport:
     damaged: list[DamagedPart] = field(default_factory=list)
 
 
-def check_dataset(path: Path, *, format: DatasetFormat = PAIR_FORMAT) -> CheckReport:
+#: Scenes per piece of work when :func:`check_dataset` decodes in worker processes.
+CHECK_CHUNK = 512
+
+
+def _decode_problems(decode: Callable[[bytes], Any], records: list[tuple[int, bytes]]) -> list[tuple[int, str | None]]:
+    """Each record's index and why ``decode`` (a format's) refuses it (None: it does not)."""
+    problems: list[tuple[int, str | None]] = []
+    for index, data in records:
+        try:
+            decode(data)
+            problems.append((index, None))
+        except ValueError as error:
+            problems.append((index, f"scene {index}: {error}"))
+    return problems
+
+
+def _decoded(format: DatasetFormat, records: Iterator[tuple[int, bytes]], workers: int) -> Iterator[tuple[int, str | None]]:
+    """:func:`_decode_problems` of every record, in order; with several workers in a process pool (a few
+    pieces of work ahead, so that memory stays flat)."""
+    chunks = iter(lambda: list(itertools.islice(records, CHECK_CHUNK)), [])
+    if workers <= 1:
+        for chunk in chunks:
+            yield from _decode_problems(format.decode, chunk)
+        return
+    from relsim.batches import host_pool  # batches imports this module
+
+    with host_pool(workers) as pool:
+        running: collections.deque[concurrent.futures.Future] = collections.deque()
+        for chunk in chunks:
+            # The format's decode function travels by name (its message class is built at run time).
+            running.append(pool.submit(_decode_problems, format.decode, chunk))
+            if len(running) >= 2 * workers:
+                yield from running.popleft().result()
+        while running:
+            yield from running.popleft().result()
+
+
+def check_dataset(path: Path, *, format: DatasetFormat = PAIR_FORMAT, workers: int = 1) -> CheckReport:
     """Read every record of ``path`` as :class:`DatasetReader` does (CRCs and digests checked), decode
-    every scene, and report damage, gaps, out-of-range and repeated scenes, and an unfinished file."""
+    every scene (in ``workers`` processes; the same report with any number), and report damage, gaps,
+    out-of-range and repeated scenes, and an unfinished file."""
     from relsim.shards import dataset_size
 
     path = Path(path)
@@ -1035,12 +1076,12 @@ def check_dataset(path: Path, *, format: DatasetFormat = PAIR_FORMAT) -> CheckRe
     with reader:
         report.intact_bytes, report.damaged = reader.intact_bytes, reader.damaged
         report.problems += [part.describe() for part in reader.damaged]
-        for index, data in reader.iter_raw():
-            try:
-                format.decode(data)
+        workers = max(1, min(workers, -(-len(reader) // CHECK_CHUNK)))  # a pool only where there is work for it
+        for index, problem in _decoded(format, reader.iter_raw(), workers):
+            if problem is None:
                 indices.append(index)
-            except ValueError as error:
-                report.problems.append(f"scene {index}: {error}")
+            else:
+                report.problems.append(problem)
         try:
             _ = reader.config  # the writers' configs are JSON objects: one that is not is damage
         except DatasetFormatError as error:
