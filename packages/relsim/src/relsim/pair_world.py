@@ -237,9 +237,19 @@ class PairWorld:
         device: warp device; use_graph: capture a sample period as a warp graph.
         reuse: build the reusable layout (only primitives; see the module docstring), so that
             :meth:`load` can put other scenes of the same number in it.
+        arrays: the scenes' :class:`SceneArrays`, where the caller has them already.
     """
 
-    def __init__(self, scenes: Sequence[PairScene], physics: PhysicsConfig, *, device: str, use_graph: bool, reuse: bool) -> None:
+    def __init__(
+        self,
+        scenes: Sequence[PairScene],
+        physics: PhysicsConfig,
+        *,
+        device: str,
+        use_graph: bool,
+        reuse: bool,
+        arrays: SceneArrays | None = None,
+    ) -> None:
         wp, _ = warp_and_newton()
         self.wp, self.physics, self.device, self.reuse = wp, physics, device, reuse
         model, anchor_slots, referrant_slots = build_model(scenes, physics, device=device, reuse=reuse)
@@ -278,7 +288,7 @@ class PairWorld:
         self.cursor = wp.zeros(1, dtype=int, device=device)
         self.sampled_body_q = wp.empty(samples * model.body_count, dtype=self.engine.states[0].body_q.dtype, device=device)
         #: The batch in the model.
-        self.arrays = scene_arrays(scenes, physics)
+        self.arrays = arrays if arrays is not None else scene_arrays(scenes, physics)
         # Each world's (anchor, referrant) slot in use: 0 in the built layout (one shape each).
         self.kinds = self.arrays.kinds if reuse else np.zeros((self.worlds, 2), dtype=np.int64)
         if reuse:

@@ -243,7 +243,7 @@ class PairSimulator:
         if not self.reuse or arrays.kinds is None:
             if scenes is None:
                 raise ValueError("a batch of other shapes than cuboids, cylinders and spheres needs its scenes to build a model")
-            return PairWorld(scenes, self.physics, device=self.device, use_graph=self.use_graph, reuse=False)
+            return PairWorld(scenes, self.physics, device=self.device, use_graph=self.use_graph, reuse=False, arrays=arrays)
         count = len(arrays)
         larger = [worlds for worlds in self._reusable if worlds > count]
         if count not in self._reusable and self.pad and larger:
