@@ -17,7 +17,7 @@
 #   mjwarp:  relsim against MuJoCo Warp (Newton's SolverMuJoCo) on the same cuboid scenes and card
 #   full:    the paper's 100,000 scenes by the command itself, uninterrupted, and checked
 #   resume:  40,000 scenes killed after 45 s, resumed, checked (crash safety on CUDA)
-#   train:   ResNet-18 at 100^3 with the stem fed 8 channels, a profile of the step, embedding rates (DATA)
+#   train:   ResNet-18 at 100^3, the plain stem against the space-to-depth one, a profile, embedding rates (DATA)
 #   s2d:     ResNet-18 at 100^3 with the stem as a space-to-depth convolution against the plain one
 #   learn:   issue 12's held-out table for the small model trained long on CUDA-recorded scenes
 #            (HELD: the held-out dataset; SCENES, EPOCHS)
@@ -119,12 +119,11 @@ print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 
     timeout 100 python3 -m relsim check /tmp/gpu/cut.mcap 2>&1 | tail -3 | tee -a "$out/resume.txt"
     ;;
   train)
-    # ResNet-18 at 100^3: the stem fed 8 channels against 3, a profile of the training step, embedding rates
-    # (DATA: a relsim dataset, e.g. the 16,384 scenes of `tiny`).
-    timeout 280 python3 benchmarks/relembed_train.py --device cuda:0 --data "${DATA:-/tmp/gpu/two.mcap}" --variants prefetch,stem8 \
+    # ResNet-18 at 100^3, batch 256: the plain stem against the space-to-depth one, a profile of the latter's
+    # step, embedding rates of both (DATA: a relsim dataset, e.g. the 16,384 scenes of `tiny`). The last
+    # lease's run of prefetch and stem8 needed more than 280 s (cudnn.benchmark warm-ups of 59 and 92 s).
+    timeout 450 python3 benchmarks/relembed_train.py --device cuda:0 --data "${DATA:-/tmp/gpu/two.mcap}" --variants prefetch,s2d \
       --steps 10 --profile 3 --json "$out/train256.json" 2>&1 | grep -v "^W1\|warn" | tee "$out/train256.txt"
-    timeout 200 python3 benchmarks/relembed_train.py --device cuda:0 --data "${DATA:-/tmp/gpu/two.mcap}" --variants prefetch,stem8 \
-      --steps 10 --batch-size 128 --embed-batch 0 --json "$out/train128.json" 2>&1 | grep "^|" | tee "$out/train128.txt"
     ;;
   s2d)
     # The ResNet stem as a space-to-depth convolution against the plain one (512 scenes recorded first).
