@@ -294,7 +294,10 @@ def split_worlds(
     layout: BatchLayout, actions: Sequence[RawAction], ranges: Sequence[range]
 ) -> list[tuple[BatchLayout, tuple[RawAction, ...]]]:
     """The layout and samples of the consecutive world ranges ``ranges`` (from world 0 on, in order; worlds
-    after the last range are dropped), each as if it were a batch of its own."""
+    after the last range are dropped), each as if it were a batch of its own; all worlds in one range are
+    the batch as it is."""
+    if list(ranges) == [range(len(layout.anchor_shapes))]:
+        return [(layout, tuple(actions))]
     edges = np.array([r.start for r in ranges] + [ranges[-1].stop])
     pieces: list[list[RawAction]] = [[] for _ in ranges]
     for raw in actions:

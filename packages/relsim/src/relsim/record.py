@@ -197,7 +197,8 @@ def _pipelined_batches(
     little but launching and copying (the pool's threads pickle and unpickle beside it)."""
     config = RecordConfig.from_dict(config_dict)
     simulator = PairSimulator(config.physics, device=device, reuse=reuse)
-    ahead: collections.deque[tuple[range, list[Any]]] = collections.deque()
+    # Each batch ahead: its parts (ranges of its worlds) and what sampling them gives, part by part.
+    ahead: collections.deque[tuple[list[range], list[Any]]] = collections.deque()
     encoding: collections.deque[tuple[list[concurrent.futures.Future], dict[str, int]]] = collections.deque()
     queue = collections.deque(todo)
     pool = host_pool(workers)
@@ -205,12 +206,12 @@ def _pipelined_batches(
     def sample_ahead() -> None:
         while queue and len(ahead) < 2:
             batch = queue.popleft()
-            parts = consecutive_parts(len(batch), workers)
+            ranges = consecutive_parts(len(batch), workers)
             if explicit is None:
-                ahead.append((batch, [pool.submit(_sample_part, config_dict, batch[r.start : r.stop]) for r in parts]))
+                ahead.append((ranges, [pool.submit(_sample_part, config_dict, batch[r.start : r.stop]) for r in ranges]))
             else:  # the scenes are here already
-                scenes = [[explicit[i] for i in batch[r.start : r.stop]] for r in parts]
-                ahead.append((batch, [(scene_arrays(part, config.physics), part, 0.0) for part in scenes]))
+                scenes = [[explicit[i] for i in batch[r.start : r.stop]] for r in ranges]
+                ahead.append((ranges, [(scene_arrays(part, config.physics), part, 0.0) for part in scenes]))
 
     def encoded_parts() -> int:
         return sum(not f.done() for parts, _ in encoding for f in parts)
@@ -230,7 +231,7 @@ def _pipelined_batches(
                 _timed(batch_counters, "wait", time.perf_counter() - start)
                 yield _merged([([], batch_counters), *outputs])
             if ahead:
-                batch, parts = ahead.popleft()
+                ranges, parts = ahead.popleft()
                 sample_ahead()
                 batch_counters = {}
                 start = time.perf_counter()
@@ -246,8 +247,7 @@ def _pipelined_batches(
                 for phase in ("build", "step", "read"):
                     _timed(batch_counters, phase, simulator.last_seconds[phase])
                 start = time.perf_counter()
-                ranges = consecutive_parts(len(batch), workers)
-                pieces = split_worlds(layout, actions, ranges) if len(ranges) > 1 else [(layout, actions)]
+                pieces = split_worlds(layout, actions, ranges)
                 parts = [
                     pool.submit(_encode_part, config_dict, part_scenes, *piece)
                     for (_, part_scenes, _), piece in zip(sampled, pieces, strict=True)
