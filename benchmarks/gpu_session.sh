@@ -18,6 +18,8 @@
 #   full:    the paper's 100,000 scenes by the command itself, uninterrupted, and checked
 #   resume:  40,000 scenes killed after 45 s, resumed, checked (crash safety on CUDA)
 #   train:   ResNet-18 at 100^3, the plain stem against the space-to-depth one, a profile, embedding rates (DATA)
+#   stem:    the stem convolution alone in every way of computing it, then s2d and s2d32 trained and embedding
+#   compile: the stem alone in every way, then the model (s2d32) trained and embedding, also under torch.compile
 #   s2d:     ResNet-18 at 100^3 with the stem as a space-to-depth convolution against the plain one
 #   learn:   issue 12's held-out table for the small model trained long on CUDA-recorded scenes
 #            (HELD: the held-out dataset; SCENES, EPOCHS)
@@ -109,7 +111,7 @@ print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 
     # The paper's 100,000 scenes by the command itself, uninterrupted (its phase line), then checked.
     ( time timeout 300 python3 -m relsim record /tmp/gpu/full.mcap --scenes 100000 --device cuda:0 --no-progress ) 2>&1 \
       | grep -v "Warning: Steel" | tail -6 | tee "$out/full.txt"
-    ( time timeout 200 python3 -m relsim check /tmp/gpu/full.mcap ) 2>&1 | tail -4 | tee -a "$out/full.txt"
+    ( time timeout 200 python3 -m relsim check /tmp/gpu/full.mcap ) 2>&1 | tail -9 | tee -a "$out/full.txt"
     ;;
   resume)
     # Crash safety on CUDA: 40,000 scenes killed after 45 s (batches written by then), resumed, checked.
@@ -122,8 +124,26 @@ print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 
     # ResNet-18 at 100^3, batch 256: the plain stem against the space-to-depth one, a profile of the latter's
     # step, embedding rates of both (DATA: a relsim dataset, e.g. the 16,384 scenes of `tiny`). The last
     # lease's run of prefetch and stem8 needed more than 280 s (cudnn.benchmark warm-ups of 59 and 92 s).
-    timeout 450 python3 benchmarks/relembed_train.py --device cuda:0 --data "${DATA:-/tmp/gpu/two.mcap}" --variants prefetch,s2d \
+    # Without DATA (or `tiny`'s file) it records 2,048 scenes itself: faster than decoding 16,384.
+    data=${DATA:-/tmp/gpu/two.mcap}; [ -f "$data" ] && source="--data $data" || source="--scenes 2048"
+    timeout 530 python3 benchmarks/relembed_train.py --device cuda:0 $source --variants prefetch,s2d \
       --steps 10 --profile 3 --json "$out/train256.json" 2>&1 | grep -v "^W1\|warn" | tee "$out/train256.txt"
+    ;;
+  stem)
+    # The stem convolution alone, every way of computing it with its kernels, then training and embedding
+    # with the two space-to-depth ways (2,048 scenes recorded first unless DATA).
+    timeout 120 python3 benchmarks/relembed_stem.py --device cuda:0 --kernels --json "$out/stem.json" 2>&1 | tee "$out/stem.txt"
+    data=${DATA:-/tmp/gpu/two.mcap}; [ -f "$data" ] && source="--data $data" || source="--scenes 2048"
+    timeout 420 python3 benchmarks/relembed_train.py --device cuda:0 $source --variants s2d,s2d32 --steps 10 \
+      --json "$out/train_s2d.json" 2>&1 | grep -v "^W1\|warn" | tee "$out/train_s2d.txt"
+    ;;
+  compile)
+    # The stem convolution alone in every way (with kernel names); the model as it is (s2d32) trained and
+    # embedding, then the same under torch.compile (2,048 scenes recorded first unless DATA).
+    timeout 100 python3 benchmarks/relembed_stem.py --device cuda:0 --kernels --json "$out/stem.json" 2>&1 | grep -v Warn | tee "$out/stem.txt"
+    data=${DATA:-/tmp/gpu/two.mcap}; [ -f "$data" ] && source="--data $data" || source="--scenes 2048"
+    timeout 460 python3 benchmarks/relembed_train.py --device cuda:0 $source --variants s2d32,compile --steps 10 \
+      --json "$out/train_compile.json" 2>&1 | grep -v "^W1\|warn\|Warn" | tee "$out/train_compile.txt"
     ;;
   s2d)
     # The ResNet stem as a space-to-depth convolution against the plain one (512 scenes recorded first).

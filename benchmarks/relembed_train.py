@@ -12,12 +12,14 @@ Adam, ``prefetch`` the next batch voxelized while this one trains (``relembed.pr
 train`` does), ``stem8`` the ResNet's first convolution fed 8 input channels (the pair grid's 3 and 5 of
 zeros, with zero weights that get no gradient: the same function; cuDNN's tensor-core kernels want channel
 counts that are multiples of 8), ``s2d`` instead that convolution as a stride-1 one on 2^3 blocks of the
-input turned into 24 channels (space to depth; the same function), ``compile`` torch.compile of the
+input turned into 24 channels (space to depth; the same function), ``s2d32`` those channels zero-padded
+to 32, ``compile`` torch.compile of the
 encoder. ``--profile N`` profiles N more steps of the last variant and prints the operators that took the
 most device time. FLOPs per
 sample count the convolutions and linear layers of the forward pass, times 3 for training. ``embed``
 rows time ``relembed.models.embed`` (eval mode) on pre-voxelized grids, in float32 and under bf16
-autocast (also with the stem fed 8 channels when ``stem8`` is among the variants). Prints one table
+autocast, for the plain stem and every stem variant among the variants (and, with ``compile``, the last
+of them compiled). Prints one table
 (and writes it as JSON with ``--json``).
 """
 
@@ -42,7 +44,7 @@ from relsim import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig
 from relsim.record import record
 
 #: Each variant adds one change to the previous one.
-VARIANTS = ("baseline", "cudnn", "fused", "prefetch", "stem8", "s2d", "compile")
+VARIANTS = ("baseline", "cudnn", "fused", "prefetch", "stem8", "s2d", "s2d32", "compile")
 
 
 class ChannelPaddedConv3d(torch.nn.Module):
@@ -83,46 +85,34 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-class SpaceToDepthConv3d(torch.nn.Module):
-    """``conv`` (cubic kernel k, stride s, padding p) as a stride-1 convolution of kernel ceil(k / s) on the
-    input cut into s^3 blocks that become channels (space to depth, C -> C s^3), with the kernel zero-padded
-    to a multiple of s and cut the same way: the same function, without the strided "indexed" kernels cuDNN
-    picks for a 7^3 stride-2 convolution of 3 channels."""
-
-    def __init__(self, conv: torch.nn.Conv3d) -> None:
-        super().__init__()
-        self.conv = _plain(conv, cubic=True)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        conv = self.conv
-        (k, *_), (s, *_), (p, *_) = conv.kernel_size, conv.stride, conv.padding
-        blocks = -(-k // s)
-        sizes = x.shape[2:]
-        outputs = [(n + 2 * p - k) // s + 1 for n in sizes]
-        pads = []
-        for n, o in zip(reversed(sizes), reversed(outputs), strict=True):  # F.pad lists the last axis first
-            pads += [p, s * (o + blocks - 1) - n - p]  # a negative pad crops what no output reads
-        layout = torch.channels_last_3d if x.is_contiguous(memory_format=torch.channels_last_3d) else torch.contiguous_format
-        x = _to_depth(torch.nn.functional.pad(x, pads), s).contiguous(memory_format=layout)
-        weight = _to_depth(torch.nn.functional.pad(conv.weight, [0, blocks * s - k] * 3), s).contiguous(memory_format=layout)
-        return torch.nn.functional.conv3d(x, weight, conv.bias)
+#: The variants that change how the stem's first convolution is computed; each replaces the one before.
+STEMS = ("stem8", "s2d", "s2d32")
 
 
-def _plain(conv: torch.nn.Conv3d, *, cubic: bool = False) -> torch.nn.Conv3d:
-    """``conv``, after checking it is what the rewrites above assume: no dilation or groups, zero padding
-    (and with ``cubic`` the same kernel size, stride and padding on every axis)."""
+def _set_stem(encoder: torch.nn.Module, stem: str) -> None:
+    """Compute ``encoder``'s first convolution as ``stem`` says ("": the plain nn.Conv3d), with its parameters.
+
+    The model's own layer is ``relembed.conv.SpaceToDepthConv3d`` with 32 block channels (``s2d32``); the
+    variants before it get the plain convolution, so that each variant's table row adds one change."""
+    if not hasattr(encoder.trunk, "stem"):
+        if stem:
+            raise SystemExit(f"the {stem} variant needs a ResNet encoder")
+        return
+    layer = encoder.trunk.stem[0]
+    if stem in ("s2d", "s2d32"):
+        layer.channel_multiple = 1 if stem == "s2d" else 32
+        layer.on_cpu = True  # so that CPU rows measure the rewrite too
+        return
+    plain = torch.nn.Conv3d(layer.in_channels, layer.out_channels, layer.kernel_size, stride=layer.stride, padding=layer.padding)
+    plain.weight, plain.bias = layer.weight, layer.bias
+    encoder.trunk.stem[0] = ChannelPaddedConv3d(plain) if stem == "stem8" else plain
+
+
+def _plain(conv: torch.nn.Conv3d) -> torch.nn.Conv3d:
+    """``conv``, after checking it is what the channel padding assumes: no dilation or groups, zero padding."""
     if conv.dilation != (1, 1, 1) or conv.groups != 1 or conv.padding_mode != "zeros" or isinstance(conv.padding, str):
         raise ValueError(f"{conv}: only undilated, ungrouped, zero-padded convolutions can be rewritten")
-    if cubic and any(len(set(values)) > 1 for values in (conv.kernel_size, conv.stride, conv.padding)):
-        raise ValueError(f"{conv}: space to depth needs the same kernel size, stride and padding on every axis")
     return conv
-
-
-def _to_depth(x: torch.Tensor, s: int) -> torch.Tensor:
-    """(N, C, s D, s H, s W) -> (N, C s^3, D, H, W): each s^3 block's values become channels (c, i, j, k)."""
-    n, c, d, h, w = x.shape
-    x = x.reshape(n, c, d // s, s, h // s, s, w // s, s)
-    return x.permute(0, 1, 3, 5, 7, 2, 4, 6).reshape(n, c * s**3, d // s, h // s, w // s)
 
 
 def _train_variant(name: str, table, args: argparse.Namespace, train_config, flops: int, *, last: bool) -> dict[str, float]:
@@ -138,10 +128,7 @@ def _train_variant(name: str, table, args: argparse.Namespace, train_config, flo
     if "fused" in chosen:
         run.optimizer = torch.optim.Adam([*run.encoder.parameters(), *run.head.parameters()], lr=train_config.lr, fused=True)
     setup = 0.0
-    if "s2d" in chosen:  # replaces stem8
-        run.encoder.trunk.stem[0] = SpaceToDepthConv3d(run.encoder.trunk.stem[0])
-    elif "stem8" in chosen:
-        run.encoder.trunk.stem[0] = ChannelPaddedConv3d(run.encoder.trunk.stem[0])
+    _set_stem(run.encoder, next((v for v in reversed(chosen) if v in STEMS), ""))
     if "compile" in chosen:
         run.encoder = torch.compile(run.encoder)
     rng = np.random.default_rng(0)
@@ -194,19 +181,20 @@ def _profile(run, batches, device: str) -> None:
     print(profiler.key_averages(group_by_input_shape=True).table(sort_by=key, row_limit=16, max_name_column_width=48))
 
 
-def _embed_rates(table, args: argparse.Namespace, train_config, *, stem: str = "") -> dict[str, float]:
+def _embed_rates(table, args: argparse.Namespace, train_config, *, stem: str = "", compiled: bool = False) -> dict[str, float]:
     cuda = args.device != "cpu"
     run = new_run(train_config, fingerprint="benchmark")
     run.encoder.to(args.device)
     if cuda:
         run.encoder.to(memory_format=torch.channels_last_3d)
-    if stem:
-        replacement = SpaceToDepthConv3d if stem == "s2d" else ChannelPaddedConv3d
-        run.encoder.trunk.stem[0] = replacement(run.encoder.trunk.stem[0])
+    _set_stem(run.encoder, stem)
+    if compiled:
+        run.encoder = torch.compile(run.encoder)
+        stem += ", compiled"
     rows = np.arange(min(len(table), args.embed_batch))
     grids = make_batch(table, rows, train_config.voxel_grid, device=args.device, channels_last=cuda).grids
     rates = {}
-    modes = [("float32", torch.autocast("cpu", enabled=False))]
+    modes = [] if compiled and cuda else [("float32", torch.autocast("cpu", enabled=False))]  # one compilation
     if cuda:
         modes.append(("bf16", torch.autocast("cuda", dtype=torch.bfloat16)))
     for label, context in modes:
@@ -217,7 +205,9 @@ def _embed_rates(table, args: argparse.Namespace, train_config, *, stem: str = "
             for _ in range(args.embed_repeats):
                 embed(run.encoder, grids, batch_size=args.embed_batch)
             _sync(args.device)
-        rates[label + (f", {stem}" if stem else "")] = args.embed_repeats * len(rows) / (time.perf_counter() - started)
+        key = label + (f", {stem}" if stem else "")
+        rates[key] = args.embed_repeats * len(rows) / (time.perf_counter() - started)
+        print(f"embed ({key}): {rates[key]:,.0f} pairs/s", flush=True)  # now, in case a time limit ends the run
     return rates
 
 
@@ -253,9 +243,12 @@ def main() -> None:
         results[name] = _train_variant(name, table, args, train_config, flops, last=name == variants[-1])
         print(f"{name}: {json.dumps({k: round(v, 3) for k, v in results[name].items()})}", flush=True)
     embed_rates = _embed_rates(table, args, train_config) if args.embed_batch > 0 else {}
-    for stem in ("stem8", "s2d"):
+    for stem in ("stem8", "s2d", "s2d32"):
         if args.embed_batch > 0 and stem in variants:
             embed_rates |= _embed_rates(table, args, train_config, stem=stem)
+    if args.embed_batch > 0 and "compile" in variants:
+        last_stem = next((v for v in reversed(VARIANTS[: VARIANTS.index("compile")]) if v in STEMS), "")
+        embed_rates |= _embed_rates(table, args, train_config, stem=last_stem, compiled=True)
 
     precision = (" / bf16, NCDHW" if args.contiguous else " / bf16, channels-last") if cuda else " / fp32"
     print(f"\nrelembed training benchmark on {device_name}, torch {torch.__version__}")

@@ -20,6 +20,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from relembed.conv import SpaceToDepthConv3d
 from relsim.physics import VOXEL_GRID
 
 #: Blocks per stage of each ResNet depth.
@@ -68,7 +69,10 @@ class ResNet3D(nn.Module):
     def __init__(self, layers: Sequence[int], *, in_channels: int = 3, pool: Sequence[int] = (1, 1, 1)) -> None:
         super().__init__()
         self.stem = nn.Sequential(
-            nn.Conv3d(in_channels, 64, 7, stride=2, padding=3), nn.ReLU(inplace=True), nn.MaxPool3d(3, stride=2, padding=1)
+            # The same convolution as nn.Conv3d(in_channels, 64, 7, stride=2, padding=3), run faster on CUDA.
+            SpaceToDepthConv3d(in_channels, 64, 7, stride=2, padding=3),
+            nn.ReLU(inplace=True),
+            nn.MaxPool3d(3, stride=2, padding=1),
         )
         stages, channels = [], 64
         for index, (count, width) in enumerate(zip(layers, (64, 128, 256, 512), strict=True)):
