@@ -1,10 +1,12 @@
 """Processes and concurrency: workers die with their parent, two runs never write one dataset, a forced
 rewrite keeps the old file until the new one is complete, the batching is the same on every machine."""
 
+import errno
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -132,3 +134,56 @@ def test_the_default_batching_does_not_depend_on_the_machine():
     assert first.worlds is second.worlds is None
     assert default_worlds(60, "cpu") == -(-60 // CPU_BATCHES) == 4  # 15 batches, whatever the machine
     assert default_worlds(10**6, "cpu") == 1024 and default_worlds(60, "cuda:0") == 8192
+
+
+def test_the_next_batch_is_computed_while_one_is_written(tmp_path, reference, monkeypatch):
+    """The writer runs one batch behind on its own thread: the first batch's sync can only end once the
+    second batch has been asked for (a serial writer would wait here for 10 s and fail)."""
+    from relsim.dataset import DatasetWriter
+
+    second_asked = threading.Event()
+    seen_by_first_sync = []
+    plain_sync = DatasetWriter.sync
+
+    def slow_sync(self):
+        if threading.current_thread().name == "relsim-writer" and not seen_by_first_sync:  # not the header's sync
+            seen_by_first_sync.append(second_asked.wait(timeout=10))
+        plain_sync(self)
+
+    def compute(todo):
+        for number, output in enumerate(reference.compute(todo)):
+            if number == 1:
+                second_asked.set()
+            yield output
+
+    monkeypatch.setattr(DatasetWriter, "sync", slow_sync)
+    path = tmp_path / "overlap.mcap"
+    write_batches(path, format=PAIR_FORMAT, metadata=reference.metadata, batches=reference.batches, compute=compute)
+    assert seen_by_first_sync == [True]
+    assert path.read_bytes() == reference.data  # the same bytes as the serial writer made
+
+
+def test_a_write_error_on_the_writer_thread_stops_the_run(tmp_path, reference, monkeypatch):
+    from relsim.dataset import DatasetWriter
+
+    computed = []
+    plain_sync = DatasetWriter.sync
+
+    def failing_sync(self):
+        if threading.current_thread().name == "relsim-writer":  # the batches' syncs; the header's works
+            with self._guard():  # as a full disk fails inside the writer
+                raise OSError(errno.ENOSPC, "No space left on device")
+        plain_sync(self)
+
+    def compute(todo):
+        for output in reference.compute(todo):
+            computed.append(output)
+            yield output
+
+    monkeypatch.setattr(DatasetWriter, "sync", failing_sync)
+    with pytest.raises(ValueError, match="No space left on device; the batches written before are kept: .* rerun with --resume"):
+        write_batches(
+            tmp_path / "full.mcap", format=PAIR_FORMAT, metadata=reference.metadata, batches=reference.batches, compute=compute
+        )
+    assert len(computed) < len(reference.batches)  # it stopped; it did not compute every batch first
+    assert all(t.name != "relsim-writer" for t in threading.enumerate())  # the writer thread has ended

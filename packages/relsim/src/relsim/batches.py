@@ -23,6 +23,7 @@ import heapq
 import json
 import multiprocessing
 import os
+import queue
 import signal
 import sys
 import tempfile
@@ -359,40 +360,82 @@ def _write_all(
     start: float,
 ) -> tuple[dict[str, int], int]:
     """Write every batch in order (kept or computed), syncing after each; (counters, scenes computed). The
-    counter "write_us" is the time spent writing and syncing [us]."""
+    counter "write_us" is the time spent writing and syncing [us].
+
+    The writing runs on a thread of its own, one batch behind: ``compute`` (on the GPU path, the process
+    that steps) goes on with the next batch meanwhile instead of waiting for the encoding, compression
+    and fsync of this one. The batches still reach the file one by one and in order, each synced before
+    the next, so what an interruption leaves is the same: whole batches. A write error stops the run."""
     total = sum(len(b) for b in batches)
     counters: dict[str, int] = {}
-    computed = done = 0
+    counting = threading.Lock()  # counters are added to by this thread and the writer's
+    computed = 0
     results = compute(todo)
     pending: list[tuple[int, list[tuple[int, bytes]]]] = []
     todo_starts = {b.start for b in todo}
+    handoff: queue.Queue[list[tuple[int, bytes]] | None] = queue.Queue(maxsize=1)
+    failures: list[BaseException] = []
+
+    def write_in_order() -> None:
+        done = 0
+        while (encoded := handoff.get()) is not None:
+            if failures:
+                continue  # after an error nothing more is written; the queue is only drained
+            try:
+                written = time.perf_counter()
+                for index, data in encoded:
+                    writer.write_encoded(index, data)
+                writer.sync()
+                done += len(encoded)
+                with counting:
+                    counters["write_us"] = counters.get("write_us", 0) + round((time.perf_counter() - written) * 1e6)
+                    if progress is not None:
+                        progress(done, total, dict(counters), time.perf_counter() - start)
+            except BaseException as error:  # raised again on the calling thread
+                failures.append(error)
+
+    thread = threading.Thread(target=write_in_order, name="relsim-writer", daemon=True)
+    thread.start()
     try:
         for batch in batches:
             if batch.start in todo_starts:
                 while not pending or pending[0][0] != batch.start:
                     encoded, batch_counters = next(results)
                     heapq.heappush(pending, (encoded[0][0], encoded))
-                    for key, value in batch_counters.items():
-                        counters[key] = counters.get(key, 0) + value
+                    with counting:
+                        for key, value in batch_counters.items():
+                            counters[key] = counters.get(key, 0) + value
                 _, encoded = heapq.heappop(pending)
                 computed += len(encoded)
             else:
                 encoded = [(i, kept[i]) for i in batch]
-            written = time.perf_counter()
-            for index, data in encoded:
-                writer.write_encoded(index, data)
-            writer.sync()
-            counters["write_us"] = counters.get("write_us", 0) + round((time.perf_counter() - written) * 1e6)
-            done += len(batch)
-            if progress is not None:
-                progress(done, total, counters, time.perf_counter() - start)
+            _hand_over(handoff, encoded, failures)
+        handoff.put(None)
+        thread.join()
+        if failures:
+            raise failures[0]
     finally:
+        if thread.is_alive():  # an error or an interrupt here: the writer ends the batches it was given
+            handoff.put(None)
+            thread.join()
         # Close the batch generator now, on success or error, not when it is collected: its pool stops
         # and what it set for the run (the pipeline's GIL switch interval) is restored before we return.
         close = getattr(results, "close", None)
         if close is not None:
             close()
     return counters, computed
+
+
+def _hand_over(handoff: queue.Queue, encoded: list[tuple[int, bytes]], failures: list[BaseException]) -> None:
+    """Give the writer thread its next batch, waiting while it writes the one before; its error is raised here."""
+    while True:
+        if failures:
+            raise failures[0]
+        try:
+            handoff.put(encoded, timeout=0.05)
+            return
+        except queue.Full:
+            continue
 
 
 # --- worker processes ------------------------------------------------------------------------------------
