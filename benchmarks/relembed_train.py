@@ -19,7 +19,8 @@ most device time. FLOPs per
 sample count the convolutions and linear layers of the forward pass, times 3 for training. ``embed``
 rows time ``relembed.models.embed`` (eval mode) on pre-voxelized grids, in float32 and under bf16
 autocast, for the plain stem and every stem variant among the variants (and, with ``compile``, the last
-of them compiled). Prints one table
+of them compiled). The s2d variants use the model's own layer, which on a GPU rewrites the convolution
+only in 16 bit: their float32 rows run the plain convolution. Prints one table
 (and writes it as JSON with ``--json``).
 """
 

@@ -78,3 +78,16 @@ def test_resnet_loads_a_state_dict_of_the_plain_stem():
     x = (torch.rand(1, 3, 24, 24, 24) < 0.2).float()
     with torch.no_grad():
         torch.testing.assert_close(new(x), old(x), rtol=1e-4, atol=1e-5)
+
+
+def test_off_the_cpu_the_rewrite_runs_in_16_bit_only(monkeypatch):
+    """The dispatch by dtype, on the meta device (it stands for a GPU here: not the CPU, and shapes only)."""
+    import relembed.conv
+
+    calls = []
+    monkeypatch.setattr(relembed.conv, "space_to_depth_conv3d", lambda *args, **options: calls.append(options) or "rewritten")
+    layer = SpaceToDepthConv3d(3, 8, 7, stride=2, padding=3).to("meta")
+    assert layer(torch.empty(1, 3, 20, 20, 20, device="meta", dtype=torch.bfloat16)) == "rewritten"
+    assert calls == [{"stride": 2, "padding": 3, "channel_multiple": 32}]
+    plain = layer(torch.empty(1, 3, 20, 20, 20, device="meta"))  # float32 (TF32 on a GPU): cuDNN's own kernels
+    assert plain.shape == (1, 8, 10, 10, 10) and len(calls) == 1

@@ -70,8 +70,8 @@ def space_to_depth_conv3d(
 
 
 class SpaceToDepthConv3d(nn.Conv3d):
-    """An ``nn.Conv3d`` (cubic kernel, the same stride and padding on every axis) whose forward pass on CUDA is
-    :func:`space_to_depth_conv3d`, its block channels zero-padded to a multiple of ``channel_multiple``.
+    """An ``nn.Conv3d`` (cubic kernel, the same stride and padding on every axis) whose forward pass on a GPU in
+    bf16/fp16 is :func:`space_to_depth_conv3d`, its block channels zero-padded to a multiple of ``channel_multiple``.
 
     Same parameters and state-dict keys as the plain layer, so checkpoints move between the two. On the
     CPU it runs the plain convolution unless ``on_cpu``: there the rewrite measured slower (about 2 x for the
@@ -98,8 +98,21 @@ class SpaceToDepthConv3d(nn.Conv3d):
         self.on_cpu = on_cpu
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.device.type == "cpu" and not self.on_cpu:
+        if not self._rewrite_pays(x):
             return super().forward(x)
         return space_to_depth_conv3d(
             x, self.weight, self.bias, stride=self.stride[0], padding=self.padding[0], channel_multiple=self.channel_multiple
         )
+
+    def _rewrite_pays(self, x: torch.Tensor) -> bool:
+        """Whether to compute by space to depth: on the CPU only with ``on_cpu``; on a GPU only in 16-bit
+        (bf16/fp16 inputs, or autocast to them), where it measured faster. In float32 (TF32) cuDNN's own
+        kernels were faster: 1,735 against 1,573 ResNet-18 embeddings/s on an H100 (benchmark, batch 256)."""
+        if x.device.type == "cpu":
+            return self.on_cpu
+        if x.dtype in (torch.bfloat16, torch.float16):
+            return True
+        kind = x.device.type
+        if not torch.amp.is_autocast_available(kind) or not torch.is_autocast_enabled(kind):
+            return False
+        return torch.get_autocast_dtype(kind) in (torch.bfloat16, torch.float16)
