@@ -44,6 +44,26 @@ def test_scenes_decode_with_consistent_targets(pairs):
     assert np.array_equal(split_rows(240, validation_fraction=0.2, seed=0)[1], held)
 
 
+def test_a_pool_of_decoding_processes_gives_the_same_table(pairs, monkeypatch):
+    """Five tasks of 50 scenes (the parent cuts the chunks; the two spawned workers only decode them)."""
+    import pickle
+
+    import relembed.data
+
+    alone = load_scenes([pairs])
+    monkeypatch.setattr(relembed.data, "LOAD_CHUNK", 50)
+    pooled = load_scenes([pairs, pairs], workers=2)  # twice the file: chunks of both shards, in order
+    assert len(pooled) == 480 and pooled.sources[240:] == alone.sources == pooled.sources[:240]
+    for field in dataclasses.fields(alone):
+        one, both = getattr(alone, field.name), getattr(pooled, field.name)
+        if isinstance(one, np.ndarray):
+            np.testing.assert_array_equal(both, np.concatenate([one, one]))
+        else:  # scene objects: the same values (their pickles, object by object)
+            assert [pickle.dumps(x) for x in both] == [pickle.dumps(x) for x in one] * 2
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        load_scenes([pairs], workers=0)
+
+
 @pytest.mark.slow
 def test_the_trained_encoder_beats_the_untrained_one_and_the_trivial_features_on_held_out_scenes(pairs, tmp_path):
     """A short run of the CPU preset on 192 scenes, judged on the 48 held-out ones by relembed eval's table."""

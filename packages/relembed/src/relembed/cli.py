@@ -76,6 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     train.add_argument("--seed", type=bounded(int, minimum=0))
     train.add_argument("--device", default="cpu")
+    _add_decode_workers(train)
     train.add_argument("--resume", action="store_true", help="continue the run in --out")
     train.add_argument("--no-progress", action="store_true")
     for name in ("embed", "eval"):
@@ -85,11 +86,26 @@ def build_parser() -> argparse.ArgumentParser:
         sub.add_argument("--checkpoint", type=Path, required=True)
         sub.add_argument("--data", type=Path, nargs="+", required=True)
         sub.add_argument("--device", default="cpu")
+        _add_decode_workers(sub)
         if name == "embed":
             sub.add_argument("--out", type=Path, required=True, help=".npz with embeddings (N, 256) and scene indices")
         else:
             sub.add_argument("--json", type=Path, help="also write the table as JSON here")
     return parser
+
+
+def _add_decode_workers(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--decode-workers",
+        type=bounded(int, minimum=1),
+        help="processes decoding the datasets' scenes (default: one per core, shared by torchrun's ranks on a host)",
+    )
+
+
+def _decode_workers(args: argparse.Namespace) -> int:
+    from relembed.data import default_load_workers
+
+    return args.decode_workers if args.decode_workers is not None else default_load_workers()
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -156,6 +172,7 @@ def run_train(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             on_epoch=report,
             launch=launch,
+            decode_workers=_decode_workers(args),
         )
     finally:
         if launch is not None:
@@ -178,7 +195,7 @@ def run_embed_or_eval(args: argparse.Namespace) -> int:
     elif args.json is not None:
         check_writable(args.json, flag="--json")
     run = load_checkpoint(args.checkpoint, device=device)
-    table = load_scenes(args.data)
+    table = load_scenes(args.data, workers=_decode_workers(args))
     rows = np.arange(len(table))
     if args.command == "embed":
         embeddings = embed_table(run, table, rows, device=device).cpu().numpy()

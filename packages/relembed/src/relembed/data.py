@@ -23,10 +23,14 @@ kinds. Both readings are training options; the literal one is an ablation.
 
 from __future__ import annotations
 
+import collections
+import concurrent.futures
 import dataclasses
 import hashlib
+import itertools
 import json
-from collections.abc import Sequence
+import os
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -116,30 +120,50 @@ def data_fingerprint(paths: Sequence[Path], *, legacy: bool = False) -> str:
     return digest.hexdigest()[:16]
 
 
-def load_scenes(paths: Sequence[Path], *, progress: bool = False) -> SceneTable:
-    """Decode every scene of the shards; all scenes must have the same number of actions."""
+#: Scenes one worker process decodes per task (about 2 s of work on a laptop core); a dataset of fewer than
+#: two tasks is decoded in this process, where a pool's start-up (each worker imports torch) would not pay.
+LOAD_CHUNK = 1024
+#: The per-scene values :func:`_scene_row` gives, in its order (what SceneTable fields they become).
+_ROW_FIELDS = (
+    "anchors",
+    "referrants",
+    "actions",
+    "kinds",
+    "magnitudes",
+    "delta",
+    "rotation",
+    "voxels",
+    "mean",
+    "contact",
+    "distance",
+    "gap",
+)
+
+
+def default_load_workers() -> int:
+    """Worker processes for :func:`load_scenes`: the cores this process may use, shared among the ranks of a
+    torchrun launch on this host (``LOCAL_WORLD_SIZE``)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    ranks = int(os.environ.get("LOCAL_WORLD_SIZE", "1") or 1)
+    return max(1, cores // max(ranks, 1))
+
+
+def load_scenes(paths: Sequence[Path], *, progress: bool = False, workers: int = 1) -> SceneTable:
+    """Decode every scene of the shards; all scenes must have the same number of actions.
+
+    The records are read (and their CRCs checked) here. Decoding them, the slow part (about 2 ms a scene),
+    runs in ``workers`` spawned processes when there are more than one and the dataset has at least two
+    tasks of :data:`LOAD_CHUNK` scenes (the commands pass :func:`default_load_workers`; a script that
+    does must guard its top level with ``if __name__ == "__main__":``, as spawned processes import it).
+    The table is the same with any number of workers."""
     if not paths:
         raise ValueError("no data: pass at least one relsim dataset")
-    rows: dict[str, list] = {
-        k: []
-        for k in (
-            "anchors",
-            "referrants",
-            "actions",
-            "kinds",
-            "magnitudes",
-            "delta",
-            "rotation",
-            "voxels",
-            "mean",
-            "contact",
-            "distance",
-            "gap",
-            "sources",
-        )
-    }
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    rows: dict[str, list] = {k: [] for k in (*_ROW_FIELDS, "sources")}
     readers = [DatasetReader(Path(p)) for p in paths]
     total = sum(len(r) for r in readers)
+    workers = min(workers, total // LOAD_CHUNK)  # 0 or 1: in this process
     bar = None
     if progress:
         from tqdm import tqdm
@@ -147,32 +171,18 @@ def load_scenes(paths: Sequence[Path], *, progress: bool = False) -> SceneTable:
         bar = tqdm(total=total, unit="scene", desc="decoding scenes")
     counts = set()
     try:
-        for path, reader in zip(paths, readers, strict=True):
-            for index, data in reader.iter_raw():
-                scene, effects = decode_scene(data)
-                counts.add(len(effects))
+        for path, indices, decoded in _decoded_chunks(paths, readers, workers):
+            for index, row in zip(indices, decoded, strict=True):
+                counts.add(len(row[2]))
                 if len(counts) > 1:
                     raise ValueError(
                         f"{path}: scenes have different action counts {sorted(counts)}; use datasets of one action set"
                     )
-                kinds = np.array([0 if a.kind == "fixed" else 1 for a in scene.actions])
-                rows["anchors"].append(scene.anchor)
-                rows["referrants"].append(scene.referrant)
-                rows["actions"].append(
-                    np.array([np.concatenate([a.displacement / ACTION_SCALE, a.one_hot]) for a in scene.actions])
-                )
-                rows["kinds"].append(kinds)
-                rows["magnitudes"].append(np.array([a.magnitude for a in scene.actions]))
-                rows["delta"].append(np.array([e.delta_position for e in effects]))
-                rows["rotation"].append(np.array([e.delta_rotation for e in effects]))
-                rows["voxels"].append(np.array([e.voxel_displacement for e in effects], dtype=np.float64))
-                rows["mean"].append(np.array([e.contact_mean for e in effects]) / TARGET_VOXEL)
-                rows["contact"].append(np.array([e.contact for e in effects]))
-                rows["distance"].append(scene.centre_distance)
-                rows["gap"].append(_surface_gap(scene.anchor, scene.referrant))
+                for name, value in zip(_ROW_FIELDS, row, strict=True):
+                    rows[name].append(value)
                 rows["sources"].append((str(path), index))
-                if bar is not None:
-                    bar.update()
+            if bar is not None:
+                bar.update(len(indices))
     finally:
         for reader in readers:
             reader.close()
@@ -195,6 +205,62 @@ def load_scenes(paths: Sequence[Path], *, progress: bool = False) -> SceneTable:
         centre_distance=np.array(rows["distance"], f32),
         surface_gap=np.array(rows["gap"], f32),
         sources=rows["sources"],
+    )
+
+
+def _decoded_chunks(
+    paths: Sequence[Path], readers: Sequence[DatasetReader], workers: int
+) -> Iterator[tuple[Path, list[int], list[tuple]]]:
+    """(path, scene indices, their :func:`_scene_row`) for every chunk of every shard, in order; decoded in a
+    pool of ``workers`` processes (a few chunks ahead, so that memory stays flat) when ``workers`` > 1."""
+    chunks = _chunked(paths, readers)
+    if workers <= 1:
+        for path, indices, records in chunks:
+            yield path, indices, _scene_rows(records)
+        return
+    from relsim.batches import host_pool
+
+    with host_pool(workers) as pool:
+        running: collections.deque[tuple[Path, list[int], concurrent.futures.Future]] = collections.deque()
+        for path, indices, records in chunks:
+            running.append((path, indices, pool.submit(_scene_rows, records)))
+            if len(running) >= 2 * workers:
+                path, indices, future = running.popleft()
+                yield path, indices, future.result()
+        while running:
+            path, indices, future = running.popleft()
+            yield path, indices, future.result()
+
+
+def _chunked(paths: Sequence[Path], readers: Sequence[DatasetReader]) -> Iterator[tuple[Path, list[int], list[bytes]]]:
+    """Every shard's records in chunks of :data:`LOAD_CHUNK`: (path, scene indices, encoded scenes)."""
+    for path, reader in zip(paths, readers, strict=True):
+        records = reader.iter_raw()
+        while chunk := list(itertools.islice(records, LOAD_CHUNK)):
+            yield path, [index for index, _ in chunk], [data for _, data in chunk]
+
+
+def _scene_rows(records: list[bytes]) -> list[tuple]:
+    """:func:`_scene_row` of each encoded scene (the work of one task of the pool)."""
+    return [_scene_row(data) for data in records]
+
+
+def _scene_row(data: bytes) -> tuple:
+    """One encoded scene's values for the table, in the order of :data:`_ROW_FIELDS`."""
+    scene, effects = decode_scene(data)
+    return (
+        scene.anchor,
+        scene.referrant,
+        np.array([np.concatenate([a.displacement / ACTION_SCALE, a.one_hot]) for a in scene.actions]),
+        np.array([0 if a.kind == "fixed" else 1 for a in scene.actions]),
+        np.array([a.magnitude for a in scene.actions]),
+        np.array([e.delta_position for e in effects]),
+        np.array([e.delta_rotation for e in effects]),
+        np.array([e.voxel_displacement for e in effects], dtype=np.float64),
+        np.array([e.contact_mean for e in effects]) / TARGET_VOXEL,
+        np.array([e.contact for e in effects]),
+        scene.centre_distance,
+        _surface_gap(scene.anchor, scene.referrant),
     )
 
 

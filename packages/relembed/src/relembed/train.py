@@ -365,9 +365,10 @@ def train(
     progress: bool = True,
     on_epoch: Callable[[dict[str, float]], None] | None = None,
     launch: Launch | None = None,
+    decode_workers: int = 1,
 ) -> Run:
     """Train on the datasets ``data`` (files, shard manifests or folders); the run folder ``out`` holds
-    the checkpoint and the log.
+    the checkpoint and the log. ``decode_workers``: processes decoding the scenes (:func:`load_scenes`).
 
     ``launch``: this process's place in a torchrun job (default: from the environment); with several
     ranks the run is trained data-parallel, ``device="cuda"`` meaning each rank's own GPU, and only rank 0
@@ -410,7 +411,7 @@ def train(
     run.head.to(device)
     if device != "cpu" and config.channels_last:
         run.encoder.to(memory_format=torch.channels_last_3d)
-    table = load_scenes(data, progress=progress)
+    table = load_scenes(data, progress=progress, workers=decode_workers)
     train_rows, validation_rows = split_rows(len(table), validation_fraction=config.validation_fraction, seed=config.seed)
     if len(train_rows) < 2:
         raise ValueError(f"need at least 2 training scenes, got {len(train_rows)}")
