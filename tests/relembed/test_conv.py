@@ -91,3 +91,16 @@ def test_off_the_cpu_the_rewrite_runs_in_16_bit_only(monkeypatch):
     assert calls == [{"stride": 2, "padding": 3, "channel_multiple": 32}]
     plain = layer(torch.empty(1, 3, 20, 20, 20, device="meta"))  # float32 (TF32 on a GPU): cuDNN's own kernels
     assert plain.shape == (1, 8, 10, 10, 10) and len(calls) == 1
+
+
+def test_the_layer_takes_one_int_per_option_and_leaves_what_the_rewrite_does_not_cover_to_conv3d():
+    for options in ({"stride": (2, 2, 1), "padding": 3}, {"stride": 2, "padding": "same"}):
+        with pytest.raises(TypeError, match="must be one int"):
+            SpaceToDepthConv3d(3, 4, 7, **options)
+    layer = SpaceToDepthConv3d(3, 4, 5, stride=2, padding=2, on_cpu=True)
+    x = torch.randn(3, 11, 12, 13)  # unbatched: conv3d takes it, the rewrite would not
+    torch.testing.assert_close(layer(x), functional.conv3d(x, layer.weight, layer.bias, stride=2, padding=2))
+    layer.dilation = (2, 2, 2)  # changed after construction: the plain convolution honours it
+    batched = x[None]
+    expected = functional.conv3d(batched, layer.weight, layer.bias, stride=2, padding=2, dilation=2)
+    torch.testing.assert_close(layer(batched), expected)

@@ -91,6 +91,9 @@ class SpaceToDepthConv3d(nn.Conv3d):
         channel_multiple: int = 32,
         on_cpu: bool = False,
     ) -> None:
+        for name, value in (("kernel_size", kernel_size), ("stride", stride), ("padding", padding)):
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise TypeError(f"{name} must be one int (the same on every axis), got {value!r}")
         super().__init__(in_channels, out_channels, kernel_size, stride=stride, padding=padding)
         if channel_multiple < 1:
             raise ValueError(f"channel_multiple must be >= 1, got {channel_multiple}")
@@ -108,6 +111,9 @@ class SpaceToDepthConv3d(nn.Conv3d):
         """Whether to compute by space to depth: on the CPU only with ``on_cpu``; on a GPU only in 16-bit
         (bf16/fp16 inputs, or autocast to them), where it measured faster. In float32 (TF32) cuDNN's own
         kernels were faster: 1,735 against 1,573 ResNet-18 embeddings/s on an H100 (benchmark, batch 256)."""
+        plain = self.dilation != (1, 1, 1) or self.groups != 1 or self.padding_mode != "zeros" or x.dim() != 5
+        if plain or len({*self.kernel_size}) > 1 or len({*self.stride}) > 1 or len({*self.padding}) > 1:
+            return False  # what the rewrite does not cover (attributes changed after construction, unbatched input)
         if x.device.type == "cpu":
             return self.on_cpu
         if x.dtype in (torch.bfloat16, torch.float16):

@@ -29,7 +29,6 @@ import dataclasses
 import hashlib
 import itertools
 import json
-import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +39,7 @@ import torch
 from relembed.losses import EffectTargets
 from relembed.models import ACTION_SCALE, TARGET_VOXEL
 from relsim.dataset import DatasetReader
+from relsim.distributed import cores_per_rank, torchrun_launch
 from relsim.placement import separation
 from relsim.schema import decode_scene
 from relsim.shards import dataset_files
@@ -120,9 +120,11 @@ def data_fingerprint(paths: Sequence[Path], *, legacy: bool = False) -> str:
     return digest.hexdigest()[:16]
 
 
-#: Scenes one worker process decodes per task (about 2 s of work on a laptop core); a dataset of fewer than
-#: two tasks is decoded in this process, where a pool's start-up (each worker imports torch) would not pay.
+#: Scenes one worker process decodes per task (about 2 s of work on a laptop core).
 LOAD_CHUNK = 1024
+#: Tasks a dataset must have for a pool: a pool's start-up (each spawned worker imports torch) took about
+#: 3 s on 2 cores, as long as decoding some 3,000 scenes there, so smaller datasets decode in-process.
+LOAD_POOL_MIN_TASKS = 4
 #: The per-scene values :func:`_scene_row` gives, in its order (what SceneTable fields they become).
 _ROW_FIELDS = (
     "anchors",
@@ -141,19 +143,16 @@ _ROW_FIELDS = (
 
 
 def default_load_workers() -> int:
-    """Worker processes for :func:`load_scenes`: the cores this process may use, shared among the ranks of a
-    torchrun launch on this host (``LOCAL_WORLD_SIZE``)."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    ranks = int(os.environ.get("LOCAL_WORLD_SIZE", "1") or 1)
-    return max(1, cores // max(ranks, 1))
+    """Worker processes for :func:`load_scenes`: this host's cores, shared among the ranks of a torchrun launch."""
+    return cores_per_rank(torchrun_launch())
 
 
 def load_scenes(paths: Sequence[Path], *, progress: bool = False, workers: int = 1) -> SceneTable:
     """Decode every scene of the shards; all scenes must have the same number of actions.
 
     The records are read (and their CRCs checked) here. Decoding them, the slow part (about 2 ms a scene),
-    runs in ``workers`` spawned processes when there are more than one and the dataset has at least two
-    tasks of :data:`LOAD_CHUNK` scenes (the commands pass :func:`default_load_workers`; a script that
+    runs in ``workers`` spawned processes when there are more than one and the dataset has at least
+    :data:`LOAD_POOL_MIN_TASKS` tasks of :data:`LOAD_CHUNK` scenes (the commands pass :func:`default_load_workers`; a script that
     does must guard its top level with ``if __name__ == "__main__":``, as spawned processes import it).
     The table is the same with any number of workers."""
     if not paths:
@@ -163,7 +162,7 @@ def load_scenes(paths: Sequence[Path], *, progress: bool = False, workers: int =
     rows: dict[str, list] = {k: [] for k in (*_ROW_FIELDS, "sources")}
     readers = [DatasetReader(Path(p)) for p in paths]
     total = sum(len(r) for r in readers)
-    workers = min(workers, total // LOAD_CHUNK)  # 0 or 1: in this process
+    workers = min(workers, total // LOAD_CHUNK) if total >= LOAD_POOL_MIN_TASKS * LOAD_CHUNK else 1
     bar = None
     if progress:
         from tqdm import tqdm

@@ -362,10 +362,11 @@ def _write_all(
     """Write every batch in order (kept or computed), syncing after each; (counters, scenes computed). The
     counter "write_us" is the time spent writing and syncing [us].
 
-    The writing runs on a thread of its own, one batch behind: ``compute`` (on the GPU path, the process
-    that steps) goes on with the next batch meanwhile instead of waiting for the encoding, compression
-    and fsync of this one. The batches still reach the file one by one and in order, each synced before
-    the next, so what an interruption leaves is the same: whole batches. A write error stops the run."""
+    The writing runs on a thread of its own, at most two batches behind (one being written, one waiting):
+    ``compute`` (on the GPU path, the process that steps) goes on with the next batch meanwhile instead of
+    waiting for the encoding, compression and fsync of this one. The batches still reach the file one by
+    one and in order, each synced before the next, and the file is closed only after the writer thread
+    has ended, so what an interruption leaves is the same: whole batches. A write error stops the run."""
     total = sum(len(b) for b in batches)
     counters: dict[str, int] = {}
     counting = threading.Lock()  # counters are added to by this thread and the writer's
@@ -378,10 +379,8 @@ def _write_all(
 
     def write_in_order() -> None:
         done = 0
-        while (encoded := handoff.get()) is not None:
-            if failures:
-                continue  # after an error nothing more is written; the queue is only drained
-            try:
+        try:
+            while (encoded := handoff.get()) is not None:
                 written = time.perf_counter()
                 for index, data in encoded:
                     writer.write_encoded(index, data)
@@ -389,10 +388,11 @@ def _write_all(
                 done += len(encoded)
                 with counting:
                     counters["write_us"] = counters.get("write_us", 0) + round((time.perf_counter() - written) * 1e6)
-                    if progress is not None:
-                        progress(done, total, dict(counters), time.perf_counter() - start)
-            except BaseException as error:  # raised again on the calling thread
-                failures.append(error)
+                    shown = dict(counters)
+                if progress is not None:
+                    progress(done, total, shown, time.perf_counter() - start)
+        except BaseException as error:  # raised again on the calling thread; nothing more is written
+            failures.append(error)
 
     thread = threading.Thread(target=write_in_order, name="relsim-writer", daemon=True)
     thread.start()
@@ -401,6 +401,8 @@ def _write_all(
             if batch.start in todo_starts:
                 while not pending or pending[0][0] != batch.start:
                     encoded, batch_counters = next(results)
+                    if failures:  # the writer failed while this batch was computed: stop here
+                        raise failures[0]
                     heapq.heappush(pending, (encoded[0][0], encoded))
                     with counting:
                         for key, value in batch_counters.items():
@@ -410,19 +412,19 @@ def _write_all(
             else:
                 encoded = [(i, kept[i]) for i in batch]
             _hand_over(handoff, encoded, failures)
-        handoff.put(None)
-        thread.join()
+        _end_writer(handoff, thread)
         if failures:
             raise failures[0]
     finally:
-        if thread.is_alive():  # an error or an interrupt here: the writer ends the batches it was given
-            handoff.put(None)
-            thread.join()
-        # Close the batch generator now, on success or error, not when it is collected: its pool stops
-        # and what it set for the run (the pipeline's GIL switch interval) is restored before we return.
-        close = getattr(results, "close", None)
-        if close is not None:
-            close()
+        try:
+            if thread.is_alive():  # an error or an interrupt here: the writer ends the batches it was given
+                _end_writer(handoff, thread)
+        finally:
+            # Close the batch generator now, on success or error, not when it is collected: its pool stops
+            # and what it set for the run (the pipeline's GIL switch interval) is restored before we return.
+            close = getattr(results, "close", None)
+            if close is not None:
+                close()
     return counters, computed
 
 
@@ -436,6 +438,28 @@ def _hand_over(handoff: queue.Queue, encoded: list[tuple[int, bytes]], failures:
             return
         except queue.Full:
             continue
+
+
+def _end_writer(handoff: queue.Queue, thread: threading.Thread) -> None:
+    """Tell the writer thread to end after the batches it was given (unless it has failed), and wait for it.
+
+    Further interrupts are held back meanwhile (the first is raised after): a second Ctrl-C must not let
+    the file be closed under a batch being written, and the writer is at most two batches from done."""
+    told = False
+    interrupt: KeyboardInterrupt | None = None
+    while thread.is_alive():
+        try:
+            if told:
+                thread.join(timeout=0.1)
+            else:
+                handoff.put(None, timeout=0.05)
+                told = True
+        except queue.Full:
+            continue
+        except KeyboardInterrupt as error:
+            interrupt = interrupt or error
+    if interrupt is not None:
+        raise interrupt
 
 
 # --- worker processes ------------------------------------------------------------------------------------

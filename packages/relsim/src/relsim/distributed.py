@@ -66,6 +66,11 @@ def torchrun_launch() -> Launch | None:
     return launch
 
 
+def cores_per_rank(launch: Launch | None) -> int:
+    """This host's cores shared among the ranks on it (all of them without a launch): worker processes per rank."""
+    return max(1, (os.cpu_count() or 1) // (launch.local_ranks if launch is not None else 1))
+
+
 def rank_device(device: str, launch: Launch | None) -> str:
     """The device of this rank: ``cuda`` means this host's GPU ``cuda:<local_rank>``; others are kept."""
     if launch is not None and device == "cuda":

@@ -16,7 +16,6 @@ import collections
 import concurrent.futures
 import hashlib
 import json
-import os
 import pickle
 import sys
 import time
@@ -28,7 +27,7 @@ from typing import Any
 from relsim.batches import BatchOutput, host_pool, run_batches, write_batches
 from relsim.config import RecordConfig
 from relsim.dataset import PAIR_FORMAT, SHARD_FIELD
-from relsim.distributed import Launch, sum_over_ranks, torchrun_launch
+from relsim.distributed import Launch, cores_per_rank, sum_over_ranks, torchrun_launch
 from relsim.pair_world import BatchLayout, RawAction, SceneArrays, scene_arrays
 from relsim.physics import BatchRun, Effect, PairSimulator, consecutive_parts, split_worlds
 from relsim.provenance import package_versions, source_revision
@@ -305,7 +304,7 @@ def record(
     batches = config.batches()
     target = Path(path)
     metadata = record_metadata(config, scenes_from=scenes_from, device=device)
-    cores = max(1, (os.cpu_count() or 1) // (launch.local_ranks if launch is not None else 1))
+    cores = cores_per_rank(launch)
     if launch is not None:
         _check_manifest(manifest_path(path), resume=resume, force=force, ranks=launch.ranks)
         batches = split_batches(batches, launch.ranks)[launch.rank]
