@@ -187,3 +187,33 @@ def test_a_write_error_on_the_writer_thread_stops_the_run(tmp_path, reference, m
         )
     assert len(computed) < len(reference.batches)  # it stopped; it did not compute every batch first
     assert all(t.name != "relsim-writer" for t in threading.enumerate())  # the writer thread has ended
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="a SIGINT sent to this process")
+def test_a_second_interrupt_while_the_writer_finishes_leaves_whole_batches(tmp_path, reference, monkeypatch):
+    """Ctrl-C twice: the first stops the run, the second comes while the writer thread still writes the
+    batches it was given. The file must not be closed under it: it holds whole batches, and resumes."""
+    from relsim.dataset import DatasetWriter
+
+    plain_write = DatasetWriter.write_encoded
+
+    def slow_write(self, index, data):
+        time.sleep(0.1)  # a slow disk: the writer is busy when the interrupts come
+        plain_write(self, index, data)
+
+    def interrupted(todo):
+        for number, output in enumerate(reference.compute(todo)):
+            if number == 2:  # two batches handed over: one being written, one waiting
+                threading.Timer(0.15, signal.raise_signal, (signal.SIGINT,)).start()
+                raise KeyboardInterrupt
+            yield output
+
+    monkeypatch.setattr(DatasetWriter, "write_encoded", slow_write)
+    path = tmp_path / "interrupted.mcap"
+    with pytest.raises(KeyboardInterrupt):
+        write_batches(path, format=PAIR_FORMAT, metadata=reference.metadata, batches=reference.batches, compute=interrupted)
+    assert all(t.name != "relsim-writer" for t in threading.enumerate())
+    monkeypatch.setattr(DatasetWriter, "write_encoded", plain_write)
+    report = check_dataset(path)
+    assert report.scenes == 6 and not report.damaged  # the two batches it was given, whole
+    assert reference.write(path, resume=True).computed == 6 and path.read_bytes() == reference.data
