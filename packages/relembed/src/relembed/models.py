@@ -69,7 +69,7 @@ class ResNet3D(nn.Module):
     def __init__(self, layers: Sequence[int], *, in_channels: int = 3, pool: Sequence[int] = (1, 1, 1)) -> None:
         super().__init__()
         self.stem = nn.Sequential(
-            # The same convolution as nn.Conv3d(in_channels, 64, 7, stride=2, padding=3), run faster on CUDA.
+            # The same convolution as nn.Conv3d(in_channels, 64, 7, stride=2, padding=3), faster on a GPU in bf16.
             SpaceToDepthConv3d(in_channels, 64, 7, stride=2, padding=3),
             nn.ReLU(inplace=True),
             nn.MaxPool3d(3, stride=2, padding=1),
