@@ -32,6 +32,7 @@ import json
 import platform
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -90,6 +91,11 @@ def _sync(device: str) -> None:
 STEMS = ("stem8", "s2d", "s2d32")
 
 
+def _last_stem(chosen: Sequence[str]) -> str:
+    """The stem variant in effect among ``chosen`` (the last of them; "" for the plain convolution)."""
+    return next((v for v in reversed(chosen) if v in STEMS), "")
+
+
 def _set_stem(encoder: torch.nn.Module, stem: str) -> None:
     """Compute ``encoder``'s first convolution as ``stem`` says ("": the plain nn.Conv3d), with its parameters.
 
@@ -129,7 +135,7 @@ def _train_variant(name: str, table, args: argparse.Namespace, train_config, flo
     if "fused" in chosen:
         run.optimizer = torch.optim.Adam([*run.encoder.parameters(), *run.head.parameters()], lr=train_config.lr, fused=True)
     setup = 0.0
-    _set_stem(run.encoder, next((v for v in reversed(chosen) if v in STEMS), ""))
+    _set_stem(run.encoder, _last_stem(chosen))
     if "compile" in chosen:
         run.encoder = torch.compile(run.encoder)
     rng = np.random.default_rng(0)
@@ -244,12 +250,12 @@ def main() -> None:
         results[name] = _train_variant(name, table, args, train_config, flops, last=name == variants[-1])
         print(f"{name}: {json.dumps({k: round(v, 3) for k, v in results[name].items()})}", flush=True)
     embed_rates = _embed_rates(table, args, train_config) if args.embed_batch > 0 else {}
-    for stem in ("stem8", "s2d", "s2d32"):
+    for stem in STEMS:
         if args.embed_batch > 0 and stem in variants:
             embed_rates |= _embed_rates(table, args, train_config, stem=stem)
     if args.embed_batch > 0 and "compile" in variants:
-        last_stem = next((v for v in reversed(VARIANTS[: VARIANTS.index("compile")]) if v in STEMS), "")
-        embed_rates |= _embed_rates(table, args, train_config, stem=last_stem, compiled=True)
+        stem = _last_stem(VARIANTS[: VARIANTS.index("compile")])  # the stem the compile variant trains with
+        embed_rates |= _embed_rates(table, args, train_config, stem=stem, compiled=True)
 
     precision = (" / bf16, NCDHW" if args.contiguous else " / bf16, channels-last") if cuda else " / fp32"
     print(f"\nrelembed training benchmark on {device_name}, torch {torch.__version__}")
