@@ -19,7 +19,10 @@
 #   resume:  40,000 scenes killed after 45 s, resumed, checked (crash safety on CUDA)
 #   train:   ResNet-18 at 100^3, the plain stem against the space-to-depth one, a profile, embedding rates (DATA)
 #   stem:    the stem convolution alone in every way of computing it, then s2d and s2d32 trained and embedding
-#   compile: the stem alone in every way, then the model (s2d32) trained and embedding, also under torch.compile
+#   compile: the stem alone in every way, then the model (STEM, default s2d32) trained and embedding, also under
+#            torch.compile
+#   s2d2d:   the stem alone in every way, then training and embedding with s2d32 against its 2D form (s2d2d)
+#   triton:  the stem alone as s2d32 against the same compiled in max-autotune mode (Inductor's Triton templates)
 #   s2d:     ResNet-18 at 100^3 with the stem as a space-to-depth convolution against the plain one
 #   learn:   issue 12's held-out table for the small model trained long on CUDA-recorded scenes
 #            (HELD: the held-out dataset; SCENES, EPOCHS)
@@ -142,8 +145,19 @@ print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 
     # embedding, then the same under torch.compile (2,048 scenes recorded first unless DATA).
     timeout 100 python3 benchmarks/relembed_stem.py --device cuda:0 --kernels --json "$out/stem.json" 2>&1 | grep -v Warn | tee "$out/stem.txt"
     data=${DATA:-/tmp/gpu/two.mcap}; [ -f "$data" ] && source="--data $data" || source="--scenes 2048"
-    timeout 460 python3 benchmarks/relembed_train.py --device cuda:0 $source --variants s2d32,compile --steps 10 \
+    timeout 460 python3 benchmarks/relembed_train.py --device cuda:0 $source --variants "${STEM:-s2d32}",compile --steps 10 \
       --json "$out/train_compile.json" 2>&1 | grep -v "^W1\|warn\|Warn" | tee "$out/train_compile.txt"
+    ;;
+  s2d2d)
+    nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/card.txt"; nproc | tee -a "$out/card.txt"
+    timeout 150 python3 benchmarks/relembed_stem.py --device cuda:0 --kernels --json "$out/stem.json" 2>&1 | grep -v Warn | tee "$out/stem.txt"
+    data=${DATA:-/tmp/gpu/two.mcap}; [ -f "$data" ] && source="--data $data" || source="--scenes 2048"
+    timeout 420 python3 benchmarks/relembed_train.py --device cuda:0 $source --variants s2d32,s2d2d --steps 10 \
+      --json "$out/train_s2d2d.json" 2>&1 | grep -v "^W1\|warn\|Warn" | tee "$out/train_s2d2d.txt"
+    ;;
+  triton)
+    timeout 400 python3 benchmarks/relembed_stem.py --device cuda:0 --kernels --ways s2d32,s2d32-triton \
+      --json "$out/stem_triton.json" 2>&1 | grep -v Warn | tail -8 | tee "$out/stem_triton.txt"
     ;;
   s2d)
     # The ResNet stem as a space-to-depth convolution against the plain one (512 scenes recorded first).

@@ -6,7 +6,10 @@
 Ways (all the same function; the table's "max |diff|" is against ``plain`` in float32 on two 33^3 samples):
 ``plain`` F.conv3d as the layer runs it; ``s2d`` :func:`relembed.conv.space_to_depth_conv3d` (stride 1,
 4^3 kernel, 24 channels); ``s2d32`` / ``s2d64`` the same with the 24 channels zero-padded to 32 / 64
-(tensor-core kernels may want them); ``s2d-ncdhw`` s2d on a contiguous (not channels-last) input. On
+(tensor-core kernels may want them); ``s2d-ncdhw`` s2d on a contiguous (not channels-last) input;
+``s2d-2d`` / ``s2d32-2d`` the stride-1 convolution as a 2D one, its 4 depth taps unfolded into 96 / 128
+channels (``relembed.conv.depth_unfolded_conv3d``: cuDNN's 2D kernels); ``s2d32-triton`` (only when
+named) s2d32's convolution compiled in max-autotune mode (Inductor's Triton templates against cuDNN). On
 CUDA under bf16 autocast with cudnn.benchmark, channels-last unless said; the input is a random binary
 grid, the incoming gradient random. TFLOP/s count the plain convolution's multiply-adds (forward) and
 twice them (forward + weight gradient), so every way is scored on the same work. With ``--kernels`` the
@@ -26,18 +29,34 @@ from torch.nn import functional
 
 from relembed.conv import space_to_depth_conv3d
 
-WAYS = ("plain", "s2d", "s2d32", "s2d64", "s2d-ncdhw")
+WAYS = ("plain", "s2d", "s2d32", "s2d64", "s2d-ncdhw", "s2d-2d", "s2d32-2d", "s2d32-triton")
+#: Not run unless named: compiling takes minutes.
+SLOW_WAYS = ("s2d32-triton",)
 
 
 def _way(name: str):
     if name == "plain":
         return lambda x, w, b: functional.conv3d(x, w, b, stride=2, padding=3)
-    multiple = {"s2d32": 32, "s2d64": 64}.get(name, 1)
-    return functools.partial(_s2d, multiple=multiple)
+    multiple = {"s2d32": 32, "s2d64": 64}.get(name.split("-")[0], 1)
+    if name == "s2d32-triton":
+        return _autotuned(multiple)
+    return functools.partial(_s2d, multiple=multiple, as_2d=name.endswith("-2d"))
 
 
-def _s2d(x, w, b, *, multiple):
-    return space_to_depth_conv3d(x, w, b, stride=2, padding=3, channel_multiple=multiple)
+def _s2d(x, w, b, *, multiple, as_2d=False):
+    return space_to_depth_conv3d(x, w, b, stride=2, padding=3, channel_multiple=multiple, as_2d=as_2d)
+
+
+def _autotuned(multiple: int):
+    """s2d compiled in max-autotune mode: Inductor fuses the padding and block copies and times its Triton
+    convolution templates against cuDNN, keeping the faster (forward; the weight gradient of a 3D
+    convolution stays with cuDNN)."""
+
+    def way(x, w, b):
+        return _s2d(x, w, b, multiple=multiple)
+
+    compiled = torch.compile(way, mode="max-autotune-no-cudagraphs", dynamic=False)
+    return lambda x, w, b: (way if x.device.type == "cpu" else compiled)(x, w, b)
 
 
 def _sync(device: str) -> None:
@@ -71,7 +90,8 @@ def main() -> None:
     parser.add_argument("--grid", type=int, default=100)
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--ways", default=",".join(WAYS), help=f"comma-separated, of {', '.join(WAYS)}")
+    default = [w for w in WAYS if w not in SLOW_WAYS]
+    parser.add_argument("--ways", default=",".join(default), help=f"comma-separated, of {', '.join(WAYS)}")
     parser.add_argument("--kernels", action="store_true", help="on CUDA: name each way's costliest kernel")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()

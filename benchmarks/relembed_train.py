@@ -13,7 +13,8 @@ train`` does), ``stem8`` the ResNet's first convolution fed 8 input channels (th
 zeros, with zero weights that get no gradient: the same function; cuDNN's tensor-core kernels want channel
 counts that are multiples of 8), ``s2d`` instead that convolution as a stride-1 one on 2^3 blocks of the
 input turned into 24 channels (space to depth; the same function), ``s2d32`` those channels zero-padded
-to 32, ``compile`` torch.compile of the
+to 32, ``s2d2d`` that stride-1 convolution computed as a 2D one (its depth taps unfolded into 128
+channels: ``relembed.conv.depth_unfolded_conv3d``), ``compile`` torch.compile of the
 encoder. ``--profile N`` profiles N more steps of the last variant and prints the operators that took the
 most device time. FLOPs per
 sample count the convolutions and linear layers of the forward pass, times 3 for training. ``embed``
@@ -46,7 +47,7 @@ from relsim import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig
 from relsim.record import record
 
 #: Each variant adds one change to the previous one.
-VARIANTS = ("baseline", "cudnn", "fused", "prefetch", "stem8", "s2d", "s2d32", "compile")
+VARIANTS = ("baseline", "cudnn", "fused", "prefetch", "stem8", "s2d", "s2d32", "s2d2d", "compile")
 
 
 class ChannelPaddedConv3d(torch.nn.Module):
@@ -88,26 +89,36 @@ def _sync(device: str) -> None:
 
 
 #: The variants that change how the stem's first convolution is computed; each replaces the one before.
-STEMS = ("stem8", "s2d", "s2d32")
+STEMS = ("stem8", "s2d", "s2d32", "s2d2d")
 
 
-def _last_stem(chosen: Sequence[str]) -> str:
-    """The stem variant in effect among ``chosen`` (the last of them; "" for the plain convolution)."""
-    return next((v for v in reversed(chosen) if v in STEMS), "")
+def _stem_for(name: str, given: Sequence[str]) -> str | None:
+    """The stem variant that variant ``name``'s row trains with, ``given`` the variants asked for: its own if it
+    is one; "" (the plain convolution) for the variants before the stem variants; after them, the last stem
+    variant asked for, or None (the model's own layer as built) when none was."""
+    if name in STEMS:
+        return name
+    earlier = VARIANTS[: VARIANTS.index(name)]
+    if not any(v in STEMS for v in earlier):
+        return ""
+    asked = [v for v in given if v in STEMS and v in earlier]
+    return asked[-1] if asked else None
 
 
-def _set_stem(encoder: torch.nn.Module, stem: str) -> None:
-    """Compute ``encoder``'s first convolution as ``stem`` says ("": the plain nn.Conv3d), with its parameters.
-
-    The model's own layer is ``relembed.conv.SpaceToDepthConv3d`` with 32 block channels (``s2d32``); the
-    variants before it get the plain convolution, so that each variant's table row adds one change."""
+def _set_stem(encoder: torch.nn.Module, stem: str | None) -> None:
+    """Compute ``encoder``'s first convolution as ``stem`` says ("": the plain nn.Conv3d, None: leave the
+    model's own ``relembed.conv.SpaceToDepthConv3d``), with its parameters; the variants before the stem
+    variants get the plain convolution, so that each variant's table row adds one change."""
+    if stem is None:
+        return
     if not hasattr(encoder.trunk, "stem"):
         if stem:
             raise SystemExit(f"the {stem} variant needs a ResNet encoder")
         return
     layer = encoder.trunk.stem[0]
-    if stem in ("s2d", "s2d32"):
+    if stem in ("s2d", "s2d32", "s2d2d"):
         layer.channel_multiple = 1 if stem == "s2d" else 32
+        layer.as_2d = stem == "s2d2d"
         layer.on_cpu = True  # so that CPU rows measure the rewrite too
         return
     plain = torch.nn.Conv3d(layer.in_channels, layer.out_channels, layer.kernel_size, stride=layer.stride, padding=layer.padding)
@@ -122,10 +133,15 @@ def _plain(conv: torch.nn.Conv3d) -> torch.nn.Conv3d:
     return conv
 
 
-def _train_variant(name: str, table, args: argparse.Namespace, train_config, flops: int, *, last: bool) -> dict[str, float]:
+def _train_variant(
+    name: str, table, args: argparse.Namespace, train_config, flops: int, *, given: Sequence[str]
+) -> dict[str, float]:
     cuda = args.device != "cpu"
     channels_last = cuda and not args.contiguous
     chosen = VARIANTS[: VARIANTS.index(name) + 1]
+    if cuda:
+        torch.cuda.empty_cache()
+        torch.cuda.reset_peak_memory_stats()
     torch.backends.cudnn.benchmark = "cudnn" in chosen
     run = new_run(train_config, fingerprint="benchmark")
     run.encoder.to(args.device)
@@ -135,7 +151,7 @@ def _train_variant(name: str, table, args: argparse.Namespace, train_config, flo
     if "fused" in chosen:
         run.optimizer = torch.optim.Adam([*run.encoder.parameters(), *run.head.parameters()], lr=train_config.lr, fused=True)
     setup = 0.0
-    _set_stem(run.encoder, _last_stem(chosen))
+    _set_stem(run.encoder, _stem_for(name, given))
     if "compile" in chosen:
         run.encoder = torch.compile(run.encoder)
     rng = np.random.default_rng(0)
@@ -162,7 +178,7 @@ def _train_variant(name: str, table, args: argparse.Namespace, train_config, flo
             compute += time.perf_counter() - ready
         else:
             setup += time.perf_counter() - ready
-    if args.profile and last:
+    if args.profile and name == given[-1]:
         _profile(run, [next(made) for _ in range(args.profile)], args.device)
     samples = args.steps * args.batch_size
     return {
@@ -171,6 +187,7 @@ def _train_variant(name: str, table, args: argparse.Namespace, train_config, flo
         "data_wait_fraction": wait / (wait + compute),
         "tflops": samples / compute * flops / 1e12,
         "warmup_seconds": setup,
+        "peak_gib": torch.cuda.max_memory_allocated() / 2**30 if cuda else float("nan"),
     }
 
 
@@ -188,16 +205,19 @@ def _profile(run, batches, device: str) -> None:
     print(profiler.key_averages(group_by_input_shape=True).table(sort_by=key, row_limit=16, max_name_column_width=48))
 
 
-def _embed_rates(table, args: argparse.Namespace, train_config, *, stem: str = "", compiled: bool = False) -> dict[str, float]:
+def _embed_rates(
+    table, args: argparse.Namespace, train_config, *, stem: str | None = "", compiled: bool = False
+) -> dict[str, float]:
     cuda = args.device != "cpu"
     run = new_run(train_config, fingerprint="benchmark")
     run.encoder.to(args.device)
     if cuda:
         run.encoder.to(memory_format=torch.channels_last_3d)
     _set_stem(run.encoder, stem)
+    label_stem = "the model's stem" if stem is None else stem
     if compiled:
         run.encoder = torch.compile(run.encoder)
-        stem += ", compiled"
+        label_stem += ", compiled"
     rows = np.arange(min(len(table), args.embed_batch))
     grids = make_batch(table, rows, train_config.voxel_grid, device=args.device, channels_last=cuda).grids
     rates = {}
@@ -212,7 +232,7 @@ def _embed_rates(table, args: argparse.Namespace, train_config, *, stem: str = "
             for _ in range(args.embed_repeats):
                 embed(run.encoder, grids, batch_size=args.embed_batch)
             _sync(args.device)
-        key = label + (f", {stem}" if stem else "")
+        key = label + (f", {label_stem}" if label_stem else "")
         rates[key] = args.embed_repeats * len(rows) / (time.perf_counter() - started)
         print(f"embed ({key}): {rates[key]:,.0f} pairs/s", flush=True)  # now, in case a time limit ends the run
     return rates
@@ -247,27 +267,27 @@ def main() -> None:
     device_name = torch.cuda.get_device_name(0) if cuda else f"{platform.machine()} cpu ({torch.get_num_threads()} threads)"
     results: dict[str, dict[str, float]] = {}
     for name in variants:
-        results[name] = _train_variant(name, table, args, train_config, flops, last=name == variants[-1])
+        results[name] = _train_variant(name, table, args, train_config, flops, given=variants)
         print(f"{name}: {json.dumps({k: round(v, 3) for k, v in results[name].items()})}", flush=True)
     embed_rates = _embed_rates(table, args, train_config) if args.embed_batch > 0 else {}
     for stem in STEMS:
         if args.embed_batch > 0 and stem in variants:
             embed_rates |= _embed_rates(table, args, train_config, stem=stem)
     if args.embed_batch > 0 and "compile" in variants:
-        stem = _last_stem(VARIANTS[: VARIANTS.index("compile")])  # the stem the compile variant trains with
+        stem = _stem_for("compile", variants)  # the one the compile variant trains with
         embed_rates |= _embed_rates(table, args, train_config, stem=stem, compiled=True)
 
     precision = (" / bf16, NCDHW" if args.contiguous else " / bf16, channels-last") if cuda else " / fp32"
     print(f"\nrelembed training benchmark on {device_name}, torch {torch.__version__}")
     print(f"{args.model} / {args.grid}^3 / batch {args.batch_size}{precision}; {flops / 1e9:.1f} GFLOP per training sample")
-    print("| variant (each adds one) | samples/s | compute only | data wait | TFLOP/s (compute) | 100k-scene epoch | warm-up |")
-    print("|---|---|---|---|---|---|---|")
+    print("| variant (each adds one) | samples/s | compute only | data wait | TFLOP/s (compute) | 100k-scene epoch | warm-up | peak memory |")
+    print("|---|---|---|---|---|---|---|---|")
     for name, r in results.items():
         share = f" ({100 * r['tflops'] / args.peak_tflops:.1f} % of {args.peak_tflops:.0f})" if cuda else ""
         print(
             f"| {name} | {r['samples_per_second']:,.1f} | {r['compute_samples_per_second']:,.1f} | "
             f"{100 * r['data_wait_fraction']:.1f} % | {r['tflops']:.1f}{share} | "
-            f"{100_000 / r['samples_per_second'] / 60:.1f} min | {r['warmup_seconds']:.1f} s |"
+            f"{100_000 / r['samples_per_second'] / 60:.1f} min | {r['warmup_seconds']:.1f} s | {r['peak_gib']:.1f} GiB |"
         )
     for label, rate in embed_rates.items():
         print(f"embed ({label}, batch {args.embed_batch}, grids ready on the device): {rate:,.0f} pairs/s")

@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch.nn import functional
 
-from relembed.conv import SpaceToDepthConv3d, space_to_depth_conv3d
+from relembed.conv import SpaceToDepthConv3d, depth_unfolded_conv3d, space_to_depth_conv3d
 from relembed.models import ResNet3D
 
 CASES = [  # kernel, stride, padding, input sizes (odd and even, so the far ends are both padded and cropped)
@@ -19,8 +19,8 @@ CASES = [  # kernel, stride, padding, input sizes (odd and even, so the far ends
 
 
 @pytest.mark.parametrize("kernel, stride, padding, sizes", CASES)
-@pytest.mark.parametrize("channel_multiple", [1, 32])
-def test_space_to_depth_conv3d_is_conv3d_forward_and_backward(kernel, stride, padding, sizes, channel_multiple):
+@pytest.mark.parametrize("channel_multiple, as_2d", [(1, False), (32, False), (1, True), (32, True)])
+def test_space_to_depth_conv3d_is_conv3d_forward_and_backward(kernel, stride, padding, sizes, channel_multiple, as_2d):
     generator = torch.Generator().manual_seed(kernel * 10 + stride)
     x = torch.randn(2, 3, *sizes, generator=generator, dtype=torch.float64, requires_grad=True)
     weight = torch.randn(5, 3, kernel, kernel, kernel, generator=generator, dtype=torch.float64, requires_grad=True)
@@ -29,7 +29,9 @@ def test_space_to_depth_conv3d_is_conv3d_forward_and_backward(kernel, stride, pa
     results = []
     for fn in (
         lambda: functional.conv3d(x, weight, bias, stride=stride, padding=padding),
-        lambda: space_to_depth_conv3d(x, weight, bias, stride=stride, padding=padding, channel_multiple=channel_multiple),
+        lambda: space_to_depth_conv3d(
+            x, weight, bias, stride=stride, padding=padding, channel_multiple=channel_multiple, as_2d=as_2d
+        ),
     ):
         out = fn()
         if upstream is None:
@@ -39,6 +41,37 @@ def test_space_to_depth_conv3d_is_conv3d_forward_and_backward(kernel, stride, pa
     for plain, rewritten in zip(*results, strict=True):
         assert plain.shape == rewritten.shape
         torch.testing.assert_close(rewritten, plain, rtol=0, atol=1e-11)
+
+
+def test_depth_unfolded_conv3d_is_conv3d_for_any_kernel_shape():
+    """The 2D form on its own: kernels of different sizes per axis, one as deep as the input, batch of 3."""
+    generator = torch.Generator().manual_seed(3)
+    for kernel, sizes in (((3, 2, 4), (7, 6, 5)), ((5, 1, 1), (5, 4, 3)), ((1, 3, 3), (2, 8, 9))):
+        x = torch.randn(3, 4, *sizes, generator=generator, dtype=torch.float64, requires_grad=True)
+        weight = torch.randn(6, 4, *kernel, generator=generator, dtype=torch.float64, requires_grad=True)
+        bias = torch.randn(6, generator=generator, dtype=torch.float64, requires_grad=True)
+        plain, unfolded = functional.conv3d(x, weight, bias), depth_unfolded_conv3d(x, weight, bias)
+        assert unfolded.shape == plain.shape and unfolded.is_contiguous(memory_format=torch.channels_last_3d)
+        upstream = torch.randn(plain.shape, generator=generator, dtype=torch.float64)
+        expected = (plain, *torch.autograd.grad(plain, (x, weight, bias), upstream))
+        got = (unfolded, *torch.autograd.grad(unfolded, (x, weight, bias), upstream))
+        for a, b in zip(got, expected, strict=True):
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-11)
+
+
+@pytest.mark.parametrize("as_2d", [False, True])
+def test_under_autocast_the_rewrite_casts_first_and_gives_the_autocast_result(as_2d):
+    """Cast to bf16 before the block copies, not in the convolution: the same bf16 values go into the same sums."""
+    generator = torch.Generator().manual_seed(5)
+    x = (torch.rand(2, 3, 14, 13, 12, generator=generator) < 0.3).float()
+    weight = torch.randn(8, 3, 7, 7, 7, generator=generator)
+    bias = torch.randn(8, generator=generator)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        plain = functional.conv3d(x, weight, bias, stride=2, padding=3)
+        rewritten = space_to_depth_conv3d(x, weight, bias, stride=2, padding=3, channel_multiple=32, as_2d=as_2d)
+    assert rewritten.dtype == plain.dtype == torch.bfloat16
+    # Both sum the same bf16 products in float32 (in another order) and round to bf16: one bf16 step at most.
+    torch.testing.assert_close(rewritten.float(), plain.float(), rtol=2**-7, atol=2**-7)
 
 
 def test_space_to_depth_conv3d_keeps_channels_last_and_refuses_other_kernels():
@@ -88,7 +121,7 @@ def test_off_the_cpu_the_rewrite_runs_in_16_bit_only(monkeypatch):
     monkeypatch.setattr(relembed.conv, "space_to_depth_conv3d", lambda *args, **options: calls.append(options) or "rewritten")
     layer = SpaceToDepthConv3d(3, 8, 7, stride=2, padding=3).to("meta")
     assert layer(torch.empty(1, 3, 20, 20, 20, device="meta", dtype=torch.bfloat16)) == "rewritten"
-    assert calls == [{"stride": 2, "padding": 3, "channel_multiple": 32}]
+    assert calls == [{"stride": 2, "padding": 3, "channel_multiple": 32, "as_2d": False}]
     plain = layer(torch.empty(1, 3, 20, 20, 20, device="meta"))  # float32 (TF32 on a GPU): cuDNN's own kernels
     assert plain.shape == (1, 8, 10, 10, 10) and len(calls) == 1
 

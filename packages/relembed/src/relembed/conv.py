@@ -33,6 +33,7 @@ def space_to_depth_conv3d(
     stride: int,
     padding: int,
     channel_multiple: int = 1,
+    as_2d: bool = False,
 ) -> torch.Tensor:
     """``conv3d(x, weight, bias, stride, padding)`` for a cubic kernel, computed as a stride-1 convolution.
 
@@ -44,9 +45,11 @@ def space_to_depth_conv3d(
         stride: the convolution's stride s on every axis (the block size).
         padding: its zero padding p on every axis.
         channel_multiple: pad the C s^3 block channels with zeros (input and kernel) to a multiple of this.
+        as_2d: compute the stride-1 convolution as a 2D one (:func:`depth_unfolded_conv3d`).
 
     Returns:
-        (N, O, D', H', W') with D' = (D + 2p - k) // s + 1, in ``x``'s memory format (channels-last or not).
+        (N, O, D', H', W') with D' = (D + 2p - k) // s + 1, in ``x``'s memory format (channels-last or not;
+        always channels-last with ``as_2d``).
     """
     k = weight.shape[2]
     if weight.shape[2:] != (k, k, k):
@@ -58,15 +61,47 @@ def space_to_depth_conv3d(
     for n, o in zip(reversed(sizes), reversed(outputs), strict=True):  # F.pad lists the last axis first
         pads += [padding, stride * (o + blocks - 1) - n - padding]  # a negative pad crops what no output reads
     extra = -(x.shape[1] * stride**3) % channel_multiple
+    if (low := _autocast_dtype(x)) is not None and x.dtype == torch.float32:
+        # Cast before the copies below rather than in the convolution: half the bytes moved, the same values.
+        x, weight = x.to(low), weight.to(low)
+        bias = None if bias is None else bias.to(low)
     layout = torch.channels_last_3d if x.dim() == 5 and x.is_contiguous(memory_format=torch.channels_last_3d) else None
     x = to_depth(functional.pad(x, pads), stride)
     weight = to_depth(functional.pad(weight, [0, blocks * stride - k] * 3), stride)
     if extra:
         x = functional.pad(x, (0, 0, 0, 0, 0, 0, 0, extra))
         weight = functional.pad(weight, (0, 0, 0, 0, 0, 0, 0, extra))
+    if as_2d:
+        return depth_unfolded_conv3d(x, weight, bias)
     if layout is not None:
         x, weight = x.contiguous(memory_format=layout), weight.contiguous(memory_format=layout)
     return functional.conv3d(x, weight, bias)
+
+
+def depth_unfolded_conv3d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """``conv3d(x, weight, bias)`` (stride 1, no padding) as one 2D convolution over the output's depth slices.
+
+    The kernel's k depth taps become channels: every output slice z reads the input slices z .. z + k - 1,
+    so those are stacked into one image of k C channels, and the kernel's (k, C) likewise. Why: cuDNN runs
+    3D convolutions through older (sm80) kernels, 2D ones through the card's own. The stacked input takes
+    k times the memory of ``x`` (kept for the weight gradient in training).
+
+    Args:
+        x: (N, C, D, H, W) input.
+        weight: (O, C, k, kh, kw) kernel.
+        bias: (O,) or None.
+
+    Returns:
+        (N, O, D - k + 1, H - kh + 1, W - kw + 1), channels-last (the 2D convolution's NHWC output viewed as NDHWC).
+    """
+    n, c, d, h, w = x.shape
+    out_channels, _, k, kh, kw = weight.shape
+    depth = d - k + 1
+    # (N, C, D', H, W, k) view -> (N, D', H, W, k, C) copy: N D' channels-last images of k C channels.
+    images = x.unfold(2, k, 1).permute(0, 2, 3, 4, 5, 1).reshape(n * depth, h, w, k * c).permute(0, 3, 1, 2)
+    kernel = weight.permute(0, 2, 1, 3, 4).reshape(out_channels, k * c, kh, kw).contiguous(memory_format=torch.channels_last)
+    out = functional.conv2d(images, kernel, bias)  # (N D', O, H', W')
+    return out.reshape(n, depth, out_channels, h - kh + 1, w - kw + 1).transpose(1, 2)
 
 
 class SpaceToDepthConv3d(nn.Conv3d):
@@ -89,6 +124,7 @@ class SpaceToDepthConv3d(nn.Conv3d):
         stride: int,
         padding: int,
         channel_multiple: int = 32,
+        as_2d: bool = False,
         on_cpu: bool = False,
     ) -> None:
         for name, value in (("kernel_size", kernel_size), ("stride", stride), ("padding", padding)):
@@ -98,13 +134,20 @@ class SpaceToDepthConv3d(nn.Conv3d):
         if channel_multiple < 1:
             raise ValueError(f"channel_multiple must be >= 1, got {channel_multiple}")
         self.channel_multiple = channel_multiple
+        self.as_2d = as_2d
         self.on_cpu = on_cpu
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self._rewrite_pays(x):
             return super().forward(x)
         return space_to_depth_conv3d(
-            x, self.weight, self.bias, stride=self.stride[0], padding=self.padding[0], channel_multiple=self.channel_multiple
+            x,
+            self.weight,
+            self.bias,
+            stride=self.stride[0],
+            padding=self.padding[0],
+            channel_multiple=self.channel_multiple,
+            as_2d=self.as_2d,
         )
 
     def _rewrite_pays(self, x: torch.Tensor) -> bool:
@@ -116,9 +159,12 @@ class SpaceToDepthConv3d(nn.Conv3d):
             return False  # what the rewrite does not cover (attributes changed after construction, unbatched input)
         if x.device.type == "cpu":
             return self.on_cpu
-        if x.dtype in (torch.bfloat16, torch.float16):
-            return True
-        kind = x.device.type
-        if not torch.amp.is_autocast_available(kind) or not torch.is_autocast_enabled(kind):
-            return False
-        return torch.get_autocast_dtype(kind) in (torch.bfloat16, torch.float16)
+        return x.dtype in (torch.bfloat16, torch.float16) or _autocast_dtype(x) in (torch.bfloat16, torch.float16)
+
+
+def _autocast_dtype(x: torch.Tensor) -> torch.dtype | None:
+    """The dtype autocast gives convolutions on ``x``'s device, or None where autocast is off."""
+    kind = x.device.type
+    if not torch.amp.is_autocast_available(kind) or not torch.is_autocast_enabled(kind):
+        return None
+    return torch.get_autocast_dtype(kind)
