@@ -280,7 +280,10 @@ def main() -> None:
     precision = (" / bf16, NCDHW" if args.contiguous else " / bf16, channels-last") if cuda else " / fp32"
     print(f"\nrelembed training benchmark on {device_name}, torch {torch.__version__}")
     print(f"{args.model} / {args.grid}^3 / batch {args.batch_size}{precision}; {flops / 1e9:.1f} GFLOP per training sample")
-    print("| variant (each adds one) | samples/s | compute only | data wait | TFLOP/s (compute) | 100k-scene epoch | warm-up | peak memory |")
+    print(
+        "| variant (each adds one) | samples/s | compute only | data wait | TFLOP/s (compute) | 100k-scene epoch | warm-up "
+        "| peak memory |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for name, r in results.items():
         share = f" ({100 * r['tflops'] / args.peak_tflops:.1f} % of {args.peak_tflops:.0f})" if cuda else ""

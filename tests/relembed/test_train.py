@@ -169,3 +169,15 @@ def test_the_effect_head_fitted_alone_learns_and_leaves_the_encoder(pairs, tmp_p
     assert all(torch.equal(v, straight.encoder.state_dict()[k]) for k, v in longer.encoder.state_dict().items())
     with pytest.raises(ValueError, match="needs a prediction loss"):
         dataclasses.replace(one, losses="contrastive-only")
+
+
+def test_embed_table_gives_each_row_its_own_embedding_in_any_batching(pairs):
+    """Batches of 3 over 7 rows (the last one short) give the rows of one batch of 7, in order; no rows, no embeddings."""
+    table = load_scenes([pairs])
+    run = new_run(TINY, fingerprint="")
+    rows = np.array([5, 0, 3, 3, 9, 1, 2])
+    whole = embed_table(run, table, rows, device="cpu", batch_size=7)
+    batched = embed_table(run, table, rows, device="cpu", batch_size=3)
+    torch.testing.assert_close(batched, whole, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(whole[2], whole[3], rtol=0, atol=0)  # the same scene twice
+    assert embed_table(run, table, rows[:0], device="cpu").shape == (0, 256)

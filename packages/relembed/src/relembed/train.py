@@ -42,7 +42,7 @@ from relembed.data import (
 from relembed.ddp import DataParallel, wrap
 from relembed.evaluation import EvaluationTable, effect_rmse, evaluation_table, triplet_counts
 from relembed.losses import LOSS_PRESETS, EffectTargets, LossConfig, loss_terms, weighted_total
-from relembed.models import ENCODERS, EffectHead, RelationEncoder, build_encoder, embed
+from relembed.models import EMBEDDING_SIZE, ENCODERS, EffectHead, RelationEncoder, build_encoder, embed
 from relembed.prefetch import prefetched
 from relsim.batches import check_writable_folder, replace_when_complete
 from relsim.distributed import Launch, rank_device, torchrun_launch
@@ -637,18 +637,35 @@ def embed_table(
     encoders: Sequence[RelationEncoder] | None = None,
 ) -> torch.Tensor | list[torch.Tensor]:
     """(len(rows), 256) float32 embeddings of a run's encoder, voxelized as in training; with ``encoders``,
-    one such tensor per encoder, from one voxelization of each batch."""
+    one such tensor per encoder, from one voxelization of each batch.
+
+    On CUDA the encoders run as they were trained: under bf16 autocast when the run's config says ``bf16``,
+    on channels-last grids when it says ``channels_last`` (embeddings then differ from float32 ones by
+    bf16's rounding, about 1e-2 relative), and each batch is voxelized while the one before is embedded."""
     config = run.config
     chosen_encoders = [run.encoder] if encoders is None else list(encoders)
     parts: list[list[torch.Tensor]] = [[] for _ in chosen_encoders]
-    for start in range(0, len(rows), batch_size):
-        chosen = rows[start : start + batch_size]
-        batch = make_batch(
-            table, chosen, config.voxel_grid, device=device, samples=config.voxel_samples, fill_threshold=config.voxel_fill
+
+    def batch_of(start: int) -> Batch:
+        return make_batch(
+            table,
+            rows[start : start + batch_size],
+            config.voxel_grid,
+            device=device,
+            channels_last=device != "cpu" and config.channels_last,
+            samples=config.voxel_samples,
+            fill_threshold=config.voxel_fill,
         )
-        for part, encoder in zip(parts, chosen_encoders, strict=True):
-            part.append(embed(encoder, batch.grids, batch_size=batch_size, device=device))
-    embeddings = [torch.cat(part) for part in parts]
+
+    made = prefetched(batch_of, range(0, len(rows), batch_size), device=device)
+    try:
+        with _autocast(config, device):
+            for batch in made:
+                for part, encoder in zip(parts, chosen_encoders, strict=True):
+                    part.append(embed(encoder, batch.grids, batch_size=batch_size, device=device))
+    finally:
+        made.close()
+    embeddings = [torch.cat(part) if part else torch.zeros(0, EMBEDDING_SIZE, device=device) for part in parts]
     return embeddings[0] if encoders is None else embeddings
 
 
