@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch.nn import functional
 
-from relembed.conv import SpaceToDepthConv3d, depth_unfolded_conv3d, space_to_depth_conv3d
+from relembed.conv import SpaceToDepthConv3d, block_view, space_to_depth_conv3d, to_depth
 from relembed.models import ResNet3D
 
 CASES = [  # kernel, stride, padding, input sizes (odd and even, so the far ends are both padded and cropped)
@@ -43,20 +43,15 @@ def test_space_to_depth_conv3d_is_conv3d_forward_and_backward(kernel, stride, pa
         torch.testing.assert_close(rewritten, plain, rtol=0, atol=1e-11)
 
 
-def test_depth_unfolded_conv3d_is_conv3d_for_any_kernel_shape():
-    """The 2D form on its own: kernels of different sizes per axis, one as deep as the input, batch of 3."""
-    generator = torch.Generator().manual_seed(3)
-    for kernel, sizes in (((3, 2, 4), (7, 6, 5)), ((5, 1, 1), (5, 4, 3)), ((1, 3, 3), (2, 8, 9))):
-        x = torch.randn(3, 4, *sizes, generator=generator, dtype=torch.float64, requires_grad=True)
-        weight = torch.randn(6, 4, *kernel, generator=generator, dtype=torch.float64, requires_grad=True)
-        bias = torch.randn(6, generator=generator, dtype=torch.float64, requires_grad=True)
-        plain, unfolded = functional.conv3d(x, weight, bias), depth_unfolded_conv3d(x, weight, bias)
-        assert unfolded.shape == plain.shape and unfolded.is_contiguous(memory_format=torch.channels_last_3d)
-        upstream = torch.randn(plain.shape, generator=generator, dtype=torch.float64)
-        expected = (plain, *torch.autograd.grad(plain, (x, weight, bias), upstream))
-        got = (unfolded, *torch.autograd.grad(unfolded, (x, weight, bias), upstream))
-        for a, b in zip(got, expected, strict=True):
-            torch.testing.assert_close(a, b, rtol=0, atol=1e-11)
+def test_block_view_is_to_depth_and_its_depth_windows():
+    x = torch.arange(2 * 3 * 8 * 6 * 4, dtype=torch.float64).reshape(2, 3, 8, 6, 4)
+    one = torch.permute(block_view(x, 2)[:, :, 0], (0, 2, 3, 4, 5, 1, 6, 7)).flatten(1, 4)
+    torch.testing.assert_close(one, to_depth(x, 2), rtol=0, atol=0)
+    windows = block_view(x, 2, taps=3)  # z sees blocks z, z + 1, z + 2 along the depth: 2 such z in 4 blocks
+    assert windows.shape == (2, 2, 3, 3, 2, 2, 2, 3, 2)
+    for z in range(2):
+        for a in range(3):
+            torch.testing.assert_close(windows[:, z, a], block_view(x, 2)[:, z + a, 0], rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("as_2d", [False, True])

@@ -25,6 +25,17 @@ def to_depth(x: torch.Tensor, block: int) -> torch.Tensor:
     return x.permute(0, 1, 3, 5, 7, 2, 4, 6).reshape(n, c * block**3, d // block, h // block, w // block)
 
 
+def block_view(x: torch.Tensor, block: int, *, taps: int = 1) -> torch.Tensor:
+    """A view (N, Z, taps, C, b, b, b, H / b, W / b) of an (N, C, D, H, W) input cut into b^3 blocks: element
+    (n, z, a, c, i, j, k, y, w) is ``x[n, c, b (z + a) + i, b y + j, b w + k]``, Z = (D - b taps) // b + 1.
+
+    With taps = 1 it is :func:`to_depth`'s values; with more, each z also sees the blocks z + 1 .. z + taps - 1
+    along the depth (overlapping windows of one input, as ``unfold`` makes them; H and W are multiples of b).
+    """
+    v = x.unfold(2, block * taps, block).unfold(3, block, block).unfold(4, block, block)  # (N, C, Z, Hb, Wb, b taps, b, b)
+    return v.unflatten(5, (taps, block)).permute(0, 2, 5, 1, 6, 7, 8, 3, 4)
+
+
 def space_to_depth_conv3d(
     x: torch.Tensor,
     weight: torch.Tensor,
@@ -37,6 +48,9 @@ def space_to_depth_conv3d(
 ) -> torch.Tensor:
     """``conv3d(x, weight, bias, stride, padding)`` for a cubic kernel, computed as a stride-1 convolution.
 
+    The input is copied once into its blocks (after the padding), straight into the layout the convolution
+    reads; under autocast it is cast first, so the copies move 16-bit values.
+
     Args:
         x: (N, C, D, H, W) input, any sizes (the far ends are padded or cropped to whole blocks: a crop
             removes only values no output reads).
@@ -45,7 +59,11 @@ def space_to_depth_conv3d(
         stride: the convolution's stride s on every axis (the block size).
         padding: its zero padding p on every axis.
         channel_multiple: pad the C s^3 block channels with zeros (input and kernel) to a multiple of this.
-        as_2d: compute the stride-1 convolution as a 2D one (:func:`depth_unfolded_conv3d`).
+        as_2d: compute the stride-1 convolution (K = ceil(k / s) taps a side) as a 2D one over the output's
+            depth slices: every output slice z reads the block slices z .. z + K - 1, so those are stacked into
+            one image of K C' channels, and the kernel's depth taps likewise. Why: cuDNN runs 3D convolutions
+            through older (sm80) kernels, 2D ones through the card's own. The stacked input takes about K
+            times the block tensor's memory (kept for the weight gradient in training).
 
     Returns:
         (N, O, D', H', W') with D' = (D + 2p - k) // s + 1, in ``x``'s memory format (channels-last or not;
@@ -54,54 +72,48 @@ def space_to_depth_conv3d(
     k = weight.shape[2]
     if weight.shape[2:] != (k, k, k):
         raise ValueError(f"space to depth needs a cubic kernel, got {tuple(weight.shape[2:])}")
+    if x.dim() != 5:
+        raise ValueError(f"space to depth needs an (N, C, D, H, W) input, got shape {tuple(x.shape)}")
     blocks = -(-k // stride)
     sizes = x.shape[2:]
     outputs = [(n + 2 * padding - k) // stride + 1 for n in sizes]
     pads: list[int] = []
     for n, o in zip(reversed(sizes), reversed(outputs), strict=True):  # F.pad lists the last axis first
         pads += [padding, stride * (o + blocks - 1) - n - padding]  # a negative pad crops what no output reads
-    extra = -(x.shape[1] * stride**3) % channel_multiple
+    block_channels = x.shape[1] * stride**3
+    channels = block_channels + (-block_channels % channel_multiple)
     if (low := _autocast_dtype(x)) is not None and x.dtype == torch.float32:
         # Cast before the copies below rather than in the convolution: half the bytes moved, the same values.
         x, weight = x.to(low), weight.to(low)
         bias = None if bias is None else bias.to(low)
-    layout = torch.channels_last_3d if x.dim() == 5 and x.is_contiguous(memory_format=torch.channels_last_3d) else None
-    x = to_depth(functional.pad(x, pads), stride)
-    weight = to_depth(functional.pad(weight, [0, blocks * stride - k] * 3), stride)
-    if extra:
-        x = functional.pad(x, (0, 0, 0, 0, 0, 0, 0, extra))
-        weight = functional.pad(weight, (0, 0, 0, 0, 0, 0, 0, extra))
+    channels_last = x.is_contiguous(memory_format=torch.channels_last_3d)
+    x = functional.pad(x, pads)
+    kernel = to_depth(functional.pad(weight, [0, blocks * stride - k] * 3), stride)  # (O, C s^3, K, K, K)
+    kernel = functional.pad(kernel, (0, 0, 0, 0, 0, 0, 0, channels - block_channels))
+    n, out_channels = x.shape[0], weight.shape[0]
+    options = {"dtype": x.dtype, "device": x.device}
+    cut_sizes = [size // stride for size in x.shape[2:]]
     if as_2d:
-        return depth_unfolded_conv3d(x, weight, bias)
-    if layout is not None:
-        x, weight = x.contiguous(memory_format=layout), weight.contiguous(memory_format=layout)
-    return functional.conv3d(x, weight, bias)
+        depth = outputs[0]
+        images = torch.empty(n * depth, blocks * channels, *cut_sizes[1:], **options, memory_format=torch.channels_last)
+        images = images.unflatten(0, (n, depth)).unflatten(2, (blocks, channels))  # (N, D', K, C', Hb, Wb) view
+        _fill_blocks(images, block_view(x, stride, taps=blocks), block_channels, channel_dim=3)
+        images = images.flatten(2, 3).flatten(0, 1)  # (N D', K C', Hb, Wb), channels-last
+        kernel = kernel.transpose(1, 2).reshape(out_channels, blocks * channels, blocks, blocks)
+        out = functional.conv2d(images, kernel.contiguous(memory_format=torch.channels_last), bias)  # (N D', O, H', W')
+        return out.unflatten(0, (n, depth)).transpose(1, 2)
+    layout = torch.channels_last_3d if channels_last else torch.contiguous_format
+    cut = torch.empty(n, channels, *cut_sizes, **options, memory_format=layout)
+    _fill_blocks(cut, block_view(x, stride)[:, :, 0].permute(0, 2, 3, 4, 5, 1, 6, 7), block_channels, channel_dim=1)
+    return functional.conv3d(cut, kernel.contiguous(memory_format=layout), bias)
 
 
-def depth_unfolded_conv3d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-    """``conv3d(x, weight, bias)`` (stride 1, no padding) as one 2D convolution over the output's depth slices.
-
-    The kernel's k depth taps become channels: every output slice z reads the input slices z .. z + k - 1,
-    so those are stacked into one image of k C channels, and the kernel's (k, C) likewise. Why: cuDNN runs
-    3D convolutions through older (sm80) kernels, 2D ones through the card's own. The stacked input takes
-    k times the memory of ``x`` (kept for the weight gradient in training).
-
-    Args:
-        x: (N, C, D, H, W) input.
-        weight: (O, C, k, kh, kw) kernel.
-        bias: (O,) or None.
-
-    Returns:
-        (N, O, D - k + 1, H - kh + 1, W - kw + 1), channels-last (the 2D convolution's NHWC output viewed as NDHWC).
-    """
-    n, c, d, h, w = x.shape
-    out_channels, _, k, kh, kw = weight.shape
-    depth = d - k + 1
-    # (N, C, D', H, W, k) view -> (N, D', H, W, k, C) copy: N D' channels-last images of k C channels.
-    images = x.unfold(2, k, 1).permute(0, 2, 3, 4, 5, 1).reshape(n * depth, h, w, k * c).permute(0, 3, 1, 2)
-    kernel = weight.permute(0, 2, 1, 3, 4).reshape(out_channels, k * c, kh, kw).contiguous(memory_format=torch.channels_last)
-    out = functional.conv2d(images, kernel, bias)  # (N D', O, H', W')
-    return out.reshape(n, depth, out_channels, h - kh + 1, w - kw + 1).transpose(1, 2)
+def _fill_blocks(out: torch.Tensor, values: torch.Tensor, count: int, *, channel_dim: int) -> None:
+    """``out``'s first ``count`` channels (along ``channel_dim``) from ``values`` (the same dims, those channels
+    unflattened to (C, s, s, s)), its other channels zeros: one copy, kept by autograd."""
+    kept = out.narrow(channel_dim, 0, count).unflatten(channel_dim, values.shape[channel_dim : channel_dim + 4])
+    kept.copy_(values)
+    out.narrow(channel_dim, count, out.shape[channel_dim] - count).zero_()
 
 
 class SpaceToDepthConv3d(nn.Conv3d):
