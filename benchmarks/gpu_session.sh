@@ -21,7 +21,8 @@
 #   stem:    the stem convolution alone in every way of computing it, then s2d and s2d32 trained and embedding
 #   compile: the stem alone in every way, then the model (STEM, default s2d32) trained and embedding, also under
 #            torch.compile
-#   s2d2d:   the stem alone in every way, then training and embedding with s2d32 against its 2D form (s2d2d)
+#   s2d2d:   the stem alone as s2d32 and in its 2D forms, then training and embedding with s2d32 against the 2D
+#            form (s2d2d)
 #   triton:  the stem alone as s2d32 against the same compiled in max-autotune mode (Inductor's Triton templates)
 #   s2d:     ResNet-18 at 100^3 with the stem as a space-to-depth convolution against the plain one
 #   learn:   issue 12's held-out table for the small model trained long on CUDA-recorded scenes
@@ -135,7 +136,7 @@ print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 
   stem)
     # The stem convolution alone, every way of computing it with its kernels, then training and embedding
     # with the two space-to-depth ways (2,048 scenes recorded first unless DATA).
-    timeout 120 python3 benchmarks/relembed_stem.py --device cuda:0 --kernels --json "$out/stem.json" 2>&1 | tee "$out/stem.txt"
+    timeout 200 python3 benchmarks/relembed_stem.py --device cuda:0 --kernels --json "$out/stem.json" 2>&1 | tee "$out/stem.txt"
     data=${DATA:-/tmp/gpu/two.mcap}; [ -f "$data" ] && source="--data $data" || source="--scenes 2048"
     timeout 420 python3 benchmarks/relembed_train.py --device cuda:0 $source --variants s2d,s2d32 --steps 10 \
       --json "$out/train_s2d.json" 2>&1 | grep -v "^W1\|warn" | tee "$out/train_s2d.txt"
@@ -143,16 +144,17 @@ print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 
   compile)
     # The stem convolution alone in every way (with kernel names); the model as it is (s2d32) trained and
     # embedding, then the same under torch.compile (2,048 scenes recorded first unless DATA).
-    timeout 100 python3 benchmarks/relembed_stem.py --device cuda:0 --kernels --json "$out/stem.json" 2>&1 | grep -v Warn | tee "$out/stem.txt"
+    timeout 200 python3 benchmarks/relembed_stem.py --device cuda:0 --kernels --json "$out/stem.json" 2>&1 | grep -v Warn | tee "$out/stem.txt"
     data=${DATA:-/tmp/gpu/two.mcap}; [ -f "$data" ] && source="--data $data" || source="--scenes 2048"
     timeout 460 python3 benchmarks/relembed_train.py --device cuda:0 $source --variants "${STEM:-s2d32}",compile --steps 10 \
       --json "$out/train_compile.json" 2>&1 | grep -v "^W1\|warn\|Warn" | tee "$out/train_compile.txt"
     ;;
   s2d2d)
     nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/card.txt"; nproc | tee -a "$out/card.txt"
-    timeout 150 python3 benchmarks/relembed_stem.py --device cuda:0 --kernels --json "$out/stem.json" 2>&1 | grep -v Warn | tee "$out/stem.txt"
+    timeout 150 python3 benchmarks/relembed_stem.py --device cuda:0 --kernels --ways s2d32,s2d-2d,s2d32-2d --repeats 3 \
+      --json "$out/stem.json" 2>&1 | grep -v Warn | tee "$out/stem.txt"
     data=${DATA:-/tmp/gpu/two.mcap}; [ -f "$data" ] && source="--data $data" || source="--scenes 2048"
-    timeout 420 python3 benchmarks/relembed_train.py --device cuda:0 $source --variants s2d32,s2d2d --steps 10 \
+    timeout 400 python3 benchmarks/relembed_train.py --device cuda:0 $source --variants s2d32,s2d2d --steps 10 \
       --json "$out/train_s2d2d.json" 2>&1 | grep -v "^W1\|warn\|Warn" | tee "$out/train_s2d2d.txt"
     ;;
   triton)

@@ -8,12 +8,12 @@ Ways (all the same function; the table's "max |diff|" is against ``plain`` in fl
 4^3 kernel, 24 channels); ``s2d32`` / ``s2d64`` the same with the 24 channels zero-padded to 32 / 64
 (tensor-core kernels may want them); ``s2d-ncdhw`` s2d on a contiguous (not channels-last) input;
 ``s2d-2d`` / ``s2d32-2d`` the stride-1 convolution as a 2D one, its 4 depth taps unfolded into 96 / 128
-channels (``relembed.conv.depth_unfolded_conv3d``: cuDNN's 2D kernels); ``s2d32-triton`` (only when
+channels (``space_to_depth_conv3d(as_2d=True)``: cuDNN's 2D kernels); ``s2d32-triton`` (only when
 named) s2d32's convolution compiled in max-autotune mode (Inductor's Triton templates against cuDNN). On
 CUDA under bf16 autocast with cudnn.benchmark, channels-last unless said; the input is a random binary
 grid, the incoming gradient random. TFLOP/s count the plain convolution's multiply-adds (forward) and
 twice them (forward + weight gradient), so every way is scored on the same work. With ``--kernels`` the
-two device kernels that took the most time in each way are printed.
+three device kernels that took the most time in each way are printed, with their times.
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ def _top_kernels(fn, device: str) -> str:
         fn()
         _sync(device)
     events = sorted(profiler.key_averages(), key=lambda e: e.self_device_time_total, reverse=True)
-    return " + ".join(event.key[:60] for event in events[:2]) or "-"
+    return " + ".join(f"{event.key[:60]} ({event.self_device_time_total / 1e3:.1f} ms)" for event in events[:3]) or "-"
 
 
 def main() -> None:
@@ -110,6 +110,7 @@ def main() -> None:
     out_size = (args.grid + 6 - 7) // 2 + 1
     gradient = torch.randn(args.batch_size, 64, out_size, out_size, out_size, device=args.device)
     macs = args.batch_size * 64 * out_size**3 * 3 * 7**3
+    device_name = torch.cuda.get_device_name(0) if cuda else f"cpu ({torch.get_num_threads()} threads)"
     rows = {}
     for name in ways:
         way = _way(name)
@@ -144,7 +145,8 @@ def main() -> None:
             rows[name]["forward_kernels"] = _top_kernels(forward, args.device)
             rows[name]["training_kernels"] = _top_kernels(both, args.device)
         print(f"{name}: {json.dumps(rows[name])}", flush=True)
-    device_name = torch.cuda.get_device_name(0) if cuda else f"cpu ({torch.get_num_threads()} threads)"
+        if args.json is not None:  # after every way, in case a time limit ends the run
+            args.json.write_text(json.dumps({"device": device_name, "ways": rows}, indent=1))
     print(f"\nstem convolution 7^3 / 2, 3 -> 64, {args.grid}^3, batch {args.batch_size}", end=" ")
     print(f"on {device_name}, torch {torch.__version__}")
     print("| way | forward ms | forward + weight grad ms | TFLOP/s forward | TFLOP/s training | max abs diff (fp32) |")
@@ -154,8 +156,6 @@ def main() -> None:
             f"| {name} | {r['forward_ms']:.1f} | {r['forward_and_wgrad_ms']:.1f} | {r['forward_tflops']:.1f} | "
             f"{r['training_tflops']:.1f} | {r['max_abs_diff']:.1e} |"
         )
-    if args.json is not None:
-        args.json.write_text(json.dumps({"device": device_name, "ways": rows}, indent=1))
 
 
 if __name__ == "__main__":

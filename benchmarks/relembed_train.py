@@ -13,8 +13,8 @@ train`` does), ``stem8`` the ResNet's first convolution fed 8 input channels (th
 zeros, with zero weights that get no gradient: the same function; cuDNN's tensor-core kernels want channel
 counts that are multiples of 8), ``s2d`` instead that convolution as a stride-1 one on 2^3 blocks of the
 input turned into 24 channels (space to depth; the same function), ``s2d32`` those channels zero-padded
-to 32, ``s2d2d`` that stride-1 convolution computed as a 2D one (its depth taps unfolded into 128
-channels: ``relembed.conv.depth_unfolded_conv3d``), ``compile`` torch.compile of the
+to 32, ``s2d2d`` the 24-channel stride-1 convolution computed as a 2D one (its 4 depth taps unfolded into 96
+channels: ``relembed.conv.space_to_depth_conv3d(as_2d=True)``), ``compile`` torch.compile of the
 encoder. ``--profile N`` profiles N more steps of the last variant and prints the operators that took the
 most device time. FLOPs per
 sample count the convolutions and linear layers of the forward pass, times 3 for training. ``embed``
@@ -110,6 +110,8 @@ def _set_stem(encoder: torch.nn.Module, stem: str | None) -> None:
     model's own ``relembed.conv.SpaceToDepthConv3d``), with its parameters; the variants before the stem
     variants get the plain convolution, so that each variant's table row adds one change."""
     if stem is None:
+        if hasattr(encoder.trunk, "stem"):
+            encoder.trunk.stem[0].on_cpu = True  # CPU rows measure the model's rewrite too
         return
     if not hasattr(encoder.trunk, "stem"):
         if stem:
@@ -117,7 +119,7 @@ def _set_stem(encoder: torch.nn.Module, stem: str | None) -> None:
         return
     layer = encoder.trunk.stem[0]
     if stem in ("s2d", "s2d32", "s2d2d"):
-        layer.channel_multiple = 1 if stem == "s2d" else 32
+        layer.channel_multiple = 32 if stem == "s2d32" else 1
         layer.as_2d = stem == "s2d2d"
         layer.on_cpu = True  # so that CPU rows measure the rewrite too
         return
@@ -141,7 +143,7 @@ def _train_variant(
     chosen = VARIANTS[: VARIANTS.index(name) + 1]
     if cuda:
         torch.cuda.empty_cache()
-        torch.cuda.reset_peak_memory_stats()
+        torch.cuda.reset_peak_memory_stats(args.device)
     torch.backends.cudnn.benchmark = "cudnn" in chosen
     run = new_run(train_config, fingerprint="benchmark")
     run.encoder.to(args.device)
@@ -187,7 +189,7 @@ def _train_variant(
         "data_wait_fraction": wait / (wait + compute),
         "tflops": samples / compute * flops / 1e12,
         "warmup_seconds": setup,
-        "peak_gib": torch.cuda.max_memory_allocated() / 2**30 if cuda else float("nan"),
+        "peak_gib": torch.cuda.max_memory_allocated(args.device) / 2**30 if cuda else None,
     }
 
 
@@ -238,6 +240,10 @@ def _embed_rates(
     return rates
 
 
+def _gib(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1f} GiB"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu")
@@ -268,7 +274,7 @@ def main() -> None:
     results: dict[str, dict[str, float]] = {}
     for name in variants:
         results[name] = _train_variant(name, table, args, train_config, flops, given=variants)
-        print(f"{name}: {json.dumps({k: round(v, 3) for k, v in results[name].items()})}", flush=True)
+        print(f"{name}: {json.dumps({k: v if v is None else round(v, 3) for k, v in results[name].items()})}", flush=True)
     embed_rates = _embed_rates(table, args, train_config) if args.embed_batch > 0 else {}
     for stem in STEMS:
         if args.embed_batch > 0 and stem in variants:
@@ -290,7 +296,7 @@ def main() -> None:
         print(
             f"| {name} | {r['samples_per_second']:,.1f} | {r['compute_samples_per_second']:,.1f} | "
             f"{100 * r['data_wait_fraction']:.1f} % | {r['tflops']:.1f}{share} | "
-            f"{100_000 / r['samples_per_second'] / 60:.1f} min | {r['warmup_seconds']:.1f} s | {r['peak_gib']:.1f} GiB |"
+            f"{100_000 / r['samples_per_second'] / 60:.1f} min | {r['warmup_seconds']:.1f} s | {_gib(r['peak_gib'])} |"
         )
     for label, rate in embed_rates.items():
         print(f"embed ({label}, batch {args.embed_batch}, grids ready on the device): {rate:,.0f} pairs/s")

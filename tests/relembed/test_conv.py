@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 import torch
 from torch.nn import functional
 
-from relembed.conv import SpaceToDepthConv3d, block_view, space_to_depth_conv3d, to_depth
+from relembed.conv import SpaceToDepthConv3d, space_to_depth, space_to_depth_conv3d
 from relembed.models import ResNet3D
 
 CASES = [  # kernel, stride, padding, input sizes (odd and even, so the far ends are both padded and cropped)
@@ -43,15 +45,16 @@ def test_space_to_depth_conv3d_is_conv3d_forward_and_backward(kernel, stride, pa
         torch.testing.assert_close(rewritten, plain, rtol=0, atol=1e-11)
 
 
-def test_block_view_is_to_depth_and_its_depth_windows():
-    x = torch.arange(2 * 3 * 8 * 6 * 4, dtype=torch.float64).reshape(2, 3, 8, 6, 4)
-    one = torch.permute(block_view(x, 2)[:, :, 0], (0, 2, 3, 4, 5, 1, 6, 7)).flatten(1, 4)
-    torch.testing.assert_close(one, to_depth(x, 2), rtol=0, atol=0)
-    windows = block_view(x, 2, taps=3)  # z sees blocks z, z + 1, z + 2 along the depth: 2 such z in 4 blocks
-    assert windows.shape == (2, 2, 3, 3, 2, 2, 2, 3, 2)
-    for z in range(2):
-        for a in range(3):
-            torch.testing.assert_close(windows[:, z, a], block_view(x, 2)[:, z + a, 0], rtol=0, atol=0)
+def test_space_to_depth_puts_each_blocks_values_in_its_channels():
+    x = torch.arange(2 * 3 * 4 * 6 * 2, dtype=torch.float64).reshape(2, 3, 4, 6, 2)
+    for layout in (torch.contiguous_format, torch.channels_last_3d):
+        cut = space_to_depth(x.contiguous(memory_format=layout), 2, channels=26, memory_format=layout)
+        assert cut.shape == (2, 26, 2, 3, 1) and cut.is_contiguous(memory_format=layout)
+        for i, j, k, c in itertools.product(range(2), range(2), range(2), range(3)):
+            torch.testing.assert_close(cut[:, ((i * 2 + j) * 2 + k) * 3 + c], x[:, c, i::2, j::2, k::2], rtol=0, atol=0)
+        assert not cut[:, 24:].any()
+    with pytest.raises(ValueError, match="cannot hold"):
+        space_to_depth(x, 2, channels=23)
 
 
 @pytest.mark.parametrize("as_2d", [False, True])

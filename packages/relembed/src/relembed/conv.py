@@ -18,22 +18,28 @@ from torch import nn
 from torch.nn import functional
 
 
-def to_depth(x: torch.Tensor, block: int) -> torch.Tensor:
-    """(N, C, b D, b H, b W) -> (N, C b^3, D, H, W): every b^3 block's values become channels, ordered (c, i, j, k)."""
-    n, c, d, h, w = x.shape
-    x = x.reshape(n, c, d // block, block, h // block, block, w // block, block)
-    return x.permute(0, 1, 3, 5, 7, 2, 4, 6).reshape(n, c * block**3, d // block, h // block, w // block)
+def space_to_depth(
+    x: torch.Tensor, block: int, *, channels: int | None = None, memory_format: torch.memory_format = torch.contiguous_format
+) -> torch.Tensor:
+    """(N, C, b D, b H, b W) -> (N, C', D, H, W): every b^3 block's values become channels, ordered (i, j, k, c)
+    (the offsets in the block, then the input channel), zero-padded to ``channels`` (default C b^3).
 
-
-def block_view(x: torch.Tensor, block: int, *, taps: int = 1) -> torch.Tensor:
-    """A view (N, Z, taps, C, b, b, b, H / b, W / b) of an (N, C, D, H, W) input cut into b^3 blocks: element
-    (n, z, a, c, i, j, k, y, w) is ``x[n, c, b (z + a) + i, b y + j, b w + k]``, Z = (D - b taps) // b + 1.
-
-    With taps = 1 it is :func:`to_depth`'s values; with more, each z also sees the blocks z + 1 .. z + taps - 1
-    along the depth (overlapping windows of one input, as ``unfold`` makes them; H and W are multiples of b).
+    One copy into a tensor of ``memory_format``. Why that order: in a channels-last input the last offset
+    and the channel are neighbours in memory, so the copy reads runs of b C values, not single ones.
     """
-    v = x.unfold(2, block * taps, block).unfold(3, block, block).unfold(4, block, block)  # (N, C, Z, Hb, Wb, b taps, b, b)
-    return v.unflatten(5, (taps, block)).permute(0, 2, 5, 1, 6, 7, 8, 3, 4)
+    n, c, d, h, w = x.shape
+    count = c * block**3
+    channels = count if channels is None else channels
+    if channels < count:
+        raise ValueError(f"{channels} channels cannot hold the {count} values of a block")
+    out = torch.empty(
+        n, channels, d // block, h // block, w // block, dtype=x.dtype, device=x.device, memory_format=memory_format
+    )
+    cut = x.unflatten(4, (w // block, block)).unflatten(3, (h // block, block)).unflatten(2, (d // block, block))
+    # (N, C, D, i, H, j, W, k) -> (N, i, j, k, C, D, H, W): the dims of the channels kept, unflattened.
+    out[:, :count].unflatten(1, (block, block, block, c)).copy_(cut.permute(0, 3, 5, 7, 1, 2, 4, 6))
+    out[:, count:].zero_()
+    return out
 
 
 def space_to_depth_conv3d(
@@ -48,8 +54,8 @@ def space_to_depth_conv3d(
 ) -> torch.Tensor:
     """``conv3d(x, weight, bias, stride, padding)`` for a cubic kernel, computed as a stride-1 convolution.
 
-    The input is copied once into its blocks (after the padding), straight into the layout the convolution
-    reads; under autocast it is cast first, so the copies move 16-bit values.
+    The padded input is copied once into its blocks (:func:`space_to_depth`), in the layout the
+    convolution reads; under autocast it is cast first, so the copies move 16-bit values.
 
     Args:
         x: (N, C, D, H, W) input, any sizes (the far ends are padded or cropped to whole blocks: a crop
@@ -61,9 +67,10 @@ def space_to_depth_conv3d(
         channel_multiple: pad the C s^3 block channels with zeros (input and kernel) to a multiple of this.
         as_2d: compute the stride-1 convolution (K = ceil(k / s) taps a side) as a 2D one over the output's
             depth slices: every output slice z reads the block slices z .. z + K - 1, so those are stacked into
-            one image of K C' channels, and the kernel's depth taps likewise. Why: cuDNN runs 3D convolutions
-            through older (sm80) kernels, 2D ones through the card's own. The stacked input takes about K
-            times the block tensor's memory (kept for the weight gradient in training).
+            one image of K C' channels (a second copy, of runs of C' values), and the kernel's depth taps
+            likewise. Why: cuDNN runs 3D convolutions through older (sm80) kernels, 2D ones through the card's
+            own. The stack takes about K times the block tensor's memory (kept for the weight gradient in
+            training).
 
     Returns:
         (N, O, D', H', W') with D' = (D + 2p - k) // s + 1, in ``x``'s memory format (channels-last or not;
@@ -86,34 +93,20 @@ def space_to_depth_conv3d(
         # Cast before the copies below rather than in the convolution: half the bytes moved, the same values.
         x, weight = x.to(low), weight.to(low)
         bias = None if bias is None else bias.to(low)
-    channels_last = x.is_contiguous(memory_format=torch.channels_last_3d)
-    x = functional.pad(x, pads)
-    kernel = to_depth(functional.pad(weight, [0, blocks * stride - k] * 3), stride)  # (O, C s^3, K, K, K)
-    kernel = functional.pad(kernel, (0, 0, 0, 0, 0, 0, 0, channels - block_channels))
-    n, out_channels = x.shape[0], weight.shape[0]
-    options = {"dtype": x.dtype, "device": x.device}
-    cut_sizes = [size // stride for size in x.shape[2:]]
-    if as_2d:
-        depth = outputs[0]
-        images = torch.empty(n * depth, blocks * channels, *cut_sizes[1:], **options, memory_format=torch.channels_last)
-        images = images.unflatten(0, (n, depth)).unflatten(2, (blocks, channels))  # (N, D', K, C', Hb, Wb) view
-        _fill_blocks(images, block_view(x, stride, taps=blocks), block_channels, channel_dim=3)
-        images = images.flatten(2, 3).flatten(0, 1)  # (N D', K C', Hb, Wb), channels-last
-        kernel = kernel.transpose(1, 2).reshape(out_channels, blocks * channels, blocks, blocks)
-        out = functional.conv2d(images, kernel.contiguous(memory_format=torch.channels_last), bias)  # (N D', O, H', W')
-        return out.unflatten(0, (n, depth)).transpose(1, 2)
-    layout = torch.channels_last_3d if channels_last else torch.contiguous_format
-    cut = torch.empty(n, channels, *cut_sizes, **options, memory_format=layout)
-    _fill_blocks(cut, block_view(x, stride)[:, :, 0].permute(0, 2, 3, 4, 5, 1, 6, 7), block_channels, channel_dim=1)
-    return functional.conv3d(cut, kernel.contiguous(memory_format=layout), bias)
-
-
-def _fill_blocks(out: torch.Tensor, values: torch.Tensor, count: int, *, channel_dim: int) -> None:
-    """``out``'s first ``count`` channels (along ``channel_dim``) from ``values`` (the same dims, those channels
-    unflattened to (C, s, s, s)), its other channels zeros: one copy, kept by autograd."""
-    kept = out.narrow(channel_dim, 0, count).unflatten(channel_dim, values.shape[channel_dim : channel_dim + 4])
-    kept.copy_(values)
-    out.narrow(channel_dim, count, out.shape[channel_dim] - count).zero_()
+    layout = torch.channels_last_3d if as_2d or x.is_contiguous(memory_format=torch.channels_last_3d) else torch.contiguous_format
+    cut = space_to_depth(functional.pad(x, pads), stride, channels=channels, memory_format=layout)
+    kernel = space_to_depth(functional.pad(weight, [0, blocks * stride - k] * 3), stride, channels=channels, memory_format=layout)
+    if not as_2d:
+        return functional.conv3d(cut, kernel, bias)
+    n, depth, out_channels = x.shape[0], outputs[0], weight.shape[0]
+    images = torch.empty(
+        n * depth, blocks * channels, *cut.shape[3:], dtype=cut.dtype, device=cut.device, memory_format=torch.channels_last
+    )
+    # (N, C', D', H, W, K) windows -> (N, D', K, C', H, W): image (n, z) holds block slices z .. z + K - 1.
+    images.unflatten(0, (n, depth)).unflatten(2, (blocks, channels)).copy_(cut.unfold(2, blocks, 1).permute(0, 2, 5, 1, 3, 4))
+    kernel = kernel.transpose(1, 2).reshape(out_channels, blocks * channels, blocks, blocks)  # (O, K C', K, K), same order
+    out = functional.conv2d(images, kernel.contiguous(memory_format=torch.channels_last), bias)  # (N D', O, H', W')
+    return out.unflatten(0, (n, depth)).transpose(1, 2)
 
 
 class SpaceToDepthConv3d(nn.Conv3d):
