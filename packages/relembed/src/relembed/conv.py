@@ -73,8 +73,9 @@ def space_to_depth_conv3d(
             training).
 
     Returns:
-        (N, O, D', H', W') with D' = (D + 2p - k) // s + 1, in ``x``'s memory format (channels-last or not;
-        always channels-last with ``as_2d``).
+        (N, O, D', H', W') with D' = (D + 2p - k) // s + 1, as the convolution returns it for a block tensor
+        in ``x``'s memory format (channels-last in, channels-last out on a GPU in bf16/fp16 and float32), or
+        for a channels-last one with ``as_2d``.
     """
     k = weight.shape[2]
     if weight.shape[2:] != (k, k, k):
@@ -118,6 +119,7 @@ class SpaceToDepthConv3d(nn.Conv3d):
     stem alone at 64^3, and no gain for a whole ResNet-18 training step; ``benchmarks/relembed_stem.py``).
     The default of 32 channels: on an H100 the ResNet-18 training step at 100^3 and batch 256 ran 1,246
     samples/s with 32 against 1,129 with the bare 24 (``benchmarks/relembed_train.py``, variants s2d32, s2d).
+    ``as_2d`` computes it as a 2D convolution (see :func:`space_to_depth_conv3d`).
     """
 
     def __init__(

@@ -349,6 +349,10 @@ def load_checkpoint(path: Path, *, device: str = "cpu") -> Run:
     return run
 
 
+def _channels_last(config: TrainConfig, device: str) -> bool:
+    return device != "cpu" and config.channels_last
+
+
 def _autocast(config: TrainConfig, device: str) -> Any:
     if device != "cpu" and config.bf16:
         return torch.autocast("cuda", dtype=torch.bfloat16)
@@ -409,7 +413,7 @@ def train(
         run.joint_head = None
     run.encoder.to(device)
     run.head.to(device)
-    if device != "cpu" and config.channels_last:
+    if _channels_last(config, device):
         run.encoder.to(memory_format=torch.channels_last_3d)
     table = load_scenes(data, progress=progress, workers=decode_workers)
     train_rows, validation_rows = split_rows(len(table), validation_fraction=config.validation_fraction, seed=config.seed)
@@ -582,7 +586,7 @@ def _train_epoch(
             parallel.rows(batch_rows) if parallel is not None else batch_rows,
             grid,
             device=device,
-            channels_last=device != "cpu" and config.channels_last,
+            channels_last=_channels_last(config, device),
             samples=config.voxel_samples,
             fill_threshold=config.voxel_fill,
             position_ratio=config.position_ratio,
@@ -652,16 +656,16 @@ def embed_table(
             rows[start : start + batch_size],
             config.voxel_grid,
             device=device,
-            channels_last=device != "cpu" and config.channels_last,
+            channels_last=_channels_last(config, device),
             samples=config.voxel_samples,
             fill_threshold=config.voxel_fill,
         )
 
     made = prefetched(batch_of, range(0, len(rows), batch_size), device=device)
     try:
-        with _autocast(config, device):
-            for batch in made:
-                for part, encoder in zip(parts, chosen_encoders, strict=True):
+        for batch in made:
+            for part, encoder in zip(parts, chosen_encoders, strict=True):
+                with _autocast(config, device):  # around the encoder only, as in train_step
                     part.append(embed(encoder, batch.grids, batch_size=batch_size, device=device))
     finally:
         made.close()
