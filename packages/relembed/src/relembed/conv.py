@@ -119,7 +119,10 @@ class SpaceToDepthConv3d(nn.Conv3d):
     stem alone at 64^3, and no gain for a whole ResNet-18 training step; ``benchmarks/relembed_stem.py``).
     The default of 32 channels: on an H100 the ResNet-18 training step at 100^3 and batch 256 ran 1,246
     samples/s with 32 against 1,129 with the bare 24 (``benchmarks/relembed_train.py``, variants s2d32, s2d).
-    ``as_2d`` computes it as a 2D convolution (see :func:`space_to_depth_conv3d`).
+    ``as_2d`` computes it as a 2D convolution (see :func:`space_to_depth_conv3d`; use 24 channels, i.e.
+    ``channel_multiple=1``): on an H200 the stem alone took 52.3 ms a step (forward and weight gradient)
+    against 73.6, but the whole training step was slower (H100: 1,263.6 samples/s against 1,316.9), so it
+    is off by default.
     """
 
     def __init__(
