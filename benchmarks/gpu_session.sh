@@ -19,8 +19,7 @@
 #   resume:  40,000 scenes killed after 45 s, resumed, checked (crash safety on CUDA)
 #   train:   ResNet-18 at 100^3, the plain stem against the space-to-depth one, a profile, embedding rates (DATA)
 #   stem:    the stem convolution alone in every way of computing it, then s2d and s2d32 trained and embedding
-#   compile: the stem alone in every way, then the model (STEM, default s2d32) trained and embedding, also under
-#            torch.compile
+#   compile: the model (STEM, default s2d32) trained and embedding, also under torch.compile
 #   s2d2d:   the stem alone as s2d32 and in its 2D forms, then training and embedding with s2d32 against the 2D
 #            form (s2d2d)
 #   triton:  the stem alone as s2d32 against the same compiled in max-autotune mode (Inductor's Triton templates)
@@ -136,15 +135,14 @@ print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 
   stem)
     # The stem convolution alone, every way of computing it with its kernels, then training and embedding
     # with the two space-to-depth ways (2,048 scenes recorded first unless DATA).
-    timeout 200 python3 benchmarks/relembed_stem.py --device cuda:0 --kernels --json "$out/stem.json" 2>&1 | tee "$out/stem.txt"
+    timeout 180 python3 benchmarks/relembed_stem.py --device cuda:0 --kernels --json "$out/stem.json" 2>&1 | tee "$out/stem.txt"
     data=${DATA:-/tmp/gpu/two.mcap}; [ -f "$data" ] && source="--data $data" || source="--scenes 2048"
-    timeout 420 python3 benchmarks/relembed_train.py --device cuda:0 $source --variants s2d,s2d32 --steps 10 \
+    timeout 400 python3 benchmarks/relembed_train.py --device cuda:0 $source --variants s2d,s2d32 --steps 10 \
       --json "$out/train_s2d.json" 2>&1 | grep -v "^W1\|warn" | tee "$out/train_s2d.txt"
     ;;
   compile)
-    # The stem convolution alone in every way (with kernel names); the model as it is (s2d32) trained and
-    # embedding, then the same under torch.compile (2,048 scenes recorded first unless DATA).
-    timeout 200 python3 benchmarks/relembed_stem.py --device cuda:0 --kernels --json "$out/stem.json" 2>&1 | grep -v Warn | tee "$out/stem.txt"
+    # The model (STEM, default s2d32) trained and embedding, then the same under torch.compile (2,048 scenes
+    # recorded first unless DATA). The stem alone is the s2d2d part's (both would not fit in one call).
     data=${DATA:-/tmp/gpu/two.mcap}; [ -f "$data" ] && source="--data $data" || source="--scenes 2048"
     timeout 460 python3 benchmarks/relembed_train.py --device cuda:0 $source --variants "${STEM:-s2d32}",compile --steps 10 \
       --json "$out/train_compile.json" 2>&1 | grep -v "^W1\|warn\|Warn" | tee "$out/train_compile.txt"
