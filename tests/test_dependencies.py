@@ -14,7 +14,10 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = sorted(p.parent.name for p in (ROOT / "packages").glob("*/pyproject.toml"))
 #: Imports that are optional on purpose, by package: imported only where the optional tool is used.
-OPTIONAL = {"relsim": {"mujoco"}}  # the independent physics reference of tests and benchmarks (root dev group)
+OPTIONAL = {
+    "relsim": {"mujoco"},  # the independent physics reference of tests and benchmarks (root dev group)
+    "relembed": {"triton"},  # the GPU kernels' language: torch's GPU builds bring it, and it is used only there
+}
 
 
 def _name(requirement: str) -> str:

@@ -119,7 +119,7 @@ def test_off_the_cpu_the_rewrite_runs_in_16_bit_only(monkeypatch):
     monkeypatch.setattr(relembed.conv, "space_to_depth_conv3d", lambda *args, **options: calls.append(options) or "rewritten")
     layer = SpaceToDepthConv3d(3, 8, 7, stride=2, padding=3).to("meta")
     assert layer(torch.empty(1, 3, 20, 20, 20, device="meta", dtype=torch.bfloat16)) == "rewritten"
-    assert calls == [{"stride": 2, "padding": 3, "channel_multiple": 32, "as_2d": False}]
+    assert calls == [{"stride": 2, "padding": 3, "channel_multiple": 32, "as_2d": False, "triton": True}]
     plain = layer(torch.empty(1, 3, 20, 20, 20, device="meta"))  # float32 (TF32 on a GPU): cuDNN's own kernels
     assert plain.shape == (1, 8, 10, 10, 10) and len(calls) == 1
 

@@ -20,7 +20,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from relembed.conv import SpaceToDepthConv3d
+from relembed.stem import ResNetStem
 from relsim.physics import VOXEL_GRID
 
 #: Blocks per stage of each ResNet depth.
@@ -68,12 +68,7 @@ class ResNet3D(nn.Module):
 
     def __init__(self, layers: Sequence[int], *, in_channels: int = 3, pool: Sequence[int] = (1, 1, 1)) -> None:
         super().__init__()
-        self.stem = nn.Sequential(
-            # The same convolution as nn.Conv3d(in_channels, 64, 7, stride=2, padding=3), faster on a GPU in bf16.
-            SpaceToDepthConv3d(in_channels, 64, 7, stride=2, padding=3),
-            nn.ReLU(inplace=True),
-            nn.MaxPool3d(3, stride=2, padding=1),
-        )
+        self.stem = ResNetStem(in_channels)  # conv1 7^3 / 2, ReLU, max pool 3^3 / 2: the same values, computed faster
         stages, channels = [], 64
         for index, (count, width) in enumerate(zip(layers, (64, 128, 256, 512), strict=True)):
             blocks = [BasicBlock(channels, width, 1 if index == 0 else 2)]

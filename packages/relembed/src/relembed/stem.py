@@ -1,0 +1,59 @@
+"""The 3D ResNet's stem (7^3 convolution of stride 2, ReLU, 3^3 max pool of stride 2), computed in an order that
+touches its largest tensor less: the same values.
+
+At 100^3 and batch 256 the convolution's output is 256 x 64 x 50^3 values (4 GB in bf16), the largest
+tensor of the network. In the written order the bias, the ReLU and the pool each read it, and write it
+again, forward and backward. Adding a channel's bias and the ReLU are non-decreasing functions, which
+commute with a maximum (max_i f(a_i) = f(max_i a_i)), also as rounded to a float format, whose rounding
+is non-decreasing too; the pool's padding is -inf, which the bias keeps. So the stem pools the bare
+convolution and then adds the bias and applies the ReLU to the pooled tensor, an eighth of the size.
+Gradients differ only where values of one pool window tie after rounding (the pool then picks another
+of the tied inputs). On a GPU the three run as one Triton kernel (:func:`relembed.kernels.pool_bias_relu`).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from relembed import kernels
+from relembed.conv import SpaceToDepthConv3d
+
+
+class ResNetStem(nn.Sequential):
+    """conv1 -> ReLU -> max pool, as ``nn.Sequential`` holds them (so checkpoints keep their keys), computed as
+    conv1 without its bias -> max pool -> + bias -> ReLU (see the module's docstring).
+
+    (N, C, L, W, H) -> (N, 64, L', W', H') with L' = ceil(ceil(L / 2) / 2) (100 -> 50 -> 25).
+
+    Attributes that choose how (the same values; for comparisons):
+        pool_first: pool before the bias and ReLU (default True); False computes in the written order, as does
+            a stem whose conv1 was replaced by another layer than a ``SpaceToDepthConv3d`` (a plain ``nn.Conv3d``).
+        fused: with ``pool_first``, on a GPU with Triton and a channels-last convolution output, the pool, bias and
+            ReLU in one kernel (:func:`relembed.kernels.pool_bias_relu`); False: torch's ops.
+    """
+
+    def __init__(self, in_channels: int = 3, *, pool_first: bool = True, fused: bool = True) -> None:
+        super().__init__(
+            # The same convolution as nn.Conv3d(in_channels, 64, 7, stride=2, padding=3), faster on a GPU in bf16: its
+            # 2D form on 24 block channels, which trained the ResNet-18 at 1,702 samples/s on an H200 against 1,442
+            # for the 3D form on 32 (benchmarks/relembed_train.py, with this stem's pool kernel).
+            SpaceToDepthConv3d(in_channels, 64, 7, stride=2, padding=3, channel_multiple=1, as_2d=True),
+            nn.ReLU(inplace=True),
+            nn.MaxPool3d(3, stride=2, padding=1),
+        )
+        self.pool_first = pool_first
+        self.fused = fused
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        conv, relu, pool = self[0], self[1], self[2]
+        if not self.pool_first or not isinstance(conv, SpaceToDepthConv3d):
+            return pool(relu(conv(x)))  # also where another layer was put in conv1's place (comparisons)
+        out = conv(x, bias=False)
+        if self.fused and out.is_cuda and out.is_contiguous(memory_format=torch.channels_last_3d) and kernels.available():
+            bias = conv.bias if conv.bias is not None else out.new_zeros(out.shape[1])
+            return kernels.pool_bias_relu(out, bias, kernel_size=pool.kernel_size, stride=pool.stride, padding=pool.padding)
+        out = pool(out)
+        if conv.bias is not None:
+            out = out + conv.bias.to(out.dtype).view(1, -1, 1, 1, 1)  # in the convolution's dtype, as it would add it
+        return relu(out)
