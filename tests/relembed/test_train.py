@@ -104,6 +104,25 @@ def test_checkpoint_round_trip_and_resume_continue_the_same_run(pairs, tmp_path)
         train([pairs], tmp_path / "straight", TINY, progress=False)
 
 
+def test_a_compiled_run_compiles_its_encoder_and_writes_the_same_checkpoint_keys(pairs, tmp_path, monkeypatch):
+    """--compile reaches train(), which compiles the encoder in place (nn.Module.compile: here with the eager
+    backend, so that the test does not spend minutes compiling on the CPU); the checkpoint loads into a plain run."""
+    compiled = []
+    original = torch.nn.Module.compile
+
+    def compile_eagerly(module, **options):
+        compiled.append(type(module).__name__)
+        original(module, backend="eager")
+
+    monkeypatch.setattr(torch.nn.Module, "compile", compile_eagerly)
+    out = tmp_path / "compiled"
+    common = ["--preset", "cpu-small", "--grid", "40", "--epochs", "1", "--batch-size", "24", "--no-progress"]
+    assert main(["train", "--data", str(pairs), "--out", str(out), "--compile", *common]) == 0
+    assert compiled == ["RelationEncoder"]
+    loaded = load_checkpoint(out / "checkpoint.pt")
+    assert loaded.encoder.state_dict().keys() == new_run(loaded.config, fingerprint="").encoder.state_dict().keys()
+
+
 def test_command_line(pairs, tmp_path, capsys):
     out = tmp_path / "cli"
     common = ["--preset", "cpu-small", "--grid", "40", "--epochs", "1", "--batch-size", "24", "--no-progress"]

@@ -370,9 +370,12 @@ def train(
     on_epoch: Callable[[dict[str, float]], None] | None = None,
     launch: Launch | None = None,
     decode_workers: int = 1,
+    compiled: bool = False,
 ) -> Run:
     """Train on the datasets ``data`` (files, shard manifests or folders); the run folder ``out`` holds
     the checkpoint and the log. ``decode_workers``: processes decoding the scenes (:func:`load_scenes`).
+    ``compiled``: run the encoder through torch.compile (``nn.Module.compile``: in place, so the checkpoint
+    keeps its keys; not part of the run's config, so a run may be resumed with or without it).
 
     ``launch``: this process's place in a torchrun job (default: from the environment); with several
     ranks the run is trained data-parallel, ``device="cuda"`` meaning each rank's own GPU, and only rank 0
@@ -415,6 +418,8 @@ def train(
     run.head.to(device)
     if _channels_last(config, device):
         run.encoder.to(memory_format=torch.channels_last_3d)
+    if compiled:
+        run.encoder.compile()
     table = load_scenes(data, progress=progress, workers=decode_workers)
     train_rows, validation_rows = split_rows(len(table), validation_fraction=config.validation_fraction, seed=config.seed)
     if len(train_rows) < 2:
