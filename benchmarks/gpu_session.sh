@@ -22,7 +22,16 @@
 #   compile: the model (STEM, default s2d32) trained and embedding, also under torch.compile
 #   s2d2d:   the stem alone as s2d32 and in its 2D forms, then training and embedding with s2d32 against the 2D
 #            form (s2d2d)
-#   triton:  the stem alone as s2d32 against the same compiled in max-autotune mode (Inductor's Triton templates)
+#   inductor: the stem alone as s2d32 against the same compiled in max-autotune mode (Inductor's Triton templates)
+#   gather:  no warp needed (DATA: a relsim dataset carried in): the stem alone with its input put into blocks by
+#            the Triton kernel against torch's copies (checked equal), then training and embedding with the
+#            stem's options added one by one (gather, poolfirst, poolkernel), and a profile of the last
+#   pool:    no warp needed (DATA): the stem's pool kernel checked and timed against torch's ops, the gather's
+#            block sizes, then the stem's options added one by one to its 2D form and to its 3D form
+#   kernels: no warp needed (DATA): the stem's Triton kernels checked and timed per block size, then training and
+#            embedding with the stem's options added one by one, after the 3D form (s2d32), and a profile
+#   chain:   no warp needed (DATA): training and embedding with every stem option added one by one after s2d32,
+#            then torch.compile, in one table
 #   s2d:     ResNet-18 at 100^3 with the stem as a space-to-depth convolution against the plain one
 #   learn:   issue 12's held-out table for the small model trained long on CUDA-recorded scenes
 #            (HELD: the held-out dataset; SCENES, EPOCHS)
@@ -155,9 +164,46 @@ print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 
     timeout 400 python3 benchmarks/relembed_train.py --device cuda:0 $source --variants s2d32,s2d2d --steps 10 \
       --json "$out/train_s2d2d.json" 2>&1 | grep -v "^W1\|warn\|Warn" | tee "$out/train_s2d2d.txt"
     ;;
-  triton)
-    timeout 400 python3 benchmarks/relembed_stem.py --device cuda:0 --kernels --ways s2d32,s2d32-triton \
-      --json "$out/stem_triton.json" 2>&1 | grep -v Warn | tail -8 | tee "$out/stem_triton.txt"
+  inductor)
+    timeout 400 python3 benchmarks/relembed_stem.py --device cuda:0 --kernels --ways s2d32,s2d32-inductor \
+      --json "$out/stem_inductor.json" 2>&1 | grep -v Warn | tail -8 | tee "$out/stem_inductor.txt"
+    ;;
+  gather)
+    # Needs no warp: DATA, a relsim dataset carried in. The Triton gather checked against torch's copies and
+    # timed in the stem alone, then the stem's options added one by one in training and embedding, a profile.
+    nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/card.txt"; nproc | tee -a "$out/card.txt"
+    python3 -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)" 2>&1 | tee -a "$out/card.txt"
+    timeout 150 python3 benchmarks/relembed_stem.py --device cuda:0 --kernels --ways s2d32-copies,s2d32,s2d-2d-copies,s2d-2d \
+      --repeats 3 --json "$out/stem.json" 2>&1 | grep -v Warn | tee "$out/stem.txt"
+    timeout 420 python3 benchmarks/relembed_train.py --device cuda:0 --data "$DATA" --variants s2d32,s2d2d,gather,poolfirst,poolkernel \
+      --steps 10 --profile 2 --json "$out/train_gather.json" 2>&1 | grep -v "^W1\|warn\|Warn" | tee "$out/train_gather.txt"
+    ;;
+  pool)
+    # Needs no warp (DATA carried in): the fused pool kernel checked and timed against torch's ops, the gather's
+    # block sizes, then the stem's options added one by one to the 2D form and to the 3D one.
+    nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/card.txt"; nproc | tee -a "$out/card.txt"
+    timeout 120 python3 benchmarks/relembed_stem.py --device cuda:0 --ways s2d-2d --repeats 3 --pool \
+      --gather-configs 512x4,1024x4,2048x4,2048x8,4096x8 --json "$out/stem_pool.json" 2>&1 | grep -v Warn | tee "$out/stem_pool.txt"
+    timeout 230 python3 benchmarks/relembed_train.py --device cuda:0 --data "$DATA" --variants s2d2d,gather,poolfirst,poolkernel \
+      --steps 10 --profile 2 --json "$out/train_2d.json" 2>&1 | grep -v "^W1\|warn\|Warn" | tee "$out/train_2d.txt"
+    timeout 220 python3 benchmarks/relembed_train.py --device cuda:0 --data "$DATA" --variants s2d32,gather,poolfirst,poolkernel \
+      --steps 10 --json "$out/train_3d.json" 2>&1 | grep -v "^W1\|warn\|Warn" | grep -v "^ \|^-\|Name" | tee "$out/train_3d.txt"
+    ;;
+  kernels)
+    # Needs no warp (DATA carried in): the stem's Triton kernels checked against torch and timed per block size,
+    # then the stem's options added one by one to its 2D form, after the 3D form as main had it, and a profile.
+    nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/card.txt"; nproc | tee -a "$out/card.txt"
+    timeout 150 python3 benchmarks/relembed_stem.py --device cuda:0 --ways s2d-2d --repeats 3 --gather-configs 1024x4,2048x4,2048x8,4096x8 \
+      --pool-configs 16x4,16x8,8x4,32x8 --json "$out/stem_kernels.json" 2>&1 | grep -v Warn | tee "$out/stem_kernels.txt"
+    timeout 330 python3 benchmarks/relembed_train.py --device cuda:0 --data "$DATA" --variants s2d32,s2d2d,gather,poolfirst,poolkernel \
+      --steps 10 --profile 2 --json "$out/train_kernels.json" 2>&1 | grep -v "^W1\|warn\|Warn" | tee "$out/train_kernels.txt"
+    ;;
+  chain)
+    # Needs no warp (DATA carried in): every stem option added one by one after the 3D form of the last session's
+    # main (s2d32), then torch.compile on top, in one table, with the embedding rates.
+    nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/card.txt"; nproc | tee -a "$out/card.txt"
+    timeout 500 python3 benchmarks/relembed_train.py --device cuda:0 --data "$DATA" --variants s2d32,s2d2d,gather,poolfirst,poolkernel,compile \
+      --steps 10 --json "$out/train_chain.json" 2>&1 | grep -v "^W1\|warn\|Warn" | grep "^|\|^embed\|^[a-z0-9]*: {" | tee "$out/train_chain.txt"
     ;;
   s2d)
     # The ResNet stem as a space-to-depth convolution against the plain one (512 scenes recorded first).

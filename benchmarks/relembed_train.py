@@ -14,15 +14,18 @@ zeros, with zero weights that get no gradient: the same function; cuDNN's tensor
 counts that are multiples of 8), ``s2d`` instead that convolution as a stride-1 one on 2^3 blocks of the
 input turned into 24 channels (space to depth; the same function), ``s2d32`` those channels zero-padded
 to 32, ``s2d2d`` the 24-channel stride-1 convolution computed as a 2D one (its 4 depth taps unfolded into 96
-channels: ``relembed.conv.space_to_depth_conv3d(as_2d=True)``), ``compile`` torch.compile of the
-encoder. ``--profile N`` profiles N more steps of the last variant and prints the operators that took the
-most device time. FLOPs per
-sample count the convolutions and linear layers of the forward pass, times 3 for training. ``embed``
-rows time ``relembed.models.embed`` (eval mode) on pre-voxelized grids, in float32 and under bf16
-autocast, for the plain stem and every stem variant among the variants (and, with ``compile``, the last
-of them compiled). The s2d variants use the model's own layer, which on a GPU rewrites the convolution
-only in 16 bit: their float32 rows run the plain convolution. Prints one table
-(and writes it as JSON with ``--json``).
+channels: ``relembed.conv.space_to_depth_conv3d(as_2d=True)``), ``gather`` the stem's input put into
+its blocks (and their stack) by one pass of a Triton kernel instead of torch's copies
+(``relembed.kernels``), ``poolfirst`` the stem's max pool before its bias and ReLU
+(``relembed.stem.ResNetStem``: the same values), ``poolkernel`` those three in one Triton kernel, forward
+and backward (``relembed.kernels.pool_bias_relu``), ``compile`` torch.compile of the encoder.
+``--profile N`` profiles N more steps of the last variant and prints the operators that took the most
+device time. FLOPs per sample count the convolutions
+and linear layers of the forward pass, times 3 for training. ``embed`` rows time
+``relembed.models.embed`` (eval mode) on pre-voxelized grids, in float32 and under bf16 autocast (float32
+for the plain stem only: the model's layer rewrites the convolution only in 16 bit), for the plain stem
+and the stem as every stem variant and option among the variants trains it (and, with ``compile``,
+compiled). Prints one table (and writes it as JSON with ``--json``).
 """
 
 from __future__ import annotations
@@ -47,7 +50,22 @@ from relsim import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig
 from relsim.record import record
 
 #: Each variant adds one change to the previous one.
-VARIANTS = ("baseline", "cudnn", "fused", "prefetch", "stem8", "s2d", "s2d32", "s2d2d", "compile")
+VARIANTS = (
+    "baseline",
+    "cudnn",
+    "fused",
+    "prefetch",
+    "stem8",
+    "s2d",
+    "s2d32",
+    "s2d2d",
+    "gather",
+    "poolfirst",
+    "poolkernel",
+    "compile",
+)
+#: The variants after the stem variants that each switch on one way of computing the stem (the same values).
+STEM_OPTIONS = ("gather", "poolfirst", "poolkernel")
 
 
 class ChannelPaddedConv3d(torch.nn.Module):
@@ -105,23 +123,27 @@ def _stem_for(name: str, given: Sequence[str]) -> str | None:
     return asked[-1] if asked else None
 
 
-def _set_stem(encoder: torch.nn.Module, stem: str | None) -> None:
-    """Compute ``encoder``'s first convolution as ``stem`` says ("": the plain nn.Conv3d, None: leave the
-    model's own ``relembed.conv.SpaceToDepthConv3d``), with its parameters; the variants before the stem
-    variants get the plain convolution, so that each variant's table row adds one change."""
-    if stem is None:
-        if hasattr(encoder.trunk, "stem"):
-            encoder.trunk.stem[0].on_cpu = True  # CPU rows measure the model's rewrite too
-        return
+def _set_stem(encoder: torch.nn.Module, name: str, given: Sequence[str]) -> None:
+    """Compute ``encoder``'s stem as variant ``name``'s row does (``given``: the variants asked for): its first
+    convolution as :func:`_stem_for` says ("": the plain nn.Conv3d, None: the model's own
+    ``relembed.conv.SpaceToDepthConv3d`` as built), with its parameters, and the options of
+    :data:`STEM_OPTIONS` on where they are among the variants up to ``name``, off otherwise. So the variants
+    before the stem variants get the plain convolution, and each variant's table row adds one change."""
+    stem = _stem_for(name, given)
     if not hasattr(encoder.trunk, "stem"):
-        if stem:
-            raise SystemExit(f"the {stem} variant needs a ResNet encoder")
+        if stem or name in STEM_OPTIONS:
+            raise SystemExit(f"the {name} variant needs a ResNet encoder")
         return
-    layer = encoder.trunk.stem[0]
+    chosen = VARIANTS[: VARIANTS.index(name) + 1]
+    module, layer = encoder.trunk.stem, encoder.trunk.stem[0]
+    module.pool_first, module.fused = "poolfirst" in chosen, "poolkernel" in chosen
+    layer.triton = "gather" in chosen
+    layer.on_cpu = True  # CPU rows measure the rewrite too
+    if stem is None:
+        return
     if stem in ("s2d", "s2d32", "s2d2d"):
         layer.channel_multiple = 32 if stem == "s2d32" else 1
         layer.as_2d = stem == "s2d2d"
-        layer.on_cpu = True  # so that CPU rows measure the rewrite too
         return
     plain = torch.nn.Conv3d(layer.in_channels, layer.out_channels, layer.kernel_size, stride=layer.stride, padding=layer.padding)
     plain.weight, plain.bias = layer.weight, layer.bias
@@ -153,7 +175,7 @@ def _train_variant(
     if "fused" in chosen:
         run.optimizer = torch.optim.Adam([*run.encoder.parameters(), *run.head.parameters()], lr=train_config.lr, fused=True)
     setup = 0.0
-    _set_stem(run.encoder, _stem_for(name, given))
+    _set_stem(run.encoder, name, given)
     if "compile" in chosen:
         run.encoder = torch.compile(run.encoder)
     rng = np.random.default_rng(0)
@@ -207,23 +229,24 @@ def _profile(run, batches, device: str) -> None:
     print(profiler.key_averages(group_by_input_shape=True).table(sort_by=key, row_limit=16, max_name_column_width=48))
 
 
-def _embed_rates(
-    table, args: argparse.Namespace, train_config, *, stem: str | None = "", compiled: bool = False
-) -> dict[str, float]:
+def _embed_rates(table, args: argparse.Namespace, train_config, *, name: str, given: Sequence[str]) -> dict[str, float]:
+    """Embedding rates of the encoder as variant ``name``'s row trains it: in float32 (for the plain stem only)
+    and under bf16 autocast on CUDA."""
     cuda = args.device != "cpu"
     run = new_run(train_config, fingerprint="benchmark")
     run.encoder.to(args.device)
     if cuda:
         run.encoder.to(memory_format=torch.channels_last_3d)
-    _set_stem(run.encoder, stem)
-    label_stem = "the model's stem" if stem is None else stem
-    if compiled:
+    _set_stem(run.encoder, name, given)
+    stem = _stem_for(name, given)
+    label_stem = name if name in STEMS or name in STEM_OPTIONS else "the model's stem" if stem is None else stem
+    if name == "compile":
         run.encoder = torch.compile(run.encoder)
         label_stem += ", compiled"
     rows = np.arange(min(len(table), args.embed_batch))
     grids = make_batch(table, rows, train_config.voxel_grid, device=args.device, channels_last=cuda).grids
     rates = {}
-    modes = [] if compiled and cuda else [("float32", torch.autocast("cpu", enabled=False))]  # one compilation
+    modes = [] if label_stem and cuda else [("float32", torch.autocast("cpu", enabled=False))]  # 16 bit where rewritten
     if cuda:
         modes.append(("bf16", torch.autocast("cuda", dtype=torch.bfloat16)))
     for label, context in modes:
@@ -275,13 +298,10 @@ def main() -> None:
     for name in variants:
         results[name] = _train_variant(name, table, args, train_config, flops, given=variants)
         print(f"{name}: {json.dumps({k: v if v is None else round(v, 3) for k, v in results[name].items()})}", flush=True)
-    embed_rates = _embed_rates(table, args, train_config) if args.embed_batch > 0 else {}
-    for stem in STEMS:
-        if args.embed_batch > 0 and stem in variants:
-            embed_rates |= _embed_rates(table, args, train_config, stem=stem)
-    if args.embed_batch > 0 and "compile" in variants:
-        stem = _stem_for("compile", variants)  # the one the compile variant trains with
-        embed_rates |= _embed_rates(table, args, train_config, stem=stem, compiled=True)
+    embedded = ["baseline"] + [v for v in variants if v in (*STEMS, *STEM_OPTIONS, "compile")]
+    embed_rates: dict[str, float] = {}
+    for name in embedded if args.embed_batch > 0 else []:
+        embed_rates |= _embed_rates(table, args, train_config, name=name, given=variants)
 
     precision = (" / bf16, NCDHW" if args.contiguous else " / bf16, channels-last") if cuda else " / fp32"
     print(f"\nrelembed training benchmark on {device_name}, torch {torch.__version__}")
