@@ -104,11 +104,49 @@ def test_the_pool_kernel_equals_torchs_pool_bias_and_relu_forward_and_backward(i
         assert torch.equal(kernels.pool_bias_relu(x, bias, kernel_size=3, stride=2, padding=1), expected.detach())
 
 
+def test_the_pool_kernel_follows_torch_at_the_edges(interpret, monkeypatch):
+    """A strided bias; a NaN input (its window's output is NaN and passes the gradient, as torch's ReLU does);
+    a second derivative raises instead of missing a term; no offsets are kept where no gradient can be asked."""
+    torch.manual_seed(4)
+    x = torch.randn(1, 4, 5, 5, 5, dtype=torch.float64).contiguous(memory_format=CHANNELS_LAST)
+    strided = torch.arange(8.0, dtype=torch.float64)[::2]
+    assert torch.equal(kernels.pool_bias_relu(x, strided, kernel_size=3, stride=2, padding=1), _torch_pool(x, strided))
+    x[0, 1, 2, 2, 2] = float("nan")
+    zero = torch.zeros(4, dtype=torch.float64)
+    x1, x2 = x.clone().requires_grad_(), x.clone().requires_grad_()
+    out, expected = kernels.pool_bias_relu(x1, zero, kernel_size=3, stride=2, padding=1), _torch_pool(x2, zero)
+    assert torch.equal(out.isnan(), expected.isnan()) and out.isnan().any()
+    out.sum().backward()
+    expected.sum().backward()
+    assert torch.equal(x1.grad, x2.grad)
+    clean = x.nan_to_num().requires_grad_()
+    squares = kernels.pool_bias_relu(clean, zero, kernel_size=3, stride=2, padding=1).square().sum()
+    (gradient,) = torch.autograd.grad(squares, clean, create_graph=True)  # 2 f routed back: depends on x
+    with pytest.raises(RuntimeError, match="once_differentiable"):
+        gradient.square().sum().backward()  # a gradient penalty: torch's pool would differentiate it
+    kept = []
+    apply = kernels._PoolBiasReLU.apply
+    monkeypatch.setattr(kernels._PoolBiasReLU, "apply", lambda *args: kept.append(args[-1]) or apply(*args))
+    bias = torch.nn.Parameter(zero.clone())
+    with torch.no_grad():
+        kernels.pool_bias_relu(x, bias, kernel_size=3, stride=2, padding=1)
+    kernels.pool_bias_relu(x, bias, kernel_size=3, stride=2, padding=1)
+    assert kept == [False, True]
+
+
 def test_the_pool_kernel_refuses_what_it_does_not_cover():
     with pytest.raises(ValueError, match="takes"):
         kernels.pool_bias_relu(torch.zeros(1, 4, 5, 5, 5), torch.zeros(3), kernel_size=3, stride=2, padding=1)
     with pytest.raises(ValueError, match="takes"):
         kernels.pool_bias_relu(torch.zeros(1, 200, 5, 5, 5), torch.zeros(200), kernel_size=3, stride=2, padding=1)
+    with pytest.raises(ValueError, match="padding <= kernel_size // 2"):
+        kernels.pool_bias_relu(torch.zeros(1, 4, 5, 5, 5), torch.zeros(4), kernel_size=2, stride=1, padding=2)
+    with pytest.raises(ValueError, match="at most 127"):
+        kernels.pool_bias_relu(torch.zeros(1, 4, 9, 9, 9), torch.zeros(4), kernel_size=6, stride=1, padding=0)
+    with pytest.raises(TypeError, match="one int kernel_size"):
+        kernels.pool_bias_relu(torch.zeros(1, 4, 5, 5, 5), torch.zeros(4), kernel_size=(3, 3, 3), stride=2, padding=1)
+    with pytest.raises(ValueError, match="too small"):
+        kernels.pool_bias_relu(torch.zeros(1, 4, 2, 5, 5), torch.zeros(4), kernel_size=5, stride=1, padding=1)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")

@@ -196,12 +196,12 @@ class SpaceToDepthConv3d(nn.Conv3d):
     Same parameters and state-dict keys as the plain layer, so checkpoints move between the two. On the
     CPU it runs the plain convolution unless ``on_cpu``: there the rewrite measured slower (about 2 x for the
     stem alone at 64^3, and no gain for a whole ResNet-18 training step; ``benchmarks/relembed_stem.py``).
-    The default of 32 channels: on an H100 the ResNet-18 training step at 100^3 and batch 256 ran 1,246
-    samples/s with 32 against 1,129 with the bare 24 (``benchmarks/relembed_train.py``, variants s2d32, s2d).
-    ``as_2d`` computes it as a 2D convolution (see :func:`space_to_depth_conv3d`; use 24 channels, i.e.
-    ``channel_multiple=1``): on an H200 the stem alone took 52.3 ms a step (forward and weight gradient)
-    against 73.6, but the whole training step was slower (H100: 1,263.6 samples/s against 1,316.9), so it
-    is off by default.
+    The default of 32 channels is for the 3D form: on an H100 the ResNet-18 training step at 100^3 and batch
+    256 ran 1,246 samples/s with 32 against 1,129 with the bare 24 (``benchmarks/relembed_train.py``,
+    variants s2d32, s2d). ``as_2d`` computes it as a 2D convolution (see :func:`space_to_depth_conv3d`; use
+    24 channels, i.e. ``channel_multiple=1``), which the ResNet stem (:class:`relembed.stem.ResNetStem`)
+    uses: with its pool kernel it trained 1,713.6 samples/s on an H200 against 1,441.7 for the 3D form.
+    ``triton``: on a GPU the input's blocks are gathered by a Triton kernel (:func:`gathered_blocks`).
     """
 
     def __init__(

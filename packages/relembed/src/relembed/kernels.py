@@ -186,7 +186,7 @@ def gather_blocks(
     if row_channels != taps * block_channels or rows != n * slices or not out.is_contiguous():
         raise ValueError(f"out {tuple(out.shape)} does not hold {taps} taps of {block_channels} channels for {n} inputs")
     if runs and x.stride(1) == 1 and x.stride(4) == channels and block_channels == channels * stride**3:
-        cols = max(1, block // (taps * stride * stride * _pow2(stride * channels)))
+        cols = 1 << (max(1, block // (taps * stride * stride * _pow2(stride * channels))).bit_length() - 1)  # a power of 2
         _gather_runs_kernel(_interpreting())[(rows * block_rows, -(-block_cols // cols))](
             x,
             out,
@@ -206,7 +206,7 @@ def gather_blocks(
             ROWS_POW2=_pow2(taps * stride * stride),
             RUN_POW2=_pow2(stride * channels),
             DOWNCAST=_downcast(x.dtype, out.dtype),
-            BLOCK_COLS=_pow2(cols),
+            BLOCK_COLS=cols,
             num_warps=warps,
         )
         return out
@@ -382,18 +382,25 @@ def _channels_last(x: torch.Tensor) -> torch.Tensor:
 class _PoolBiasReLU(torch.autograd.Function):
     @staticmethod
     def forward(
-        ctx, x: torch.Tensor, bias: torch.Tensor, kernel_size: int, stride: int, padding: int, block: int, warps: int
+        ctx,
+        x: torch.Tensor,
+        bias: torch.Tensor,
+        kernel_size: int,
+        stride: int,
+        padding: int,
+        block: int,
+        warps: int,
+        keep: bool,
     ) -> torch.Tensor:
         n, channels = x.shape[:2]
         sizes = _pool_sizes(x, kernel_size, stride, padding)
-        keep = any(ctx.needs_input_grad[:2])  # (forward itself runs without grad mode)
         source = _channels_last(x)
         out = torch.empty(n, *sizes, channels, dtype=x.dtype, device=x.device)
         offsets = torch.empty(out.shape if keep else (1,), dtype=torch.int8, device=x.device)
         forward, _ = _pool_kernels(_interpreting())
         forward[_pool_grid(n * sizes[0] * sizes[1], sizes[2], block)](
             source,
-            bias.to(x.dtype),  # added in the input's dtype, as the bias of a convolution in it would be
+            bias.to(x.dtype).contiguous(),  # added in the input's dtype, as the bias of a convolution in it would be
             out,
             offsets,
             *x.shape[2:],
@@ -415,10 +422,11 @@ class _PoolBiasReLU(torch.autograd.Function):
         return out.permute(0, 4, 1, 2, 3)
 
     @staticmethod
+    @torch.autograd.function.once_differentiable  # a second derivative raises rather than being silently wrong
     def backward(ctx, grad: torch.Tensor):
         out, offsets = ctx.saved_tensors
         shape, kernel_size, stride, padding, block, warps = ctx.geometry
-        grad_max = _channels_last(grad) * (out > 0)  # through the ReLU
+        grad_max = _channels_last(grad).masked_fill(out <= 0, 0)  # through the ReLU, as torch's (a NaN passes)
         grad_bias = grad_max.sum((0, 1, 2, 3), dtype=torch.promote_types(grad.dtype, torch.float32)).to(ctx.bias_dtype)
         n, channels, depth, height, width = shape
         grad_in = torch.empty(n, depth, height, width, channels, dtype=grad.dtype, device=grad.device)
@@ -442,7 +450,7 @@ class _PoolBiasReLU(torch.autograd.Function):
             BLOCK=block,
             num_warps=warps,
         )
-        return grad_in.permute(0, 4, 1, 2, 3), grad_bias, None, None, None, None, None
+        return grad_in.permute(0, 4, 1, 2, 3), grad_bias, None, None, None, None, None, None
 
 
 def pool_bias_relu(
@@ -463,6 +471,18 @@ def pool_bias_relu(
     (the gradients of several windows that share a maximum are summed in float32). Returns a channels-last
     (N, C, D', H', W') tensor of ``x``'s dtype. ``block``: output positions along W per program, on ``warps`` warps.
     """
-    if x.dim() != 5 or bias.shape != (x.shape[1],) or x.shape[1] > 128 or kernel_size**3 > 127:
+    if x.dim() != 5 or bias.shape != (x.shape[1],) or x.shape[1] > 128:
         raise ValueError(f"pool_bias_relu takes (N, C <= 128, D, H, W) and (C,), got {tuple(x.shape)} and {tuple(bias.shape)}")
-    return _PoolBiasReLU.apply(x, bias, kernel_size, stride, padding, block, warps)
+    for name, value in (("kernel_size", kernel_size), ("stride", stride), ("padding", padding)):
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise TypeError(f"pool_bias_relu takes one int {name} (the same on every axis), got {value!r}")
+    if kernel_size < 1 or stride < 1 or not 0 <= padding <= kernel_size // 2 or kernel_size**3 > 127:
+        raise ValueError(
+            f"pool_bias_relu needs 1 <= kernel_size (a window of at most 127 values), stride >= 1 and "
+            f"0 <= padding <= kernel_size // 2 (as max_pool3d), got {kernel_size}, {stride}, {padding}"
+        )
+    if min(_pool_sizes(x, kernel_size, stride, padding)) < 1:
+        raise ValueError(f"pool_bias_relu: input {tuple(x.shape)} is too small for a {kernel_size}^3 window")
+    # Offsets only where a gradient can be asked for (Function.forward itself runs without grad mode).
+    keep = torch.is_grad_enabled() and (x.requires_grad or bias.requires_grad)
+    return _PoolBiasReLU.apply(x, bias, kernel_size, stride, padding, block, warps, keep)

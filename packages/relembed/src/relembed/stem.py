@@ -7,8 +7,11 @@ again, forward and backward. Adding a channel's bias and the ReLU are non-decrea
 commute with a maximum (max_i f(a_i) = f(max_i a_i)), also as rounded to a float format, whose rounding
 is non-decreasing too; the pool's padding is -inf, which the bias keeps. So the stem pools the bare
 convolution and then adds the bias and applies the ReLU to the pooled tensor, an eighth of the size.
-Gradients differ only where values of one pool window tie after rounding (the pool then picks another
-of the tied inputs). On a GPU the three run as one Triton kernel (:func:`relembed.kernels.pool_bias_relu`).
+The values are those of the written order where the convolution rounds its sum before adding the bias,
+as torch's cuDNN convolutions on a GPU do (a separate add); a backend that adds the bias inside the sum,
+as the CPU's may, rounds once where the stem rounds twice (differences of an ulp). Gradients differ only
+where values of one pool window tie after rounding (the pool then picks another of the tied inputs). On a
+GPU the three run as one Triton kernel (:func:`relembed.kernels.pool_bias_relu`).
 """
 
 from __future__ import annotations
@@ -50,10 +53,17 @@ class ResNetStem(nn.Sequential):
         if not self.pool_first or not isinstance(conv, SpaceToDepthConv3d):
             return pool(relu(conv(x)))  # also where another layer was put in conv1's place (comparisons)
         out = conv(x, bias=False)
-        if self.fused and out.is_cuda and out.is_contiguous(memory_format=torch.channels_last_3d) and kernels.available():
+        if self.fused and out.is_cuda and out.is_contiguous(memory_format=torch.channels_last_3d) and _plain_pool(pool):
             bias = conv.bias if conv.bias is not None else out.new_zeros(out.shape[1])
             return kernels.pool_bias_relu(out, bias, kernel_size=pool.kernel_size, stride=pool.stride, padding=pool.padding)
         out = pool(out)
         if conv.bias is not None:
             out = out + conv.bias.to(out.dtype).view(1, -1, 1, 1, 1)  # in the convolution's dtype, as it would add it
         return relu(out)
+
+
+def _plain_pool(pool: nn.MaxPool3d) -> bool:
+    """Whether the Triton kernel computes ``pool`` (one int per option, no dilation or ceil mode), and can run."""
+    options = (pool.kernel_size, pool.stride, pool.padding)
+    cubic = all(isinstance(v, int) and not isinstance(v, bool) for v in options)
+    return cubic and pool.dilation in (1, (1, 1, 1)) and not pool.ceil_mode and not pool.return_indices and kernels.available()
