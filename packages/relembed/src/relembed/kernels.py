@@ -22,7 +22,7 @@ import os
 
 import torch
 
-#: Output values per program of the gather, and its warps: measured on an H100 (benchmarks/relembed_stem.py).
+#: Output values per program of the gather, and its warps: the fastest for the 2D form on an H200 (benchmarks/relembed_stem.py).
 GATHER_BLOCK = 1024
 GATHER_WARPS = 4
 #: Output positions (along the last axis) per program of the pool (all channels go into one program), and its warps.
@@ -370,6 +370,21 @@ def _pool_grid(rows: int, width: int, block: int) -> tuple[int, int]:
     return rows, -(-width // block)
 
 
+def _pool_options(dtype: torch.dtype, channels: int, kernel_size: int, stride: int, block: int, warps: int) -> dict:
+    """The compile-time options both pool kernels take, for values of ``dtype`` (summed in float64 for
+    float64, else in float32 and rounded to nearest where stored in 16 bits)."""
+    return {
+        "CHANNELS": channels,
+        "CHANNELS_POW2": _pow2(channels),
+        "KERNEL": kernel_size,
+        "STRIDE": stride,
+        "WIDE": dtype == torch.float64,
+        "DOWNCAST": dtype.itemsize < 4,
+        "BLOCK": block,
+        "num_warps": warps,
+    }
+
+
 def _pool_sizes(x: torch.Tensor, kernel_size: int, stride: int, padding: int) -> list[int]:
     return [(n + 2 * padding - kernel_size) // stride + 1 for n in x.shape[2:]]
 
@@ -406,15 +421,8 @@ class _PoolBiasReLU(torch.autograd.Function):
             *x.shape[2:],
             *sizes,
             padding,
-            CHANNELS=channels,
-            CHANNELS_POW2=_pow2(channels),
-            KERNEL=kernel_size,
-            STRIDE=stride,
             OFFSETS=keep,
-            WIDE=x.dtype == torch.float64,
-            DOWNCAST=x.dtype.itemsize < 4,
-            BLOCK=block,
-            num_warps=warps,
+            **_pool_options(x.dtype, channels, kernel_size, stride, block, warps),
         )
         ctx.save_for_backward(out, offsets)
         ctx.geometry = (tuple(x.shape), kernel_size, stride, padding, block, warps)
@@ -440,15 +448,8 @@ class _PoolBiasReLU(torch.autograd.Function):
             width,
             *out.shape[1:4],
             padding,
-            CHANNELS=channels,
-            CHANNELS_POW2=_pow2(channels),
-            KERNEL=kernel_size,
-            STRIDE=stride,
             REACH=-(-kernel_size // stride),
-            WIDE=grad.dtype == torch.float64,
-            DOWNCAST=grad.dtype.itemsize < 4,
-            BLOCK=block,
-            num_warps=warps,
+            **_pool_options(grad.dtype, channels, kernel_size, stride, block, warps),
         )
         return grad_in.permute(0, 4, 1, 2, 3), grad_bias, None, None, None, None, None, None
 
