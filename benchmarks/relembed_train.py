@@ -19,9 +19,10 @@ its blocks (and their stack) by one pass of a Triton kernel instead of torch's c
 (``relembed.kernels``), ``poolfirst`` the stem's max pool before its bias and ReLU
 (``relembed.stem.ResNetStem``: the same values), ``poolkernel`` those three in one Triton kernel, forward
 and backward (``relembed.kernels.pool_bias_relu``), ``compile`` torch.compile of the encoder.
-``--profile N`` profiles N more steps of the last variant and prints the operators that took the most
-device time. FLOPs per sample count the convolutions
-and linear layers of the forward pass, times 3 for training. ``embed`` rows time
+``--profile N`` profiles N more steps of the last variant (prefetching as timed) and prints the operators
+that took the most device time and where a step's time goes: each phase of ``relembed.train.train_step``
+with its host time and the time the device ran nothing (``--trace`` also writes a Chrome trace).
+FLOPs per sample count the convolutions and linear layers of the forward pass, times 3 for training. ``embed`` rows time
 ``relembed.models.embed`` (eval mode) on pre-voxelized grids, in float32 and under bf16 autocast (float32
 for the plain stem only: the model's layer rewrites the convolution only in 16 bit), for the plain stem
 and the stem as every stem variant and option among the variants trains it (and, with ``compile``,
@@ -31,6 +32,7 @@ compiled). Prints one table (and writes it as JSON with ``--json``).
 from __future__ import annotations
 
 import argparse
+import bisect
 import dataclasses
 import json
 import platform
@@ -190,20 +192,26 @@ def _train_variant(
         return make_batch(table, rows, train_config.voxel_grid, device=args.device, channels_last=channels_last)
 
     made = prefetched(batch_of, chosen_rows, device=args.device, ahead="prefetch" in chosen)
-    for step in range(args.steps + warm):
+
+    def step_once() -> tuple[float, float]:
+        """One step as relembed train runs it: (seconds waiting for the batch, seconds of the step)."""
         started = time.perf_counter()
         batch = next(made)
         _sync(args.device)
         ready = time.perf_counter()
         train_step(run, batch, device=args.device)
         _sync(args.device)
+        return ready - started, time.perf_counter() - ready
+
+    for step in range(args.steps + warm):
+        waited, took = step_once()
         if step >= warm:
-            wait += ready - started
-            compute += time.perf_counter() - ready
+            wait += waited
+            compute += took
         else:
-            setup += time.perf_counter() - ready
+            setup += took
     if args.profile and name == given[-1]:
-        _profile(run, [next(made) for _ in range(args.profile)], args.device)
+        _profile(step_once, args.profile, args.device, trace=args.trace)
     samples = args.steps * args.batch_size
     return {
         "samples_per_second": samples / (wait + compute),
@@ -215,18 +223,80 @@ def _train_variant(
     }
 
 
-def _profile(run, batches, device: str) -> None:
-    """Train on ``batches`` under torch.profiler and print the operators by device time."""
-    from torch.profiler import ProfilerActivity, profile
+def _profile(step_once, steps: int, device: str, *, trace: Path | None) -> None:
+    """Run ``steps`` more steps (with prefetching, as timed) under torch.profiler; print the operators by
+    device time and where each step's time goes (:func:`_step_breakdown`)."""
+    from torch.profiler import ProfilerActivity, profile, record_function
 
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device != "cpu" else [])
     with profile(activities=activities, record_shapes=True) as profiler:
-        for batch in batches:
-            train_step(run, batch, device=device)
-        _sync(device)
+        for _ in range(steps):
+            with record_function("relembed.step"):
+                step_once()
     key = "self_cuda_time_total" if device != "cpu" else "self_cpu_time_total"
-    print(f"\nprofile of {len(batches)} training steps, by {key}:")
+    print(f"\nprofile of {steps} training steps, by {key}:")
     print(profiler.key_averages(group_by_input_shape=True).table(sort_by=key, row_limit=16, max_name_column_width=48))
+    print(_step_breakdown(profiler.events(), steps=steps))
+    if trace is not None:
+        profiler.export_chrome_trace(str(trace))
+
+
+def _merged(intervals: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Sorted, disjoint intervals covering the same time as ``intervals``."""
+    merged: list[tuple[float, float]] = []
+    for start, end in sorted(intervals):
+        if merged and start <= merged[-1][1]:
+            merged[-1] = (merged[-1][0], max(merged[-1][1], end))
+        else:
+            merged.append((start, end))
+    return merged
+
+
+def _overlap(intervals: list[tuple[float, float]], disjoint: list[tuple[float, float]]) -> float:
+    """Total time [same unit] that ``intervals`` share with the sorted, disjoint ``disjoint``."""
+    starts = [start for start, _ in disjoint]
+    total = 0.0
+    for start, end in intervals:
+        index = max(bisect.bisect_right(starts, start) - 1, 0)
+        while index < len(disjoint) and disjoint[index][0] < end:
+            total += max(0.0, min(end, disjoint[index][1]) - max(start, disjoint[index][0]))
+            index += 1
+    return total
+
+
+#: The ranges relembed.train.train_step names, in the order it runs them.
+PHASES = ("relembed.forward", "relembed.losses", "relembed.backward", "relembed.optimizer")
+
+
+def _step_breakdown(events, *, steps: int) -> str:
+    """A table of where a profiled step's time goes: for each phase of train_step (and the rest of the step:
+    waiting for the batch, the syncs, the statistics), its host time and the time in it during which the
+    device ran nothing (no kernel, copy or set on any stream), per step [ms]."""
+    from torch.autograd import DeviceType
+
+    device_busy = _merged(
+        [(e.time_range.start, e.time_range.end) for e in events if e.device_type != DeviceType.CPU and not e.is_user_annotation]
+    )
+    host = {
+        name: [(e.time_range.start, e.time_range.end) for e in events if e.device_type == DeviceType.CPU and e.name == name]
+        for name in ("relembed.step", *PHASES)
+    }
+    step_time = sum(end - start for start, end in host["relembed.step"])
+    busy = _overlap(host["relembed.step"], device_busy)
+    rows = ["| phase | host ms / step | device idle ms / step |", "|---|---|---|"]
+    covered = idle_in_phases = 0.0
+    for name in PHASES:
+        spent = sum(end - start for start, end in host[name])
+        # The idle time is the phase's time minus the busy time inside it.
+        idle = spent - _overlap(host[name], device_busy)
+        covered += spent
+        idle_in_phases += idle
+        rows.append(f"| {name.removeprefix('relembed.')} | {spent / steps / 1e3:.1f} | {idle / steps / 1e3:.1f} |")
+    rest = step_time - covered
+    rest_idle = step_time - busy - idle_in_phases
+    rows.append(f"| rest of the step (batch, syncs) | {rest / steps / 1e3:.1f} | {rest_idle / steps / 1e3:.1f} |")
+    rows.append(f"| **the step** | {step_time / steps / 1e3:.1f} | {(step_time - busy) / steps / 1e3:.1f} |")
+    return "\nwhere a profiled step's time goes (device idle: no kernel, copy or set running on any stream):\n" + "\n".join(rows)
 
 
 def _embed_rates(table, args: argparse.Namespace, train_config, *, name: str, given: Sequence[str]) -> dict[str, float]:
@@ -283,6 +353,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="also write the results here")
     parser.add_argument("--contiguous", action="store_true", help="on CUDA: NCDHW tensors instead of channels-last")
     parser.add_argument("--profile", type=int, default=0, help="profile this many more steps of the last variant")
+    parser.add_argument("--trace", type=Path, help="with --profile: also write the profile here as a Chrome trace (JSON)")
     args = parser.parse_args()
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     unknown = [v for v in variants if v not in VARIANTS]

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch.profiler import record_function
 
 from relembed.data import (
     POSITION_RATIOS,
@@ -531,20 +532,23 @@ def train_step(
     whole global batch (see :mod:`relembed.ddp`).
     """
     config = run.config.loss_config
-    with _autocast(run.config, device):
+    # The phases are named for profilers (benchmarks/relembed_train.py --profile tells where the step's time
+    # goes); a range costs about a microsecond when no profiler runs.
+    with record_function("relembed.forward"), _autocast(run.config, device):
         if parallel is None:
             embeddings = run.encoder(batch.grids)
             predictions = run.head(embeddings, batch.actions)
         else:
             embeddings, predictions = parallel.model(batch.grids, batch.actions)
-    embeddings, predictions = embeddings.float(), predictions.float()
-    if parallel is not None:
-        sizes = parallel.sizes(len(batch.targets.kinds))
-        embeddings, predictions = parallel.gather(embeddings, sizes), parallel.gather(predictions, sizes)
-        gradient_norms = False
-    terms, stats = loss_terms(embeddings, predictions, batch.targets, config)
-    loss = weighted_total(terms, config, embeddings)
-    stats["total"] = float(loss.detach())
+    with record_function("relembed.losses"):
+        embeddings, predictions = embeddings.float(), predictions.float()
+        if parallel is not None:
+            sizes = parallel.sizes(len(batch.targets.kinds))
+            embeddings, predictions = parallel.gather(embeddings, sizes), parallel.gather(predictions, sizes)
+            gradient_norms = False
+        terms, stats = loss_terms(embeddings, predictions, batch.targets, config)
+        loss = weighted_total(terms, config, embeddings)
+        stats["total"] = float(loss.detach())
     if not math.isfinite(stats["total"]):  # stop before the step spreads it into every weight
         terms_shown = ", ".join(f"{k} {v:.4g}" for k, v in stats.items() if k in terms)
         kept = f"the checkpoint of epoch {run.epoch} is kept" if run.epoch else "no checkpoint was written"
@@ -560,9 +564,11 @@ def train_step(
                 stats[f"grad_{name}"] = float(
                     torch.sqrt(sum((g.float().pow(2).sum() for g in grads if g is not None), torch.zeros(())))
                 )
-    run.optimizer.zero_grad(set_to_none=True)
-    (loss * parallel.loss_scale if parallel is not None else loss).backward()
-    run.optimizer.step()
+    with record_function("relembed.backward"):
+        run.optimizer.zero_grad(set_to_none=True)
+        (loss * parallel.loss_scale if parallel is not None else loss).backward()
+    with record_function("relembed.optimizer"):
+        run.optimizer.step()
     return stats
 
 
