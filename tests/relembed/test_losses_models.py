@@ -83,6 +83,26 @@ def test_triplet_masks_and_loss_match_a_brute_force_loop(seed):
         assert info["triplets"] == len(terms) and info["active_fraction"] == pytest.approx(len(positive) / len(terms))
 
 
+
+@pytest.mark.parametrize("seed", range(3))
+def test_masks_match_brute_force_when_actions_differ_from_scene_to_scene(seed):
+    # Kinds and magnitudes that change between actions and scenes, some runs of equal columns: the groups
+    # whose comparable pairs are shared must end wherever any scene's column changes.
+    rng = np.random.default_rng(seed)
+    values, _, _ = random_effects(rng, batch=10, actions=7)
+    kinds = torch.tensor(rng.integers(0, 2, (10, 7)))
+    kinds[:, 2:4] = kinds[:, 2:3]  # actions 2 and 3 alike in every scene
+    magnitudes = torch.tensor(rng.choice([0.05, 0.07, 0.15], size=(10, 7)))
+    magnitudes[:, 3] = magnitudes[:, 2]
+    kinds[4, 5], kinds[4, 6] = 0, 0  # one scene alone differs between actions 5 and 6
+    magnitudes[:, 6] = magnitudes[:, 5]
+    kinds[:, 5] = kinds[:, 6]
+    kinds[4, 6] = 1
+    same, other = similarity_masks(values, kinds, magnitudes, similar=0.2, different=0.21, tolerance=0.04)
+    want_same, want_other = brute_force_masks(values.numpy(), kinds.numpy(), magnitudes.numpy(), 0.2, 0.21, 0.04)
+    assert np.array_equal(same.numpy(), want_same) and np.array_equal(other.numpy(), want_other)
+    assert other.any()
+
 def test_a_known_embedding_geometry_gives_a_known_loss():
     similar = torch.tensor([[False, True, False], [True, False, False], [False, False, False]])
     different = torch.tensor([[False, False, True], [False, False, False], [False, False, False]])

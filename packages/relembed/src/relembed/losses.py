@@ -129,17 +129,20 @@ def similarity_masks(
     # Squared distances against squared thresholds (no square roots); -1 where no action is comparable.
     largest = torch.full((len(values), len(other_values)), -1.0, dtype=values.dtype, device=values.device)
     columns = (kinds, magnitudes, other_kinds, other_magnitudes)
-    group: torch.Tensor | None = None  # the largest distance over the actions of the current group
+    # Actions whose kinds and magnitudes equal the next one's have the same comparable pairs (in sampled
+    # scenes: all fixed actions, and all adaptive ones), so the mask is applied per group. Where the groups
+    # end is read from the device once (one sync, not one per action and column: on a GPU those syncs left
+    # it idle for milliseconds a step).
     count = values.shape[1]
+    same_as_next = torch.stack([(c[:, :-1] == c[:, 1:]).all(0) for c in columns]).all(0).tolist() if count > 1 else []
+    group: torch.Tensor | None = None  # the largest distance over the actions of the current group
     for action in range(count):
         squared = torch.zeros_like(largest)
         for axis in range(3):  # the direct formula, written out, so that rounding cannot move a threshold
             difference = values[:, action, axis, None] - other_values[None, :, action, axis]
             squared.addcmul_(difference, difference)
         group = squared if group is None else torch.maximum(group, squared, out=group)
-        # Actions whose kinds and magnitudes equal the next one's have the same comparable pairs (in
-        # sampled scenes: all fixed actions, and all adaptive ones), so the mask is applied per group.
-        if action + 1 < count and all(torch.equal(c[:, action], c[:, action + 1]) for c in columns):
+        if action + 1 < count and same_as_next[action]:
             continue
         comparable = comparable_actions(
             *(c[:, action : action + 1] for c in columns[:2]),
@@ -165,16 +168,17 @@ def batch_all_triplet_loss(
     distances = torch.cdist(embeddings.float(), embeddings.float()).pow(2)
     valid = similar[:, :, None] & different[:, None, :]  # (a, p, n)
     losses = torch.relu(distances[:, :, None] - distances[:, None, :] + margin) * valid
-    count = int(valid.sum())
-    active = int((losses > 1e-16).sum())
+    total = losses.sum()
+    # One read from the device for the three numbers (float64 holds the counts exactly).
+    counts = torch.stack([valid.sum().double(), (losses > 1e-16).sum().double(), total.detach().double()]).tolist()
+    count, active, summed = int(counts[0]), int(counts[1]), counts[2]
     if count == 0:
         return embeddings.sum() * 0.0, {"triplets": 0, "active_fraction": 0.0, "mean_active": 0.0, "mean_all": 0.0}
-    total = losses.sum()
     info = {
         "triplets": count,
         "active_fraction": active / count,
-        "mean_active": float(total.detach()) / max(active, 1),
-        "mean_all": float(total.detach()) / count,
+        "mean_active": summed / max(active, 1),
+        "mean_all": summed / count,
     }
     return total / (max(active, 1) if average == "positive" else count), info
 
@@ -242,7 +246,8 @@ def loss_terms(
             mask = targets.contact
             error = (predictions[..., 6:9] - targets.contact_mean).pow(2).sum(-1)
             terms["contact_prediction"] = (error * mask).sum() / mask.sum().clamp(min=1)
-    stats.update({name: float(value.detach()) for name, value in terms.items()})
+    if terms:  # one read from the device for all of them
+        stats.update(zip(terms, torch.stack([value.detach().float() for value in terms.values()]).tolist(), strict=True))
     return terms, stats
 
 
