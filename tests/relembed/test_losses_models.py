@@ -98,9 +98,12 @@ def test_masks_match_brute_force_when_actions_differ_from_scene_to_scene(seed):
     magnitudes[:, 6] = magnitudes[:, 5]
     kinds[:, 5] = kinds[:, 6]
     kinds[4, 6] = 1
-    same, other = similarity_masks(values, kinds, magnitudes, similar=0.2, different=0.21, tolerance=0.04)
     want_same, want_other = brute_force_masks(values.numpy(), kinds.numpy(), magnitudes.numpy(), 0.2, 0.21, 0.04)
-    assert np.array_equal(same.numpy(), want_same) and np.array_equal(other.numpy(), want_other)
+    for chunk_elements in (1, 3 * 10 * 10, 1 << 22):  # one action, three, all seven at a time
+        same, other = similarity_masks(
+            values, kinds, magnitudes, similar=0.2, different=0.21, tolerance=0.04, chunk_elements=chunk_elements
+        )
+        assert np.array_equal(same.numpy(), want_same) and np.array_equal(other.numpy(), want_other)
     assert other.any()
 
 def test_a_known_embedding_geometry_gives_a_known_loss():

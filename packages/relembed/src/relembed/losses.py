@@ -112,46 +112,42 @@ def similarity_masks(
     tolerance: float,
     others: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
     self_pairs: torch.Tensor | None = None,
+    chunk_elements: int = 1 << 22,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, B') bool similar and different masks of scenes by their per-action effects.
 
     Two scenes are similar when every comparable action's effects differ by less than ``similar`` and
     different when some comparable action's differ by more than ``different``: both follow from the
-    largest difference over the comparable actions, which is built one action at a time so that memory
-    stays O(B B') (the evaluation compares thousands of scenes with thousands).
+    largest difference over the comparable actions. It is built a chunk of actions at a time, each of
+    about ``chunk_elements`` (B, B', actions) values, so that memory stays bounded (the evaluation compares
+    thousands of scenes with thousands) while a training batch takes one chunk: a few dozen kernels, where
+    one action at a time took hundreds, each a launch the GPU waited for.
 
     Args:
         values: (B, A, 3) effect vectors; kinds, magnitudes: (B, A), see :func:`comparable_actions`.
         others: (values, kinds, magnitudes) of the B' scenes compared against (default: the same B).
         self_pairs: (B, B') the pairs of a scene with itself, which are neither (default: the diagonal).
+        chunk_elements: the most (B, B', actions) values a chunk holds (at least one action).
     """
     other_values, other_kinds, other_magnitudes = (values, kinds, magnitudes) if others is None else others
     # Squared distances against squared thresholds (no square roots); -1 where no action is comparable.
     largest = torch.full((len(values), len(other_values)), -1.0, dtype=values.dtype, device=values.device)
-    columns = (kinds, magnitudes, other_kinds, other_magnitudes)
-    # Actions whose kinds and magnitudes equal the next one's have the same comparable pairs (in sampled
-    # scenes: all fixed actions, and all adaptive ones), so the mask is applied per group. Where the groups
-    # end is read from the device once (one sync, not one per action and column: on a GPU those syncs left
-    # it idle for milliseconds a step).
     count = values.shape[1]
-    same_as_next = torch.stack([(c[:, :-1] == c[:, 1:]).all(0) for c in columns]).all(0).tolist() if count > 1 else []
-    group: torch.Tensor | None = None  # the largest distance over the actions of the current group
-    for action in range(count):
-        squared = torch.zeros_like(largest)
+    step = max(1, chunk_elements // max(largest.numel(), 1))
+    for first in range(0, count, step):
+        actions = slice(first, min(first + step, count))
+        squared = torch.zeros((*largest.shape, actions.stop - first), dtype=values.dtype, device=values.device)
         for axis in range(3):  # the direct formula, written out, so that rounding cannot move a threshold
-            difference = values[:, action, axis, None] - other_values[None, :, action, axis]
+            difference = values[:, None, actions, axis] - other_values[None, :, actions, axis]
             squared.addcmul_(difference, difference)
-        group = squared if group is None else torch.maximum(group, squared, out=group)
-        if action + 1 < count and same_as_next[action]:
-            continue
         comparable = comparable_actions(
-            *(c[:, action : action + 1] for c in columns[:2]),
+            kinds[:, actions],
+            magnitudes[:, actions],
             tolerance=tolerance,
-            other_kinds=other_kinds[:, action : action + 1],
-            other_magnitudes=other_magnitudes[:, action : action + 1],
-        )[..., 0]
-        torch.maximum(largest, group.masked_fill_(~comparable, -1.0), out=largest)
-        group = None
+            other_kinds=other_kinds[:, actions],
+            other_magnitudes=other_magnitudes[:, actions],
+        )
+        torch.maximum(largest, squared.masked_fill_(~comparable, -1.0).amax(dim=2), out=largest)
     if self_pairs is None:
         self_pairs = torch.eye(len(values), len(other_values), dtype=torch.bool, device=values.device)
     return (largest >= 0) & (largest < similar**2) & ~self_pairs, (largest > different**2) & ~self_pairs
