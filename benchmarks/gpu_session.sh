@@ -32,8 +32,8 @@
 #            embedding with the stem's options added one by one, after the 3D form (s2d32), and a profile
 #   chain:   no warp needed (DATA): training and embedding with every stem option added one by one after s2d32,
 #            then torch.compile, in one table
-#   final:   no warp needed (DATA): the 3D form (s2d32) against the default stem, with a profile of the latter that
-#            tells where a step's time goes (and a Chrome trace), then the default stem against it compiled
+#   final:   no warp needed (DATA): the 3D form (s2d32), the default stem with a profile that tells where a step's
+#            time goes (and a Chrome trace), then the default stem against it compiled, each in its own process
 #   s2d:     ResNet-18 at 100^3 with the stem as a space-to-depth convolution against the plain one
 #   learn:   issue 12's held-out table for the small model trained long on CUDA-recorded scenes
 #            (HELD: the held-out dataset; SCENES, EPOCHS)
@@ -208,12 +208,16 @@ print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 
       --steps 10 --json "$out/train_chain.json" 2>&1 | grep -v "^W1\|warn\|Warn" | grep "^|\|^embed\|^[a-z0-9]*: {" | tee "$out/train_chain.txt"
     ;;
   final)
-    # Needs no warp (DATA carried in): the main code's training and embedding rates on this card, where a step's
-    # time goes, and torch.compile on top; two processes, so that each fits its own time limit.
+    # Needs no warp (DATA carried in): the main code's training and embedding rates on this card, each in a process
+    # of its own (variants given together share the stem named last among them): the 3D form (s2d32) as the
+    # baseline, the default stem with a profile of where a step's time goes (and a Chrome trace), then the default
+    # stem against it compiled.
     nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/card.txt"; nproc | tee -a "$out/card.txt"
-    timeout 260 python3 benchmarks/relembed_train.py --device cuda:0 --data "$DATA" --variants s2d32,poolkernel --steps 10 \
-      --profile 2 --trace "$out/trace_poolkernel.json.gz" --json "$out/train_final.json" 2>&1 | grep -v "^W1\|warn\|Warn" \
-      | tee "$out/train_final.txt"
+    timeout 150 python3 benchmarks/relembed_train.py --device cuda:0 --data "$DATA" --variants s2d32 --steps 10 \
+      --json "$out/train_s2d32.json" 2>&1 | grep -v "^W1\|warn\|Warn" | grep "^|\|^embed\|^[a-z0-9]*: {" | tee "$out/train_s2d32.txt"
+    timeout 150 python3 benchmarks/relembed_train.py --device cuda:0 --data "$DATA" --variants poolkernel --steps 10 \
+      --embed-batch 0 --profile 2 --trace "$out/trace_poolkernel.json.gz" --json "$out/train_profile.json" 2>&1 \
+      | grep -v "^W1\|warn\|Warn" | tee "$out/train_profile.txt"
     timeout 260 python3 benchmarks/relembed_train.py --device cuda:0 --data "$DATA" --variants poolkernel,compile --steps 10 \
       --json "$out/train_compile.json" 2>&1 | grep -v "^W1\|warn\|Warn" | grep "^|\|^embed\|^[a-z0-9]*: {" \
       | tee "$out/train_compile.txt"
