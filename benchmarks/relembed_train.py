@@ -357,6 +357,8 @@ def main() -> None:
     args = parser.parse_args()
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     unknown = [v for v in variants if v not in VARIANTS]
+    if args.trace is not None and not args.profile:
+        parser.error("--trace writes the profile's trace: give --profile N too")
     if unknown:
         parser.error(f"unknown variants {unknown}; known: {', '.join(VARIANTS)}")
 
