@@ -83,7 +83,6 @@ def test_triplet_masks_and_loss_match_a_brute_force_loop(seed):
         assert info["triplets"] == len(terms) and info["active_fraction"] == pytest.approx(len(positive) / len(terms))
 
 
-
 @pytest.mark.parametrize("seed", range(3))
 def test_masks_match_brute_force_when_actions_differ_from_scene_to_scene(seed):
     # Kinds and magnitudes that change between actions and scenes, some runs of equal columns: the groups
@@ -105,6 +104,7 @@ def test_masks_match_brute_force_when_actions_differ_from_scene_to_scene(seed):
         )
         assert np.array_equal(same.numpy(), want_same) and np.array_equal(other.numpy(), want_other)
     assert other.any()
+
 
 def test_a_known_embedding_geometry_gives_a_known_loss():
     similar = torch.tensor([[False, True, False], [True, False, False], [False, False, False]])
