@@ -10,13 +10,13 @@ import torch
 
 import relprecond
 from relprecond.cli import main
-from relprecond.evaluate import EvalConfig, evaluate_plugin, read_task_file, validation_rows
+from relprecond.evaluate import EvalConfig, evaluate_plugin, read_task_file
 from relprecond.inputs import Encoder, build_inputs, cached_relations, file_digest, relation_cache_path
 from relprecond.plugins import load_registry
 from relprecond.plugins.relational import SPARSE_DISTANCE, GraphNetwork, RelationNetwork, graph_batch
 from relprecond.schema import TaskScene
 from relprecond.splits import Split
-from relprecond.trivial import f1_scores
+from relprecond.stats import f1_scores
 from relvox import Cuboid, Pose, SceneObject, scene_channels, voxelize
 from relvox.sensor import workspace_grid
 
@@ -203,15 +203,12 @@ def test_f1_and_weighted_f1_against_hand_computed_values():
     positive = 2 * 2 / (2 * 2 + 1 + 2)  # tp 2, fp 1, fn 2
     negative = 2 * 3 / (2 * 3 + 2 + 1)  # tp 3 (negatives right), fp 2, fn 1
     assert f1 == pytest.approx(positive) and weighted == pytest.approx(0.5 * positive + 0.5 * negative)
-    rows = validation_rows(np.array([True] * 10 + [False] * 5), 0.2, seed=3)
-    assert len(rows) == 3 and set(rows.tolist()) & set(range(10)) and set(rows.tolist()) & set(range(10, 15))
-    assert np.array_equal(rows, validation_rows(np.array([True] * 10 + [False] * 5), 0.2, seed=3))
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("plugin", sorted(BUILTINS))
 def test_every_built_in_plugin_fits_and_predicts_on_a_tiny_task(plugin, unstack_file, encoder, tmp_path):
-    config = EvalConfig(plugin, unstack_file, CUSTOM, encoder, seeds=(0,), scale="demo", grid_pool=4)
+    config = EvalConfig(plugin, unstack_file, CUSTOM, encoder, seeds=(0,), folds=2, scale="demo", grid_pool=4)
     result = evaluate_plugin(config)
     assert result["applicable"] and result["train_scenes"] == 32 and result["test_scenes"] == 16
     assert len(result["predictions"]) == 16 and 0.0 <= result["weighted_f1"]["mean"] <= 1.0

@@ -10,7 +10,19 @@ from relprecond.cli import main
 from relprecond.reproduce import ReproducePreset, reproduce
 
 #: 48 + 24 pair scenes, one epoch of the small encoder, the tiny unstacking pools of one split, one seed.
-TINY = ReproducePreset("tiny", 48, 24, "cpu-small", 1, "tiny", {"unstack": ("345-7",)}, 1, "demo", 4)
+TINY = ReproducePreset(
+    name="tiny",
+    pair_scenes=48,
+    held_scenes=24,
+    encoder="cpu-small",
+    encoder_epochs=1,
+    task_preset="tiny",
+    splits={"unstack": ("345-7",)},
+    seeds=2,
+    folds=2,
+    scale="demo",
+    grid_pool=4,
+)
 
 
 @pytest.mark.slow
@@ -22,16 +34,23 @@ def test_every_stage_runs_into_a_new_folder_and_a_second_run_recomputes_nothing(
     rows = [line for line in text.splitlines() if line.startswith("| ")]
     ours = {row.split(" | ")[0][2:]: row.split(" | ")[1] for row in rows if " | " in row}
     for name in ("centroid", "gnn_sparse"):
-        f1, weighted = (float(v.split("+-")[0]) for v in ours[name].split("\\|"))
-        assert 0.0 <= f1 <= 1.0 and 0.0 <= weighted <= 1.0
-    assert "| *majority class* (trivial) |" in text and "| *logistic regression* (trivial) |" in text
+        for value in ours[name].split("\\|"):  # "mean +- std [low, high]"
+            mean = float(value.split("+-")[0])
+            low, high = (float(v) for v in value.split("[")[1].split("]")[0].split(","))
+            assert 0.0 <= low <= high <= 1.0 and 0.0 <= mean <= 1.0
+    for baseline in ("majority class", "rule", "logistic regression"):
+        assert f"| *{baseline}* (trivial: " in text
+    assert "The rule 'nothing on the removed block' gives the label of training " in text
     gnn_row = next(row for row in rows if row.startswith("| gnn_sparse |"))
-    assert gnn_row.endswith(" | 0.864 \\| 0.898 |")  # the paper's Table 2 beside ours
+    assert " | 0.864 \\| 0.898 | " in gnn_row  # the paper's Table 2 beside ours
+    assert sum(row.split(" | ")[-1] == "best |" for row in rows) == 1  # one best row, the others paired to it
     assert "Cells that failed" not in text
     timings = json.loads((folder / "timings.json").read_text())
     assert set(timings) >= {"record pairs", "train encoder", "evaluate encoder", "make tasks", "evaluate plugins"}
     cells = sorted(p.name for p in (folder / "results" / "unstack" / "345-7").iterdir())
-    assert cells == ["centroid.json", "gnn_sparse.json"]
+    assert cells == ["centroid.json", "gnn_sparse.json", "gnn_sparse@exact.json"]  # the oracle beside the sensed
+    exact = json.loads((folder / "results" / "unstack" / "345-7" / "gnn_sparse@exact.json").read_text())
+    assert exact["encoder"]["relations"] == "exact" and any(row.startswith("| gnn_sparse@exact |") for row in rows)
 
     def refuse(*args, **kwargs):
         raise AssertionError("a finished stage was recomputed")

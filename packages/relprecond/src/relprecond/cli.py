@@ -48,7 +48,12 @@ def build_parser() -> argparse.ArgumentParser:
     make.add_argument("--no-progress", action="store_true", help="no progress bar")
     info = commands.add_parser("info", help="task, class balance per pool, sensor settings; trivial baselines per split")
     info.add_argument("file", type=Path)
-    info.add_argument("--baselines", action="store_true", help="also the majority class and a logistic regression per split")
+    info.add_argument(
+        "--baselines",
+        action="store_true",
+        help="also the trivial baselines per split (majority class, one-feature rule, logistic regression) "
+        "and the share of each pool that the task's one-feature rule decides",
+    )
     evaluate = commands.add_parser("eval", help="train a plugin's model on a split and score it on the split's test scenes")
     evaluate.add_argument("--plugin", required=True, help="the model (`relprecond plugins` lists them)")
     evaluate.add_argument("--task", type=Path, required=True, help="the task dataset (.mcap of relprecond make-task)")
@@ -56,12 +61,30 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument(
         "--encoder", type=Path, help="relembed checkpoint (default: $RELPRECOND_ENCODER, runs/encoder/checkpoint.pt)"
     )
-    evaluate.add_argument("--seeds", type=_positive_int, default=5, help="training runs with seeds 0..N-1 (default 5)")
+    evaluate.add_argument("--seeds", type=_positive_int, default=10, help="training runs with seeds 0..N-1 (default 10)")
+    evaluate.add_argument(
+        "--folds",
+        type=bounded(int, minimum=2),
+        default=5,
+        help="k of the k-fold CV that selects on the training split (default 5)",
+    )
+    evaluate.add_argument(
+        "--readout",
+        choices=("mean", "sum"),
+        default="mean",
+        help="the relational models' pooling (default mean; sum: the paper's)",
+    )
     evaluate.add_argument(
         "--scale",
         choices=("paper", "quick", "demo"),
         default="paper",
         help="training settings (quick: for CPUs; demo: a few epochs)",
+    )
+    evaluate.add_argument(
+        "--relations",
+        choices=("sensed", "exact"),
+        default="sensed",
+        help="pair grids of the relations: the sensed masks (default) or the exact objects (an oracle)",
     )
     evaluate.add_argument("--grid-pool", type=_positive_int, default=1, help="max-pool the CNN baselines' scene grid by this")
     evaluate.add_argument("--device", default="cpu", help="torch device: cpu or cuda:N")
@@ -173,8 +196,18 @@ def read_task_scenes(path: Path) -> tuple[dict[str, str], list]:
     return metadata, scenes
 
 
+def _pools_of(scenes: Sequence) -> dict[tuple[str, str, int], list]:
+    """The scenes of each (part, family, count) pool."""
+    pools = collections.defaultdict(list)
+    for scene in scenes:
+        pools[(scene.part, scene.family, scene.count)].append(scene)
+    return dict(pools)
+
+
 def run_info(args: argparse.Namespace) -> int:
     import json
+
+    import numpy as np
 
     from relprecond.make import class_balance
     from relprecond.splits import SPLITS
@@ -189,9 +222,7 @@ def run_info(args: argparse.Namespace) -> int:
     )
     print(f"task: {task}; scenes: {len(scenes)} of {config['scenes']}; {class_balance([s.label for s in scenes])}")
     print(f"source revision: {metadata.get('source_revision')}")
-    groups = collections.defaultdict(list)
-    for scene in scenes:
-        groups[(scene.part, scene.family, scene.count)].append(scene.label)
+    groups = {pool: [s.label for s in chosen] for pool, chosen in _pools_of(scenes).items()}
     noun = "distractors" if task == "cut" else "objects"
     for (part, family, count), labels in sorted(groups.items()):
         print(f"  {part:>5} {family:<9} {count} {noun}: {len(labels):>3} scenes, {class_balance(labels)}")
@@ -204,7 +235,14 @@ def run_info(args: argparse.Namespace) -> int:
         f"up to {generation['max_attempts']} candidates per scene"
     )
     if args.baselines:
+        from relprecond.rules import decided_share, task_bits
+        from relprecond.stats import f1_scores
+
         label_names = task_generator(task).label_names
+        rule = next(iter(task_bits(task)))
+        print(f"share of each pool's scenes whose label the rule '{rule}' gives (exact objects):")
+        for (part, family, count), chosen in sorted(_pools_of(scenes).items()):
+            print(f"  {part:>5} {family:<9} {count} {noun}: {decided_share(chosen):.3f}")
         print("trivial baselines (test F1 / weighted F1):")
         for split in SPLITS.get(task, {}).values():
             train = [s for s in scenes if split.is_train(s)]
@@ -212,10 +250,13 @@ def run_info(args: argparse.Namespace) -> int:
             if not train or not test:
                 print(f"  {split.name:<9} {split.describe()}: not in this file")
                 continue
-            scores = trivial_baselines(train, test, label_names)
-            text = ", ".join(f"{name} {f1:.3f} / {weighted:.3f}" for name, (f1, weighted) in scores.items())
+            truth = np.array([s.label for s in test])
+            parts = []
+            for baseline in trivial_baselines(train, test, label_names):
+                f1, weighted = f1_scores(truth, baseline.predicted)
+                parts.append(f"{baseline.name} ({baseline.detail}) {f1:.3f} / {weighted:.3f}")
             sizes = f"{len(train)} / {len(test)} scenes, test {class_balance([s.label for s in test])}"
-            print(f"  {split.name:<9} {split.describe()} ({sizes}): {text}")
+            print(f"  {split.name:<9} {split.describe()} ({sizes}):\n    " + "\n    ".join(parts))
     return 0
 
 
@@ -235,8 +276,11 @@ def run_eval(args: argparse.Namespace) -> int:
         args.split,
         args.encoder,
         tuple(range(args.seeds)),
+        folds=args.folds,
         scale=args.scale,
         grid_pool=args.grid_pool,
+        readout=args.readout,
+        relations=args.relations,
         device=args.device,
     )
     result = evaluate_plugin(config, progress=True)

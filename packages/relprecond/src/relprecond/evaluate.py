@@ -1,11 +1,11 @@
 """``relprecond eval``: train a plugin's model on a split's training scenes and score it on its test scenes.
 
-For every seed: a stratified validation part of the training scenes is held out (model selection and
-early stopping), the model is built by its plugin's factory and trained on the rest, and its
-predictions on the test scenes (probability >= 0.5) are scored with scikit-learn's F1 (positive class)
-and weighted F1. The result holds the mean and standard deviation over seeds, every per-scene
-prediction (for the viewer), the config, the package versions and the fingerprints of the task file
-and the encoder checkpoint.
+Model selection reads the training split only: a model that selects (:class:`relprecond.plugins.SelectingEstimator`)
+chooses once per cell by stratified k-fold cross-validation of it; then every seed's model is trained on
+the whole training split with that choice, and its test predictions (probability >= 0.5) are scored
+with F1 (positive class) and weighted F1. The result holds, per metric, the mean and standard deviation
+over seeds and a 95 % bootstrap CI over test scenes and seeds (:mod:`relprecond.stats`), every
+per-scene prediction, the config, the package versions and the task file's and encoder's fingerprints.
 """
 
 from __future__ import annotations
@@ -21,12 +21,13 @@ from typing import Any
 
 import numpy as np
 
-from relprecond.inputs import Encoder, build_inputs, cached_relations, file_digest
+from relprecond.inputs import RELATION_SOURCES, Encoder, build_inputs, cached_relations, file_digest
 from relprecond.plugins import ModelContext, PluginRegistry, load_registry
 from relprecond.schema import TASK_FORMAT, TaskScene
 from relprecond.splits import Split, split_named
+from relprecond.stats import METRICS, bootstrap_interval, f1_scores
 from relprecond.tasks import task_generator
-from relprecond.trivial import f1_scores
+from relprecond.training import selection_folds
 from relsim.provenance import package_versions, source_revision
 
 RESULT_FORMAT = "relprecond-eval-1"
@@ -45,9 +46,12 @@ class EvalConfig:
             or a :class:`relprecond.Split` of one's own.
         encoder: the relembed checkpoint of the relation embeddings (see :func:`resolve_encoder`).
         seeds: one training run per seed.
-        validation_fraction: share of the training scenes held out for model selection.
-        scale: "paper" or "quick" (see :class:`relprecond.plugins.ModelContext`); grid_pool: max-pooling
-            factor of the CNN baselines' scene grid.
+        folds: the k of the k-fold cross-validation that selects the hyper-parameters (on the training split).
+        scale: "paper", "quick" or "demo" (see :class:`relprecond.plugins.ModelContext`); grid_pool:
+            max-pooling factor of the CNN baselines' scene grid.
+        readout: the relational models' pooling, "mean" or "sum" (the paper's).
+        relations: the pair grids of the relation embeddings, "sensed" (the sensor's masks) or "exact"
+            (the exact objects: an oracle that tells the sensor's errors from the representation's).
         device: torch device.
     """
 
@@ -55,12 +59,22 @@ class EvalConfig:
     task_file: Path
     split: str | Split
     encoder: Path | None = None
-    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
-    validation_fraction: float = 0.2
+    seeds: tuple[int, ...] = tuple(range(10))
+    folds: int = 5
     scale: str = "paper"
     grid_pool: int = 1
+    readout: str = "mean"
+    relations: str = "sensed"
     device: str = "cpu"
     extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.seeds:
+            raise ValueError("seeds: give at least one seed")
+        if isinstance(self.folds, bool) or not isinstance(self.folds, int) or self.folds < 2:
+            raise ValueError(f"folds must be an integer >= 2, got {self.folds!r}")
+        if self.relations not in RELATION_SOURCES:
+            raise ValueError(f"relations must be one of {', '.join(RELATION_SOURCES)}, got {self.relations!r}")
 
 
 def resolve_encoder(path: Path | None) -> Path:
@@ -87,18 +101,6 @@ def read_task_file(path: Path) -> tuple[dict[str, str], list[TaskScene]]:
                 return dict(reader.metadata), list(reader)
         except DatasetRecoveredWarning as warning:
             raise ValueError(f"{warning}; an evaluation needs every scene: repair it first") from None
-
-
-def validation_rows(labels: np.ndarray, fraction: float, seed: int) -> np.ndarray:
-    """A stratified random share ``fraction`` of the rows, at least one of each class present twice."""
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
-    chosen = []
-    for value in (False, True):
-        rows = np.flatnonzero(labels == value)
-        if len(rows) >= 2:
-            count = min(len(rows) - 1, max(1, round(fraction * len(rows))))
-            chosen.append(rng.choice(rows, size=count, replace=False))
-    return np.sort(np.concatenate(chosen)) if chosen else np.zeros(0, dtype=np.int64)
 
 
 def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = None, progress: bool = False) -> dict[str, Any]:
@@ -138,8 +140,15 @@ def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = Non
     relations = None
     if model.consumes & {"relations", "coverage"}:
         encoder = Encoder.load(resolve_encoder(config.encoder), device=config.device)
-        relations = cached_relations(config.task_file, task_digest, scenes, encoder, device=config.device, progress=progress)
-        result["encoder"] = {"path": str(encoder.path), "sha256": encoder.digest, "epoch": encoder.run.epoch}
+        relations = cached_relations(
+            config.task_file, task_digest, scenes, encoder, device=config.device, progress=progress, source=config.relations
+        )
+        result["encoder"] = {
+            "path": str(encoder.path),
+            "sha256": encoder.digest,
+            "epoch": encoder.run.epoch,
+            "relations": config.relations,
+        }
     label_names = task_generator(task).label_names
     train_inputs = build_inputs(train, model.consumes, label_names, relations=relations, grid_pool=config.grid_pool)
     test_inputs = build_inputs(test, model.consumes, label_names, relations=relations, grid_pool=config.grid_pool)
@@ -147,10 +156,9 @@ def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = Non
     truth = np.array([s.label for s in test])
     grid_channels = train_inputs[0].grid.shape[0] if train_inputs[0].grid is not None else None
     runs, predictions = [], []
-    for seed in config.seeds:
-        held = validation_rows(labels, config.validation_fraction, seed)
-        kept = np.setdiff1d(np.arange(len(train)), held)
-        context = ModelContext(
+    choice = None
+    contexts = [
+        ModelContext(
             task,
             label_names,
             encoder.embedding_size if encoder is not None else None,
@@ -158,24 +166,36 @@ def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = Non
             seed,
             config.device,
             config.scale,
+            config.readout,
         )
-        estimator = model.factory(context)
-        estimator.fit([train_inputs[i] for i in kept], labels[kept], [train_inputs[i] for i in held], labels[held])
+        for seed in config.seeds
+    ]
+    first = model.factory(contexts[0])
+    if callable(getattr(first, "select", None)):
+        folds = selection_folds(labels, config.folds, config.seeds[0])
+        choice = first.select(train_inputs, labels, folds)
+        result["selection"] = {"folds": len(folds), "choice": choice}
+    for context in contexts:
+        estimator = first if context is contexts[0] else model.factory(context)
+        if choice is not None:
+            estimator.adopt(choice)
+        estimator.fit(train_inputs, labels, [], np.zeros(0, dtype=bool))
         probability = np.asarray(estimator.predict(test_inputs), dtype=np.float64)
         predicted = probability >= 0.5
         f1, weighted = f1_scores(truth, predicted)
-        run: dict[str, Any] = {"seed": seed, "f1": f1, "weighted_f1": weighted}
+        run: dict[str, Any] = {"seed": context.seed, "f1": f1, "weighted_f1": weighted}
         # What the model chose while training (its grid point, a threshold), where it says.
         if callable(getattr(estimator, "report", None)):
             run["model"] = estimator.report()
         runs.append(run)
         predictions += [
-            {"seed": seed, "scene": s.index, "truth": bool(t), "predicted": bool(p), "probability": float(q)}
+            {"seed": context.seed, "scene": s.index, "truth": bool(t), "predicted": bool(p), "probability": float(q)}
             for s, t, p, q in zip(test, truth, predicted, probability, strict=True)
         ]
-    for key in ("f1", "weighted_f1"):
-        values = np.array([run[key] for run in runs])
-        result[key] = {"mean": float(values.mean()), "std": float(values.std()), "values": values.tolist()}
+    matrix = np.array([[p["predicted"] for p in predictions if p["seed"] == seed] for seed in config.seeds])
+    for key in METRICS:
+        interval = bootstrap_interval(truth, matrix, metric=key)
+        result[key] = {**interval.to_dict(), "values": [run[key] for run in runs]}
     result.update({"applicable": True, "runs": runs, "predictions": predictions, "seconds": time.perf_counter() - start})
     return result
 
@@ -188,13 +208,18 @@ def write_result(result: dict[str, Any], path: Path) -> None:
 
 
 def result_line(result: dict[str, Any]) -> str:
-    """One table row: plugin, task, split, F1 and weighted F1 (mean +- std over seeds)."""
+    """One table row: plugin, task, split, F1 and weighted F1 (mean +- std over seeds, and the 95 % CI)."""
     if not result.get("applicable", True):
         scores = "N/A (not applicable to this task)"
     else:
-        f1, weighted = result["f1"], result["weighted_f1"]
-        scores = f"F1 {f1['mean']:.3f} +- {f1['std']:.3f}   wt-F1 {weighted['mean']:.3f} +- {weighted['std']:.3f}"
+        scores = "   ".join(f"{name} {score_text(result[key])}" for name, key in (("F1", "f1"), ("wt-F1", "weighted_f1")))
     return f"{result['plugin']['name']:<14} {result['task']:<8} {result['split']['name']:<9} {scores}"
+
+
+def score_text(score: dict[str, Any]) -> str:
+    """ "0.812 +- 0.031 [0.750, 0.868]": mean +- std over seeds, and the 95 % bootstrap CI where known."""
+    text = f"{score['mean']:.3f} +- {score['std']:.3f}"
+    return text + (f" [{score['low']:.3f}, {score['high']:.3f}]" if "low" in score else "")
 
 
 def format_table(results: Sequence[dict[str, Any]]) -> str:

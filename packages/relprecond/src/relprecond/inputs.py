@@ -8,6 +8,7 @@ the others). Per scene, any of :data:`INPUTS`:
   (:func:`relvox.pair_grid_from_masks`, the encoder's grid and supersampling), embedded with
   :func:`relembed.embed`. They are computed once per task file and encoder and cached beside the task
   file (``FILE.mcap.relations-<digest>.npz``, keyed by the task file's and the checkpoint's digests).
+  With the source "exact" (an oracle), the pair grids are the exact objects' (:func:`relvox.pair_grid`).
 - ``coverage``: (N, N) the share of o_j's voxels inside the pair grid around o_i (1: all; pairs farther
   apart than the grid spans have less, see :func:`relvox.pair_grid`).
 - ``discrete``: (N, N, 26) DiscreteRel one-hot relations (:func:`relvox.discrete_relation`).
@@ -36,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from relprecond.schema import TaskScene
-from relvox import centroid_box_features, discrete_relation, pair_grid_from_masks
+from relvox import centroid_box_features, discrete_relation, pair_grid, pair_grid_from_masks
 
 INPUTS = ("relations", "coverage", "discrete", "centroids", "boxes", "distances", "grid", "scene")
 
@@ -133,14 +134,39 @@ def scene_grid_input(scene: TaskScene, label_names: Sequence[str], pool: int) ->
     return _pool(scene.scene_grid[channels].astype(np.float32), pool)
 
 
-def relation_cache_path(task_file: Path, encoder: Encoder) -> Path:
-    return Path(f"{task_file}.relations-{encoder.digest[:16]}.npz")
+#: Where the pair grids of the relations come from: the sensed masks (what a robot has), or the exact
+#: objects (an oracle: it separates the sensor's errors from the representation's).
+RELATION_SOURCES = ("sensed", "exact")
+
+
+def relation_cache_path(task_file: Path, encoder: Encoder, source: str = "sensed") -> Path:
+    suffix = "" if source == "sensed" else f"-{source}"
+    return Path(f"{task_file}.relations-{encoder.digest[:16]}{suffix}.npz")
+
+
+def _exact_pair_grid(anchor: Any, referrant: Any, config: Any) -> tuple[np.ndarray, float]:
+    """The pair grid of two exact objects on the encoder's layout (an anchor thinner than a voxel is
+    supersampled, so that it shows as the sensor would show it: not at all, or as a line of voxels)."""
+    options = {"grid": config.voxel_grid, "samples": config.voxel_samples, "fill_threshold": config.voxel_fill}
+    try:
+        return pair_grid(anchor, referrant, return_coverage=True, **options)
+    except ValueError:
+        return pair_grid(anchor, referrant, return_coverage=True, **{**options, "samples": 4, "fill_threshold": 1 / 64})
 
 
 def compute_relations(
-    scenes: Sequence[TaskScene], encoder: Encoder, *, device: str = "cpu", batch_size: int = 64, progress: bool = False
+    scenes: Sequence[TaskScene],
+    encoder: Encoder,
+    *,
+    device: str = "cpu",
+    batch_size: int = 64,
+    progress: bool = False,
+    source: str = "sensed",
 ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """{scene index: ((N, N, D) relations, (N, N) coverage)} of the visible objects of every scene."""
+    """{scene index: ((N, N, D) relations, (N, N) coverage)} of the visible objects of every scene, from
+    the pair grids of their sensed masks or (``source`` "exact") of the exact objects."""
+    if source not in RELATION_SOURCES:
+        raise ValueError(f"relations must be one of {', '.join(RELATION_SOURCES)}, got {source!r}")
     import torch
 
     from relembed.models import embed
@@ -157,7 +183,12 @@ def compute_relations(
         coverage[scene.index] = np.ones((len(visible), len(visible)), dtype=np.float32)
         for a, i in enumerate(visible):
             for b, j in enumerate(visible):
-                if a != b:
+                if a != b and source == "exact":
+                    grid, covered = _exact_pair_grid(scene.objects[i], scene.objects[j], config)
+                    grids.append(grid)
+                    jobs.append((scene.index, a, b))
+                    coverage[scene.index][a, b] = covered
+                elif a != b:
                     grid, covered = pair_grid_from_masks(
                         scene.masks[i],
                         scene.masks[j],
@@ -198,9 +229,10 @@ def cached_relations(
     *,
     device: str = "cpu",
     progress: bool = False,
+    source: str = "sensed",
 ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """:func:`compute_relations`, read from (or written to) the cache beside the task file."""
-    cache = relation_cache_path(task_file, encoder)
+    cache = relation_cache_path(task_file, encoder, source)
     wanted = {s.index for s in scenes}
     if cache.is_file():
         try:
@@ -211,7 +243,7 @@ def cached_relations(
                         return {i: found[i] for i in wanted}
         except (OSError, ValueError, KeyError):
             pass  # a damaged or foreign cache is recomputed
-    everything = compute_relations(scenes, encoder, device=device, progress=progress)
+    everything = compute_relations(scenes, encoder, device=device, progress=progress, source=source)
     arrays: dict[str, Any] = {
         "task_digest": task_digest,
         "encoder_digest": encoder.digest,

@@ -9,9 +9,10 @@ Stages, each skipped when its output is complete (and continued when it was inte
    preset of the paper's Table 4 (``encoder-<preset>/``);
 3. the task datasets ``tasks/<task>.mcap`` (relprecond make-task);
 4. one cell per (task, split, plugin): ``results/<task>/<split>/<plugin>.json`` (relprecond eval), the
-   trivial baselines of every split beside them;
-5. ``report.md``: every cell's F1 and weighted F1 (mean +- std over seeds) beside the paper's numbers,
-   the trivial baselines, the encoder's table and the wall time of each stage.
+   trivial baselines of every split beside them (majority, one-feature rule, logistic regression);
+5. ``report.md``: every cell's F1 and weighted F1 (mean +- std over seeds, 95 % bootstrap CI) beside the
+   paper's numbers, each model's paired difference to the split's best, the share of the split's scenes
+   that the one-feature rule decides, the encoder's table and the wall time of each stage.
 """
 
 from __future__ import annotations
@@ -25,15 +26,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from relprecond.evaluate import EvalConfig, evaluate_plugin, read_task_file, write_result
+import numpy as np
+
+from relprecond.evaluate import EvalConfig, evaluate_plugin, read_task_file, score_text, write_result
 from relprecond.paper import PAPER, TABLES
 from relprecond.plugins import PluginRegistry, load_registry
-from relprecond.splits import SPLITS, preset_pools, split_named
+from relprecond.rules import decided_share, task_bits
+from relprecond.schema import TaskScene
+from relprecond.splits import SPLITS, Split, preset_pools, split_named
+from relprecond.stats import METRICS, Difference, bootstrap_interval, paired_difference, predictions_by_seed
 from relprecond.tasks import GenerationConfig, SensingConfig, task_generator
-from relprecond.trivial import trivial_baselines
+from relprecond.trivial import Baseline, trivial_baselines
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ReproducePreset:
     """How big each stage is.
 
@@ -42,9 +48,14 @@ class ReproducePreset:
         encoder: relembed preset name; encoder_epochs: its epochs.
         task_preset: the pools of the task datasets (:data:`relprecond.splits.PRESET_SIZES`).
         splits: the splits evaluated, per task (None: all of the paper's).
-        seeds: training runs per cell; scale: the plugins' training scale ("paper", "quick" or "demo");
-        grid_pool: the CNNs' grid pooling.
+        seeds: training runs per cell; folds: the k of the selection's k-fold CV; scale: the plugins'
+        training scale ("paper", "quick" or "demo"); grid_pool: the CNNs' grid pooling.
         ablations: loss presets of extra encoders (Table 4), evaluated with ``ablation_plugins``.
+        oracle_plugins: plugins evaluated a second time on the exact objects' relations (row ``NAME@exact``).
+        showcase_scenes: scenes of the relations-decide split (:mod:`relprecond.tasks.showcase`, half of
+            them for training; 0: none), evaluated with ``showcase_plugins``.
+        measures: whether the preset's own splits are large enough to measure anything (else the report
+            says that they only exercise the pipeline).
     """
 
     name: str
@@ -53,11 +64,16 @@ class ReproducePreset:
     encoder: str
     encoder_epochs: int
     task_preset: str
-    splits: dict[str, tuple[str, ...]] | None
+    splits: dict[str, tuple[str, ...]] | None = None
     seeds: int
+    folds: int = 5
     scale: str
-    grid_pool: int
+    grid_pool: int = 1
     ablations: tuple[str, ...] = ()
+    oracle_plugins: tuple[str, ...] = ("gnn_sparse",)
+    showcase_scenes: int = 0
+    showcase_plugins: tuple[str, ...] = ("gnn_sparse", "discrete_rel", "centroid")
+    measures: bool = True
     ablation_plugins: dict[tuple[str, str], str] = field(
         default_factory=lambda: {("cut", "012-4"): "gnn", ("unstack", "345-7"): "gnn_sparse"}
     )
@@ -65,21 +81,44 @@ class ReproducePreset:
 
 PRESETS: dict[str, ReproducePreset] = {
     "demo": ReproducePreset(
-        "demo", 600, 300, "cpu-small", 4, "demo", {"sweep": ("34-4",), "cut": ("01-2",), "unstack": ("345-7",)}, 1, "demo", 4
+        name="demo",
+        pair_scenes=600,
+        held_scenes=300,
+        encoder="cpu-small",
+        encoder_epochs=4,
+        task_preset="demo",
+        splits={"sweep": ("34-4",), "cut": ("01-2",), "unstack": ("345-7",)},
+        seeds=1,
+        folds=3,
+        scale="demo",
+        grid_pool=4,
+        showcase_scenes=48,
+        measures=False,
     ),
-    # every split of the paper within about 30 minutes on two CPU cores: small pools, one seed, short training
-    "quick": ReproducePreset("quick", 1500, 500, "cpu-small", 4, "quick", None, 1, "quick", 4),
+    # every split of the paper on two CPU cores: small pools, one seed, short training
+    "quick": ReproducePreset(
+        name="quick",
+        pair_scenes=1500,
+        held_scenes=500,
+        encoder="cpu-small",
+        encoder_epochs=4,
+        task_preset="quick",
+        seeds=1,
+        folds=3,
+        scale="quick",
+        grid_pool=4,
+        measures=False,
+    ),
     "paper": ReproducePreset(
-        "paper",
-        100_000,
-        2000,
-        "paper",
-        10,
-        "paper",
-        None,
-        5,
-        "paper",
-        1,
+        name="paper",
+        pair_scenes=100_000,
+        held_scenes=2000,
+        encoder="paper",
+        encoder_epochs=10,
+        task_preset="paper",
+        seeds=10,
+        folds=5,
+        scale="paper",
         ablations=("predictive-only", "no-contact-predictive", "contrastive-only", "position-only"),
     ),
 }
@@ -145,24 +184,58 @@ def _encoder_table(checkpoint: Path, held: Path, device: str) -> dict[str, Any]:
     return table
 
 
-def _make_tasks(folder: Path, preset: ReproducePreset, device: str, workers: int | None) -> dict[str, Path]:
+#: The demo's measured split: train on the first part of the relations-decide file, test on the rest.
+SHOWCASE = Split("relations", "unstack", ((3, "standard"),), ((3, "standard"),), "relprecond.tasks.showcase")
+
+
+def _split(task: str, name: str) -> Split:
+    return SHOWCASE if (task, name) == (SHOWCASE.task, SHOWCASE.name) else split_named(task, name)
+
+
+@dataclass(frozen=True)
+class TaskJob:
+    """A task file and what is evaluated on it: its splits, and the plugins (None: every one asked for)."""
+
+    task: str
+    path: Path
+    splits: tuple[str, ...]
+    plugins: tuple[str, ...] | None = None
+
+
+def _make_tasks(folder: Path, preset: ReproducePreset, device: str, workers: int | None) -> list[TaskJob]:
     from relprecond.make import TaskDatasetConfig, make_task
     from relprecond.schema import TASK_FORMAT
+    from relprecond.tasks import Pool
+    from relprecond.tasks.showcase import relations_decide_specs, write_specs
     from relsim.dataset import check_dataset
 
     folder.mkdir(parents=True, exist_ok=True)
-    files = {}
+    generation = GenerationConfig(sensing=SensingConfig(device=device))
+    jobs = []
     for task in SPLITS:
         splits = preset.splits.get(task) if preset.splits is not None else None
         if preset.splits is not None and not splits:
             continue
         path = folder / f"{task}.mcap"
-        generation = GenerationConfig(sensing=SensingConfig(device=device))
         config = TaskDatasetConfig(task, preset_pools(task, preset.task_preset, splits=splits), generation)
         if not (path.is_file() and check_dataset(path, format=TASK_FORMAT).ok):
             make_task(path, config, workers=workers, resume=path.exists())
-        files[task] = path
-    return files
+        jobs.append(TaskJob(task, path, tuple(splits) if splits is not None else tuple(SPLITS[task])))
+    if preset.showcase_scenes:
+        path = folder / "unstack-relations.mcap"
+        if not (path.is_file() and check_dataset(path, format=TASK_FORMAT).ok):
+            scenes = preset.showcase_scenes
+            specs = write_specs(folder / "unstack-relations.jsonl", relations_decide_specs(scenes, train=scenes // 2))
+            config = TaskDatasetConfig("unstack", (Pool(3, "standard", "test", 1),), generation)
+            make_task(path, config, workers=workers, force=path.exists(), specs=specs)
+        jobs.append(TaskJob("unstack", path, (SHOWCASE.name,), preset.showcase_plugins))
+    return jobs
+
+
+def _cell_key(config: EvalConfig) -> dict[str, Any]:
+    """What a cached cell must have been made with to be kept."""
+    keys = ("folds", "scale", "readout", "relations")
+    return {"seeds": list(config.seeds), **{key: getattr(config, key) for key in keys}}
 
 
 def _cell(path: Path, config: EvalConfig, registry: PluginRegistry, digest: str) -> dict[str, Any]:
@@ -170,10 +243,8 @@ def _cell(path: Path, config: EvalConfig, registry: PluginRegistry, digest: str)
     if path.is_file():
         try:
             cached = json.loads(path.read_text())
-            if (
-                cached.get("task_file", {}).get("sha256") == digest
-                and cached.get("config", {}).get("seeds") == list(config.seeds)
-                and cached.get("config", {}).get("scale") == config.scale
+            if cached.get("task_file", {}).get("sha256") == digest and all(
+                cached.get("config", {}).get(key) == value for key, value in _cell_key(config).items()
             ):
                 return cached
         except (OSError, json.JSONDecodeError):
@@ -184,13 +255,43 @@ def _cell(path: Path, config: EvalConfig, registry: PluginRegistry, digest: str)
     return result
 
 
+def baseline_result(baseline: Baseline, test: Sequence[TaskScene]) -> dict[str, Any]:
+    """A trivial baseline's test predictions and scores, in the form of an evaluation result (one "seed")."""
+    truth = np.array([s.label for s in test])
+    result: dict[str, Any] = {"applicable": True, "detail": baseline.detail}
+    for key in METRICS:
+        result[key] = bootstrap_interval(truth, baseline.predicted[None], metric=key).to_dict()
+    result["predictions"] = [
+        {"seed": 0, "scene": s.index, "truth": bool(t), "predicted": bool(p)}
+        for s, t, p in zip(test, truth, baseline.predicted, strict=True)
+    ]
+    return result
+
+
+def paired_to_best(rows: dict[str, dict[str, Any] | None]) -> tuple[str | None, dict[str, Difference]]:
+    """(the row with the best mean weighted F1, each other row's paired difference to it on the same test scenes)."""
+    scored = {name: r for name, r in rows.items() if r is not None and r.get("applicable", True) and r.get("predictions")}
+    if not scored:
+        return None, {}
+    best = max(scored, key=lambda name: scored[name]["weighted_f1"]["mean"])
+    scenes, truth, reference = predictions_by_seed(scored[best])
+    differences = {}
+    for name, result in scored.items():
+        if name == best:
+            continue
+        other_scenes, _, predicted = predictions_by_seed(result)
+        if not np.array_equal(other_scenes, scenes):
+            continue  # not the same test scenes: no paired comparison
+        differences[name] = paired_difference(truth, predicted, reference)
+    return best, differences
+
+
 def _score(result: dict[str, Any] | None) -> str:
     if result is None:
-        return "not run"
+        return "not run \\| not run"
     if not result.get("applicable", True):
-        return "N/A"
-    f1, weighted = result["f1"], result["weighted_f1"]
-    return f"{f1['mean']:.3f} +- {f1['std']:.3f} \\| {weighted['mean']:.3f} +- {weighted['std']:.3f}"
+        return "N/A \\| N/A"
+    return f"{score_text(result['f1'])} \\| {score_text(result['weighted_f1'])}"
 
 
 def _paper(value: tuple[float, float] | None, present: bool) -> str:
@@ -199,11 +300,60 @@ def _paper(value: tuple[float, float] | None, present: bool) -> str:
     return "N/A" if value is None else f"{value[0]:.3f} \\| {value[1]:.3f}"
 
 
+def _difference(name: str, best: str | None, differences: dict[str, Difference]) -> str:
+    if name == best:
+        return "best"
+    if name not in differences:
+        return "-"
+    d = differences[name]
+    return f"{d.mean:+.3f} [{d.low:+.3f}, {d.high:+.3f}]" + (" **differs**" if d.significant else "")
+
+
+def _in_short(
+    folder: Path,
+    preset: ReproducePreset,
+    cells: dict[tuple[str, str], dict[str, dict[str, Any] | None]],
+    summaries: dict[tuple[str, str], SplitSummary],
+) -> list[str]:
+    """The report's last lines: what was measured (each measured split's rows: wt-F1 and CI), what was
+    only exercised, and where the report is."""
+    lines, exercised = [], []
+    for (task, name), by_plugin in cells.items():
+        if not preset.measures and (task, name) != (SHOWCASE.task, SHOWCASE.name):
+            exercised.append(f"{task} {name}")
+            continue
+        rows = {**by_plugin, **summaries.get((task, name), SplitSummary({}, {})).baselines}
+        scored = [
+            f"{row} {r['weighted_f1']['mean']:.3f} [{r['weighted_f1']['low']:.3f}, {r['weighted_f1']['high']:.3f}]"
+            for row, r in rows.items()
+            if r is not None and r.get("applicable", True) and "low" in r["weighted_f1"]
+        ]
+        tests = next((r["test_scenes"] for r in by_plugin.values() if r and "test_scenes" in r), None)
+        size = f" ({tests} test scenes)" if tests else ""
+        lines.append(f"- measured, {task} {name}{size}, wt-F1 [95 % CI]: " + "; ".join(scored))
+    if exercised:
+        lines.append(
+            f"- exercised only (preset `{preset.name}`: pools of a few scenes, {preset.seeds} seed(s), short training; "
+            f"these numbers measure nothing): {', '.join(exercised)}"
+        )
+    lines.append(f"- report: {folder / 'report.md'}")
+    return lines
+
+
+@dataclass
+class SplitSummary:
+    """What the report says of one split besides its cells: the trivial baselines' results and the share
+    of its training and test scenes whose label the task's one-feature rule gives (exact objects)."""
+
+    baselines: dict[str, dict[str, Any]]
+    rule_share: dict[str, float]
+
+
 def write_report(
     folder: Path,
     preset: ReproducePreset,
-    cells: dict[tuple[str, str], dict[str, dict[str, Any]]],
-    baselines: dict[tuple[str, str], dict[str, tuple[float, float]]],
+    cells: dict[tuple[str, str], dict[str, dict[str, Any] | None]],
+    summaries: dict[tuple[str, str], SplitSummary],
     encoder: dict[str, Any],
     seconds: dict[str, float],
     failures: dict[str, str],
@@ -212,27 +362,45 @@ def write_report(
     lines = [
         f"# Reproduction of Sharma & Kroemer (CoRL 2020), preset `{preset.name}`",
         "",
-        f"Every cell: test F1 | weighted F1, mean +- standard deviation over {preset.seeds} seed(s), "
-        f"training scale `{preset.scale}`; the paper's number beside it (F1 | weighted F1). Task datasets: "
-        f"preset `{preset.task_preset}` of `relprecond make-task` (synthetic scenes, physics or rules for the "
-        "labels, a noisy 5-camera sensor for the voxels). The trivial baselines see the same sensed masks.",
+        f"Every cell: test F1 | weighted F1, mean +- standard deviation over {preset.seeds} seed(s) and the 95 % "
+        f"bootstrap CI over test scenes and seeds, training scale `{preset.scale}`, hyper-parameters chosen by "
+        f"{preset.folds}-fold cross-validation of the training split; the paper's number beside it. The last "
+        "column is the paired bootstrap difference of weighted F1 to the split's best row on the same test "
+        "scenes (**differs**: its 95 % CI excludes 0). `NAME@exact`: the model fed the exact objects' pair "
+        "grids instead of the sensed ones (an oracle: it separates perception errors from the representation's); "
+        "`NAME@LOSSES`: on an encoder trained with the loss preset LOSSES (Table 4). Task datasets: preset "
+        f"`{preset.task_preset}` of `relprecond make-task` (synthetic scenes, physics or rules for the labels, a "
+        "noisy 5-camera sensor for the voxels). The trivial baselines see the same sensed masks; *rule* is the "
+        "best one-feature rule on the training split (`relprecond.rules`).",
         "",
     ]
     for (task, split_name), by_plugin in cells.items():
-        split = split_named(task, split_name)
+        split = _split(task, split_name)
         paper = PAPER.get((task, split_name), {})
+        summary = summaries.get((task, split_name), SplitSummary({}, {}))
         lines += [f"## {task}: {split.describe()} ({TABLES.get((task, split_name), split.table)})", ""]
-        lines += ["| model | ours: F1 \\| wt-F1 | paper: F1 \\| wt-F1 |", "|---|---|---|"]
-        for name, result in by_plugin.items():
-            lines.append(f"| {name} | {_score(result)} | {_paper(paper.get(name), name in paper)} |")
-        for name, (f1, weighted) in baselines.get((task, split_name), {}).items():
-            lines.append(f"| *{name}* (trivial) | {f1:.3f} \\| {weighted:.3f} | - |")
+        if summary.rule_share:
+            shares = ", ".join(f"{part} {share:.0%}" for part, share in summary.rule_share.items())
+            lines += [f"The rule '{next(iter(task_bits(task)))}' gives the label of {shares} of the scenes.", ""]
+        rows: dict[str, dict[str, Any] | None] = dict(by_plugin)
+        rows.update({f"*{name}* (trivial: {r['detail']})": r for name, r in summary.baselines.items()})
+        best, differences = paired_to_best(rows)
+        lines += [
+            "| model | ours: F1 \\| wt-F1 | paper: F1 \\| wt-F1 | wt-F1 minus the best [95 % CI] |",
+            "|---|---|---|---|",
+        ]
+        for name, result in rows.items():
+            plain = name.split(" (trivial")[0]
+            theirs = _paper(paper.get(plain), plain in paper)
+            lines.append(f"| {name} | {_score(result)} | {theirs} | {_difference(name, best, differences)} |")
         lines.append("")
     lines += ["## The relation encoder on held-out pair scenes", "", "```", encoder.get("text", "not run"), "```", ""]
+    tail = _in_short(folder, preset, cells, summaries)
     lines += ["## Wall time per stage", "", "| stage | seconds |", "|---|---|"]
     lines += [f"| {stage} | {value:.0f} |" for stage, value in seconds.items()]
     if failures:
         lines += ["", "## Cells that failed", ""] + [f"- {cell}: {message}" for cell, message in failures.items()]
+    lines += ["", "## In short", "", *tail]
     report = folder / "report.md"
     temporary = report.with_name(report.name + ".tmp")
     temporary.write_text("\n".join(lines) + "\n")
@@ -268,34 +436,41 @@ def reproduce(
     registry = load_registry()
     names = list(plugins) if plugins is not None else sorted(registry.models)
     cells: dict[tuple[str, str], dict[str, dict[str, Any]]] = {}
-    baselines: dict[tuple[str, str], dict[str, tuple[float, float]]] = {}
+    summaries: dict[tuple[str, str], SplitSummary] = {}
     failures: dict[str, str] = {}
 
     def evaluate_all() -> None:
         from relprecond.inputs import file_digest
 
-        for task, path in files.items():
+        for job in files:
+            task, path = job.task, job.path
             digest = file_digest(path)
             _, scenes = read_task_file(path)
-            splits = preset.splits.get(task, ()) if preset.splits is not None else tuple(SPLITS[task])
-            for split_name in splits:
-                split = split_named(task, split_name)
+            chosen = [name for name in names if job.plugins is None or name in job.plugins]
+            for split_name in job.splits:
+                split = _split(task, split_name)
                 train = [s for s in scenes if split.is_train(s)]
                 test = [s for s in scenes if split.is_test(s)]
-                baselines[(task, split_name)] = trivial_baselines(train, test, task_generator(task).label_names)
+                summaries[(task, split_name)] = SplitSummary(
+                    {b.name: baseline_result(b, test) for b in trivial_baselines(train, test, task_generator(task).label_names)},
+                    {"training": decided_share(train), "test": decided_share(test)},
+                )
                 row = cells.setdefault((task, split_name), {})
-                jobs = [(name, checkpoint, name) for name in names]
+                jobs = [(name, checkpoint, name, "sensed") for name in chosen]
+                jobs += [(f"{name}@exact", checkpoint, name, "exact") for name in preset.oracle_plugins if name in chosen]
                 ablation = preset.ablation_plugins.get((task, split_name))
-                jobs += [(f"{ablation}@{losses}", ablated[losses], ablation) for losses in ablated if ablation in names]
-                for label, encoder_path, plugin in jobs:
+                jobs += [(f"{ablation}@{losses}", ablated[losses], ablation, "sensed") for losses in ablated if ablation in names]
+                for label, encoder_path, plugin, source in jobs:
                     config = EvalConfig(
                         plugin,
                         path,
-                        split_name,
+                        split,
                         encoder_path,
                         tuple(range(preset.seeds)),
+                        folds=preset.folds,
                         scale=preset.scale,
                         grid_pool=preset.grid_pool,
+                        relations=source,
                         device=device,
                     )
                     say(f"  {task} {split_name} {label}")
@@ -306,4 +481,4 @@ def reproduce(
                         row[label] = None
 
     stages.run("evaluate plugins", evaluate_all)
-    return write_report(folder, preset, cells, baselines, encoder, stages.seconds, failures)
+    return write_report(folder, preset, cells, summaries, encoder, stages.seconds, failures)

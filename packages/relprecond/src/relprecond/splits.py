@@ -73,7 +73,7 @@ def split_named(task: str, name: str) -> Split:
 #: Scenes per pool of each preset: (training pools, test pools); sweeping's 3- and 4-object training pools
 #: share the training size (the paper's 25 scenes: 13 and 12).
 PRESET_SIZES: dict[str, dict[str, tuple[int, int]]] = {
-    "paper": {"sweep": (25, 40), "cut": (20, 40), "unstack": (15, 30)},
+    "paper": {"sweep": (25, 100), "cut": (20, 100), "unstack": (15, 100)},
     "quick": {"sweep": (12, 12), "cut": (10, 12), "unstack": (8, 12)},
     "demo": {"sweep": (10, 8), "cut": (8, 8), "unstack": (6, 8)},
     "tiny": {"sweep": (4, 2), "cut": (2, 2), "unstack": (2, 2)},
@@ -83,8 +83,9 @@ PRESET_SIZES: dict[str, dict[str, tuple[int, int]]] = {
 def preset_pools(task: str, preset: str, *, splits: Sequence[str] | None = None) -> tuple[Pool, ...]:
     """The pools a preset generates for ``task``: every pool the task's splits (or the given ``splits``) use.
 
-    ``paper``: sizes like the paper's (sweeping: 25 training scenes; unstacking: 15 per block count;
-    cutting: 20 per distractor count), test pools of 40 (unstacking 30); ``quick``: about half of that
+    ``paper``: training pools of the paper's sizes (sweeping: 25 training scenes; unstacking: 15 per block
+    count; cutting: 20 per distractor count: learning from few scenes is the paper's point) and test pools
+    of 100 scenes, so that binomial noise (about +-0.05 wt-F1 at 100) cannot pass for a difference; ``quick``: about half of that
     (sweeping 12 training scenes, cutting 10 and unstacking 8 per pool, test pools of 12), the CPU
     pipeline of ``relprecond reproduce --preset quick``; ``demo`` and ``tiny``: a few scenes per pool.
     """

@@ -1,16 +1,16 @@
-"""The training loop that torch-based precondition models share: the plugin gives a module and a collate
-function, the framework trains it.
+"""The training loop that torch-based precondition models share, and its model selection by k-fold CV.
 
 :class:`TorchEstimator` runs the paper's recipe: Adam, the learning rate decayed by 0.995 after every
 epoch, binary cross-entropy on the logit, a grid over learning rates and batch sizes (RN/GNN: {1e-3,
-3e-4} x {8}; the 3-D CNN baselines: {1e-3, 1e-4} x {4, 8, 16}), early stopping on the validation part
-of the training split (the epoch with the lowest validation loss is kept, patience ``patience`` epochs),
-and the grid's best run by validation loss. Everything is seeded by the run's seed.
+3e-4} x {8}; the 3-D CNN baselines: {1e-3, 1e-4} x {4, 8, 16}). Selection (:meth:`TorchEstimator.select`)
+uses only the training split: every grid point is trained on each fold's training rows, its validation
+loss read after every epoch (a fold stops ``patience`` epochs after its best), and the grid point and
+epoch count with the lowest mean validation loss over the folds win (never epoch 0, the untrained
+model). The model is then trained on the whole training split for that many epochs.
 """
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -20,6 +20,9 @@ import torch
 from torch import nn
 
 from relprecond.inputs import SceneInputs
+
+#: A batch function: (scenes, device) -> the module's batch.
+Collate = Callable[[Sequence[SceneInputs], str], Any]
 
 
 @dataclass(frozen=True)
@@ -31,115 +34,158 @@ class TrainOptions:
     epochs: int = 200
     patience: int = 40
     lr_decay: float = 0.995
+    folds: int = 5
+
+
+def selection_folds(labels: np.ndarray, folds: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Stratified k-fold (training rows, validation rows) of ``labels``: each class's rows shuffled and
+    dealt in turn to the folds (``folds`` is lowered to the number of rows when there are fewer)."""
+    labels = np.asarray(labels, bool)
+    if len(labels) < 2:
+        raise ValueError(f"model selection needs at least 2 training scenes, got {len(labels)}")
+    folds = max(2, min(folds, len(labels)))
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 11]))
+    fold_of = np.zeros(len(labels), dtype=np.int64)
+    start = 0
+    for value in (False, True):
+        rows = rng.permutation(np.flatnonzero(labels == value))
+        fold_of[rows] = (start + np.arange(len(rows))) % folds
+        start += len(rows)
+    everything = np.arange(len(labels))
+    return [(everything[fold_of != k], everything[fold_of == k]) for k in range(folds) if (fold_of == k).any()]
 
 
 class TorchEstimator:
     """An :class:`relprecond.plugins.Estimator` of a torch module trained by the shared loop.
 
     Args:
-        build: a fresh module (called once per grid point, under the run's seed); ``module(batch)``
+        build: a fresh module (called once per training run, under the run's seed); ``module(batch)``
             returns (B,) logits.
-        collate: (scenes, device) -> the module's batch.
+        collate: (scenes, device) -> the module's batch; or, with ``prepare``, made by it.
         options: the grid and the schedule.
         seed: the run's seed; device: torch device.
+        prepare: training scenes -> the collate function of a run that trains on them (to standardise
+            inputs on the training scenes only).
     """
 
     def __init__(
         self,
         build: Callable[[], nn.Module],
-        collate: Callable[[Sequence[SceneInputs], str], Any],
+        collate: Collate | None,
         options: TrainOptions,
         *,
         seed: int,
         device: str = "cpu",
+        prepare: Callable[[Sequence[SceneInputs]], Collate] | None = None,
     ) -> None:
-        self.build, self.collate, self.options, self.seed, self.device = build, collate, options, seed, device
+        if collate is None and prepare is None:
+            raise ValueError("a TorchEstimator needs collate or prepare")
+        self.build, self.options, self.seed, self.device = build, options, seed, device
+        self.prepare = prepare if prepare is not None else (lambda scenes: collate)
         self.module: nn.Module | None = None
-        #: (learning rate, batch size, best epoch, best validation loss) of every grid point.
-        self.trials: list[tuple[float, int, int, float]] = []
+        self.collate: Collate | None = None
+        #: The selection's choice (learning rate, batch size, epochs, cross-validated loss, every trial).
+        self.choice: dict[str, Any] | None = None
 
     #: Scenes per forward pass when evaluating (bounds the memory of the grid models).
     CHUNK = 16
 
-    def _logits(self, module: nn.Module, scenes: Sequence[SceneInputs]) -> torch.Tensor:
+    def _logits(self, module: nn.Module, collate: Collate, scenes: Sequence[SceneInputs]) -> torch.Tensor:
         module.eval()
         with torch.no_grad():
-            parts = [
-                module(self.collate(scenes[i : i + self.CHUNK], self.device)).float() for i in range(0, len(scenes), self.CHUNK)
-            ]
+            parts = [module(collate(scenes[i : i + self.CHUNK], self.device)).float() for i in range(0, len(scenes), self.CHUNK)]
         return torch.cat(parts)
 
-    def _loss(self, module: nn.Module, scenes: Sequence[SceneInputs], labels: np.ndarray) -> float:
-        logits = self._logits(module, scenes)
-        target = torch.as_tensor(labels, dtype=torch.float32, device=logits.device)
-        return float(nn.functional.binary_cross_entropy_with_logits(logits, target))
-
-    def _train_one(
+    def _train(
         self,
         rate: float,
         batch_size: int,
         train: Sequence[SceneInputs],
         labels: np.ndarray,
-        validation: Sequence[SceneInputs],
-        validation_labels: np.ndarray,
-    ) -> tuple[nn.Module, int, float]:
+        epochs: int,
+        validation: Sequence[SceneInputs] = (),
+        validation_labels: np.ndarray | None = None,
+    ) -> tuple[nn.Module, Collate, list[float]]:
+        """Train for ``epochs`` (with a validation part: until ``patience`` epochs after its best loss);
+        returns the module, its collate and the validation loss after every epoch run."""
         torch.manual_seed(self.seed)
         rng = np.random.default_rng(self.seed)
+        collate = self.prepare(train)
         module = self.build().to(self.device)
         optimizer = torch.optim.Adam(module.parameters(), lr=rate)
         schedule = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=self.options.lr_decay)
-        best = (
-            copy.deepcopy(module.state_dict()),
-            0,
-            self._loss(module, validation, validation_labels) if validation else np.inf,
-        )
-        for epoch in range(1, self.options.epochs + 1):
+        target_of = torch.as_tensor(labels, dtype=torch.float32, device=self.device)
+        if len(validation):
+            validation_target = torch.as_tensor(validation_labels, dtype=torch.float32, device=self.device)
+        curve: list[float] = []
+        for _ in range(epochs):
             module.train()
             order = rng.permutation(len(train))
             for start in range(0, len(order), batch_size):
                 chosen = order[start : start + batch_size]
-                logits = module(self.collate([train[i] for i in chosen], self.device))
-                target = torch.as_tensor(labels[chosen], dtype=torch.float32, device=logits.device)
-                loss = nn.functional.binary_cross_entropy_with_logits(logits.float(), target)
+                logits = module(collate([train[i] for i in chosen], self.device))
+                loss = nn.functional.binary_cross_entropy_with_logits(logits.float(), target_of[chosen])
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
             schedule.step()
-            if validation:
-                current = self._loss(module, validation, validation_labels)
-                if current < best[2]:
-                    best = (copy.deepcopy(module.state_dict()), epoch, current)
-                elif epoch - best[1] >= self.options.patience:
+            if len(validation):
+                logits = self._logits(module, collate, validation)
+                curve.append(float(nn.functional.binary_cross_entropy_with_logits(logits, validation_target)))
+                if len(curve) - 1 - int(np.argmin(curve)) >= self.options.patience:
                     break
-            else:
-                best = (copy.deepcopy(module.state_dict()), epoch, np.inf)
-        module.load_state_dict(best[0])
-        return module, best[1], best[2]
+        return module, collate, curve
+
+    def select(
+        self, train: Sequence[SceneInputs], labels: np.ndarray, folds: Sequence[tuple[np.ndarray, np.ndarray]]
+    ) -> dict[str, Any]:
+        """Choose the grid point and epoch count by cross-validation over ``folds`` (rows of ``train``);
+        keeps and returns the choice (JSON-compatible)."""
+        labels = np.asarray(labels, bool)
+        trials = []
+        for rate in self.options.learning_rates:
+            for batch_size in self.options.batch_sizes:
+                curves = np.full((len(folds), self.options.epochs), np.inf)
+                for k, (rows, held) in enumerate(folds):
+                    _, _, curve = self._train(
+                        rate, batch_size, [train[i] for i in rows], labels[rows], self.options.epochs,
+                        [train[i] for i in held], labels[held],
+                    )  # fmt: skip
+                    curves[k, : len(curve)] = curve
+                # An epoch that some fold never reached (it stopped earlier) cannot be chosen.
+                mean = curves.mean(axis=0)
+                epoch = int(np.argmin(mean))
+                trials.append(
+                    {"learning_rate": rate, "batch_size": batch_size, "epochs": epoch + 1, "cv_loss": float(mean[epoch])}
+                )
+        best = min(trials, key=lambda t: t["cv_loss"])
+        self.choice = {**best, "folds": len(folds), "trials": trials}
+        return self.choice
+
+    def adopt(self, choice: dict[str, Any]) -> None:
+        """Use a choice made by :meth:`select` (of another seed's estimator of the same model)."""
+        self.choice = choice
 
     def fit(
         self, train: Sequence[SceneInputs], labels: np.ndarray, validation: Sequence[SceneInputs], validation_labels: np.ndarray
     ) -> None:
-        labels, validation_labels = np.asarray(labels, bool), np.asarray(validation_labels, bool)
-        best = None
-        for rate in self.options.learning_rates:
-            for batch_size in self.options.batch_sizes:
-                module, epoch, loss = self._train_one(rate, batch_size, train, labels, validation, validation_labels)
-                self.trials.append((rate, batch_size, epoch, loss))
-                if best is None or loss < best[1]:
-                    best = (module, loss)
-        assert best is not None
-        self.module = best[0]
+        """Train on ``train`` and ``validation`` together with the choice (selected here by k-fold CV of
+        them when none was adopted)."""
+        scenes = [*train, *validation]
+        labels = np.concatenate([np.asarray(labels, bool), np.asarray(validation_labels, bool)])
+        if self.choice is None:
+            self.select(scenes, labels, selection_folds(labels, self.options.folds, self.seed))
+        assert self.choice is not None
+        choice = self.choice
+        self.module, self.collate, _ = self._train(
+            choice["learning_rate"], choice["batch_size"], scenes, labels, choice["epochs"]
+        )
 
     def report(self) -> dict[str, Any]:
-        """The grid's runs (learning rate, batch size, best epoch, best validation loss) and the chosen one."""
-        best = min(self.trials, key=lambda t: t[3]) if self.trials else None
-        keys = ("learning_rate", "batch_size", "epoch", "validation_loss")
-        return {
-            "chosen": dict(zip(keys, best, strict=True)) if best else None,
-            "trials": [dict(zip(keys, t, strict=True)) for t in self.trials],
-        }
+        """The selection's choice and every grid point's cross-validated loss."""
+        return {"chosen": self.choice}
 
     def predict(self, scenes: Sequence[SceneInputs]) -> np.ndarray:
-        if self.module is None:
+        if self.module is None or self.collate is None:
             raise ValueError("predict before fit")
-        return torch.sigmoid(self._logits(self.module, scenes)).cpu().numpy()
+        return torch.sigmoid(self._logits(self.module, self.collate, scenes)).cpu().numpy()

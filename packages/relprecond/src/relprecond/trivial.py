@@ -1,4 +1,5 @@
-"""Trivial baselines of a split: the majority class and a logistic regression on object centroids and sizes.
+"""Trivial baselines of a split: the majority class, the best one-feature rule and a logistic regression
+on object centroids and sizes.
 
 If one of them comes near F1 = 1 a task tests nothing; the task datasets are tuned so that neither does.
 The regression sees what a model sees, the sensed masks: for every object its centroid and the extent
@@ -12,9 +13,11 @@ remove, block), zeros where there is none.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
+from relprecond.rules import best_rule, scene_bits
 from relprecond.schema import TaskScene
 from relvox import centroid_box_features
 
@@ -38,21 +41,20 @@ def scene_features(scene: TaskScene, label_names: Sequence[str]) -> np.ndarray:
     return np.concatenate(summary)
 
 
-def f1_scores(truth: Sequence[bool], predicted: Sequence[bool]) -> tuple[float, float]:
-    """(F1 of the positive class, weighted F1) as scikit-learn computes them (zero_division=0)."""
-    from sklearn.metrics import f1_score
+@dataclass(frozen=True)
+class Baseline:
+    """A trivial baseline's test predictions (S,) bool and what it chose on the training split."""
 
-    truth, predicted = np.asarray(truth, bool), np.asarray(predicted, bool)
-    return (
-        float(f1_score(truth, predicted, zero_division=0)),
-        float(f1_score(truth, predicted, average="weighted", zero_division=0)),
-    )
+    name: str
+    predicted: np.ndarray
+    detail: str = ""
 
 
 def trivial_baselines(
     train: Sequence[TaskScene], test: Sequence[TaskScene], label_names: Sequence[str], *, seed: int = 0
-) -> dict[str, tuple[float, float]]:
-    """(F1, weighted F1) on ``test`` of the majority class of ``train`` and of the logistic regression."""
+) -> list[Baseline]:
+    """The majority class of ``train``, the best one-feature rule on it (:mod:`relprecond.rules`, read
+    off the sensed masks) and the logistic regression, each predicting ``test``."""
     from sklearn.linear_model import LogisticRegression
     from sklearn.pipeline import make_pipeline
     from sklearn.preprocessing import StandardScaler
@@ -60,15 +62,16 @@ def trivial_baselines(
     if not train or not test:
         raise ValueError(f"a split needs training and test scenes, got {len(train)} and {len(test)}")
     y_train = np.array([s.label for s in train])
-    y_test = np.array([s.label for s in test])
     majority = bool(y_train.mean() >= 0.5)
-    result = {"majority class": f1_scores(y_test, np.full(len(test), majority))}
-    if len(set(y_train.tolist())) < 2:
-        result["logistic regression"] = result["majority class"]  # one class only: nothing to fit
-        return result
+    rule = best_rule(train[0].task, [scene_bits(s) for s in train], y_train)
+    baselines = [
+        Baseline("majority class", np.full(len(test), majority), "success" if majority else "failure"),
+        Baseline("rule", rule.predict([scene_bits(s) for s in test]), rule.describe()),
+    ]
+    if len(set(y_train.tolist())) < 2:  # one class only: nothing to fit
+        return [*baselines, Baseline("logistic regression", baselines[0].predicted, "one class: the majority")]
     x_train = np.stack([scene_features(s, label_names) for s in train])
     x_test = np.stack([scene_features(s, label_names) for s in test])
     model = make_pipeline(StandardScaler(), LogisticRegression(max_iter=2000, random_state=seed))
     model.fit(x_train, y_train)
-    result["logistic regression"] = f1_scores(y_test, model.predict(x_test))
-    return result
+    return [*baselines, Baseline("logistic regression", model.predict(x_test).astype(bool), "centroids and box sizes")]

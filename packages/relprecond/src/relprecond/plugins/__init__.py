@@ -47,6 +47,7 @@ class ModelContext:
         device: torch device, "cpu" or "cuda:N".
         scale: "paper" (the paper's training settings), "quick" (fewer epochs, for CPUs) or "demo" (a few
             epochs: shows the pipeline, measures nothing).
+        readout: how the relational models pool their graph, "mean" (default) or "sum" (the paper's).
     """
 
     task: str
@@ -56,6 +57,7 @@ class ModelContext:
     seed: int
     device: str = "cpu"
     scale: str = "paper"
+    readout: str = "mean"
 
 
 class Estimator(Protocol):
@@ -64,12 +66,28 @@ class Estimator(Protocol):
     def fit(
         self, train: Sequence[SceneInputs], labels: np.ndarray, validation: Sequence[SceneInputs], validation_labels: np.ndarray
     ) -> None:
-        """Train on ``train`` ((N,) bool ``labels``); ``validation`` is held out of the training split for
-        model selection and early stopping."""
+        """Train on ``train`` ((N,) bool ``labels``) and ``validation`` together: ``relprecond eval`` hands
+        the whole training split over as ``train`` (``validation`` empty); a model that selects its
+        hyper-parameters does so by the folds given to ``select``, or by folds of its own."""
         ...
 
     def predict(self, scenes: Sequence[SceneInputs]) -> np.ndarray:
         """(N,) probabilities in [0, 1] that the precondition holds."""
+        ...
+
+
+class SelectingEstimator(Estimator, Protocol):
+    """A model that chooses its hyper-parameters: ``relprecond eval`` calls ``select`` once per cell (on
+    the first seed's model, with stratified k-fold rows of the training split), then ``adopt`` on every
+    seed's model before ``fit``, so that every model gets the same selection budget and none sees the test."""
+
+    def select(self, train: Sequence[SceneInputs], labels: np.ndarray, folds: Sequence[tuple[np.ndarray, np.ndarray]]) -> dict:
+        """Choose by cross-validation over ``folds`` ((training rows, validation rows) of ``train``); returns
+        the choice (JSON-compatible)."""
+        ...
+
+    def adopt(self, choice: dict) -> None:
+        """Use a choice returned by ``select``."""
         ...
 
 

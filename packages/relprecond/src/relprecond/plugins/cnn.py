@@ -73,10 +73,10 @@ class VGGBaseline(nn.Module):
 
 def _options(context: ModelContext) -> TrainOptions:
     if context.scale == "paper":
-        return TrainOptions(learning_rates=(1e-3, 1e-4), batch_sizes=(4, 8, 16), epochs=60, patience=15, lr_decay=1.0)
+        return TrainOptions(learning_rates=(1e-3, 1e-4), batch_sizes=(4, 8, 16), epochs=60, patience=15, lr_decay=1.0, folds=5)
     if context.scale == "quick":
-        return TrainOptions(learning_rates=(1e-3,), batch_sizes=(8,), epochs=12, patience=4, lr_decay=1.0)
-    return TrainOptions(learning_rates=(1e-3,), batch_sizes=(8,), epochs=6, patience=3, lr_decay=1.0)
+        return TrainOptions(learning_rates=(1e-3,), batch_sizes=(8,), epochs=12, patience=4, lr_decay=1.0, folds=3)
+    return TrainOptions(learning_rates=(1e-3,), batch_sizes=(8,), epochs=6, patience=3, lr_decay=1.0, folds=3)
 
 
 def _estimator(context: ModelContext, build) -> TorchEstimator:

@@ -396,7 +396,7 @@ class Real2SimUnstack:
     def fit(
         self, train: Sequence[SceneInputs], labels: np.ndarray, validation: Sequence[SceneInputs], validation_labels: np.ndarray
     ) -> None:
-        from relprecond.trivial import f1_scores
+        from relprecond.stats import f1_scores
 
         truth = np.concatenate([np.asarray(labels, bool), np.asarray(validation_labels, bool)])
         moves = self.simulation.unstack_moves(_scenes_of(train, validation))

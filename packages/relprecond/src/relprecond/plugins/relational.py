@@ -3,8 +3,9 @@
 - ``rn``: relation network over the frozen encoder's embeddings: RN(S) = g(sum_ij f(r_ij ++ r_ji)), f: FC 128,
   ReLU, FC 32; g: FC 16, ReLU, FC 1 (appendix, "Relational Network").
 - ``gnn``: two graph layers (edge model FC 128, ReLU, FC; node model: the sum of incoming edges ++ the node,
-  FC 128, ReLU, FC 128; sizes 256 -> 128 -> 128), edges starting as r(o_i, o_j); readout: sum of nodes ++ sum
-  of edges (256) -> FC 64, ReLU, FC 1 (appendix, "Graph Neural Network").
+  FC 128, ReLU, FC 128), edges starting as r(o_i, o_j); readout: pool of nodes ++ pool of edges (256) ->
+  FC 64, ReLU, FC 1 (appendix, "Graph Neural Network"; the paper pools by sum, the default here is the
+  mean, which does not grow with the object count: ``--readout sum`` restores the paper's).
 - ``gnn_sparse``: the same, keeping only the edges between objects closer than 0.1 m (the smallest
   distance between the two sensed masks' voxel centres).
 - ``discrete_rel``: DiscreteRel's 26-region one-hot relations in place of the embeddings, through the GNN
@@ -20,7 +21,7 @@ graph library earns its place.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,91 +52,220 @@ class GraphBatch:
     graphs: int
 
 
+@dataclass(frozen=True)
+class FeatureScale:
+    """Standardisation of the continuous inputs, fitted on a training split: (x - mean) / std of the edge
+    features and of the nodes' features after their one-hot labels (std floored, so constant columns stay 0)."""
+
+    edge_mean: np.ndarray
+    edge_std: np.ndarray
+    node_mean: np.ndarray
+    node_std: np.ndarray
+
+    FLOOR = 1e-6
+
+    @classmethod
+    def fit(cls, graphs: Sequence[_SceneGraph]) -> FeatureScale:
+        edges = np.concatenate([g.edges for g in graphs]) if graphs else np.zeros((0, 0))
+        extras = np.concatenate([g.extras for g in graphs]) if graphs else np.zeros((0, 0))
+
+        def moments(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            if len(rows) == 0:
+                return np.zeros(rows.shape[1]), np.ones(rows.shape[1])
+            return rows.mean(axis=0), np.maximum(rows.std(axis=0), cls.FLOOR)
+
+        return cls(*moments(edges), *moments(extras))
+
+
+@dataclass(frozen=True)
+class _SceneGraph:
+    """One scene's graph before standardisation: one-hot labels (V, L), extra node features (V, X),
+    edge features (E, De) (empty for edges made of the nodes), senders and receivers (E,)."""
+
+    labels: np.ndarray
+    extras: np.ndarray
+    edges: np.ndarray
+    senders: np.ndarray
+    receivers: np.ndarray
+
+
+def _scene_graph(scene: SceneInputs, *, edges: str, nodes: str, sparse: bool) -> _SceneGraph:
+    pairs = [
+        (i, j)
+        for i in range(scene.objects)
+        for j in range(scene.objects)
+        if i != j and not (sparse and scene.distances[i, j] >= SPARSE_DISTANCE)
+    ]
+    senders = np.array([i for i, _ in pairs], dtype=np.int64)
+    receivers = np.array([j for _, j in pairs], dtype=np.int64)
+    extras = getattr(scene, nodes) if nodes in ("centroids", "boxes") else np.zeros((scene.objects, 0))
+    if edges == "nodes":
+        rows = np.zeros((len(pairs), 0))
+    else:
+        table = getattr(scene, edges)
+        rows = table[senders, receivers] if pairs else np.zeros((0, table.shape[-1]))
+    return _SceneGraph(
+        np.asarray(scene.node_labels, np.float64),
+        np.asarray(extras, np.float64),
+        np.asarray(rows, np.float64),
+        senders,
+        receivers,
+    )
+
+
 def graph_batch(
-    scenes: Sequence[SceneInputs], device: str, *, edges: str, nodes: str = "labels", sparse: bool = False
+    scenes: Sequence[SceneInputs],
+    device: str,
+    *,
+    edges: str,
+    nodes: str = "labels",
+    sparse: bool = False,
+    scale: FeatureScale | None = None,
+    graphs: Sequence[_SceneGraph] | None = None,
 ) -> GraphBatch:
     """The graphs of ``scenes``: every ordered pair of objects an edge (with ``sparse``, only the pairs
     closer than :data:`SPARSE_DISTANCE`), edge features from the input ``edges`` ("relations",
     "discrete", or "nodes": the two nodes' features), node features the task labels plus, with ``nodes``
-    "centroids" or "boxes", that input."""
-    node_rows, edge_rows, senders, receivers, node_graph, edge_graph, pairs = [], [], [], [], [], [], []
-    offset = 0
-    for graph, scene in enumerate(scenes):
-        features = [scene.node_labels]
-        if nodes in ("centroids", "boxes"):
-            features.append(getattr(scene, nodes))
-        node_features = np.concatenate(features, axis=1) if features else np.zeros((scene.objects, 0))
-        node_rows.append(node_features)
-        node_graph += [graph] * scene.objects
-        for i in range(scene.objects):
-            for j in range(scene.objects):
-                if i == j or (sparse and scene.distances[i, j] >= SPARSE_DISTANCE):
-                    continue
-                if edges == "nodes":
-                    edge_rows.append(np.concatenate([node_features[i], node_features[j]]))
-                else:
-                    edge_rows.append(getattr(scene, edges)[i, j])
-                senders.append(offset + i)
-                receivers.append(offset + j)
-                edge_graph.append(graph)
-                pairs.append((offset + i, offset + j))
-        offset += scene.objects
-    index = {pair: e for e, pair in enumerate(pairs)}
-    reverse = [index.get((j, i), -1) for i, j in pairs]
-    width = (
-        len(edge_rows[0])
-        if edge_rows
-        else (scenes[0].relations.shape[-1] if edges == "relations" else 26 if edges == "discrete" else 2 * node_rows[0].shape[1])
-    )
+    "centroids" or "boxes", that input; standardised by ``scale`` (``graphs``: the scenes' graphs, made
+    once by :class:`GraphCollate`)."""
+    if graphs is None:
+        graphs = [_scene_graph(s, edges=edges, nodes=nodes, sparse=sparse) for s in scenes]
+    sizes = np.array([len(g.labels) for g in graphs])
+    offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    extras = np.concatenate([g.extras for g in graphs])
+    edge_rows = np.concatenate([g.edges for g in graphs])
+    if scale is not None:
+        extras = (extras - scale.node_mean) / scale.node_std
+        edge_rows = (edge_rows - scale.edge_mean) / scale.edge_std
+    node_rows = np.concatenate([np.concatenate([g.labels for g in graphs]), extras], axis=1)
+    senders = np.concatenate([g.senders + o for g, o in zip(graphs, offsets, strict=True)])
+    receivers = np.concatenate([g.receivers + o for g, o in zip(graphs, offsets, strict=True)])
+    if edges == "nodes":
+        edge_rows = np.concatenate([node_rows[senders], node_rows[receivers]], axis=1)
+    # The edge j -> i of every edge i -> j (-1 when the sparse graph lacks it).
+    total = int(sizes.sum())
+    index = np.full(total * total, -1, dtype=np.int64)
+    index[senders * total + receivers] = np.arange(len(senders))
+    reverse = index[receivers * total + senders] if len(senders) else np.zeros(0, dtype=np.int64)
+    edge_graph = np.repeat(np.arange(len(graphs)), [len(g.senders) for g in graphs])
 
-    def tensor(values: object, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-        return torch.as_tensor(np.asarray(values), dtype=dtype, device=device)
+    def tensor(values: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        return torch.as_tensor(values, dtype=dtype, device=device)
 
     return GraphBatch(
-        nodes=tensor(np.concatenate(node_rows)) if node_rows else torch.zeros(0, 0, device=device),
-        edges=tensor(np.array(edge_rows).reshape(len(edge_rows), width)),
+        nodes=tensor(node_rows),
+        edges=tensor(edge_rows),
         senders=tensor(senders, torch.int64),
         receivers=tensor(receivers, torch.int64),
         reverse=tensor(reverse, torch.int64),
-        node_graph=tensor(node_graph, torch.int64),
+        node_graph=tensor(np.repeat(np.arange(len(graphs)), sizes), torch.int64),
         edge_graph=tensor(edge_graph, torch.int64),
-        graphs=len(scenes),
+        graphs=len(graphs),
     )
+
+
+class GraphCollate:
+    """Batches of graphs for training: each scene's graph is made once, and :meth:`fitted` gives the
+    collate function of a run, standardised on that run's training scenes."""
+
+    def __init__(self, *, edges: str, nodes: str = "labels", sparse: bool = False, standardise: bool = True) -> None:
+        self.edges, self.nodes, self.sparse, self.standardise = edges, nodes, sparse, standardise
+        self._graphs: dict[int, tuple[SceneInputs, _SceneGraph]] = {}
+
+    def graph(self, scene: SceneInputs) -> _SceneGraph:
+        key = id(scene)
+        if key not in self._graphs:  # the scene is kept with its graph, so that its id stays its own
+            self._graphs[key] = (scene, _scene_graph(scene, edges=self.edges, nodes=self.nodes, sparse=self.sparse))
+        return self._graphs[key][1]
+
+    def fitted(self, train: Sequence[SceneInputs]) -> Callable[[Sequence[SceneInputs], str], GraphBatch]:
+        scale = FeatureScale.fit([self.graph(s) for s in train]) if self.standardise else None
+
+        def collate(scenes: Sequence[SceneInputs], device: str) -> GraphBatch:
+            return graph_batch(
+                scenes, device, edges=self.edges, nodes=self.nodes, scale=scale, graphs=[self.graph(s) for s in scenes]
+            )
+
+        return collate
 
 
 def _sum_by(values: torch.Tensor, index: torch.Tensor, count: int) -> torch.Tensor:
     return torch.zeros(count, values.shape[1], dtype=values.dtype, device=values.device).index_add_(0, index, values)
 
 
+def _pool(
+    values: torch.Tensor, index: torch.Tensor, count: int, readout: str, weights: torch.Tensor | None = None
+) -> torch.Tensor:
+    """(count, D) the sum (``readout`` "sum") or mean ("mean") of the rows of each group ``index``;
+    ``weights`` (rows,) 0 or 1 leaves rows out of the mean."""
+    if readout == "sum":
+        return _sum_by(values, index, count)
+    weights = torch.ones(len(values), dtype=values.dtype, device=values.device) if weights is None else weights
+    total = _sum_by(values * weights[:, None], index, count)
+    members = _sum_by(weights[:, None], index, count)
+    return total / members.clamp(min=1.0)
+
+
 def _mlp(inputs: int, hidden: int, outputs: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(inputs, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, outputs))
 
 
-class RelationNetwork(nn.Module):
-    """g(sum_ij f(e_ij ++ e_ji)) over the ordered pairs (a pair whose reverse is missing pairs with zeros)."""
+#: How a model pools its graph: "mean" (the default: does not grow with the object count; the nodes
+#: without an edge are left out, so isolated far-away objects change nothing) or "sum" (the paper's).
+READOUTS = ("mean", "sum")
 
-    def __init__(self, edge_size: int, node_size: int) -> None:
+
+def _readout(value: str) -> str:
+    if value not in READOUTS:
+        raise ValueError(f"readout must be one of {', '.join(READOUTS)}, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class RelationNetworkConfig:
+    """The relation network: f: FC ``pair_hidden``, ReLU, FC ``pair_out``; g: FC ``head_hidden``, ReLU, FC 1."""
+
+    pair_hidden: int = 128
+    pair_out: int = 32
+    head_hidden: int = 16
+    readout: str = "mean"
+
+
+@dataclass(frozen=True)
+class GraphNetworkConfig:
+    """The GNN: two graph layers (edge and node models FC, ReLU, FC of ``hidden``), then FC ``head_hidden``, ReLU, FC 1."""
+
+    hidden: int = 128
+    head_hidden: int = 64
+    readout: str = "mean"
+
+
+class RelationNetwork(nn.Module):
+    """g(pool_ij f(e_ij ++ e_ji)) over the ordered pairs (a pair whose reverse is missing pairs with zeros)."""
+
+    def __init__(self, edge_size: int, node_size: int, config: RelationNetworkConfig | None = None) -> None:
         super().__init__()
+        config = config if config is not None else RelationNetworkConfig()
+        self.readout = _readout(config.readout)
         # The nodes' labels enter f with the pair, so that the network can tell the knife from the food.
-        self.f = _mlp(2 * edge_size + 2 * node_size, 128, 32)
-        self.g = _mlp(32, 16, 1)
+        self.f = _mlp(2 * edge_size + 2 * node_size, config.pair_hidden, config.pair_out)
+        self.g = _mlp(config.pair_out, config.head_hidden, 1)
 
     def forward(self, batch: GraphBatch) -> torch.Tensor:
         backwards = torch.where(
             batch.reverse[:, None] >= 0, batch.edges[batch.reverse.clamp(min=0)], torch.zeros_like(batch.edges)
         )
         pair = torch.cat([batch.edges, backwards, batch.nodes[batch.senders], batch.nodes[batch.receivers]], dim=1)
-        return self.g(_sum_by(torch.relu(self.f(pair)), batch.edge_graph, batch.graphs))[:, 0]
+        return self.g(_pool(torch.relu(self.f(pair)), batch.edge_graph, batch.graphs, self.readout))[:, 0]
 
 
 class GraphLayer(nn.Module):
-    """Edge model f_edge(v_i, v_j, e_ij): FC 128, ReLU, FC; node model f_psi(v_i ++ sum of incoming edges):
-    FC 128, ReLU, FC 128."""
+    """Edge model f_edge(v_i, v_j, e_ij): FC, ReLU, FC; node model f_psi(v_i ++ sum of incoming edges): FC, ReLU, FC."""
 
-    def __init__(self, node_size: int, edge_size: int, *, out: int = 128) -> None:
+    def __init__(self, node_size: int, edge_size: int, *, hidden: int = 128, out: int = 128) -> None:
         super().__init__()
-        self.edge = _mlp(2 * node_size + edge_size, 128, out)
-        self.node = _mlp(node_size + out, 128, out)
+        self.edge = _mlp(2 * node_size + edge_size, hidden, out)
+        self.node = _mlp(node_size + out, hidden, out)
 
     def forward(self, nodes: torch.Tensor, edges: torch.Tensor, batch: GraphBatch) -> tuple[torch.Tensor, torch.Tensor]:
         edges = self.edge(torch.cat([nodes[batch.senders], nodes[batch.receivers], edges], dim=1))
@@ -144,76 +274,111 @@ class GraphLayer(nn.Module):
 
 
 class GraphNetwork(nn.Module):
-    """Two graph layers, then sum(nodes) ++ sum(edges) -> FC 64, ReLU, FC 1."""
+    """Two graph layers, then pool(nodes) ++ pool(edges) -> FC, ReLU, FC 1."""
 
-    def __init__(self, edge_size: int, node_size: int) -> None:
+    def __init__(self, edge_size: int, node_size: int, config: GraphNetworkConfig | None = None) -> None:
         super().__init__()
-        self.first = GraphLayer(node_size, edge_size)
-        self.second = GraphLayer(128, 128)
-        self.readout = _mlp(256, 64, 1)
+        config = config if config is not None else GraphNetworkConfig()
+        self.readout = _readout(config.readout)
+        self.first = GraphLayer(node_size, edge_size, hidden=config.hidden, out=config.hidden)
+        self.second = GraphLayer(config.hidden, config.hidden, hidden=config.hidden, out=config.hidden)
+        self.head = _mlp(2 * config.hidden, config.head_hidden, 1)
 
     def forward(self, batch: GraphBatch) -> torch.Tensor:
         nodes, edges = self.first(batch.nodes, batch.edges, batch)
         nodes, edges = self.second(torch.relu(nodes), torch.relu(edges), batch)
-        pooled = torch.cat([_sum_by(nodes, batch.node_graph, batch.graphs), _sum_by(edges, batch.edge_graph, batch.graphs)], 1)
-        return self.readout(pooled)[:, 0]
+        weights = None
+        if self.readout == "mean":
+            # Nodes with an edge; in a graph with no edge at all, every node.
+            linked = torch.zeros(len(nodes), dtype=nodes.dtype, device=nodes.device)
+            linked[batch.senders] = 1.0
+            linked[batch.receivers] = 1.0
+            any_edge = _sum_by(linked[:, None], batch.node_graph, batch.graphs)[:, 0] > 0
+            weights = torch.where(any_edge[batch.node_graph], linked, torch.ones_like(linked))
+        pooled = torch.cat(
+            [
+                _pool(nodes, batch.node_graph, batch.graphs, self.readout, weights),
+                _pool(edges, batch.edge_graph, batch.graphs, self.readout),
+            ],
+            dim=1,
+        )
+        return self.head(pooled)[:, 0]
 
 
 def _options(context: ModelContext) -> TrainOptions:
-    epochs, patience = {"paper": (200, 40), "quick": (120, 25)}.get(context.scale, (60, 15))
-    return TrainOptions(epochs=epochs, patience=patience)
+    epochs, patience, folds = {"paper": (200, 40, 5), "quick": (120, 25, 3)}.get(context.scale, (60, 15, 3))
+    return TrainOptions(epochs=epochs, patience=patience, folds=folds)
 
 
-def _estimator(
-    context: ModelContext, network: type[nn.Module], edge_size: int, node_size: int, **collate: object
-) -> TorchEstimator:
-    return TorchEstimator(
-        lambda: network(edge_size, node_size),
-        lambda scenes, device: graph_batch(scenes, device, **collate),
-        _options(context),
-        seed=context.seed,
-        device=context.device,
-    )
+@dataclass(frozen=True)
+class GraphModelSpec:
+    """A built-in relational model: its network, its inputs and how its graph is made.
+
+    Attributes:
+        network: "rn" (:class:`RelationNetwork`) or "gnn" (:class:`GraphNetwork`).
+        edges: the edge features ("relations", "discrete", or "nodes": the two nodes' features).
+        nodes: node information besides the labels ("labels": none; "centroids"; "boxes").
+        sparse: keep only the edges between objects closer than :data:`SPARSE_DISTANCE`.
+    """
+
+    network: str
+    edges: str
+    nodes: str = "labels"
+    sparse: bool = False
+
+    def sizes(self, context: ModelContext) -> tuple[int, int]:
+        """(edge size, node size) of the network's input."""
+        node = len(context.label_names) + {"labels": 0, "centroids": 3, "boxes": 9}[self.nodes]
+        edge = {"relations": context.embedding_size or 0, "discrete": 26, "nodes": 2 * node}[self.edges]
+        return edge, node
+
+    def estimator(self, context: ModelContext) -> TorchEstimator:
+        edge_size, node_size = self.sizes(context)
+        readout = context.readout
+        if self.network == "rn":
+            build = lambda: RelationNetwork(edge_size, node_size, RelationNetworkConfig(readout=readout))  # noqa: E731
+        else:
+            build = lambda: GraphNetwork(edge_size, node_size, GraphNetworkConfig(readout=readout))  # noqa: E731
+        collate = GraphCollate(edges=self.edges, nodes=self.nodes, sparse=self.sparse)
+        return TorchEstimator(build, None, _options(context), seed=context.seed, device=context.device, prepare=collate.fitted)
+
+
+#: name -> (spec, inputs, description) of the built-in relational models.
+MODELS: dict[str, tuple[GraphModelSpec, tuple[str, ...], str]] = {
+    "rn": (
+        GraphModelSpec("rn", "relations"),
+        ("relations",),
+        "relation network over the frozen encoder's relation embeddings (paper: RN)",
+    ),
+    "gnn": (
+        GraphModelSpec("gnn", "relations"),
+        ("relations",),
+        "two-layer GNN, edges = relation embeddings of every ordered pair (paper: GNN all edges)",
+    ),
+    "gnn_sparse": (
+        GraphModelSpec("gnn", "relations", sparse=True),
+        ("relations", "distances"),
+        "the GNN with edges only between objects closer than 0.1 m (paper: GNN sparse edges)",
+    ),
+    "discrete_rel": (
+        GraphModelSpec("gnn", "discrete"),
+        ("discrete",),
+        "DiscreteRel: 26-region one-hot relations through the GNN (paper: DiscreteRel)",
+    ),
+    "centroid": (
+        GraphModelSpec("gnn", "nodes", nodes="centroids", sparse=True),
+        ("centroids", "distances"),
+        "mean positions as node information of the sparse GNN (paper: Table 4 ablation)",
+    ),
+    "centroid_box": (
+        GraphModelSpec("gnn", "nodes", nodes="boxes", sparse=True),
+        ("boxes", "distances"),
+        "mean positions and voxel bounding boxes in the sparse GNN (paper: Table 4 ablation)",
+    ),
+}
 
 
 @hookimpl
 def register_models(register) -> None:
-    def labels(context: ModelContext) -> int:
-        return len(context.label_names)
-
-    register(
-        "rn",
-        lambda c: _estimator(c, RelationNetwork, c.embedding_size, labels(c), edges="relations"),
-        consumes=("relations",),
-        description="relation network over the frozen encoder's relation embeddings (paper: RN)",
-    )
-    register(
-        "gnn",
-        lambda c: _estimator(c, GraphNetwork, c.embedding_size, labels(c), edges="relations"),
-        consumes=("relations",),
-        description="two-layer GNN, edges = relation embeddings of every ordered pair (paper: GNN all edges)",
-    )
-    register(
-        "gnn_sparse",
-        lambda c: _estimator(c, GraphNetwork, c.embedding_size, labels(c), edges="relations", sparse=True),
-        consumes=("relations", "distances"),
-        description="the GNN with edges only between objects closer than 0.1 m (paper: GNN sparse edges)",
-    )
-    register(
-        "discrete_rel",
-        lambda c: _estimator(c, GraphNetwork, 26, labels(c), edges="discrete"),
-        consumes=("discrete",),
-        description="DiscreteRel: 26-region one-hot relations through the GNN (paper: DiscreteRel)",
-    )
-    register(
-        "centroid",
-        lambda c: _estimator(c, GraphNetwork, 2 * (labels(c) + 3), labels(c) + 3, edges="nodes", nodes="centroids", sparse=True),
-        consumes=("centroids", "distances"),
-        description="mean positions as node information of the sparse GNN (paper: Table 4 ablation)",
-    )
-    register(
-        "centroid_box",
-        lambda c: _estimator(c, GraphNetwork, 2 * (labels(c) + 9), labels(c) + 9, edges="nodes", nodes="boxes", sparse=True),
-        consumes=("boxes", "distances"),
-        description="mean positions and voxel bounding boxes in the sparse GNN (paper: Table 4 ablation)",
-    )
+    for name, (spec, consumes, description) in MODELS.items():
+        register(name, spec.estimator, consumes=consumes, description=description)
