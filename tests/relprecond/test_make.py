@@ -139,8 +139,9 @@ def test_command_line_info_and_errors(cut_file, tmp_path, capsys):
     text = capsys.readouterr().out
     assert "task: cut; scenes: 5 of 5" in text and "train standard  0 distractors:   3 scenes" in text
     assert "01-2" in text and "not in this file" in text  # the tiny file holds no 2-distractor test pool
-    share = text.split("share of each pool's scenes whose label the rule 'knife edge over the food' gives")[1]
-    value = float(share.split("train standard  0 distractors: ")[1].split()[0])
+    share = text.split("share of each pool's scenes whose label each one-feature rule gives")[1]
+    value = float(share.split("train standard  0 distractors: knife edge over the food ")[1].split(",")[0])
+    assert "stroke clear" in share.split("train standard  0 distractors:")[1].splitlines()[0]
     assert value == pytest.approx(round(3 * value) / 3, abs=1e-3)  # a share of the pool's 3 scenes
     for argv, message in (
         (["make-task", "--out", str(tmp_path / "a.mcap")], "name the task"),

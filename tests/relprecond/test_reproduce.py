@@ -40,7 +40,9 @@ def test_every_stage_runs_into_a_new_folder_and_a_second_run_recomputes_nothing(
             assert 0.0 <= low <= high <= 1.0 and 0.0 <= mean <= 1.0
     for baseline in ("majority class", "rule", "logistic regression"):
         assert f"| *{baseline}* (trivial: " in text
-    assert "The rule 'nothing on the removed block' gives the label of training " in text
+    assert (
+        "Share of the test scenes whose label a one-feature rule gives (exact objects): 'nothing on the removed block' " in text
+    )
     gnn_row = next(row for row in rows if row.startswith("| gnn_sparse |"))
     assert " | 0.864 \\| 0.898 | " in gnn_row  # the paper's Table 2 beside ours
     assert sum(row.split(" | ")[-1] == "best |" for row in rows) == 1  # one best row, the others paired to it

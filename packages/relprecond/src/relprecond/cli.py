@@ -235,14 +235,14 @@ def run_info(args: argparse.Namespace) -> int:
         f"up to {generation['max_attempts']} candidates per scene"
     )
     if args.baselines:
-        from relprecond.rules import decided_share, task_bits
+        from relprecond.rules import decided_shares
         from relprecond.stats import f1_scores
 
         label_names = task_generator(task).label_names
-        rule = next(iter(task_bits(task)))
-        print(f"share of each pool's scenes whose label the rule '{rule}' gives (exact objects):")
+        print("share of each pool's scenes whose label each one-feature rule gives (exact objects; the first is the audit's):")
         for (part, family, count), chosen in sorted(_pools_of(scenes).items()):
-            print(f"  {part:>5} {family:<9} {count} {noun}: {decided_share(chosen):.3f}")
+            shares = ", ".join(f"{name} {share:.3f}" for name, share in decided_shares(chosen).items())
+            print(f"  {part:>5} {family:<9} {count} {noun}: {shares}")
         print("trivial baselines (test F1 / weighted F1):")
         for split in SPLITS.get(task, {}).values():
             train = [s for s in scenes if split.is_train(s)]

@@ -31,7 +31,7 @@ import numpy as np
 from relprecond.evaluate import EvalConfig, evaluate_plugin, read_task_file, score_text, write_result
 from relprecond.paper import PAPER, TABLES
 from relprecond.plugins import PluginRegistry, load_registry
-from relprecond.rules import decided_share, task_bits
+from relprecond.rules import decided_shares
 from relprecond.schema import TaskScene
 from relprecond.splits import SPLITS, Split, preset_pools, split_named
 from relprecond.stats import METRICS, Difference, bootstrap_interval, paired_difference, predictions_by_seed
@@ -343,10 +343,10 @@ def _in_short(
 @dataclass
 class SplitSummary:
     """What the report says of one split besides its cells: the trivial baselines' results and the share
-    of its training and test scenes whose label the task's one-feature rule gives (exact objects)."""
+    of its training and test scenes whose label each one-feature rule gives (exact objects)."""
 
     baselines: dict[str, dict[str, Any]]
-    rule_share: dict[str, float]
+    rule_share: dict[str, dict[str, float]]
 
 
 def write_report(
@@ -379,9 +379,9 @@ def write_report(
         paper = PAPER.get((task, split_name), {})
         summary = summaries.get((task, split_name), SplitSummary({}, {}))
         lines += [f"## {task}: {split.describe()} ({TABLES.get((task, split_name), split.table)})", ""]
-        if summary.rule_share:
-            shares = ", ".join(f"{part} {share:.0%}" for part, share in summary.rule_share.items())
-            lines += [f"The rule '{next(iter(task_bits(task)))}' gives the label of {shares} of the scenes.", ""]
+        for part, shares in summary.rule_share.items():
+            text = "; ".join(f"'{bit}' {share:.0%}" for bit, share in shares.items())
+            lines += [f"Share of the {part} scenes whose label a one-feature rule gives (exact objects): {text}.", ""]
         rows: dict[str, dict[str, Any] | None] = dict(by_plugin)
         rows.update({f"*{name}* (trivial: {r['detail']})": r for name, r in summary.baselines.items()})
         best, differences = paired_to_best(rows)
@@ -453,7 +453,7 @@ def reproduce(
                 test = [s for s in scenes if split.is_test(s)]
                 summaries[(task, split_name)] = SplitSummary(
                     {b.name: baseline_result(b, test) for b in trivial_baselines(train, test, task_generator(task).label_names)},
-                    {"training": decided_share(train), "test": decided_share(test)},
+                    {"training": decided_shares(train), "test": decided_shares(test)},
                 )
                 row = cells.setdefault((task, split_name), {})
                 jobs = [(name, checkpoint, name, "sensed") for name in chosen]

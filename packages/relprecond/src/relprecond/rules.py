@@ -137,11 +137,16 @@ def best_rule(task: str, bits: Sequence[dict[str, bool]], labels: np.ndarray) ->
     return best[1]
 
 
-def decided_share(scenes: Sequence[TaskScene], *, exact: bool = True) -> float:
-    """Share of ``scenes`` whose label the task's first bit gives (read off the exact objects by default)."""
+def decided_shares(scenes: Sequence[TaskScene], *, exact: bool = True) -> dict[str, float]:
+    """Share of ``scenes`` whose label each bit of their task gives (True predicting success), read off
+    the exact objects by default; the first bit is the task's rule of the audit."""
     if not scenes:
         raise ValueError("the audit needs at least one scene")
-    first = next(iter(task_bits(scenes[0].task)))
-    rule = Rule(first)
-    predicted = rule.predict([scene_bits(s, exact=exact) for s in scenes])
-    return float(np.mean(predicted == np.array([s.label for s in scenes])))
+    bits = [scene_bits(s, exact=exact) for s in scenes]
+    labels = np.array([s.label for s in scenes])
+    return {name: float(np.mean(Rule(name).predict(bits) == labels)) for name in task_bits(scenes[0].task)}
+
+
+def decided_share(scenes: Sequence[TaskScene], *, exact: bool = True) -> float:
+    """Share of ``scenes`` whose label the task's first bit gives (read off the exact objects by default)."""
+    return next(iter(decided_shares(scenes, exact=exact).values()))
