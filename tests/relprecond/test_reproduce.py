@@ -22,6 +22,8 @@ TINY = ReproducePreset(
     folds=2,
     scale="demo",
     grid_pool=4,
+    showcase_scenes=6,
+    measures=False,
 )
 
 
@@ -45,12 +47,17 @@ def test_every_stage_runs_into_a_new_folder_and_a_second_run_recomputes_nothing(
     )
     gnn_row = next(row for row in rows if row.startswith("| gnn_sparse |"))
     assert " | 0.864 \\| 0.898 | " in gnn_row  # the paper's Table 2 beside ours
-    assert sum(row.split(" | ")[-1] == "best |" for row in rows) == 1  # one best row, the others paired to it
+    assert sum(row.split(" | ")[-1] == "best |" for row in rows) == 2  # one best row a split, the others paired to it
     assert "Cells that failed" not in text
     timings = json.loads((folder / "timings.json").read_text())
     assert set(timings) >= {"record pairs", "train encoder", "evaluate encoder", "make tasks", "evaluate plugins"}
     cells = sorted(p.name for p in (folder / "results" / "unstack" / "345-7").iterdir())
     assert cells == ["centroid.json", "gnn_sparse.json", "gnn_sparse@exact.json"]  # the oracle beside the sensed
+    assert "## unstack: train 3 -> test 3 (relprecond.tasks.showcase)" in text  # the split where relations decide
+    short = text.split("## In short")[1].strip().splitlines()
+    assert short[0].startswith("- measured, unstack relations (3 test scenes), wt-F1 [95 % CI]: centroid ")
+    assert short[1].startswith("- exercised only (preset `tiny`") and short[1].endswith(": unstack 345-7")
+    assert short[2] == f"- report: {folder / 'report.md'}"
     exact = json.loads((folder / "results" / "unstack" / "345-7" / "gnn_sparse@exact.json").read_text())
     assert exact["encoder"]["relations"] == "exact" and any(row.startswith("| gnn_sparse@exact |") for row in rows)
 

@@ -89,7 +89,7 @@ PRESETS: dict[str, ReproducePreset] = {
         task_preset="demo",
         splits={"sweep": ("34-4",), "cut": ("01-2",), "unstack": ("345-7",)},
         seeds=1,
-        folds=3,
+        folds=2,
         scale="demo",
         grid_pool=4,
         showcase_scenes=48,
@@ -238,7 +238,7 @@ def _cell_key(config: EvalConfig) -> dict[str, Any]:
     return {"seeds": list(config.seeds), **{key: getattr(config, key) for key in keys}}
 
 
-def _cell(path: Path, config: EvalConfig, registry: PluginRegistry, digest: str) -> dict[str, Any]:
+def cached_cell(path: Path, config: EvalConfig, registry: PluginRegistry, digest: str) -> dict[str, Any]:
     """A cached result when it was made for the same task file, seeds and scale; else a new one."""
     if path.is_file():
         try:
@@ -349,6 +349,37 @@ class SplitSummary:
     rule_share: dict[str, dict[str, float]]
 
 
+def split_lines(task: str, split_name: str, by_plugin: dict[str, dict[str, Any] | None], summary: SplitSummary) -> list[str]:
+    """A split's section of the report: the rules' shares, then every row beside the paper's and the best."""
+    split = _split(task, split_name)
+    paper = PAPER.get((task, split_name), {})
+    lines = [f"## {task}: {split.describe()} ({TABLES.get((task, split_name), split.table)})", ""]
+    for part, shares in summary.rule_share.items():
+        text = "; ".join(f"'{bit}' {share:.0%}" for bit, share in shares.items())
+        lines += [f"Share of the {part} scenes whose label a one-feature rule gives (exact objects): {text}.", ""]
+    rows: dict[str, dict[str, Any] | None] = dict(by_plugin)
+    rows.update({f"*{name}* (trivial: {r['detail']})": r for name, r in summary.baselines.items()})
+    best, differences = paired_to_best(rows)
+    lines += [
+        "| model | ours: F1 \\| wt-F1 | paper: F1 \\| wt-F1 | wt-F1 minus the best [95 % CI] |",
+        "|---|---|---|---|",
+    ]
+    for name, result in rows.items():
+        plain = name.split(" (trivial")[0]
+        theirs = _paper(paper.get(plain), plain in paper)
+        lines.append(f"| {name} | {_score(result)} | {theirs} | {_difference(name, best, differences)} |")
+    return [*lines, ""]
+
+
+def split_summary(train: Sequence[TaskScene], test: Sequence[TaskScene]) -> SplitSummary:
+    """The trivial baselines of a split and its rules' shares."""
+    label_names = task_generator(train[0].task).label_names
+    return SplitSummary(
+        {b.name: baseline_result(b, test) for b in trivial_baselines(train, test, label_names)},
+        {"training": decided_shares(train), "test": decided_shares(test)},
+    )
+
+
 def write_report(
     folder: Path,
     preset: ReproducePreset,
@@ -375,25 +406,7 @@ def write_report(
         "",
     ]
     for (task, split_name), by_plugin in cells.items():
-        split = _split(task, split_name)
-        paper = PAPER.get((task, split_name), {})
-        summary = summaries.get((task, split_name), SplitSummary({}, {}))
-        lines += [f"## {task}: {split.describe()} ({TABLES.get((task, split_name), split.table)})", ""]
-        for part, shares in summary.rule_share.items():
-            text = "; ".join(f"'{bit}' {share:.0%}" for bit, share in shares.items())
-            lines += [f"Share of the {part} scenes whose label a one-feature rule gives (exact objects): {text}.", ""]
-        rows: dict[str, dict[str, Any] | None] = dict(by_plugin)
-        rows.update({f"*{name}* (trivial: {r['detail']})": r for name, r in summary.baselines.items()})
-        best, differences = paired_to_best(rows)
-        lines += [
-            "| model | ours: F1 \\| wt-F1 | paper: F1 \\| wt-F1 | wt-F1 minus the best [95 % CI] |",
-            "|---|---|---|---|",
-        ]
-        for name, result in rows.items():
-            plain = name.split(" (trivial")[0]
-            theirs = _paper(paper.get(plain), plain in paper)
-            lines.append(f"| {name} | {_score(result)} | {theirs} | {_difference(name, best, differences)} |")
-        lines.append("")
+        lines += split_lines(task, split_name, by_plugin, summaries.get((task, split_name), SplitSummary({}, {})))
     lines += ["## The relation encoder on held-out pair scenes", "", "```", encoder.get("text", "not run"), "```", ""]
     tail = _in_short(folder, preset, cells, summaries)
     lines += ["## Wall time per stage", "", "| stage | seconds |", "|---|---|"]
@@ -451,10 +464,7 @@ def reproduce(
                 split = _split(task, split_name)
                 train = [s for s in scenes if split.is_train(s)]
                 test = [s for s in scenes if split.is_test(s)]
-                summaries[(task, split_name)] = SplitSummary(
-                    {b.name: baseline_result(b, test) for b in trivial_baselines(train, test, task_generator(task).label_names)},
-                    {"training": decided_shares(train), "test": decided_shares(test)},
-                )
+                summaries[(task, split_name)] = split_summary(train, test)
                 row = cells.setdefault((task, split_name), {})
                 jobs = [(name, checkpoint, name, "sensed") for name in chosen]
                 jobs += [(f"{name}@exact", checkpoint, name, "exact") for name in preset.oracle_plugins if name in chosen]
@@ -475,7 +485,9 @@ def reproduce(
                     )
                     say(f"  {task} {split_name} {label}")
                     try:
-                        row[label] = _cell(folder / "results" / task / split_name / f"{label}.json", config, registry, digest)
+                        row[label] = cached_cell(
+                            folder / "results" / task / split_name / f"{label}.json", config, registry, digest
+                        )
                     except Exception as error:  # one failing cell must not lose the others
                         failures[f"{task} {split_name} {label}"] = f"{type(error).__name__}: {error}"
                         row[label] = None

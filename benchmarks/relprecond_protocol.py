@@ -1,0 +1,98 @@
+"""The precondition benchmark's protocol on one task file: every split's models beside the trivial baselines.
+
+For each split: the plugins (10 seeds, k-fold selection on the training split, 95 % bootstrap CIs), the
+oracle row on the exact objects' relations (``NAME@exact``), the paper's sum readout (``NAME@sum``), the
+majority, the one-feature rule and the logistic regression, and each row's paired difference to the
+best. Cells run in parallel processes of one torch thread each and are cached under ``--out``.
+
+    python benchmarks/relprecond_protocol.py --task tasks/unstack.mcap --encoder runs/encoder/checkpoint.pt \\
+        --splits 345-7 --out runs/protocol
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import json
+import os
+import time
+from pathlib import Path
+
+from relprecond.evaluate import EvalConfig, read_task_file
+from relprecond.inputs import Encoder, cached_relations, file_digest
+from relprecond.plugins import load_registry
+from relprecond.reproduce import cached_cell, split_lines, split_summary
+from relprecond.splits import split_named
+
+
+def _run_cell(path: Path, config: EvalConfig, digest: str) -> tuple[str, dict]:
+    import torch
+
+    torch.set_num_threads(1)  # the models are tiny: one thread each, one process per core
+    return str(path), cached_cell(path, config, load_registry(), digest)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", type=Path, required=True)
+    parser.add_argument("--encoder", type=Path, required=True)
+    parser.add_argument("--splits", nargs="+", required=True)
+    parser.add_argument("--plugins", nargs="+", default=["gnn_sparse", "gnn", "discrete_rel", "centroid_box"])
+    parser.add_argument("--oracle", nargs="*", default=["gnn_sparse"], help="plugins also run on the exact objects' relations")
+    parser.add_argument("--sum", nargs="*", default=["gnn_sparse"], help="plugins also run with the paper's sum readout")
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--folds", type=int, default=5)
+    parser.add_argument("--scale", default="paper", choices=("paper", "quick", "demo"))
+    parser.add_argument("--processes", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args()
+    start = time.perf_counter()
+    args.out.mkdir(parents=True, exist_ok=True)
+    metadata, scenes = read_task_file(args.task)
+    task = json.loads(metadata["config"])["task"]
+    digest = file_digest(args.task)
+    encoder = Encoder.load(args.encoder, device=args.device)
+    for source in ("sensed", "exact"):  # once, before the processes read the caches
+        cached_relations(args.task, digest, scenes, encoder, device=args.device, progress=True, source=source)
+    jobs = {}
+    for split_name in args.splits:
+        variants = [(name, name, {}) for name in args.plugins]
+        variants += [(f"{name}@exact", name, {"relations": "exact"}) for name in args.oracle]
+        variants += [(f"{name}@sum", name, {"readout": "sum"}) for name in args.sum]
+        for label, plugin, options in variants:
+            config = EvalConfig(
+                plugin,
+                args.task,
+                split_name,
+                args.encoder,
+                tuple(range(args.seeds)),
+                folds=args.folds,
+                scale=args.scale,
+                device=args.device,
+                **options,
+            )
+            jobs[(split_name, label)] = (args.out / split_name / f"{label}.json", config)
+            jobs[(split_name, label)][0].parent.mkdir(parents=True, exist_ok=True)
+    results = {}
+    with concurrent.futures.ProcessPoolExecutor(args.processes) as pool:
+        futures = {pool.submit(_run_cell, path, config, digest): key for key, (path, config) in jobs.items()}
+        for future in concurrent.futures.as_completed(futures):
+            key = futures[future]
+            results[key] = future.result()[1]
+            print(f"{key[0]} {key[1]}: {results[key]['seconds']:.0f} s", flush=True)
+    lines = [f"# The protocol on {args.task.name} ({len(scenes)} scenes), encoder {args.encoder}", ""]
+    for split_name in args.splits:
+        split = split_named(task, split_name)
+        train = [s for s in scenes if split.is_train(s)]
+        test = [s for s in scenes if split.is_test(s)]
+        rows = {label: results[(name, label)] for (name, label) in jobs if name == split_name}
+        lines += split_lines(task, split_name, rows, split_summary(train, test))
+    lines.append(f"Wall time: {time.perf_counter() - start:.0f} s with {args.processes} processes.")
+    report = args.out / "report.md"
+    report.write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
