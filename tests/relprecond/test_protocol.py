@@ -187,5 +187,8 @@ def test_inputs_are_standardised_on_the_training_scenes_only():
     edges = collate(scenes[:4], "cpu").edges
     torch.testing.assert_close(edges.mean(0), torch.zeros(4), atol=1e-5, rtol=0)
     torch.testing.assert_close(edges.std(0, unbiased=False), torch.ones(4), atol=1e-4, rtol=0)
+    constant = [graph_scene(np.zeros((2, 2, 3)), np.zeros((2, 2)), [[1, 0], [0, 1]], i) for i in range(3)]
+    odd = graph_scene(np.ones((2, 2, 3)), np.zeros((2, 2)), [[1, 0], [0, 1]], 3)  # a one-hot column never set in training
+    torch.testing.assert_close(GraphCollate(edges="relations").fitted(constant)([odd], "cpu").edges, torch.ones(2, 3))
     raw = graph_batch(scenes[4:], "cpu", edges="relations").edges
     assert raw.mean() > 4.9 and collate(scenes[4:], "cpu").edges.abs().mean() < 5  # test scenes scaled by the training moments

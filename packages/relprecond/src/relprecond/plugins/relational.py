@@ -54,8 +54,9 @@ class GraphBatch:
 
 @dataclass(frozen=True)
 class FeatureScale:
-    """Standardisation of the continuous inputs, fitted on a training split: (x - mean) / std of the edge
-    features and of the nodes' features after their one-hot labels (std floored, so constant columns stay 0)."""
+    """Standardisation of the inputs, fitted on a training split: (x - mean) / std of the edge features
+    and of the nodes' features after their one-hot labels. A column constant on the training split is
+    only centred (dividing by its zero spread would blow up a test scene where it is not constant)."""
 
     edge_mean: np.ndarray
     edge_std: np.ndarray
@@ -72,7 +73,8 @@ class FeatureScale:
         def moments(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             if len(rows) == 0:
                 return np.zeros(rows.shape[1]), np.ones(rows.shape[1])
-            return rows.mean(axis=0), np.maximum(rows.std(axis=0), cls.FLOOR)
+            spread = rows.std(axis=0)
+            return rows.mean(axis=0), np.where(spread > cls.FLOOR, spread, 1.0)
 
         return cls(*moments(edges), *moments(extras))
 
