@@ -81,7 +81,7 @@ def main() -> None:
             key = futures[future]
             results[key] = future.result()[1]
             print(f"{key[0]} {key[1]}: {results[key]['seconds']:.0f} s", flush=True)
-    lines = [f"# The protocol on {args.task.name} ({len(scenes)} scenes), encoder {args.encoder}", ""]
+    lines = [f"# The protocol on {args.task.name} ({len(scenes)} scenes), encoder sha256 {encoder.digest[:12]}", ""]
     for split_name in args.splits:
         split = split_named(task, split_name)
         train = [s for s in scenes if split.is_train(s)]
