@@ -38,7 +38,9 @@ def register_models(register: Callable[..., None]) -> None:
       be unique over all plugins (a duplicate is an error that names both).
     - ``factory`` (``Callable[[ModelContext], Estimator]``): builds a fresh, untrained model for one run
       (one task, split and seed; see :class:`relprecond.plugins.ModelContext` and
-      :class:`relprecond.plugins.Estimator`).
+      :class:`relprecond.plugins.Estimator`). A model that also has ``select`` and ``adopt``
+      (:class:`relprecond.plugins.SelectingEstimator`) has its hyper-parameters chosen once per cell by
+      k-fold cross-validation of the training split.
     - ``consumes`` (iterable of str): what the model reads of a scene, any of
       :data:`relprecond.inputs.INPUTS` ("relations", "coverage", "discrete", "centroids", "boxes",
       "distances", "grid", "scene"); the framework computes only these.
