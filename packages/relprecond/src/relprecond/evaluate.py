@@ -155,7 +155,7 @@ def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = Non
     labels = np.array([s.label for s in train])
     truth = np.array([s.label for s in test])
     grid_channels = train_inputs[0].grid.shape[0] if train_inputs[0].grid is not None else None
-    runs, predictions = [], []
+    runs, predictions, predicted_by_seed = [], [], []
     choice = None
     contexts = [
         ModelContext(
@@ -182,6 +182,7 @@ def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = Non
         estimator.fit(train_inputs, labels, [], np.zeros(0, dtype=bool))
         probability = np.asarray(estimator.predict(test_inputs), dtype=np.float64)
         predicted = probability >= 0.5
+        predicted_by_seed.append(predicted)
         f1, weighted = f1_scores(truth, predicted)
         run: dict[str, Any] = {"seed": context.seed, "f1": f1, "weighted_f1": weighted}
         # What the model chose while training (its grid point, a threshold), where it says.
@@ -192,9 +193,8 @@ def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = Non
             {"seed": context.seed, "scene": s.index, "truth": bool(t), "predicted": bool(p), "probability": float(q)}
             for s, t, p, q in zip(test, truth, predicted, probability, strict=True)
         ]
-    matrix = np.array([[p["predicted"] for p in predictions if p["seed"] == seed] for seed in config.seeds])
     for key in METRICS:
-        interval = bootstrap_interval(truth, matrix, metric=key)
+        interval = bootstrap_interval(truth, np.stack(predicted_by_seed), metric=key)
         result[key] = {**interval.to_dict(), "values": [run[key] for run in runs]}
     result.update({"applicable": True, "runs": runs, "predictions": predictions, "seconds": time.perf_counter() - start})
     return result

@@ -183,12 +183,11 @@ def compute_relations(
         coverage[scene.index] = np.ones((len(visible), len(visible)), dtype=np.float32)
         for a, i in enumerate(visible):
             for b, j in enumerate(visible):
-                if a != b and source == "exact":
+                if a == b:
+                    continue
+                if source == "exact":
                     grid, covered = _exact_pair_grid(scene.objects[i], scene.objects[j], config)
-                    grids.append(grid)
-                    jobs.append((scene.index, a, b))
-                    coverage[scene.index][a, b] = covered
-                elif a != b:
+                else:
                     grid, covered = pair_grid_from_masks(
                         scene.masks[i],
                         scene.masks[j],
@@ -198,9 +197,9 @@ def compute_relations(
                         fill_threshold=config.voxel_fill,
                         return_coverage=True,
                     )
-                    grids.append(grid)
-                    jobs.append((scene.index, a, b))
-                    coverage[scene.index][a, b] = covered
+                grids.append(grid)
+                jobs.append((scene.index, a, b))
+                coverage[scene.index][a, b] = covered
     bar = None
     if progress:
         from tqdm import tqdm

@@ -188,8 +188,12 @@ def _encoder_table(checkpoint: Path, held: Path, device: str) -> dict[str, Any]:
 SHOWCASE = Split("relations", "unstack", ((3, "standard"),), ((3, "standard"),), "relprecond.tasks.showcase")
 
 
+def _is_showcase(task: str, name: str) -> bool:
+    return (task, name) == (SHOWCASE.task, SHOWCASE.name)
+
+
 def _split(task: str, name: str) -> Split:
-    return SHOWCASE if (task, name) == (SHOWCASE.task, SHOWCASE.name) else split_named(task, name)
+    return SHOWCASE if _is_showcase(task, name) else split_named(task, name)
 
 
 @dataclass(frozen=True)
@@ -319,7 +323,7 @@ def _in_short(
     only exercised, and where the report is."""
     lines, exercised = [], []
     for (task, name), by_plugin in cells.items():
-        if not preset.measures and (task, name) != (SHOWCASE.task, SHOWCASE.name):
+        if not preset.measures and not _is_showcase(task, name):
             exercised.append(f"{task} {name}")
             continue
         rows = {**by_plugin, **summaries.get((task, name), SplitSummary({}, {})).baselines}
@@ -357,16 +361,15 @@ def split_lines(task: str, split_name: str, by_plugin: dict[str, dict[str, Any] 
     for part, shares in summary.rule_share.items():
         text = "; ".join(f"'{bit}' {share:.0%}" for bit, share in shares.items())
         lines += [f"Share of the {part} scenes whose label a one-feature rule gives (exact objects): {text}.", ""]
-    rows: dict[str, dict[str, Any] | None] = dict(by_plugin)
-    rows.update({f"*{name}* (trivial: {r['detail']})": r for name, r in summary.baselines.items()})
-    best, differences = paired_to_best(rows)
+    # The paper's number stands beside our models; the trivial baselines have none.
+    rows = {name: (result, _paper(paper.get(name), name in paper)) for name, result in by_plugin.items()}
+    rows.update({f"*{name}* (trivial: {r['detail']})": (r, "-") for name, r in summary.baselines.items()})
+    best, differences = paired_to_best({name: result for name, (result, _) in rows.items()})
     lines += [
         "| model | ours: F1 \\| wt-F1 | paper: F1 \\| wt-F1 | wt-F1 minus the best [95 % CI] |",
         "|---|---|---|---|",
     ]
-    for name, result in rows.items():
-        plain = name.split(" (trivial")[0]
-        theirs = _paper(paper.get(plain), plain in paper)
+    for name, (result, theirs) in rows.items():
         lines.append(f"| {name} | {_score(result)} | {theirs} | {_difference(name, best, differences)} |")
     return [*lines, ""]
 

@@ -64,6 +64,11 @@ def _scores(counts: np.ndarray, metric: str) -> np.ndarray:
         return np.where(total > 0, (support_positive * positive + support_negative * negative) / total, 0.0)
 
 
+def _per_seed(truth: np.ndarray, predictions: np.ndarray, metric: str) -> np.ndarray:
+    """(R,) each seed's score on all the test scenes."""
+    return _scores(_confusion(truth, predictions).sum(axis=0), metric)
+
+
 def _check(truth: np.ndarray, predictions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     truth = np.asarray(truth, dtype=bool)
     predictions = np.atleast_2d(np.asarray(predictions, dtype=bool))
@@ -93,7 +98,7 @@ def bootstrap_interval(
     2.5 and 97.5 percentiles of the bootstrap over scenes and seeds (see the module docstring)."""
     truth, predictions = _check(truth, predictions)
     rng = np.random.default_rng(seed)
-    per_seed = _scores(_confusion(truth, predictions).sum(axis=0), metric)
+    per_seed = _per_seed(truth, predictions, metric)
     draws = scene_draws(len(truth), resamples, rng)
     seeds = rng.integers(0, len(predictions), size=(resamples, len(predictions)))
     values = _resampled(truth, predictions, draws, seeds, metric)
@@ -136,7 +141,7 @@ def paired_difference(
     seeds_a = rng.integers(0, len(a), size=(resamples, len(a)))
     seeds_b = rng.integers(0, len(b), size=(resamples, len(b)))
     values = _resampled(truth, a, draws, seeds_a, metric) - _resampled(truth, b, draws, seeds_b, metric)
-    mean = _scores(_confusion(truth, a).sum(axis=0), metric).mean() - _scores(_confusion(truth, b).sum(axis=0), metric).mean()
+    mean = _per_seed(truth, a, metric).mean() - _per_seed(truth, b, metric).mean()
     low, high = np.percentile(values, [2.5, 97.5])
     return Difference(float(mean), float(low), float(high))
 

@@ -82,13 +82,15 @@ class FeatureScale:
 @dataclass(frozen=True)
 class _SceneGraph:
     """One scene's graph before standardisation: one-hot labels (V, L), extra node features (V, X),
-    edge features (E, De) (empty for edges made of the nodes), senders and receivers (E,)."""
+    edge features (E, De) (empty for edges made of the nodes), senders and receivers (E,), and the
+    edge j -> i of every edge i -> j (E,) (-1 when the sparse graph lacks it)."""
 
     labels: np.ndarray
     extras: np.ndarray
     edges: np.ndarray
     senders: np.ndarray
     receivers: np.ndarray
+    reverse: np.ndarray
 
 
 def _scene_graph(scene: SceneInputs, *, edges: str, nodes: str, sparse: bool) -> _SceneGraph:
@@ -106,12 +108,15 @@ def _scene_graph(scene: SceneInputs, *, edges: str, nodes: str, sparse: bool) ->
     else:
         table = getattr(scene, edges)
         rows = table[senders, receivers] if pairs else np.zeros((0, table.shape[-1]))
+    index = {pair: e for e, pair in enumerate(pairs)}
+    reverse = np.array([index.get((j, i), -1) for i, j in pairs], dtype=np.int64)
     return _SceneGraph(
         np.asarray(scene.node_labels, np.float64),
         np.asarray(extras, np.float64),
         np.asarray(rows, np.float64),
         senders,
         receivers,
+        reverse,
     )
 
 
@@ -144,12 +149,10 @@ def graph_batch(
     receivers = np.concatenate([g.receivers + o for g, o in zip(graphs, offsets, strict=True)])
     if edges == "nodes":
         edge_rows = np.concatenate([node_rows[senders], node_rows[receivers]], axis=1)
-    # The edge j -> i of every edge i -> j (-1 when the sparse graph lacks it).
-    total = int(sizes.sum())
-    index = np.full(total * total, -1, dtype=np.int64)
-    index[senders * total + receivers] = np.arange(len(senders))
-    reverse = index[receivers * total + senders] if len(senders) else np.zeros(0, dtype=np.int64)
-    edge_graph = np.repeat(np.arange(len(graphs)), [len(g.senders) for g in graphs])
+    counts = [len(g.senders) for g in graphs]
+    edge_offsets = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    reverse = np.concatenate([np.where(g.reverse >= 0, g.reverse + o, -1) for g, o in zip(graphs, edge_offsets, strict=True)])
+    edge_graph = np.repeat(np.arange(len(graphs)), counts)
 
     def tensor(values: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         return torch.as_tensor(values, dtype=dtype, device=device)

@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from relsim.batches import replace_when_complete
+
 
 def _block(size: tuple[float, float, float], position: tuple[float, float, float]) -> dict[str, Any]:
     return {"shape": {"kind": "cuboid", "size": [float(v) for v in size]}, "position": [float(v) for v in position]}
@@ -35,8 +37,7 @@ def relations_decide_specs(scenes: int, *, train: int, seed: int = 0) -> list[di
 
 
 def write_specs(path: Path, specs: list[dict[str, Any]]) -> Path:
-    """Write specs as JSON lines (beside ``path``, then renamed)."""
-    temporary = path.with_name(path.name + ".tmp")
-    temporary.write_text("".join(json.dumps(spec) + "\n" for spec in specs))
-    temporary.replace(path)
+    """Write specs as JSON lines (beside ``path``, replacing it when complete)."""
+    with replace_when_complete(path) as stream:
+        stream.write("".join(json.dumps(spec) + "\n" for spec in specs).encode())
     return path
