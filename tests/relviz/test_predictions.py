@@ -137,7 +137,8 @@ def test_results_of_another_dataset_are_refused(task_files, results, tmp_path, r
     assert "'probability' must be a number in [0, 1]" in _error(relviz("replay", cut, "--predictions", bad, "--save", out))
     other_format = tmp_path / "old.json"
     other_format.write_text(json.dumps({"format": "relprecond-eval-0", "predictions": []}))
-    assert "not a relprecond eval result of format" in _error(relviz("replay", cut, "--predictions", other_format, "--save", out))
+    refused = _error(relviz("replay", cut, "--predictions", other_format, "--save", out))
+    assert "not a relprecond eval or predict result of format" in refused
     assert "not a relprecond evaluation result" in _error(
         relviz("replay", cut, "--predictions", task_files["sweep"], "--save", out)
     )

@@ -19,6 +19,7 @@ from relvox import (
     pair_frame,
     pair_grid,
     pair_grid_from_masks,
+    pair_grids_from_masks,
     sample_primitive,
     scene_channels,
     scene_grid,
@@ -236,6 +237,41 @@ def test_pair_grid_from_masks_matches_the_object_pair_grid():
         pair_grid_from_masks(np.zeros(scene.shape, bool), voxelize(referrant, scene), scene)
     with pytest.raises(ValueError, match="referrant_mask must have shape"):
         pair_grid_from_masks(voxelize(anchor, scene), np.zeros((3, 3, 3), bool), scene)
+
+
+def test_the_pair_grids_of_a_whole_scene_are_those_of_each_pair_bit_for_bit():
+    """Every ordered pair at once, against the per-pair reference: supersampled and coarser grids, a
+    window reaching past the scene, sensor-like noisy masks, an object at the scene's edge."""
+    scene = Grid.from_bounds((-0.5, -0.5, 0.0), (0.5, 0.5, 0.5), 0.01)
+    rng = np.random.default_rng(3)
+    objects = [
+        SceneObject(Cuboid((0.1, 0.08, 0.06)), Pose.from_xyz_yaw((0.1, 0.2, 0.03))),
+        SceneObject(Cylinder(0.04, 0.1), Pose.from_xyz_yaw((0.25, 0.13, 0.05))),
+        SceneObject(Cuboid((0.14, 0.03, 0.02)), Pose.from_xyz_yaw((-0.3, -0.1, 0.01), 0.7)),
+        SceneObject(Sphere(0.05), Pose.from_xyz_yaw((0.46, -0.46, 0.05))),  # at the corner: windows leave the scene
+    ]
+    masks = np.stack([voxelize(o, scene) for o in objects])
+    masks[1] ^= (rng.random(scene.shape) < 0.002) & np.roll(masks[1], 1, axis=0)  # holes, as a sensor leaves
+    for layout, samples, fill in (
+        (Grid.centered(48, 0.5 / 24), 2, 0.125),
+        (Grid.centered(60, 0.01), 1, 0.5),
+        (Grid.centered(30, 0.025), 3, 0.4),
+    ):
+        grids, coverage = pair_grids_from_masks(masks, scene, grid=layout, samples=samples, fill_threshold=fill)
+        pairs = [(i, j) for i in range(4) for j in range(4) if i != j]
+        assert grids.shape == (12, 3, *layout.shape)
+        for (i, j), grid, covered in zip(pairs, grids, coverage, strict=True):
+            expected, expected_coverage = pair_grid_from_masks(
+                masks[i], masks[j], scene, grid=layout, samples=samples, fill_threshold=fill, return_coverage=True
+            )
+            assert np.array_equal(grid, expected), (i, j, layout.shape)
+            assert covered == expected_coverage
+    chosen, _ = pair_grids_from_masks(masks, scene, pairs=[(2, 0)], grid=Grid.centered(60, 0.01))
+    assert np.array_equal(chosen[0], pair_grid_from_masks(masks[2], masks[0], scene, grid=Grid.centered(60, 0.01)))
+    masks[3] = False
+    with pytest.raises(ValueError, match=r"the masks of objects \[3\] are empty"):
+        pair_grids_from_masks(masks, scene)
+    assert pair_grids_from_masks(masks, scene, pairs=[(0, 1)], grid=Grid.centered(8, 0.1))[0].shape == (1, 3, 8, 8, 8)
 
 
 def test_simulated_and_sensed_pair_inputs_agree_for_turned_anchors_far_pairs_and_coarse_grids():

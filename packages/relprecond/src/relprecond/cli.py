@@ -1,4 +1,6 @@
-"""``relprecond`` command line: ``make-task`` generates a task dataset, ``info`` describes one."""
+"""``relprecond`` command line: ``make-task`` generates a task dataset and ``info`` describes one; ``eval``
+scores a plugin on a split; ``train`` saves a fitted model and ``predict`` answers with it; ``plugins``
+lists the models; ``reproduce`` runs the whole pipeline."""
 
 from __future__ import annotations
 
@@ -55,40 +57,30 @@ def build_parser() -> argparse.ArgumentParser:
         "and the share of each pool that the task's one-feature rule decides",
     )
     evaluate = commands.add_parser("eval", help="train a plugin's model on a split and score it on the split's test scenes")
-    evaluate.add_argument("--plugin", required=True, help="the model (`relprecond plugins` lists them)")
-    evaluate.add_argument("--task", type=Path, required=True, help="the task dataset (.mcap of relprecond make-task)")
-    evaluate.add_argument("--split", required=True, help="the split (e.g. 345-7; `relprecond info FILE` names the task's)")
+    _add_fit_options(evaluate)
     evaluate.add_argument(
-        "--encoder", type=Path, help="relembed checkpoint (default: $RELPRECOND_ENCODER, runs/encoder/checkpoint.pt)"
-    )
-    evaluate.add_argument("--seeds", type=_positive_int, default=10, help="training runs with seeds 0..N-1 (default 10)")
-    evaluate.add_argument(
-        "--folds",
-        type=bounded(int, minimum=2),
-        default=5,
-        help="k of the k-fold CV that selects on the training split (default 5)",
+        "--test-task",
+        type=Path,
+        help="test on this task file (same task; e.g. another seed or hand-built scenes) instead of the split's test pools",
     )
     evaluate.add_argument(
-        "--readout",
-        choices=("mean", "sum"),
-        default="mean",
-        help="the relational models' pooling (default mean; sum: the paper's)",
+        "--test-part",
+        choices=("test", "all"),
+        default="test",
+        help="with --test-task: its scenes of the split's test pools (default), or all of them",
     )
-    evaluate.add_argument(
-        "--scale",
-        choices=("paper", "quick", "demo"),
-        default="paper",
-        help="training settings (quick: for CPUs; demo: a few epochs)",
-    )
-    evaluate.add_argument(
-        "--relations",
-        choices=("sensed", "exact"),
-        default="sensed",
-        help="pair grids of the relations: the sensed masks (default) or the exact objects (an oracle)",
-    )
-    evaluate.add_argument("--grid-pool", type=_positive_int, default=1, help="max-pool the CNN baselines' scene grid by this")
-    evaluate.add_argument("--device", default="cpu", help="torch device: cpu or cuda:N")
     evaluate.add_argument("--out", type=Path, help="write the result (scores, predictions, fingerprints) as JSON here")
+    fit = commands.add_parser("train", help="fit a plugin's model on a split's training scenes and save it (.relp)")
+    _add_fit_options(fit)
+    fit.add_argument("--out", type=Path, required=True, help="the model file to write (.relp)")
+    predict = commands.add_parser("predict", help="a saved model's probability and answer for every scene of a task file")
+    predict.add_argument("--model", type=Path, required=True, help="a model of `relprecond train` (.relp)")
+    predict.add_argument("--task", type=Path, required=True, help="a task file of the model's task (make-task, --scenes-from)")
+    predict.add_argument("--encoder", type=Path, help="the model's encoder checkpoint (default: the one its card names)")
+    predict.add_argument("--seed", type=_non_negative_int, help="answer with this seed's model (default: the card's)")
+    predict.add_argument("--device", default="cpu", help="torch device: cpu or cuda:N")
+    predict.add_argument("--out", type=Path, help="write the predictions as JSON here (`relviz replay TASK --predictions`)")
+    predict.add_argument("--no-progress", action="store_true", help="no progress bar")
     commands.add_parser("plugins", help="list the precondition models: name, plugin, distribution, version, inputs")
     again = commands.add_parser(
         "reproduce", help="the whole pipeline: pairs, encoder, tasks, every plugin on every split, a report beside the paper's"
@@ -101,6 +93,44 @@ def build_parser() -> argparse.ArgumentParser:
     again.add_argument("--device", default="cpu", help="cpu or cuda:N (the paper preset wants a GPU)")
     again.add_argument("--workers", type=_positive_int, help="CPU worker processes (default one per core)")
     return parser
+
+
+def _add_fit_options(parser: argparse.ArgumentParser) -> None:
+    """The options of a training cell, shared by ``eval`` and ``train`` (:class:`relprecond.evaluate.EvalConfig`)."""
+    parser.add_argument("--plugin", required=True, help="the model (`relprecond plugins` lists them)")
+    parser.add_argument("--task", type=Path, required=True, help="the task dataset (.mcap of relprecond make-task)")
+    parser.add_argument("--split", required=True, help="the split (e.g. 345-7; `relprecond info FILE` names the task's)")
+    parser.add_argument(
+        "--encoder", type=Path, help="relembed checkpoint (default: $RELPRECOND_ENCODER, runs/encoder/checkpoint.pt)"
+    )
+    parser.add_argument("--seeds", type=_positive_int, default=10, help="training runs with seeds 0..N-1 (default 10)")
+    parser.add_argument(
+        "--folds",
+        type=bounded(int, minimum=2),
+        default=5,
+        help="k of the k-fold CV that selects on the training split (default 5)",
+    )
+    parser.add_argument(
+        "--readout",
+        choices=("mean", "sum"),
+        default="mean",
+        help="the relational models' pooling (default mean; sum: the paper's)",
+    )
+    parser.add_argument(
+        "--scale",
+        choices=("paper", "quick", "demo"),
+        default="paper",
+        help="training settings (quick: for CPUs; demo: a few epochs)",
+    )
+    parser.add_argument(
+        "--relations",
+        choices=("sensed", "exact"),
+        default="sensed",
+        help="pair grids of the relations: the sensed masks (default) or the exact objects (an oracle)",
+    )
+    parser.add_argument("--grid-pool", type=_positive_int, default=1, help="max-pool the CNN baselines' scene grid by this")
+    parser.add_argument("--device", default="cpu", help="torch device: cpu or cuda:N")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def _configs(args: argparse.Namespace) -> list[tuple[Path, object]]:
@@ -260,17 +290,27 @@ def run_info(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_eval(args: argparse.Namespace) -> int:
-    from relprecond.evaluate import EvalConfig, evaluate_plugin, format_table, write_result
+def _check_out(path: Path | None) -> None:
+    if path is not None and not path.parent.is_dir():
+        raise ValueError(f"--out: folder {path.parent} does not exist")
+    if path is not None and path.is_dir():
+        raise ValueError(f"--out: {path} is a folder; give a file")
 
-    if args.out is not None and not args.out.parent.is_dir():
-        raise ValueError(f"--out: folder {args.out.parent} does not exist")
-    if args.device != "cpu":
+
+def _check_device(device: str) -> None:
+    if device != "cpu":
         import torch
 
         if not torch.cuda.is_available():
-            raise ValueError(f"--device {args.device}: CUDA is not available here")
-    config = EvalConfig(
+            raise ValueError(f"--device {device}: CUDA is not available here")
+
+
+def _fit_config(args: argparse.Namespace, **extra: object):
+    from relprecond.evaluate import EvalConfig
+
+    _check_out(args.out)
+    _check_device(args.device)
+    return EvalConfig(
         args.plugin,
         args.task,
         args.split,
@@ -282,9 +322,49 @@ def run_eval(args: argparse.Namespace) -> int:
         readout=args.readout,
         relations=args.relations,
         device=args.device,
+        **extra,
     )
-    result = evaluate_plugin(config, progress=True)
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from relprecond.evaluate import evaluate_plugin, format_table, write_result
+
+    config = _fit_config(args, test_task=args.test_task, test_part=args.test_part)
+    if args.test_task is None and args.test_part != "test":
+        raise ValueError("--test-part goes with --test-task")
+    result = evaluate_plugin(config, progress=not args.no_progress)
     print(format_table([result]))
+    if args.out is not None:
+        write_result(result, args.out)
+        print(f"wrote {args.out}")
+    return 0
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from relprecond.precondition import train_precondition
+
+    config = _fit_config(args)
+    precondition = train_precondition(config, progress=not args.no_progress)
+    precondition.save(args.out)
+    print(f"wrote {args.out}: {precondition.describe()}")
+    for entry in precondition.card["seeds"]:
+        print(
+            f"  seed {entry['seed']}: training log loss {entry['train_log_loss']:.4f}, F1 {entry['train_f1']:.3f}, "
+            f"wt-F1 {entry['train_weighted_f1']:.3f}"
+        )
+    return 0
+
+
+def run_predict(args: argparse.Namespace) -> int:
+    from relprecond.evaluate import write_result
+    from relprecond.predict import predict_task_file, prediction_lines
+
+    _check_out(args.out)
+    _check_device(args.device)
+    result = predict_task_file(
+        args.model, args.task, encoder=args.encoder, seed=args.seed, device=args.device, progress=not args.no_progress
+    )
+    print("\n".join(prediction_lines(result)))
     if args.out is not None:
         write_result(result, args.out)
         print(f"wrote {args.out}")
@@ -336,7 +416,15 @@ def run_reproduce(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    commands = {"make-task": run_make, "info": run_info, "eval": run_eval, "plugins": run_plugins, "reproduce": run_reproduce}
+    commands = {
+        "make-task": run_make,
+        "info": run_info,
+        "eval": run_eval,
+        "train": run_train,
+        "predict": run_predict,
+        "plugins": run_plugins,
+        "reproduce": run_reproduce,
+    }
     try:
         return commands[args.command](args)
     except ValueError as error:

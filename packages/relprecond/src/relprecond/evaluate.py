@@ -6,6 +6,9 @@ the whole training split with that choice, and its test predictions (probability
 with F1 (positive class) and weighted F1. The result holds, per metric, the mean and standard deviation
 over seeds and a 95 % bootstrap CI over test scenes and seeds (:mod:`relprecond.stats`), every
 per-scene prediction, the config, the package versions and the task file's and encoder's fingerprints.
+With ``--test-task`` the models trained on the split are tested on another task file of the same task
+(its test pools of the split, or all its scenes): the result's ``task_file`` is then that file, and
+``train_file`` the one it trained on.
 """
 
 from __future__ import annotations
@@ -21,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from relprecond.inputs import RELATION_SOURCES, Encoder, build_inputs, cached_relations, file_digest
-from relprecond.plugins import ModelContext, PluginRegistry, load_registry
+from relprecond.inputs import RELATION_SOURCES, Encoder, SceneInputs, build_inputs, cached_relations, file_digest
+from relprecond.plugins import ModelContext, PluginRegistry, RegisteredModel, load_registry
 from relprecond.schema import TASK_FORMAT, TaskScene
 from relprecond.splits import Split, split_named
 from relprecond.stats import METRICS, bootstrap_interval, f1_scores
@@ -34,6 +37,10 @@ RESULT_FORMAT = "relprecond-eval-1"
 #: Where the encoder is looked for when none is given: this variable, then this path (from the working folder).
 ENCODER_VARIABLE = "RELPRECOND_ENCODER"
 DEFAULT_ENCODER = Path("runs/encoder/checkpoint.pt")
+#: A scene is predicted to satisfy the precondition where the model's probability is at least this.
+THRESHOLD = 0.5
+#: Which scenes of a --test-task file are tested: the split's test pools, or every scene.
+TEST_PARTS = ("test", "all")
 
 
 @dataclass(frozen=True)
@@ -53,6 +60,8 @@ class EvalConfig:
         relations: the pair grids of the relation embeddings, "sensed" (the sensor's masks) or "exact"
             (the exact objects: an oracle that tells the sensor's errors from the representation's).
         device: torch device.
+        test_task: test on this task file's scenes (of the same task) instead of the split's test pools of
+            ``task_file``; test_part: which of its scenes, "test" (the split's test pools) or "all".
     """
 
     plugin: str
@@ -66,6 +75,8 @@ class EvalConfig:
     readout: str = "mean"
     relations: str = "sensed"
     device: str = "cpu"
+    test_task: Path | None = None
+    test_part: str = "test"
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -73,6 +84,8 @@ class EvalConfig:
             raise ValueError("seeds: give at least one seed")
         if isinstance(self.folds, bool) or not isinstance(self.folds, int) or self.folds < 2:
             raise ValueError(f"folds must be an integer >= 2, got {self.folds!r}")
+        if self.test_part not in TEST_PARTS:
+            raise ValueError(f"test_part must be one of {', '.join(TEST_PARTS)}, got {self.test_part!r}")
         if self.relations not in RELATION_SOURCES:
             raise ValueError(f"relations must be one of {', '.join(RELATION_SOURCES)}, got {self.relations!r}")
 
@@ -103,94 +116,182 @@ def read_task_file(path: Path) -> tuple[dict[str, str], list[TaskScene]]:
             raise ValueError(f"{warning}; an evaluation needs every scene: repair it first") from None
 
 
-def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = None, progress: bool = False) -> dict[str, Any]:
-    """Run one evaluation; returns the result (JSON-compatible, see the module docstring)."""
-    start = time.perf_counter()
+@dataclass
+class Cell:
+    """What one evaluation (or ``relprecond train``) reads: the model, the task file's split, the encoder.
+
+    Attributes:
+        model: the registered model; task: the task kind; split: the split; label_names: the task's labels.
+        metadata: the task file's metadata; scenes: all its scenes; train, test: the split's scenes.
+        task_digest: the task file's SHA-256; encoder: the relation encoder (None if the model reads no relations).
+        relations: the relations of the task file's scenes (:func:`relprecond.inputs.cached_relations`), or None.
+    """
+
+    model: RegisteredModel
+    task: str
+    split: Split
+    label_names: tuple[str, ...]
+    metadata: dict[str, str]
+    scenes: list[TaskScene]
+    train: list[TaskScene]
+    test: list[TaskScene]
+    task_digest: str
+    encoder: Encoder | None = None
+    relations: dict[int, tuple[np.ndarray, np.ndarray]] | None = None
+
+    def inputs(self, scenes: Sequence[TaskScene], config: EvalConfig, relations: dict | None = None) -> list[SceneInputs]:
+        """The model's inputs of ``scenes`` (relations: ``relations``, else the cell's own)."""
+        relations = relations if relations is not None else self.relations
+        return build_inputs(scenes, self.model.consumes, self.label_names, relations=relations, grid_pool=config.grid_pool)
+
+    def contexts(self, config: EvalConfig, grid_channels: int | None) -> list[ModelContext]:
+        """The model context of every seed."""
+        size = self.encoder.embedding_size if self.encoder is not None else None
+        return [
+            ModelContext(self.task, self.label_names, size, grid_channels, seed, config.device, config.scale, config.readout)
+            for seed in config.seeds
+        ]
+
+
+def task_of(metadata: dict[str, str], path: Path) -> str:
+    """The task kind of a task file's metadata."""
+    try:
+        return str(json.loads(metadata["config"])["task"])
+    except (KeyError, TypeError, ValueError):
+        raise ValueError(f"{path} is a relprecond task file without its task in the metadata: make it again") from None
+
+
+def open_cell(
+    config: EvalConfig, *, registry: PluginRegistry | None = None, progress: bool = False, needs_test: bool = True
+) -> Cell:
+    """Read the task file and the split of ``config``, load the encoder and the relations the model reads
+    (``needs_test``: refuse a file without test scenes of the split, unless ``config.test_task`` has them)."""
     registry = registry if registry is not None else load_registry()
     model = registry.get(config.plugin)
     metadata, scenes = read_task_file(config.task_file)
-    task = json.loads(metadata["config"])["task"]
+    task = task_of(metadata, config.task_file)
     split = config.split if isinstance(config.split, Split) else split_named(task, config.split)
     if split.task != task:
         raise ValueError(f"split {split.name} is a split of {split.task}, but {config.task_file} holds {task} scenes")
     train = [s for s in scenes if split.is_train(s)]
     test = [s for s in scenes if split.is_test(s)]
-    if not train or not test:
+    if not train or (needs_test and not test and config.test_task is None):
         raise ValueError(
             f"{config.task_file} holds {len(train)} training and {len(test)} test scenes of split {split.name} "
             f"({split.describe()}); make it with `relprecond make-task --preset`"
         )
-    task_digest = file_digest(config.task_file)
+    label_names = tuple(task_generator(task).label_names)
+    cell = Cell(model, task, split, label_names, metadata, scenes, train, test, file_digest(config.task_file))
+    if model.applies_to(task) and model.consumes & {"relations", "coverage"}:
+        cell.encoder = Encoder.load(resolve_encoder(config.encoder), device=config.device)
+        cell.relations = cached_relations(
+            config.task_file, cell.task_digest, scenes, cell.encoder, device=config.device, progress=progress,
+            source=config.relations,
+        )  # fmt: skip
+    return cell
+
+
+def fit_models(cell: Cell, config: EvalConfig, train_inputs: Sequence[SceneInputs]) -> tuple[list[Any], dict[str, Any] | None]:
+    """Every seed's model trained on the training split, and the selection (None for a model that does not
+    select): a selecting model chooses once, by stratified k-fold CV of the training split, and every seed
+    adopts that choice."""
+    labels = np.array([s.label for s in cell.train])
+    grid_channels = train_inputs[0].grid.shape[0] if train_inputs[0].grid is not None else None
+    contexts = cell.contexts(config, grid_channels)
+    first = cell.model.factory(contexts[0])
+    choice, selection = None, None
+    if callable(getattr(first, "select", None)):
+        folds = selection_folds(labels, config.folds, config.seeds[0])
+        choice = first.select(train_inputs, labels, folds)
+        selection = {"folds": len(folds), "choice": choice}
+    estimators = []
+    for context in contexts:
+        estimator = first if context is contexts[0] else cell.model.factory(context)
+        if choice is not None:
+            estimator.adopt(choice)
+        estimator.fit(train_inputs, labels, [], np.zeros(0, dtype=bool))
+        estimators.append(estimator)
+    return estimators, selection
+
+
+def scenes_to_test(
+    cell: Cell, config: EvalConfig, *, progress: bool = False
+) -> tuple[list[TaskScene], dict[str, Any], dict | None]:
+    """(test scenes, their file's description, their relations): the split's test pools of the task file,
+    or with ``config.test_task`` that file's test pools (``test_part`` "test") or all its scenes ("all")."""
+    if config.test_task is None:
+        return cell.test, {"path": str(config.task_file), "sha256": cell.task_digest, "scenes": len(cell.scenes)}, cell.relations
+    metadata, scenes = read_task_file(config.test_task)
+    task = task_of(metadata, config.test_task)
+    if task != cell.task:
+        raise ValueError(f"--test-task {config.test_task} holds {task} scenes, but the model is trained on {cell.task}")
+    chosen = [s for s in scenes if config.test_part == "all" or cell.split.is_test(s)]
+    if not chosen:
+        raise ValueError(
+            f"--test-task {config.test_task} holds no test scenes of split {cell.split.name} ({cell.split.describe()}); "
+            "give --test-part all to test on every scene"
+        )
+    digest = file_digest(config.test_task)
+    relations = None
+    if cell.encoder is not None:
+        relations = cached_relations(
+            config.test_task, digest, scenes, cell.encoder, device=config.device, progress=progress, source=config.relations
+        )
+    return chosen, {"path": str(config.test_task), "sha256": digest, "scenes": len(scenes), "part": config.test_part}, relations
+
+
+def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = None, progress: bool = False) -> dict[str, Any]:
+    """Run one evaluation; returns the result (JSON-compatible, see the module docstring)."""
+    start = time.perf_counter()
+    cell = open_cell(config, registry=registry, progress=progress)
+    model, split = cell.model, cell.split
+    test, test_file, test_relations = (
+        scenes_to_test(cell, config, progress=progress) if model.applies_to(cell.task) else (cell.test, None, None)
+    )
     result: dict[str, Any] = {
         "format": RESULT_FORMAT,
         "plugin": {"name": model.name, "source": model.source, "distribution": model.distribution, "version": model.version},
-        "task": task,
+        "task": cell.task,
         "split": {"name": split.name, "description": split.describe(), "table": split.table},
-        "task_file": {"path": str(config.task_file), "sha256": task_digest, "scenes": len(scenes)},
-        "train_scenes": len(train),
+        # The file whose scenes were predicted (relviz shows the predictions over it).
+        "task_file": test_file or {"path": str(config.task_file), "sha256": cell.task_digest, "scenes": len(cell.scenes)},
+        "train_scenes": len(cell.train),
         "test_scenes": len(test),
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items() if k != "split"},
         "versions": package_versions(("relprecond", "relembed", "relsim", "relvox", "torch", "numpy", "scikit-learn")),
         "source_revision": source_revision(),
     }
-    if not model.applies_to(task):
+    if config.test_task is not None:
+        result["train_file"] = {"path": str(config.task_file), "sha256": cell.task_digest, "scenes": len(cell.scenes)}
+    if not model.applies_to(cell.task):
         result.update({"applicable": False, "f1": None, "weighted_f1": None, "runs": [], "predictions": []})
         return result
-    encoder = None
-    relations = None
-    if model.consumes & {"relations", "coverage"}:
-        encoder = Encoder.load(resolve_encoder(config.encoder), device=config.device)
-        relations = cached_relations(
-            config.task_file, task_digest, scenes, encoder, device=config.device, progress=progress, source=config.relations
-        )
+    if cell.encoder is not None:
         result["encoder"] = {
-            "path": str(encoder.path),
-            "sha256": encoder.digest,
-            "epoch": encoder.run.epoch,
+            "path": str(cell.encoder.path),
+            "sha256": cell.encoder.digest,
+            "epoch": cell.encoder.run.epoch,
             "relations": config.relations,
         }
-    label_names = task_generator(task).label_names
-    train_inputs = build_inputs(train, model.consumes, label_names, relations=relations, grid_pool=config.grid_pool)
-    test_inputs = build_inputs(test, model.consumes, label_names, relations=relations, grid_pool=config.grid_pool)
-    labels = np.array([s.label for s in train])
+    train_inputs = cell.inputs(cell.train, config)
+    test_inputs = cell.inputs(test, config, test_relations)
     truth = np.array([s.label for s in test])
-    grid_channels = train_inputs[0].grid.shape[0] if train_inputs[0].grid is not None else None
+    estimators, selection = fit_models(cell, config, train_inputs)
+    if selection is not None:
+        result["selection"] = selection
     runs, predictions, predicted_by_seed = [], [], []
-    choice = None
-    contexts = [
-        ModelContext(
-            task,
-            label_names,
-            encoder.embedding_size if encoder is not None else None,
-            grid_channels,
-            seed,
-            config.device,
-            config.scale,
-            config.readout,
-        )
-        for seed in config.seeds
-    ]
-    first = model.factory(contexts[0])
-    if callable(getattr(first, "select", None)):
-        folds = selection_folds(labels, config.folds, config.seeds[0])
-        choice = first.select(train_inputs, labels, folds)
-        result["selection"] = {"folds": len(folds), "choice": choice}
-    for context in contexts:
-        estimator = first if context is contexts[0] else model.factory(context)
-        if choice is not None:
-            estimator.adopt(choice)
-        estimator.fit(train_inputs, labels, [], np.zeros(0, dtype=bool))
+    for seed, estimator in zip(config.seeds, estimators, strict=True):
         probability = np.asarray(estimator.predict(test_inputs), dtype=np.float64)
-        predicted = probability >= 0.5
+        predicted = probability >= THRESHOLD
         predicted_by_seed.append(predicted)
         f1, weighted = f1_scores(truth, predicted)
-        run: dict[str, Any] = {"seed": context.seed, "f1": f1, "weighted_f1": weighted}
+        run: dict[str, Any] = {"seed": seed, "f1": f1, "weighted_f1": weighted}
         # What the model chose while training (its grid point, a threshold), where it says.
         if callable(getattr(estimator, "report", None)):
             run["model"] = estimator.report()
         runs.append(run)
         predictions += [
-            {"seed": context.seed, "scene": s.index, "truth": bool(t), "predicted": bool(p), "probability": float(q)}
+            {"seed": seed, "scene": s.index, "truth": bool(t), "predicted": bool(p), "probability": float(q)}
             for s, t, p, q in zip(test, truth, predicted, probability, strict=True)
         ]
     for key in METRICS:

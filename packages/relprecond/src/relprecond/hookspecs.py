@@ -1,7 +1,7 @@
 """The hook specifications of relprecond's plugins (pluggy project name "relprecond").
 
 A plugin is a module (or any object) with functions marked ``@relprecond.hookimpl``; relprecond's own
-models are plugin modules exactly like external ones (:mod:`relprecond.plugins.builtin`). External
+models are plugin modules exactly like external ones (:data:`relprecond.plugins.BUILTIN_PLUGINS`). External
 plugins are found through the entry-point group ``relprecond`` (``[project.entry-points.relprecond]``
 in their pyproject.toml); ``RELPRECOND_NO_EXTERNAL_PLUGINS=1`` turns that off.
 
@@ -40,7 +40,9 @@ def register_models(register: Callable[..., None]) -> None:
       (one task, split and seed; see :class:`relprecond.plugins.ModelContext` and
       :class:`relprecond.plugins.Estimator`). A model that also has ``select`` and ``adopt``
       (:class:`relprecond.plugins.SelectingEstimator`) has its hyper-parameters chosen once per cell by
-      k-fold cross-validation of the training split.
+      k-fold cross-validation of the training split. A model that also has ``state`` and ``restore``
+      (:class:`relprecond.plugins.SavableEstimator`) can be saved by ``relprecond train`` and used by
+      ``relprecond predict``.
     - ``consumes`` (iterable of str): what the model reads of a scene, any of
       :data:`relprecond.inputs.INPUTS` ("relations", "coverage", "discrete", "centroids", "boxes",
       "distances", "grid", "scene"); the framework computes only these.

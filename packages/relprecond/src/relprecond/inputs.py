@@ -5,7 +5,7 @@ the others). Per scene, any of :data:`INPUTS`:
 
 - ``relations``: (N, N, D) relation embeddings r(o_i, o_j) of every ordered pair (zeros on the diagonal)
   from a frozen relembed encoder: the pair grid of each pair of sensed masks
-  (:func:`relvox.pair_grid_from_masks`, the encoder's grid and supersampling), embedded with
+  (:func:`relvox.pair_grids_from_masks`, the encoder's grid and supersampling), embedded with
   :func:`relembed.embed`. They are computed once per task file and encoder and cached beside the task
   file (``FILE.mcap.relations-<digest>.npz``, keyed by the task file's and the checkpoint's digests).
   With the source "exact" (an oracle), the pair grids are the exact objects' (:func:`relvox.pair_grid`).
@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from relprecond.schema import TaskScene
-from relvox import centroid_box_features, discrete_relation, pair_grid, pair_grid_from_masks
+from relvox import centroid_box_features, discrete_relation, pair_grid, pair_grids_from_masks, scene_channels
 
 INPUTS = ("relations", "coverage", "discrete", "centroids", "boxes", "distances", "grid", "scene")
 
@@ -127,11 +127,45 @@ def _pool(grid: np.ndarray, factor: int) -> np.ndarray:
     return grid.reshape(channels, length, factor, width, factor, height, factor).max(axis=(2, 4, 6))
 
 
-def scene_grid_input(scene: TaskScene, label_names: Sequence[str], pool: int) -> np.ndarray:
-    """(1 + labels, L / pool, W / pool, H / pool) float32: occupancy and the task's label channels."""
-    names = ["occupancy", *label_names]
-    channels = [scene.channels.index(name) for name in names]
-    return _pool(scene.scene_grid[channels].astype(np.float32), pool)
+@dataclass(frozen=True)
+class SensedScene:
+    """What the inputs of one scene are computed from: the objects as the sensor saw them.
+
+    Attributes:
+        index: the scene's index (in its task file, or the caller's).
+        masks: (N, L, W, H) bool sensed masks of the objects, in the workspace ``grid``.
+        labels: (N,) the objects' task labels (None for unlabelled objects).
+        grid: the workspace grid of the masks.
+        label: the ground-truth precondition, where known (False otherwise; models never read it).
+        task_scene: the task file's scene, where the scene comes from one (its stored scene grid, its exact
+            objects for the "exact" relations, the "scene" input); None for the caller's own masks.
+    """
+
+    index: int
+    masks: np.ndarray
+    labels: tuple[str | None, ...]
+    grid: Any
+    label: bool = False
+    task_scene: TaskScene | None = None
+
+    @classmethod
+    def of(cls, scene: TaskScene | SensedScene) -> SensedScene:
+        if isinstance(scene, SensedScene):
+            return scene
+        return cls(scene.index, scene.masks, tuple(o.label for o in scene.objects), scene.grid, scene.label, scene)
+
+
+def scene_grid_input(scene: TaskScene | SensedScene, label_names: Sequence[str], pool: int) -> np.ndarray:
+    """(1 + labels, L / pool, W / pool, H / pool) float32: occupancy and the task's label channels (the
+    task file's stored scene grid, or one made from the masks as ``make-task`` makes it)."""
+    sensed = SensedScene.of(scene)
+    if sensed.task_scene is not None:
+        stored = sensed.task_scene
+        channels = [stored.channels.index(name) for name in ["occupancy", *label_names]]
+        grid = stored.scene_grid[channels]
+    else:
+        grid = scene_channels(sensed.masks, labels=sensed.labels, label_names=label_names)
+    return _pool(grid.astype(np.float32), pool)
 
 
 #: Where the pair grids of the relations come from: the sensed masks (what a robot has), or the exact
@@ -155,7 +189,7 @@ def _exact_pair_grid(anchor: Any, referrant: Any, config: Any) -> tuple[np.ndarr
 
 
 def compute_relations(
-    scenes: Sequence[TaskScene],
+    scenes: Sequence[TaskScene | SensedScene],
     encoder: Encoder,
     *,
     device: str = "cpu",
@@ -164,7 +198,7 @@ def compute_relations(
     source: str = "sensed",
 ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """{scene index: ((N, N, D) relations, (N, N) coverage)} of the visible objects of every scene, from
-    the pair grids of their sensed masks or (``source`` "exact") of the exact objects."""
+    the pair grids of their sensed masks or (``source`` "exact", task files' scenes only) of the exact objects."""
     if source not in RELATION_SOURCES:
         raise ValueError(f"relations must be one of {', '.join(RELATION_SOURCES)}, got {source!r}")
     import torch
@@ -177,29 +211,27 @@ def compute_relations(
     grids: list[np.ndarray] = []
     coverage: dict[int, np.ndarray] = {}
     visible_of = {}
-    for scene in scenes:
+    for scene in map(SensedScene.of, scenes):
+        if source == "exact" and scene.task_scene is None:
+            raise ValueError(f"scene {scene.index}: exact relations need the exact objects of a task file's scene")
         visible = visible_objects(scene)
         visible_of[scene.index] = visible
         coverage[scene.index] = np.ones((len(visible), len(visible)), dtype=np.float32)
-        for a, i in enumerate(visible):
-            for b, j in enumerate(visible):
-                if a == b:
-                    continue
-                if source == "exact":
-                    grid, covered = _exact_pair_grid(scene.objects[i], scene.objects[j], config)
-                else:
-                    grid, covered = pair_grid_from_masks(
-                        scene.masks[i],
-                        scene.masks[j],
-                        scene.grid,
-                        grid=layout,
-                        samples=config.voxel_samples,
-                        fill_threshold=config.voxel_fill,
-                        return_coverage=True,
-                    )
-                grids.append(grid)
-                jobs.append((scene.index, a, b))
-                coverage[scene.index][a, b] = covered
+        pairs = [(a, b) for a in range(len(visible)) for b in range(len(visible)) if a != b]
+        if source == "exact":
+            objects = scene.task_scene.objects
+            made = [_exact_pair_grid(objects[visible[a]], objects[visible[b]], config) for a, b in pairs]
+        elif pairs:  # every pair of the scene at once (bit for bit relvox.pair_grid_from_masks)
+            stacked, covered = pair_grids_from_masks(
+                scene.masks[visible], scene.grid, grid=layout, samples=config.voxel_samples, fill_threshold=config.voxel_fill
+            )
+            made = list(zip(stacked, covered, strict=True))
+        else:
+            made = []
+        for (a, b), (grid, covered) in zip(pairs, made, strict=True):
+            grids.append(grid)
+            jobs.append((scene.index, a, b))
+            coverage[scene.index][a, b] = covered
     bar = None
     if progress:
         from tqdm import tqdm
@@ -256,13 +288,13 @@ def cached_relations(
     return everything
 
 
-def visible_objects(scene: TaskScene) -> np.ndarray:
+def visible_objects(scene: TaskScene | SensedScene) -> np.ndarray:
     """Indices of the objects whose sensed mask is not empty."""
     return np.array([i for i, mask in enumerate(scene.masks) if mask.any()], dtype=np.int64)
 
 
 def build_inputs(
-    scenes: Sequence[TaskScene],
+    scenes: Sequence[TaskScene | SensedScene],
     consumes: Iterable[str],
     label_names: Sequence[str],
     *,
@@ -274,9 +306,9 @@ def build_inputs(
     if consumes & {"relations", "coverage"} and relations is None:
         raise ValueError("relations are consumed but no encoder's relations were given")
     result = []
-    for scene in scenes:
+    for scene in map(SensedScene.of, scenes):
         visible = visible_objects(scene)
-        labels = [scene.objects[i].label for i in visible]
+        labels = [scene.labels[i] for i in visible]
         node_labels = np.array([[float(label == name) for name in label_names] for label in labels], dtype=np.float32)
         inputs = SceneInputs(scene.index, scene.label, visible, node_labels.reshape(len(visible), len(label_names)))
         masks = [scene.masks[i] for i in visible]
@@ -299,6 +331,8 @@ def build_inputs(
         if "grid" in consumes:
             inputs.grid = scene_grid_input(scene, label_names, grid_pool)
         if "scene" in consumes:
-            inputs.scene = scene
+            if scene.task_scene is None:
+                raise ValueError(f"scene {scene.index}: the input 'scene' needs a task file's scene, not masks alone")
+            inputs.scene = scene.task_scene
         result.append(inputs)
     return result

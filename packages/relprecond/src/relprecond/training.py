@@ -65,7 +65,9 @@ class TorchEstimator:
         options: the grid and the schedule.
         seed: the run's seed; device: torch device.
         prepare: training scenes -> the collate function of a run that trains on them (to standardise
-            inputs on the training scenes only).
+            inputs on the training scenes only); a collate with an ``arrays()`` method has them saved
+            with the model (:meth:`state`).
+        restore_collate: the arrays of a saved collate -> that collate (with ``prepare``).
     """
 
     def __init__(
@@ -77,11 +79,13 @@ class TorchEstimator:
         seed: int,
         device: str = "cpu",
         prepare: Callable[[Sequence[SceneInputs]], Collate] | None = None,
+        restore_collate: Callable[[dict[str, np.ndarray]], Collate] | None = None,
     ) -> None:
         if collate is None and prepare is None:
             raise ValueError("a TorchEstimator needs collate or prepare")
         self.build, self.options, self.seed, self.device = build, options, seed, device
         self.prepare = prepare if prepare is not None else (lambda scenes: collate)
+        self.restore_collate = restore_collate if restore_collate is not None else (lambda arrays: collate)
         self.module: nn.Module | None = None
         self.collate: Collate | None = None
         #: The selection's choice (learning rate, batch size, epochs, cross-validated loss, every trial).
@@ -90,10 +94,10 @@ class TorchEstimator:
     #: Scenes per forward pass when evaluating (bounds the memory of the grid models).
     CHUNK = 16
 
-    def _logits(self, module: nn.Module, collate: Collate, scenes: Sequence[SceneInputs]) -> torch.Tensor:
+    def _logits(self, module: nn.Module, collate: Collate, scenes: Sequence[SceneInputs], chunk: int = CHUNK) -> torch.Tensor:
         module.eval()
         with torch.no_grad():
-            parts = [module(collate(scenes[i : i + self.CHUNK], self.device)).float() for i in range(0, len(scenes), self.CHUNK)]
+            parts = [module(collate(scenes[i : i + chunk], self.device)).float() for i in range(0, len(scenes), chunk)]
         return torch.cat(parts)
 
     def _train(
@@ -185,7 +189,35 @@ class TorchEstimator:
         """The selection's choice and every grid point's cross-validated loss."""
         return {"chosen": self.choice}
 
+    def state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        """({"choice": the selection's choice}, the module's weights as ``module.<name>`` and the
+        collate's arrays as ``inputs.<name>``)."""
+        if self.module is None or self.collate is None:
+            raise ValueError("state before fit")
+        arrays = {f"module.{k}": v.detach().cpu().numpy() for k, v in self.module.state_dict().items()}
+        saved_inputs = getattr(self.collate, "arrays", None)
+        if callable(saved_inputs):
+            arrays.update({f"inputs.{k}": v for k, v in saved_inputs().items()})
+        return {"choice": self.choice}, arrays
+
+    def restore(self, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+        """The fitted model of a :meth:`state`; raises ``ValueError`` if its weights do not fit the module."""
+        self.choice = meta.get("choice")
+        module = self.build()
+        weights = {k.removeprefix("module."): torch.from_numpy(v) for k, v in arrays.items() if k.startswith("module.")}
+        try:
+            module.load_state_dict(weights, strict=True)
+        except RuntimeError as error:
+            raise ValueError(f"the saved weights do not fit the model: {str(error).splitlines()[0][:200]}") from None
+        self.module = module.to(self.device)
+        self.collate = self.restore_collate({k.removeprefix("inputs."): v for k, v in arrays.items() if k.startswith("inputs.")})
+
     def predict(self, scenes: Sequence[SceneInputs]) -> np.ndarray:
+        """(N,) probabilities, each scene in a batch of its own: a scene's probability does not depend on
+        the scenes predicted with it (batched matrix products round differently), so that a saved model
+        predicts a scene bit for bit as its evaluation did."""
         if self.module is None or self.collate is None:
             raise ValueError("predict before fit")
-        return torch.sigmoid(self._logits(self.module, self.collate, scenes)).cpu().numpy()
+        if not scenes:
+            return np.zeros(0)
+        return torch.sigmoid(self._logits(self.module, self.collate, scenes, chunk=1)).cpu().numpy()

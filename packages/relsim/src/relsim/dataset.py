@@ -755,8 +755,15 @@ class DatasetReader:
         not match become damage. Only files without any sealed copy (written before the digests) are read
         from an unsealed copy: in a sealed file an unsealed copy is one whose digest field got damaged."""
         name = self.format.metadata_name
+
+        def foreign(record: Any) -> bool:  # the digest covers the name: an intact record of another format
+            return record.name != name and _sealed_copy(record) is True
+
+        # A record of another name whose digest does not match is a copy whose name got damaged.
         copies = [
-            (start, end, r, _sealed_copy(r)) for start, end, r in layout.metadata if r.name == name or DIGEST_FIELD in r.metadata
+            (start, end, r, _sealed_copy(r))
+            for start, end, r in layout.metadata
+            if r.name == name or (DIGEST_FIELD in r.metadata and not foreign(r))
         ]
         sealed_file = any(sealed is not None for *_, sealed in copies)
         chosen = None
@@ -775,6 +782,10 @@ class DatasetReader:
             others = [record.name for _, _, record in layout.metadata]
             other = next((f for f in _FORMATS.values() if f.metadata_name in others), None)
             hint = f": it is a {other.name}" if other is not None else ""
+            if other is None and others:
+                hint = f": its metadata record is {others[0]!r}" + (
+                    " (a relprecond task dataset?)" if others[0] == "relprecond" else ""
+                )
             raise DatasetFormatError(
                 f"{self.path} is an MCAP file but not a {self.format.name} (no '{name}' metadata record){hint}"
             )

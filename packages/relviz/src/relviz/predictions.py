@@ -1,7 +1,8 @@
 """relprecond evaluation results over their task dataset: every test scene, and whether each plugin got it right.
 
 A result is what ``relprecond eval --out`` writes (format ``relprecond-eval-1``, see
-:mod:`relprecond.evaluate`): the plugin, the task, the split, the SHA-256 of the task file it was
+:mod:`relprecond.evaluate`) or ``relprecond predict --out`` (``relprecond-predict-1``: one seed, every
+scene): the plugin, the task, the split, the SHA-256 of the task file it was
 evaluated on and one prediction per seed and test scene (``seed``, ``scene``, ``truth``, ``predicted``,
 ``probability``). A result is shown only over the task file it was made from: its ``task_file.sha256``
 must be the digest of the given file's bytes (:func:`relprecond.inputs.file_digest`).
@@ -87,10 +88,11 @@ class EvalResult:
         return f"{self.plugin} / {self.split}"
 
 
-def _result_format() -> str:
+def _result_formats() -> tuple[str, ...]:
     from relprecond.evaluate import RESULT_FORMAT
+    from relprecond.predict import PREDICT_FORMAT
 
-    return RESULT_FORMAT
+    return RESULT_FORMAT, PREDICT_FORMAT
 
 
 def _field(data: dict[str, Any], path: Path, *keys: str) -> Any:
@@ -143,10 +145,13 @@ def load_result(path: Path, task_file: Path, task_digest: str, task: str, indice
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise ValueError(f"--predictions {path} is not a readable JSON file ({error})") from None
-    expected = _result_format()
-    if not isinstance(data, dict) or data.get("format") != expected:
+    expected = _result_formats()
+    if not isinstance(data, dict) or data.get("format") not in expected:
         found = data.get("format") if isinstance(data, dict) else type(data).__name__
-        raise ValueError(f"--predictions {path} is not a relprecond eval result of format {expected} (format: {found!r})")
+        formats = " or ".join(expected)
+        raise ValueError(
+            f"--predictions {path} is not a relprecond eval or predict result of format {formats} (format: {found!r})"
+        )
     digest = _field(data, path, "task_file", "sha256")
     if digest != task_digest:
         made_from = data["task_file"].get("path", "?")

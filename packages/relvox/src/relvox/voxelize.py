@@ -316,6 +316,112 @@ def pair_grid_from_masks(
     return stacked, _mask_coverage(referrant_mask, scene, centre, layout)
 
 
+def pair_grids_from_masks(
+    masks: np.ndarray,
+    scene: Grid,
+    *,
+    pairs: Sequence[tuple[int, int]] | None = None,
+    grid: Grid | None = None,
+    samples: int = 1,
+    fill_threshold: float = 0.5,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`pair_grid_from_masks` of many ordered pairs of one scene's masks at once, bit for bit.
+
+    The sub-point test is separable: a pair voxel's count of occupied sub-points is a sum over the
+    ``samples`` sub-points of each axis in turn, and a sub-point outside the scene counts on no axis. So
+    each anchor's window is sampled once for every mask, one axis at a time (``3 * samples`` gathers of
+    shrinking arrays instead of ``samples**3`` gathers of the whole window per pair and channel).
+
+    Args:
+        masks: (N, L, W, H) bool masks of the scene's objects on ``scene``; the masks in ``pairs`` must not
+            be empty.
+        pairs: (anchor, referrant) index pairs (default: every ordered pair of distinct objects).
+        grid, samples, fill_threshold: as for :func:`pair_grid_from_masks`.
+
+    Returns:
+        ((P, 3, l, w, h) bool pair grids, (P,) float64 coverage of the referrant), in ``pairs`` order.
+    """
+    samples = positive_int("samples", samples)
+    if probability("fill_threshold", fill_threshold) == 0.0:
+        raise ValueError("fill_threshold must be in (0, 1], got 0")
+    masks = np.asarray(masks)
+    scene.check_array("masks", masks, leading=1)
+    count = len(masks)
+    if pairs is None:
+        pairs = [(i, j) for i in range(count) for j in range(count) if i != j]
+    pairs = [(int(i), int(j)) for i, j in pairs]
+    used = sorted({k for pair in pairs for k in pair})
+    if any(not 0 <= k < count for k in used):
+        raise ValueError(f"pairs name objects outside 0..{count - 1}")
+    occupied_at = {k: np.argwhere(masks[k]) for k in used}  # one pass over each mask: (V, 3) indices
+    empty = [k for k in used if len(occupied_at[k]) == 0]
+    if empty:
+        raise ValueError(f"the masks of objects {empty} are empty")
+    layout = grid if grid is not None else Grid.centered()
+    grids = np.zeros((len(pairs), 3, *layout.shape), dtype=bool)
+    coverage = np.zeros(len(pairs))
+    if not pairs:
+        return grids, coverage
+    points = {k: scene.index_to_points(at) for k, at in occupied_at.items()}
+    boxes = {k: (at.min(axis=0), at.max(axis=0)) for k, at in occupied_at.items()}  # inclusive voxel bounds
+    offsets = ((np.arange(samples) + 0.5) / samples - 0.5) * layout.voxel_size
+    needed = samples**3 * fill_threshold
+    by_anchor: dict[int, list[int]] = {}
+    for number, (anchor, _) in enumerate(pairs):
+        by_anchor.setdefault(anchor, []).append(number)
+    for anchor, numbers in by_anchor.items():
+        low, high = boxes[anchor]
+        centre_index = np.round(0.5 * (low + high + 1)).astype(np.int64)  # a voxel corner
+        centre = scene.lower + centre_index * scene.voxel_size
+        # (samples, layout length) scene index of each sub-point along each axis (monotonic in the layout voxel)
+        indices = [
+            np.floor((centre[a] + layout.axis_centers(a)[None, :] + offsets[:, None] - scene.lower[a]) / scene.voxel_size).astype(
+                np.int64
+            )
+            for a in range(3)
+        ]
+        occupied = {}
+        for member in sorted({anchor, *(pairs[n][1] for n in numbers)}):
+            occupied[member] = _sampled_mask(masks[member], boxes[member], indices, needed, layout.shape)
+        for number in numbers:
+            referrant = pairs[number][1]
+            anchor_out, referrant_out = occupied[anchor], occupied[referrant]
+            grids[number] = (anchor_out | referrant_out, anchor_out, referrant_out)
+            moved = points[referrant] - centre
+            coverage[number] = float(np.all((moved >= layout.lower) & (moved < layout.upper), axis=1).mean())
+    return grids, coverage
+
+
+def _sampled_mask(
+    mask: np.ndarray, box: tuple[np.ndarray, np.ndarray], indices: Sequence[np.ndarray], needed: float, shape: tuple[int, ...]
+) -> np.ndarray:
+    """(shape) bool: the layout voxels at least ``needed`` of whose sub-points (scene ``indices`` per axis,
+    (samples, layout length) each) fall on the mask. Only the layout voxels whose sub-points reach the
+    mask's bounding ``box`` can be occupied, so only that block is sampled, one axis at a time."""
+    low, high = box
+    block = mask[low[0] : high[0] + 1, low[1] : high[1] + 1, low[2] : high[2] + 1].astype(np.uint16)
+    spans = []
+    for axis in range(3):
+        hits = (indices[axis] >= low[axis]) & (indices[axis] <= high[axis])  # (samples, layout length)
+        reached = np.flatnonzero(hits.any(axis=0))
+        if len(reached) == 0:
+            return np.zeros(shape, dtype=bool)
+        first, last = int(reached[0]), int(reached[-1]) + 1  # contiguous: the indices grow with the voxel
+        spans.append((first, last))
+        total = None
+        for sub in range(len(indices[axis])):
+            index = indices[axis][sub, first:last] - low[axis]
+            inside = hits[sub, first:last]
+            part = np.take(block, np.clip(index, 0, high[axis] - low[axis]), axis=axis)
+            if not inside.all():
+                part = part * inside.reshape([-1 if a == axis else 1 for a in range(3)])
+            total = part if total is None else total + part
+        block = total
+    out = np.zeros(shape, dtype=bool)
+    out[tuple(slice(first, last) for first, last in spans)] = block >= needed
+    return out
+
+
 def _mask_coverage(mask: np.ndarray, scene: Grid, centre: np.ndarray, layout: Grid) -> float:
     """Fraction of the occupied voxel centres of ``mask`` that lie inside ``layout`` placed at ``centre``."""
     points = scene.index_to_points(np.argwhere(mask)) - centre

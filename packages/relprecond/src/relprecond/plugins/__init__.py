@@ -91,6 +91,20 @@ class SelectingEstimator(Estimator, Protocol):
         ...
 
 
+class SavableEstimator(Estimator, Protocol):
+    """A model that can be saved once fitted (``relprecond train``) and used again (``relprecond predict``):
+    a fresh estimator of the same factory and context, given what ``state`` returned, predicts exactly
+    what the fitted one did."""
+
+    def state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        """(what the fit chose, JSON-compatible; the fitted arrays by name: weights, input scales)."""
+        ...
+
+    def restore(self, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+        """Become the fitted model that ``state`` described."""
+        ...
+
+
 @dataclass(frozen=True)
 class RegisteredModel:
     """One model of the registry: its name, factory, inputs and where it came from."""

@@ -415,6 +415,18 @@ class Real2SimUnstack:
         """What was chosen: the threshold and the grid's training F1."""
         return {"threshold": self.threshold, "train_f1": {str(t): f for t, f in self.train_f1.items()}}
 
+    def state(self) -> tuple[dict[str, object], dict[str, np.ndarray]]:
+        if self.threshold is None:
+            raise ValueError("state before fit")
+        return self.report(), {}
+
+    def restore(self, meta: dict, arrays: dict[str, np.ndarray]) -> None:
+        threshold = meta.get("threshold")
+        if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or threshold < 0:
+            raise ValueError(f"the saved Real2Sim threshold must be a number >= 0, got {threshold!r}")
+        self.threshold = float(threshold)
+        self.train_f1 = {float(t): float(f) for t, f in dict(meta.get("train_f1", {})).items()}
+
 
 class Real2SimSweep:
     """Real2Sim on sweeping: success (1.0) if every imported object ends ahead of the tool.
@@ -436,6 +448,12 @@ class Real2SimSweep:
 
     def report(self) -> dict[str, object]:
         return {}
+
+    def state(self) -> tuple[dict[str, object], dict[str, np.ndarray]]:
+        return {}, {}
+
+    def restore(self, meta: dict, arrays: dict[str, np.ndarray]) -> None:
+        return None
 
 
 TASKS = ("sweep", "unstack")

@@ -21,7 +21,7 @@ graph library earns its place.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,6 +77,17 @@ class FeatureScale:
             return rows.mean(axis=0), np.where(spread > cls.FLOOR, spread, 1.0)
 
         return cls(*moments(edges), *moments(extras))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {"edge_mean": self.edge_mean, "edge_std": self.edge_std, "node_mean": self.node_mean, "node_std": self.node_std}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> FeatureScale:
+        names = ("edge_mean", "edge_std", "node_mean", "node_std")
+        missing = [name for name in names if name not in arrays]
+        if missing:
+            raise ValueError(f"the saved input scale lacks {', '.join(missing)}")
+        return cls(*(np.asarray(arrays[name], np.float64) for name in names))
 
 
 @dataclass(frozen=True)
@@ -183,15 +194,30 @@ class GraphCollate:
             self._graphs[key] = (scene, _scene_graph(scene, edges=self.edges, nodes=self.nodes, sparse=self.sparse))
         return self._graphs[key][1]
 
-    def fitted(self, train: Sequence[SceneInputs]) -> Callable[[Sequence[SceneInputs], str], GraphBatch]:
-        scale = FeatureScale.fit([self.graph(s) for s in train]) if self.standardise else None
+    def fitted(self, train: Sequence[SceneInputs]) -> ScaledCollate:
+        return ScaledCollate(self, FeatureScale.fit([self.graph(s) for s in train]) if self.standardise else None)
 
-        def collate(scenes: Sequence[SceneInputs], device: str) -> GraphBatch:
-            return graph_batch(
-                scenes, device, edges=self.edges, nodes=self.nodes, scale=scale, graphs=[self.graph(s) for s in scenes]
-            )
+    def restored(self, arrays: dict[str, np.ndarray]) -> ScaledCollate:
+        """The collate of a saved run (:meth:`ScaledCollate.arrays`)."""
+        return ScaledCollate(self, FeatureScale.from_arrays(arrays) if self.standardise else None)
 
-        return collate
+
+@dataclass(frozen=True)
+class ScaledCollate:
+    """The collate function of one run: its graphs standardised by the run's training scale."""
+
+    graphs: GraphCollate
+    scale: FeatureScale | None
+
+    def __call__(self, scenes: Sequence[SceneInputs], device: str) -> GraphBatch:
+        made = self.graphs
+        return graph_batch(
+            scenes, device, edges=made.edges, nodes=made.nodes, scale=self.scale, graphs=[made.graph(s) for s in scenes]
+        )
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """What a saved model keeps of the collate: the scale's means and spreads."""
+        return self.scale.arrays() if self.scale is not None else {}
 
 
 def _sum_by(values: torch.Tensor, index: torch.Tensor, count: int) -> torch.Tensor:
@@ -345,7 +371,15 @@ class GraphModelSpec:
         else:
             build = lambda: GraphNetwork(edge_size, node_size, GraphNetworkConfig(readout=readout))  # noqa: E731
         collate = GraphCollate(edges=self.edges, nodes=self.nodes, sparse=self.sparse)
-        return TorchEstimator(build, None, _options(context), seed=context.seed, device=context.device, prepare=collate.fitted)
+        return TorchEstimator(
+            build,
+            None,
+            _options(context),
+            seed=context.seed,
+            device=context.device,
+            prepare=collate.fitted,
+            restore_collate=collate.restored,
+        )
 
 
 #: name -> (spec, inputs, description) of the built-in relational models.
