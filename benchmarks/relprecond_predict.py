@@ -24,11 +24,12 @@ import torch
 from relembed.models import embed
 from relembed.train import PRESETS, new_run, save_checkpoint
 from relprecond.evaluate import EvalConfig, evaluate_plugin
-from relprecond.inputs import Encoder
+from relprecond.inputs import Encoder, SensedScene, compute_relations
 from relprecond.precondition import Precondition, train_precondition
 from relprecond.predict import predict_task_file
 from relprecond.splits import Split
 from relvox import Cuboid, Pose, SceneObject, pair_grids_from_masks, voxelize
+from relvox.batch import mask_pair_grids
 from relvox.sensor import workspace_grid
 
 SPLIT = Split("3-3", "unstack", ((3, "standard"),), ((3, "standard"),), "the benchmark's small task")
@@ -84,12 +85,18 @@ def main() -> None:
     parser.add_argument("--encoders", nargs="+", default=["cpu-small", "paper"], choices=sorted(PRESETS))
     parser.add_argument("--task", type=Path, help="the small unstacking task (default: made here, which needs warp)")
     parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument(
+        "--throughput-scenes",
+        type=int,
+        default=0,
+        help="also time the relations of this many copies of the scene, as a task file's cache computes them (pairs/s)",
+    )
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     kind = "cuda" if args.device.startswith("cuda") else "cpu"
     card = torch.cuda.get_device_name(args.device) if kind == "cuda" else f"{torch.get_num_threads()} CPU threads"
     masks, labels, grid = seven_blocks()
-    rows = []
+    rows, rates = [], []
     with tempfile.TemporaryDirectory() as work:
         work = Path(work)
         task = args.task if args.task is not None else small_task(work)
@@ -104,11 +111,21 @@ def main() -> None:
             encoder: Encoder = model.encoder
             layout = encoder.run.config
 
-            def pair_grids(layout=layout) -> np.ndarray:
-                options = {"samples": layout.voxel_samples, "fill_threshold": layout.voxel_fill}
-                return pair_grids_from_masks(masks, grid, grid=layout.voxel_grid, **options)[0]
+            options = {"grid": layout.voxel_grid, "samples": layout.voxel_samples, "fill_threshold": layout.voxel_fill}
+            reference = pair_grids_from_masks(masks, grid, **options)[0]
+            if kind == "cuda":  # what predict does on a GPU: the pair grids on the device
 
-            grids = torch.as_tensor(pair_grids())
+                def pair_grids(options=options) -> torch.Tensor:
+                    return mask_pair_grids(masks, grid, device=args.device, **options)[0]
+
+                same = bool(np.array_equal(pair_grids().cpu().numpy(), reference))
+            else:
+
+                def pair_grids(options=options) -> np.ndarray:
+                    return pair_grids_from_masks(masks, grid, **options)[0]
+
+                same = True
+            grids = torch.as_tensor(reference, device=args.device)
             total = timed(lambda model=model: model.predict(masks, labels, grid), args.repeats, args.device)
             voxels = timed(pair_grids, args.repeats, args.device)
             embedding = timed(
@@ -125,21 +142,42 @@ def main() -> None:
             goal = "-" if target is None else f"<= {target:.0f}"
             cells = [f"{preset} ({layout.model}, {layout.grid}^3)", str(len(grids)), f"{np.median(voxels):.1f}"]
             cells += [f"{np.median(embedding):.1f}", f"{np.median(total):.1f}", f"{np.percentile(total, 90):.1f}", goal]
-            rows.append("| " + " | ".join([*cells, f"{difference:.1e}"]) + " |")
+            rows.append("| " + " | ".join([*cells, f"{difference:.1e}", "yes" if same else "NO"]) + " |")
             print(rows[-1], flush=True)
+            if args.throughput_scenes:
+                copies = [SensedScene(k, masks, tuple(labels), grid) for k in range(args.throughput_scenes)]
+                compute_relations(copies[:2], encoder, device=args.device)  # warm-up
+                if kind == "cuda":
+                    torch.cuda.synchronize()
+                start = time.perf_counter()
+                compute_relations(copies, encoder, device=args.device)
+                seconds = time.perf_counter() - start
+                pairs = 42 * len(copies)
+                rates.append(f"| {preset} | {pairs} | {seconds:.2f} | {pairs / seconds:,.0f} |")
+                print(rates[-1], flush=True)
     header = [
         f"# Predicting one 7-object scene with a saved sparse GNN, {card} ({args.device}, torch {torch.__version__}, "
         f"{platform.python_version()})",
         "",
         f"Times in ms, {args.repeats} repeats after a warm-up; the encoders' weights are untrained (the time does not",
         "depend on them).",
-        "The last column: the largest difference between `predict` of the saved model and `eval`'s probabilities on the same",
-        "scenes and seed.",
+        "predict - eval: the largest difference between `predict` of the saved model and `eval`'s probabilities on the same",
+        "scenes and seed. grids = CPU's: the pair grids made on the device equal the CPU reference's bit for bit.",
         "",
         "| encoder | pairs | pair grids (median) | embedding (median) | predict (median) | predict (p90) | target "
-        "| predict - eval |",
-        "|---|---|---|---|---|---|---|---|",
+        "| predict - eval | grids = CPU's |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
+    if rates:
+        rows += [
+            "",
+            "Relation caches: `relprecond.inputs.compute_relations` of copies of the scene (pair grids and embeddings in",
+            "batches of 64, as `eval` caches a task file's relations).",
+            "",
+            "| encoder | pairs | seconds | pairs/s |",
+            "|---|---|---|---|",
+            *rates,
+        ]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(header + rows) + "\n")
     print(f"wrote {args.out}")

@@ -197,3 +197,18 @@ def test_train_on_the_command_line_and_what_it_refuses(unstack_file, tmp_path, c
     registry.models["plain"] = RegisteredModel("plain", lambda context: Plain(), frozenset(), "", "tests", "tests", "0")
     with pytest.raises(ValueError, match="plugin plain cannot be saved: its model has no state"):
         train_precondition(config_of("plain", unstack_file), registry=registry)
+
+
+def test_a_task_file_and_a_pair_dataset_opened_as_the_other_are_named_not_called_damaged(unstack_file, encoder, capsys):
+    from relsim.cli import main as relsim
+
+    pairs = encoder.parent.parent / "pairs.mcap"
+    for command in ("check", "info"):
+        assert relsim([command, str(unstack_file)]) == 2
+        error = capsys.readouterr()
+        assert "not a relsim pair dataset" in error.err and "relprecond task dataset" in error.err
+        assert "DAMAGED" not in error.out + error.err
+    assert main(["info", str(pairs)]) == 2
+    assert (
+        "not a relprecond task dataset (no 'relprecond' metadata record): it is a relsim pair dataset" in capsys.readouterr().err
+    )

@@ -25,6 +25,7 @@ from relvox import (
     scene_grid,
     voxelize,
 )
+from relvox.batch import mask_pair_grids
 from relvox.pose import rotation_about_z
 
 
@@ -266,6 +267,8 @@ def test_the_pair_grids_of_a_whole_scene_are_those_of_each_pair_bit_for_bit():
             )
             assert np.array_equal(grid, expected), (i, j, layout.shape)
             assert covered == expected_coverage
+        on_torch, torch_coverage = mask_pair_grids(masks, scene, grid=layout, samples=samples, fill_threshold=fill)
+        assert np.array_equal(on_torch.numpy(), grids) and np.array_equal(torch_coverage, coverage)
     chosen, _ = pair_grids_from_masks(masks, scene, pairs=[(2, 0)], grid=Grid.centered(60, 0.01))
     assert np.array_equal(chosen[0], pair_grid_from_masks(masks[2], masks[0], scene, grid=Grid.centered(60, 0.01)))
     masks[3] = False

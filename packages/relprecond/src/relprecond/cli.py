@@ -92,6 +92,19 @@ def build_parser() -> argparse.ArgumentParser:
     again.add_argument("--plugins", nargs="+", help="only these plugins (default: every registered one)")
     again.add_argument("--device", default="cpu", help="cpu or cuda:N (the paper preset wants a GPU)")
     again.add_argument("--workers", type=_positive_int, help="CPU worker processes (default one per core)")
+    again.add_argument(
+        "--test-task",
+        type=Path,
+        nargs="+",
+        default=[],
+        help="task files of one's own: every split of their task is also tested on each of them",
+    )
+    again.add_argument(
+        "--test-part",
+        choices=("test", "all"),
+        default="test",
+        help="with --test-task: their scenes of each split's test pools (default), or all of them",
+    )
     return parser
 
 
@@ -408,7 +421,19 @@ def run_reproduce(args: argparse.Namespace) -> int:
         registry = load_registry()
         for name in args.plugins:
             registry.get(name)  # unknown names fail now, with the known ones, not after hours of work
-    report = reproduce(args.out, PRESETS[args.preset], device=args.device, workers=args.workers, plugins=args.plugins)
+    from relprecond.evaluate import read_task_file
+
+    for path in args.test_task:
+        read_task_file(path)  # a missing, damaged or foreign file fails now, not after hours of work
+    report = reproduce(
+        args.out,
+        PRESETS[args.preset],
+        device=args.device,
+        workers=args.workers,
+        plugins=args.plugins,
+        test_tasks=args.test_task,
+        test_part=args.test_part,
+    )
     print(report.read_text())
     print(f"wrote {report}")
     return 0

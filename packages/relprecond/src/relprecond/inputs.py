@@ -207,48 +207,63 @@ def compute_relations(
 
     config = encoder.run.config
     layout = config.voxel_grid
-    jobs: list[tuple[int, int, int]] = []
-    grids: list[np.ndarray] = []
-    coverage: dict[int, np.ndarray] = {}
-    visible_of = {}
-    for scene in map(SensedScene.of, scenes):
-        if source == "exact" and scene.task_scene is None:
-            raise ValueError(f"scene {scene.index}: exact relations need the exact objects of a task file's scene")
-        visible = visible_objects(scene)
-        visible_of[scene.index] = visible
-        coverage[scene.index] = np.ones((len(visible), len(visible)), dtype=np.float32)
-        pairs = [(a, b) for a in range(len(visible)) for b in range(len(visible)) if a != b]
-        if source == "exact":
-            objects = scene.task_scene.objects
-            made = [_exact_pair_grid(objects[visible[a]], objects[visible[b]], config) for a, b in pairs]
-        elif pairs:  # every pair of the scene at once (bit for bit relvox.pair_grid_from_masks)
-            stacked, covered = pair_grids_from_masks(
-                scene.masks[visible], scene.grid, grid=layout, samples=config.voxel_samples, fill_threshold=config.voxel_fill
-            )
-            made = list(zip(stacked, covered, strict=True))
-        else:
-            made = []
-        for (a, b), (grid, covered) in zip(pairs, made, strict=True):
-            grids.append(grid)
-            jobs.append((scene.index, a, b))
-            coverage[scene.index][a, b] = covered
+    options = {"grid": layout, "samples": config.voxel_samples, "fill_threshold": config.voxel_fill}
+    on_device = not str(device).startswith("cpu")
+    sensed = [SensedScene.of(scene) for scene in scenes]
+    visible_of = {scene.index: visible_objects(scene) for scene in sensed}
+    relations = {i: np.zeros((len(v), len(v), encoder.embedding_size), dtype=np.float32) for i, v in visible_of.items()}
+    coverage = {i: np.ones((len(v), len(v)), dtype=np.float32) for i, v in visible_of.items()}
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(grids), unit="pair", desc="relation embeddings")
-    vectors = []
-    for start in range(0, len(grids), batch_size):
-        chunk = torch.as_tensor(np.stack(grids[start : start + batch_size]))
-        vectors.append(embed(encoder.run.encoder, chunk, batch_size=batch_size, device=device).cpu().numpy())
-        if bar is not None:
-            bar.update(len(chunk))
+        bar = tqdm(total=sum(len(v) * (len(v) - 1) for v in visible_of.values()), unit="pair", desc="relation embeddings")
+    # Grids wait here until a batch is full: batches of ``batch_size`` pairs across scenes, in order.
+    pending: list[torch.Tensor] = []
+    pending_jobs: list[tuple[int, int, int]] = []
+
+    def embed_batches(final: bool) -> None:
+        waiting = torch.cat(pending) if len(pending) > 1 else pending[0]
+        pending.clear()
+        while len(waiting) >= batch_size or (final and len(waiting)):
+            chunk, waiting = waiting[:batch_size], waiting[batch_size:]
+            vectors = embed(encoder.run.encoder, chunk, batch_size=batch_size, device=device).cpu().numpy()
+            for (index, a, b), vector in zip(pending_jobs[: len(chunk)], vectors, strict=True):
+                relations[index][a, b] = vector
+            del pending_jobs[: len(chunk)]
+            if bar is not None:
+                bar.update(len(chunk))
+        if len(waiting):
+            pending.append(waiting)
+
+    for scene in sensed:
+        if source == "exact" and scene.task_scene is None:
+            raise ValueError(f"scene {scene.index}: exact relations need the exact objects of a task file's scene")
+        visible = visible_of[scene.index]
+        pairs = [(a, b) for a in range(len(visible)) for b in range(len(visible)) if a != b]
+        if not pairs:
+            continue
+        if source == "exact":
+            objects = scene.task_scene.objects
+            made = [_exact_pair_grid(objects[visible[a]], objects[visible[b]], config) for a, b in pairs]
+            grids, covered = torch.as_tensor(np.stack([g for g, _ in made])), np.array([c for _, c in made])
+        elif on_device:  # every pair of the scene at once, on the device (bit for bit the CPU's grids)
+            from relvox.batch import mask_pair_grids
+
+            grids, covered = mask_pair_grids(scene.masks[visible], scene.grid, device=device, **options)
+        else:  # every pair of the scene at once (bit for bit relvox.pair_grid_from_masks)
+            stacked, covered = pair_grids_from_masks(scene.masks[visible], scene.grid, **options)
+            grids = torch.as_tensor(stacked)
+        for (a, b), value in zip(pairs, covered, strict=True):
+            coverage[scene.index][a, b] = value
+        pending.append(grids)
+        pending_jobs += [(scene.index, a, b) for a, b in pairs]
+        if sum(len(g) for g in pending) >= batch_size:
+            embed_batches(final=False)
+    if pending:
+        embed_batches(final=True)
     if bar is not None:
         bar.close()
-    embedded = np.concatenate(vectors) if vectors else np.zeros((0, encoder.embedding_size), dtype=np.float32)
-    relations = {index: np.zeros((len(v), len(v), encoder.embedding_size), dtype=np.float32) for index, v in visible_of.items()}
-    for (index, a, b), vector in zip(jobs, embedded, strict=True):
-        relations[index][a, b] = vector
     return {index: (relations[index], coverage[index]) for index in relations}
 
 

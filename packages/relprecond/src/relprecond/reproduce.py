@@ -9,7 +9,9 @@ Stages, each skipped when its output is complete (and continued when it was inte
    preset of the paper's Table 4 (``encoder-<preset>/``);
 3. the task datasets ``tasks/<task>.mcap`` (relprecond make-task);
 4. one cell per (task, split, plugin): ``results/<task>/<split>/<plugin>.json`` (relprecond eval), the
-   trivial baselines of every split beside them (majority, one-feature rule, logistic regression);
+   trivial baselines of every split beside them (majority, one-feature rule, logistic regression); with
+   ``--test-task``, the same cells tested on each other task file of the task
+   (``results/<task>/<split>/on-<file>-<digest>/``);
 5. ``report.md``: every cell's F1 and weighted F1 (mean +- std over seeds, 95 % bootstrap CI) beside the
    paper's numbers, each model's paired difference to the split's best, the share of the split's scenes
    that the one-feature rule decides, the encoder's table and the wall time of each stage.
@@ -238,17 +240,23 @@ def _make_tasks(folder: Path, preset: ReproducePreset, device: str, workers: int
 
 def _cell_key(config: EvalConfig) -> dict[str, Any]:
     """What a cached cell must have been made with to be kept."""
-    keys = ("folds", "scale", "readout", "relations")
+    keys = ("folds", "scale", "readout", "relations", "test_part")
     return {"seeds": list(config.seeds), **{key: getattr(config, key) for key in keys}}
 
 
-def cached_cell(path: Path, config: EvalConfig, registry: PluginRegistry, digest: str) -> dict[str, Any]:
-    """A cached result when it was made for the same task file, seeds and scale; else a new one."""
+def cached_cell(
+    path: Path, config: EvalConfig, registry: PluginRegistry, digest: str, *, train_digest: str | None = None
+) -> dict[str, Any]:
+    """A cached result when it was made for the same task file (``digest``: the file tested on; with a
+    test task, ``train_digest`` the file trained on), seeds and scale; else a new one."""
     if path.is_file():
         try:
             cached = json.loads(path.read_text())
-            if cached.get("task_file", {}).get("sha256") == digest and all(
-                cached.get("config", {}).get(key) == value for key, value in _cell_key(config).items()
+            trained_on = cached.get("train_file", cached.get("task_file", {})).get("sha256")
+            if (
+                cached.get("task_file", {}).get("sha256") == digest
+                and (train_digest is None or trained_on == train_digest)
+                and all(cached.get("config", {}).get(key) == value for key, value in _cell_key(config).items())
             ):
                 return cached
         except (OSError, json.JSONDecodeError):
@@ -316,17 +324,18 @@ def _difference(name: str, best: str | None, differences: dict[str, Difference])
 def _in_short(
     folder: Path,
     preset: ReproducePreset,
-    cells: dict[tuple[str, str], dict[str, dict[str, Any] | None]],
-    summaries: dict[tuple[str, str], SplitSummary],
+    cells: dict[tuple[str, str, str], dict[str, dict[str, Any] | None]],
+    summaries: dict[tuple[str, str, str], SplitSummary],
 ) -> list[str]:
     """The report's last lines: what was measured (each measured split's rows: wt-F1 and CI), what was
     only exercised, and where the report is."""
     lines, exercised = [], []
-    for (task, name), by_plugin in cells.items():
+    for (task, name, tested_on), by_plugin in cells.items():
+        where = f"{task} {name}" + (f" tested on {tested_on}" if tested_on else "")
         if not preset.measures and not _is_showcase(task, name):
-            exercised.append(f"{task} {name}")
+            exercised.append(where)
             continue
-        rows = {**by_plugin, **summaries.get((task, name), SplitSummary({}, {})).baselines}
+        rows = {**by_plugin, **summaries.get((task, name, tested_on), SplitSummary({}, {})).baselines}
         scored = [
             f"{row} {r['weighted_f1']['mean']:.3f} [{r['weighted_f1']['low']:.3f}, {r['weighted_f1']['high']:.3f}]"
             for row, r in rows.items()
@@ -334,7 +343,7 @@ def _in_short(
         ]
         tests = next((r["test_scenes"] for r in by_plugin.values() if r and "test_scenes" in r), None)
         size = f" ({tests} test scenes)" if tests else ""
-        lines.append(f"- measured, {task} {name}{size}, wt-F1 [95 % CI]: " + "; ".join(scored))
+        lines.append(f"- measured, {where}{size}, wt-F1 [95 % CI]: " + "; ".join(scored))
     if exercised:
         lines.append(
             f"- exercised only (preset `{preset.name}`: pools of a few scenes, {preset.seeds} seed(s), short training; "
@@ -353,11 +362,15 @@ class SplitSummary:
     rule_share: dict[str, dict[str, float]]
 
 
-def split_lines(task: str, split_name: str, by_plugin: dict[str, dict[str, Any] | None], summary: SplitSummary) -> list[str]:
-    """A split's section of the report: the rules' shares, then every row beside the paper's and the best."""
+def split_lines(
+    task: str, split_name: str, by_plugin: dict[str, dict[str, Any] | None], summary: SplitSummary, *, tested_on: str = ""
+) -> list[str]:
+    """A split's section of the report: the rules' shares, then every row beside the paper's and the best
+    (``tested_on``: the other task file the split's models were tested on; the paper has no number there)."""
     split = _split(task, split_name)
-    paper = PAPER.get((task, split_name), {})
-    lines = [f"## {task}: {split.describe()} ({TABLES.get((task, split_name), split.table)})", ""]
+    paper = PAPER.get((task, split_name), {}) if not tested_on else {}
+    where = f", tested on {tested_on}" if tested_on else ""
+    lines = [f"## {task}: {split.describe()} ({TABLES.get((task, split_name), split.table)}){where}", ""]
     for part, shares in summary.rule_share.items():
         text = "; ".join(f"'{bit}' {share:.0%}" for bit, share in shares.items())
         lines += [f"Share of the {part} scenes whose label a one-feature rule gives (exact objects): {text}.", ""]
@@ -386,8 +399,8 @@ def split_summary(train: Sequence[TaskScene], test: Sequence[TaskScene]) -> Spli
 def write_report(
     folder: Path,
     preset: ReproducePreset,
-    cells: dict[tuple[str, str], dict[str, dict[str, Any] | None]],
-    summaries: dict[tuple[str, str], SplitSummary],
+    cells: dict[tuple[str, str, str], dict[str, dict[str, Any] | None]],
+    summaries: dict[tuple[str, str, str], SplitSummary],
     encoder: dict[str, Any],
     seconds: dict[str, float],
     failures: dict[str, str],
@@ -408,8 +421,9 @@ def write_report(
         "best one-feature rule on the training split (`relprecond.rules`).",
         "",
     ]
-    for (task, split_name), by_plugin in cells.items():
-        lines += split_lines(task, split_name, by_plugin, summaries.get((task, split_name), SplitSummary({}, {})))
+    for (task, split_name, tested_on), by_plugin in cells.items():
+        summary = summaries.get((task, split_name, tested_on), SplitSummary({}, {}))
+        lines += split_lines(task, split_name, by_plugin, summary, tested_on=tested_on)
     lines += ["## The relation encoder on held-out pair scenes", "", "```", encoder.get("text", "not run"), "```", ""]
     tail = _in_short(folder, preset, cells, summaries)
     lines += ["## Wall time per stage", "", "| stage | seconds |", "|---|---|"]
@@ -431,9 +445,14 @@ def reproduce(
     device: str = "cpu",
     workers: int | None = None,
     plugins: Sequence[str] | None = None,
+    test_tasks: Sequence[Path] = (),
+    test_part: str = "test",
     say: Callable[[str], None] = print,
 ) -> Path:
-    """Run (or continue) the whole pipeline into ``folder``; returns the report's path."""
+    """Run (or continue) the whole pipeline into ``folder``; returns the report's path.
+
+    ``test_tasks``: task files of one's own (another seed, hand-built scenes); every split of their task
+    is also tested on each of them (``test_part``: its scenes of the split's test pools, or "all")."""
     folder.mkdir(parents=True, exist_ok=True)
     stages = Stages(folder, say)
     pairs, held = folder / "pairs.mcap", folder / "pairs-held.mcap"
@@ -451,13 +470,18 @@ def reproduce(
     files = stages.run("make tasks", lambda: _make_tasks(folder / "tasks", preset, device, workers))
     registry = load_registry()
     names = list(plugins) if plugins is not None else sorted(registry.models)
-    cells: dict[tuple[str, str], dict[str, dict[str, Any]]] = {}
-    summaries: dict[tuple[str, str], SplitSummary] = {}
+    cells: dict[tuple[str, str, str], dict[str, dict[str, Any]]] = {}
+    summaries: dict[tuple[str, str, str], SplitSummary] = {}
     failures: dict[str, str] = {}
 
     def evaluate_all() -> None:
+        from relprecond.evaluate import task_of
         from relprecond.inputs import file_digest
 
+        others = []  # (path, task, digest, scenes) of each test task
+        for other in test_tasks:
+            metadata, scenes = read_task_file(other)
+            others.append((Path(other), task_of(metadata, Path(other)), file_digest(other), scenes))
         for job in files:
             task, path = job.task, job.path
             digest = file_digest(path)
@@ -467,33 +491,45 @@ def reproduce(
                 split = _split(task, split_name)
                 train = [s for s in scenes if split.is_train(s)]
                 test = [s for s in scenes if split.is_test(s)]
-                summaries[(task, split_name)] = split_summary(train, test)
-                row = cells.setdefault((task, split_name), {})
+                targets = [("", None, digest, test)]  # (tested on, test task, its digest, its scenes)
+                if not _is_showcase(task, split_name):
+                    for other, kind, other_digest, other_scenes in others:
+                        chosen_scenes = [s for s in other_scenes if test_part == "all" or split.is_test(s)]
+                        if kind == task and chosen_scenes:
+                            targets.append((other.name, other, other_digest, chosen_scenes))
                 jobs = [(name, checkpoint, name, "sensed") for name in chosen]
                 jobs += [(f"{name}@exact", checkpoint, name, "exact") for name in preset.oracle_plugins if name in chosen]
                 ablation = preset.ablation_plugins.get((task, split_name))
                 jobs += [(f"{ablation}@{losses}", ablated[losses], ablation, "sensed") for losses in ablated if ablation in names]
-                for label, encoder_path, plugin, source in jobs:
-                    config = EvalConfig(
-                        plugin,
-                        path,
-                        split,
-                        encoder_path,
-                        tuple(range(preset.seeds)),
-                        folds=preset.folds,
-                        scale=preset.scale,
-                        grid_pool=preset.grid_pool,
-                        relations=source,
-                        device=device,
-                    )
-                    say(f"  {task} {split_name} {label}")
-                    try:
-                        row[label] = cached_cell(
-                            folder / "results" / task / split_name / f"{label}.json", config, registry, digest
+                for tested_on, other, tested_digest, tested in targets:
+                    summaries[(task, split_name, tested_on)] = split_summary(train, tested)
+                    row = cells.setdefault((task, split_name, tested_on), {})
+                    results = folder / "results" / task / split_name
+                    if other is not None:
+                        results = results / f"on-{other.stem}-{tested_digest[:12]}"
+                    for label, encoder_path, plugin, source in jobs:
+                        config = EvalConfig(
+                            plugin,
+                            path,
+                            split,
+                            encoder_path,
+                            tuple(range(preset.seeds)),
+                            folds=preset.folds,
+                            scale=preset.scale,
+                            grid_pool=preset.grid_pool,
+                            relations=source,
+                            device=device,
+                            test_task=other,
+                            test_part=test_part if other is not None else "test",
                         )
-                    except Exception as error:  # one failing cell must not lose the others
-                        failures[f"{task} {split_name} {label}"] = f"{type(error).__name__}: {error}"
-                        row[label] = None
+                        say(f"  {task} {split_name} {label}" + (f" on {tested_on}" if tested_on else ""))
+                        try:
+                            row[label] = cached_cell(
+                                results / f"{label}.json", config, registry, tested_digest, train_digest=digest
+                            )
+                        except Exception as error:  # one failing cell must not lose the others
+                            failures[f"{task} {split_name} {label} {tested_on}".strip()] = f"{type(error).__name__}: {error}"
+                            row[label] = None
 
     stages.run("evaluate plugins", evaluate_all)
     return write_report(folder, preset, cells, summaries, encoder, stages.seconds, failures)

@@ -244,6 +244,8 @@ def run_check(args: argparse.Namespace) -> int:
     from relsim.dataset import check_dataset
 
     report = check_dataset(args.file, workers=args.workers or os.cpu_count() or 1)
+    if report.foreign is not None:
+        raise ValueError(report.foreign)
     expected = "?" if report.expected is None else report.expected
     if report.ok:
         print(f"{args.file}: OK, {report.scenes} of {expected} scenes intact, {report.file_bytes:,} bytes")

@@ -102,6 +102,10 @@ class DatasetFormatError(ValueError):
     """The file is not a relsim dataset of this schema version (foreign, or written by another version)."""
 
 
+class ForeignDatasetError(DatasetFormatError):
+    """The file is an MCAP file of another kind: another dataset format's, or none of ours."""
+
+
 class DatasetWriteError(ValueError):
     """Writing a dataset failed (disk full, I/O error); what was synced before is on disk."""
 
@@ -786,7 +790,7 @@ class DatasetReader:
                 hint = f": its metadata record is {others[0]!r}" + (
                     " (a relprecond task dataset?)" if others[0] == "relprecond" else ""
                 )
-            raise DatasetFormatError(
+            raise ForeignDatasetError(
                 f"{self.path} is an MCAP file but not a {self.format.name} (no '{name}' metadata record){hint}"
             )
         version = chosen.get("schema_version")
@@ -1020,6 +1024,7 @@ class CheckReport:
         intact_bytes: end of the intact records from the start of the file (the file size when undamaged).
         file_bytes: file size.
         damaged: the damaged parts (see :class:`DamagedPart`).
+        foreign: why the file is not a dataset of the format at all (another format, not MCAP), else None.
     """
 
     ok: bool
@@ -1029,6 +1034,7 @@ class CheckReport:
     intact_bytes: int = 0
     file_bytes: int = 0
     damaged: list[DamagedPart] = field(default_factory=list)
+    foreign: str | None = None
 
 
 #: Scenes per piece of work when :func:`check_dataset` decodes in worker processes.
@@ -1080,6 +1086,10 @@ def check_dataset(path: Path, *, format: DatasetFormat = PAIR_FORMAT, workers: i
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DatasetRecoveredWarning)
             reader = DatasetReader(path, format=format)
+    except ForeignDatasetError as error:  # not damage: a file of another kind
+        report.problems.append(str(error))
+        report.foreign = str(error)
+        return report
     except ValueError as error:
         report.problems.append(str(error))
         return report

@@ -497,3 +497,52 @@ def pair_grids_batch(
         b, which = divmod(int(np.argmax(empty)), 2)
         raise ValueError(f"{('anchor', 'referrant')[which]} of pair {b} occupies no voxel of the grid")
     return out.view(len(pairs), 3, *layout.shape)
+
+
+def mask_pair_grids(
+    masks: np.ndarray,
+    scene: Grid,
+    *,
+    pairs: Sequence[tuple[int, int]] | None = None,
+    grid: Grid | None = None,
+    samples: int = 1,
+    fill_threshold: float = 0.5,
+    device: str = "cpu",
+) -> tuple[torch.Tensor, np.ndarray]:
+    """:func:`relvox.pair_grids_from_masks` on a torch device, bit for bit: ((P, 3, l, w, h) bool pair
+    grids on ``device``, (P,) float64 coverage).
+
+    The host plans (:func:`relvox.voxelize.mask_pair_plan`: the sub-points' scene indices, the coverage);
+    the device samples every object of an anchor's pairs over the whole window at once, one axis at a
+    time (an ``index_select`` of the ``samples`` sub-point indices, a sum over them), in integers.
+    """
+    from relvox.voxelize import mask_pair_plan
+
+    torch = _import_torch()
+    masks = np.asarray(masks)
+    plan = mask_pair_plan(masks, scene, pairs=pairs, grid=grid, samples=samples, fill_threshold=fill_threshold)
+    grids = torch.zeros((len(plan.pairs), 3, *plan.layout.shape), dtype=torch.bool, device=device)
+    if not plan.pairs:
+        return grids, plan.coverage
+    on_device = torch.as_tensor(masks, device=device)
+    for anchor, numbers in plan.by_anchor.items():
+        members = sorted({anchor, *(plan.pairs[n][1] for n in numbers)})
+        counts = on_device[members].to(torch.int32)  # (M, L, W, H)
+        for axis, index in enumerate(plan.indices[anchor]):
+            size = scene.shape[axis]
+            subs, length = index.shape
+            inside = torch.as_tensor((index >= 0) & (index < size), device=device)
+            chosen = torch.as_tensor(np.clip(index, 0, size - 1).reshape(-1), device=device)
+            part = counts.index_select(axis + 1, chosen)
+            shape = list(part.shape)
+            shape[axis + 1 : axis + 2] = [subs, length]
+            view = [1] * len(shape)
+            view[axis + 1 : axis + 3] = [subs, length]
+            counts = (part.reshape(shape) * inside.reshape(view)).sum(dim=axis + 1, dtype=torch.int32)
+        occupied = counts >= plan.minimum
+        where = {m: k for k, m in enumerate(members)}
+        rows = torch.as_tensor(numbers, device=device)
+        anchor_out = occupied[where[anchor]].expand(len(numbers), *plan.layout.shape)
+        referrant_out = occupied[torch.as_tensor([where[plan.pairs[n][1]] for n in numbers], device=device)]
+        grids[rows] = torch.stack([anchor_out | referrant_out, anchor_out, referrant_out], dim=1)
+    return grids, plan.coverage

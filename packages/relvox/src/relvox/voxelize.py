@@ -8,7 +8,9 @@ bounding box are evaluated, which keeps a 100^3 pair at a few milliseconds on on
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -316,6 +318,88 @@ def pair_grid_from_masks(
     return stacked, _mask_coverage(referrant_mask, scene, centre, layout)
 
 
+@dataclass(frozen=True)
+class MaskPairPlan:
+    """What the pair grids of many ordered pairs of one scene's masks are made from (host side).
+
+    Attributes:
+        pairs: (anchor, referrant) object indices; by_anchor: anchor -> the numbers of its pairs.
+        boxes: object -> inclusive (low, high) voxel bounds of its mask.
+        indices: anchor -> per axis the (samples, layout length) scene voxel index of every sub-point
+            (may lie outside the scene); minimum: the sub-points a pair voxel needs.
+        layout: the pair grid; coverage: (P,) share of each referrant's voxels inside its anchor's window.
+    """
+
+    pairs: list[tuple[int, int]]
+    by_anchor: dict[int, list[int]]
+    boxes: dict[int, tuple[np.ndarray, np.ndarray]]
+    indices: dict[int, list[np.ndarray]]
+    minimum: int
+    layout: Grid
+    coverage: np.ndarray
+
+
+def mask_pair_plan(
+    masks: np.ndarray,
+    scene: Grid,
+    *,
+    pairs: Sequence[tuple[int, int]] | None = None,
+    grid: Grid | None = None,
+    samples: int = 1,
+    fill_threshold: float = 0.5,
+) -> MaskPairPlan:
+    """The plan of :func:`pair_grids_from_masks` (its arguments); checks them."""
+    samples = positive_int("samples", samples)
+    if probability("fill_threshold", fill_threshold) == 0.0:
+        raise ValueError("fill_threshold must be in (0, 1], got 0")
+    scene.check_array("masks", masks, leading=1)
+    count = len(masks)
+    if pairs is None:
+        pairs = [(i, j) for i in range(count) for j in range(count) if i != j]
+    pairs = [(int(i), int(j)) for i, j in pairs]
+    used = sorted({k for pair in pairs for k in pair})
+    if any(not 0 <= k < count for k in used):
+        raise ValueError(f"pairs name objects outside 0..{count - 1}")
+    boxes = {}
+    for k in used:
+        spans = [np.flatnonzero(np.asarray(masks[k]).any(axis=tuple(b for b in range(3) if b != a))) for a in range(3)]
+        if len(spans[0]) == 0:
+            continue
+        boxes[k] = (np.array([s[0] for s in spans]), np.array([s[-1] for s in spans]))
+    empty = [k for k in used if k not in boxes]
+    if empty:
+        raise ValueError(f"the masks of objects {empty} are empty")
+    layout = grid if grid is not None else Grid.centered()
+    offsets = ((np.arange(samples) + 0.5) / samples - 0.5) * layout.voxel_size
+    by_anchor: dict[int, list[int]] = {}
+    for number, (anchor, _) in enumerate(pairs):
+        by_anchor.setdefault(anchor, []).append(number)
+    indices, coverage = {}, np.zeros(len(pairs))
+    for anchor, numbers in by_anchor.items():
+        low, high = boxes[anchor]
+        centre_index = np.round(0.5 * (low + high + 1)).astype(np.int64)  # a voxel corner
+        centre = scene.lower + centre_index * scene.voxel_size
+        # The scene index of each sub-point: the arithmetic of pair_grid_from_masks, in its order.
+        indices[anchor] = [
+            np.floor((centre[a] + layout.axis_centers(a)[None, :] + offsets[:, None] - scene.lower[a]) / scene.voxel_size).astype(
+                np.int64
+            )
+            for a in range(3)
+        ]
+        # Which scene voxels' centres lie in the window, per axis (the reference's float test, separably).
+        within = []
+        for a in range(3):
+            centres = scene.lower[a] + (np.arange(scene.shape[a], dtype=np.float64) + 0.5) * scene.voxel_size - centre[a]
+            within.append((centres >= layout.lower[a]) & (centres < layout.upper[a]))
+        for number in numbers:
+            low, high = boxes[pairs[number][1]]
+            block = np.asarray(masks[pairs[number][1]])[low[0] : high[0] + 1, low[1] : high[1] + 1, low[2] : high[2] + 1]
+            w0, w1, w2 = (within[a][low[a] : high[a] + 1] for a in range(3))
+            inside = np.count_nonzero(block & w0[:, None, None] & w1[None, :, None] & w2[None, None, :])
+            coverage[number] = inside / np.count_nonzero(block)
+    return MaskPairPlan(pairs, by_anchor, boxes, indices, math.ceil(samples**3 * fill_threshold), layout, coverage)
+
+
 def pair_grids_from_masks(
     masks: np.ndarray,
     scene: Grid,
@@ -329,8 +413,8 @@ def pair_grids_from_masks(
 
     The sub-point test is separable: a pair voxel's count of occupied sub-points is a sum over the
     ``samples`` sub-points of each axis in turn, and a sub-point outside the scene counts on no axis. So
-    each anchor's window is sampled once for every mask, one axis at a time (``3 * samples`` gathers of
-    shrinking arrays instead of ``samples**3`` gathers of the whole window per pair and channel).
+    each object is sampled once per anchor, one axis at a time, and only over the block of the window
+    that its bounding box reaches (:func:`relvox.batch.mask_pair_grids` does the same on a torch device).
 
     Args:
         masks: (N, L, W, H) bool masks of the scene's objects on ``scene``; the masks in ``pairs`` must not
@@ -341,72 +425,35 @@ def pair_grids_from_masks(
     Returns:
         ((P, 3, l, w, h) bool pair grids, (P,) float64 coverage of the referrant), in ``pairs`` order.
     """
-    samples = positive_int("samples", samples)
-    if probability("fill_threshold", fill_threshold) == 0.0:
-        raise ValueError("fill_threshold must be in (0, 1], got 0")
     masks = np.asarray(masks)
-    scene.check_array("masks", masks, leading=1)
-    count = len(masks)
-    if pairs is None:
-        pairs = [(i, j) for i in range(count) for j in range(count) if i != j]
-    pairs = [(int(i), int(j)) for i, j in pairs]
-    used = sorted({k for pair in pairs for k in pair})
-    if any(not 0 <= k < count for k in used):
-        raise ValueError(f"pairs name objects outside 0..{count - 1}")
-    occupied_at = {k: np.argwhere(masks[k]) for k in used}  # one pass over each mask: (V, 3) indices
-    empty = [k for k in used if len(occupied_at[k]) == 0]
-    if empty:
-        raise ValueError(f"the masks of objects {empty} are empty")
-    layout = grid if grid is not None else Grid.centered()
-    grids = np.zeros((len(pairs), 3, *layout.shape), dtype=bool)
-    coverage = np.zeros(len(pairs))
-    if not pairs:
-        return grids, coverage
-    points = {k: scene.index_to_points(at) for k, at in occupied_at.items()}
-    boxes = {k: (at.min(axis=0), at.max(axis=0)) for k, at in occupied_at.items()}  # inclusive voxel bounds
-    offsets = ((np.arange(samples) + 0.5) / samples - 0.5) * layout.voxel_size
-    needed = samples**3 * fill_threshold
-    by_anchor: dict[int, list[int]] = {}
-    for number, (anchor, _) in enumerate(pairs):
-        by_anchor.setdefault(anchor, []).append(number)
-    for anchor, numbers in by_anchor.items():
-        low, high = boxes[anchor]
-        centre_index = np.round(0.5 * (low + high + 1)).astype(np.int64)  # a voxel corner
-        centre = scene.lower + centre_index * scene.voxel_size
-        # (samples, layout length) scene index of each sub-point along each axis (monotonic in the layout voxel)
-        indices = [
-            np.floor((centre[a] + layout.axis_centers(a)[None, :] + offsets[:, None] - scene.lower[a]) / scene.voxel_size).astype(
-                np.int64
-            )
-            for a in range(3)
-        ]
-        occupied = {}
-        for member in sorted({anchor, *(pairs[n][1] for n in numbers)}):
-            occupied[member] = _sampled_mask(masks[member], boxes[member], indices, needed, layout.shape)
+    plan = mask_pair_plan(masks, scene, pairs=pairs, grid=grid, samples=samples, fill_threshold=fill_threshold)
+    grids = np.zeros((len(plan.pairs), 3, *plan.layout.shape), dtype=bool)
+    for anchor, numbers in plan.by_anchor.items():
+        members = sorted({anchor, *(plan.pairs[n][1] for n in numbers)})
+        occupied = {
+            m: _sampled_mask(masks[m], plan.boxes[m], plan.indices[anchor], plan.minimum, plan.layout.shape) for m in members
+        }
         for number in numbers:
-            referrant = pairs[number][1]
-            anchor_out, referrant_out = occupied[anchor], occupied[referrant]
+            anchor_out, referrant_out = occupied[anchor], occupied[plan.pairs[number][1]]
             grids[number] = (anchor_out | referrant_out, anchor_out, referrant_out)
-            moved = points[referrant] - centre
-            coverage[number] = float(np.all((moved >= layout.lower) & (moved < layout.upper), axis=1).mean())
-    return grids, coverage
+    return grids, plan.coverage
 
 
 def _sampled_mask(
-    mask: np.ndarray, box: tuple[np.ndarray, np.ndarray], indices: Sequence[np.ndarray], needed: float, shape: tuple[int, ...]
+    mask: np.ndarray, box: tuple[np.ndarray, np.ndarray], indices: Sequence[np.ndarray], needed: int, shape: tuple[int, ...]
 ) -> np.ndarray:
     """(shape) bool: the layout voxels at least ``needed`` of whose sub-points (scene ``indices`` per axis,
     (samples, layout length) each) fall on the mask. Only the layout voxels whose sub-points reach the
     mask's bounding ``box`` can be occupied, so only that block is sampled, one axis at a time."""
     low, high = box
-    block = mask[low[0] : high[0] + 1, low[1] : high[1] + 1, low[2] : high[2] + 1].astype(np.uint16)
+    block = mask[low[0] : high[0] + 1, low[1] : high[1] + 1, low[2] : high[2] + 1].astype(np.int32)
     spans = []
     for axis in range(3):
         hits = (indices[axis] >= low[axis]) & (indices[axis] <= high[axis])  # (samples, layout length)
         reached = np.flatnonzero(hits.any(axis=0))
         if len(reached) == 0:
             return np.zeros(shape, dtype=bool)
-        first, last = int(reached[0]), int(reached[-1]) + 1  # contiguous: the indices grow with the voxel
+        first, last = int(reached[0]), int(reached[-1]) + 1
         spans.append((first, last))
         total = None
         for sub in range(len(indices[axis])):
