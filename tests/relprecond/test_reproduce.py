@@ -82,11 +82,11 @@ def test_every_stage_runs_into_a_new_folder_and_a_second_run_recomputes_nothing(
     tested = reproduce(
         folder, TINY, workers=1, plugins=["centroid"], test_tasks=[other], test_part="all", say=lambda message: None
     ).read_text()
-    assert "## unstack: train 3, 4, 5 -> test 7 (" in tested and ", tested on unstack-relations.mcap" in tested
+    assert "## unstack: train 3, 4, 5 -> test 7 (" in tested and f", tested on {other}" in tested
     on_other = next((folder / "results" / "unstack" / "345-7").glob("on-unstack-relations-*"))
     cell = json.loads((on_other / "centroid.json").read_text())
     assert cell["test_scenes"] == 6 and cell["train_file"]["path"] == str(folder / "tasks" / "unstack.mcap")
-    assert "- exercised only" in tested and "unstack 345-7 tested on unstack-relations.mcap" in tested
+    assert "- exercised only" in tested and f"unstack 345-7 tested on {other}" in tested
 
 
 def test_the_command_refuses_an_output_that_is_a_file_and_unknown_plugins(tmp_path, capsys):

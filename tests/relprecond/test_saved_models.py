@@ -78,7 +78,11 @@ def test_the_library_call_answers_for_ones_own_masks(saved, unstack_file):
     expected = eval_probabilities(result, model.seed)[scene.index]
     # Relations embedded in another batch than the cached file's round differently: close, not equal.
     assert verdict.probability == pytest.approx(expected, abs=1e-5)
-    assert verdict.holds == (verdict.probability >= 0.5)
+    predicted = {p["scene"]: p["predicted"] for p in result["predictions"] if p["seed"] == model.seed}
+    assert verdict.holds == predicted[scene.index]
+    # A loaded model keeps none of the scenes it answers for (a robot asks it again and again).
+    model.predict(scene.masks, labels, scene.grid)
+    assert not model.fitted().collate.graphs._graphs
     # Objects the sensor missed are left out, as they are for a task file's scene.
     with_empty = np.concatenate([scene.masks, np.zeros_like(scene.masks[:1])])
     assert model.predict(with_empty, [*labels, "block"], scene.grid).probability == pytest.approx(verdict.probability, abs=1e-5)
@@ -212,3 +216,39 @@ def test_a_task_file_and_a_pair_dataset_opened_as_the_other_are_named_not_called
     assert (
         "not a relprecond task dataset (no 'relprecond' metadata record): it is a relsim pair dataset" in capsys.readouterr().err
     )
+
+
+def test_predict_refuses_a_model_of_another_task_and_a_scene_with_one_object(saved, unstack_file, tmp_path, capsys):
+    from relprecond.modelfile import read_model, write_model
+
+    card, arrays = read_model(saved[0])
+    forged = tmp_path / "cut.relp"
+    out = tmp_path / "p.json"
+    write_model(forged, {**card, "task": {"kind": "cut", "label_names": ["knife", "food", "distractor"]}}, arrays)
+    assert main(["predict", "--model", str(forged), "--task", str(unstack_file), "--out", str(out)]) == 2
+    assert "the saved weights do not fit the model: size mismatch" in capsys.readouterr().err  # 3 labels, not 2
+    write_model(forged, {**card, "task": {**card["task"], "kind": "cut"}}, arrays)
+    assert main(["predict", "--model", str(forged), "--task", str(unstack_file), "--out", str(out)]) == 2
+    assert "holds unstack scenes, but the model answers for cut" in capsys.readouterr().err
+    spec = {"objects": [{"shape": {"kind": "cuboid", "size": [0.08, 0.05, 0.04]}, "position": [0, 0, 0.02]}], "remove": 0}
+    specs = tmp_path / "lonely.jsonl"
+    specs.write_text(json.dumps(spec) + "\n")
+    lonely = tmp_path / "lonely.mcap"
+    make_task(lonely, TaskDatasetConfig("unstack", (Pool(1, "standard", "test", 1),)), workers=1, specs=specs)
+    assert main(["predict", "--model", str(saved[0]), "--task", str(lonely), "--out", str(out)]) == 2
+    assert "scene 0: 1 object seen (a non-empty mask); a precondition needs at least 2" in capsys.readouterr().err
+    assert not out.exists() and not list(tmp_path.glob("lonely.mcap.relations-*"))
+
+
+def test_eval_refuses_a_bad_test_task_before_it_computes_or_writes_anything(unstack_file, encoder, tmp_path, capsys):
+    copy = tmp_path / "unstack.mcap"
+    copy.write_bytes(unstack_file.read_bytes())
+    pairs = encoder.parent.parent / "pairs.mcap"
+    args = ["eval", "--plugin", "gnn_sparse", "--task", str(copy), "--split", "345-7", "--encoder", str(encoder)]
+    assert main([*args, "--test-task", str(pairs), "--out", str(tmp_path / "r.json")]) == 2
+    assert "it is a relsim pair dataset" in capsys.readouterr().err
+    assert main([*args, "--test-task", str(copy)]) == 2  # its scenes of 345-7's test pools: none
+    assert "holds no test scenes of split 345-7" in capsys.readouterr().err
+    assert main([*args, "--test-part", "all"]) == 2
+    assert "--test-part goes with --test-task" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["unstack.mcap"]  # no relations cache, no result

@@ -17,7 +17,7 @@ import json
 import os
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -125,6 +125,7 @@ class Cell:
         metadata: the task file's metadata; scenes: all its scenes; train, test: the split's scenes.
         task_digest: the task file's SHA-256; encoder: the relation encoder (None if the model reads no relations).
         relations: the relations of the task file's scenes (:func:`relprecond.inputs.cached_relations`), or None.
+        test_file: with a test task, (its scenes, the scenes to test, its SHA-256).
     """
 
     model: RegisteredModel
@@ -138,6 +139,7 @@ class Cell:
     task_digest: str
     encoder: Encoder | None = None
     relations: dict[int, tuple[np.ndarray, np.ndarray]] | None = None
+    test_file: tuple[list[TaskScene], list[TaskScene], str] | None = None
 
     def inputs(self, scenes: Sequence[TaskScene], config: EvalConfig, relations: dict | None = None) -> list[SceneInputs]:
         """The model's inputs of ``scenes`` (relations: ``relations``, else the cell's own)."""
@@ -162,10 +164,17 @@ def task_of(metadata: dict[str, str], path: Path) -> str:
 
 
 def open_cell(
-    config: EvalConfig, *, registry: PluginRegistry | None = None, progress: bool = False, needs_test: bool = True
+    config: EvalConfig,
+    *,
+    registry: PluginRegistry | None = None,
+    progress: bool = False,
+    needs_test: bool = True,
+    check: Callable[[Cell], None] | None = None,
 ) -> Cell:
-    """Read the task file and the split of ``config``, load the encoder and the relations the model reads
-    (``needs_test``: refuse a file without test scenes of the split, unless ``config.test_task`` has them)."""
+    """Read the task file and the split of ``config`` (and the test task's scenes), load the encoder and
+    the relations the model reads (``needs_test``: refuse a file without test scenes of the split, unless
+    ``config.test_task`` has them; ``check``: called with the cell before any relation is computed).
+    Every refusal comes before anything is computed or written."""
     registry = registry if registry is not None else load_registry()
     model = registry.get(config.plugin)
     metadata, scenes = read_task_file(config.task_file)
@@ -182,13 +191,35 @@ def open_cell(
         )
     label_names = tuple(task_generator(task).label_names)
     cell = Cell(model, task, split, label_names, metadata, scenes, train, test, file_digest(config.task_file))
-    if model.applies_to(task) and model.consumes & {"relations", "coverage"}:
+    if config.test_task is not None:
+        cell.test_file = _read_test_task(config, task, split)
+    applies = model.applies_to(task)
+    if applies and model.consumes & {"relations", "coverage"}:
         cell.encoder = Encoder.load(resolve_encoder(config.encoder), device=config.device)
+    if check is not None:
+        check(cell)
+    if cell.encoder is not None:
         cell.relations = cached_relations(
             config.task_file, cell.task_digest, scenes, cell.encoder, device=config.device, progress=progress,
             source=config.relations,
         )  # fmt: skip
     return cell
+
+
+def _read_test_task(config: EvalConfig, task: str, split: Split) -> tuple[list[TaskScene], list[TaskScene], str]:
+    """(all scenes, the scenes to test, digest) of the test task; refused unless it is a task file of
+    ``task`` with scenes to test."""
+    metadata, scenes = read_task_file(config.test_task)
+    kind = task_of(metadata, config.test_task)
+    if kind != task:
+        raise ValueError(f"--test-task {config.test_task} holds {kind} scenes, but the model is trained on {task}")
+    chosen = [s for s in scenes if config.test_part == "all" or split.is_test(s)]
+    if not chosen:
+        raise ValueError(
+            f"--test-task {config.test_task} holds no test scenes of split {split.name} ({split.describe()}); "
+            "give --test-part all to test on every scene"
+        )
+    return scenes, chosen, file_digest(config.test_task)
 
 
 def fit_models(cell: Cell, config: EvalConfig, train_inputs: Sequence[SceneInputs]) -> tuple[list[Any], dict[str, Any] | None]:
@@ -219,19 +250,9 @@ def scenes_to_test(
 ) -> tuple[list[TaskScene], dict[str, Any], dict | None]:
     """(test scenes, their file's description, their relations): the split's test pools of the task file,
     or with ``config.test_task`` that file's test pools (``test_part`` "test") or all its scenes ("all")."""
-    if config.test_task is None:
+    if cell.test_file is None:
         return cell.test, {"path": str(config.task_file), "sha256": cell.task_digest, "scenes": len(cell.scenes)}, cell.relations
-    metadata, scenes = read_task_file(config.test_task)
-    task = task_of(metadata, config.test_task)
-    if task != cell.task:
-        raise ValueError(f"--test-task {config.test_task} holds {task} scenes, but the model is trained on {cell.task}")
-    chosen = [s for s in scenes if config.test_part == "all" or cell.split.is_test(s)]
-    if not chosen:
-        raise ValueError(
-            f"--test-task {config.test_task} holds no test scenes of split {cell.split.name} ({cell.split.describe()}); "
-            "give --test-part all to test on every scene"
-        )
-    digest = file_digest(config.test_task)
+    scenes, chosen, digest = cell.test_file
     relations = None
     if cell.encoder is not None:
         relations = cached_relations(

@@ -71,13 +71,13 @@ def read_model(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"model {path} does not exist")
-    data = path.read_bytes()
-    head = data[:_HEADER_BYTES]
-    if not head.startswith(_HEADER) or len(head) < _HEADER_BYTES or not head.endswith(b"\n"):
-        if head and (_HEADER.startswith(head) or head.startswith(_HEADER)):
-            raise ValueError(f"{path} is a cut-off relprecond model ({len(data)} bytes): train it again")
-        raise ValueError(f"{path} is not a relprecond model: it is {what_file_is(head)}")
-    body = data[_HEADER_BYTES:]
+    with open(path, "rb") as stream:  # the header first: a foreign file (a large dataset) is not read whole
+        head = stream.read(_HEADER_BYTES)
+        if not head.startswith(_HEADER) or len(head) < _HEADER_BYTES or not head.endswith(b"\n"):
+            if head and (_HEADER.startswith(head) or head.startswith(_HEADER)):
+                raise ValueError(f"{path} is a cut-off relprecond model ({len(head)} bytes): train it again")
+            raise ValueError(f"{path} is not a relprecond model: it is {what_file_is(head)}")
+        body = stream.read()
     if hashlib.sha256(body).hexdigest().encode() != head[len(_HEADER) : -1]:
         raise ValueError(
             f"{path} is damaged: its SHA-256 digest does not match its content (a changed bit, or a cut-off copy); train it again"

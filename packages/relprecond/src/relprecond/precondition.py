@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from relprecond.evaluate import THRESHOLD, EvalConfig, fit_models, open_cell, resolve_encoder, task_of
+from relprecond.evaluate import THRESHOLD, Cell, EvalConfig, fit_models, open_cell, resolve_encoder, task_of
 from relprecond.inputs import Encoder, SensedScene, build_inputs, compute_relations, visible_objects
 from relprecond.modelfile import MODEL_FORMAT, read_model, write_model
 from relprecond.plugins import ModelContext, PluginRegistry, RegisteredModel, load_registry
@@ -154,27 +155,42 @@ class Precondition:
         try:
             registered = registry.get(card["plugin"]["name"])
             context = card["context"]
-            seeds = [int(seed) for seed in card["seeds_fitted"]]
-            metas = card["states"]
-        except (KeyError, TypeError, ValueError) as error:
-            raise ValueError(f"{path}: its card is incomplete or does not fit this relprecond ({error})") from None
-        loaded = _load_encoder(card, path, encoder, device) if card.get("encoder") else None
-        models, states = {}, {}
-        for seed in seeds:
-            prefix = f"seed{seed}/"
-            seed_arrays = {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}
-            estimator = registered.factory(
-                ModelContext(
-                    card["task"]["kind"],
-                    tuple(card["task"]["label_names"]),
+            task, label_names = str(card["task"]["kind"]), tuple(card["task"]["label_names"])
+            contexts = {
+                int(seed): ModelContext(
+                    task,
+                    label_names,
                     context["embedding_size"],
                     context["grid_channels"],
-                    seed,
+                    int(seed),
                     device,
                     context["scale"],
                     context["readout"],
                 )
+                for seed in card["seeds_fitted"]
+            }
+            metas = card["states"]
+            consumes = frozenset(card["inputs"]["consumes"])
+            if card.get("encoder") is not None and not {"sha256", "path"} <= set(card["encoder"]):
+                raise KeyError("encoder.sha256 or encoder.path")
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(f"{path}: its card is incomplete or does not fit this relprecond ({error})") from None
+        if consumes != registered.consumes:
+            raise ValueError(
+                f"{path} was trained on the inputs {', '.join(sorted(consumes))} of plugin {registered.name}, which now "
+                f"reads {', '.join(sorted(registered.consumes))} ({registered.distribution} {registered.version}): train it again"
             )
+        if card["plugin"].get("version") != registered.version:
+            warnings.warn(
+                f"{path} was trained with {registered.name} {card['plugin'].get('version')}; this is {registered.version}",
+                stacklevel=2,
+            )
+        loaded = _load_encoder(card, path, encoder, device) if card.get("encoder") else None
+        models, states = {}, {}
+        for seed, seed_context in contexts.items():
+            prefix = f"seed{seed}/"
+            seed_arrays = {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}
+            estimator = registered.factory(seed_context)
             try:
                 estimator.restore(metas[str(seed)], seed_arrays)
             except (KeyError, ValueError) as error:
@@ -271,7 +287,12 @@ def _load_encoder(card: dict[str, Any], path: Path, given: Path | None, device: 
         except ValueError:
             pass
     for candidate in candidates:
-        encoder = Encoder.load(candidate, device=device)
+        try:
+            encoder = Encoder.load(candidate, device=device)
+        except ValueError:
+            if given is not None:
+                raise
+            continue  # a damaged checkpoint where the card points: the default places may hold the right one
         if encoder.digest == wanted:
             return encoder
         if given is not None:
@@ -291,14 +312,17 @@ def train_precondition(config: EvalConfig, *, registry: PluginRegistry | None = 
     if config.test_task is not None:
         raise ValueError("training reads the training split only: leave out the test task")
     start = time.perf_counter()
-    cell = open_cell(config, registry=registry, progress=progress, needs_test=False)
-    if not cell.model.applies_to(cell.task):
-        raise ValueError(f"plugin {cell.model.name} does not apply to {cell.task}")
+
+    def savable(cell: Cell) -> None:  # before the relations are computed
+        if not cell.model.applies_to(cell.task):
+            raise ValueError(f"plugin {cell.model.name} does not apply to {cell.task}")
+        probe = cell.model.factory(cell.contexts(config, None)[0])
+        if not (callable(getattr(probe, "state", None)) and callable(getattr(probe, "restore", None))):
+            raise ValueError(f"plugin {cell.model.name} cannot be saved: its model has no state() and restore()")
+
+    cell = open_cell(config, registry=registry, progress=progress, needs_test=False, check=savable)
     train_inputs = cell.inputs(cell.train, config)
     grid_channels = train_inputs[0].grid.shape[0] if train_inputs[0].grid is not None else None
-    probe = cell.model.factory(cell.contexts(config, grid_channels)[0])
-    if not (callable(getattr(probe, "state", None)) and callable(getattr(probe, "restore", None))):
-        raise ValueError(f"plugin {cell.model.name} cannot be saved: its model has no state() and restore()")
     estimators, selection = fit_models(cell, config, train_inputs)
     truth = np.array([s.label for s in cell.train])
     seeds, states, models = [], {}, {}
@@ -308,7 +332,11 @@ def train_precondition(config: EvalConfig, *, registry: PluginRegistry | None = 
         seeds.append(
             {"seed": seed, "train_log_loss": _log_loss(truth, probability), "train_f1": f1, "train_weighted_f1": weighted}
         )
-        states[seed], models[seed] = estimator.state(), estimator
+        states[seed] = estimator.state()
+    # The models handed back are restored from the states, as a loaded file's are (and keep no scene).
+    for context in cell.contexts(config, grid_channels):
+        models[context.seed] = cell.model.factory(context)
+        models[context.seed].restore(*states[context.seed])
     chosen = min(seeds, key=lambda entry: entry["train_log_loss"])["seed"]
     model = cell.model
     card: dict[str, Any] = {

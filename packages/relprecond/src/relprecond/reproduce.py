@@ -244,6 +244,10 @@ def _cell_key(config: EvalConfig) -> dict[str, Any]:
     return {"seeds": list(config.seeds), **{key: getattr(config, key) for key in keys}}
 
 
+#: The value of a key that cells cached before it existed were made with.
+_KEY_DEFAULTS = {"test_part": "test"}
+
+
 def cached_cell(
     path: Path, config: EvalConfig, registry: PluginRegistry, digest: str, *, train_digest: str | None = None
 ) -> dict[str, Any]:
@@ -256,7 +260,9 @@ def cached_cell(
             if (
                 cached.get("task_file", {}).get("sha256") == digest
                 and (train_digest is None or trained_on == train_digest)
-                and all(cached.get("config", {}).get(key) == value for key, value in _cell_key(config).items())
+                and all(
+                    cached.get("config", {}).get(key, _KEY_DEFAULTS.get(key)) == value for key, value in _cell_key(config).items()
+                )
             ):
                 return cached
         except (OSError, json.JSONDecodeError):
@@ -481,7 +487,10 @@ def reproduce(
         others = []  # (path, task, digest, scenes) of each test task
         for other in test_tasks:
             metadata, scenes = read_task_file(other)
-            others.append((Path(other), task_of(metadata, Path(other)), file_digest(other), scenes))
+            kind = task_of(metadata, Path(other))
+            if not any(job.task == kind for job in files):
+                say(f"  {other} holds {kind} scenes; this preset evaluates no {kind} split: not tested on")
+            others.append((Path(other), kind, file_digest(other), scenes))
         for job in files:
             task, path = job.task, job.path
             digest = file_digest(path)
@@ -496,7 +505,7 @@ def reproduce(
                     for other, kind, other_digest, other_scenes in others:
                         chosen_scenes = [s for s in other_scenes if test_part == "all" or split.is_test(s)]
                         if kind == task and chosen_scenes:
-                            targets.append((other.name, other, other_digest, chosen_scenes))
+                            targets.append((str(other), other, other_digest, chosen_scenes))
                 jobs = [(name, checkpoint, name, "sensed") for name in chosen]
                 jobs += [(f"{name}@exact", checkpoint, name, "exact") for name in preset.oracle_plugins if name in chosen]
                 ablation = preset.ablation_plugins.get((task, split_name))

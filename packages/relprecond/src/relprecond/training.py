@@ -208,7 +208,9 @@ class TorchEstimator:
         try:
             module.load_state_dict(weights, strict=True)
         except RuntimeError as error:
-            raise ValueError(f"the saved weights do not fit the model: {str(error).splitlines()[0][:200]}") from None
+            # torch's first line only names the module; the next ones say what does not fit.
+            reason = " ".join(line.strip() for line in str(error).splitlines()[1:]) or str(error)
+            raise ValueError(f"the saved weights do not fit the model: {reason[:200]}") from None
         self.module = module.to(self.device)
         self.collate = self.restore_collate({k.removeprefix("inputs."): v for k, v in arrays.items() if k.startswith("inputs.")})
 

@@ -353,6 +353,8 @@ def mask_pair_plan(
     if probability("fill_threshold", fill_threshold) == 0.0:
         raise ValueError("fill_threshold must be in (0, 1], got 0")
     scene.check_array("masks", masks, leading=1)
+    if masks.dtype != bool:
+        raise ValueError(f"masks must be boolean, got {masks.dtype}")
     count = len(masks)
     if pairs is None:
         pairs = [(i, j) for i in range(count) for j in range(count) if i != j]

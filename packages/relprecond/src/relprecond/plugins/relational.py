@@ -188,18 +188,23 @@ class GraphCollate:
         self.edges, self.nodes, self.sparse, self.standardise = edges, nodes, sparse, standardise
         self._graphs: dict[int, tuple[SceneInputs, _SceneGraph]] = {}
 
-    def graph(self, scene: SceneInputs) -> _SceneGraph:
+    def graph(self, scene: SceneInputs, *, remember: bool = True) -> _SceneGraph:
+        """The scene's graph, made once (``remember``: kept for the next call, with the scene, so that its
+        id stays its own; a saved model answering for new scenes keeps none of them)."""
         key = id(scene)
-        if key not in self._graphs:  # the scene is kept with its graph, so that its id stays its own
-            self._graphs[key] = (scene, _scene_graph(scene, edges=self.edges, nodes=self.nodes, sparse=self.sparse))
-        return self._graphs[key][1]
+        if key in self._graphs:
+            return self._graphs[key][1]
+        graph = _scene_graph(scene, edges=self.edges, nodes=self.nodes, sparse=self.sparse)
+        if remember:
+            self._graphs[key] = (scene, graph)
+        return graph
 
     def fitted(self, train: Sequence[SceneInputs]) -> ScaledCollate:
         return ScaledCollate(self, FeatureScale.fit([self.graph(s) for s in train]) if self.standardise else None)
 
     def restored(self, arrays: dict[str, np.ndarray]) -> ScaledCollate:
-        """The collate of a saved run (:meth:`ScaledCollate.arrays`)."""
-        return ScaledCollate(self, FeatureScale.from_arrays(arrays) if self.standardise else None)
+        """The collate of a saved run (:meth:`ScaledCollate.arrays`); it remembers no scene."""
+        return ScaledCollate(self, FeatureScale.from_arrays(arrays) if self.standardise else None, remember=False)
 
 
 @dataclass(frozen=True)
@@ -208,12 +213,12 @@ class ScaledCollate:
 
     graphs: GraphCollate
     scale: FeatureScale | None
+    remember: bool = True
 
     def __call__(self, scenes: Sequence[SceneInputs], device: str) -> GraphBatch:
         made = self.graphs
-        return graph_batch(
-            scenes, device, edges=made.edges, nodes=made.nodes, scale=self.scale, graphs=[made.graph(s) for s in scenes]
-        )
+        graphs = [made.graph(s, remember=self.remember) for s in scenes]
+        return graph_batch(scenes, device, edges=made.edges, nodes=made.nodes, scale=self.scale, graphs=graphs)
 
     def arrays(self) -> dict[str, np.ndarray]:
         """What a saved model keeps of the collate: the scale's means and spreads."""
