@@ -21,10 +21,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from relembed.models import embed
 from relembed.train import PRESETS, new_run, save_checkpoint
 from relprecond.evaluate import EvalConfig, evaluate_plugin
-from relprecond.inputs import Encoder, SensedScene, compute_relations
+from relprecond.inputs import Encoder, SensedScene, compute_relations, embed_pairs
 from relprecond.precondition import Precondition, train_precondition
 from relprecond.predict import predict_task_file
 from relprecond.splits import Split
@@ -129,7 +128,7 @@ def main() -> None:
             total = timed(lambda model=model: model.predict(masks, labels, grid), args.repeats, args.device)
             voxels = timed(pair_grids, args.repeats, args.device)
             embedding = timed(
-                lambda encoder=encoder, grids=grids: embed(encoder.run.encoder, grids, device=args.device),
+                lambda encoder=encoder, grids=grids: embed_pairs(encoder, grids, device=args.device),
                 args.repeats,
                 args.device,
             )

@@ -20,6 +20,9 @@ from relprecond.stats import f1_scores
 from relvox import Cuboid, Pose, SceneObject, scene_channels, voxelize
 from relvox.sensor import workspace_grid
 
+# The session fixtures these tests share are built once, by one xdist worker (pyproject: --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("relprecond-encoder")
+
 CUSTOM = Split("3-3", "unstack", ((3, "standard"),), ((3, "standard"),), "a test split")
 BUILTINS = {"rn", "gnn", "gnn_sparse", "discrete_rel", "centroid", "centroid_box", "resnet18", "resnet34", "vgg", "real2sim"}
 

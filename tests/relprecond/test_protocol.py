@@ -21,6 +21,9 @@ from relprecond.trivial import trivial_baselines
 from relvox import Cuboid, Knife, Pose, SceneObject, voxelize
 from relvox.sensor import workspace_grid
 
+# The session fixtures these tests share are built once, by one xdist worker (pyproject: --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("relprecond-encoder")
+
 CUSTOM = Split("3-3", "unstack", ((3, "standard"),), ((3, "standard"),), "a test split")
 
 

@@ -16,6 +16,9 @@ from relprecond.tasks import GenerationConfig, Pool
 from relprecond.tasks.showcase import relations_decide_specs, write_specs
 from relvox import Grid
 
+# The session fixtures these tests share are built once, by one xdist worker (pyproject: --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("relprecond-encoder")
+
 CUSTOM = Split("3-3", "unstack", ((3, "standard"),), ((3, "standard"),), "a test split")
 SEEDS = (0, 1)
 

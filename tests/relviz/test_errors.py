@@ -9,6 +9,9 @@ from relsim.dataset import DatasetReader, DatasetWriter
 from relviz.detect import detect
 from relviz.selection import parse_selection
 
+# The session fixtures these tests share are built once, by one xdist worker (pyproject: --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("relviz-data")
+
 
 def _error(result):
     code, _, err = result

@@ -8,6 +8,9 @@ from relviz.readback import blueprint_views, read_recording
 from relviz.voxels import VoxelConfig, pair_masks
 from relvox import Cuboid, Cylinder, Sphere
 
+# The session fixtures these tests share are built once, by one xdist worker (pyproject: --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("relviz-data")
+
 SHAPE_ARCHETYPES = {
     Cuboid: "rerun.archetypes.Boxes3D",
     Cylinder: "rerun.archetypes.Cylinders3D",

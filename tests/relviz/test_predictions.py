@@ -10,6 +10,9 @@ from relviz import colors
 from relviz.readback import blueprint_views, read_recording
 from relviz.screenshot import colour_pixels, vulkan_missing
 
+# The session fixtures these tests share are built once, by one xdist worker (pyproject: --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("relviz-data")
+
 
 def packed(color):
     r, g, b, a = color

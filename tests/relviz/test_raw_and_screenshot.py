@@ -19,6 +19,9 @@ from relviz.colors import ANCHOR, REFERRANT
 from relviz.readback import read_recording
 from relviz.screenshot import colour_pixels, headless_viewer, vulkan_missing, wait_loaded
 
+# The session fixtures these tests share are built once, by one xdist worker (pyproject: --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("relviz-data")
+
 
 def test_rerun_reads_the_protobuf_messages(pairs, tmp_path, relviz):
     out = tmp_path / "raw.rrd"

@@ -13,6 +13,9 @@ from relviz.detect import detect
 from relviz.readback import blueprint_views, read_recording
 from relviz.tasks import object_entity
 
+# The session fixtures these tests share are built once, by one xdist worker (pyproject: --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("relviz-data")
+
 
 def scenes_of(path):
     with warnings.catch_warnings():

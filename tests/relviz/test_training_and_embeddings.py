@@ -13,6 +13,9 @@ from relviz.embeddings import display_scale, project
 from relviz.readback import read_recording
 from relviz.training import group_of
 
+# The session fixtures these tests share are built once, by one xdist worker (pyproject: --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("relviz-data")
+
 
 def test_checkpoint_history_as_scalars(run_folder, tmp_path, relviz):
     out = tmp_path / "run.rrd"

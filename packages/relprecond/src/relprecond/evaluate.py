@@ -222,19 +222,29 @@ def _read_test_task(config: EvalConfig, task: str, split: Split) -> tuple[list[T
     return scenes, chosen, file_digest(config.test_task)
 
 
-def fit_models(cell: Cell, config: EvalConfig, train_inputs: Sequence[SceneInputs]) -> tuple[list[Any], dict[str, Any] | None]:
+def fit_models(
+    cell: Cell, config: EvalConfig, train_inputs: Sequence[SceneInputs], *, progress: bool = False
+) -> tuple[list[Any], dict[str, Any] | None]:
     """Every seed's model trained on the training split, and the selection (None for a model that does not
     select): a selecting model chooses once, by stratified k-fold CV of the training split, and every seed
-    adopts that choice."""
+    adopts that choice (``progress``: a bar over the selection and the seeds)."""
     labels = np.array([s.label for s in cell.train])
     grid_channels = train_inputs[0].grid.shape[0] if train_inputs[0].grid is not None else None
     contexts = cell.contexts(config, grid_channels)
     first = cell.model.factory(contexts[0])
+    selects = callable(getattr(first, "select", None))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(contexts) + selects, unit="run", desc=f"{cell.model.name} {cell.split.name}", leave=False)
     choice, selection = None, None
-    if callable(getattr(first, "select", None)):
+    if selects:
         folds = selection_folds(labels, config.folds, config.seeds[0])
         choice = first.select(train_inputs, labels, folds)
         selection = {"folds": len(folds), "choice": choice}
+        if bar is not None:
+            bar.update()
     estimators = []
     for context in contexts:
         estimator = first if context is contexts[0] else cell.model.factory(context)
@@ -242,6 +252,10 @@ def fit_models(cell: Cell, config: EvalConfig, train_inputs: Sequence[SceneInput
             estimator.adopt(choice)
         estimator.fit(train_inputs, labels, [], np.zeros(0, dtype=bool))
         estimators.append(estimator)
+        if bar is not None:
+            bar.update()
+    if bar is not None:
+        bar.close()
     return estimators, selection
 
 
@@ -297,7 +311,7 @@ def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = Non
     train_inputs = cell.inputs(cell.train, config)
     test_inputs = cell.inputs(test, config, test_relations)
     truth = np.array([s.label for s in test])
-    estimators, selection = fit_models(cell, config, train_inputs)
+    estimators, selection = fit_models(cell, config, train_inputs, progress=progress)
     if selection is not None:
         result["selection"] = selection
     runs, predictions, predicted_by_seed = [], [], []

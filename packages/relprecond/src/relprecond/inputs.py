@@ -105,7 +105,7 @@ def mask_distances(masks: Sequence[np.ndarray], voxel_size: float) -> np.ndarray
     """(N, N) smallest distance between the occupied voxel centres of every two masks [m]."""
     from sklearn.neighbors import KDTree
 
-    points = [np.argwhere(m).astype(np.float64) * voxel_size for m in masks]
+    points = [_occupied(m).astype(np.float64) * voxel_size for m in masks]
     trees = [KDTree(p) for p in points]
     count = len(masks)
     distances = np.zeros((count, count))
@@ -114,6 +114,17 @@ def mask_distances(masks: Sequence[np.ndarray], voxel_size: float) -> np.ndarray
             smaller, larger = (i, j) if len(points[i]) <= len(points[j]) else (j, i)
             distances[i, j] = distances[j, i] = float(trees[larger].query(points[smaller], k=1)[0].min())
     return distances
+
+
+def _occupied(mask: np.ndarray) -> np.ndarray:
+    """(V, 3) ``np.argwhere(mask)``, found within the mask's bounding box (a small block of a large grid)."""
+    across = mask.any(axis=2)
+    spans = [np.flatnonzero(across.any(axis=1)), np.flatnonzero(across.any(axis=0)), np.flatnonzero(mask.any(axis=(0, 1)))]
+    if any(len(span) == 0 for span in spans):
+        return np.zeros((0, 3), dtype=np.int64)
+    low = np.array([span[0] for span in spans])
+    block = mask[tuple(slice(span[0], span[-1] + 1) for span in spans)]
+    return np.argwhere(block) + low
 
 
 def _pool(grid: np.ndarray, factor: int) -> np.ndarray:
@@ -188,6 +199,18 @@ def _exact_pair_grid(anchor: Any, referrant: Any, config: Any) -> tuple[np.ndarr
         return pair_grid(anchor, referrant, return_coverage=True, **{**options, "samples": 4, "fill_threshold": 1 / 64})
 
 
+def embed_pairs(encoder: Encoder, grids: Any, *, device: str = "cpu", batch_size: int = 64) -> np.ndarray:
+    """(P, D) float32 embeddings of (P, 3, l, w, h) pair grids (a tensor, on any device); on a GPU in bf16
+    where the encoder's config trained it so."""
+    import torch
+
+    from relembed.models import embed
+
+    on_device = not str(device).startswith("cpu")
+    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=on_device and bool(encoder.run.config.bf16)):
+        return embed(encoder.run.encoder, grids, batch_size=batch_size, device=device).float().cpu().numpy()
+
+
 def compute_relations(
     scenes: Sequence[TaskScene | SensedScene],
     encoder: Encoder,
@@ -202,8 +225,6 @@ def compute_relations(
     if source not in RELATION_SOURCES:
         raise ValueError(f"relations must be one of {', '.join(RELATION_SOURCES)}, got {source!r}")
     import torch
-
-    from relembed.models import embed
 
     config = encoder.run.config
     layout = config.voxel_grid
@@ -227,7 +248,7 @@ def compute_relations(
         pending.clear()
         while len(waiting) >= batch_size or (final and len(waiting)):
             chunk, waiting = waiting[:batch_size], waiting[batch_size:]
-            vectors = embed(encoder.run.encoder, chunk, batch_size=batch_size, device=device).cpu().numpy()
+            vectors = embed_pairs(encoder, chunk, device=device, batch_size=batch_size)
             for (index, a, b), vector in zip(pending_jobs[: len(chunk)], vectors, strict=True):
                 relations[index][a, b] = vector
             del pending_jobs[: len(chunk)]

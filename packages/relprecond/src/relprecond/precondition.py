@@ -323,7 +323,7 @@ def train_precondition(config: EvalConfig, *, registry: PluginRegistry | None = 
     cell = open_cell(config, registry=registry, progress=progress, needs_test=False, check=savable)
     train_inputs = cell.inputs(cell.train, config)
     grid_channels = train_inputs[0].grid.shape[0] if train_inputs[0].grid is not None else None
-    estimators, selection = fit_models(cell, config, train_inputs)
+    estimators, selection = fit_models(cell, config, train_inputs, progress=progress)
     truth = np.array([s.label for s in cell.train])
     seeds, states, models = [], {}, {}
     for seed, estimator in zip(config.seeds, estimators, strict=True):

@@ -364,7 +364,12 @@ def mask_pair_plan(
         raise ValueError(f"pairs name objects outside 0..{count - 1}")
     boxes = {}
     for k in used:
-        spans = [np.flatnonzero(np.asarray(masks[k]).any(axis=tuple(b for b in range(3) if b != a))) for a in range(3)]
+        across = np.asarray(masks[k]).any(axis=2)  # two passes over the mask, not three
+        spans = [
+            np.flatnonzero(across.any(axis=1)),
+            np.flatnonzero(across.any(axis=0)),
+            np.flatnonzero(masks[k].any(axis=(0, 1))),
+        ]
         if len(spans[0]) == 0:
             continue
         boxes[k] = (np.array([s[0] for s in spans]), np.array([s[-1] for s in spans]))
