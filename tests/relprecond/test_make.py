@@ -132,6 +132,10 @@ def test_explicit_scenes_are_judged_and_bad_specs_name_the_line(tmp_path, capsys
     floating.write_text(json.dumps({"objects": [{**blocks[0], "position": [0, 0, 0.1]}, blocks[1]], "remove": 1}))
     assert main(["make-task", "unstack", "--scenes-from", str(floating), "--out", str(tmp_path / "f.mcap"), "--no-progress"]) == 2
     assert "do not rest" in capsys.readouterr().err
+    # A run refused before its first scene leaves no file behind to block the rerun.
+    assert not (tmp_path / "f.mcap").exists() and not (tmp_path / "x.mcap").exists()
+    assert main(["make-task", "unstack", "--counts", "0", "--out", str(tmp_path / "z.mcap"), "--no-progress"]) == 2
+    assert "needs at least 2 blocks" in capsys.readouterr().err and not (tmp_path / "z.mcap").exists()
 
 
 def test_command_line_info_and_errors(cut_file, tmp_path, capsys):

@@ -333,6 +333,8 @@ def write_batches(
         except BaseException:
             with suppress(DatasetWriteError):
                 writer.close()  # a valid file of the batches done so far; --resume continues it
+            if writer.count == 0:  # nothing written: no file is left to block the rerun (``path`` is as it was)
+                target.unlink(missing_ok=True)
             raise
         if target != path:
             replace_file(target, path)
