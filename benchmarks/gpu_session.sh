@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Every GPU measurement of one lease, in parts (one device call each, each under 10 minutes).
-# Usage on the GPU machine, after installing the wheels (../shared/tools/gpu-wheels; README.md, "Speed on the GPU"):
+# Every GPU measurement, in parts of under 10 minutes each.
+# Usage on a GPU machine, after installing warp-lang and newton (README.md, "Speed on the GPU"):
 #   bash benchmarks/gpu_session.sh PART
 #   encoder: card facts; 20,000 + 2,000 pair scenes recorded on CUDA; the paper preset (ResNet-18, 100^3,
 #            pool 3x1x1, batch 256, bf16) trained for a few epochs; the held-out table of relembed eval;
@@ -137,7 +137,7 @@ print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 
   train)
     # ResNet-18 at 100^3, batch 256: the plain stem against the space-to-depth one, a profile of the latter's
     # step, embedding rates of both (DATA: a relsim dataset, e.g. the 16,384 scenes of `tiny`). The last
-    # lease's run of prefetch and stem8 needed more than 280 s (cudnn.benchmark warm-ups of 59 and 92 s).
+    # run of prefetch and stem8 needed more than 280 s (cudnn.benchmark warm-ups of 59 and 92 s).
     # Without DATA (or `tiny`'s file) it records 2,048 scenes itself: faster than decoding 16,384.
     data=${DATA:-/tmp/gpu/two.mcap}; [ -f "$data" ] && source="--data $data" || source="--scenes 2048"
     timeout 530 python3 benchmarks/relembed_train.py --device cuda:0 $source --variants prefetch,s2d \

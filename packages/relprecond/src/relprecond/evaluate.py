@@ -261,11 +261,12 @@ def fit_models(
 
 def scenes_to_test(
     cell: Cell, config: EvalConfig, *, progress: bool = False
-) -> tuple[list[TaskScene], dict[str, Any], dict | None]:
-    """(test scenes, their file's description, their relations): the split's test pools of the task file,
-    or with ``config.test_task`` that file's test pools (``test_part`` "test") or all its scenes ("all")."""
+) -> tuple[list[TaskScene], dict[str, Any] | None, dict | None]:
+    """(test scenes, their file's description, their relations): the split's test pools of the task file
+    (no description: the task file's own), or with ``config.test_task`` that file's test pools
+    (``test_part`` "test") or all its scenes ("all")."""
     if cell.test_file is None:
-        return cell.test, {"path": str(config.task_file), "sha256": cell.task_digest, "scenes": len(cell.scenes)}, cell.relations
+        return cell.test, None, cell.relations
     scenes, chosen, digest = cell.test_file
     relations = None
     if cell.encoder is not None:
@@ -283,13 +284,14 @@ def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = Non
     test, test_file, test_relations = (
         scenes_to_test(cell, config, progress=progress) if model.applies_to(cell.task) else (cell.test, None, None)
     )
+    trained_on = {"path": str(config.task_file), "sha256": cell.task_digest, "scenes": len(cell.scenes)}
     result: dict[str, Any] = {
         "format": RESULT_FORMAT,
         "plugin": {"name": model.name, "source": model.source, "distribution": model.distribution, "version": model.version},
         "task": cell.task,
         "split": {"name": split.name, "description": split.describe(), "table": split.table},
         # The file whose scenes were predicted (relviz shows the predictions over it).
-        "task_file": test_file or {"path": str(config.task_file), "sha256": cell.task_digest, "scenes": len(cell.scenes)},
+        "task_file": test_file or trained_on,
         "train_scenes": len(cell.train),
         "test_scenes": len(test),
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items() if k != "split"},
@@ -297,7 +299,7 @@ def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = Non
         "source_revision": source_revision(),
     }
     if config.test_task is not None:
-        result["train_file"] = {"path": str(config.task_file), "sha256": cell.task_digest, "scenes": len(cell.scenes)}
+        result["train_file"] = trained_on
     if not model.applies_to(cell.task):
         result.update({"applicable": False, "f1": None, "weighted_f1": None, "runs": [], "predictions": []})
         return result

@@ -37,7 +37,14 @@ from typing import Any
 import numpy as np
 
 from relprecond.schema import TaskScene
-from relvox import centroid_box_features, discrete_relation, pair_grid, pair_grids_from_masks, scene_channels
+from relvox import (
+    centroid_box_features,
+    discrete_relation,
+    occupied_indices,
+    pair_grid,
+    pair_grids_from_masks,
+    scene_channels,
+)
 
 INPUTS = ("relations", "coverage", "discrete", "centroids", "boxes", "distances", "grid", "scene")
 
@@ -105,7 +112,7 @@ def mask_distances(masks: Sequence[np.ndarray], voxel_size: float) -> np.ndarray
     """(N, N) smallest distance between the occupied voxel centres of every two masks [m]."""
     from sklearn.neighbors import KDTree
 
-    points = [_occupied(m).astype(np.float64) * voxel_size for m in masks]
+    points = [occupied_indices(m).astype(np.float64) * voxel_size for m in masks]
     trees = [KDTree(p) for p in points]
     count = len(masks)
     distances = np.zeros((count, count))
@@ -114,17 +121,6 @@ def mask_distances(masks: Sequence[np.ndarray], voxel_size: float) -> np.ndarray
             smaller, larger = (i, j) if len(points[i]) <= len(points[j]) else (j, i)
             distances[i, j] = distances[j, i] = float(trees[larger].query(points[smaller], k=1)[0].min())
     return distances
-
-
-def _occupied(mask: np.ndarray) -> np.ndarray:
-    """(V, 3) ``np.argwhere(mask)``, found within the mask's bounding box (a small block of a large grid)."""
-    across = mask.any(axis=2)
-    spans = [np.flatnonzero(across.any(axis=1)), np.flatnonzero(across.any(axis=0)), np.flatnonzero(mask.any(axis=(0, 1)))]
-    if any(len(span) == 0 for span in spans):
-        return np.zeros((0, 3), dtype=np.int64)
-    low = np.array([span[0] for span in spans])
-    block = mask[tuple(slice(span[0], span[-1] + 1) for span in spans)]
-    return np.argwhere(block) + low
 
 
 def _pool(grid: np.ndarray, factor: int) -> np.ndarray:

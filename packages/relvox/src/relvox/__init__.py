@@ -12,8 +12,10 @@ from relvox.features import (
     discrete_region_counts,
     discrete_relation,
     mask_bounds,
+    mask_box,
     mask_centroid,
     mask_index_bounds,
+    occupied_indices,
     region_name,
 )
 from relvox.grid import Grid
@@ -66,8 +68,10 @@ __all__ = [
     "discrete_region_counts",
     "discrete_relation",
     "mask_bounds",
+    "mask_box",
     "mask_centroid",
     "mask_index_bounds",
+    "occupied_indices",
     "pack_voxels",
     "pair_frame",
     "pair_grid",

@@ -21,11 +21,34 @@ def region_name(offset: tuple[int, int, int]) -> str:
     return "".join(f"{'+' if d > 0 else '-'}{axis}" for d, axis in zip(offset, "xyz", strict=True) if d)
 
 
-def _indices(mask: np.ndarray, name: str) -> np.ndarray:
+def _checked(mask: np.ndarray, name: str) -> np.ndarray:
     mask = np.asarray(mask)
     if mask.ndim != 3:
         raise ValueError(f"{name} must be a 3-D (L, W, H) mask, got shape {mask.shape}")
-    indices = np.argwhere(mask)
+    return mask
+
+
+def mask_box(mask: np.ndarray, *, name: str = "mask") -> np.ndarray | None:
+    """(2, 3) inclusive [min, max] voxel indices of the occupied voxels, or None for an empty mask (two
+    passes over the mask: an object is a small block of a large grid)."""
+    mask = _checked(mask, name)
+    across = mask.any(axis=2)
+    spans = [np.flatnonzero(across.any(axis=1)), np.flatnonzero(across.any(axis=0)), np.flatnonzero(mask.any(axis=(0, 1)))]
+    if len(spans[0]) == 0:
+        return None
+    return np.array([[span[0] for span in spans], [span[-1] for span in spans]])
+
+
+def occupied_indices(mask: np.ndarray, *, name: str = "mask") -> np.ndarray:
+    """(V, 3) ``np.argwhere(mask)`` (the same rows in the same order), found within the mask's box."""
+    box = mask_box(mask, name=name)
+    if box is None:
+        return np.zeros((0, 3), dtype=np.int64)
+    return np.argwhere(np.asarray(mask)[tuple(slice(low, high + 1) for low, high in box.T)]) + box[0]
+
+
+def _indices(mask: np.ndarray, name: str) -> np.ndarray:
+    indices = occupied_indices(mask, name=name)
     if len(indices) == 0:
         raise ValueError(f"{name} is empty: no occupied voxel")
     return indices
@@ -33,8 +56,10 @@ def _indices(mask: np.ndarray, name: str) -> np.ndarray:
 
 def mask_index_bounds(mask: np.ndarray, *, name: str = "mask") -> np.ndarray:
     """(2, 3) inclusive [min, max] voxel indices of the occupied voxels."""
-    indices = _indices(mask, name)
-    return np.stack([indices.min(axis=0), indices.max(axis=0)])
+    box = mask_box(mask, name=name)
+    if box is None:
+        raise ValueError(f"{name} is empty: no occupied voxel")
+    return box
 
 
 def mask_bounds(mask: np.ndarray, grid: Grid, *, name: str = "mask") -> np.ndarray:

@@ -16,7 +16,7 @@ from typing import Any, Literal
 import numpy as np
 
 from relvox.checks import positive_int, probability
-from relvox.features import mask_index_bounds
+from relvox.features import mask_box, mask_index_bounds
 from relvox.grid import Grid
 from relvox.pose import Pose
 from relvox.scene import SceneObject, transformed_bounds
@@ -364,15 +364,9 @@ def mask_pair_plan(
         raise ValueError(f"pairs name objects outside 0..{count - 1}")
     boxes = {}
     for k in used:
-        across = np.asarray(masks[k]).any(axis=2)  # two passes over the mask, not three
-        spans = [
-            np.flatnonzero(across.any(axis=1)),
-            np.flatnonzero(across.any(axis=0)),
-            np.flatnonzero(masks[k].any(axis=(0, 1))),
-        ]
-        if len(spans[0]) == 0:
-            continue
-        boxes[k] = (np.array([s[0] for s in spans]), np.array([s[-1] for s in spans]))
+        box = mask_box(masks[k])
+        if box is not None:
+            boxes[k] = (box[0], box[1])
     empty = [k for k in used if k not in boxes]
     if empty:
         raise ValueError(f"the masks of objects {empty} are empty")
