@@ -128,10 +128,25 @@ def test_explicit_scenes_are_judged_and_bad_specs_name_the_line(tmp_path, capsys
         bad.write_text(line + "\n")
         assert main(["make-task", "unstack", "--scenes-from", str(bad), "--out", str(tmp_path / "x.mcap"), "--no-progress"]) == 2
         assert message in capsys.readouterr().err
-    floating = tmp_path / "floating.jsonl"
-    floating.write_text(json.dumps({"objects": [{**blocks[0], "position": [0, 0, 0.1]}, blocks[1]], "remove": 1}))
-    assert main(["make-task", "unstack", "--scenes-from", str(floating), "--out", str(tmp_path / "f.mcap"), "--no-progress"]) == 2
-    assert "do not rest" in capsys.readouterr().err
+    # Geometry is judged before physics: one line naming the objects and the fault, at the spec's line.
+    tipping = {**blocks[1], "position": [0.075, 0, 0.06]}  # its centre of mass lies beyond the base's edge
+    for objects, message in (
+        ([blocks[0]], "line 2: a scene needs at least 2 objects"),
+        ([blocks[0], {**blocks[1], "position": [0.01, 0, 0.057]}], "line 2: objects[0] and objects[1] overlap by 3.0 mm"),
+        (
+            [{**blocks[0], "position": [0, 0, 0.1]}, blocks[1]],
+            "line 2: objects[1] floats 40.0 mm clear of its nearest support (the table)",
+        ),
+        (
+            [blocks[0], {**blocks[1], "position": [0.3, 0, 0.047]}],
+            "line 2: objects[1] floats 27.0 mm clear of its nearest support (the table)",
+        ),
+        ([blocks[0], tipping], "line 2: the objects do not rest"),
+    ):
+        bad.write_text("# one scene\n" + json.dumps({"objects": objects, "remove": 0}) + "\n")
+        assert main(["make-task", "unstack", "--scenes-from", str(bad), "--out", str(tmp_path / "f.mcap"), "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
     # A run refused before its first scene leaves no file behind to block the rerun.
     assert not (tmp_path / "f.mcap").exists() and not (tmp_path / "x.mcap").exists()
     assert main(["make-task", "unstack", "--counts", "0", "--out", str(tmp_path / "z.mcap"), "--no-progress"]) == 2

@@ -138,7 +138,9 @@ def _init_worker(identity: dict[str, Any]) -> None:
     _WORKER["simulator"] = MultiBodySimulator(config.generation.physics, device=config.generation.sensing.device)
 
 
-def _make_batch(identity: dict[str, Any], explicit: Sequence[tuple[Candidate, Pool]] | None, indices: range) -> BatchOutput:
+def _make_batch(
+    identity: dict[str, Any], explicit: Sequence[tuple[Candidate, Pool]] | None, lines: Sequence[int], indices: range
+) -> BatchOutput:
     """The encoded scenes of one batch and the counters of its candidate loop."""
     config = TaskDatasetConfig.from_identity(identity)
     generator: TaskGenerator = _WORKER["generator"]
@@ -155,7 +157,7 @@ def _make_batch(identity: dict[str, Any], explicit: Sequence[tuple[Candidate, Po
         for index, verdict in zip(indices, verdicts, strict=True):
             if verdict.settle_displacement > generation.settle_threshold:
                 raise ValueError(
-                    f"scene spec {index + 1}: the objects do not rest: one moves {verdict.settle_displacement * 1e3:.1f} mm in "
+                    f"line {lines[index]}: the objects do not rest: one moves {verdict.settle_displacement * 1e3:.1f} mm in "
                     f"{generation.settle_time} s on its own (at most {generation.settle_threshold * 1e3:.1f} mm)"
                 )
         accepted = {i: (c, v) for i, (c, _), v in zip(indices, chosen, verdicts, strict=True)}
@@ -186,8 +188,11 @@ def make_task(
     """
     explicit = None
     digest = None
+    lines: list[int] = []
     if specs is not None:
-        explicit = [candidate_from_spec(config.task, spec, line) for line, spec in read_spec_lines(specs)]
+        spec_lines = read_spec_lines(specs)
+        lines = [line for line, _ in spec_lines]
+        explicit = [candidate_from_spec(config.task, spec, line) for line, spec in spec_lines]
         digest = hashlib.sha256(Path(specs).read_bytes()).hexdigest()
         pools = [pool for _, pool in explicit]
         config = dataclasses.replace(config, pools=tuple(pools))
@@ -201,7 +206,7 @@ def make_task(
         return run_batches(
             _make_batch,
             todo,
-            arguments=(identity, explicit),
+            arguments=(identity, explicit, lines),
             initializer=_init_worker,
             initargs=(identity,),
             workers=min(count, max(1, len(todo))),

@@ -21,6 +21,7 @@ from relvox.features import (
 from relvox.grid import Grid
 from relvox.pose import Pose
 from relvox.scene import SceneObject
+from relvox.separation import height_above_table, signed_distance
 from relvox.shapes import (
     PRIMITIVE_KINDS,
     SHAPE_KINDS,
@@ -67,6 +68,7 @@ __all__ = [
     "centroid_box_features",
     "discrete_region_counts",
     "discrete_relation",
+    "height_above_table",
     "mask_bounds",
     "mask_box",
     "mask_centroid",
@@ -83,6 +85,7 @@ __all__ = [
     "scene_channels",
     "scene_grid",
     "shape_from_spec",
+    "signed_distance",
     "to_dense",
     "to_sparse",
     "unpack_voxels",

@@ -14,7 +14,8 @@ when its centre z is half its height; ``rotation`` or, for upright objects, ``ya
 
 Optional ``family`` ("standard" or "different") and ``part`` ("train" or "test", default "test") place
 the scene in the splits. Blank lines and lines starting with # are skipped. A bad line is refused with
-a message naming its number and field.
+a message naming its number and field, and so is a scene of one object, objects that overlap by more
+than 1 mm, or objects that float (further than 2 mm from the table and from everything that rests).
 """
 
 from __future__ import annotations
@@ -26,7 +27,12 @@ import numpy as np
 
 from relprecond.tasks.common import FAMILIES, PARTS, Candidate, Pool
 from relprecond.tasks.sweep import SweepConfig, tool_for
-from relvox import Knife, Pose, SceneObject
+from relvox import Knife, Pose, SceneObject, height_above_table, signed_distance
+
+#: Deepest overlap between two objects of a spec that counts as touching [m].
+OVERLAP_TOLERANCE = 1e-3
+#: Largest gap to the table or to a resting object that still counts as resting on it [m].
+SUPPORT_TOLERANCE = 2e-3
 
 
 def _index(spec: dict[str, Any], name: str, count: int, line: int) -> int:
@@ -61,15 +67,79 @@ def _objects(spec: dict[str, Any], line: int) -> list[SceneObject]:
             obj = SceneObject.from_spec(item)
         except ValueError as error:
             raise ValueError(f"line {line}: objects[{number}]: {error}") from None
-        if obj.world_bounds()[0, 2] < -1e-6 and not isinstance(obj.shape, Knife):
+        if height_above_table(obj) < -1e-6 and not isinstance(obj.shape, Knife):
             raise ValueError(f"line {line}: objects[{number}] reaches below the table (z = 0)")
         objects.append(SceneObject(obj.shape, obj.pose, None, obj.name or f"object_{number}"))
     return objects
 
 
+def _bounds_gap(first: SceneObject, second: SceneObject) -> float:
+    """A lower bound of the distance between two objects: the gap between their world boxes [m]."""
+    a, b = first.world_bounds(), second.world_bounds()
+    return float(np.max(np.maximum(a[0] - b[1], b[0] - a[1])))
+
+
+def _distances(objects: list[SceneObject]) -> dict[tuple[int, int], float]:
+    """Signed distances [m] of the pairs (i < j) whose world boxes come within the support tolerance."""
+    found = {}
+    for i, first in enumerate(objects):
+        for j in range(i + 1, len(objects)):
+            if _bounds_gap(first, objects[j]) <= SUPPORT_TOLERANCE:
+                distance = signed_distance(first, objects[j])
+                if distance is not None:
+                    found[i, j] = distance
+    return found
+
+
+def check_contacts(objects: list[SceneObject], line: int, *, held: frozenset[int] = frozenset()) -> None:
+    """Refuse a scene whose objects overlap, or that float, with a message naming the objects.
+
+    An object rests when a chain of objects, each within :data:`SUPPORT_TOLERANCE` of the next, links it
+    to the table; ``held`` objects (a knife in the robot's hand) need no support and give none. Mesh shapes
+    are not checked against others (their distance is not computed).
+    """
+    if len(objects) < 2:
+        raise ValueError(f"line {line}: a scene needs at least 2 objects (preconditions are learned from relations between them)")
+    distances = _distances(objects)
+    for (i, j), distance in distances.items():
+        if distance < -OVERLAP_TOLERANCE:
+            raise ValueError(
+                f"line {line}: objects[{i}] and objects[{j}] overlap by {-distance * 1e3:.1f} mm "
+                f"(at most {OVERLAP_TOLERANCE * 1e3:.0f} mm)"
+            )
+    heights = [height_above_table(obj) for obj in objects]
+    resting = {i for i, height in enumerate(heights) if height <= SUPPORT_TOLERANCE and i not in held}
+    grew = True
+    while grew:
+        grew = False
+        for (i, j), distance in distances.items():
+            if distance <= SUPPORT_TOLERANCE and not held & {i, j} and (i in resting) != (j in resting):
+                resting |= {i, j}
+                grew = True
+    floating = [i for i in range(len(objects)) if i not in resting | held]
+    if floating:
+        gaps = {}  # (floating object, its nearest support) -> the gap between them [m]
+        for i in floating:
+            gaps[i, "the table"] = heights[i]
+            for j in sorted(resting):
+                distance = signed_distance(objects[i], objects[j])
+                gaps[i, f"objects[{j}]"] = _bounds_gap(objects[i], objects[j]) if distance is None else distance
+        (lowest, support), gap = min(gaps.items(), key=lambda item: item[1])
+        raise ValueError(
+            f"line {line}: objects[{lowest}] floats {gap * 1e3:.1f} mm clear of its nearest support ({support}); "
+            f"an object must rest within {SUPPORT_TOLERANCE * 1e3:.0f} mm of the table or of a resting object"
+        )
+
+
 def candidate_from_spec(task: str, spec: dict[str, Any], line: int) -> tuple[Candidate, Pool]:
     """The candidate and pool of one explicit scene of ``task``."""
     objects = _objects(spec, line)
+    candidate, pool = _task_candidate(task, spec, objects, line)
+    check_contacts(objects, line, held=frozenset([spec["knife"]]) if task == "cut" else frozenset())
+    return candidate, pool
+
+
+def _task_candidate(task: str, spec: dict[str, Any], objects: list[SceneObject], line: int) -> tuple[Candidate, Pool]:
     family, part = spec.get("family", "standard"), spec.get("part", "test")
     if family not in FAMILIES or part not in PARTS:
         raise ValueError(f"line {line}: 'family' must be one of {FAMILIES} and 'part' one of {PARTS}")
