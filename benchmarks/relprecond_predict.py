@@ -4,7 +4,8 @@ encoder included), and whether ``predict`` gives exactly what ``eval`` computed.
 For each encoder preset (untrained weights of its architecture: the time does not depend on them) a
 sparse GNN is fitted on a small unstacking task, saved and loaded; then ``Precondition.predict`` is
 timed on a hand-built scene of 7 blocks (median and 90th percentile over ``--repeats`` after a warm-up),
-beside its parts: the 42 pair grids from the masks, and embedding them. Writes one Markdown table.
+beside its parts: the 42 pair grids from the masks, and embedding them. Writes one Markdown table and,
+beside it (the same stem, ``.json``), the same numbers.
 
     python benchmarks/relprecond_predict.py --device cpu --encoders cpu-small paper \\
         --out benchmarks/results/relprecond_predict-cpu.md
@@ -13,6 +14,7 @@ beside its parts: the 42 pair grids from the masks, and embedding them. Writes o
 from __future__ import annotations
 
 import argparse
+import json
 import platform
 import tempfile
 import time
@@ -96,6 +98,16 @@ def main() -> None:
     card = torch.cuda.get_device_name(args.device) if kind == "cuda" else f"{torch.get_num_threads()} CPU threads"
     masks, labels, grid = seven_blocks()
     rows, rates = [], []
+    record = {
+        "card": card,
+        "device": args.device,
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "repeats": args.repeats,
+        "unit": "ms",
+        "encoders": [],
+        "relation_caches": [],
+    }
     with tempfile.TemporaryDirectory() as work:
         work = Path(work)
         task = args.task if args.task is not None else small_task(work)
@@ -142,6 +154,21 @@ def main() -> None:
             cells = [f"{preset} ({layout.model}, {layout.grid}^3)", str(len(grids)), f"{np.median(voxels):.1f}"]
             cells += [f"{np.median(embedding):.1f}", f"{np.median(total):.1f}", f"{np.percentile(total, 90):.1f}", goal]
             rows.append("| " + " | ".join([*cells, f"{difference:.1e}", "yes" if same else "NO"]) + " |")
+            record["encoders"].append(
+                {
+                    "encoder": preset,
+                    "model": layout.model,
+                    "grid": layout.grid,
+                    "pairs": len(grids),
+                    "pair_grids_median": float(np.median(voxels)),
+                    "embedding_median": float(np.median(embedding)),
+                    "predict_median": float(np.median(total)),
+                    "predict_p90": float(np.percentile(total, 90)),
+                    "target": target,
+                    "predict_minus_eval": difference,
+                    "grids_equal_cpu": same,
+                }
+            )
             print(rows[-1], flush=True)
             if args.throughput_scenes:
                 copies = [SensedScene(k, masks, tuple(labels), grid) for k in range(args.throughput_scenes)]
@@ -153,6 +180,9 @@ def main() -> None:
                 seconds = time.perf_counter() - start
                 pairs = 42 * len(copies)
                 rates.append(f"| {preset} | {pairs} | {seconds:.2f} | {pairs / seconds:,.0f} |")
+                record["relation_caches"].append(
+                    {"encoder": preset, "pairs": pairs, "seconds": seconds, "pairs_per_second": pairs / seconds}
+                )
                 print(rates[-1], flush=True)
     header = [
         f"# Predicting one 7-object scene with a saved sparse GNN, {card} ({args.device}, torch {torch.__version__}, "
@@ -179,7 +209,8 @@ def main() -> None:
         ]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(header + rows) + "\n")
-    print(f"wrote {args.out}")
+    args.out.with_suffix(".json").write_text(json.dumps(record, indent=1) + "\n")
+    print(f"wrote {args.out} and {args.out.with_suffix('.json').name}")
 
 
 if __name__ == "__main__":

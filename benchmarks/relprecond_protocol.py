@@ -3,7 +3,8 @@
 For each split: the plugins (10 seeds, k-fold selection on the training split, 95 % bootstrap CIs), the
 oracle row on the exact objects' relations (``NAME@exact``), the paper's sum readout (``NAME@sum``), the
 majority, the one-feature rule and the logistic regression, and each row's paired difference to the
-best. Cells run in parallel processes of one torch thread each and are cached under ``--out``.
+best. Cells run in parallel processes of one torch thread each and are cached under ``--out``, where
+``report.md`` (the tables) and ``report.json`` (the same numbers) are written.
 
     python benchmarks/relprecond_protocol.py --task tasks/unstack.mcap --encoder runs/encoder/checkpoint.pt \\
         --splits 345-7 --out runs/protocol
@@ -20,8 +21,9 @@ from pathlib import Path
 
 from relprecond.evaluate import EvalConfig, read_task_file
 from relprecond.inputs import Encoder, cached_relations, file_digest
+from relprecond.paper import PAPER
 from relprecond.plugins import load_registry
-from relprecond.reproduce import cached_cell, split_lines, split_summary
+from relprecond.reproduce import cached_cell, paired_to_best, split_lines, split_summary
 from relprecond.splits import split_named
 
 
@@ -30,6 +32,33 @@ def _run_cell(path: Path, config: EvalConfig, digest: str) -> tuple[str, dict]:
 
     torch.set_num_threads(1)  # the models are tiny: one thread each, one process per core
     return str(path), cached_cell(path, config, load_registry(), digest)
+
+
+def _scores(result: dict | None) -> dict | None:
+    """A row's F1 and weighted F1 (mean, std over seeds, bootstrap CI), as the report's cell shows them."""
+    if result is None or not result.get("applicable", True):
+        return None
+    return {metric: result[metric] for metric in ("f1", "weighted_f1")}
+
+
+def split_record(task: str, split_name: str, rows: dict[str, dict], baselines: dict[str, dict]) -> dict:
+    """The numbers of a split's table: every row's scores, the paper's (F1, wt-F1) where it has the row, and
+    the row's paired wt-F1 difference to the best row."""
+    paper = PAPER.get((task, split_name), {})
+    named = {**rows, **{f"*{name}*": result for name, result in baselines.items()}}
+    best, differences = paired_to_best(named)
+    record = {}
+    for name, result in named.items():
+        difference = differences.get(name)
+        record[name] = {
+            "scores": _scores(result),
+            "detail": result.get("detail") if result is not None else None,
+            "paper": paper.get(name),
+            "difference_to_best": None
+            if difference is None
+            else {"mean": difference.mean, "low": difference.low, "high": difference.high, "differs": difference.significant},
+        }
+    return {"best": best, "rows": record}
 
 
 def main() -> None:
@@ -82,15 +111,23 @@ def main() -> None:
             results[key] = future.result()[1]
             print(f"{key[0]} {key[1]}: {results[key]['seconds']:.0f} s", flush=True)
     lines = [f"# The protocol on {args.task.name} ({len(scenes)} scenes), encoder sha256 {encoder.digest[:12]}", ""]
+    record = {"task_file": args.task.name, "scenes": len(scenes), "encoder_sha256": encoder.digest, "splits": {}}
     for split_name in args.splits:
         split = split_named(task, split_name)
         train = [s for s in scenes if split.is_train(s)]
         test = [s for s in scenes if split.is_test(s)]
         rows = {label: results[(name, label)] for (name, label) in jobs if name == split_name}
-        lines += split_lines(task, split_name, rows, split_summary(train, test))
-    lines.append(f"Wall time: {time.perf_counter() - start:.0f} s with {args.processes} processes.")
+        summary = split_summary(train, test)
+        lines += split_lines(task, split_name, rows, summary)
+        record["splits"][split_name] = split_record(task, split_name, rows, summary.baselines) | {
+            "rule_share": summary.rule_share
+        }
+    seconds = time.perf_counter() - start
+    lines.append(f"Wall time: {seconds:.0f} s with {args.processes} processes.")
+    record |= {"seconds": seconds, "processes": args.processes}
     report = args.out / "report.md"
     report.write_text("\n".join(lines) + "\n")
+    report.with_suffix(".json").write_text(json.dumps(record, indent=1) + "\n")
     print("\n".join(lines))
 
 
