@@ -1,0 +1,63 @@
+#!/usr/bin/env bash
+# The GPU benchmarks, one part per command (each under 10 minutes on one H100), from the repository root:
+#   bash benchmarks/run_gpu.sh PART
+# with warp-lang, newton and a CUDA build of torch installed (README.md, "With a GPU"). Logs and JSON go to
+# $OUT (default runs/gpu/out), datasets to $WORK (default runs/gpu). DATA: a relsim dataset to train on
+# (default: the one `record` writes). benchmarks/README.md gives each benchmark's latest table.
+#   card:    the GPU, the host's cores, the versions
+#   voxels:  the batched pair voxelizer at 100^3 (benchmarks/relvox_voxels.py)
+#   record:  relsim record on CUDA against MuJoCo C on every host core (benchmarks/relsim_vs_mujoco.py)
+#   mjwarp:  relsim against MuJoCo Warp on the same cuboid scenes and card (benchmarks/relsim_vs_mujoco_warp.py)
+#   paper:   the paper's 100,000 pair scenes by the command itself, then checked
+#   train:   ResNet-18 at 100^3, batch 256, bf16: training and embedding rates, plain and compiled
+#   stem:    the stem's first convolution alone, every way of computing it (benchmarks/relembed_stem.py)
+#   predict: a saved precondition model answering for one 7-object scene (benchmarks/relprecond_predict.py)
+set -euo pipefail
+export PYTHONUNBUFFERED=1
+out=${OUT:-runs/gpu/out}
+work=${WORK:-runs/gpu}
+data=${DATA:-$work/record.mcap}
+mkdir -p "$out" "$work"
+case "${1:-card}" in
+  card)
+    nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader | tee "$out/card.txt"
+    python3 -c "import torch, warp, newton; print('torch', torch.__version__, 'warp', warp.__version__, 'newton', newton.__version__)" \
+      | tee -a "$out/card.txt"
+    nproc | tee -a "$out/card.txt"
+    ;;
+  voxels)
+    python3 benchmarks/relvox_voxels.py --grid 100 --pairs 20 --batch 256 1024 --scenes 0 | tee "$out/voxels.txt"
+    ;;
+  record)
+    python3 benchmarks/relsim_vs_mujoco.py --device cuda:0 --worlds 8192 --scenes 16384 --workers "$(nproc)" \
+      --mujoco-scenes 256 --paths pipeline | tee "$out/record.txt"
+    python3 -m relsim record "$data" --scenes 16384 --device cuda:0 --no-progress --force | tee -a "$out/record.txt"
+    ;;
+  mjwarp)
+    python3 benchmarks/relsim_vs_mujoco_warp.py --device cuda:0 --worlds 8192 --actions 2 --json "$out/mjwarp.json" \
+      | tee "$out/mjwarp.txt"
+    ;;
+  paper)
+    ( time python3 -m relsim record "$work/paper.mcap" --scenes 100000 --device cuda:0 --no-progress --force ) 2>&1 \
+      | tail -6 | tee "$out/paper.txt"
+    ( time python3 -m relsim check "$work/paper.mcap" ) 2>&1 | tail -9 | tee -a "$out/paper.txt"
+    ;;
+  train)
+    python3 benchmarks/relembed_train.py --device cuda:0 --data "$data" --variants poolkernel --steps 10 \
+      --json "$out/train.json" | tee "$out/train.txt"
+    python3 benchmarks/relembed_train.py --device cuda:0 --data "$data" --variants poolkernel,compile --steps 10 \
+      --json "$out/train_compile.json" | tee "$out/train_compile.txt"
+    ;;
+  stem)
+    python3 benchmarks/relembed_stem.py --device cuda:0 --kernels --repeats 3 --json "$out/stem.json" | tee "$out/stem.txt"
+    ;;
+  predict)
+    card=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o '[A-Z][0-9]\{2,4\}' | head -1 | tr A-Z a-z)
+    python3 benchmarks/relprecond_predict.py --device cuda:0 --encoders cpu-small paper --repeats 20 --throughput-scenes 100 \
+      --out "benchmarks/results/relprecond_predict-cuda-$card.md"
+    ;;
+  *)
+    echo "unknown part '$1': card, voxels, record, mjwarp, paper, train, stem or predict" >&2
+    exit 2
+    ;;
+esac
