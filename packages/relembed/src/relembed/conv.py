@@ -1,14 +1,10 @@
 """The ResNet stem's strided convolution as a stride-1 one on space-to-depth blocks: the same function, faster kernels.
 
-A 7^3 convolution of stride 2 over the pair grid's 3 channels is what cuDNN runs worst in the ResNet: on an
-H200 at 100^3 and batch 256 it took 40 % of a training step's device time (forward) and 23 % (weight
-gradient) through its "indexed" implicit-GEMM kernels (fed 8 channels), and on an H100 it ran at 34
-TFLOP/s forward while the 3^3 convolutions of 64 channels ran at about 440. Cutting the input into 2^3
-blocks whose values become channels (3 -> 24) and the kernel likewise (7^3 zero-padded to 8^3, then 4^3
-over 24 channels) turns it into a stride-1 convolution with enough input channels for the tensor cores.
-The result is the same convolution up to the order of the sums (within 1e-11 in float64, forward and
-every gradient: the tests' bound); the parameters keep their shapes and names, so checkpoints of the
-plain convolution load unchanged.
+A 7^3 convolution of stride 2 over the pair grid's 3 channels becomes, on 2^3 blocks of the input turned into
+24 channels (and the kernel zero-padded to 8^3, then 4^3 over 24 channels), a stride-1 convolution with enough
+input channels for the tensor cores; the 2D form stacks its 4 depth taps into 96 channels. The result equals
+the plain convolution up to the order of the sums, and the parameters keep their shapes and names, so
+checkpoints load unchanged. Derivation and measurements: docs/design/stem.md.
 """
 
 from __future__ import annotations

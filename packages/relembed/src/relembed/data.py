@@ -1,24 +1,10 @@
 """relsim datasets (one or many MCAP shards) as training data for the relation encoder.
 
-The scenes are decoded once into compact arrays (shapes, poses, per-action inputs and targets, about
-1 kB a scene); the pair grids are built per batch on the training device with relvox's batched
-voxelizer, which is far cheaper than storing grids. The split into train and validation is by scene
-and fixed by the seed.
-
-UNITS OF THE TARGETS. The voxel displacement and the contact mean are both in voxels of relsim's 1 cm
-pair grid (the contact mean relative to the anchor's centre), so that the two position-like prediction
-losses are on one scale; the orientation change is in radians.
-
-POSITION RATIO. The paper defines dp_r = observed / desired with "desired = 1 for normal actions" and
-the centre distance in voxels for adaptive ones, and calls two scenes similar when dp_r differs by
-< 0.2 for every action and different when by > 0.21. Read literally (``position_ratio="literal"``),
-the fixed actions' dp_r is the raw displacement in metres: with 5-20 cm commands two fixed actions
-practically never differ by 0.21 m and always by less than 0.2 m, so the fixed actions can make no
-pair "different" and only rarely stop a pair from being "similar", and the adaptive actions decide
-alone. The default (``"commanded"``) divides every action by its commanded magnitude (for adaptive
-actions that is the centre distance, as in the paper): dp_r is then the dimensionless fraction of the
-commanded motion achieved (1 free, 0 blocked) and the 0.2 / 0.21 thresholds mean the same for both
-kinds. Both readings are training options; the literal one is an ablation.
+The scenes are decoded once into compact arrays (about 1 kB a scene); the pair grids are built per batch on
+the training device by relvox's batched voxelizer. The split into train and validation is by scene, fixed by
+the seed. Targets: voxel displacement and contact mean in 1 cm pair-grid voxels, orientation change in rad;
+the position ratio dp_r (observed / commanded displacement, dimensionless) or the paper's literal reading as
+an ablation (docs/design/encoder.md says why).
 """
 
 from __future__ import annotations

@@ -1,13 +1,9 @@
 """Data-parallel training under ``torchrun`` (DistributedDataParallel).
 
-Every global batch (the same rows a one-process run takes, drawn from (seed, epoch)) is cut into one
-contiguous slice per rank; each rank voxelizes and encodes only its slice. The triplet losses compare
-scenes across the whole batch and the contact term averages over the batch's contact actions, so the
-losses are not sums of per-rank parts: each rank gathers the embeddings and predictions of all ranks
-(its own slice keeps its graph, the others are constants) and computes the one-process loss of the
-global batch. The gradient of that loss reaches the parameters only through the rank's own slice; DDP
-averages the ranks' gradients, so scaling the loss by the number of ranks gives exactly the gradient of
-the global batch's loss (within float rounding), the step a one-process run with that batch takes.
+Each rank voxelizes and encodes its contiguous slice of every global batch, gathers all ranks' embeddings and
+predictions (its own slice keeps its graph) and computes the one-process loss of the global batch, scaled by
+the number of ranks, so DDP's averaged gradient is the one-process gradient within float rounding
+(docs/design/encoder.md gives the argument).
 """
 
 from __future__ import annotations

@@ -1,23 +1,9 @@
 """Does an encoder know relations? Held-out metrics of its embeddings, side by side with trivial features.
 
-A feature is anything that gives each scene a vector: the trained encoder's embedding, the same
-architecture at its initialisation, the centre distance, the surface gap clipped at
-``GAP_CLIP``, or the effects themselves (the oracle: the position ratios for the position criterion,
-the rotation vectors for the orientation criterion and the k-NN rows). Every feature is scored the
-same way on the same held-out scenes:
-
-- triplet accuracy: over every valid (a, p, n) of the losses' position (or orientation) criterion,
-  the share with d(a, p) < d(a, n) in squared L2 (ties count as wrong; chance 0.5), overall and by the
-  surface gap of the anchor scene a (``BANDS``: touching within 5 mm, near up to 5 cm, far beyond).
-  It is computed for a chunk of anchors at a time (sorting d(a, .) over the negatives), so memory is
-  O(chunk x N) and time O(N^2 (A + log N)) instead of the O(N^3) masks of a direct count;
-- k-nearest neighbours (k = 10, leave-one-out within the held-out scenes): each scene's per-action
-  contact flag (F1 over all actions, contact = positive) and position ratio (RMSE of the 3-vectors)
-  predicted as the vote and the mean of its neighbours' same action;
-- the effect head: RMSE per target (voxel displacement and contact mean in 1 cm voxels, the contact
-  mean over contact actions only; orientation change in rad) and the orientation's mean L1 error (the
-  paper's loss for it), against predicting the commanded displacement (zero rotation and contact mean)
-  and against predicting zero.
+Features (the trained encoder, the same architecture untrained, the centre distance, the surface gap clipped
+at ``GAP_CLIP`` [m], the oracle's effects) are scored alike on the same held-out scenes: triplet accuracy by
+band of surface gap (``BANDS``), leave-one-out k-NN of contact (F1) and position ratio (RMSE), and the effect
+head's RMSE per target (voxels, rad) against "as commanded" and zero. docs/design/encoder.md defines each.
 """
 
 from __future__ import annotations

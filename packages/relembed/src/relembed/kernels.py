@@ -1,17 +1,10 @@
-"""Triton kernels of the ResNet stem on a GPU: the space-to-depth gather of its input, and its max pool fused with
-the bias and the ReLU. Each computes what torch ops compute elsewhere in relembed, in one pass.
+"""Triton kernels of the ResNet stem on a GPU: the space-to-depth gather of its input, and its max pool fused
+with the bias and the ReLU, each one pass over what torch's ops read several times.
 
-- :func:`gather_blocks`: what :func:`relembed.conv.gathered_blocks` computes with torch's copies (a cast, a
-  zero pad, the block copy and, for the 2D form, the stacking copy: four passes over tensors of up to 7 GB
-  at 100^3 and batch 256), in one: every output value read from the input where it lies, zero where it
-  falls in the padding, cast on the way.
-- :func:`pool_bias_relu`: relu(max_pool3d(x) + bias) (:class:`relembed.stem.ResNetStem`'s order) in one read
-  of the convolution's 4 GB output, where torch's pool reads it and writes 2 GB of int64 indices; training
-  keeps one int8 offset per output (which of the window's values was the max) and the output, and the
-  backward pass routes each gradient to its max in one pass, without atomics (deterministic).
-
-Triton comes with torch's GPU builds. The kernels are built on first use, so importing this module needs
-none; the tests run them on the CPU through Triton's interpreter (TRITON_INTERPRET=1).
+:func:`gather_blocks` computes :func:`relembed.conv.gathered_blocks`; :func:`pool_bias_relu` computes
+relu(max_pool3d(x) + bias) forward and backward, keeping an int8 offset per output and no atomics
+(deterministic). Triton comes with torch's GPU builds; the kernels are built on first use, and the tests run
+them through Triton's interpreter (TRITON_INTERPRET=1). Details: docs/design/stem.md.
 """
 
 from __future__ import annotations

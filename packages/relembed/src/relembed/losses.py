@@ -1,18 +1,9 @@
 """The paper's losses: batch-all triplet losses on position and orientation effects, and prediction losses.
 
-Similarity of two scenes m, n is decided action by action (action i of both scenes; fixed actions only
-where the fixed magnitudes differ by less than ``magnitude_tolerance``, adaptive only with adaptive):
-
-- position: the ratio dp_r = observed / desired change (desired = the commanded magnitude, which for
-  adaptive actions is the centre distance; see relembed.data on this reading of the paper). Similar if |dp_r,m - dp_r,n| <
-  ``position_similar`` for every compared action, different if it exceeds ``position_different`` for
-  some compared action (|.| is the Euclidean norm of the 3-vector difference);
-- orientation: the same with the rotation vectors [rad] and ``orientation_similar / _different``.
-
-Scenes with no comparable action are neither. The triplet loss is batch-all on squared L2 distances:
-every (a, p, n) with a != p similar and a, n different contributes relu(d(a, p) - d(a, n) + margin);
-``average="positive"`` (default) averages over the triplets with a positive loss (as Schroff et al.'s
-batch-all implementations do), ``"all"`` over every valid triplet.
+Two scenes are similar or different action by action: by the position ratio dp_r (dimensionless) against
+``position_similar`` / ``position_different``, and by the rotation vectors [rad] against
+``orientation_similar`` / ``orientation_different``. Triplets are batch-all on squared L2 distances with a
+margin, averaged over the positive ones (``average="positive"``) or all. docs/design/encoder.md has the rules.
 """
 
 from __future__ import annotations

@@ -1,15 +1,9 @@
 """Relation encoders (3D ResNet-10/18/34 without BatchNorm, the authors' small conv model) and the effect head.
 
-The ResNets follow Hara et al. (2018): conv1 with kernel 7, BasicBlocks of 64/128/256/512 channels with
-strides 1/2/2/2, with the paper's two changes: no BatchNorm anywhere and a first-conv stride of
-(2, 2, 2). The trunk ends in an explicit adaptive average pooling to ``pool`` cells, so the flattened
-size is 512 * prod(pool) whatever the grid (the paper reports 1536 = 512 * 3 for its input; with
-``pool=(3, 1, 1)`` the same size results). Then FC 512, ReLU, FC 256 = the relation embedding.
-
-Spatial sizes before pooling (conv1 stride 2, max-pool stride 2, then layers 2-4 stride 2):
-grid 100 -> 50 -> 25 -> 25 -> 13 -> 7 -> 4 (512 x 4^3); grid 50 -> 25 -> 13 -> 13 -> 7 -> 4 -> 2;
-grid 32 -> 16 -> 8 -> 8 -> 4 -> 2 -> 1. The small model has no padding: grid 50 -> 24 -> 10 -> 4 -> 2
-(16 x 2^3 = 128 features), grid 48 the same, grid 100 -> 49 -> 23 -> 11 -> 9 (11664); grids below 40 are too small for it.
+The ResNets follow Hara et al. (2018) with the paper's changes (no BatchNorm, first-conv stride 2), end in an
+adaptive average pool to ``pool`` cells (512 * prod(pool) features; (3, 1, 1) gives the paper's 1536), then
+FC 512, ReLU, FC 256 = the relation embedding. Grids are in voxels; docs/design/encoder.md lists the spatial
+sizes per grid.
 """
 
 from __future__ import annotations

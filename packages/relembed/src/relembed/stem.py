@@ -1,17 +1,10 @@
-"""The 3D ResNet's stem (7^3 convolution of stride 2, ReLU, 3^3 max pool of stride 2), computed in an order that
-touches its largest tensor less: the same values.
+"""The 3D ResNet's stem (7^3 convolution of stride 2, ReLU, 3^3 max pool of stride 2), pooled before its bias
+and ReLU: the same values, an eighth of the traffic on its largest tensor.
 
-At 100^3 and batch 256 the convolution's output is 256 x 64 x 50^3 values (4 GB in bf16), the largest
-tensor of the network. In the written order the bias, the ReLU and the pool each read it, and write it
-again, forward and backward. Adding a channel's bias and the ReLU are non-decreasing functions, which
-commute with a maximum (max_i f(a_i) = f(max_i a_i)), also as rounded to a float format, whose rounding
-is non-decreasing too; the pool's padding is -inf, which the bias keeps. So the stem pools the bare
-convolution and then adds the bias and applies the ReLU to the pooled tensor, an eighth of the size.
-The values are those of the written order where the convolution rounds its sum before adding the bias,
-as torch's cuDNN convolutions on a GPU do (a separate add); a backend that adds the bias inside the sum,
-as the CPU's may, rounds once where the stem rounds twice (differences of an ulp). Gradients differ only
-where values of one pool window tie after rounding (the pool then picks another of the tied inputs). On a
-GPU the three run as one Triton kernel (:func:`relembed.kernels.pool_bias_relu`).
+Adding a channel's bias and the ReLU are non-decreasing, so they commute with the max, also after rounding;
+the values are the written order's wherever the convolution rounds its sum before the bias is added (cuDNN
+on a GPU). On a GPU the three run as one Triton kernel (:func:`relembed.kernels.pool_bias_relu`). The proof
+and where the orders differ by an ulp: docs/design/stem.md.
 """
 
 from __future__ import annotations

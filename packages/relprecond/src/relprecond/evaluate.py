@@ -1,14 +1,9 @@
 """``relprecond eval``: train a plugin's model on a split's training scenes and score it on its test scenes.
 
-Model selection reads the training split only: a model that selects (:class:`relprecond.plugins.SelectingEstimator`)
-chooses once per cell by stratified k-fold cross-validation of it; then every seed's model is trained on
-the whole training split with that choice, and its test predictions (probability >= 0.5) are scored
-with F1 (positive class) and weighted F1. The result holds, per metric, the mean and standard deviation
-over seeds and a 95 % bootstrap CI over test scenes and seeds (:mod:`relprecond.stats`), every
-per-scene prediction, the config, the package versions and the task file's and encoder's fingerprints.
-With ``--test-task`` the models trained on the split are tested on another task file of the same task
-(its test pools of the split, or all its scenes): the result's ``task_file`` is then that file, and
-``train_file`` the one it trained on.
+Selection reads the training split only (stratified k-fold, once per cell); every seed then trains on the
+whole training split and is scored with F1 and weighted F1 (mean, std over seeds, 95 % bootstrap CI). The
+result keeps every prediction, the config, the versions and the fingerprints of the task file and encoder;
+``--test-task`` tests on another task file. The protocol: docs/design/benchmark.md.
 """
 
 from __future__ import annotations

@@ -1,28 +1,9 @@
 """What the precondition models read of a scene, computed from a task file once and on demand.
 
-A model sees the objects the sensor saw: objects whose sensed mask is empty are left out (N below counts
-the others). Per scene, any of :data:`INPUTS`:
-
-- ``relations``: (N, N, D) relation embeddings r(o_i, o_j) of every ordered pair (zeros on the diagonal)
-  from a frozen relembed encoder: the pair grid of each pair of sensed masks
-  (:func:`relvox.pair_grids_from_masks`, the encoder's grid and supersampling), embedded with
-  :func:`relembed.embed`. They are computed once per task file and encoder and cached beside the task
-  file (``FILE.mcap.relations-<digest>.npz``, keyed by the task file's and the checkpoint's digests).
-  With the source "exact" (an oracle), the pair grids are the exact objects' (:func:`relvox.pair_grid`).
-- ``coverage``: (N, N) the share of o_j's voxels inside the pair grid around o_i (1: all; pairs farther
-  apart than the grid spans have less, see :func:`relvox.pair_grid`).
-- ``discrete``: (N, N, 26) DiscreteRel one-hot relations (:func:`relvox.discrete_relation`).
-- ``centroids``: (N, 3) mean positions of the masks [m]; ``boxes``: (N, 9) centroid and voxel bounds [m].
-- ``distances``: (N, N) distance between the masks [m]: the smallest distance between the occupied voxel
-  centres of the two (0 for touching masks, whose voxels are neighbours: one voxel size apart).
-- ``grid``: (C, L, W, H) float32 scene grid of the 3-D CNN baselines: occupancy and the task's label
-  channels, max-pooled by the run's ``grid_pool`` factor.
-- ``scene``: the :class:`relprecond.schema.TaskScene` itself (ground truth is not to be used; Real2Sim
-  reads the sensed masks from it).
-
-Every scene also carries ``node_labels``: (N, L) one-hot task labels of the objects (knife / food /
-distractor for cutting, remove / block for unstacking, none for sweeping), the node information the
-relational models need to know which object is which.
+Per scene, any of :data:`INPUTS` over the N objects the sensor saw: ``relations`` (N, N, D) embeddings (cached
+beside the task file), ``coverage`` (N, N), ``discrete`` (N, N, 26), ``centroids`` (N, 3) [m], ``boxes`` (N, 9)
+[m], ``distances`` (N, N) [m], ``grid`` (C, L, W, H) and ``scene``; every scene also carries ``node_labels``
+(N, L), the objects' one-hot task labels. docs/design/preconditions.md defines each.
 """
 
 from __future__ import annotations

@@ -1,13 +1,10 @@
 """Learned preconditions that are kept and used: ``relprecond train`` fits and saves one, ``relprecond
 predict`` and :meth:`Precondition.predict` answer for new scenes.
 
-A saved model (a ``.relp`` file, :mod:`relprecond.modelfile`) holds every seed's fitted model and a card:
-the plugin and its version; the task kind and its label names; the inputs (what the model reads, the
-workspace grid of the masks, the relations' source and the encoder checkpoint's SHA-256); the training
-split, its scenes' count and digest; the selection's choice and cross-validated losses; each seed's
-training log loss and F1; the decision threshold; which seed answers by default (the one with the
-lowest training log loss: training data only). The input standardisation is saved with each seed's
-weights. Predictions of a loaded model are those its fit made: bit-exact on the CPU.
+A saved model (a ``.relp`` file, :mod:`relprecond.modelfile`) holds every seed's fitted model, its input
+standardisation and a card (plugin, task, inputs and grid, encoder SHA-256, training split and digest,
+selection, threshold, answering seed). Predictions of a loaded model are its fit's, bit-exact on the CPU.
+The format and the card: docs/design/saved-models.md.
 """
 
 from __future__ import annotations

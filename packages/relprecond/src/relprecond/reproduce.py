@@ -1,20 +1,9 @@
 """``relprecond reproduce``: the whole pipeline, from pair interactions to the paper's tables, resumable.
 
-Stages, each skipped when its output is complete (and continued when it was interrupted):
-
-1. pair datasets: ``pairs.mcap`` (the encoder's training data) and ``pairs-held.mcap`` (another seed, for
-   the encoder's held-out table), by relsim's recorder;
-2. the relation encoder ``encoder/checkpoint.pt`` (relembed), and its held-out table ``encoder/eval.json``
-   against the untrained encoder and the trivial features; with ``ablations``, one more encoder per loss
-   preset of the paper's Table 4 (``encoder-<preset>/``);
-3. the task datasets ``tasks/<task>.mcap`` (relprecond make-task);
-4. one cell per (task, split, plugin): ``results/<task>/<split>/<plugin>.json`` (relprecond eval), the
-   trivial baselines of every split beside them (majority, one-feature rule, logistic regression); with
-   ``--test-task``, the same cells tested on each other task file of the task
-   (``results/<task>/<split>/on-<file>-<digest>/``);
-5. ``report.md``: every cell's F1 and weighted F1 (mean +- std over seeds, 95 % bootstrap CI) beside the
-   paper's numbers, each model's paired difference to the split's best, the share of the split's scenes
-   that the one-feature rule decides, the encoder's table and the wall time of each stage.
+Stages, each skipped when its output is complete: the pair datasets, the relation encoder and its held-out
+table (with ``ablations``, one encoder per loss preset), the task datasets, one cell per (task, split,
+plugin) beside the trivial baselines, and ``report.md`` beside the paper's numbers. The stages and their
+files: docs/design/preconditions.md.
 """
 
 from __future__ import annotations

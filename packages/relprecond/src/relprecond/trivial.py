@@ -1,13 +1,9 @@
 """Trivial baselines of a split: the majority class, the best one-feature rule and a logistic regression
 on object centroids and sizes.
 
-If one of them comes near F1 = 1 a task tests nothing; the task datasets are tuned so that neither does.
-The regression sees what a model sees, the sensed masks: for every object its centroid and the extent
-of its voxel bounding box [m]. Scenes have different numbers of objects (and the splits test on
-other numbers than they train on), so the features are permutation-invariant summaries: the count of
-objects with a non-empty mask; the mean, standard deviation, minimum and maximum of the six numbers
-over all objects; and the mean of the six over the objects of each task label (knife, food, distractor;
-remove, block), zeros where there is none.
+If one of them comes near F1 = 1 a task tests nothing. The regression sees the sensed masks through
+permutation-invariant summaries of every object's centroid and voxel-box extent [m] (count, mean, std,
+min, max, and means per task label); docs/design/preconditions.md lists them.
 """
 
 from __future__ import annotations

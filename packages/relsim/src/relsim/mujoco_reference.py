@@ -1,14 +1,9 @@
 """An independent reference: the same scenes and virtual robot in plain MuJoCo, one scene after another.
 
-Used by the tests and the benchmark only (``mujoco`` is a test dependency). The referrant hangs on six
-joints (slide x, y, z; hinge x, y, z at its centre) driven by position actuators with the same gains;
-the min-jerk target velocity enters through the control, ``ctrl = q* + (kv / kp) qd*``, so the force
-is ``kp (q* - q) + kv (qd* - qd)`` as in relsim. Gravity is compensated (``gravcomp``).
-
-MuJoCo's contacts are soft: static friction creeps (a blocked, sliding referrant is held by about
-0.7 mu N after the 0.5 s hold, 0.6 mu N after 1.5 s, where Steel holds 0.9 mu N), so friction-driven
-tilts come out smaller; compare them through the statics of each simulator's own forces. Contact is
-checked at every step here, at every ``sample_period`` in relsim.
+Used by the tests and the benchmark only (``mujoco`` is a test dependency). The referrant hangs on six joints
+driven by position actuators with relsim's gains and the min-jerk target velocity, gravity compensated.
+MuJoCo's contacts are soft (static friction creeps), so compare friction-driven tilts through each
+simulator's own statics; docs/design/physics.md gives the numbers.
 """
 
 from __future__ import annotations

@@ -1,14 +1,8 @@
 """Multi-body scenes: free bodies on a table under gravity, static obstacles, and a tool on the virtual robot.
 
-The task generators of relprecond need more than pairs: blocks stacked on a table that stay or fall when
-one is taken away, objects in a row that a sweeping tool pushes or passes by. Each scene is one world
-of a Newton model, many per launch, stepped by the pair simulator's engine (:mod:`relsim.engine`):
-Steel, the same contacts, the same graph-captured sample period, on the CPU or on CUDA.
-
-A body is one or more parts (shapes posed in the world) of one density, so that Real2Sim can build a
-body from voxel cubes or a mesh. A tool is held by a D6 drive like the pair simulator's referrant; it
-rests for ``delay`` seconds (the settle check: nothing may move before the skill starts), then moves
-by its displacement along a minimum-jerk path and holds.
+Each scene is one world of a Newton model, many per launch, stepped by :mod:`relsim.engine` (Steel, the
+graph-captured sample period) on the CPU or CUDA. A body is one or more parts of one density; a tool on a D6
+drive rests ``delay`` [s], then follows a minimum-jerk path by its displacement [m] and holds.
 """
 
 from __future__ import annotations

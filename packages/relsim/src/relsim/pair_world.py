@@ -1,25 +1,10 @@
 """The Newton model of a batch of pair scenes and its engine: one world per scene, the anchor a static
 shape, the referrant on the virtual robot's D6 joint; rolling out an action and reading back its samples.
 
-Two layouts of a world:
-
-- **built for the batch** (any shapes: primitives, knives, meshes): Newton's builder makes the model of
-  exactly the batch's shapes; a new model per batch.
-- **reusable** (cuboids, cylinders and spheres: every sampled scene): each world holds one shape of each
-  of the three kinds for each object; the two kinds the scene does not use are small and parked far
-  away, where they touch nothing. The model is built once per number of worlds; every batch then
-  rewrites in place what differs between batches (shape sizes and transforms, the referrant's initial
-  pose, inertia and joint frames, and the collision data Newton derives from sizes) and notifies the
-  solver (:meth:`PairWorld.load`). Building costs seconds of host Python per batch at GPU batch sizes
-  (8,192 worlds); the rewrite is a few array copies. A reusable model depends only on its number of
-  worlds (:meth:`PairWorld.reusable`), and a rewrite needs only :class:`SceneArrays`, which host
-  processes make from the scenes: the process that steps need not hold a batch's scenes as objects.
-
-  Why parking rather than one model per (anchor kind, referrant kind) group: the kinds are drawn per
-  scene, so the groups have other sizes in every batch, and nine models of about 900 worlds each use a
-  GPU worse than one of 8,192; a parked shape costs only broad-phase work. Both layouts give the same
-  effects bit for bit on the CPU (tests/relsim/test_physics.py), so which one ran does not show in a
-  dataset.
+Two layouts: built for the batch (any shapes), or reusable (cuboids, cylinders, spheres: every kind in every
+world, the unused ones parked far away), built once per number of worlds and rewritten in place from
+:class:`SceneArrays` per batch. Both give the same effects bit for bit on the CPU. Why parking, and what
+a rewrite changes: docs/design/physics.md.
 """
 
 from __future__ import annotations

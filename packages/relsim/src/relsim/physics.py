@@ -1,18 +1,9 @@
 """Warp-parallel pairwise interactions with Newton's Steel solver: many independent worlds per launch.
 
-Each world holds one scene: the anchor as a static shape and the referrant on a D6 joint to the world,
-whose six drives are the paper's virtual robot (prismatic XYZ K = 100 N/m, C = 10 N s/m; revolute XYZ
-K = 10 N m/rad, C = 3 N m s/rad). For every action all worlds are reset to their initial state, the
-linear drive targets follow a minimum-jerk path to the commanded displacement while a feed-forward
-force carries the referrant's weight, and contacts (and trajectory poses) are sampled every
-``sample_period`` seconds, whatever the time step. The steps between samples are captured once as a warp
-graph and replayed (CPU and CUDA). The model of a batch, the stepping and the read-back are
-:mod:`relsim.pair_world`'s; this module turns what was read back into :class:`Effect` s.
-
-Why Steel: on this project's measurements it matched an independent MuJoCo model best (contact stops,
-sticking under friction, no visible penetration), while XPBD's drive stiffness depended on its
-iteration count and SemiImplicit diverged at these gains (see the relsim README). Friction is Steel's
-point friction by default (``PhysicsConfig.point_friction`` says why).
+Each world holds one scene: the static anchor and the referrant on the virtual robot's D6 drives (prismatic
+K = 100 N/m, C = 10 N s/m; revolute K = 10 N m/rad, C = 3 N m s/rad), a min-jerk path per action, contacts
+sampled every ``sample_period`` [s]. :mod:`relsim.pair_world` builds and steps the model; this module turns
+what was read back into :class:`Effect` s. Why Steel and point friction: docs/design/physics.md.
 """
 
 from __future__ import annotations

@@ -1,13 +1,8 @@
 """``relsim record``: simulate scenes in batches (one world per scene) and write them crash-safely.
 
-Batches are fixed by (scenes, worlds): batch b holds scenes [b W, (b + 1) W). The writing, syncing,
-resuming and the worker processes are :mod:`relsim.batches`'; this module says what a batch is: sampled
-(or explicit) pair scenes, simulated by :class:`relsim.physics.PairSimulator` and encoded.
-
-Under ``torchrun`` with several processes each rank records a contiguous run of those same batches on
-its own device into its own shard, and rank 0 writes the manifest once all are complete (see
-:mod:`relsim.shards`): the dataset equals the one-process recording scene for scene, and ``--resume``
-continues each shard.
+Batch b holds scenes [b W, (b + 1) W) for W worlds; the writing, syncing, resuming and worker processes are
+:mod:`relsim.batches`'. Under ``torchrun`` each rank records a contiguous run of those batches into its own
+shard and rank 0 writes the manifest (:mod:`relsim.shards`): scene for scene the one-process dataset.
 """
 
 from __future__ import annotations

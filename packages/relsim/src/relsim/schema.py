@@ -1,14 +1,9 @@
 """The relsim dataset schema (protobuf, version 1) and conversion to and from Python objects.
 
-One message per scene, ``relsim.v1.PairScene``: the two bodies (shape, pose) and one ``Effect`` per
-action. Poses and vectors use Foxglove's standard ``foxglove.Pose`` / ``foxglove.Vector3`` so that
-viewers draw them. The message classes are built from a descriptor at import, so no protoc step is
-needed; the descriptor travels inside every file (MCAP schema record).
-
-Frames: the body poses are world poses. An effect's vectors, contact points and normals, and its
-trajectory poses (position and orientation, the referrant's rotation relative to the anchor's, R_a^T R)
-are in the anchor frame; only ``delta_position_world`` is in the world frame. Sampled scenes have the
-anchor at the world origin without rotation, so for them the two frames coincide.
+One ``relsim.v1.PairScene`` per scene: the two bodies and one ``Effect`` per action, with Foxglove's
+``Pose`` / ``Vector3`` (SI units), built from a descriptor at import that travels inside every file. Body
+poses are world poses; an effect's vectors, contacts and trajectory poses are in the anchor frame, only
+``delta_position_world`` in the world frame (docs/design/physics.md).
 """
 
 from __future__ import annotations

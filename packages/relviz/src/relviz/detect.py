@@ -1,18 +1,9 @@
 """What a file is, from its contents (not its name): the dispatcher of ``relviz replay``.
 
-- MCAP files by their metadata records: ``relsim`` is a relsim pair dataset; ``relprecond`` (or a
-  ``relprecond.*`` schema) a task dataset;
-- zip archives: ``relembed embed`` output (.npz with ``embeddings.npy``) or a torch checkpoint
-  (``*/data.pkl``; relembed's loader then checks that it is relembed's);
-- JSON: an evaluation result of relprecond (``format`` starting with ``relprecond``, or ``predictions`` /
-  ``results`` fields);
-- JSON lines: a relembed ``log.jsonl`` (records with ``epoch``) or relsim scene specs (``anchor`` and
-  ``referrant``, the input of ``relsim record --scenes-from``) or relprecond task scene specs (``objects``,
-  the input of ``relprecond make-task --scenes-from``), both refused with what to do instead;
-- a folder with ``checkpoint.pt``: a relembed run.
-
-Every kind is shown by a module of its own (:data:`VIEWS`). :data:`NOT_YET` lists kinds that are
-recognised but not shown (a file type the workspace has before relviz can show it); it is empty now.
+MCAP files by their metadata records (relsim pairs, relprecond tasks), zip archives (embeddings or a
+checkpoint), JSON (relprecond results), JSON lines (a training log; scene specs are refused with what to do)
+and run folders. Each kind is shown by a module of its own (:data:`VIEWS`); :data:`NOT_YET` lists kinds
+recognised but not shown. The rules: docs/design/viewer.md.
 """
 
 from __future__ import annotations

@@ -1,21 +1,8 @@
 """Relation embeddings in Rerun: a 3-D PCA of the embeddings, coloured by effects, linked to the scenes.
 
-The embeddings come from ``relembed embed`` (an .npz with ``embeddings`` (N, 256), ``shards`` (N,) and
-``indices`` (N,)) or are computed here from a checkpoint and relsim datasets (relembed's
-``load_scenes`` and ``embed_table``, voxelized as in training). The effects come from relembed's
-scene table of the same datasets, so they mean what the encoder was trained on:
-
-- contact: the fraction of a scene's actions in which the objects touched (0..1);
-- position ratio: the mean over a scene's actions of |dp_r|, relembed's position ratio
-  (observed / desired displacement; 1 = moved as commanded, 0 = blocked), coloured on [0, 1] (clipped).
-
-Entities: ``/embedding/by_contact`` and ``/embedding/by_position_ratio`` (static Points3D of every
-scene's PCA coordinates, scaled so that their largest extent is 1, labelled ``scene <index>``),
-``/embedding/current`` (the point of the scene at the ``row`` timeline's cursor), ``/scene/anchor`` and
-``/scene/referrant`` (that scene's objects), ``/text/row`` (its numbers) and ``/text/embedding``
-(static: source, PCA explained variance). The ``row`` timeline counts the embedded scenes in table
-order: scrubbing it walks through the scenes and moves the highlighted point, which is how a point leads
-to its scene (hovering a point shows its label).
+The embeddings come from ``relembed embed`` (an .npz) or a checkpoint and relsim datasets; each scene is
+coloured by its contact share (0..1) and its mean position ratio (dimensionless, clipped to [0, 1]). The
+``row`` timeline walks the scenes and highlights each one's point. Entities: docs/design/viewer.md.
 """
 
 from __future__ import annotations

@@ -1,29 +1,8 @@
 """relsim pair datasets in Rerun: the objects, their pair voxels, every action and what it did.
 
-Entities (all lengths in m; the scene frame is the frame the dataset's poses are written in, where the
-anchor sits at the origin for sampled scenes):
-
-- ``/scene/anchor``, ``/scene/referrant``: the shapes (Boxes3D / Cylinders3D / Ellipsoids3D) under a
-  Transform3D of their pose;
-- ``/scene/voxels/{anchor,referrant}``: the relvox pair grid (its ``both`` channel is their union) as
-  boxes or points, under the Transform3D of the pair frame (the anchor's origin, its yaw removed), and
-  ``/scene/voxels/bounds``, the grid's extent as a wireframe box;
-- ``/scene/anchor_frame``: the anchor's frame, in which relsim records effects; under it
-  ``actions/commanded`` and ``actions/observed`` (Arrows3D of every action's commanded and observed
-  displacement of the referrant centre, red where the objects touched, green where not),
-  ``actions/contacts`` (every contact point of the scene), ``actions/paths`` (LineStrips3D of the
-  referrant centre's recorded path per action, with ``--trajectories`` data), and ``action/...``, the
-  current action alone: its arrows, path, contact points, normals (Arrows3D, length
-  :attr:`PairViewConfig.normal_length`), contact mean, and the referrant where the action moved it
-  (``action/referrant``; animated along the recorded trajectory on the ``sample`` timeline);
-- ``/effects/...``: Scalars per action: ``delta_p`` (x, y, z [m], anchor frame), ``delta_p_norm`` [m],
-  ``delta_theta`` (rotation vector x, y, z [rad]), ``delta_theta_norm`` [rad], ``contact`` (0 or 1),
-  ``moved_fraction`` (|delta p| / commanded magnitude);
-- ``/text/dataset`` (static), ``/text/scene``, ``/text/action``: Markdown documents with the numbers.
-
-Timelines: ``scene`` (the scene index), ``action`` (a counter over the logged actions, in order) and
-``sample`` (a counter over the logged trajectory samples, one per action without trajectories). Every
-row carries all three, so each timeline shows the whole picture at its own step size.
+Lengths in m, in the frame the dataset's poses are written in: the shapes, their pair voxels, every action's
+commanded and observed displacement (red where the objects touched), contacts, paths, and the effects as
+scalars [m, rad]. Timelines ``scene``, ``action`` and ``sample``. The entity tree: docs/design/viewer.md.
 """
 
 from __future__ import annotations

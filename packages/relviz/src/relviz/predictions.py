@@ -1,24 +1,9 @@
 """relprecond evaluation results over their task dataset: every test scene, and whether each plugin got it right.
 
-A result is what ``relprecond eval --out`` writes (format ``relprecond-eval-1``, see
-:mod:`relprecond.evaluate`) or ``relprecond predict --out`` (``relprecond-predict-1``: one seed, every
-scene): the plugin, the task, the split, the SHA-256 of the task file it was
-evaluated on and one prediction per seed and test scene (``seed``, ``scene``, ``truth``, ``predicted``,
-``probability``). A result is shown only over the task file it was made from: its ``task_file.sha256``
-must be the digest of the given file's bytes (:func:`relprecond.inputs.file_digest`).
-
-Entities per result (``<plugin>`` and ``<split>`` as entity path parts, escaped where needed), logged on
-the scenes the result predicted and cleared on the others:
-
-- ``/predictions/<plugin>/<split>/objects/<i>_<label>``: the scene's ground-truth objects, green where the
-  prediction of every seed was right, red where every seed's was wrong, amber where the seeds disagree;
-- ``/predictions/<plugin>/<split>/verdict``: a point above the scene labelled with the truth, the
-  prediction and the probability;
-- ``/predictions/<plugin>/<split>/probability``: Scalars, the predicted probability of every seed (one
-  series per seed); ``/predictions/<plugin>/<split>/right``: the share of the seeds that were right;
-- ``/predictions/truth``: the scene's label (0 or 1) on every predicted scene;
-- ``/text/predictions``: the scene's predictions as a table (every scene); ``/text/results`` (static):
-  each result's plugin, split, scores and file.
+A result of ``relprecond eval --out`` or ``relprecond predict --out`` is shown only over the task file whose
+SHA-256 it carries. Each predicted scene's objects are green where every seed was right, red where every
+seed was wrong, amber where the seeds disagree, with the probabilities as scalars. Entities:
+docs/design/viewer.md.
 """
 
 from __future__ import annotations

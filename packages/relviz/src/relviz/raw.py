@@ -1,15 +1,9 @@
 """The raw route: a relsim MCAP file as Rerun itself reads it (``rerun mcap convert``), checked.
 
-Rerun's MCAP importer reflects the protobuf schema embedded in the file: ``/relsim/scenes`` gets one
-``relsim.v1.PairScene:message`` row per scene (the whole message as nested fields) on the
-``message_log_time`` timeline (scene i at i s after the epoch), ``/__mcap_metadata`` the ``relsim``
-metadata record, ``/__mcap_properties`` the file statistics, and the channel and schema records. It draws
-no geometry: the poses are fields of a custom message, not Foxglove scene messages.
-
-``rerun mcap convert`` (0.41) exits 0 even when it loaded nothing and never returns on a file damaged
-mid-chunk, so the file is first checked with relsim's reader and ``check_dataset`` (every record and
-CRC; damaged files are refused), the converter runs under a timeout in its own process group, and its
-output must hold exactly the file's scenes.
+Rerun's importer reflects the protobuf schema (one message row per scene, the metadata record) and draws
+no geometry. ``rerun mcap convert`` (0.41) exits 0 when it loaded nothing and hangs on a damaged chunk, so
+the file is checked first, the converter runs under a timeout in its own process group, and its output
+must hold exactly the file's scenes (docs/design/viewer.md).
 """
 
 from __future__ import annotations

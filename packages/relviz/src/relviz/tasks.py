@@ -1,28 +1,9 @@
 """relprecond task datasets in Rerun: the ground truth beside the sensed voxels, the skill, the label and the outcome.
 
-A task file (``relprecond make-task``) holds one :class:`relprecond.schema.TaskScene` per scene. Entities
-(lengths in m, the world frame, whose table is the plane z = 0):
-
-- ``/scene/truth/<i>_<label>``: ground-truth object ``i`` (its index in the scene, as the skill, the outcome
-  and the masks count them; ``label`` its task label: knife / food / distractor, remove / block, or
-  ``object`` for sweeping) as Boxes3D / Cylinders3D / Ellipsoids3D (a knife as its two boxes, handle and
-  blade) under a Transform3D of its pose, labelled ``<i> <label>``;
-- ``/scene/sensed/<i>_<label>``: the noisy sensed voxel mask of that object (boxes or points), in the
-  object's colour, under ``/scene/sensed``, the Transform3D of the workspace grid's frame;
-  ``/scene/workspace``: the workspace grid's extent (wireframe);
-- ``/scene/skill/...``: the skill. Sweeping: ``tool`` (the stick at its start), ``tool_end`` (where the
-  sweep stops, wireframe), ``travel`` (an arrow from the stick's front), ``final`` (where each object's
-  centre ended: green ahead of the stick, red not) and ``paths`` (start to end). Cutting: ``stroke`` (the
-  stroke volume of the rules, :func:`relprecond.tasks.cutting_rules.stroke_volume`, an oriented wireframe
-  box), ``edge`` (the cutting edge) and ``obstacles`` (red boxes around distractors in the stroke).
-  Unstacking: ``removed`` (a white wireframe around the block taken away), ``lift`` (an arrow up) and
-  ``moved`` (a point per remaining block labelled with its displacement, red above the stability
-  threshold);
-- ``/text/scene``: the label, the pool, the objects, the skill, the outcome and the sensor as Markdown;
-  ``/text/dataset`` (static): the file's metadata and config.
-
-One timeline, ``scene`` (the scene index). An entity a scene does not log is cleared there (``rr.Clear``),
-so objects of a scene with more of them do not linger in the next.
+Lengths in m in the world frame (the table is z = 0): each ground-truth object beside its noisy sensed mask,
+the workspace grid, the skill (the sweep's stick and travel, the knife's stroke volume, the removed block)
+and the label and outcome as text. One timeline, ``scene``; what a scene does not log is cleared there.
+The entity tree: docs/design/viewer.md.
 """
 
 from __future__ import annotations

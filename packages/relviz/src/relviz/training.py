@@ -1,19 +1,8 @@
 """relembed training runs in Rerun: every metric of every epoch as a scalar on the ``epoch`` timeline.
 
-The history comes from a checkpoint (:func:`relembed.train.load_checkpoint`, ``Run.history``) or from the
-run's ``log.jsonl`` (one JSON object per epoch); both hold the same per-epoch dicts. Metrics are grouped
-by name into ``/training/<group>/<metric>``:
-
-- ``loss``: ``total`` and the loss terms (``*_triplet``, ``*_prediction``, ...);
-- ``active``: the fractions of triplets with a positive loss (``*_active``);
-- ``gradients``: gradient statistics (``grad*``);
-- ``accuracy``: held-out triplet accuracy (``val_*_triplet_accuracy``; chance is 0.5);
-- ``validation``: the other held-out errors (``val_*_rmse``, ``val_*_mae``, ...);
-- ``triplets``: counts of valid held-out triplets (``val_*_triplets``);
-- ``throughput``: ``samples_per_second``, ``data_wait_fraction``;
-- ``other``: anything else a later relembed logs.
-
-``/text/run`` holds the run's config, data fingerprint, epochs and steps.
+The history comes from a checkpoint or the run's ``log.jsonl`` (the same per-epoch dicts); metrics are
+grouped by name into ``/training/<group>/<metric>`` (loss, active, gradients, accuracy, validation, triplets,
+throughput, other; docs/design/viewer.md), and ``/text/run`` holds the run's config and fingerprint.
 """
 
 from __future__ import annotations

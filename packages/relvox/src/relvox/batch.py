@@ -1,19 +1,9 @@
 """Batched voxelization of primitive pairs in torch, on any device ("cpu", "cuda:N").
 
-In float64 the batched path gives grids bit-identical to the CPU path (:mod:`relvox.voxelize`): every
-number that decides a voxel comes from the same elementwise operations in the same order.
-
-* Host (numpy, vectorised over the batch, no per-object Pose or Grid): shape codes, parameters and
-  poses are read into arrays; the poses in the grid frames, the bounding boxes
-  (:func:`relvox.scene.transformed_bounds_array`, which the CPU path uses too), the index windows and
-  the within/overlap flags follow the CPU path's formulas. Objects are grouped by shape and bucketed by
-  window size; one row of numbers per object goes to the device.
-* Device (torch), per bucket: the small per-axis arrays (voxel-centre offsets, as the CPU path computes
-  them, in float64; flat output addresses), then the full-size work: body coordinates
-  (:func:`relvox.voxelize.body_coordinates`), the shape's inside test (:mod:`relvox.shapes`), the
-  supersample count and the scatters into the dense output.
-
-torch is imported when these functions are called, not when relvox is imported.
+In float64 the grids are bit-identical to the CPU path's (:mod:`relvox.voxelize`): the host (numpy) makes the
+poses, bounds and index windows by the CPU path's formulas and buckets objects by shape and window; the device
+(torch) evaluates the inside tests and scatters into the dense (..., L, W, H) output. Lengths in m.
+torch is imported when these functions are called, not with relvox. Details: docs/design/sensor.md.
 """
 
 from __future__ import annotations

@@ -1,19 +1,9 @@
 """What every task generator shares: pools of scenes, the candidate loop with its settle check, the sensor.
 
-A task dataset is a list of pools (an object or distractor count, a shape family, a part of the splits,
-a number of scenes). Scene i of a dataset belongs to one pool and depends only on (seed, i): its
-candidates are drawn from ``SeedSequence([seed, i, attempt])``, so batching and resuming never change
-a scene. Each scene has a target label (``positive_fraction`` of each pool positive, in a shuffled order) and takes the first
-candidate (lowest attempt) that (1) settles, i.e. no free object moves more than ``settle_threshold``
-in ``settle_time`` seconds on its own, and (2) has that label by the task's ground truth (physics or
-rules); after ``max_attempts`` a scene keeps its last settled candidate whatever its label, and the
-counters say how many did. Conditioning on the label this way balances the classes; it changes which
-scenes are drawn, never a scene's label. Candidates are simulated ``per_round`` at a time per scene,
-all scenes of a batch in one model (the first match is the same whatever ``per_round`` is).
-
-The accepted scenes are then sensed: relvox's noisy five-camera sensor and TSDF fusion give the
-per-object voxel masks that the models see (touching blocks merge, thin blades vanish), and the scene
-grid (occupancy, object ids, the task's label channels) is built from those masks.
+Scene i depends only on (seed, i); it takes the first candidate that settles (no free object moves more
+than ``settle_threshold`` [m] in ``settle_time`` [s]) and has its target label by the ground truth, which
+balances the classes without changing any label. Accepted scenes are sensed by relvox's noisy 5-camera
+sensor into the per-object masks and scene grid the models see. docs/design/tasks.md has the details.
 """
 
 from __future__ import annotations

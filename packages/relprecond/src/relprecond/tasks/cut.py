@@ -1,13 +1,9 @@
 """Food cutting: is the knife held so that it can cut the food? Labels from the rules of
 :mod:`relprecond.tasks.cutting_rules`.
 
-A scene holds a knife held by the robot above the table, a food item on the table and 0 to 4
-distractors (at most 6 objects). A candidate starts from a knife resting on the food, turned by a random
-heading, and then, each with probability ``perturb``, is lifted off the food, moved sideways off it,
-tilted, slid along its blade until the food is past its tip or handle, or has a distractor put into its
-stroke. Distractors otherwise stand anywhere on the table, clear of the food and of the knife. The rules
-then decide the label; nothing assumes that an unperturbed knife can cut. The knife, the food and the
-distractors carry the labels "knife", "food" and "distractor" (the scene grid's label channels).
+A knife held above the table, a food item and 0 to 4 distractors; a candidate starts from the knife resting
+on the food and is perturbed (lifted, moved sideways, tilted, slid along its blade, a distractor in its
+stroke). Lengths in m; docs/design/tasks.md describes the perturbations.
 """
 
 from __future__ import annotations

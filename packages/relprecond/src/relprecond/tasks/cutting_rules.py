@@ -1,22 +1,10 @@
 """The explicit rules of the food-cutting precondition (no simulator can cut, so no physics decides).
 
-The paper: "to cut a food item the robot needs to hold the knife with its sharp edge in close contact
-with the food item, the knife should be oriented to pass through the food item, and there should be no
-obstacle that can potentially hamper the back-and-forth cutting motion". Here that is three rules, all
-of which must hold, on the ground-truth geometry (the knife is relvox's :class:`relvox.Knife`: blade
-along its body +x, the cutting edge its lower long edge):
-
-1. ``edge_contact``: some point of the cutting edge lies within ``CONTACT_DISTANCE`` = 1 cm of the food's
-   surface, and the edge is nowhere more than ``MAX_PENETRATION`` = 5 mm inside the food (resting on it,
-   not stuck through it).
-2. ``passes_through``: the blade is upright (its plane within ``MAX_TILT`` = 20 degrees of vertical), the
-   edge is level (within ``MAX_SLOPE`` = 20 degrees of horizontal), and a cut straight down would go
-   through the food: the food's centre lies under the edge, within the edge's length and less than the
-   food's half-width (its footprint radius for cylinders and spheres) from the blade plane.
-3. ``stroke_clear``: no other object (a distractor) reaches into the volume the knife sweeps: the knife's
-   bounding box in its heading frame, lengthened by ``STROKE`` = 5 cm each way along the blade (the
-   back-and-forth stroke), widened by ``CLEARANCE`` = 1 cm each side, from its top down to the table
-   (the cut goes down through the food). Tested on a 2 mm voxel grid of that box.
+Three rules on the ground-truth geometry, all of which must hold: ``edge_contact`` (the cutting edge within
+``CONTACT_DISTANCE`` = 1 cm of the food, at most ``MAX_PENETRATION`` = 5 mm inside), ``passes_through`` (the
+blade upright within ``MAX_TILT``, the edge level within ``MAX_SLOPE``, both 20 degrees, over the food's
+centre) and ``stroke_clear`` (nothing in the 5 cm back-and-forth stroke, ``CLEARANCE`` 1 cm). The paper's
+wording and the geometry: docs/design/tasks.md.
 """
 
 from __future__ import annotations

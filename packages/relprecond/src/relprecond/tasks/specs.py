@@ -1,20 +1,9 @@
 """Explicit task scenes (``make-task TASK --scenes-from specs.jsonl``): one JSON object per line.
 
-Every line holds ``objects``, a list of objects as :meth:`relvox.SceneObject.to_spec` writes them
-(``shape``, ``position`` [m] in the world frame, whose table is the plane z = 0, so a block rests on it
-when its centre z is half its height; ``rotation`` or, for upright objects, ``yaw`` [rad]; optional
-``name``), and the task's fields:
-
-- unstack: ``remove``, the index of the block to take away;
-- cut: ``knife`` and ``food``, the indices of the knife (a relvox knife shape) and of the food; every other
-  object is a distractor;
-- sweep: optionally ``tool_front_x``, ``tool_y``, ``tool_z`` (the stick's front and height [m]) and
-  ``travel`` [m]; each defaults to the paper's rule (front at min-x minus 2 cm, y and z at the median of
-  the object centres, travel to max-x plus 5 cm).
-
-Optional ``family`` ("standard" or "different") and ``part`` ("train" or "test", default "test") place
-the scene in the splits. Blank lines and lines starting with # are skipped. A bad line is refused with
-a message naming its number and field.
+Every line holds ``objects`` (as :meth:`relvox.SceneObject.to_spec` writes them: positions [m] in the world
+frame, the table the plane z = 0, angles [rad]) and the task's fields (unstack ``remove``; cut ``knife`` and
+``food``; sweep the optional tool placement), optionally ``family`` and ``part``. Blank and # lines are
+skipped; a bad line is refused naming its number and field. The fields: docs/design/tasks.md.
 """
 
 from __future__ import annotations

@@ -1,13 +1,8 @@
 """Sweeping objects in a line: does a stick swept along +X push every object ahead of it?
 
-The scene (the paper's, section 4.1 and appendix "Baselines: Real2Sim"): 3 to 6 objects in a row along X
-with varying sideways offsets, resting on the table. A long tool (a stick along X) starts with its front
-``start_gap`` behind the objects' smallest x (over their corners), at the median y and z of the object
-centres, and the virtual robot sweeps it along +X until its front is ``end_margin`` past their largest x.
-The precondition holds when every object ends up on the far side of the tool: each object's centre is
-ahead of the tool's front at the end. An object off the line is passed by; an object pushed at its edge
-turns and slips off; a row pushed into a train can buckle: the label comes from simulating the sweep,
-not from a rule.
+3 to 6 objects in a row along X with sideways offsets; a stick along X starts ``start_gap`` [m] behind the
+row and is swept until its front is ``end_margin`` [m] past it. The precondition holds when every object's
+centre ends ahead of the stick's front; the label comes from simulating the sweep (docs/design/tasks.md).
 """
 
 from __future__ import annotations

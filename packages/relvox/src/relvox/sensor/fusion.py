@@ -1,16 +1,9 @@
 """Volumetric TSDF fusion (Curless & Levoy 1996) of depth frames onto a voxel grid, with object masks.
 
-For every voxel centre and camera the signed distance ``sdf = observed depth - voxel depth`` along the
-optical axis is, truncated to +-``truncation``, averaged over the cameras that see the voxel in front
-of or near the surface (free space counts as +1, as in KinectFusion). Voxels behind every surface that
-sees them (the inside of objects, which depth cameras never observe) carry no TSDF weight; they are
-solid when some camera saw them from behind a surface and none saw through them (space carving).
-
-Object masks come from the rendered instance ids: each observation near a surface, or behind it within
-``max_behind``, votes for the id of the pixel it projects to, with a weight that falls with the distance
-behind that surface (a voxel just under a surface most likely belongs to it), and each solid voxel
-takes the id with the most weight. Where objects touch, the votes mix and the objects embed into each other, as the paper
-reports for its real scenes.
+The signed distance along each camera's axis [m], truncated to +-``truncation``, is averaged over the cameras
+that see a voxel; insides no camera sees are solid by space carving. Object masks come from a vote over the
+rendered instance ids, weighted by the distance behind the surface, so touching objects embed into each
+other as in the paper's real scenes. docs/design/sensor.md has the rules.
 """
 
 from __future__ import annotations
