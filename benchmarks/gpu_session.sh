@@ -77,8 +77,8 @@ case "${1:-encoder}" in
     ( time timeout 150 python3 -m relsim record /tmp/gpu/one.mcap $flags ) 2>&1 | tail -5 | tee -a "$out/shards.txt"
     python3 -m relsim check /tmp/gpu/sh.shards.json 2>&1 | tee -a "$out/shards.txt"
     python3 -c "
-from relsim.dataset import DatasetReader
-a = dict(DatasetReader('/tmp/gpu/sh.shards.json').iter_raw()); b = dict(DatasetReader('/tmp/gpu/one.mcap').iter_raw())
+from relsim.datasets.shards import open_dataset
+a = dict(open_dataset('/tmp/gpu/sh.shards.json').iter_raw()); b = dict(open_dataset('/tmp/gpu/one.mcap').iter_raw())
 print('scenes', len(a), len(b), 'byte-identical scenes', sum(a[i] == b.get(i) for i in a))" 2>&1 | tee -a "$out/shards.txt"
     ;;
   probe)
@@ -88,7 +88,7 @@ print('scenes', len(a), len(b), 'byte-identical scenes', sum(a[i] == b.get(i) fo
       --batch-size 128 --embed-batch 0 2>&1 | grep "^|" | tee "$out/train_b128.txt"
     for run in a b; do timeout 60 python3 -m relsim record /tmp/gpu/det_$run.mcap --scenes 1024 --worlds 1024 --device cuda:0 --no-progress; done
     python3 -c "
-from relsim.dataset import DatasetReader
+from relsim.datasets.reader import DatasetReader
 a = dict(DatasetReader('/tmp/gpu/det_a.mcap').iter_raw()); b = dict(DatasetReader('/tmp/gpu/det_b.mcap').iter_raw())
 print('two one-process CUDA runs, same command:', sum(a[i] == b[i] for i in a), 'of', len(a), 'scenes byte-identical')" 2>&1 | tee "$out/cuda_determinism.txt"
     ;;

@@ -25,8 +25,10 @@ from pathlib import Path
 
 import torch
 
+from relembed.config import PRESETS
 from relembed.data import load_scenes
-from relembed.train import PRESETS, evaluation_report, train
+from relembed.train import train
+from relembed.validation import evaluation_report
 from relsim import RecordConfig
 from relsim.record import record
 

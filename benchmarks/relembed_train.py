@@ -44,10 +44,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from relembed.checkpoint import new_run
+from relembed.config import PRESETS
 from relembed.data import load_scenes, make_batch
 from relembed.models import conv_flops, embed
 from relembed.prefetch import prefetched
-from relembed.train import PRESETS, new_run, train_step
+from relembed.train import train_step
 from relsim import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig
 from relsim.record import record
 

@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from relembed.train import PRESETS, new_run, save_checkpoint
+from relembed.checkpoint import new_run, save_checkpoint
+from relembed.config import PRESETS
 from relprecond.evaluate import EvalConfig, evaluate_plugin
 from relprecond.inputs import Encoder, SensedScene, compute_relations, embed_pairs
 from relprecond.precondition import Precondition, train_precondition

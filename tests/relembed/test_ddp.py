@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 import torch
 
+from relembed.checkpoint import load_checkpoint, new_run
+from relembed.config import PRESETS
 from relembed.ddp import DataParallel
-from relembed.train import PRESETS, load_checkpoint, new_run, train
+from relembed.train import train
 from relsim import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig
 from relsim.distributed import Launch
 from relsim.record import record

@@ -6,20 +6,14 @@ import numpy as np
 import pytest
 import torch
 
+from relembed.checkpoint import load_checkpoint, new_run
 from relembed.cli import main
+from relembed.config import PRESETS, TrainConfig
 from relembed.data import load_scenes, split_rows
 from relembed.evaluation import effect_rmse, knn_probe, triplet_counts
-from relembed.train import (
-    PRESETS,
-    TrainConfig,
-    embed_table,
-    evaluation_report,
-    fit_head,
-    head_predictions,
-    load_checkpoint,
-    new_run,
-    train,
-)
+from relembed.inference import embed_table, head_predictions
+from relembed.train import fit_head, train
+from relembed.validation import evaluation_report
 
 # The session fixtures these tests share are built once, by one xdist worker (pyproject: --dist loadgroup).
 pytestmark = pytest.mark.xdist_group("relembed-pairs")

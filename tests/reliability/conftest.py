@@ -10,7 +10,8 @@ import pytest
 
 from relsim import ActionConfig, RecordConfig, SceneConfig, sample_scene
 from relsim.batches import write_batches
-from relsim.dataset import PAIR_FORMAT, DatasetReader, DatasetRecoveredWarning
+from relsim.datasets.format import PAIR_FORMAT, DatasetRecoveredWarning
+from relsim.datasets.reader import DatasetReader
 from relsim.physics import Effect
 from relsim.record import record_metadata
 from relsim.schema import encode_scene

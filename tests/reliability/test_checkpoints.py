@@ -11,10 +11,12 @@ import numpy as np
 import pytest
 import torch
 
+from relembed.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_HEADER, load_checkpoint, new_run, save_checkpoint
 from relembed.cli import main as relembed
-from relembed.train import CHECKPOINT_FORMAT, CHECKPOINT_HEADER, PRESETS, load_checkpoint, new_run, save_checkpoint, train
+from relembed.config import PRESETS
+from relembed.train import train
 from relsim import ActionConfig, RecordConfig, SceneConfig, sample_scene
-from relsim.dataset import DatasetWriter
+from relsim.datasets.writer import DatasetWriter
 from relsim.physics import Effect
 from relsim.record import record_metadata
 from relsim.schema import encode_scene

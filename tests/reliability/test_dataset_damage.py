@@ -9,15 +9,10 @@ from mcap.writer import Writer
 
 from relsim.batches import _identity_mismatch
 from relsim.cli import main
-from relsim.dataset import (
-    DIGEST_FIELD,
-    MAGIC,
-    PAIR_FORMAT,
-    DatasetDamagedError,
-    DatasetReader,
-    DatasetRecoveredWarning,
-    check_dataset,
-)
+from relsim.datasets.check import check_dataset
+from relsim.datasets.format import DIGEST_FIELD, PAIR_FORMAT, DatasetDamagedError, DatasetRecoveredWarning
+from relsim.datasets.reader import DatasetReader
+from relsim.datasets.scan import MAGIC
 
 FLIPS = 160  # random bits over the whole file, besides one in each record's opcode and length
 
@@ -174,7 +169,7 @@ def test_check_messages_for_unfinished_files_and_out_of_range_indices(tmp_path, 
     assert "first 0 of" not in out and "writer did not finish" in out
     outside = tmp_path / "outside.mcap"
     extra = {**reference.encoded, 12: reference.encoded[0]}  # one scene more than the config's 12
-    from relsim.dataset import DatasetWriter
+    from relsim.datasets.writer import DatasetWriter
 
     with DatasetWriter(outside, metadata=reference.metadata) as writer:
         for index, data in extra.items():
@@ -188,7 +183,7 @@ def test_an_unchunked_mcap_file_reads_all_its_scenes(tmp_path, reference):
     """A valid MCAP file of another writer without chunks (so without CRCs): read, not reported empty."""
     from mcap_protobuf.schema import build_file_descriptor_set
 
-    from relsim.dataset import metadata_digest
+    from relsim.datasets.format import metadata_digest
 
     path = tmp_path / "unchunked.mcap"
     with open(path, "wb") as stream:

@@ -13,8 +13,10 @@ SCRIPT = textwrap.dedent(
     """
     import dataclasses, json, sys, warnings
     from pathlib import Path
-    from relsim.batches import check_writable, check_writable_folder, replace_when_complete, write_batches
-    from relsim.dataset import PAIR_FORMAT, DatasetReader, DatasetRecoveredWarning
+    from relsim.files import check_writable, check_writable_folder, replace_when_complete
+    from relsim.batches import write_batches
+    from relsim.datasets.format import PAIR_FORMAT, DatasetRecoveredWarning
+    from relsim.datasets.reader import DatasetReader
 
     full, roomy, readonly, source = (Path(p) for p in sys.argv[1:5])
     with DatasetReader(source) as reader:
@@ -60,7 +62,8 @@ SCRIPT = textwrap.dedent(
     print(json.dumps(["unchanged", (roomy / "embeddings.npz").read_bytes() == b"old"]))
     print(json.dumps(["leftovers", sorted(p.name for p in roomy.iterdir() if p.name.endswith(".tmp"))]))
     import torch
-    from relembed.train import PRESETS, new_run, save_checkpoint
+    from relembed.config import PRESETS
+    from relembed.checkpoint import new_run, save_checkpoint
 
     run = new_run(dataclasses.replace(PRESETS["cpu-small"], grid=35), fingerprint="")
     attempt("checkpoint", lambda: save_checkpoint(run, roomy / "checkpoint.pt"))

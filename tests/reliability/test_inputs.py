@@ -6,9 +6,9 @@ import json
 import pytest
 
 from relembed.cli import main as relembed
-from relembed.train import TrainConfig
+from relembed.config import TrainConfig
 from relsim.cli import main as relsim
-from relsim.dataset import DatasetWriter
+from relsim.datasets.writer import DatasetWriter
 
 FAST_FLAGS = ["--no-adaptive", "--move-time", "0.1", "--hold-time", "0.1", "--no-progress"]
 GOOD = {

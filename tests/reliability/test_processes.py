@@ -12,9 +12,11 @@ from pathlib import Path
 
 import pytest
 
-from relsim.batches import _locked, write_batches
+from relsim.batches import write_batches
 from relsim.cli import CPU_BATCHES, build_parser, default_worlds
-from relsim.dataset import PAIR_FORMAT, check_dataset
+from relsim.datasets.check import check_dataset
+from relsim.datasets.format import PAIR_FORMAT
+from relsim.files import write_lock
 
 FAST_FLAGS = ["--no-adaptive", "--move-time", "0.1", "--hold-time", "0.1", "--no-progress"]
 
@@ -74,7 +76,7 @@ def test_workers_exit_when_the_parent_is_killed(tmp_path):
 def test_a_second_run_on_the_same_dataset_is_refused(tmp_path, reference):
     path = tmp_path / "locked.mcap"
     reference.write(path)
-    with _locked(path):  # as a concurrent `relsim record --resume` holds it
+    with write_lock(path):  # as a concurrent `relsim record --resume` holds it
         with pytest.raises(ValueError, match=rf"another run \(process {os.getpid()}\) is writing"):
             reference.write(path, resume=True)
     assert not path.with_name(path.name + ".lock").exists()
@@ -139,7 +141,7 @@ def test_the_default_batching_does_not_depend_on_the_machine():
 def test_the_next_batch_is_computed_while_one_is_written(tmp_path, reference, monkeypatch):
     """The writer runs one batch behind on its own thread: the first batch's sync can only end once the
     second batch has been asked for (a serial writer would wait here for 10 s and fail)."""
-    from relsim.dataset import DatasetWriter
+    from relsim.datasets.writer import DatasetWriter
 
     second_asked = threading.Event()
     seen_by_first_sync = []
@@ -164,7 +166,7 @@ def test_the_next_batch_is_computed_while_one_is_written(tmp_path, reference, mo
 
 
 def test_a_write_error_on_the_writer_thread_stops_the_run(tmp_path, reference, monkeypatch):
-    from relsim.dataset import DatasetWriter
+    from relsim.datasets.writer import DatasetWriter
 
     computed = []
     plain_sync = DatasetWriter.sync
@@ -193,7 +195,7 @@ def test_a_write_error_on_the_writer_thread_stops_the_run(tmp_path, reference, m
 def test_a_second_interrupt_while_the_writer_finishes_leaves_whole_batches(tmp_path, reference, monkeypatch):
     """Ctrl-C twice: the first stops the run, the second comes while the writer thread still writes the
     batches it was given. The file must not be closed under it: it holds whole batches, and resumes."""
-    from relsim.dataset import DatasetWriter
+    from relsim.datasets.writer import DatasetWriter
 
     plain_write = DatasetWriter.write_encoded
 

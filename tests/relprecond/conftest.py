@@ -4,7 +4,8 @@ import dataclasses
 
 import pytest
 
-from relembed.train import PRESETS, train
+from relembed.config import PRESETS
+from relembed.train import train
 from relprecond.make import TaskDatasetConfig, make_task
 from relprecond.tasks import GenerationConfig, Pool
 from relprecond.tasks.showcase import relations_decide_specs, write_specs

@@ -11,7 +11,9 @@ from relprecond.cli import main
 from relprecond.make import TaskDatasetConfig, make_task
 from relprecond.schema import TASK_FORMAT, decode_task_scene, encode_task_scene
 from relprecond.tasks import GenerationConfig, Pool, SensingConfig
-from relsim.dataset import DatasetReader, DatasetRecoveredWarning, check_dataset, detect_format
+from relsim.datasets.check import check_dataset
+from relsim.datasets.format import DatasetRecoveredWarning
+from relsim.datasets.reader import DatasetReader, detect_format
 from relvox import voxelize
 
 CONFIG = TaskDatasetConfig(

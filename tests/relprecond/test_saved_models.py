@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from relembed.train import load_checkpoint, save_checkpoint
+from relembed.checkpoint import load_checkpoint, save_checkpoint
 from relprecond.cli import main
 from relprecond.evaluate import EvalConfig, evaluate_plugin, read_task_file
 from relprecond.make import TaskDatasetConfig, make_task

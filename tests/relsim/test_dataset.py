@@ -7,17 +7,10 @@ import pytest
 from mcap.writer import Writer
 
 from relsim import RecordConfig
-from relsim.dataset import (
-    PAIR_FORMAT,
-    DatasetDamagedError,
-    DatasetFormatError,
-    DatasetReader,
-    DatasetRecoveredWarning,
-    DatasetWriter,
-    SceneRecord,
-    check_dataset,
-    detect_format,
-)
+from relsim.datasets.check import check_dataset
+from relsim.datasets.format import PAIR_FORMAT, DatasetDamagedError, DatasetFormatError, DatasetRecoveredWarning, SceneRecord
+from relsim.datasets.reader import DatasetReader, detect_format
+from relsim.datasets.writer import DatasetWriter
 from relsim.record import record_metadata
 
 
@@ -88,7 +81,7 @@ def test_round_trip_random_access_and_batches(tmp_path, synthetic_records):
 def test_check_gives_the_same_report_with_worker_processes(tmp_path, synthetic_records, monkeypatch):
     """``relsim check`` decodes in a process pool: records that pass their CRC but do not decode, a
     damaged chunk and missing scenes must be reported exactly as one process reports them."""
-    import relsim.dataset
+    import relsim.datasets.check
 
     path = tmp_path / "pairs.mcap"
     config = RecordConfig(scenes=44, worlds=10)
@@ -104,7 +97,7 @@ def test_check_gives_the_same_report_with_worker_processes(tmp_path, synthetic_r
     data = bytearray(path.read_bytes())
     data[len(data) // 2 : len(data) // 2 + 64] = bytes(64)
     path.write_bytes(bytes(data))
-    monkeypatch.setattr(relsim.dataset, "CHECK_CHUNK", 3)  # many pieces of work, out of step with the chunks
+    monkeypatch.setattr(relsim.datasets.check, "CHECK_CHUNK", 3)  # many pieces of work, out of step with the chunks
     one, pool = check_dataset(path, workers=1), check_dataset(path, workers=2)
     assert not one.ok and one.problems == pool.problems and one.scenes == pool.scenes
     assert [p.split(":")[0] for p in one.problems if p.startswith("scene ")] == ["scene 3", "scene 31"]

@@ -11,7 +11,9 @@ import pytest
 
 from relsim import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig, sample_scene
 from relsim.cli import main
-from relsim.dataset import DatasetReader, DatasetRecoveredWarning, check_dataset
+from relsim.datasets.check import check_dataset
+from relsim.datasets.format import DatasetRecoveredWarning
+from relsim.datasets.reader import DatasetReader
 from relsim.record import record
 from relsim.scenes import scene_to_spec
 

@@ -10,18 +10,9 @@ import warnings
 import pytest
 
 from relsim import RecordConfig
-from relsim.dataset import (
-    SHARD_FIELD,
-    DatasetDamagedError,
-    DatasetFormatError,
-    DatasetReader,
-    DatasetRecoveredWarning,
-    DatasetWriter,
-    SceneRecord,
-    check_dataset,
-)
-from relsim.record import record, record_metadata
-from relsim.shards import (
+from relsim.datasets.check import check_dataset
+from relsim.datasets.format import SHARD_FIELD, DatasetDamagedError, DatasetFormatError, DatasetRecoveredWarning, SceneRecord
+from relsim.datasets.manifest import (
     Manifest,
     ShardEntry,
     dataset_files,
@@ -32,6 +23,10 @@ from relsim.shards import (
     split_batches,
     write_manifest,
 )
+from relsim.datasets.reader import DatasetReader
+from relsim.datasets.shards import ShardedReader, open_dataset
+from relsim.datasets.writer import DatasetWriter
+from relsim.record import record, record_metadata
 
 FAST_FLAGS = ["--no-adaptive", "--move-time", "0.1", "--hold-time", "0.1", "--no-progress"]
 
@@ -39,7 +34,7 @@ FAST_FLAGS = ["--no-adaptive", "--move-time", "0.1", "--hold-time", "0.1", "--no
 def raw_scenes(path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DatasetRecoveredWarning)
-        with DatasetReader(path) as reader:
+        with open_dataset(path) as reader:
             return dict(reader.iter_raw())
 
 
@@ -69,7 +64,7 @@ def test_two_ranks_record_what_one_process_records_and_resume_per_shard(tmp_path
     manifest = manifest_path(tmp_path / "out.mcap")
     shards = [tmp_path / "out-00000-of-00002.mcap", tmp_path / "out-00001-of-00002.mcap"]
     assert dataset_files(manifest) == shards
-    with DatasetReader(shards[1]) as reader:
+    with open_dataset(shards[1]) as reader:
         assert json.loads(reader.metadata[SHARD_FIELD]) == {"rank": 1, "ranks": 2, "first": 6, "stop": 12}
         config = RecordConfig.from_dict(reader.config)
     one = tmp_path / "one" / "one.mcap"
@@ -117,7 +112,7 @@ def sharded(tmp_path, synthetic_records):
 
 def test_manifest_reads_as_one_dataset(sharded, synthetic_records):
     manifest, _ = sharded
-    with DatasetReader(manifest) as reader:
+    with open_dataset(manifest) as reader:
         assert len(reader) == 40 and reader.indices == list(range(40)) and reader.expected == 40
         assert SHARD_FIELD not in reader.metadata and not reader.recovered
         assert reader[25].scene.index == 25 and reader.scene(39).scene.index == 39
@@ -126,11 +121,27 @@ def test_manifest_reads_as_one_dataset(sharded, synthetic_records):
     assert check_dataset(manifest).ok
 
 
+def test_open_dataset_opens_shards_only_where_asked(sharded):
+    """``open_dataset`` opens a manifest or a folder as one dataset and a file as itself; the file reader
+    refuses what is not one file."""
+    manifest, _ = sharded
+    shard = manifest.parent / "data-00001-of-00003.mcap"
+    for path in (manifest, manifest.parent):
+        with open_dataset(path) as reader:
+            assert isinstance(reader, ShardedReader) and len(reader) == 40
+    with open_dataset(shard) as reader:
+        assert type(reader) is DatasetReader and reader.indices == list(range(20, 30))
+    with pytest.raises(ValueError, match="not an MCAP file"):
+        DatasetReader(manifest)
+    with pytest.raises(ValueError, match="is not a file"):
+        DatasetReader(manifest.parent)
+
+
 def test_missing_or_damaged_shard_loses_only_its_scenes(sharded):
     manifest, _ = sharded
     (manifest.parent / "data-00001-of-00003.mcap").unlink()
     with pytest.warns(DatasetRecoveredWarning, match="10 scenes lost"):
-        reader = DatasetReader(manifest)
+        reader = open_dataset(manifest)
     with reader:
         assert reader.indices == [*range(20), *range(30, 40)]
         assert reader.damaged[0].scenes == range(20, 30) and "data-00001-of-00003.mcap" in reader.damaged[0].describe()
@@ -145,16 +156,16 @@ def test_damaged_foreign_and_mixed_manifests_are_refused(sharded, synthetic_reco
     text = manifest.read_text()
     manifest.write_text(text.replace('"stop": 30', '"stop": 31'))
     with pytest.raises(DatasetDamagedError, match="digest does not match.*open the folder"):
-        DatasetReader(manifest)
+        open_dataset(manifest)
     manifest.write_text(text)
-    with DatasetReader(manifest.parent) as reader:  # the folder: its one manifest
+    with open_dataset(manifest.parent) as reader:  # the folder: its one manifest
         assert len(reader) == 40
     foreign = tmp_path / "other.shards.json"
     foreign.write_text(json.dumps({"format": "something else"}))
     with pytest.raises(ValueError, match="several shard manifests"):
-        DatasetReader(tmp_path)
+        open_dataset(tmp_path)
     with pytest.raises(DatasetFormatError, match="not a relsim shard manifest"):
-        DatasetReader(foreign)
+        open_dataset(foreign)
     foreign.unlink()
     # A manifest may not point outside its folder.
     shards = [ShardEntry(s["file"], s["first"], s["stop"]) for s in json.loads(text)["shards"]]
@@ -171,7 +182,7 @@ def test_damaged_foreign_and_mixed_manifests_are_refused(sharded, synthetic_reco
     other = RecordConfig(scenes=40, worlds=10, seed=1)
     _write_shard(stray / "data-00002-of-00003.mcap", synthetic_records, other, rank=2, ranks=3, first=30, stop=40)
     with pytest.raises(DatasetFormatError, match="not shards of one recording"):
-        DatasetReader(stray)
+        open_dataset(stray)
 
 
 def test_a_shard_alone_checks_against_its_own_scenes(sharded):

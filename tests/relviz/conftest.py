@@ -6,7 +6,8 @@ import json
 
 import pytest
 
-from relembed.train import PRESETS, train
+from relembed.config import PRESETS
+from relembed.train import train
 from relsim import PhysicsConfig, RecordConfig, SceneConfig
 from relsim.record import record
 from relviz.cli import main

@@ -5,7 +5,8 @@ import json
 import pytest
 from mcap.writer import Writer
 
-from relsim.dataset import DatasetReader, DatasetWriter
+from relsim.datasets.reader import DatasetReader
+from relsim.datasets.writer import DatasetWriter
 from relviz.detect import detect
 from relviz.selection import parse_selection
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from relsim.dataset import DatasetReader
+from relsim.datasets.reader import DatasetReader
 from relviz.readback import blueprint_views, read_recording
 from relviz.voxels import VoxelConfig, pair_masks
 from relvox import Cuboid, Cylinder, Sphere
@@ -159,8 +159,9 @@ def test_a_sharded_recording_replays_as_the_one_file(pairs, saved, tmp_path, rel
     """The manifest of a torchrun recording (its shards hold the same scenes) replays as the one file does."""
     import json
 
-    from relsim.dataset import SHARD_FIELD, DatasetWriter
-    from relsim.shards import Manifest, ShardEntry, manifest_path, shard_path, write_manifest
+    from relsim.datasets.format import SHARD_FIELD
+    from relsim.datasets.manifest import Manifest, ShardEntry, manifest_path, shard_path, write_manifest
+    from relsim.datasets.writer import DatasetWriter
 
     with DatasetReader(pairs) as reader:
         metadata, scenes = reader.metadata, dict(reader.iter_raw())

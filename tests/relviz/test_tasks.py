@@ -7,7 +7,7 @@ import pytest
 
 from relprecond.schema import TASK_FORMAT
 from relprecond.tasks.cutting_rules import stroke_volume
-from relsim.dataset import DatasetReader, detect_format
+from relsim.datasets.reader import DatasetReader, detect_format
 from relviz import colors
 from relviz.detect import detect
 from relviz.readback import blueprint_views, read_recording

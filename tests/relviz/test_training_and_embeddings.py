@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
+from relembed.checkpoint import load_checkpoint
 from relembed.cli import main as relembed_main
 from relembed.data import load_scenes
-from relembed.train import load_checkpoint
 from relviz.colors import colormap
 from relviz.embeddings import display_scale, project
 from relviz.readback import read_recording

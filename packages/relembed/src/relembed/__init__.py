@@ -1,8 +1,11 @@
 """relembed: relation encoders trained on simulated pair interactions with triplet and prediction losses."""
 
+from relembed.checkpoint import load_checkpoint
+from relembed.config import PRESETS, TrainConfig
 from relembed.losses import LOSS_PRESETS, LossConfig, batch_all_triplet_loss, relation_losses, similarity_masks
 from relembed.models import ENCODERS, EffectHead, RelationEncoder, build_encoder, embed
-from relembed.train import PRESETS, TrainConfig, evaluate, load_checkpoint, train
+from relembed.train import train
+from relembed.validation import evaluate
 
 __version__ = "0.1.0"
 

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
+from relembed.config import PRESETS
 from relembed.data import POSITION_RATIOS
 from relembed.losses import LOSS_PRESETS
 from relembed.models import ENCODERS
-from relembed.train import PRESETS
 from relvox.argtypes import bounded
 
 
@@ -142,7 +142,7 @@ def run_train(args: argparse.Namespace) -> int:
     saved = Path(args.out) / "checkpoint.pt"
     if args.resume and saved.is_file():
         # Not given on --resume: the run's own epochs and head fit, not the preset's.
-        from relembed.train import load_checkpoint
+        from relembed.checkpoint import load_checkpoint
 
         own = load_checkpoint(saved).config  # a damaged one: main() reports it
         for name in ("epochs", "head_epochs"):
@@ -191,9 +191,11 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def run_embed_or_eval(args: argparse.Namespace) -> int:
+    from relembed.checkpoint import load_checkpoint
     from relembed.data import data_fingerprint, load_scenes
-    from relembed.train import embed_table, evaluation_report, load_checkpoint
-    from relsim.batches import check_writable, replace_when_complete
+    from relembed.inference import embed_table
+    from relembed.validation import evaluation_report
+    from relsim.files import check_writable, replace_when_complete
 
     device = _device(args.device)
     # The outputs are checked before anything is computed, and written beside and renamed when complete.
@@ -235,7 +237,7 @@ def _show_warning(message: Warning | str, *_: object, **__: object) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from relsim.dataset import DatasetRecoveredWarning
+    from relsim.datasets.format import DatasetRecoveredWarning
 
     args = build_parser().parse_args(argv)
     with warnings.catch_warnings():

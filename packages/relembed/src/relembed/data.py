@@ -38,11 +38,12 @@ import torch
 
 from relembed.losses import EffectTargets
 from relembed.models import ACTION_SCALE, TARGET_VOXEL
-from relsim.dataset import DatasetReader
+from relsim.datasets.manifest import dataset_files
+from relsim.datasets.reader import DatasetReader
+from relsim.datasets.shards import open_dataset
 from relsim.distributed import cores_per_rank, torchrun_launch
 from relsim.placement import separation
 from relsim.schema import decode_scene
-from relsim.shards import dataset_files
 from relvox import Grid, SceneObject
 from relvox.batch import pair_grids_batch
 
@@ -108,7 +109,7 @@ def data_fingerprint(paths: Sequence[Path], *, legacy: bool = False) -> str:
     # A sharded dataset (a manifest or a folder) is the bytes of its shards.
     for path in [file for given in paths for file in (dataset_files(Path(given)) if not legacy else [Path(given)])]:
         if legacy:
-            with DatasetReader(path) as reader:
+            with open_dataset(path) as reader:
                 described = [Path(path).name, Path(path).stat().st_size, len(reader), reader.config]
                 digest.update(json.dumps(described, sort_keys=True).encode())
             continue
@@ -160,7 +161,7 @@ def load_scenes(paths: Sequence[Path], *, progress: bool = False, workers: int =
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     rows: dict[str, list] = {k: [] for k in (*_ROW_FIELDS, "sources")}
-    readers = [DatasetReader(Path(p)) for p in paths]
+    readers = [open_dataset(Path(p)) for p in paths]
     total = sum(len(r) for r in readers)
     workers = min(workers, total // LOAD_CHUNK) if total >= LOAD_POOL_MIN_TASKS * LOAD_CHUNK else 1
     bar = None
@@ -217,7 +218,7 @@ def _decoded_chunks(
         for path, indices, records in chunks:
             yield path, indices, _scene_rows(records)
         return
-    from relsim.batches import host_pool
+    from relsim.workers import host_pool
 
     with host_pool(workers) as pool:
         running: collections.deque[tuple[Path, list[int], concurrent.futures.Future]] = collections.deque()

@@ -1,28 +1,19 @@
-"""Training, evaluation and embedding extraction of the relation encoder.
+"""Training the relation encoder: the epoch loop, the optimiser step and the effect-head fit.
 
-A run lives in a folder: ``checkpoint.pt`` (encoder, effect head, optimiser, config, data fingerprint,
-epoch, step and the RNG state, as plain data and tensors sealed by a SHA-256 digest; written beside and
-renamed over the old one after every epoch) and ``log.jsonl`` (one line per epoch, and a last one for a
-head fit (``--head-epochs``, :func:`fit_head`), rewritten the same way). A non-finite loss stops
-training before the step, keeping the last good checkpoint.
-``resume=True`` continues the same run exactly: the batch order of epoch e is drawn from (seed, e), so
-an interrupted run resumed at an epoch boundary repeats what the uninterrupted one did.
-
-Under ``torchrun`` the same run is trained data-parallel (see :mod:`relembed.ddp`): the ranks share each
-global batch and take the step one process would take; rank 0 evaluates and writes the checkpoint and log.
+A run lives in a folder: ``checkpoint.pt`` (:mod:`relembed.checkpoint`) and ``log.jsonl`` (one line per
+epoch, and a last one for a head fit, ``--head-epochs``), both rewritten after every epoch. A non-finite
+loss stops training before the step, keeping the last good checkpoint. ``resume=True`` continues the
+same run exactly: the batch order of epoch e is drawn from (seed, e). Under ``torchrun`` the run is
+trained data-parallel (:mod:`relembed.ddp`); rank 0 evaluates and writes the checkpoint and log.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import io
 import json
 import math
-import pickle
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -30,334 +21,17 @@ import numpy as np
 import torch
 from torch.profiler import record_function
 
-from relembed.data import (
-    POSITION_RATIOS,
-    Batch,
-    SceneTable,
-    batch_targets,
-    data_fingerprint,
-    load_scenes,
-    make_batch,
-    split_rows,
-)
+from relembed.checkpoint import Run, new_run, resume_run, save_checkpoint
+from relembed.config import TrainConfig, encoder_autocast, uses_channels_last
+from relembed.data import Batch, SceneTable, batch_targets, data_fingerprint, load_scenes, make_batch, split_rows
 from relembed.ddp import DataParallel, wrap
-from relembed.evaluation import EvaluationTable, effect_rmse, evaluation_table, triplet_counts
-from relembed.losses import LOSS_PRESETS, EffectTargets, LossConfig, loss_terms, weighted_total
-from relembed.models import EMBEDDING_SIZE, ENCODERS, EffectHead, RelationEncoder, build_encoder, embed
+from relembed.inference import embed_table
+from relembed.losses import EffectTargets, loss_terms, weighted_total
 from relembed.prefetch import prefetched
-from relsim.batches import check_writable_folder, replace_when_complete
+from relembed.validation import evaluate
 from relsim.distributed import Launch, rank_device, torchrun_launch
+from relsim.files import check_writable_folder, replace_when_complete
 from relvox import Grid
-from relvox.checks import positive, positive_int
-
-#: Layout of the state inside a checkpoint (what :func:`save_checkpoint` stores).
-CHECKPOINT_FORMAT = "relembed-checkpoint-1"
-#: A checkpoint file starts with this line and "sha256 <64 hex digits>\n", the digest of the rest: the
-#: state as written by ``torch.save`` (plain data and tensors only). Older checkpoints are bare torch.save files.
-CHECKPOINT_HEADER = b"relembed checkpoint 2\nsha256 "
-_HEADER_BYTES = len(CHECKPOINT_HEADER) + 64 + 1
-_STATE_KEYS = ("config", "encoder", "head", "optimizer", "epoch", "step", "fingerprint", "history", "torch_rng")
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """One training run; ``seed`` fixes initialisation, split and batch order.
-
-    Attributes:
-        model: "resnet18" (paper), "resnet10", "resnet34" or "small" (the authors' code).
-        grid: voxels per axis of the pair grid; ``extent`` is its half width [m] (paper: 100, 0.5 -> 1 cm).
-        voxel_samples, voxel_fill: supersampling of the voxelizer (coarse grids need it, or a 4 cm object can
-            fall between voxel centres): a voxel is full when ``voxel_fill`` of its ``voxel_samples^3`` sub-points are.
-        pool: adaptive average pooling cells of the ResNet trunk (features = 512 * prod(pool)); the paper's
-            1536 features are ``(3, 1, 1)`` at 100^3 (its ``paper`` preset).
-        losses: name of a loss preset (``relembed.losses.LOSS_PRESETS``).
-        position_ratio: "commanded" (default) or "literal", the reading of the paper's position ratio
-            (see :mod:`relembed.data`).
-        residual: the effect head predicts the voxel displacement as a correction of the commanded one
-            (see :class:`relembed.models.EffectHead`).
-        bf16, channels_last: CUDA only.
-        orientation_loss: norm of the orientation prediction loss, "l1" (the paper) or "l2" (see
-            :class:`relembed.losses.LossConfig`).
-        head_epochs: after the joint epochs, epochs of fitting the effect head alone on the trained
-            encoder's frozen embeddings of the training scenes, L2 on every target (0, the paper: none;
-            see :func:`fit_head`).
-    """
-
-    model: str = "resnet18"
-    grid: int = 100
-    extent: float = 0.5
-    pool: tuple[int, int, int] = (1, 1, 1)
-    voxel_samples: int = 1
-    voxel_fill: float = 0.5
-    batch_size: int = 256
-    lr: float = 3e-4
-    epochs: int = 10
-    losses: str = "paper"
-    validation_fraction: float = 0.1
-    seed: int = 0
-    position_ratio: str = "commanded"
-    residual: bool = True
-    bf16: bool = True
-    channels_last: bool = True
-    orientation_loss: str = "l1"
-    head_epochs: int = 0
-
-    def __post_init__(self) -> None:
-        if self.losses not in LOSS_PRESETS:
-            raise ValueError(f"unknown loss preset {self.losses!r}; known: {', '.join(LOSS_PRESETS)}")
-        if self.orientation_loss not in ("l1", "l2"):
-            raise ValueError(f"orientation_loss must be 'l1' (the paper) or 'l2', got {self.orientation_loss!r}")
-        if self.position_ratio not in POSITION_RATIOS:
-            raise ValueError(f"position_ratio must be one of {', '.join(POSITION_RATIOS)}, got {self.position_ratio!r}")
-        object.__setattr__(self, "pool", tuple(int(v) for v in self.pool))
-        if len(self.pool) != 3 or min(self.pool) < 1:
-            raise ValueError(f"pool must be three integers >= 1, got {self.pool!r}")
-        for name in ("grid", "batch_size", "epochs", "voxel_samples"):
-            positive_int(name, getattr(self, name))
-        if isinstance(self.head_epochs, bool) or not isinstance(self.head_epochs, int) or self.head_epochs < 0:
-            raise ValueError(f"head_epochs must be an integer >= 0, got {self.head_epochs!r}")
-        if self.head_epochs and not any(
-            getattr(LOSS_PRESETS[self.losses], f"{name}_prediction") for name in ("position", "orientation", "contact")
-        ):
-            raise ValueError(f"head_epochs needs a prediction loss, and the {self.losses!r} losses have none")
-        if self.batch_size < 2:
-            raise ValueError("batch_size must be >= 2: the triplet losses compare scenes within a batch")
-        positive("lr", self.lr)
-        positive("extent", self.extent)
-        if self.model not in ENCODERS:
-            raise ValueError(f"unknown model {self.model!r}; known: {', '.join(ENCODERS)}")
-        # The ResNets take any grid (padding, adaptive pooling); the small model's convolutions need room.
-        if self.model == "small" and not _grid_fits(self.model, self.grid):
-            smallest = next(g for g in range(self.grid + 1, 10 * self.grid + 64) if _grid_fits(self.model, g))
-            raise ValueError(
-                f"grid {self.grid} is too small for the {self.model} model: its convolutions need grid >= {smallest}"
-            )
-
-    @property
-    def voxel_grid(self) -> Grid:
-        return Grid.centered(self.grid, 2 * self.extent / self.grid)
-
-    @property
-    def loss_config(self) -> LossConfig:
-        return dataclasses.replace(LOSS_PRESETS[self.losses], orientation_norm=self.orientation_loss)
-
-
-def _grid_fits(model: str, grid: int) -> bool:
-    """Whether ``model`` can take grid^3 inputs: the small model measures its output on a zero input when
-    built, which on PyTorch's meta device costs neither memory nor computation and fails if a kernel
-    is larger than its input."""
-    try:
-        with torch.device("meta"):
-            build_encoder(model, grid=grid)
-    except RuntimeError:
-        return False
-    return True
-
-
-#: Named starting points: the paper's setting, and one that trains in minutes on a laptop CPU.
-PRESETS: dict[str, TrainConfig] = {
-    "paper": TrainConfig(pool=(3, 1, 1)),
-    "cpu-small": TrainConfig(
-        model="small",
-        grid=48,
-        voxel_samples=2,
-        voxel_fill=0.125,
-        batch_size=32,
-        lr=1e-3,
-        epochs=15,
-        bf16=False,
-        channels_last=False,
-    ),
-}
-
-
-@dataclass
-class Run:
-    encoder: RelationEncoder
-    head: EffectHead
-    optimizer: torch.optim.Optimizer
-    config: TrainConfig
-    epoch: int = 0
-    step: int = 0
-    fingerprint: str = ""
-    history: list[dict[str, float]] = field(default_factory=list)
-    #: After a head fit (:func:`fit_head`): the jointly trained head's state, which more joint epochs or
-    #: another fit start from (``head`` holds the fitted one).
-    joint_head: dict[str, torch.Tensor] | None = None
-
-
-def _seed_everything(seed: int) -> None:
-    torch.manual_seed(seed)
-    np.random.seed(seed % 2**32)
-
-
-def new_run(config: TrainConfig, *, fingerprint: str) -> Run:
-    _seed_everything(config.seed)
-    encoder = build_encoder(config.model, grid=config.grid, pool=config.pool)
-    head = EffectHead(residual=config.residual)
-    optimizer = torch.optim.Adam([*encoder.parameters(), *head.parameters()], lr=config.lr)
-    return Run(encoder, head, optimizer, config, fingerprint=fingerprint)
-
-
-def save_checkpoint(run: Run, path: Path) -> None:
-    """Write the run to ``path``: plain data and tensors only (so that loading runs no pickled code),
-    sealed by their SHA-256; written beside and renamed over ``path`` when complete, so a crash or a full
-    disk leaves the previous checkpoint."""
-    state = {
-        "format": CHECKPOINT_FORMAT,
-        "config": dataclasses.asdict(run.config),
-        "encoder": run.encoder.state_dict(),
-        "head": run.head.state_dict(),
-        "optimizer": run.optimizer.state_dict(),
-        "epoch": run.epoch,
-        "step": run.step,
-        "fingerprint": run.fingerprint,
-        "history": run.history,
-        "torch_rng": torch.get_rng_state(),
-        "joint_head": run.joint_head,
-    }
-    with replace_when_complete(Path(path)) as stream:
-        stream.write(CHECKPOINT_HEADER + b"0" * 64 + b"\n")  # the digest goes here once the state is written
-        sealed = _HashingWriter(stream)
-        try:
-            torch.save(state, sealed)
-        except RuntimeError:
-            if sealed.error is not None:  # torch's zip writer hides a failed write (a full disk) behind its own error
-                raise sealed.error from None
-            raise
-        stream.seek(len(CHECKPOINT_HEADER))
-        stream.write(sealed.digest.hexdigest().encode())
-
-
-class _HashingWriter:
-    """A write-only stream that hashes what it passes on (torch.save only writes)."""
-
-    def __init__(self, stream: Any) -> None:
-        self._stream = stream
-        self.digest = hashlib.sha256()
-        self.error: OSError | None = None
-
-    def write(self, data: Any) -> int:
-        self.digest.update(data)
-        try:
-            return self._stream.write(data)
-        except OSError as error:
-            self.error = error
-            raise
-
-    def flush(self) -> None:
-        self._stream.flush()
-
-
-class _Window(io.RawIOBase):
-    """The bytes of a file from ``start`` on, as a file of their own (torch.load seeks in it)."""
-
-    def __init__(self, file: Any, start: int) -> None:
-        self._file, self._start = file, start
-        file.seek(start)
-
-    def readable(self) -> bool:
-        return True
-
-    def seekable(self) -> bool:
-        return True
-
-    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
-        return self._file.seek(offset + (self._start if whence == io.SEEK_SET else 0), whence) - self._start
-
-    def tell(self) -> int:
-        return self._file.tell() - self._start
-
-    def readinto(self, buffer: Any) -> int:
-        data = self._file.read(len(buffer))
-        buffer[: len(data)] = data
-        return len(data)
-
-
-def _read_state(path: Path, device: str) -> dict[str, Any]:
-    """The state dict of a checkpoint, after checking its digest; only plain data and tensors are loaded
-    (``weights_only``), so a crafted file cannot run code."""
-    with open(path, "rb") as file:
-        head = file.read(_HEADER_BYTES)
-        if head.startswith(b"PK\x03\x04"):
-            start = 0  # a checkpoint of before the digest (a bare torch.save zip file): loaded unchecked
-        elif head.startswith(CHECKPOINT_HEADER) and len(head) == _HEADER_BYTES and head.endswith(b"\n"):
-            if hashlib.file_digest(file, "sha256").hexdigest().encode() != head[len(CHECKPOINT_HEADER) : -1]:
-                raise ValueError(
-                    f"{path} is damaged: its SHA-256 digest does not match its content (a changed bit, or a cut-off copy); "
-                    "use another checkpoint, or train again"
-                )
-            start = _HEADER_BYTES
-        else:
-            raise ValueError(f"{path} is not a relembed checkpoint")
-        try:
-            state = torch.load(_Window(file, start), map_location=device, weights_only=True)
-        except pickle.UnpicklingError:
-            # torch's own message advises weights_only=False, which would run the file's code: never.
-            raise ValueError(
-                f"{path} is not a relembed checkpoint: it holds Python objects other than tensors and plain data, "
-                "which relembed never unpickles (they can run code)"
-            ) from None
-        except Exception as error:  # torch raises many kinds for damaged or foreign files
-            reason = str(error).strip().splitlines()[0] if str(error).strip() else ""
-            raise ValueError(f"{path} is not a readable relembed checkpoint ({type(error).__name__}: {reason:.200})") from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a relembed checkpoint")
-    missing = [key for key in _STATE_KEYS if key not in state]
-    if missing:
-        raise ValueError(f"{path} is not a complete relembed checkpoint: it lacks {', '.join(missing)}")
-    return state
-
-
-def _config_of(data: Any, path: Path) -> TrainConfig:
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: its config is not a mapping")
-    try:
-        return TrainConfig(**data)
-    except TypeError as error:
-        raise ValueError(f"{path}: its config does not fit this version of relembed ({error})") from None
-    except ValueError as error:
-        raise ValueError(f"{path}: its config is invalid: {error}") from None
-
-
-def load_checkpoint(path: Path, *, device: str = "cpu") -> Run:
-    """A run from ``save_checkpoint``; loads on any device (CUDA-trained checkpoints load on the CPU).
-
-    Raises:
-        ValueError: a missing, damaged (digest), foreign, incomplete or unsafe (pickled code) file.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"checkpoint {path} does not exist")
-    state = _read_state(path, device)
-    config = _config_of(state["config"], path)
-    run = new_run(config, fingerprint=str(state["fingerprint"]))
-    try:
-        run.encoder.load_state_dict(state["encoder"])
-        run.head.load_state_dict(state["head"])
-        run.encoder.to(device)
-        run.head.to(device)
-        run.optimizer = torch.optim.Adam([*run.encoder.parameters(), *run.head.parameters()], lr=config.lr)
-        run.optimizer.load_state_dict(state["optimizer"])
-        run.epoch, run.step, run.history = int(state["epoch"]), int(state["step"]), list(state["history"])
-        if state.get("joint_head") is not None:  # absent from checkpoints of before the head fit
-            EffectHead(residual=config.residual).load_state_dict(state["joint_head"])  # it fits the head
-            run.joint_head = {k: v.to(device) for k, v in state["joint_head"].items()}
-        torch.set_rng_state(state["torch_rng"].cpu())
-    except (RuntimeError, ValueError, TypeError, KeyError, AttributeError, IndexError) as error:
-        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise ValueError(f"{path}: its state does not fit the {config.model} model of its own config ({reason:.200})") from None
-    return run
-
-
-def _channels_last(config: TrainConfig, device: str) -> bool:
-    return device != "cpu" and config.channels_last
-
-
-def _autocast(config: TrainConfig, device: str) -> Any:
-    if device != "cpu" and config.bf16:
-        return torch.autocast("cuda", dtype=torch.bfloat16)
-    return torch.autocast("cpu", enabled=False)
 
 
 def train(
@@ -391,18 +65,8 @@ def train(
     checkpoint = out / "checkpoint.pt"
     fingerprint = data_fingerprint(data)
     if resume:
-        run = load_checkpoint(checkpoint, device=device)
-        if run.fingerprint not in (fingerprint, data_fingerprint(data, legacy=True)):
-            raise ValueError(
-                f"--resume: {checkpoint} was trained on other data (fingerprint {run.fingerprint}, now {fingerprint})"
-            )
-        run.fingerprint = fingerprint
-        if dataclasses.replace(run.config, epochs=config.epochs, head_epochs=config.head_epochs) != config:
-            raise ValueError(
-                f"--resume: {checkpoint} was trained with another config; resume with the same options"
-                " (only --epochs may grow, and --head-epochs change)"
-            )
-        run.config = config
+        fingerprints = (fingerprint, data_fingerprint(data, legacy=True))
+        run = resume_run(checkpoint, config, fingerprints=fingerprints, device=device)
     else:
         if checkpoint.exists():
             raise ValueError(f"{checkpoint} exists; pass --resume to continue that run or choose another --out")
@@ -417,7 +81,7 @@ def train(
         run.joint_head = None
     run.encoder.to(device)
     run.head.to(device)
-    if _channels_last(config, device):
+    if uses_channels_last(config, device):
         run.encoder.to(memory_format=torch.channels_last_3d)
     if compiled:
         run.encoder.compile()
@@ -534,7 +198,7 @@ def train_step(
     config = run.config.loss_config
     # The phases are named for profilers (benchmarks/relembed_train.py --profile tells where the step's time
     # goes); a range costs about a microsecond when no profiler runs.
-    with record_function("relembed.forward"), _autocast(run.config, device):
+    with record_function("relembed.forward"), encoder_autocast(run.config, device):
         if parallel is None:
             embeddings = run.encoder(batch.grids)
             predictions = run.head(embeddings, batch.actions)
@@ -597,7 +261,7 @@ def _train_epoch(
             parallel.rows(batch_rows) if parallel is not None else batch_rows,
             grid,
             device=device,
-            channels_last=_channels_last(config, device),
+            channels_last=uses_channels_last(config, device),
             samples=config.voxel_samples,
             fill_threshold=config.voxel_fill,
             position_ratio=config.position_ratio,
@@ -640,110 +304,3 @@ def _train_epoch(
     metrics["data_wait_fraction"] = wait / max(wait + compute, 1e-9)
     metrics["samples_per_second"] = len(rows) / max(wait + compute, 1e-9)
     return metrics
-
-
-def embed_table(
-    run: Run,
-    table: SceneTable,
-    rows: np.ndarray,
-    *,
-    device: str,
-    batch_size: int | None = None,
-    encoders: Sequence[RelationEncoder] | None = None,
-) -> torch.Tensor | list[torch.Tensor]:
-    """(len(rows), 256) float32 embeddings of a run's encoder, voxelized as in training; with ``encoders``,
-    one such tensor per encoder, from one voxelization of each batch.
-
-    On CUDA the encoders run as they were trained: under bf16 autocast when the run's config says ``bf16``,
-    on channels-last grids when it says ``channels_last`` (embeddings then differ from float32 ones by
-    bf16's rounding, about 1e-2 relative), and each batch is voxelized while the one before is embedded.
-    ``batch_size`` defaults to the run's training batch on CUDA (what training fitted; on an H100 ResNet-18
-    embedded 3,481 pairs/s at 256) and to 64 on the CPU."""
-    config = run.config
-    if batch_size is None:
-        batch_size = config.batch_size if device != "cpu" else 64
-    chosen_encoders = [run.encoder] if encoders is None else list(encoders)
-    parts: list[list[torch.Tensor]] = [[] for _ in chosen_encoders]
-
-    def batch_of(start: int) -> Batch:
-        return make_batch(
-            table,
-            rows[start : start + batch_size],
-            config.voxel_grid,
-            device=device,
-            channels_last=_channels_last(config, device),
-            samples=config.voxel_samples,
-            fill_threshold=config.voxel_fill,
-        )
-
-    made = prefetched(batch_of, range(0, len(rows), batch_size), device=device)
-    try:
-        for batch in made:
-            for part, encoder in zip(parts, chosen_encoders, strict=True):
-                with _autocast(config, device):  # around the encoder only, as in train_step
-                    part.append(embed(encoder, batch.grids, batch_size=batch_size, device=device))
-    finally:
-        made.close()
-    embeddings = [torch.cat(part) if part else torch.zeros(0, EMBEDDING_SIZE, device=device) for part in parts]
-    return embeddings[0] if encoders is None else embeddings
-
-
-@torch.no_grad()
-def head_predictions(head: EffectHead, embeddings: torch.Tensor, actions: np.ndarray, *, batch_size: int = 256) -> np.ndarray:
-    """(N, A, 9) effect predictions of ``head`` for (N, 256) embeddings and (N, A, 5) actions, in eval mode."""
-    was_training = head.training
-    head.eval()
-    try:
-        device = embeddings.device
-        parts = [
-            head(embeddings[i : i + batch_size], torch.as_tensor(actions[i : i + batch_size], device=device)).float().cpu()
-            for i in range(0, len(embeddings), batch_size)
-        ]
-    finally:
-        head.train(was_training)
-    return torch.cat(parts).numpy()
-
-
-@torch.no_grad()
-def evaluate(run: Run, table: SceneTable, rows: np.ndarray, *, device: str, batch_size: int | None = None) -> dict[str, float]:
-    """Held-out effect-prediction errors and triplet accuracy: the share of valid (a, p, n) triplets, on
-    the position and on the orientation criteria, with d(a, p) < d(a, n) (chance: 0.5). Memory grows
-    as O(N) per anchor (see :func:`relembed.evaluation.triplet_accuracy`), so the paper's 10,000-scene
-    validation split fits."""
-    run.encoder.eval()
-    run.head.eval()
-    held = table.subset(rows)
-    embeddings = embed_table(run, held, np.arange(len(held)), device=device, batch_size=batch_size)
-    predictions = head_predictions(run.head, embeddings, held.actions)
-    counts = triplet_counts(held, run.config.loss_config, {"trained": embeddings}, position_ratio=run.config.position_ratio)
-    result: dict[str, float] = {}
-    for criterion, by_feature in counts.items():
-        correct, valid = by_feature["trained"]["all"]
-        result[f"{criterion}_triplet_accuracy"] = correct / valid if valid else float("nan")
-        result[f"{criterion}_triplets"] = float(valid)
-    errors = effect_rmse(predictions, held)
-    result["voxel_displacement_rmse"] = errors["voxel_displacement"]
-    result["orientation_rmse"] = errors["orientation"]
-    result["contact_mean_rmse"] = errors["contact_mean"]
-    return result
-
-
-def evaluation_report(run: Run, table: SceneTable, *, device: str, batch_size: int | None = None) -> EvaluationTable:
-    """The held-out comparison of :mod:`relembed.evaluation` for a run: its trained encoder and head, the
-    same architecture at its initialisation (same seed), the trivial features and the oracle."""
-    untrained = new_run(run.config, fingerprint=run.fingerprint)
-    untrained.encoder.to(device)
-    untrained.head.to(device)
-    candidates = {"trained": run, "untrained": untrained}
-    vectors = embed_table(
-        run, table, np.arange(len(table)), device=device, batch_size=batch_size, encoders=[c.encoder for c in candidates.values()]
-    )
-    embeddings = dict(zip(candidates, vectors, strict=True))
-    predictions = {name: head_predictions(c.head, embeddings[name], table.actions) for name, c in candidates.items()}
-    return evaluation_table(
-        table,
-        {name: e.cpu() for name, e in embeddings.items()},
-        predictions,
-        run.config.loss_config,
-        position_ratio=run.config.position_ratio,
-    )

@@ -227,11 +227,12 @@ def run_make(args: argparse.Namespace) -> int:
 def read_task_scenes(path: Path) -> tuple[dict[str, str], list]:
     """(metadata, scenes) of a task dataset; a damaged file is read up to the damage, with a warning."""
     from relprecond.schema import TASK_FORMAT
-    from relsim.dataset import DatasetReader, DatasetRecoveredWarning
+    from relsim.datasets.format import DatasetRecoveredWarning
+    from relsim.datasets.shards import open_dataset
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", DatasetRecoveredWarning)
-        with DatasetReader(path, format=TASK_FORMAT) as reader:
+        with open_dataset(path, format=TASK_FORMAT) as reader:
             scenes = list(reader)
             metadata = dict(reader.metadata)
     for warning in caught:

@@ -31,6 +31,7 @@ from relprecond.splits import Split, split_named
 from relprecond.stats import METRICS, bootstrap_interval, f1_scores
 from relprecond.tasks import task_generator
 from relprecond.training import selection_folds
+from relsim.files import replace_when_complete
 from relsim.provenance import package_versions, source_revision
 
 RESULT_FORMAT = "relprecond-eval-1"
@@ -105,12 +106,13 @@ def resolve_encoder(path: Path | None) -> Path:
 
 def read_task_file(path: Path) -> tuple[dict[str, str], list[TaskScene]]:
     """(metadata, scenes) of a task dataset; a damaged file is refused (an evaluation needs every scene)."""
-    from relsim.dataset import DatasetReader, DatasetRecoveredWarning
+    from relsim.datasets.format import DatasetRecoveredWarning
+    from relsim.datasets.shards import open_dataset
 
     with warnings.catch_warnings():
         warnings.simplefilter("error", DatasetRecoveredWarning)
         try:
-            with DatasetReader(path, format=TASK_FORMAT) as reader:
+            with open_dataset(path, format=TASK_FORMAT) as reader:
                 return dict(reader.metadata), list(reader)
         except DatasetRecoveredWarning as warning:
             raise ValueError(f"{warning}; an evaluation needs every scene: repair it first") from None
@@ -340,9 +342,8 @@ def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = Non
 
 def write_result(result: dict[str, Any], path: Path) -> None:
     """Write a result as JSON beside ``path`` and replace it when complete."""
-    temporary = path.with_name(path.name + ".tmp")
-    temporary.write_text(json.dumps(result, indent=2) + "\n")
-    os.replace(temporary, path)
+    with replace_when_complete(path) as stream:
+        stream.write((json.dumps(result, indent=2) + "\n").encode())
 
 
 def result_line(result: dict[str, Any]) -> str:

@@ -28,7 +28,6 @@ relational models need to know which object is which.
 from __future__ import annotations
 
 import hashlib
-import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from relprecond.schema import TaskScene
+from relsim.files import replace_when_complete
 from relvox import (
     centroid_box_features,
     discrete_relation,
@@ -88,7 +88,7 @@ class Encoder:
 
     @classmethod
     def load(cls, path: Path, *, device: str = "cpu") -> Encoder:
-        from relembed.train import load_checkpoint
+        from relembed.checkpoint import load_checkpoint
 
         path = Path(path)
         run = load_checkpoint(path, device=device)
@@ -314,9 +314,8 @@ def cached_relations(
     }
     for index, (relations, coverage) in everything.items():
         arrays[f"r{index}"], arrays[f"c{index}"] = relations, coverage
-    temporary = cache.with_name(cache.name + ".tmp.npz")
-    np.savez_compressed(temporary, **arrays)
-    os.replace(temporary, cache)  # written beside, replaced when complete
+    with replace_when_complete(cache) as stream:
+        np.savez_compressed(stream, **arrays)
     return everything
 
 

@@ -38,7 +38,7 @@ def write_model(path: Path, card: dict[str, Any], arrays: dict[str, np.ndarray])
     """Write ``card`` (JSON-compatible) and ``arrays`` to ``path`` (beside it, then renamed over it)."""
     import torch
 
-    from relsim.batches import replace_when_complete
+    from relsim.files import replace_when_complete
 
     tensors = {name: torch.from_numpy(np.ascontiguousarray(value)) for name, value in arrays.items()}
     buffer = io.BytesIO()

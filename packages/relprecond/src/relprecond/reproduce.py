@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -39,6 +38,7 @@ from relprecond.splits import SPLITS, Split, preset_pools, split_named
 from relprecond.stats import METRICS, Difference, bootstrap_interval, paired_difference, predictions_by_seed
 from relprecond.tasks import GenerationConfig, SensingConfig, task_generator
 from relprecond.trivial import Baseline, trivial_baselines
+from relsim.files import replace_when_complete
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -139,16 +139,15 @@ class Stages:
         start = time.perf_counter()
         result = work()
         self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
-        temporary = self.path.with_name(self.path.name + ".tmp")
-        temporary.write_text(json.dumps(self.seconds, indent=2) + "\n")
-        os.replace(temporary, self.path)
+        with replace_when_complete(self.path) as stream:
+            stream.write((json.dumps(self.seconds, indent=2) + "\n").encode())
         return result
 
 
 def _record(path: Path, scenes: int, seed: int, device: str, workers: int | None) -> None:
     from relsim import RecordConfig
     from relsim.cli import default_worlds
-    from relsim.dataset import check_dataset
+    from relsim.datasets.check import check_dataset
     from relsim.record import record
 
     config = RecordConfig(scenes=scenes, seed=seed, worlds=default_worlds(scenes, device))
@@ -158,8 +157,9 @@ def _record(path: Path, scenes: int, seed: int, device: str, workers: int | None
 
 
 def _train_encoder(folder: Path, data: Path, preset: ReproducePreset, device: str, losses: str | None = None) -> Path:
-    from relembed.train import PRESETS as TRAIN_PRESETS
-    from relembed.train import load_checkpoint, train
+    from relembed.checkpoint import load_checkpoint
+    from relembed.config import PRESETS as TRAIN_PRESETS
+    from relembed.train import train
 
     checkpoint = folder / "checkpoint.pt"
     overrides: dict[str, Any] = {"epochs": preset.encoder_epochs}
@@ -173,8 +173,9 @@ def _train_encoder(folder: Path, data: Path, preset: ReproducePreset, device: st
 
 
 def _encoder_table(checkpoint: Path, held: Path, device: str) -> dict[str, Any]:
+    from relembed.checkpoint import load_checkpoint
     from relembed.data import load_scenes
-    from relembed.train import evaluation_report, load_checkpoint
+    from relembed.validation import evaluation_report
 
     out = checkpoint.parent / "eval.json"
     if out.is_file():
@@ -213,7 +214,7 @@ def _make_tasks(folder: Path, preset: ReproducePreset, device: str, workers: int
     from relprecond.schema import TASK_FORMAT
     from relprecond.tasks import Pool
     from relprecond.tasks.showcase import relations_decide_specs, write_specs
-    from relsim.dataset import check_dataset
+    from relsim.datasets.check import check_dataset
 
     folder.mkdir(parents=True, exist_ok=True)
     generation = GenerationConfig(sensing=SensingConfig(device=device))
@@ -438,9 +439,8 @@ def write_report(
         lines += ["", "## Cells that failed", ""] + [f"- {cell}: {message}" for cell, message in failures.items()]
     lines += ["", "## In short", "", *tail]
     report = folder / "report.md"
-    temporary = report.with_name(report.name + ".tmp")
-    temporary.write_text("\n".join(lines) + "\n")
-    os.replace(temporary, report)
+    with replace_when_complete(report) as stream:
+        stream.write(("\n".join(lines) + "\n").encode())
     return report
 
 

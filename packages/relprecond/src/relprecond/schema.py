@@ -5,7 +5,7 @@ ground-truth objects (shape spec, pose, task label), the precondition label, the
 what the ground truth computation saw (``outcome``), the sensor settings, the noisy per-object voxel
 masks from relvox's multi-camera sensor (packed, CRC-checked relvox blobs) and the baselines' scene grid
 (occupancy, object ids and the task's label channels). Poses use Foxglove's ``Pose`` so that viewers
-draw them. The files are written and read by :mod:`relsim.dataset` with :data:`TASK_FORMAT`: the same
+draw them. The files are written and read by :mod:`relsim.datasets` with :data:`TASK_FORMAT`: the same
 chunks, crash safety, resume and damage handling as the pair datasets.
 """
 
@@ -19,7 +19,7 @@ import numpy as np
 from foxglove_schemas_protobuf import Pose_pb2, Vector3_pb2
 from google.protobuf import descriptor_pb2
 
-from relsim.dataset import DatasetFormat, register_format
+from relsim.datasets.format import DatasetFormat, register_format
 from relsim.schema import build_messages
 from relvox import Grid, Pose, SceneObject, pack_voxels, shape_from_spec, unpack_voxels
 from relvox.pose import quaternion_from_rotation, rotation_from_quaternion

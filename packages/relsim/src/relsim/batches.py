@@ -1,131 +1,42 @@
-"""Crash-safe writing of datasets in batches, for every :class:`relsim.dataset.DatasetFormat`, and the
-workspace's rule for every other output file: write beside, replace when complete.
+"""Crash-safe writing of datasets in batches, for every :class:`relsim.datasets.format.DatasetFormat`.
 
-A dataset of N scenes is made batch by batch: the batches are fixed by the caller (scene index ranges),
-each is computed by a worker (simulation, sensing, ...) and written in index order, and the file is
-synced to disk after every batch, so ``kill -9`` loses at most the batches in flight. ``resume`` reads
-the intact scenes of the interrupted file (and of interrupted resumes), keeps every complete batch,
-computes the others exactly as an uninterrupted run would, writes a new file beside the old one and
-only then replaces it: no step of a resume can lose what the earlier runs made. ``force`` does the same
-without keeping anything: the old file stays until the new one is complete. A lock file
-(``<dataset>.lock``) keeps two runs from writing one dataset.
-
-On the CPU several worker processes compute batches in parallel (warp runs its CPU kernels on one
-thread each); on CUDA one process drives the GPU. Workers exit when their parent dies, however it
-dies. ``relsim record`` and ``relprecond make-task`` are both this loop with their own batch function.
+The caller fixes the batches (scene index ranges); each is computed by a worker (simulation, sensing,
+...) and written in index order, the file synced after every batch, so ``kill -9`` loses at most the
+batches in flight. ``resume`` keeps every complete batch of an interrupted run and ``force`` starts over;
+both write a new file beside the old one and replace it only when complete, and a lock file keeps two
+runs from writing one dataset (docs/design/datasets.md). ``relsim record`` and ``relprecond make-task``
+are both this loop with their own batch function.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
-import ctypes
 import heapq
 import json
-import multiprocessing
-import os
 import queue
-import signal
-import sys
-import tempfile
 import threading
 import time
 import warnings
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager, suppress
+from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
-from relsim.dataset import (
+from relsim.datasets.format import (
+    IDENTITY_FIELDS,
     SHARD_FIELD,
     DatasetFormat,
-    DatasetReader,
     DatasetRecoveredWarning,
     DatasetWriteError,
-    DatasetWriter,
-    holds_nothing,
 )
+from relsim.datasets.reader import DatasetReader, holds_nothing
+from relsim.datasets.writer import DatasetWriter
+from relsim.files import check_writable, replace_file, write_lock
+from relsim.workers import host_pool
 
 #: What a batch function returns: the encoded scenes [(index, bytes)] and counters to add up.
 BatchOutput = tuple[list[tuple[int, bytes]], dict[str, int]]
-#: The metadata fields that make a dataset what it is: a resume must find them equal.
-IDENTITY_FIELDS = ("config", "scenes_from_sha256", SHARD_FIELD)
-#: How often a worker checks that its parent is alive where no parent-death signal exists [s].
-PARENT_POLL_SECONDS = 1.0
-
-
-# --- output files ----------------------------------------------------------------------------------------
-
-
-def _probe(folder: Path, path: Path, flag: str) -> None:
-    """Raise unless a file can be created in ``folder`` (a real try: permissions, read-only mounts, root)."""
-    try:
-        with tempfile.TemporaryFile(dir=folder):
-            pass
-    except OSError as error:
-        raise ValueError(f"{flag}cannot write {path}: folder {folder} is not writable ({error.strerror})") from None
-
-
-def check_writable(path: Path, *, flag: str = "") -> None:
-    """Raise ``ValueError`` (prefixed with ``flag``, e.g. "--out") unless the file ``path`` can be created
-    or replaced; for checking outputs before computing anything."""
-    path, flag = Path(path), f"{flag}: " if flag else ""
-    if path.is_dir():
-        raise ValueError(f"{flag}{path} is a directory")
-    if not path.parent.is_dir():
-        raise ValueError(f"{flag}cannot write {path}: folder {path.parent} does not exist")
-    _probe(path.parent, path, flag)
-
-
-def check_writable_folder(path: Path, *, flag: str = "") -> None:
-    """Raise ``ValueError`` unless ``path`` is a writable folder or can be made one (for run folders)."""
-    path, flag = Path(path), f"{flag}: " if flag else ""
-    if path.exists() and not path.is_dir():
-        raise ValueError(f"{flag}{path} is a file, not a folder")
-    existing = next(p for p in (path, *path.parents) if p.exists())
-    if not existing.is_dir():
-        raise ValueError(f"{flag}cannot make the folder {path}: {existing} is a file")
-    _probe(existing, path, flag)
-
-
-def replace_file(temporary: Path, path: Path) -> None:
-    """Rename the complete (synced) file ``temporary`` over ``path`` and sync the folder, so that after a
-    crash ``path`` is either the old file or the new one."""
-    os.replace(temporary, path)
-    with suppress(OSError, AttributeError):  # folders cannot be opened for syncing on some systems
-        folder = os.open(Path(path).parent, os.O_RDONLY)
-        try:
-            os.fsync(folder)
-        finally:
-            os.close(folder)
-
-
-@contextmanager
-def replace_when_complete(path: Path) -> Iterator[IO[bytes]]:
-    """A binary stream to a new file beside ``path`` that replaces ``path`` (synced, atomically) when the
-    block completes. On any error the new file is removed and ``path`` stays as it was; a failed write
-    (disk full, read-only) raises ``ValueError`` saying so."""
-    path = Path(path)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        stream = open(temporary, "wb")
-    except OSError as error:
-        raise ValueError(f"cannot write {path}: {error.strerror}") from None
-    try:
-        with stream:
-            yield stream
-            stream.flush()
-            os.fsync(stream.fileno())
-        replace_file(temporary, path)
-    except OSError as error:
-        temporary.unlink(missing_ok=True)
-        raise ValueError(f"cannot write {path}: {error.strerror or error}; {path} is unchanged") from None
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
-
-
-# --- datasets --------------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -161,47 +72,6 @@ def check_output(path: Path, *, resume: bool, force: bool) -> None:
         raise ValueError(
             f"{leftovers(path)[0]} holds an interrupted resume of {path}; pass --resume to continue or --force to start over"
         )
-
-
-@contextmanager
-def _locked(path: Path) -> Iterator[None]:
-    """Hold ``<path>.lock`` (an exclusive flock, released by the system however the run ends) while
-    ``path`` is written; a second run is refused. Without flock (Windows) there is no lock."""
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - not on Linux or macOS
-        yield
-        return
-    lock = path.with_name(path.name + ".lock")
-    while True:
-        try:
-            descriptor = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as error:
-            raise ValueError(f"cannot create the lock file {lock}: {error.strerror}") from None
-        try:
-            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            holder = os.read(descriptor, 32).decode(errors="replace").strip()
-            os.close(descriptor)
-            raise ValueError(
-                f"another run (process {holder or '?'}) is writing {path}: it holds {lock}; wait for it to finish"
-            ) from None
-        try:
-            current = os.stat(lock).st_ino == os.fstat(descriptor).st_ino
-        except FileNotFoundError:
-            current = False
-        if current:
-            break
-        os.close(descriptor)  # its holder removed the file after we opened it: lock the one there now
-    try:
-        with suppress(OSError):
-            os.ftruncate(descriptor, 0)
-            os.write(descriptor, f"{os.getpid()}\n".encode())
-        yield
-    finally:
-        with suppress(OSError):
-            os.unlink(lock)
-        os.close(descriptor)
 
 
 def _differences(theirs: Any, ours: Any, prefix: str = "") -> list[str]:
@@ -316,7 +186,7 @@ def write_batches(
     path = Path(path)
     start = time.perf_counter()
     check_writable(path)
-    with _locked(path):
+    with write_lock(path):
         check_output(path, resume=resume, force=force)
         kept = _recover(path, format, metadata) if resume else {}
         todo = [b for b in batches if not all(i in kept for i in b)]
@@ -464,34 +334,6 @@ def _end_writer(handoff: queue.Queue, thread: threading.Thread) -> None:
         raise interrupt
 
 
-# --- worker processes ------------------------------------------------------------------------------------
-
-
-def _exit_with_parent(parent: int) -> None:
-    """Make this worker process exit when ``parent`` dies, even by ``kill -9`` (which runs no cleanup):
-    Linux's parent-death signal, and on every system a thread that polls the parent's pid."""
-    if sys.platform.startswith("linux"):
-        with suppress(OSError, AttributeError):
-            pr_set_pdeathsig = 1
-            ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGKILL), 0, 0, 0)
-    if os.getppid() != parent:  # it died before the signal was set up
-        os._exit(1)
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(PARENT_POLL_SECONDS)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="relsim-parent-watch", daemon=True).start()
-
-
-def _start_worker(parent: int, initializer: Callable[..., None] | None, initargs: tuple[Any, ...]) -> None:
-    """The initializer of every worker process: first tie it to its parent, then the caller's setup."""
-    _exit_with_parent(parent)
-    if initializer is not None:
-        initializer(*initargs)
-
-
 def run_batches(
     function: Callable[..., BatchOutput],
     todo: list[range],
@@ -527,14 +369,3 @@ def run_batches(
                 following = next(queue, None)
                 if following is not None:
                     running.add(pool.submit(function, *arguments, following))
-
-
-def host_pool(
-    workers: int, *, initializer: Callable[..., None] | None = None, initargs: tuple[Any, ...] = ()
-) -> concurrent.futures.ProcessPoolExecutor:
-    """A pool of ``workers`` spawned processes (warp and threads do not survive fork), each set up once by
-    ``initializer(*initargs)`` and tied to this process: they exit when it dies, however it dies (on
-    Linux the signal follows the thread that starts the pool, so start it from one that outlives it)."""
-    context = multiprocessing.get_context("spawn")
-    setup = (os.getpid(), initializer, initargs)
-    return concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, initializer=_start_worker, initargs=setup)

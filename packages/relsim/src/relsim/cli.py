@@ -125,7 +125,7 @@ def run_record(args: argparse.Namespace) -> int:
     from relsim.record import record, specs_digest
     from relsim.scenes import read_scene_specs
 
-    launch = torchrun_launch()  # under torchrun: this rank writes its shard (relsim.shards)
+    launch = torchrun_launch()  # under torchrun: this rank writes its shard (relsim.datasets.manifest)
     device = _check_device(rank_device(args.device, launch))
     actions = ActionConfig(directions=args.actions, adaptive=not args.no_adaptive)
     explicit, digest = None, None
@@ -148,7 +148,7 @@ def run_record(args: argparse.Namespace) -> int:
     if not args.no_progress and main_rank:
         from tqdm import tqdm
 
-        from relsim.shards import batches_span, split_batches
+        from relsim.datasets.manifest import batches_span, split_batches
 
         shown = config.scenes if launch is None else len(batches_span(split_batches(config.batches(), launch.ranks)[0]))
         desc = "relsim record" if launch is None else f"relsim record (rank 0 of {launch.ranks})"
@@ -197,11 +197,11 @@ def run_record(args: argparse.Namespace) -> int:
 
 
 def run_info(args: argparse.Namespace) -> int:
-    from relsim.dataset import DatasetReader
-    from relsim.shards import dataset_size
+    from relsim.datasets.manifest import dataset_size
+    from relsim.datasets.shards import open_dataset
 
     kinds, effects = [], []
-    with DatasetReader(args.file) as reader:
+    with open_dataset(args.file) as reader:
         meta, config, recovered, count, damaged = reader.metadata, reader.config, reader.recovered, len(reader), reader.damaged
         for record in reader:  # one pass over the file
             kinds += [a.kind for a in record.scene.actions]
@@ -241,7 +241,7 @@ def run_info(args: argparse.Namespace) -> int:
 
 
 def run_check(args: argparse.Namespace) -> int:
-    from relsim.dataset import check_dataset
+    from relsim.datasets.check import check_dataset
 
     report = check_dataset(args.file, workers=args.workers or os.cpu_count() or 1)
     if report.foreign is not None:
@@ -266,7 +266,7 @@ def _show_warning(message: Warning | str, *_: object, **__: object) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from relsim.dataset import DatasetRecoveredWarning
+    from relsim.datasets.format import DatasetRecoveredWarning
 
     args = build_parser().parse_args(argv)
     commands = {"record": run_record, "info": run_info, "check": run_check}

@@ -1,13 +1,11 @@
 """``relsim record``: simulate scenes in batches (one world per scene) and write them crash-safely.
 
-Batches are fixed by (scenes, worlds): batch b holds scenes [b W, (b + 1) W). The writing, syncing,
-resuming and the worker processes are :mod:`relsim.batches`'; this module says what a batch is: sampled
-(or explicit) pair scenes, simulated by :class:`relsim.physics.PairSimulator` and encoded.
-
-Under ``torchrun`` with several processes each rank records a contiguous run of those same batches on
-its own device into its own shard, and rank 0 writes the manifest once all are complete (see
-:mod:`relsim.shards`): the dataset equals the one-process recording scene for scene, and ``--resume``
-continues each shard.
+Batches are fixed by (scenes, worlds): batch b holds scenes [b W, (b + 1) W). The writing, syncing and
+resuming are :mod:`relsim.batches`', the worker processes :mod:`relsim.workers`'; this module says what
+a batch is: sampled (or explicit) pair scenes, simulated by :class:`relsim.physics.PairSimulator` and
+encoded. Under ``torchrun`` each rank records a contiguous run of those same batches into its own
+shard and rank 0 writes the manifest once all are complete (:mod:`relsim.datasets.manifest`): the
+dataset equals the one-process recording scene for scene, and ``--resume`` continues each shard.
 """
 
 from __future__ import annotations
@@ -24,16 +22,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from relsim.batches import BatchOutput, host_pool, run_batches, write_batches
+from relsim.batches import BatchOutput, run_batches, write_batches
 from relsim.config import RecordConfig
-from relsim.dataset import PAIR_FORMAT, SHARD_FIELD
-from relsim.distributed import Launch, cores_per_rank, sum_over_ranks, torchrun_launch
-from relsim.pair_world import BatchLayout, RawAction, SceneArrays, scene_arrays
-from relsim.physics import BatchRun, Effect, PairSimulator, consecutive_parts, split_worlds
-from relsim.provenance import package_versions, source_revision
-from relsim.scenes import PairScene, sample_scene
-from relsim.schema import SCHEMA_VERSION, encode_scene
-from relsim.shards import (
+from relsim.datasets.format import PAIR_FORMAT, SHARD_FIELD
+from relsim.datasets.manifest import (
     Manifest,
     ShardEntry,
     batches_span,
@@ -44,6 +36,13 @@ from relsim.shards import (
     split_batches,
     write_manifest,
 )
+from relsim.distributed import Launch, cores_per_rank, sum_over_ranks, torchrun_launch
+from relsim.pair_world import BatchLayout, RawAction, SceneArrays, scene_arrays
+from relsim.physics import BatchRun, Effect, PairSimulator, consecutive_parts, split_worlds
+from relsim.provenance import package_versions, source_revision
+from relsim.scenes import PairScene, sample_scene
+from relsim.schema import SCHEMA_VERSION, encode_scene
+from relsim.workers import host_pool
 
 
 @dataclass(frozen=True)

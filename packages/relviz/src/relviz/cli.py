@@ -236,13 +236,13 @@ def run_tasks(args: argparse.Namespace, task_file: Path, prediction_files: list[
 
 
 def run_pairs(args: argparse.Namespace, detected: Detected) -> int:
-    from relviz.pairs import APPLICATION, PairViewConfig, choose_scenes, log_pairs, open_dataset, pairs_blueprint
+    from relviz.pairs import APPLICATION, PairViewConfig, choose_scenes, log_pairs, open_pairs, pairs_blueprint
 
     selection = parse_selection(args.scenes or DEFAULT_PAIR_SCENES)
     voxels = VoxelConfig(grid=args.grid, extent=args.extent, samples=args.voxel_samples, fill=args.voxel_fill, style=args.voxels)
     config = PairViewConfig(voxels=voxels, trajectories=not args.no_trajectories)
     output = _output(args)
-    with open_dataset(detected.path, allow_damaged=args.allow_damaged) as reader:
+    with open_pairs(detected.path, allow_damaged=args.allow_damaged) as reader:
         chosen = choose_scenes(reader, selection)
         options = {
             "scenes": chosen,

@@ -22,7 +22,7 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from relsim.shards import MANIFEST_SUFFIX, dataset_files
+from relsim.datasets.manifest import MANIFEST_SUFFIX, dataset_files
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 

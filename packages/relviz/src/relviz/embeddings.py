@@ -86,8 +86,9 @@ def from_checkpoint(checkpoint: Path, data: Sequence[Path], selection: SceneSele
     """Embed the selected scenes of ``data`` with the encoder of a relembed checkpoint."""
     import torch
 
+    from relembed.checkpoint import load_checkpoint
     from relembed.data import load_scenes
-    from relembed.train import embed_table, load_checkpoint
+    from relembed.inference import embed_table
 
     run = load_checkpoint(Path(checkpoint), device=device)
     table = load_scenes([Path(p) for p in data])

@@ -37,7 +37,9 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from relsim.dataset import DatasetReader, DatasetRecoveredWarning, SceneRecord
+from relsim.datasets.format import DatasetRecoveredWarning, SceneRecord
+from relsim.datasets.reader import DatasetReader
+from relsim.datasets.shards import open_dataset
 from relsim.physics import Effect
 from relsim.scenes import PairScene
 from relviz import colors
@@ -80,12 +82,12 @@ class PairLogSummary:
     skipped: list[str] = field(default_factory=list)
 
 
-def open_dataset(path: Path, *, allow_damaged: bool) -> DatasetReader:
+def open_pairs(path: Path, *, allow_damaged: bool) -> DatasetReader:
     """A reader of the relsim dataset ``path``; a damaged or unfinished file is refused unless ``allow_damaged``
     (then its intact scenes are read, with a warning on stderr)."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", DatasetRecoveredWarning)
-        reader = DatasetReader(path)
+        reader = open_dataset(path)
     if reader.recovered:
         message = next((str(w.message) for w in caught if issubclass(w.category, DatasetRecoveredWarning)), "")
         if not allow_damaged:

@@ -20,8 +20,9 @@ import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
-from relsim.dataset import check_dataset
-from relviz.pairs import open_dataset
+from relsim.datasets.check import check_dataset
+from relsim.files import replace_file
+from relviz.pairs import open_pairs
 from relviz.readback import read_recording
 from relviz.recording import recording_id, viewer_executable
 
@@ -52,7 +53,7 @@ def run_bounded(command: list[str], *, timeout: float) -> subprocess.CompletedPr
 def convert_mcap(path: Path, out: Path, *, timeout: float = 120.0) -> ConvertResult:
     """Convert a relsim dataset to ``out`` (.rrd) with Rerun's own importer, and check the result."""
     path, out = Path(path), Path(out)
-    with open_dataset(path, allow_damaged=False) as reader:
+    with open_pairs(path, allow_damaged=False) as reader:
         expected = len(reader)
     report = check_dataset(path)  # every record, CRCs included: the converter must never see a damaged chunk
     if not report.ok:
@@ -85,7 +86,7 @@ def convert_mcap(path: Path, out: Path, *, timeout: float = 120.0) -> ConvertRes
         scenes = len(contents.rows("/relsim/scenes", SCENE_COMPONENT))
         if scenes != expected:
             raise ValueError(f"rerun mcap convert exited 0 but loaded {scenes} of the {expected} scenes of {path}")
-        os.replace(temporary, out)
+        replace_file(temporary, out)
     finally:
         temporary.unlink(missing_ok=True)
     return ConvertResult(out, scenes)

@@ -25,6 +25,8 @@ from typing import Any
 
 import rerun as rr
 
+from relsim.files import replace_file
+
 #: How long a spawned viewer may take to accept everything logged [s].
 _FLUSH_SECONDS = 120.0
 
@@ -189,6 +191,6 @@ class Recording:
             stream.disconnect()
             if self._temporary is not None:
                 if kind is None:
-                    os.replace(self._temporary, Path(self.output.save))
+                    replace_file(self._temporary, Path(self.output.save))
                 else:
                     self._temporary.unlink(missing_ok=True)

@@ -92,11 +92,12 @@ def task_format() -> Any:
 def open_task_file(path: Path, *, allow_damaged: bool) -> Any:
     """A relsim DatasetReader of the task file ``path``; a damaged or unfinished file is refused unless
     ``allow_damaged`` (then its intact scenes are read, with a warning)."""
-    from relsim.dataset import DatasetReader, DatasetRecoveredWarning
+    from relsim.datasets.format import DatasetRecoveredWarning
+    from relsim.datasets.shards import open_dataset
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", DatasetRecoveredWarning)
-        reader = DatasetReader(path, format=task_format())
+        reader = open_dataset(path, format=task_format())
     if reader.recovered:
         message = next((str(w.message) for w in caught if issubclass(w.category, DatasetRecoveredWarning)), "")
         if not allow_damaged:

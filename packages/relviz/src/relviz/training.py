@@ -1,6 +1,6 @@
 """relembed training runs in Rerun: every metric of every epoch as a scalar on the ``epoch`` timeline.
 
-The history comes from a checkpoint (:func:`relembed.train.load_checkpoint`, ``Run.history``) or from the
+The history comes from a checkpoint (:func:`relembed.checkpoint.load_checkpoint`, ``Run.history``) or from the
 run's ``log.jsonl`` (one JSON object per epoch); both hold the same per-epoch dicts. Metrics are grouped
 by name into ``/training/<group>/<metric>``:
 
@@ -95,7 +95,7 @@ def _without_head_fit(history: list[dict[str, Any]], info: dict[str, Any]) -> li
 
 def load_checkpoint_run(path: Path) -> TrainingRun:
     """The history of a relembed checkpoint (through relembed's public loader)."""
-    from relembed.train import load_checkpoint
+    from relembed.checkpoint import load_checkpoint
 
     run = load_checkpoint(Path(path))
     config = dataclasses.asdict(run.config) if dataclasses.is_dataclass(run.config) else dict(run.config)

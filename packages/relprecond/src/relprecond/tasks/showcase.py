@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from relsim.batches import replace_when_complete
+from relsim.files import replace_when_complete
 
 
 def _block(size: tuple[float, float, float], position: tuple[float, float, float]) -> dict[str, Any]:
