@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 
 from relsim.batches import _locked, write_batches
-from relsim.cli import CPU_BATCHES, build_parser, default_worlds
+from relsim.cli import build_parser
+from relsim.config import CPU_BATCHES, default_worlds
 from relsim.dataset import PAIR_FORMAT, check_dataset
 
 FAST_FLAGS = ["--no-adaptive", "--move-time", "0.1", "--hold-time", "0.1", "--no-progress"]

@@ -149,13 +149,45 @@ def test_scenes_from_a_spec_file(tmp_path, capsys):
         assert reader.metadata["scenes_from_sha256"]
 
 
+def test_a_saved_config_records_the_same_file(tmp_path, capsys):
+    first, second, third = tmp_path / "a.mcap", tmp_path / "b.mcap", tmp_path / "c.mcap"
+    assert main(["record", str(first), "--scenes", "2", "--seed", "4", "--trajectories", *FAST_FLAGS]) == 0
+    saved = tmp_path / "saved" / "config.json"
+    assert main(["info", str(first), "--config-out", str(saved)]) == 0 and saved.is_file()
+    capsys.readouterr()
+    assert main(["record", str(second), "--config", str(saved), "--no-progress"]) == 0
+    assert second.read_bytes() == first.read_bytes()
+    assert main(["record", str(third), "--config", str(saved), "--seed", "5", "--no-progress"]) == 0  # a flag overrides it
+    with DatasetReader(first) as a, DatasetReader(third) as c:
+        assert c.config == {**a.config, "seed": 5}
+    capsys.readouterr()
+    data = json.loads(saved.read_text())
+    for edit, message in (
+        (lambda d: d.pop("worlds"), "missing key worlds"),
+        (lambda d: d["physics"].update(spring=1), "unknown key physics.spring"),
+        (lambda d: d.update(scenes="2"), "scenes must be an integer"),
+        (lambda d: d["physics"].update(dt=2.0), "physics.dt (2.0 s) is too large"),
+    ):
+        bad = json.loads(json.dumps(data))
+        edit(bad)
+        saved.write_text(json.dumps(bad))
+        assert main(["record", str(tmp_path / "d.mcap"), "--config", str(saved), "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"relsim: error: --config {saved}: ") and message in err and err.count("\n") == 1, err
+    saved.write_text("{not json")
+    assert main(["record", str(tmp_path / "d.mcap"), "--config", str(saved)]) == 2
+    assert "not a JSON file" in capsys.readouterr().err
+    assert not (tmp_path / "d.mcap").exists()
+
+
 def test_command_line_errors_are_clear(tmp_path, capsys):
     out = tmp_path / "x.mcap"
     record(out, fast_config(1, 1), workers=1)
     assert main(["record", str(out), "--scenes", "1", *FAST_FLAGS]) == 2
     assert "exists; pass --resume" in capsys.readouterr().err
-    assert main(["record", str(tmp_path / "no" / "x.mcap"), *FAST_FLAGS]) == 2
-    assert "does not exist" in capsys.readouterr().err
+    assert main(["record", str(tmp_path / "no" / "x.mcap"), "--scenes", "1", *FAST_FLAGS]) == 0  # the folder is made
+    assert (tmp_path / "no" / "x.mcap").is_file()
+    capsys.readouterr()
     assert main(["record", str(tmp_path / "y.mcap"), "--device", "cuda:0", *FAST_FLAGS]) == 2
     assert "CUDA is not available" in capsys.readouterr().err
     assert main(["record", str(tmp_path / "y.mcap"), "--scenes-from", str(tmp_path / "none.jsonl")]) == 2

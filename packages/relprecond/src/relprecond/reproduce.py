@@ -147,7 +147,7 @@ class Stages:
 
 def _record(path: Path, scenes: int, seed: int, device: str, workers: int | None) -> None:
     from relsim import RecordConfig
-    from relsim.cli import default_worlds
+    from relsim.config import default_worlds
     from relsim.dataset import check_dataset
     from relsim.record import record
 

@@ -1,10 +1,14 @@
-"""``relsim`` command line: ``record`` a dataset, ``info`` about one, ``check`` one for damage."""
+"""``relsim`` command line: ``record`` a dataset, ``info`` about one, ``check`` one for damage.
+
+``record``'s options are the fields of :class:`relsim.config.RecordConfig` (:mod:`relvox.options`); its
+``--config FILE`` takes the JSON that ``info --config-out`` writes.
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
-import math
 import os
 import sys
 import warnings
@@ -13,29 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from relsim.config import MAX_SCENES, MAX_WORLDS, ActionConfig, PhysicsConfig, RecordConfig, SceneConfig
-from relvox.argtypes import bounded
-
-#: Most scenes per batch when --worlds is not given: enough worlds to amortise launches on each device.
-DEFAULT_WORLDS = {"cpu": 1024, "cuda": 8192}
-#: Batches a default CPU recording is cut into at least (when it has that many scenes), so that up to
-#: this many worker processes share the work.
-CPU_BATCHES = 16
-
-
-def default_worlds(scenes: int, device: str) -> int:
-    """Scenes per batch when --worlds is not given. The worlds are part of the config (the batches fix
-    the file's chunks), so they depend only on the scene count and the device kind: never on this
-    machine's cores or --workers, so the same command writes the same bytes anywhere and resumes anywhere."""
-    if device != "cpu":
-        return DEFAULT_WORLDS["cuda"]
-    return max(1, min(DEFAULT_WORLDS["cpu"], math.ceil(scenes / CPU_BATCHES)))
-
+from relsim.config import RecordConfig, default_worlds
+from relvox.argtypes import bounded, device, output_file
+from relvox.options import add_options, given_options, parse_config, write_config
 
 _positive_int = bounded(int, minimum=1)
-_non_negative_int = bounded(int, minimum=0)
-_positive_float = bounded(float, minimum=0, exclusive_minimum=True)
-_fraction = bounded(float, minimum=0, maximum=1)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,44 +31,14 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
 
     rec = commands.add_parser("record", help="simulate pair scenes and write them to an MCAP dataset")
-    rec.add_argument("out", type=Path, help="the dataset to write (.mcap)")
-    rec.add_argument(
-        "--scenes", type=bounded(int, minimum=1, maximum=MAX_SCENES), default=1000, help="number of scenes (default 1000)"
-    )
-    rec.add_argument(
-        "--seed", type=_non_negative_int, default=0, help="master seed; scene i depends only on (seed, i) (default 0)"
-    )
-    rec.add_argument("--device", default="cpu", help="cpu or cuda:N (default cpu)")
-    rec.add_argument(
-        "--worlds",
-        type=bounded(int, minimum=1, maximum=MAX_WORLDS),
-        help="scenes simulated together, one world each (default: 8192 on cuda; on cpu 1024, or fewer so that "
-        f"there are {CPU_BATCHES} batches; never dependent on this machine, so that the file is the same everywhere)",
-    )
+    rec.add_argument("out", type=Path, help="the dataset to write (.mcap); missing folders are made")
+    add_options(rec, RecordConfig)
+    rec.add_argument("--device", type=device, default="cpu", help="warp device: cpu or cuda:N (default cpu)")
     rec.add_argument(
         "--workers",
         type=_positive_int,
         help="worker processes: on cpu each simulates whole batches (default one per core); on cuda they sample "
         "and encode while the main process steps (default one per core but one)",
-    )
-    rec.add_argument("--actions", type=int, choices=(18, 26), default=18, help="directions: 18 (paper) or 26 (+ 3-D diagonals)")
-    rec.add_argument("--no-adaptive", action="store_true", help="only fixed-magnitude actions (default: fixed and adaptive)")
-    rec.add_argument(
-        "--placement", choices=("mixed", "near", "uniform"), default="mixed", help="referrant placement (default mixed)"
-    )
-    rec.add_argument("--near-fraction", type=_fraction, default=0.7, help="share of near placements in mixed mode (default 0.7)")
-    rec.add_argument(
-        "--dt",
-        type=_positive_float,
-        default=0.004,
-        help=f"time step [s] (default 0.004); the {PhysicsConfig.sample_period} s sample period must be a whole number of steps",
-    )
-    rec.add_argument("--move-time", type=_positive_float, default=0.5, help="duration of each action's motion [s] (default 0.5)")
-    rec.add_argument("--hold-time", type=_positive_float, default=0.5, help="hold after the motion [s] (default 0.5)")
-    rec.add_argument(
-        "--trajectories",
-        action="store_true",
-        help=f"also record the referrant pose (anchor frame) every {PhysicsConfig.sample_period} s, the contact sample period",
     )
     rec.add_argument("--scenes-from", type=Path, help="simulate the scene specs of this JSON-lines file instead of sampling")
     state = rec.add_mutually_exclusive_group()
@@ -92,9 +48,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     info = commands.add_parser("info", help="schema version, counts, config and effect statistics of a dataset")
     info.add_argument("file", type=Path)
+    info.add_argument(
+        "--config-out", type=Path, metavar="FILE.json", help="also write the dataset's config here (for record --config)"
+    )
     check = commands.add_parser("check", help="verify every record; say exactly what is damaged or missing")
     check.add_argument("file", type=Path)
-    check.add_argument("--workers", type=int, default=0, help="processes decoding the scenes (default: one per core)")
+    check.add_argument("--workers", type=_positive_int, help="processes decoding the scenes (default one per core)")
     return parser
 
 
@@ -113,13 +72,6 @@ def _check_device(device: str) -> str:
     return f"cuda:{index}"
 
 
-def _physics(args: argparse.Namespace) -> PhysicsConfig:
-    try:
-        return PhysicsConfig(dt=args.dt, move_time=args.move_time, hold_time=args.hold_time)
-    except ValueError as error:
-        raise ValueError(f"{error} (flags --dt, --move-time, --hold-time)") from None
-
-
 def run_record(args: argparse.Namespace) -> int:
     from relsim.distributed import rank_device, shutdown, torchrun_launch
     from relsim.record import record, specs_digest
@@ -127,22 +79,15 @@ def run_record(args: argparse.Namespace) -> int:
 
     launch = torchrun_launch()  # under torchrun: this rank writes its shard (relsim.shards)
     device = _check_device(rank_device(args.device, launch))
-    actions = ActionConfig(directions=args.actions, adaptive=not args.no_adaptive)
+    config = parse_config(RecordConfig, args)
     explicit, digest = None, None
     if args.scenes_from is not None:
-        explicit = read_scene_specs(args.scenes_from, actions=actions)
+        explicit = read_scene_specs(args.scenes_from, actions=config.actions)
         digest = specs_digest(args.scenes_from)
-    scenes = len(explicit) if explicit is not None else args.scenes
-    worlds = args.worlds if args.worlds is not None else default_worlds(scenes, device)
-    config = RecordConfig(
-        scenes=scenes,
-        seed=args.seed,
-        worlds=worlds,
-        scene=SceneConfig(placement=args.placement, near_fraction=args.near_fraction),
-        actions=actions,
-        physics=_physics(args),
-        trajectories=args.trajectories,
-    )
+        config = dataclasses.replace(config, scenes=len(explicit))
+    if args.config is None and "worlds" not in given_options(RecordConfig, args):
+        config = dataclasses.replace(config, worlds=default_worlds(config.scenes, device))
+    output_file(args.out, flag="out")
     bar = None
     main_rank = launch is None or launch.is_main
     if not args.no_progress and main_rank:
@@ -222,6 +167,9 @@ def run_info(args: argparse.Namespace) -> int:
         + f"; actions: {len(effects)}"
     )
     print(f"config: {json.dumps(config, sort_keys=True)}")
+    if args.config_out is not None:
+        write_config(RecordConfig.from_dict(config), output_file(args.config_out, flag="--config-out"))
+        print(f"wrote {args.config_out}")
     if effects:
         contact = np.array([e.contact for e in effects])
         moved = np.array([np.linalg.norm(e.delta_position) for e in effects])

@@ -14,6 +14,7 @@ from typing import Any, Literal
 
 from relvox.checks import non_negative, positive, positive_int, probability
 from relvox.grid import RELATION_GRID_SHAPE, RELATION_VOXEL_SIZE
+from relvox.options import option
 from relvox.shapes import PRIMITIVE_KINDS
 
 Placement = Literal["uniform", "near", "mixed"]
@@ -37,6 +38,20 @@ MAX_STEPS = 100_000
 #: Most scenes of a recording (1e9 pair scenes are about 5 TB) and most worlds of one batch.
 MAX_SCENES = 10**9
 MAX_WORLDS = 65_536
+#: Most scenes per batch when the worlds are not given: enough worlds to amortise launches on each device.
+DEFAULT_WORLDS = {"cpu": 1024, "cuda": 8192}
+#: Batches a default CPU recording is cut into at least (when it has that many scenes), so that up to
+#: this many worker processes share the work.
+CPU_BATCHES = 16
+
+
+def default_worlds(scenes: int, device: str) -> int:
+    """Scenes per batch when ``relsim record --worlds`` is not given. The worlds are part of the config (the
+    batches fix the file's chunks), so they depend only on the scene count and the device kind: never on
+    this machine's cores or workers, so the same command writes the same bytes anywhere and resumes anywhere."""
+    if device != "cpu":
+        return DEFAULT_WORLDS["cuda"]
+    return max(1, min(DEFAULT_WORLDS["cpu"], math.ceil(scenes / CPU_BATCHES)))
 
 
 def _check_range(name: str, value: tuple[float, float], *, low: float, high: float) -> tuple[float, float]:
@@ -65,9 +80,9 @@ class SceneConfig:
     size_range: tuple[float, float] = (0.04, 0.20)
     max_distance: float = 0.5
     yaw_range: float = math.pi / 6
-    placement: Placement = "mixed"
+    placement: Placement = option("mixed", help="referrant placement")
     near_gap: float = 0.05
-    near_fraction: float = 0.7
+    near_fraction: float = option(0.7, help="share of near placements in mixed mode", minimum=0, maximum=1)
 
     def __post_init__(self) -> None:
         unknown = [k for k in self.kinds if k not in PRIMITIVE_KINDS]
@@ -100,9 +115,9 @@ class ActionConfig:
         adaptive: add one adaptive action per direction, of magnitude = the distance between the centres.
     """
 
-    directions: int = 18
+    directions: int = option(18, help="directions: 18 (paper) or 26 (+ 3-D diagonals)", choices=(18, 26), flag="actions")
     magnitude_range: tuple[float, float] = (0.05, 0.20)
-    adaptive: bool = True
+    adaptive: bool = option(True, help="an adaptive action per direction besides the fixed-magnitude one")
 
     def __post_init__(self) -> None:
         if self.directions not in (18, 26):
@@ -151,9 +166,11 @@ class PhysicsConfig:
         gravity: gravitational acceleration along -z [m/s^2].
     """
 
-    dt: float = 0.004
-    move_time: float = 0.5
-    hold_time: float = 0.5
+    dt: float = option(
+        0.004, help="time step [s]; the sample period must be a whole number of steps", minimum=0, exclusive_minimum=True
+    )
+    move_time: float = option(0.5, help="duration of each action's motion [s]", minimum=0, exclusive_minimum=True)
+    hold_time: float = option(0.5, help="hold after the motion [s]", minimum=0)
     linear_stiffness: float = 100.0
     linear_damping: float = 10.0
     angular_stiffness: float = 10.0
@@ -328,13 +345,23 @@ class RecordConfig:
         trajectories: also record the referrant's pose (anchor frame) every ``physics.sample_period``.
     """
 
-    scenes: int = 1000
-    seed: int = 0
-    worlds: int = 256
+    scenes: int = option(1000, help="number of scenes", minimum=1, maximum=MAX_SCENES)
+    seed: int = option(0, help="master seed; scene i depends only on (seed, i)", minimum=0)
+    worlds: int = option(
+        256,
+        help="scenes simulated together, one world each; never dependent on this machine, so that the file is the same "
+        "everywhere",
+        minimum=1,
+        maximum=MAX_WORLDS,
+        default_text=f"{DEFAULT_WORLDS['cuda']} on cuda; on cpu {DEFAULT_WORLDS['cpu']}, or fewer so that there are "
+        f"{CPU_BATCHES} batches",
+    )
     scene: SceneConfig = field(default_factory=SceneConfig)
     actions: ActionConfig = field(default_factory=ActionConfig)
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
-    trajectories: bool = False
+    trajectories: bool = option(
+        False, help=f"also record the referrant pose (anchor frame) every {PhysicsConfig.sample_period} s (the contact samples')"
+    )
 
     def __post_init__(self) -> None:
         positive_int("scenes", self.scenes)

@@ -1,10 +1,12 @@
-"""argparse value types shared by the workspace's command lines: numbers within bounds, clear messages."""
+"""argparse value types shared by the workspace's command lines (numbers within bounds, devices, clear
+messages), and the output paths they write to."""
 
 from __future__ import annotations
 
 import argparse
 import math
 from collections.abc import Callable
+from pathlib import Path
 
 
 def bounded(
@@ -27,3 +29,36 @@ def bounded(
         return value
 
     return parse
+
+
+def device(text: str) -> str:
+    """An argparse ``type`` for ``--device``: "cpu", or "cuda" / "cuda:N" (as "cuda:N"); whether that device
+    is here is the command's to check (warp or torch)."""
+    if text == "cpu":
+        return text
+    index = text[len("cuda:") :] if text.startswith("cuda:") else "0" if text == "cuda" else ""
+    if not index.isdigit():
+        raise argparse.ArgumentTypeError(f"must be cpu or cuda:N, got {text!r}")
+    return f"cuda:{int(index)}"
+
+
+def output_file(path: Path, *, flag: str) -> Path:
+    """``path`` for a command to write, its missing parent folders made; ``ValueError`` if it is a folder."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{flag}: {path} is a folder; give a file")
+    output_folder(path.parent, flag=flag)
+    return path
+
+
+def output_folder(path: Path, *, flag: str) -> Path:
+    """The folder ``path`` for a command to write into, made with its parents if missing; ``ValueError`` if
+    it is a file."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise ValueError(f"{flag}: cannot make the folder {path}: it or one above it is a file") from None
+    except OSError as error:
+        raise ValueError(f"{flag}: cannot make the folder {path} ({error.strerror})") from None
+    return path
