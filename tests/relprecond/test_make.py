@@ -147,6 +147,7 @@ def test_command_line_info_and_errors(cut_file, tmp_path, capsys):
     value = float(share.split("train standard  0 distractors: knife edge over the food ")[1].split(",")[0])
     assert "stroke clear" in share.split("train standard  0 distractors:")[1].splitlines()[0]
     assert value == pytest.approx(round(3 * value) / 3, abs=1e-3)  # a share of the pool's 3 scenes
+    (tmp_path / "blocker").write_text("a file where a folder is asked for")
     for argv, message in (
         (["make-task", "--out", str(tmp_path / "a.mcap")], "name the task"),
         (["make-task", "cut", "--out", str(tmp_path / "a.mcap")], "give --counts"),
@@ -154,8 +155,8 @@ def test_command_line_info_and_errors(cut_file, tmp_path, capsys):
             ["make-task", "cut", "--counts", "7", "--scenes", "1", "--out", str(tmp_path / "a.mcap"), "--no-progress"],
             "0 to 4 distractors",
         ),
-        (["make-task", "--preset", "tiny", "--out-dir", str(tmp_path / "missing")], "does not exist"),
-        (["make-task", "cut", "--counts", "1", "--out", str(tmp_path / "no" / "a.mcap")], "does not exist"),
+        (["make-task", "--preset", "tiny", "--out-dir", str(tmp_path / "blocker" / "x")], "cannot make the folder"),
+        (["make-task", "cut", "--counts", "1", "--out", str(tmp_path / "blocker" / "b.mcap")], "cannot make the folder"),
         (["info", str(tmp_path / "none.mcap")], "does not exist"),
     ):
         assert main(argv) == 2, argv

@@ -9,7 +9,7 @@ from relvox.cli import main
 
 
 def test_demo_prints_what_it_did(capsys, tmp_path):
-    out = tmp_path / "scene.npz"
+    out = tmp_path / "made" / "scene.npz"  # its folder is made
     assert main(["demo", "--objects", "3", "--seed", "2", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "scene: 3 objects" in text and "IoU" in text and "DiscreteRel" in text and "times:" in text
@@ -20,8 +20,9 @@ def test_demo_prints_what_it_did(capsys, tmp_path):
 def test_demo_rejects_bad_input_without_a_traceback(capsys, tmp_path):
     assert main(["demo", "--objects", "50"]) == 2
     assert "could not place 50 objects" in capsys.readouterr().err
-    assert main(["demo", "--out", str(tmp_path / "missing" / "x.npz")]) == 2
-    assert "does not exist" in capsys.readouterr().err
+    (tmp_path / "file").write_text("")
+    assert main(["demo", "--out", str(tmp_path / "file" / "x.npz")]) == 2
+    assert "cannot make the folder" in capsys.readouterr().err
     result = subprocess.run([sys.executable, "-m", "relvox", "demo", "--noise", "-1"], capture_output=True, text=True)
     assert (
         result.returncode == 2 and "argument --noise: must be >= 0, got -1" in result.stderr and "Traceback" not in result.stderr

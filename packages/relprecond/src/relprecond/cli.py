@@ -1,6 +1,9 @@
-"""``relprecond`` command line: ``make-task`` generates a task dataset and ``info`` describes one; ``eval``
-scores a plugin on a split; ``train`` saves a fitted model and ``predict`` answers with it; ``plugins``
-lists the models; ``reproduce`` runs the whole pipeline."""
+"""``relprecond`` command line, one command per step of the pipeline.
+
+``make-task`` generates a task dataset, ``info`` describes one (``--baselines``: trivial baselines per
+split); ``eval`` scores a plugin on a split; ``train`` saves a fitted model (.relp) and ``predict`` answers
+with it; ``plugins`` lists the models; ``reproduce`` runs the whole pipeline into one folder.
+"""
 
 from __future__ import annotations
 
@@ -11,7 +14,7 @@ import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
-from relvox.argtypes import bounded
+from relvox.argtypes import bounded, device, output_file, output_folder
 
 _non_negative_int = bounded(int, minimum=0)
 _positive_int = bounded(int, minimum=1)
@@ -29,8 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     make.add_argument("task", nargs="?", choices=sorted(TASKS), help="the task (not with --preset)")
     target = make.add_mutually_exclusive_group(required=True)
-    target.add_argument("--out", type=Path, help="the dataset to write (.mcap)")
-    target.add_argument("--out-dir", type=Path, help="with --preset: write one dataset per task into this folder")
+    target.add_argument("--out", type=Path, help="the dataset to write (.mcap); missing folders are made")
+    target.add_argument("--out-dir", type=Path, help="with --preset: one dataset per task into this folder (made if missing)")
     make.add_argument(
         "--preset", choices=("paper", "quick", "demo", "tiny"), help="every pool of the paper's splits, for every task"
     )
@@ -42,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     make.add_argument("--noise", type=_non_negative_float, default=1.0, help="sensor noise level: 0 perfect, 1 default")
     make.add_argument("--positive-fraction", type=_fraction, default=0.5, help="share of positive scenes drawn (default 0.5)")
     make.add_argument("--scenes-from", type=Path, help="label and sense the explicit scenes of this JSON-lines file")
-    make.add_argument("--device", default="cpu", help="warp device of the physics and the ray casting: cpu or cuda:N")
+    make.add_argument("--device", type=device, default="cpu", help="warp device of the physics and ray casting: cpu or cuda:N")
     make.add_argument("--workers", type=_positive_int, help="CPU worker processes (default one per core)")
     state = make.add_mutually_exclusive_group()
     state.add_argument("--resume", action="store_true", help="continue an interrupted run of the same settings")
@@ -78,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     predict.add_argument("--task", type=Path, required=True, help="a task file of the model's task (make-task, --scenes-from)")
     predict.add_argument("--encoder", type=Path, help="the model's encoder checkpoint (default: the one its card names)")
     predict.add_argument("--seed", type=_non_negative_int, help="answer with this seed's model (default: the card's)")
-    predict.add_argument("--device", default="cpu", help="torch device: cpu or cuda:N")
+    predict.add_argument("--device", type=device, default="cpu", help="torch device: cpu or cuda:N")
     predict.add_argument("--out", type=Path, help="write the predictions as JSON here (`relviz replay TASK --predictions`)")
     predict.add_argument("--no-progress", action="store_true", help="no progress bar")
     commands.add_parser("plugins", help="list the precondition models: name, plugin, distribution, version, inputs")
@@ -90,7 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", type=Path, required=True, help="the folder of everything it makes, created if missing (resumes what is there)"
     )
     again.add_argument("--plugins", nargs="+", help="only these plugins (default: every registered one)")
-    again.add_argument("--device", default="cpu", help="cpu or cuda:N (the paper preset wants a GPU)")
+    again.add_argument("--device", type=device, default="cpu", help="cpu or cuda:N (the paper preset wants a GPU)")
     again.add_argument("--workers", type=_positive_int, help="CPU worker processes (default one per core)")
     again.add_argument(
         "--test-task",
@@ -142,7 +145,7 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         help="pair grids of the relations: the sensed masks (default) or the exact objects (an oracle)",
     )
     parser.add_argument("--grid-pool", type=_positive_int, default=1, help="max-pool the CNN baselines' scene grid by this")
-    parser.add_argument("--device", default="cpu", help="torch device: cpu or cuda:N")
+    parser.add_argument("--device", type=device, default="cpu", help="torch device: cpu or cuda:N")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -160,8 +163,7 @@ def _configs(args: argparse.Namespace) -> list[tuple[Path, object]]:
             raise ValueError("--preset writes one dataset per task: give --out-dir, not --out")
         if args.counts or args.scenes_from:
             raise ValueError("--preset defines the pools itself: leave out --counts and --scenes-from")
-        if not args.out_dir.is_dir():
-            raise ValueError(f"--out-dir: folder {args.out_dir} does not exist")
+        output_folder(args.out_dir, flag="--out-dir")
         tasks = [args.task] if args.task else list(TASKS)
         return [
             (args.out_dir / f"{task}.mcap", TaskDatasetConfig(task, preset_pools(task, args.preset), generation))
@@ -179,7 +181,8 @@ def _configs(args: argparse.Namespace) -> list[tuple[Path, object]]:
         if not args.counts:
             raise ValueError("give --counts (e.g. --counts 3 4), --scenes-from or --preset")
         pools = tuple(Pool(count, args.family, args.part, args.scenes) for count in args.counts)
-    return [(args.out, TaskDatasetConfig(args.task, pools, generation))]
+    config = TaskDatasetConfig(args.task, pools, generation)
+    return [(output_file(args.out, flag="--out"), config)]
 
 
 def run_make(args: argparse.Namespace) -> int:
@@ -304,10 +307,8 @@ def run_info(args: argparse.Namespace) -> int:
 
 
 def _check_out(path: Path | None) -> None:
-    if path is not None and not path.parent.is_dir():
-        raise ValueError(f"--out: folder {path.parent} does not exist")
-    if path is not None and path.is_dir():
-        raise ValueError(f"--out: {path} is a folder; give a file")
+    if path is not None:
+        output_file(path, flag="--out")
 
 
 def _check_device(device: str) -> None:
@@ -321,8 +322,8 @@ def _check_device(device: str) -> None:
 def _fit_config(args: argparse.Namespace, **extra: object):
     from relprecond.evaluate import EvalConfig
 
-    _check_out(args.out)
     _check_device(args.device)
+    _check_out(args.out)
     return EvalConfig(
         args.plugin,
         args.task,
@@ -372,8 +373,8 @@ def run_predict(args: argparse.Namespace) -> int:
     from relprecond.evaluate import write_result
     from relprecond.predict import predict_task_file, prediction_lines
 
-    _check_out(args.out)
     _check_device(args.device)
+    _check_out(args.out)
     result = predict_task_file(
         args.model, args.task, encoder=args.encoder, seed=args.seed, device=args.device, progress=not args.no_progress
     )

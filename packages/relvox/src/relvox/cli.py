@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from relvox.argtypes import bounded
+from relvox.argtypes import bounded, device, output_file
 from relvox.codec import pack_voxels
 from relvox.features import DISCRETE_REGIONS, discrete_relation, region_name
 from relvox.tabletop import sample_tabletop
@@ -30,8 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0, help="seed of the scene and the noise (default 0)")
     demo.add_argument("--noise", type=_non_negative_float, default=1.0, help="noise level: 0 perfect, 1 default (default 1)")
     demo.add_argument("--cameras", type=_positive_int, default=5, help="depth cameras around the table (default 5)")
-    demo.add_argument("--device", default="cpu", help="warp device of the ray casting: cpu or cuda:N (default cpu)")
-    demo.add_argument("--out", type=Path, help="write the ground-truth and sensed masks to this .npz file")
+    demo.add_argument("--device", type=device, default="cpu", help="warp device of the ray casting: cpu or cuda:N (default cpu)")
+    demo.add_argument("--out", type=Path, help="write the ground-truth and sensed masks to this .npz file (folders made)")
     return parser
 
 
@@ -94,8 +94,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.command == "demo":
-            if args.out is not None and not args.out.parent.is_dir():
-                raise ValueError(f"--out: folder {args.out.parent} does not exist")
+            if args.out is not None:
+                output_file(args.out, flag="--out")
             return run_demo(args)
     except ValueError as error:
         print(f"relvox: error: {error}", file=sys.stderr)
