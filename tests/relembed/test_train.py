@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from relembed.cli import main
+from relembed.cli import build_parser, main, train_config
 from relembed.data import load_scenes, split_rows
 from relembed.evaluation import effect_rmse, knn_probe, triplet_counts
 from relembed.train import (
@@ -20,6 +20,7 @@ from relembed.train import (
     new_run,
     train,
 )
+from relvox.options import read_config
 
 # The session fixtures these tests share are built once, by one xdist worker (pyproject: --dist loadgroup).
 pytestmark = pytest.mark.xdist_group("relembed-pairs")
@@ -145,6 +146,34 @@ def test_command_line(pairs, tmp_path, capsys):
         main(["train", "--data", str(pairs), "--out", str(out), "--model", "vgg"])
     with pytest.raises(ValueError, match="batch_size must be >= 2"):
         TrainConfig(batch_size=1)
+
+
+def test_a_run_saves_its_config_and_trains_from_it(pairs, tmp_path, capsys):
+    out = tmp_path / "made" / "run"  # the folders are made
+    flags = ["--preset", "cpu-small", "--grid", "40", "--epochs", "1", "--batch-size", "24", "--no-residual", "--no-progress"]
+    assert main(["train", "--data", str(pairs), "--out", str(out), *flags]) == 0
+    saved = out / "config.json"
+    config = load_checkpoint(out / "checkpoint.pt").config
+    assert read_config(TrainConfig, saved) == config and not config.residual and config.grid == 40
+    assert config == dataclasses.replace(PRESETS["cpu-small"], grid=40, epochs=1, batch_size=24, residual=False)
+
+    def parsed(*argv):
+        return train_config(build_parser().parse_args(["train", "--data", str(pairs), "--out", str(tmp_path / "b"), *argv]))
+
+    assert parsed("--config", str(saved)) == config
+    assert parsed("--config", str(saved), "--epochs", "3", "--residual") == dataclasses.replace(config, epochs=3, residual=True)
+    assert parsed("--preset", "cpu-small", "--lr", "0.01", "--direct-displacement") == dataclasses.replace(
+        PRESETS["cpu-small"], lr=0.01, residual=False
+    )
+    assert parsed() == PRESETS["paper"]
+    capsys.readouterr()
+    for text, message in (("[]", "must be a JSON object"), ('{"grid": 40}', "missing keys model"), ("{", "not a JSON file")):
+        (tmp_path / "bad.json").write_text(text)
+        assert main(["train", "--data", str(pairs), "--out", str(tmp_path / "c"), "--config", str(tmp_path / "bad.json")]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
+    assert main(["train", "--data", str(pairs), "--out", str(tmp_path / "c"), "--config", str(saved), "--preset", "paper"]) == 2
+    assert "leave out --preset" in capsys.readouterr().err and not (tmp_path / "c").exists()
 
 
 def test_the_effect_head_fitted_alone_learns_and_leaves_the_encoder(pairs, tmp_path):

@@ -1,9 +1,12 @@
-"""``relembed`` command line: ``train`` a relation encoder, ``embed`` scenes, ``eval`` a checkpoint."""
+"""``relembed`` command line: ``train`` a relation encoder, ``embed`` scenes, ``eval`` a checkpoint.
+
+``train``'s options are the fields of :class:`relembed.train.TrainConfig` (:mod:`relvox.options`), from
+``--preset`` or a saved ``--config`` (the ``config.json`` every run folder holds).
+"""
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import warnings
@@ -12,21 +15,15 @@ from pathlib import Path
 
 import numpy as np
 
-from relembed.data import POSITION_RATIOS
-from relembed.losses import LOSS_PRESETS
-from relembed.models import ENCODERS
-from relembed.train import PRESETS
-from relvox.argtypes import bounded
+from relembed.train import PRESETS, TrainConfig
+from relvox.argtypes import bounded, device, output_file
+from relvox.options import add_options, given_options, read_config, replace_options
 
 
 def _device(text: str) -> str:
     import torch
 
-    if text == "cpu":
-        return text
-    if not text.startswith("cuda"):
-        raise ValueError(f"--device must be cpu or cuda:N, got {text!r}")
-    if not torch.cuda.is_available():
+    if text != "cpu" and not torch.cuda.is_available():
         raise ValueError(f"--device {text}: CUDA is not available here")
     return text
 
@@ -36,46 +33,16 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
     train = commands.add_parser("train", help="train the relation encoder on relsim datasets")
     train.add_argument("--data", type=Path, nargs="+", required=True, help="relsim MCAP shards")
-    train.add_argument("--out", type=Path, required=True, help="run folder (checkpoint.pt, log.jsonl)")
     train.add_argument(
-        "--preset", choices=sorted(PRESETS), default="paper", help="starting point of the options below (default paper)"
-    )
-    train.add_argument("--model", choices=ENCODERS)
-    train.add_argument("--grid", type=bounded(int, minimum=8), help="voxels per axis (the grid spans +-0.5 m)")
-    train.add_argument("--batch-size", type=bounded(int, minimum=2))
-    train.add_argument("--lr", type=bounded(float, minimum=0, exclusive_minimum=True))
-    train.add_argument("--epochs", type=bounded(int, minimum=1))
-    train.add_argument("--losses", choices=sorted(LOSS_PRESETS), help="loss preset (ablations of the paper's Table 5)")
-    train.add_argument(
-        "--pool",
-        type=bounded(int, minimum=1),
-        nargs=3,
-        metavar=("X", "Y", "Z"),
-        help="ResNet trunk pooling cells (features = 512 x X x Y x Z; the paper preset's 3 1 1 gives its 1536)",
+        "--out", type=Path, required=True, help="run folder (config.json, checkpoint.pt, log.jsonl), made if missing"
     )
     train.add_argument(
-        "--position-ratio",
-        choices=POSITION_RATIOS,
-        help="reading of the paper's position ratio: commanded (default) or literal (an ablation; see relembed.data)",
+        "--preset", choices=sorted(PRESETS), help="starting point of the options below (default paper; not with --config)"
     )
-    train.add_argument(
-        "--orientation-loss",
-        choices=("l1", "l2"),
-        help="norm of the orientation prediction loss: l1 (the paper, default) or l2 (predicts the mean turn)",
-    )
-    train.add_argument(
-        "--head-epochs",
-        type=bounded(int, minimum=0),
-        help="after the epochs, fit the effect head alone for this many epochs on the frozen embeddings "
-        "(L2 on every target; default 0, the paper; with --resume also on a finished run, from its joint head)",
-    )
-    train.add_argument(
-        "--direct-displacement",
-        action="store_true",
-        help="predict the voxel displacement directly, as the paper, instead of as a correction of the commanded one",
-    )
-    train.add_argument("--seed", type=bounded(int, minimum=0))
-    train.add_argument("--device", default="cpu")
+    add_options(train, TrainConfig, defaults=PRESETS["paper"])
+    no_residual = {"dest": "residual", "action": "store_false", "default": argparse.SUPPRESS}
+    train.add_argument("--direct-displacement", **no_residual, help="the same as --no-residual")
+    train.add_argument("--device", type=device, default="cpu", help="torch device: cpu or cuda:N (default cpu)")
     train.add_argument(
         "--compile",
         action="store_true",
@@ -84,17 +51,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_decode_workers(train)
     train.add_argument("--resume", action="store_true", help="continue the run in --out")
-    train.add_argument("--no-progress", action="store_true")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
     for name in ("embed", "eval"):
         sub = commands.add_parser(
             name, help="write embeddings of every scene" if name == "embed" else "held-out errors and triplet accuracy"
         )
         sub.add_argument("--checkpoint", type=Path, required=True)
         sub.add_argument("--data", type=Path, nargs="+", required=True)
-        sub.add_argument("--device", default="cpu")
+        sub.add_argument("--device", type=device, default="cpu", help="torch device: cpu or cuda:N (default cpu)")
         _add_decode_workers(sub)
         if name == "embed":
-            sub.add_argument("--out", type=Path, required=True, help=".npz with embeddings (N, 256) and scene indices")
+            sub.add_argument(
+                "--out", type=Path, required=True, help=".npz with embeddings (N, 256) and scene indices; folders are made"
+            )
         else:
             sub.add_argument("--json", type=Path, help="also write the table as JSON here")
     return parser
@@ -114,40 +83,29 @@ def _decode_workers(args: argparse.Namespace) -> int:
     return args.decode_workers if args.decode_workers is not None else default_load_workers()
 
 
-def run_train(args: argparse.Namespace) -> int:
-    from relembed.train import train
-    from relsim.distributed import shutdown, torchrun_launch
-
-    base = PRESETS[args.preset]
-    overrides = {
-        k: getattr(args, k)
-        for k in (
-            "model",
-            "grid",
-            "batch_size",
-            "lr",
-            "epochs",
-            "losses",
-            "seed",
-            "position_ratio",
-            "orientation_loss",
-            "head_epochs",
-        )
-        if getattr(args, k) is not None
-    }
-    if args.pool is not None:
-        overrides["pool"] = tuple(args.pool)
-    if args.direct_displacement:
-        overrides["residual"] = False
+def train_config(args: argparse.Namespace) -> TrainConfig:
+    """The config of ``relembed train``: ``--config`` or ``--preset`` (default paper), with the flags given
+    in place of their values; on ``--resume`` without ``--config``, epochs and head epochs not given are the run's own."""
+    if args.config is not None and args.preset is not None:
+        raise ValueError("--config holds every option: leave out --preset")
+    given = given_options(TrainConfig, args)
+    if args.config is not None:
+        return replace_options(read_config(TrainConfig, args.config), given)
     saved = Path(args.out) / "checkpoint.pt"
     if args.resume and saved.is_file():
-        # Not given on --resume: the run's own epochs and head fit, not the preset's.
         from relembed.train import load_checkpoint
 
         own = load_checkpoint(saved).config  # a damaged one: main() reports it
         for name in ("epochs", "head_epochs"):
-            overrides.setdefault(name, getattr(own, name))
-    config = dataclasses.replace(base, **overrides)
+            given.setdefault(name, getattr(own, name))
+    return replace_options(PRESETS[args.preset or "paper"], given)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from relembed.train import train
+    from relsim.distributed import shutdown, torchrun_launch
+
+    config = train_config(args)
     device = _device(args.device)
 
     def report(metrics: dict[str, float]) -> None:
@@ -198,7 +156,7 @@ def run_embed_or_eval(args: argparse.Namespace) -> int:
     device = _device(args.device)
     # The outputs are checked before anything is computed, and written beside and renamed when complete.
     if args.command == "embed":
-        check_writable(args.out, flag="--out")
+        check_writable(output_file(args.out, flag="--out"), flag="--out")
     elif args.json is not None:
         check_writable(args.json, flag="--json")
     run = load_checkpoint(args.checkpoint, device=device)

@@ -1,6 +1,7 @@
 """Training, evaluation and embedding extraction of the relation encoder.
 
-A run lives in a folder: ``checkpoint.pt`` (encoder, effect head, optimiser, config, data fingerprint,
+A run lives in a folder: ``config.json`` (its :class:`TrainConfig`, for ``relembed train --config``),
+``checkpoint.pt`` (encoder, effect head, optimiser, config, data fingerprint,
 epoch, step and the RNG state, as plain data and tensors sealed by a SHA-256 digest; written beside and
 renamed over the old one after every epoch) and ``log.jsonl`` (one line per epoch, and a last one for a
 head fit (``--head-epochs``, :func:`fit_head`), rewritten the same way). A non-finite loss stops
@@ -49,6 +50,7 @@ from relsim.batches import check_writable_folder, replace_when_complete
 from relsim.distributed import Launch, rank_device, torchrun_launch
 from relvox import Grid
 from relvox.checks import positive, positive_int
+from relvox.options import option, write_config
 
 #: Layout of the state inside a checkpoint (what :func:`save_checkpoint` stores).
 CHECKPOINT_FORMAT = "relembed-checkpoint-1"
@@ -83,24 +85,42 @@ class TrainConfig:
             see :func:`fit_head`).
     """
 
-    model: str = "resnet18"
-    grid: int = 100
+    model: str = option("resnet18", help="the encoder", choices=ENCODERS)
+    grid: int = option(100, help="voxels per axis (the grid spans +-extent)", minimum=8)
     extent: float = 0.5
-    pool: tuple[int, int, int] = (1, 1, 1)
+    pool: tuple[int, int, int] = option(
+        (1, 1, 1),
+        help="ResNet trunk pooling cells (features = 512 x X x Y x Z; the paper preset's 3 1 1 gives its 1536)",
+        minimum=1,
+        metavar=("X", "Y", "Z"),
+    )
     voxel_samples: int = 1
     voxel_fill: float = 0.5
-    batch_size: int = 256
-    lr: float = 3e-4
-    epochs: int = 10
-    losses: str = "paper"
+    batch_size: int = option(256, help="scenes per batch", minimum=2)
+    lr: float = option(3e-4, help="learning rate of Adam", minimum=0, exclusive_minimum=True)
+    epochs: int = option(10, help="epochs of joint training", minimum=1)
+    losses: str = option("paper", help="loss preset (ablations of the paper's Table 5)", choices=sorted(LOSS_PRESETS))
     validation_fraction: float = 0.1
-    seed: int = 0
-    position_ratio: str = "commanded"
-    residual: bool = True
-    bf16: bool = True
-    channels_last: bool = True
-    orientation_loss: str = "l1"
-    head_epochs: int = 0
+    seed: int = option(0, help="seed of the initialisation, the split and the batch order", minimum=0)
+    position_ratio: str = option(
+        "commanded",
+        help="reading of the paper's position ratio: commanded or literal (an ablation; see relembed.data)",
+        choices=POSITION_RATIOS,
+    )
+    residual: bool = option(
+        True, help="predict the voxel displacement as a correction of the commanded one (--no-residual: directly, the paper)"
+    )
+    bf16: bool = option(True, help="bfloat16 autocast on CUDA")
+    channels_last: bool = option(True, help="channels-last memory layout of the encoder on CUDA")
+    orientation_loss: str = option(
+        "l1", help="norm of the orientation prediction loss: l1 (the paper) or l2 (predicts the mean turn)", choices=("l1", "l2")
+    )
+    head_epochs: int = option(
+        0,
+        help="after the epochs, fit the effect head alone for this many epochs on the frozen embeddings (L2 on every "
+        "target; 0: the paper; with --resume also on a finished run, from its joint head)",
+        minimum=0,
+    )
 
     def __post_init__(self) -> None:
         if self.losses not in LOSS_PRESETS:
@@ -408,6 +428,8 @@ def train(
             raise ValueError(f"{checkpoint} exists; pass --resume to continue that run or choose another --out")
         out.mkdir(parents=True, exist_ok=True)
         run = new_run(config, fingerprint=fingerprint)
+    if main_rank:
+        write_config(config, out / "config.json")
     fitted = run.history[-1].get("head_epochs") if run.history else None
     fit_needed = bool(config.head_epochs) and (run.epoch < config.epochs or fitted != config.head_epochs)
     if run.joint_head is not None and (run.epoch < config.epochs or fit_needed):

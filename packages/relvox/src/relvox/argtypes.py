@@ -32,14 +32,11 @@ def bounded(
 
 
 def device(text: str) -> str:
-    """An argparse ``type`` for ``--device``: "cpu", or "cuda" / "cuda:N" (as "cuda:N"); whether that device
-    is here is the command's to check (warp or torch)."""
-    if text == "cpu":
+    """An argparse ``type`` for ``--device``: "cpu", "cuda" (under torchrun: each rank's own GPU) or
+    "cuda:N"; whether that device is here is the command's to check (warp or torch)."""
+    if text in ("cpu", "cuda") or (text.startswith("cuda:") and text[len("cuda:") :].isdigit()):
         return text
-    index = text[len("cuda:") :] if text.startswith("cuda:") else "0" if text == "cuda" else ""
-    if not index.isdigit():
-        raise argparse.ArgumentTypeError(f"must be cpu or cuda:N, got {text!r}")
-    return f"cuda:{int(index)}"
+    raise argparse.ArgumentTypeError(f"must be cpu, cuda or cuda:N, got {text!r}")
 
 
 def output_file(path: Path, *, flag: str) -> Path:
