@@ -3,10 +3,12 @@
 import dataclasses
 import json
 import warnings
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+import relprecond.make
 from relprecond.cli import main
 from relprecond.make import TaskDatasetConfig, make_task
 from relprecond.schema import TASK_FORMAT, decode_task_scene, encode_task_scene
@@ -163,3 +165,16 @@ def test_command_line_info_and_errors(cut_file, tmp_path, capsys):
         assert message in capsys.readouterr().err, argv
     with pytest.raises(SystemExit):
         main(["make-task", "juggle", "--out", str(tmp_path / "a.mcap")])
+
+
+def test_make_task_out_dir_is_made_when_missing(tmp_path, monkeypatch, capsys):
+    made = []
+
+    def make(path, config, **_):
+        made.append(path)
+        return SimpleNamespace(path=path, scenes=config.scenes, computed=0, seconds=0.0, counters={})
+
+    monkeypatch.setattr(relprecond.make, "make_task", make)
+    out = tmp_path / "new" / "tasks"
+    assert main(["make-task", "--preset", "tiny", "--out-dir", str(out), "--no-progress"]) == 0
+    assert out.is_dir() and {path.parent for path in made} == {out} and len(made) == 3

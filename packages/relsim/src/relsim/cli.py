@@ -60,8 +60,6 @@ def build_parser() -> argparse.ArgumentParser:
 def _check_device(device: str) -> str:
     if device == "cpu":
         return "cpu"
-    if not device.startswith("cuda"):
-        raise ValueError(f"--device must be cpu or cuda:N, got {device!r}")
     from relsim.engine import warp_and_newton
 
     wp, _ = warp_and_newton()

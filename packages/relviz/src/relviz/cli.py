@@ -12,7 +12,7 @@ from relviz.detect import Detected, detect, refuse_not_yet
 from relviz.recording import Output, Recording, recording_id
 from relviz.selection import parse_selection
 from relviz.voxels import VoxelConfig
-from relvox.argtypes import bounded
+from relvox.argtypes import bounded, device
 
 DEFAULT_PAIR_SCENES = "0:50"
 DEFAULT_TASK_SCENES = "0:50"
@@ -105,7 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--no-trajectories", action="store_true", help="leave recorded trajectories out")
     replay.add_argument("--allow-damaged", action="store_true", help="show the intact scenes of a damaged or unfinished dataset")
     replay.add_argument("--data", type=Path, nargs="+", help="datasets of an embeddings .npz (default: the shards it names)")
-    replay.add_argument("--no-progress", action="store_true")
+    replay.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_output(replay)
 
     embeddings = commands.add_parser("embeddings", help="3-D PCA of relation embeddings, coloured by effects")
@@ -114,8 +114,8 @@ def build_parser() -> argparse.ArgumentParser:
     source.add_argument("--embeddings", type=Path, metavar="EMB.npz", help="`relembed embed` output")
     embeddings.add_argument("--data", type=Path, nargs="+", help="relsim datasets (required with --checkpoint)")
     _add_scenes(embeddings, "all")
-    embeddings.add_argument("--device", default="cpu", help="cpu or cuda:N (with --checkpoint)")
-    embeddings.add_argument("--no-progress", action="store_true")
+    embeddings.add_argument("--device", type=device, default="cpu", help="torch device: cpu or cuda:N (with --checkpoint)")
+    embeddings.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_output(embeddings)
 
     raw = commands.add_parser("raw", help="a relsim .mcap as Rerun's own MCAP importer reads it (rerun mcap convert, checked)")
@@ -336,8 +336,6 @@ def _device(text: str) -> str:
         return text
     import torch
 
-    if not text.startswith("cuda:") or not text[5:].isdigit():
-        raise ValueError(f"--device must be cpu or cuda:N, got {text!r}")
     if not torch.cuda.is_available():
         raise ValueError(f"--device {text}: CUDA is not available here")
     return text
