@@ -90,12 +90,15 @@ def test_output_paths_are_checked_before_anything_is_computed(tmp_path, capsys):
     missing = tmp_path / "no" / "such"
     checkpoint = tmp_path / "none.pt"  # never read: the output is refused first
     data = tmp_path / "none.mcap"
-    assert relembed(["embed", "--checkpoint", str(checkpoint), "--data", str(data), "--out", str(missing / "e.npz")]) == 2
-    assert "--out: cannot write" in capsys.readouterr().err
-    assert relembed(["eval", "--checkpoint", str(checkpoint), "--data", str(data), "--json", str(missing / "e.json")]) == 2
-    assert "--json: cannot write" in capsys.readouterr().err
     a_file = tmp_path / "run"
     a_file.write_text("not a folder")
+    assert relembed(["embed", "--checkpoint", str(checkpoint), "--data", str(data), "--out", str(a_file / "e.npz")]) == 2
+    assert "--out: " in (error := capsys.readouterr().err) and "is a file" in error
+    # A missing folder is made when the embeddings are written: not for a run refused before.
+    assert relembed(["embed", "--checkpoint", str(checkpoint), "--data", str(data), "--out", str(missing / "e.npz")]) == 2
+    assert "none.pt does not exist" in capsys.readouterr().err and not missing.parent.exists()
+    assert relembed(["eval", "--checkpoint", str(checkpoint), "--data", str(data), "--json", str(missing / "e.json")]) == 2
+    assert "--json: cannot write" in capsys.readouterr().err
     assert relembed(["train", "--data", str(data), "--out", str(a_file), "--preset", "cpu-small"]) == 2
     assert "--out: " in (error := capsys.readouterr().err) and "is a file, not a folder" in error
     assert relembed(["train", "--data", str(data), "--out", str(a_file / "sub"), "--preset", "cpu-small"]) == 2

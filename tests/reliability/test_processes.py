@@ -14,8 +14,9 @@ import pytest
 
 from relsim.batches import _locked, write_batches
 from relsim.cli import build_parser
-from relsim.config import CPU_BATCHES, default_worlds
+from relsim.config import CPU_BATCHES, RecordConfig, default_worlds
 from relsim.dataset import PAIR_FORMAT, check_dataset
+from relvox.options import given_options
 
 FAST_FLAGS = ["--no-adaptive", "--move-time", "0.1", "--hold-time", "0.1", "--no-progress"]
 
@@ -132,7 +133,7 @@ def test_the_default_batching_does_not_depend_on_the_machine():
     parser = build_parser()
     first = parser.parse_args(["record", "x.mcap", "--scenes", "60", "--workers", "1"])
     second = parser.parse_args(["record", "x.mcap", "--scenes", "60", "--workers", "7"])
-    assert first.worlds is second.worlds is None
+    assert "worlds" not in given_options(RecordConfig, first) and "worlds" not in given_options(RecordConfig, second)
     assert default_worlds(60, "cpu") == -(-60 // CPU_BATCHES) == 4  # 15 batches, whatever the machine
     assert default_worlds(10**6, "cpu") == 1024 and default_worlds(60, "cuda:0") == 8192
 

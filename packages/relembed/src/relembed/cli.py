@@ -151,12 +151,12 @@ def run_train(args: argparse.Namespace) -> int:
 def run_embed_or_eval(args: argparse.Namespace) -> int:
     from relembed.data import data_fingerprint, load_scenes
     from relembed.train import embed_table, evaluation_report, load_checkpoint
-    from relsim.batches import check_writable, replace_when_complete
+    from relsim.batches import check_writable, check_writable_folder, replace_when_complete
 
     device = _device(args.device)
     # The outputs are checked before anything is computed, and written beside and renamed when complete.
     if args.command == "embed":
-        check_writable(output_file(args.out, flag="--out"), flag="--out")
+        check_writable_folder(args.out.parent, flag="--out")  # made when the embeddings are written
     elif args.json is not None:
         check_writable(args.json, flag="--json")
     run = load_checkpoint(args.checkpoint, device=device)
@@ -164,7 +164,7 @@ def run_embed_or_eval(args: argparse.Namespace) -> int:
     rows = np.arange(len(table))
     if args.command == "embed":
         embeddings = embed_table(run, table, rows, device=device).cpu().numpy()
-        with replace_when_complete(args.out) as stream:
+        with replace_when_complete(output_file(args.out, flag="--out")) as stream:
             np.savez_compressed(
                 stream,
                 embeddings=embeddings,

@@ -77,7 +77,11 @@ def run_record(args: argparse.Namespace) -> int:
 
     launch = torchrun_launch()  # under torchrun: this rank writes its shard (relsim.shards)
     device = _check_device(rank_device(args.device, launch))
-    config = parse_config(RecordConfig, args)
+    try:
+        config = parse_config(RecordConfig, args)
+    except ValueError as error:
+        flags = " (flags --dt, --move-time, --hold-time)" if str(error).startswith("physics.") else ""
+        raise ValueError(f"{error}{flags}") from None
     explicit, digest = None, None
     if args.scenes_from is not None:
         explicit = read_scene_specs(args.scenes_from, actions=config.actions)
