@@ -1,7 +1,8 @@
 """Training the relation encoder: the epoch loop, the optimiser step and the effect-head fit.
 
-A run lives in a folder: ``checkpoint.pt`` (:mod:`relembed.checkpoint`) and ``log.jsonl`` (one line per
-epoch, and a last one for a head fit, ``--head-epochs``), both rewritten after every epoch. A non-finite
+A run lives in a folder: ``config.json`` (for ``relembed train --config``), ``checkpoint.pt``
+(:mod:`relembed.checkpoint`) and ``log.jsonl`` (one line per epoch, and a last one for a head fit,
+``--head-epochs``), both rewritten after every epoch. A non-finite
 loss stops training before the step, keeping the last good checkpoint. ``resume=True`` continues the
 same run exactly: the batch order of epoch e is drawn from (seed, e). Under ``torchrun`` the run is
 trained data-parallel (:mod:`relembed.ddp`); rank 0 evaluates and writes the checkpoint and log.
@@ -32,6 +33,7 @@ from relembed.validation import evaluate
 from relsim.distributed import Launch, rank_device, torchrun_launch
 from relsim.files import check_writable_folder, replace_when_complete
 from relvox import Grid
+from relvox.options import write_config
 
 
 def train(
@@ -72,6 +74,8 @@ def train(
             raise ValueError(f"{checkpoint} exists; pass --resume to continue that run or choose another --out")
         out.mkdir(parents=True, exist_ok=True)
         run = new_run(config, fingerprint=fingerprint)
+    if main_rank:
+        write_config(config, out / "config.json")
     fitted = run.history[-1].get("head_epochs") if run.history else None
     fit_needed = bool(config.head_epochs) and (run.epoch < config.epochs or fitted != config.head_epochs)
     if run.joint_head is not None and (run.epoch < config.epochs or fit_needed):
