@@ -1,22 +1,25 @@
 """The plugin system and the built-in models: discovery, errors, invariances, metrics, learning."""
 
+import dataclasses
 import importlib.metadata
 import json
-import types
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-import relprecond
 from relprecond.cli import main
 from relprecond.evaluate import EvalConfig, evaluate_plugin, read_task_file
-from relprecond.inputs import Encoder, build_inputs, cached_relations, file_digest, relation_cache_path
-from relprecond.plugins import load_registry
+from relprecond.inputs import INPUTS, Encoder, build_inputs, cached_relations, file_digest, relation_cache_path
+from relprecond.make import TaskDatasetConfig, task_metadata
+from relprecond.plugins import BUILTIN_PLUGINS, DISABLE_EXTERNAL, load_registry
 from relprecond.plugins.relational import SPARSE_DISTANCE, GraphNetwork, RelationNetwork, graph_batch
-from relprecond.schema import TaskScene
+from relprecond.schema import TASK_FORMAT, TaskScene
 from relprecond.splits import Split
 from relprecond.stats import f1_scores
+from relprecond.tasks import GenerationConfig, Pool
+from relsim.dataset import DatasetWriter
 from relvox import Cuboid, Pose, SceneObject, scene_channels, voxelize
 from relvox.sensor import workspace_grid
 
@@ -33,83 +36,116 @@ def test_the_registry_holds_every_built_in_model_with_what_it_consumes():
     assert registry.get("gnn_sparse").consumes == {"relations", "distances"}
     assert registry.get("real2sim").applies_to("unstack") and not registry.get("real2sim").applies_to("cut")
     assert registry.get("resnet18").distribution == "relprecond"
+    assert registry.plugin_origins() == dict.fromkeys(BUILTIN_PLUGINS)  # built-in: no distribution of their own
     with pytest.raises(ValueError, match="unknown plugin 'nope'; known: centroid, centroid_box"):
         registry.get("nope")
 
 
-class FakeEntryPoint:
-    def __init__(self, name, target, dist="tiny-plugin"):
-        self.name, self.target = name, target
-        self.dist = types.SimpleNamespace(name=dist, version="0.3")
-
-    def load(self):
-        if isinstance(self.target, Exception):
-            raise self.target
-        return self.target
+EXTERNAL_PLUGIN = Path(__file__).parent / "external_plugin"  # a module and its dist-info: an installed distribution
+EXAMPLE = ("relprecond-example-plugin", "0.2.0")
 
 
-class Majority:
-    """The majority class of the training labels: the smallest real estimator."""
-
-    def fit(self, train, labels, validation, validation_labels):
-        self.value = float(np.mean(labels) >= 0.5)
-
-    def predict(self, scenes):
-        return np.full(len(scenes), self.value)
-
-
-def make_plugin(name):
-    module = types.ModuleType(f"tiny_plugin_{name}")
-
-    @relprecond.hookimpl
-    def register_models(register):
-        register(name, lambda context: Majority(), consumes=("centroids",), description="the majority class")
-
-    module.register_models = register_models
-    return module
+def install(monkeypatch, root, distribution, modules, entry_points):
+    """Install the distribution ``distribution`` 1.0 under ``root``: its modules (name -> source) and a
+    dist-info declaring ``entry_points`` (name -> module) of the group "relprecond"; put it on sys.path."""
+    info = root / f"{distribution.replace('-', '_')}-1.0.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {distribution}\nVersion: 1.0\n")
+    (info / "entry_points.txt").write_text("[relprecond]\n" + "".join(f"{k} = {v}\n" for k, v in entry_points.items()))
+    for name, source in modules.items():
+        (root / f"{name}.py").write_text(source)
+    monkeypatch.syspath_prepend(str(root))
 
 
 @pytest.fixture
-def entry_points(monkeypatch):
-    """Fake entry points of the group 'relprecond' (as installed distributions declare them)."""
-    points = []
-    real = importlib.metadata.entry_points
-
-    def fake(**kwargs):
-        return points if kwargs.get("group") == "relprecond" else real(**kwargs)
-
-    monkeypatch.setattr(importlib.metadata, "entry_points", fake)
-    return points
+def external_plugin(monkeypatch):
+    """The example plugin distribution of tests/relprecond/external_plugin, installed (on sys.path)."""
+    monkeypatch.delenv(DISABLE_EXTERNAL, raising=False)
+    monkeypatch.syspath_prepend(str(EXTERNAL_PLUGIN))
+    assert importlib.metadata.version(EXAMPLE[0]) == EXAMPLE[1]
 
 
-def test_external_plugins_come_from_entry_points_and_run_through_eval(entry_points, unstack_file, tmp_path, capsys):
-    entry_points.append(FakeEntryPoint("tiny", make_plugin("always")))
-    entry_points.append(FakeEntryPoint("broken", ImportError("no module named 'missing'"), dist="broken-dist"))
+@pytest.fixture(scope="module")
+def hand_task_file(tmp_path_factory):
+    """A task file of 16 hand-made unstacking scenes (exact masks, no physics): 8 training, 8 test."""
+    path = tmp_path_factory.mktemp("hand") / "unstack.mcap"
+    config = TaskDatasetConfig("unstack", (Pool(3, "standard", "train", 8), Pool(3, "standard", "test", 8)), GenerationConfig())
+    with DatasetWriter(path, metadata=task_metadata(config, scenes_from=None), format=TASK_FORMAT) as writer:
+        for index in range(16):
+            scene = hand_scene(0.01 * (index % 8), index)
+            writer.write(dataclasses.replace(scene, label=index % 3 != 0, part="train" if index < 8 else "test"))
+    return path
+
+
+def test_an_installed_plugin_distribution_is_listed_and_evaluated_as_the_built_ins_are(external_plugin, hand_task_file, capsys):
     registry = load_registry()
-    model = registry.get("always")
-    assert (model.distribution, model.version, model.source) == ("tiny-plugin", "0.3", "tiny")
-    assert "broken" in registry.failures and "failed to import" in registry.failures["broken"]
-    assert BUILTINS <= set(registry.models)  # the broken plugin takes nothing down
-    result = evaluate_plugin(EvalConfig("always", unstack_file, CUSTOM, seeds=(0,)), registry=registry)
-    assert result["plugin"]["distribution"] == "tiny-plugin" and len(result["predictions"]) == 16
+    model = registry.get("example_majority")
+    assert (model.source, model.distribution, model.version) == ("example", *EXAMPLE)
+    assert model.consumes == {"centroids"} and set(registry.models) == BUILTINS | {"example_majority"}
+    assert registry.plugin_origins() == {**dict.fromkeys(BUILTIN_PLUGINS), "example": EXAMPLE} and not registry.failures
+    result = evaluate_plugin(EvalConfig("example_majority", hand_task_file, CUSTOM, seeds=(0,)), registry=registry)
+    assert result["plugin"] == {"name": "example_majority", "source": "example", "distribution": EXAMPLE[0], "version": "0.2.0"}
+    assert [p["probability"] for p in result["predictions"]] == [1.0] * 8  # 5 of the 8 training scenes succeed
     assert main(["plugins"]) == 0
-    captured = capsys.readouterr()
-    assert "always" in captured.out and "tiny-plugin" in captured.out and "broken" in captured.err
+    lines = capsys.readouterr().out.splitlines()
+    assert ["example", "relprecond-example-plugin", "0.2.0"] in [line.split() for line in lines]
+    assert ["relprecond.plugins.cnn", "built-in"] in [line.split() for line in lines]
+    assert ["example_majority", "example", "centroids", "all"] in [line.split()[:4] for line in lines]
     assert load_registry(external=False).models.keys() == BUILTINS
 
 
-def test_a_duplicate_name_is_an_error_that_names_both(entry_points):
-    entry_points.append(FakeEntryPoint("first", make_plugin("same"), dist="one"))
-    entry_points.append(FakeEntryPoint("second", make_plugin("same"), dist="two"))
-    entry_points.append(FakeEntryPoint("shadow", make_plugin("gnn"), dist="three"))
+def plugin_source(answer):
+    """A plugin module whose hook returns (or raises) the expression ``answer``."""
+    return f"from relprecond import ModelSpec, hookimpl\n\n@hookimpl\ndef relprecond_models():\n    return {answer}\n"
+
+
+def test_a_model_name_given_by_two_plugins_is_refused_naming_both(external_plugin, tmp_path, monkeypatch, capsys):
+    names = ("example_majority", "gnn", "solo")
+    source = plugin_source(f"[ModelSpec(name=name, factory=print, consumes=()) for name in {names}]")
+    install(monkeypatch, tmp_path, "twice-plugin", {"relprecond_twice_plugin": source}, {"twice": "relprecond_twice_plugin"})
     registry = load_registry()
-    for name, sources in (
-        ("same", ("first (one)", "second (two)")),
-        ("gnn", ("relprecond.plugins.relational", "shadow (three)")),
+    for name, first in (
+        ("example_majority", "example (relprecond-example-plugin 0.2.0)"),
+        ("gnn", "relprecond.plugins.relational (built-in)"),
     ):
-        with pytest.raises(ValueError, match="registered twice") as caught:
+        with pytest.raises(ValueError) as caught:
             registry.get(name)
-        assert all(source in str(caught.value) for source in sources)
+        message = str(caught.value)
+        pair = message.removeprefix(f"model name {name!r} is given by two plugins, ").removesuffix(": neither is used")
+        assert sorted(pair.split(" and ")) == sorted([first, "twice (twice-plugin 1.0)"]), message
+    assert registry.get("solo").distribution == "twice-plugin" and registry.get("rn").source == "relprecond.plugins.relational"
+    assert main(["eval", "--plugin", "gnn", "--task", str(tmp_path / "none.mcap"), "--split", "345-7"]) == 2
+    assert "'gnn' is given by two plugins" in capsys.readouterr().err
+
+
+def test_a_failing_or_malformed_plugin_is_reported_and_takes_no_other_down(external_plugin, tmp_path, monkeypatch, capsys):
+    modules = {
+        "relprecond_bad_import": "import relprecond_missing_module\n",
+        "relprecond_bad_hook": plugin_source("1 / 0"),
+        "relprecond_bad_inputs": plugin_source("[ModelSpec(name='x', factory=print, consumes=('colour',))]"),
+        "relprecond_bad_string": plugin_source("[ModelSpec(name='y', factory=print, consumes='grid')]"),
+        "relprecond_bad_answer": plugin_source("ModelSpec(name='z', factory=print, consumes=())"),
+    }
+    install(monkeypatch, tmp_path, "bad-plugins", modules, {name.removeprefix("relprecond_"): name for name in modules})
+    registry = load_registry()
+    known = ", ".join(INPUTS)
+    assert registry.failures == {
+        "bad_import": "plugin bad_import (bad-plugins 1.0) failed to import: "
+        "ModuleNotFoundError: No module named 'relprecond_missing_module'",
+        "bad_hook": "plugin bad_hook (bad-plugins 1.0) its relprecond_models hook failed: ZeroDivisionError: division by zero",
+        "bad_inputs": "plugin bad_inputs (bad-plugins 1.0) returned model 'x' whose consumes holds unknown names "
+        f"['colour']; known: {known}",
+        "bad_string": "plugin bad_string (bad-plugins 1.0) returned model 'y' whose consumes is 'grid', not a tuple of names",
+        "bad_answer": "plugin bad_answer (bad-plugins 1.0) returned ModelSpec from relprecond_models, "
+        "not a list of relprecond.ModelSpec",
+    }
+    assert set(registry.models) == BUILTINS | {"example_majority"} and not registry.conflicts
+    assert set(registry.plugin_origins()) == {*BUILTIN_PLUGINS, "example"}  # the failed ones are unregistered
+    with pytest.raises(ValueError, match="unknown plugin 'x'; known: .*; plugins that failed to load: bad_import, bad_hook"):
+        registry.get("x")
+    assert main(["plugins"]) == 0
+    err = capsys.readouterr().err
+    assert all(f"relprecond: warning: {message}" in err for message in registry.failures.values())
 
 
 def test_eval_refuses_unknown_plugins_and_splits(unstack_file, capsys):

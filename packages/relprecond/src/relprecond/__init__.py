@@ -6,13 +6,13 @@ paper's models as plugins (``relprecond eval``); saved models that answer for ne
 (:class:`Precondition`, ``relprecond train`` and ``predict``).
 """
 
-from relprecond.hookspecs import hookimpl
+from relprecond.hookspecs import ModelSpec, hookimpl
 from relprecond.schema import TASK_FORMAT, TaskScene
 from relprecond.splits import SPLITS, Split, split_named
 
 __version__ = "0.1.0"
 
-__all__ = ["SPLITS", "TASK_FORMAT", "Precondition", "Split", "TaskScene", "Verdict", "hookimpl", "split_named"]
+__all__ = ["SPLITS", "TASK_FORMAT", "ModelSpec", "Precondition", "Split", "TaskScene", "Verdict", "hookimpl", "split_named"]
 
 
 def __getattr__(name: str):

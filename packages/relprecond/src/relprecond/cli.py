@@ -81,7 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     predict.add_argument("--device", default="cpu", help="torch device: cpu or cuda:N")
     predict.add_argument("--out", type=Path, help="write the predictions as JSON here (`relviz replay TASK --predictions`)")
     predict.add_argument("--no-progress", action="store_true", help="no progress bar")
-    commands.add_parser("plugins", help="list the precondition models: name, plugin, distribution, version, inputs")
+    commands.add_parser(
+        "plugins", help="list the plugins (built-in, or their distribution and version) and their models' names and inputs"
+    )
     again = commands.add_parser(
         "reproduce", help="the whole pipeline: pairs, encoder, tasks, every plugin on every split, a report beside the paper's"
     )
@@ -384,29 +386,26 @@ def run_predict(args: argparse.Namespace) -> int:
     return 0
 
 
+def _table(rows: list[tuple[str, ...]]) -> list[str]:
+    """Rows as left-aligned columns (the last one as it is)."""
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]) - 1)]
+    return ["  ".join([*(cell.ljust(width) for cell, width in zip(row, widths, strict=False)), row[-1]]) for row in rows]
+
+
 def run_plugins(args: argparse.Namespace) -> int:
     from relprecond.plugins import load_registry
 
     registry = load_registry()
-    rows = [("name", "plugin", "distribution", "version", "consumes", "tasks", "description")]
+    origins = registry.plugin_origins()
+    plugins = [("plugin", "distribution")]
+    plugins += [(name, "built-in" if dist is None else " ".join(dist)) for name, dist in origins.items()]
+    models = [("model", "plugin", "consumes", "tasks", "description")]
     for model in sorted(registry.models.values(), key=lambda m: m.name):
         tasks = "all" if model.tasks is None else ",".join(sorted(model.tasks))
-        rows.append(
-            (
-                model.name,
-                model.source,
-                model.distribution,
-                model.version,
-                ",".join(sorted(model.consumes)) or "-",
-                tasks,
-                model.description,
-            )
-        )
-    widths = [max(len(row[i]) for row in rows) for i in range(6)]
-    for row in rows:
-        print("  ".join(cell.ljust(width) for cell, width in zip(row[:6], widths, strict=True)) + "  " + row[6])
-    for source, message in {**registry.failures, **registry.conflicts}.items():
-        print(f"relprecond: warning: plugin {source} {message}", file=sys.stderr)
+        models.append((model.name, model.source, ",".join(sorted(model.consumes)) or "-", tasks, model.description))
+    print("\n".join([*_table(plugins), "", *_table(models)]))
+    for message in [*registry.failures.values(), *registry.conflicts.values()]:
+        print(f"relprecond: warning: {message}", file=sys.stderr)
     return 0
 
 

@@ -37,6 +37,20 @@ class TrainOptions:
     folds: int = 5
 
 
+@dataclass(frozen=True, kw_only=True)
+class ScaledOptions:
+    """A model's training options at each scale of :class:`relprecond.plugins.ModelContext`: "paper" (the
+    paper's), "quick" (fewer epochs, for CPUs) and "demo" (a few epochs: shows the pipeline)."""
+
+    paper: TrainOptions
+    quick: TrainOptions
+    demo: TrainOptions
+
+    def at(self, scale: str) -> TrainOptions:
+        """The options at ``scale`` (any other than "paper" or "quick" is "demo")."""
+        return {"paper": self.paper, "quick": self.quick}.get(scale, self.demo)
+
+
 def selection_folds(labels: np.ndarray, folds: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """Stratified k-fold (training rows, validation rows) of ``labels``: each class's rows shuffled and
     dealt in turn to the folds (``folds`` is lowered to the number of rows when there are fewer)."""

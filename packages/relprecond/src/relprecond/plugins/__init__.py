@@ -1,10 +1,10 @@
-"""The plugin registry: built-in and external precondition models, found and registered through pluggy.
+"""The plugin registry: built-in and external precondition models, found and asked through pluggy.
 
-Every model is registered by a plugin's ``register_models(register)`` hook (:mod:`relprecond.hookspecs`).
-The registry loads relprecond's built-in plugin modules, then every entry point of the group
-``relprecond`` (unless ``RELPRECOND_NO_EXTERNAL_PLUGINS`` is set), calls each plugin's hook on its own
-so that every model knows where it came from, and keeps going when a plugin fails to import or to
-register: the failure is reported (``relprecond plugins``) and the other models work.
+Every model comes from a plugin's ``relprecond_models()`` hook (:mod:`relprecond.hookspecs`). The
+registry registers relprecond's built-in plugin modules, then loads every entry point of the group
+``relprecond`` with pluggy (unless ``RELPRECOND_NO_EXTERNAL_PLUGINS`` is set). A plugin that fails to
+import, raises in its hook or returns a malformed spec is reported (``relprecond plugins``) and the other
+models work; a name that two plugins give is refused, naming both.
 """
 
 from __future__ import annotations
@@ -12,20 +12,23 @@ from __future__ import annotations
 import importlib
 import importlib.metadata
 import os
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any, Protocol
 
 import numpy as np
 import pluggy
 
 from relprecond import hookspecs
+from relprecond.hookspecs import ModelSpec
 from relprecond.inputs import INPUTS, SceneInputs
+from relprecond.tasks import TASKS
 
-ENTRY_POINT_GROUP = "relprecond"
+ENTRY_POINT_GROUP = hookspecs.PROJECT
 #: Set (to anything but "" or "0") to load no external plugins.
 DISABLE_EXTERNAL = "RELPRECOND_NO_EXTERNAL_PLUGINS"
-#: relprecond's own plugin modules, registered exactly like external ones.
+#: relprecond's own plugin modules, registered and asked exactly like external ones.
 BUILTIN_PLUGINS = (
     "relprecond.plugins.relational",
     "relprecond.plugins.cnn",
@@ -113,7 +116,7 @@ class RegisteredModel:
     factory: Callable[[ModelContext], Estimator]
     consumes: frozenset[str]
     description: str
-    source: str  # the plugin's name (a module or entry-point name)
+    source: str  # the plugin's name (a built-in module's name or an entry point's)
     distribution: str  # the installed distribution that provides it
     version: str
     tasks: frozenset[str] | None = None  # the tasks it applies to (None: all)
@@ -124,11 +127,18 @@ class RegisteredModel:
 
 @dataclass
 class PluginRegistry:
-    """The registered models by name, and the plugins that failed (source -> message)."""
+    """The registered models by name, and the plugins that failed (plugin name -> one-line message).
 
+    Attributes:
+        manager: the pluggy plugin manager that holds every plugin that loaded.
+        models: the models by name.
+        failures: the plugins that failed to import, raised in their hook or returned a malformed spec.
+        conflicts: names given by more than one plugin -> the error naming both; such a name cannot be used.
+    """
+
+    manager: pluggy.PluginManager
     models: dict[str, RegisteredModel] = field(default_factory=dict)
     failures: dict[str, str] = field(default_factory=dict)
-    #: Names registered by more than one plugin -> the error naming both; such a name cannot be used.
     conflicts: dict[str, str] = field(default_factory=dict)
 
     def get(self, name: str) -> RegisteredModel:
@@ -140,99 +150,127 @@ class PluginRegistry:
             raise ValueError(f"unknown plugin {name!r}; known: {', '.join(sorted(self.models))}{broken}")
         return self.models[name]
 
+    def plugin_origins(self) -> dict[str, tuple[str, str] | None]:
+        """Every loaded plugin's name -> (distribution, version) of an external plugin (pluggy's
+        :meth:`~pluggy.PluginManager.list_plugin_distinfo`), None for a built-in one."""
+        installed = {id(plugin): (dist.project_name, dist.version) for plugin, dist in self.manager.list_plugin_distinfo()}
+        return {name: installed.get(id(plugin)) for name, plugin in self.manager.list_name_plugin()}
 
-def _distribution_of(module: Any) -> tuple[str, str]:
-    """(distribution, version) that installed ``module``'s top-level package."""
-    top = getattr(module, "__name__", type(module).__module__).split(".")[0]
-    # Editable installs are not in packages_distributions(); most distributions are named as their package.
-    names = [top, *importlib.metadata.packages_distributions().get(top, [])]
-    for name in names:
-        try:
-            return name, importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
+
+def _spec_problem(spec: object) -> str | None:
+    """What is wrong with one item of a plugin's answer, or None for a well-formed :class:`ModelSpec`
+    (a predicate that follows "plugin NAME (ORIGIN) ...")."""
+    if not isinstance(spec, ModelSpec):
+        return f"returned {type(spec).__name__} {spec!r:.60} among its models, not a relprecond.ModelSpec"
+    name = spec.name
+    if not isinstance(name, str) or name.split() != [name]:
+        return f"returned a model named {name!r}: a model's name is one word"
+    if not callable(spec.factory):
+        return f"returned model {name!r} whose factory {spec.factory!r:.60} is not callable"
+    if not isinstance(spec.description, str):
+        return f"returned model {name!r} whose description is {type(spec.description).__name__}, not a string"
+    for field_name, known in (("consumes", INPUTS), ("tasks", tuple(TASKS))):
+        values = getattr(spec, field_name)
+        if values is None and field_name == "tasks":
             continue
-    return top, "unknown"
+        if not isinstance(values, (tuple, list, set, frozenset)) or not all(isinstance(v, str) for v in values):
+            return f"returned model {name!r} whose {field_name} is {values!r:.60}, not a tuple of names"
+        unknown = sorted(set(values) - set(known))
+        if unknown:
+            return f"returned model {name!r} whose {field_name} holds unknown names {unknown}; known: {', '.join(known)}"
+    return None
 
 
-def _external_plugins(failures: dict[str, str]) -> list[tuple[str, Any, str, str]]:
-    """(name, plugin object, distribution, version) of every loadable entry point of the group."""
-    found = []
-    for entry in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
-        distribution = entry.dist.name if entry.dist is not None else "unknown"
-        version = entry.dist.version if entry.dist is not None else "unknown"
-        try:
-            found.append((entry.name, entry.load(), distribution, version))
-        except Exception as error:  # a broken plugin must not take the others down
-            failures[entry.name] = f"from {distribution} {version}: failed to import: {type(error).__name__}: {error}"
-    return found
+def _add_plugin(registry: PluginRegistry, name: str, load: Callable[[], object], answers: list[object], origin: str) -> None:
+    """Register the plugin ``name`` by ``load`` and add the models its hook returned.
+
+    Args:
+        load: registers the plugin with ``registry.manager`` (importing it first).
+        answers: the results of the historic hook call so far; what ``load`` appends is this plugin's.
+        origin: where the plugin comes from, for messages ("built-in" or a distribution and version).
+    """
+    manager, start = registry.manager, len(answers)
+    try:
+        load()
+    except Exception as error:  # a broken plugin must not take the others down
+        step = "its relprecond_models hook failed" if manager.has_plugin(name) else "failed to import"
+        if manager.has_plugin(name):
+            manager.unregister(name=name)
+        registry.failures[name] = f"plugin {name} ({origin}) {step}: {type(error).__name__}: {error}"
+        return
+    specs: list[ModelSpec] = []
+    for answer in answers[start:]:
+        if isinstance(answer, (list, tuple)):
+            problem = next((p for p in map(_spec_problem, answer) if p is not None), None)
+            specs += answer
+        else:
+            problem = f"returned {type(answer).__name__} from relprecond_models, not a list of relprecond.ModelSpec"
+        if problem is not None:
+            manager.unregister(name=name)
+            registry.failures[name] = f"plugin {name} ({origin}) {problem}"
+            return
+    if not manager.has_plugin(name):  # nothing was registered under the name: no models
+        return
+    installed = registry.plugin_origins()[name]
+    distribution, version = installed if installed is not None else ("relprecond", importlib.metadata.version("relprecond"))
+    for spec in specs:
+        if spec.name in registry.conflicts:
+            continue
+        if spec.name in registry.models:
+            other = registry.models.pop(spec.name)
+            other_origin = "built-in" if other.source in BUILTIN_PLUGINS else f"{other.distribution} {other.version}"
+            registry.conflicts[spec.name] = (
+                f"model name {spec.name!r} is given by two plugins, {other.source} ({other_origin}) and {name} ({origin}): "
+                "neither is used"
+            )
+            continue
+        registry.models[spec.name] = RegisteredModel(
+            spec.name,
+            spec.factory,
+            frozenset(spec.consumes),
+            spec.description,
+            name,
+            distribution,
+            version,
+            None if spec.tasks is None else frozenset(spec.tasks),
+        )
 
 
-def load_registry(*, external: bool | None = None, builtins: Sequence[str] = BUILTIN_PLUGINS) -> PluginRegistry:
-    """Find, load and register every plugin's models.
+def _register_module(manager: pluggy.PluginManager, name: str) -> None:
+    manager.register(importlib.import_module(name), name=name)
+
+
+def load_registry(*, external: bool | None = None) -> PluginRegistry:
+    """Register every plugin and collect its models.
 
     Args:
         external: load the entry-point plugins (default: unless ``RELPRECOND_NO_EXTERNAL_PLUGINS`` is set).
-        builtins: the built-in plugin modules.
     """
     if external is None:
         external = os.environ.get(DISABLE_EXTERNAL, "") in ("", "0")
-    manager = pluggy.PluginManager("relprecond")
+    manager = pluggy.PluginManager(hookspecs.PROJECT)
     manager.add_hookspecs(hookspecs)
-    registry = PluginRegistry()
-    plugins: list[tuple[str, Any, str, str]] = []
-    for name in builtins:
-        module = importlib.import_module(name)
-        plugins.append((name, module, *_distribution_of(module)))
-    if external:
-        plugins += _external_plugins(registry.failures)
-    for name, plugin, distribution, version in plugins:
-        try:
-            manager.register(plugin, name=name)
-        except ValueError as error:  # pluggy refuses a plugin registered twice
-            registry.failures[name] = f"from {distribution} {version}: {error}"
+    registry = PluginRegistry(manager)
+    answers: list[object] = []
+    # Historic: pluggy calls the hook of each plugin as it is registered, so what a plugin returns is
+    # known to be its own, and a plugin that raises is left out alone.
+    manager.hook.relprecond_models.call_historic(result_callback=answers.append)
+    for name in BUILTIN_PLUGINS:
+        _add_plugin(registry, name, partial(_register_module, manager, name), answers, "built-in")
+    if not external:
+        return registry
+    for entry in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
+        origin = f"{entry.dist.name} {entry.dist.version}" if entry.dist is not None else "unknown distribution"
+        if manager.has_plugin(entry.name):  # pluggy's loader would skip it without a word
+            registry.failures[f"{entry.name} ({origin})"] = (
+                f"plugin {entry.name} ({origin}) is not loaded: another plugin has that entry-point name"
+            )
             continue
-        for implementation in manager.hook.register_models.get_hookimpls():
-            if implementation.plugin is not plugin:
-                continue
-
-            def register(
-                model_name: str,
-                factory: Callable[[ModelContext], Estimator],
-                *,
-                consumes: Iterable[str],
-                description: str = "",
-                tasks: Iterable[str] | None = None,
-                _source: str = name,
-                _distribution: str = distribution,
-                _version: str = version,
-            ) -> None:
-                consumed = frozenset(consumes)
-                unknown = sorted(consumed - set(INPUTS))
-                if unknown:
-                    raise ValueError(f"model {model_name!r} consumes unknown inputs {unknown}; known: {', '.join(INPUTS)}")
-                if model_name in registry.models:
-                    other = registry.models[model_name]
-                    message = (
-                        f"model name {model_name!r} is registered twice: by {other.source} ({other.distribution}) "
-                        f"and by {_source} ({_distribution})"
-                    )
-                    registry.conflicts[model_name] = message
-                    raise ValueError(message)
-                registry.models[model_name] = RegisteredModel(
-                    model_name,
-                    factory,
-                    consumed,
-                    description,
-                    _source,
-                    _distribution,
-                    _version,
-                    None if tasks is None else frozenset(tasks),
-                )
-
-            try:
-                implementation.function(register=register)
-            except Exception as error:
-                registry.failures[name] = (
-                    f"from {distribution} {version}: register_models failed: {type(error).__name__}: {error}"
-                )
+        _add_plugin(
+            registry,
+            entry.name,
+            partial(manager.load_setuptools_entrypoints, ENTRY_POINT_GROUP, name=entry.name),
+            answers,
+            origin,
+        )
     return registry

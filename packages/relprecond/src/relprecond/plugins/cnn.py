@@ -20,16 +20,26 @@ measure it).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import torch
 from torch import nn
 
 from relembed.models import RESNET_LAYERS, ResNet3D
-from relprecond.hookspecs import hookimpl
+from relprecond import ModelSpec, hookimpl
 from relprecond.inputs import SceneInputs
 from relprecond.plugins import ModelContext
-from relprecond.training import TorchEstimator, TrainOptions
+from relprecond.training import ScaledOptions, TorchEstimator, TrainOptions
+
+#: The CNNs' training at each scale: the paper's grid of learning rates {1e-3, 1e-4} and batch sizes
+#: {4, 8, 16}; one learning rate and one batch size at the quick and demo scales; no decay.
+CNN_TRAINING = ScaledOptions(
+    paper=TrainOptions(learning_rates=(1e-3, 1e-4), batch_sizes=(4, 8, 16), epochs=60, patience=15, lr_decay=1.0, folds=5),
+    quick=TrainOptions(learning_rates=(1e-3,), batch_sizes=(8,), epochs=12, patience=4, lr_decay=1.0, folds=3),
+    demo=TrainOptions(learning_rates=(1e-3,), batch_sizes=(8,), epochs=6, patience=3, lr_decay=1.0, folds=3),
+)
 
 
 def grid_batch(scenes: Sequence[SceneInputs], device: str) -> torch.Tensor:
@@ -37,64 +47,92 @@ def grid_batch(scenes: Sequence[SceneInputs], device: str) -> torch.Tensor:
     return torch.as_tensor(np.stack([s.grid for s in scenes]), device=device)
 
 
-class ResNetBaseline(nn.Module):
-    """A 3-D ResNet trunk, FC 64, ReLU, FC 1."""
+@dataclass(frozen=True, kw_only=True)
+class ResNetBaselineConfig:
+    """A 3-D ResNet baseline: the trunk's depth ("resnet18" or "resnet34", :data:`relembed.models.RESNET_LAYERS`),
+    the head FC ``head_hidden``, ReLU, FC 1, and the training at each scale."""
 
-    def __init__(self, depth: str, channels: int) -> None:
+    depth: str
+    head_hidden: int = 64
+    training: ScaledOptions = CNN_TRAINING
+
+    def estimator(self, context: ModelContext) -> TorchEstimator:
+        build = partial(ResNetBaseline, self, context.grid_channels)
+        return TorchEstimator(build, grid_batch, self.training.at(context.scale), seed=context.seed, device=context.device)
+
+
+@dataclass(frozen=True, kw_only=True)
+class VGGBaselineConfig:
+    """VGG*: 3-D convolutions of ``kernels`` and ``widths`` (padding ``padding``, stride 1), each followed
+    by ReLU and a 2^3 max-pool but the last, which is averaged down to ``pooled``^3; then an FC layer of
+    each width of ``head`` with ReLU, and FC 1; and the training at each scale."""
+
+    kernels: tuple[int, ...] = (5, 5, 3, 3, 3, 3)
+    widths: tuple[int, ...] = (16, 32, 32, 64, 64, 64)
+    padding: int = 2
+    pooled: int = 2
+    head: tuple[int, ...] = (256, 64)
+    training: ScaledOptions = CNN_TRAINING
+
+    def estimator(self, context: ModelContext) -> TorchEstimator:
+        build = partial(VGGBaseline, self, context.grid_channels)
+        return TorchEstimator(build, grid_batch, self.training.at(context.scale), seed=context.seed, device=context.device)
+
+
+class ResNetBaseline(nn.Module):
+    """A 3-D ResNet trunk, FC ``head_hidden``, ReLU, FC 1."""
+
+    def __init__(self, config: ResNetBaselineConfig, channels: int) -> None:
         super().__init__()
-        self.trunk = ResNet3D(RESNET_LAYERS[depth], in_channels=channels)
-        self.head = nn.Sequential(nn.Linear(self.trunk.features, 64), nn.ReLU(inplace=True), nn.Linear(64, 1))
+        self.trunk = ResNet3D(RESNET_LAYERS[config.depth], in_channels=channels)
+        self.head = nn.Sequential(
+            nn.Linear(self.trunk.features, config.head_hidden), nn.ReLU(inplace=True), nn.Linear(config.head_hidden, 1)
+        )
 
     def forward(self, grids: torch.Tensor) -> torch.Tensor:
         return self.head(self.trunk(grids))[:, 0]
 
 
 class VGGBaseline(nn.Module):
-    """VGG*: six convolutions (k 5, 5, 3, 3, 3, 3; padding 2) with ReLU and 2^3 max-pools, 512 features,
-    FC 256, 64, 1."""
+    """VGG*: convolutions with ReLU and 2^3 max-pools, the last averaged to ``pooled``^3 features, the FC head."""
 
-    KERNELS = (5, 5, 3, 3, 3, 3)
-    WIDTHS = (16, 32, 32, 64, 64, 64)
-
-    def __init__(self, channels: int) -> None:
+    def __init__(self, config: VGGBaselineConfig, channels: int) -> None:
         super().__init__()
         layers: list[nn.Module] = []
-        for kernel, width in zip(self.KERNELS, self.WIDTHS, strict=True):
-            layers += [nn.Conv3d(channels, width, kernel, padding=2), nn.ReLU(inplace=True), nn.MaxPool3d(2, ceil_mode=True)]
+        for kernel, width in zip(config.kernels, config.widths, strict=True):
+            layers += [
+                nn.Conv3d(channels, width, kernel, padding=config.padding),
+                nn.ReLU(inplace=True),
+                nn.MaxPool3d(2, ceil_mode=True),
+            ]
             channels = width
-        self.body = nn.Sequential(*layers[:-1], nn.AdaptiveAvgPool3d(2))  # the last pool averages down to 2^3
-        self.head = nn.Sequential(
-            nn.Linear(64 * 8, 256), nn.ReLU(inplace=True), nn.Linear(256, 64), nn.ReLU(inplace=True), nn.Linear(64, 1)
-        )
+        self.body = nn.Sequential(*layers[:-1], nn.AdaptiveAvgPool3d(config.pooled))  # the last pool averages
+        head: list[nn.Module] = []
+        features = channels * config.pooled**3
+        for width in config.head:
+            head += [nn.Linear(features, width), nn.ReLU(inplace=True)]
+            features = width
+        self.head = nn.Sequential(*head, nn.Linear(features, 1))
 
     def forward(self, grids: torch.Tensor) -> torch.Tensor:
         return self.head(torch.flatten(self.body(grids), 1))[:, 0]
 
 
-def _options(context: ModelContext) -> TrainOptions:
-    if context.scale == "paper":
-        return TrainOptions(learning_rates=(1e-3, 1e-4), batch_sizes=(4, 8, 16), epochs=60, patience=15, lr_decay=1.0, folds=5)
-    if context.scale == "quick":
-        return TrainOptions(learning_rates=(1e-3,), batch_sizes=(8,), epochs=12, patience=4, lr_decay=1.0, folds=3)
-    return TrainOptions(learning_rates=(1e-3,), batch_sizes=(8,), epochs=6, patience=3, lr_decay=1.0, folds=3)
-
-
-def _estimator(context: ModelContext, build) -> TorchEstimator:
-    return TorchEstimator(build, grid_batch, _options(context), seed=context.seed, device=context.device)
-
-
 @hookimpl
-def register_models(register) -> None:
-    for depth in ("resnet18", "resnet34"):
-        register(
-            depth,
-            lambda c, depth=depth: _estimator(c, lambda: ResNetBaseline(depth, c.grid_channels)),
+def relprecond_models() -> list[ModelSpec]:
+    resnets = [
+        ModelSpec(
+            name=depth,
+            factory=ResNetBaselineConfig(depth=depth).estimator,
             consumes=("grid",),
             description=f"3-D {depth[:6].capitalize()}-{depth[6:]} on the scene grid with task labels (paper: visual baseline)",
         )
-    register(
-        "vgg",
-        lambda c: _estimator(c, lambda: VGGBaseline(c.grid_channels)),
+        for depth in ("resnet18", "resnet34")
+    ]
+    vgg = ModelSpec(
+        name="vgg",
+        factory=VGGBaselineConfig().estimator,
         consumes=("grid",),
         description="VGG*: six 3-D convolutions on the scene grid with task labels (paper: VGG*)",
     )
+    return [*resnets, vgg]

@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from relprecond.hookspecs import hookimpl
+from relprecond import ModelSpec, hookimpl
 from relprecond.inputs import SceneInputs
 from relprecond.plugins import ModelContext
 from relprecond.tasks.common import GenerationConfig
@@ -459,22 +459,31 @@ class Real2SimSweep:
 TASKS = ("sweep", "unstack")
 
 
-def real2sim(context: ModelContext) -> Real2SimUnstack | Real2SimSweep:
-    """The Real2Sim estimator of ``context.task`` (sweep or unstack)."""
-    simulation = Real2SimSimulation(device=context.device)
-    if context.task == "unstack":
-        return Real2SimUnstack(simulation)
-    if context.task == "sweep":
-        return Real2SimSweep(simulation)
-    raise ValueError(f"real2sim applies to {', '.join(TASKS)}, not to {context.task!r} (no simulator cuts)")
+@dataclass(frozen=True, kw_only=True)
+class Real2SimConfig:
+    """Real2Sim's settings: the unstacking thresholds to choose from [m]; the simulation's are those of
+    :class:`Real2SimSimulation` (the task generators'), on the run's device."""
+
+    thresholds: tuple[float, ...] = THRESHOLDS
+
+    def estimator(self, context: ModelContext) -> Real2SimUnstack | Real2SimSweep:
+        """The Real2Sim estimator of ``context.task`` (sweep or unstack)."""
+        simulation = Real2SimSimulation(device=context.device)
+        if context.task == "unstack":
+            return Real2SimUnstack(simulation, self.thresholds)
+        if context.task == "sweep":
+            return Real2SimSweep(simulation)
+        raise ValueError(f"real2sim applies to {', '.join(TASKS)}, not to {context.task!r} (no simulator cuts)")
 
 
 @hookimpl
-def register_models(register) -> None:
-    register(
-        "real2sim",
-        real2sim,
-        consumes=("scene",),
-        description="sensed voxels imported into the simulator as box bodies, the skill simulated (paper: Real2Sim)",
-        tasks=TASKS,
-    )
+def relprecond_models() -> list[ModelSpec]:
+    return [
+        ModelSpec(
+            name="real2sim",
+            factory=Real2SimConfig().estimator,
+            consumes=("scene",),
+            description="sensed voxels imported into the simulator as box bodies, the skill simulated (paper: Real2Sim)",
+            tasks=TASKS,
+        )
+    ]

@@ -22,16 +22,18 @@ graph library earns its place.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from functools import partial
 
 import numpy as np
 import torch
 from torch import nn
 
-from relprecond.hookspecs import hookimpl
+from relprecond import ModelSpec, hookimpl
 from relprecond.inputs import SceneInputs
 from relprecond.plugins import ModelContext
-from relprecond.training import TorchEstimator, TrainOptions
+from relprecond.training import ScaledOptions, TorchEstimator, TrainOptions
+from relvox import DISCRETE_REGIONS
 
 #: Edges of the sparse GNN join objects whose masks are closer than this [m] (the paper's 0.1 m).
 SPARSE_DISTANCE = 0.1
@@ -341,45 +343,56 @@ class GraphNetwork(nn.Module):
         return self.head(pooled)[:, 0]
 
 
-def _options(context: ModelContext) -> TrainOptions:
-    epochs, patience, folds = {"paper": (200, 40, 5), "quick": (120, 25, 3)}.get(context.scale, (60, 15, 3))
-    return TrainOptions(epochs=epochs, patience=patience, folds=folds)
+#: The RN and GNN training at each scale (the shared loop's grid {1e-3, 3e-4} x {8}).
+GRAPH_TRAINING = ScaledOptions(
+    paper=TrainOptions(epochs=200, patience=40, folds=5),
+    quick=TrainOptions(epochs=120, patience=25, folds=3),
+    demo=TrainOptions(epochs=60, patience=15, folds=3),
+)
+#: Node features besides the one-hot labels, per kind of node information (inputs.py: centroids (N, 3),
+#: boxes (N, 9)).
+NODE_EXTRAS = {"labels": 0, "centroids": 3, "boxes": 9}
 
 
-@dataclass(frozen=True)
-class GraphModelSpec:
-    """A built-in relational model: its network, its inputs and how its graph is made.
+@dataclass(frozen=True, kw_only=True)
+class GraphModelConfig:
+    """A built-in relational model: its network, how its graph is made and how it is trained.
 
     Attributes:
         network: "rn" (:class:`RelationNetwork`) or "gnn" (:class:`GraphNetwork`).
         edges: the edge features ("relations", "discrete", or "nodes": the two nodes' features).
         nodes: node information besides the labels ("labels": none; "centroids"; "boxes").
         sparse: keep only the edges between objects closer than :data:`SPARSE_DISTANCE`.
+        relation_network, graph_network: the layer sizes of the network (its readout is the run's,
+            :attr:`ModelContext.readout`).
+        training: the training options at each scale.
     """
 
     network: str
     edges: str
     nodes: str = "labels"
     sparse: bool = False
+    relation_network: RelationNetworkConfig = RelationNetworkConfig()
+    graph_network: GraphNetworkConfig = GraphNetworkConfig()
+    training: ScaledOptions = GRAPH_TRAINING
 
     def sizes(self, context: ModelContext) -> tuple[int, int]:
         """(edge size, node size) of the network's input."""
-        node = len(context.label_names) + {"labels": 0, "centroids": 3, "boxes": 9}[self.nodes]
-        edge = {"relations": context.embedding_size or 0, "discrete": 26, "nodes": 2 * node}[self.edges]
+        node = len(context.label_names) + NODE_EXTRAS[self.nodes]
+        edge = {"relations": context.embedding_size or 0, "discrete": len(DISCRETE_REGIONS), "nodes": 2 * node}[self.edges]
         return edge, node
 
     def estimator(self, context: ModelContext) -> TorchEstimator:
         edge_size, node_size = self.sizes(context)
-        readout = context.readout
         if self.network == "rn":
-            build = lambda: RelationNetwork(edge_size, node_size, RelationNetworkConfig(readout=readout))  # noqa: E731
+            build = partial(RelationNetwork, edge_size, node_size, replace(self.relation_network, readout=context.readout))
         else:
-            build = lambda: GraphNetwork(edge_size, node_size, GraphNetworkConfig(readout=readout))  # noqa: E731
+            build = partial(GraphNetwork, edge_size, node_size, replace(self.graph_network, readout=context.readout))
         collate = GraphCollate(edges=self.edges, nodes=self.nodes, sparse=self.sparse)
         return TorchEstimator(
             build,
             None,
-            _options(context),
+            self.training.at(context.scale),
             seed=context.seed,
             device=context.device,
             prepare=collate.fitted,
@@ -387,42 +400,47 @@ class GraphModelSpec:
         )
 
 
-#: name -> (spec, inputs, description) of the built-in relational models.
-MODELS: dict[str, tuple[GraphModelSpec, tuple[str, ...], str]] = {
-    "rn": (
-        GraphModelSpec("rn", "relations"),
-        ("relations",),
-        "relation network over the frozen encoder's relation embeddings (paper: RN)",
+#: The built-in relational models.
+MODELS = (
+    ModelSpec(
+        name="rn",
+        factory=GraphModelConfig(network="rn", edges="relations").estimator,
+        consumes=("relations",),
+        description="relation network over the frozen encoder's relation embeddings (paper: RN)",
     ),
-    "gnn": (
-        GraphModelSpec("gnn", "relations"),
-        ("relations",),
-        "two-layer GNN, edges = relation embeddings of every ordered pair (paper: GNN all edges)",
+    ModelSpec(
+        name="gnn",
+        factory=GraphModelConfig(network="gnn", edges="relations").estimator,
+        consumes=("relations",),
+        description="two-layer GNN, edges = relation embeddings of every ordered pair (paper: GNN all edges)",
     ),
-    "gnn_sparse": (
-        GraphModelSpec("gnn", "relations", sparse=True),
-        ("relations", "distances"),
-        "the GNN with edges only between objects closer than 0.1 m (paper: GNN sparse edges)",
+    ModelSpec(
+        name="gnn_sparse",
+        factory=GraphModelConfig(network="gnn", edges="relations", sparse=True).estimator,
+        consumes=("relations", "distances"),
+        description="the GNN with edges only between objects closer than 0.1 m (paper: GNN sparse edges)",
     ),
-    "discrete_rel": (
-        GraphModelSpec("gnn", "discrete"),
-        ("discrete",),
-        "DiscreteRel: 26-region one-hot relations through the GNN (paper: DiscreteRel)",
+    ModelSpec(
+        name="discrete_rel",
+        factory=GraphModelConfig(network="gnn", edges="discrete").estimator,
+        consumes=("discrete",),
+        description="DiscreteRel: 26-region one-hot relations through the GNN (paper: DiscreteRel)",
     ),
-    "centroid": (
-        GraphModelSpec("gnn", "nodes", nodes="centroids", sparse=True),
-        ("centroids", "distances"),
-        "mean positions as node information of the sparse GNN (paper: Table 4 ablation)",
+    ModelSpec(
+        name="centroid",
+        factory=GraphModelConfig(network="gnn", edges="nodes", nodes="centroids", sparse=True).estimator,
+        consumes=("centroids", "distances"),
+        description="mean positions as node information of the sparse GNN (paper: Table 4 ablation)",
     ),
-    "centroid_box": (
-        GraphModelSpec("gnn", "nodes", nodes="boxes", sparse=True),
-        ("boxes", "distances"),
-        "mean positions and voxel bounding boxes in the sparse GNN (paper: Table 4 ablation)",
+    ModelSpec(
+        name="centroid_box",
+        factory=GraphModelConfig(network="gnn", edges="nodes", nodes="boxes", sparse=True).estimator,
+        consumes=("boxes", "distances"),
+        description="mean positions and voxel bounding boxes in the sparse GNN (paper: Table 4 ablation)",
     ),
-}
+)
 
 
 @hookimpl
-def register_models(register) -> None:
-    for name, (spec, consumes, description) in MODELS.items():
-        register(name, spec.estimator, consumes=consumes, description=description)
+def relprecond_models() -> tuple[ModelSpec, ...]:
+    return MODELS
