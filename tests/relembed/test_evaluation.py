@@ -48,17 +48,18 @@ def test_bands_of_surface_gaps():
 
 
 @pytest.mark.slow
-def test_triplet_accuracy_of_10000_scenes_fits_in_memory():
-    """The paper's 10 % validation split: 10,000 scenes of 36 actions (a direct count would need 10^12 masks)."""
+def test_triplet_accuracy_counts_billions_of_triplets_in_bounded_memory():
+    """3,000 scenes of 36 actions: 5e9 valid triplets, where a direct count would need 2.7e10 masks. The chunks
+    hold (chunk, N) arrays of 2^21 entries whatever N, so the paper's 10,000-scene split needs no more memory."""
     rng = np.random.default_rng(0)
-    values, kinds, magnitudes = clustered_effects(rng, 10_000, actions=36, adaptive_per_scene=True)
+    values, kinds, magnitudes = clustered_effects(rng, 3_000, actions=36, adaptive_per_scene=True)
     values = values * 0.3  # tighter clusters: many similar pairs
-    features = torch.tensor(rng.normal(size=(10_000, 256)), dtype=torch.float32)
-    bands = band_of(rng.uniform(0, 0.2, 10_000))
+    features = torch.tensor(rng.normal(size=(3_000, 256)), dtype=torch.float32)
+    bands = band_of(rng.uniform(0, 0.2, 3_000))
     correct, valid = triplet_accuracy(features, values, kinds, magnitudes, bands, similar=0.2, different=0.21, tolerance=0.04)[
         "all"
     ]
-    assert valid > 10**6
+    assert valid > 10**9
     assert correct / valid == pytest.approx(0.5, abs=0.01)  # random embeddings: chance
 
 

@@ -32,8 +32,8 @@ def _reference_blocks(x, *, kernel_size, stride, padding, taps, channels, dtype)
 @pytest.mark.parametrize(
     ("shape", "kernel_size", "stride", "padding", "multiple", "layout", "dtype"),
     [
-        ((2, 3, 12, 12, 12), 7, 2, 3, 1, CHANNELS_LAST, torch.float32),  # the ResNet stem's geometry
-        ((1, 3, 13, 11, 9), 7, 2, 3, 1, CHANNELS_LAST, torch.float64),  # odd sizes: the far ends cropped
+        ((2, 3, 8, 8, 8), 7, 2, 3, 1, CHANNELS_LAST, torch.float32),  # the ResNet stem's geometry
+        ((1, 3, 9, 7, 5), 7, 2, 3, 1, CHANNELS_LAST, torch.float64),  # odd sizes: the far ends cropped
         ((1, 3, 10, 9, 8), 7, 2, 3, 32, CHANNELS_LAST, torch.float32),  # zero padding channels
         ((1, 2, 9, 8, 7), 5, 2, 2, 1, torch.contiguous_format, torch.float64),  # NCDHW
         ((1, 1, 9, 9, 9), 3, 3, 1, 1, CHANNELS_LAST, torch.float32),  # stride 3, one tap
@@ -78,9 +78,9 @@ def _torch_pool(x, bias):
 @pytest.mark.parametrize(
     ("shape", "dtype", "ties"),
     [
-        ((2, 5, 7, 6, 5), torch.float64, False),
-        ((1, 4, 6, 7, 8), torch.float32, True),  # small integers: windows with tied maxima
-        ((1, 3, 5, 5, 5), torch.float64, True),
+        ((2, 3, 5, 4, 3), torch.float64, False),
+        ((1, 2, 4, 5, 6), torch.float32, True),  # small integers: windows with tied maxima
+        ((1, 3, 3, 3, 3), torch.float64, True),
     ],
 )
 def test_the_pool_kernel_equals_torchs_pool_bias_and_relu_forward_and_backward(interpret, shape, dtype, ties):
@@ -108,11 +108,11 @@ def test_the_pool_kernel_follows_torch_at_the_edges(interpret, monkeypatch):
     """A strided bias; a NaN input (its window's output is NaN and passes the gradient, as torch's ReLU does);
     a second derivative raises instead of missing a term; no offsets are kept where no gradient can be asked."""
     torch.manual_seed(4)
-    x = torch.randn(1, 4, 5, 5, 5, dtype=torch.float64).contiguous(memory_format=CHANNELS_LAST)
-    strided = torch.arange(8.0, dtype=torch.float64)[::2]
+    x = torch.randn(1, 2, 3, 4, 3, dtype=torch.float64).contiguous(memory_format=CHANNELS_LAST)
+    strided = torch.arange(4.0, dtype=torch.float64)[::2]
     assert torch.equal(kernels.pool_bias_relu(x, strided, kernel_size=3, stride=2, padding=1), _torch_pool(x, strided))
-    x[0, 1, 2, 2, 2] = float("nan")
-    zero = torch.zeros(4, dtype=torch.float64)
+    x[0, 1, 1, 2, 1] = float("nan")
+    zero = torch.zeros(2, dtype=torch.float64)
     x1, x2 = x.clone().requires_grad_(), x.clone().requires_grad_()
     out, expected = kernels.pool_bias_relu(x1, zero, kernel_size=3, stride=2, padding=1), _torch_pool(x2, zero)
     assert torch.equal(out.isnan(), expected.isnan()) and out.isnan().any()

@@ -19,7 +19,7 @@ from relprecond.schema import TASK_FORMAT, TaskScene
 from relprecond.splits import Split
 from relprecond.stats import f1_scores
 from relprecond.tasks import GenerationConfig, Pool
-from relsim.dataset import DatasetWriter
+from relsim.datasets.writer import DatasetWriter
 from relvox import Cuboid, Pose, SceneObject, scene_channels, voxelize
 from relvox.sensor import workspace_grid
 

@@ -9,11 +9,11 @@ import pytest
 from relprecond.cli import main
 from relprecond.reproduce import ReproducePreset, reproduce
 
-#: 48 + 24 pair scenes, one epoch of the small encoder, the tiny unstacking pools of one split, one seed.
+#: 32 + 16 pair scenes, one epoch of the small encoder, the tiny unstacking pools of one split, one seed.
 TINY = ReproducePreset(
     name="tiny",
-    pair_scenes=48,
-    held_scenes=24,
+    pair_scenes=32,
+    held_scenes=16,
     encoder="cpu-small",
     encoder_epochs=1,
     task_preset="tiny",
