@@ -30,21 +30,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     commands = parser.add_subparsers(dest="command", required=True)
 
-    rec = commands.add_parser("record", help="simulate pair scenes and write them to an MCAP dataset")
-    rec.add_argument("out", type=Path, help="the dataset to write (.mcap); missing folders are made")
-    add_options(rec, RecordConfig)
-    rec.add_argument("--device", type=device, default="cpu", help="warp device: cpu or cuda:N (default cpu)")
-    rec.add_argument(
+    record_parser = commands.add_parser("record", help="simulate pair scenes and write them to an MCAP dataset")
+    record_parser.add_argument("out", type=Path, help="the dataset to write (.mcap); missing folders are made")
+    add_options(record_parser, RecordConfig)
+    record_parser.add_argument("--device", type=device, default="cpu", help="warp device: cpu or cuda:N (default cpu)")
+    record_parser.add_argument(
         "--workers",
         type=_positive_int,
         help="worker processes: on cpu each simulates whole batches (default one per core); on cuda they sample "
         "and encode while the main process steps (default one per core but one)",
     )
-    rec.add_argument("--scenes-from", type=Path, help="simulate the scene specs of this JSON-lines file instead of sampling")
-    state = rec.add_mutually_exclusive_group()
+    record_parser.add_argument(
+        "--scenes-from", type=Path, help="simulate the scene specs of this JSON-lines file instead of sampling"
+    )
+    state = record_parser.add_mutually_exclusive_group()
     state.add_argument("--resume", action="store_true", help="continue an interrupted recording of the same settings")
     state.add_argument("--force", action="store_true", help="overwrite an existing file")
-    rec.add_argument("--no-progress", action="store_true", help="no progress bar")
+    record_parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     info = commands.add_parser("info", help="schema version, counts, config and effect statistics of a dataset")
     info.add_argument("file", type=Path)

@@ -1,20 +1,8 @@
 """Built-in plugin: the paper's visual baselines, 3-D CNNs on the whole scene grid.
 
-- ``resnet18``, ``resnet34``: the 3-D ResNets of Hara et al. as in the relation encoder (no BatchNorm, a
-  stride-2 first convolution; :class:`relembed.models.ResNet3D`), globally pooled to 512 features, then
-  FC 64, ReLU, FC 1 (appendix, "Architecture Details: Baselines").
-- ``vgg``: VGG*: six 3-D convolutions with kernels 5, 5, 3, 3, 3, 3, padding 2, stride 1, each followed by
-  ReLU, flattened to 512, then FC 256, 64 and 1. The paper's stride-1 convolutions alone would flatten a
-  100^3 grid to millions of features, not 512; here each convolution is followed by a 2 x 2 x 2 max-pool
-  and the last one averaged down to 64 channels x 2^3 = 512 (our reading of "flattened to a 512
-  dimensional vector").
-
-The input is the scene grid with its occupancy channel and the task's label channels (knife / food /
-distractor; remove / block), the paper's second input format without object ids, which the paper
-found to generalise worse for unstacking. Training: the shared loop with the paper's grid of learning
-rates {1e-3, 1e-4} and batch sizes {4, 8, 16}; ``quick`` runs one learning rate (1e-3) and one batch
-size (8) for at most 12 epochs (the CPU pipeline), ``demo`` six epochs (to show the pipeline, not to
-measure it).
+``resnet18`` and ``resnet34`` (the encoder's 3-D ResNets, pooled to 512, FC 64, FC 1) and ``vgg`` (VGG*: six
+3-D convolutions, flattened to 512, FC 256, 64, 1) read the scene grid with its occupancy and task-label
+channels. Architectures, our reading of VGG*'s 512 and the training grids: docs/design/preconditions.md.
 """
 
 from __future__ import annotations

@@ -1,39 +1,10 @@
 """Built-in plugin: Real2Sim, the paper's simulator baseline (appendix, "Baselines: Real2Sim").
 
-The sensed scene is imported into the simulator and the skill is simulated there:
-
-- Import: every object with a non-empty sensed mask becomes one free rigid body. The paper imported
-  each voxel as a cuboid and grouped an object's cuboids into one composite body (convex decomposition
-  was "incredibly slow and inaccurate"). The same body is built here from fewer parts: an exact cover
-  of the object's voxels by disjoint axis-aligned boxes (:func:`box_cover`: runs along one axis, merged
-  along the second where the runs match, then along the third where the rectangles match; the best of
-  the six axis orders), each box a :class:`relvox.Cuboid` part posed at its centre. The body's shape,
-  mass, centre of mass and inertia are those of the voxels; only the number of contact shapes shrinks
-  (tens of boxes for a sensed block instead of hundreds of voxels). Only the sensed masks are read,
-  never the ground-truth objects, except for the task labels (which block is to be removed).
-- What is *not* fixed, on purpose: sensed masks are noisy. Touching blocks' voxels merge or are
-  embedded into each other (two masks holding the same voxel, or quantised heights that make a block
-  sink a voxel into the one below), and a body may start interpenetrating another. The solver then
-  pushes them apart at the first step, which moves blocks that would have stood: this is part of what
-  made Real2Sim fail on unstacking in the paper ("blocks often embedded into other blocks ... noisy
-  voxel representations when imported into VREP lead to inaccurate predictions"), and it is kept.
-- ``unstack``: every block but the marked one ("remove") is imported and left alone for
-  :attr:`UnstackConfig.label_time` seconds; the scene is stable if no block's centre of mass moves more
-  than a threshold. The threshold is chosen on the training split from the paper's grid
-  :data:`THRESHOLDS` (0.5 to 4 mm): the one with the best training F1, ties to the smaller.
-- ``sweep``: the stick of relprecond's sweep task is placed by the paper's rule from the sensed objects
-  (:func:`relprecond.tasks.sweep.tool_for`: its front ``start_gap`` behind the smallest x of the voxel
-  bounds, y and z at the median of the mask centroids) and swept along +X as the task's ground truth
-  does (a rest of :attr:`GenerationConfig.settle_time`, then the sweep and the hold); the precondition
-  holds if every voxel body's centre of mass ends ahead of the tool's front.
-- ``cut``: no simulator cuts; the model is registered for sweeping and unstacking only, and the
-  framework reports it as not applicable (N/A) on cutting, as the paper does.
-
-All scenes of a ``fit`` or ``predict`` call that are not cached yet are simulated in one
-:meth:`MultiBodySimulator.simulate` call (one world each). What a scene's simulation gave is cached in
-this module, keyed by a digest of the imported masks, the grid, the task's settings, the physics and
-the device, so that the seeds of an evaluation (which all see the same scenes) simulate each scene once.
-``predict`` returns 1.0 or 0.0.
+Every sensed mask becomes one free rigid body (an exact cover of its voxels by boxes, :func:`box_cover`)
+and the skill is simulated: ``unstack`` leaves the other blocks alone for ``label_time`` seconds (stable
+when no centre of mass moves more than a threshold [m] chosen on the training split), ``sweep`` pushes
+the stick placed by the paper's rule; no simulator cuts, so ``cut`` is N/A. Sensor noise is kept, as it
+made Real2Sim fail in the paper. Details and the cache of simulated scenes: docs/design/preconditions.md.
 """
 
 from __future__ import annotations

@@ -1,22 +1,9 @@
 """Built-in plugin: the paper's relational precondition models and the baselines that share them.
 
-- ``rn``: relation network over the frozen encoder's embeddings: RN(S) = g(sum_ij f(r_ij ++ r_ji)), f: FC 128,
-  ReLU, FC 32; g: FC 16, ReLU, FC 1 (appendix, "Relational Network").
-- ``gnn``: two graph layers (edge model FC 128, ReLU, FC; node model: the sum of incoming edges ++ the node,
-  FC 128, ReLU, FC 128), edges starting as r(o_i, o_j); readout: pool of nodes ++ pool of edges (256) ->
-  FC 64, ReLU, FC 1 (appendix, "Graph Neural Network"; the paper pools by sum, the default here is the
-  mean, which does not grow with the object count: ``--readout sum`` restores the paper's).
-- ``gnn_sparse``: the same, keeping only the edges between objects closer than 0.1 m (the smallest
-  distance between the two sensed masks' voxel centres).
-- ``discrete_rel``: DiscreteRel's 26-region one-hot relations in place of the embeddings, through the GNN
-  with all edges ("we use it in exactly the similar way as a continuous relation").
-- ``centroid`` and ``centroid_box``: the ablation of Table 4: each object's mean position (and its voxel
-  bounding box) as node information of the sparse GNN, edges starting as the pair of their nodes'.
-
-The nodes start from the objects' one-hot task labels (knife / food / distractor; remove / block; none
-when sweeping): without them a model could not tell which block is to be removed. The models are plain
-torch: the graphs have at most 7 nodes and 42 edges, so sums over edges are an ``index_add_`` and no
-graph library earns its place.
+``rn`` (relation network), ``gnn`` (two graph layers over every ordered pair's embedding), ``gnn_sparse``
+(edges only between objects closer than 0.1 m), ``discrete_rel`` (DiscreteRel's 26-region one-hot edges)
+and ``centroid`` / ``centroid_box`` (Table 4's ablation: positions as node information). Nodes start
+from the task's one-hot labels. Architectures and readouts: docs/design/preconditions.md.
 """
 
 from __future__ import annotations
