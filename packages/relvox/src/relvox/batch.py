@@ -218,9 +218,11 @@ def _buckets(extents: np.ndarray, overhead: int) -> list[tuple[np.ndarray, tuple
     ends = np.r_[starts[1:], len(order)]
     windows = np.maximum.reduceat(extents[order], starts, axis=0)
     cuts = _cheapest_split(windows.tolist(), (ends - starts).tolist(), overhead)
-    return [
-        (order[starts[i] : ends[j - 1]], tuple(int(n) for n in windows[i:j].max(axis=0))) for i, j in itertools.pairwise(cuts)
-    ]
+    buckets = []
+    for i, j in itertools.pairwise(cuts):
+        nx, ny, nz = (int(n) for n in windows[i:j].max(axis=0))
+        buckets.append((order[starts[i] : ends[j - 1]], (nx, ny, nz)))
+    return buckets
 
 
 def _chunks(codes: np.ndarray, windows: _Windows, overhead: int) -> list[_Chunk]:
@@ -477,9 +479,8 @@ def pair_grids_batch(
     voxel, or a referrant that lies within the grid and occupies none.
     """
     layout = grid if grid is not None else Grid.centered()
-    options = {"outside": outside, "samples": samples, "fill_threshold": fill_threshold}
     out = _zeros(3 * len(pairs) * layout.num_voxels, device)
-    plan = _plan_pairs(pairs, layout, device=device, **options)
+    plan = _plan_pairs(pairs, layout, device=device, outside=outside, samples=samples, fill_threshold=fill_threshold)
     occupied = _run(plan, out, dtype=dtype)
     # An empty channel is an error unless it is a referrant that reaches past the grid.
     empty = ~occupied & ~(plan.reaching & np.tile([False, True], len(pairs)))

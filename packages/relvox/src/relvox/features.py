@@ -32,7 +32,7 @@ def mask_box(mask: np.ndarray, *, name: str = "mask") -> np.ndarray | None:
     """(2, 3) inclusive [min, max] voxel indices of the occupied voxels, or None for an empty mask (two
     passes over the mask: an object is a small block of a large grid)."""
     mask = _checked(mask, name)
-    across = mask.any(axis=2)
+    across = np.asarray(mask.any(axis=2))  # numpy types any(axis=...) as maybe a scalar
     spans = [np.flatnonzero(across.any(axis=1)), np.flatnonzero(across.any(axis=0)), np.flatnonzero(mask.any(axis=(0, 1)))]
     if len(spans[0]) == 0:
         return None

@@ -66,8 +66,8 @@ class Grid:
         low, high = finite_array("grid.lower", lower, (3,)), finite_array("grid.upper", upper, (3,))
         if np.any(high <= low):
             raise ValueError(f"grid.upper must exceed grid.lower on every axis, got {low.tolist()} and {high.tolist()}")
-        dims = tuple(int(n) for n in np.ceil((high - low) / size - 1e-9))
-        return cls(dims, size, tuple(low), frame if frame is not None else Pose.identity())
+        nx, ny, nz = (int(n) for n in np.ceil((high - low) / size - 1e-9))
+        return cls((nx, ny, nz), size, tuple(low), frame if frame is not None else Pose.identity())
 
     @property
     def lower(self) -> np.ndarray:

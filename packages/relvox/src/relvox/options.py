@@ -17,11 +17,14 @@ import types
 import typing
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from relvox.argtypes import bounded
 
-Config = TypeVar("Config")
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+Config = TypeVar("Config", bound="DataclassInstance")
 
 
 def option(
@@ -53,7 +56,12 @@ def option(
             the value from the flag's text, ``show`` the flag's words (after its name) from a value.
         default_text: the help's default where a command chooses it, not the config (e.g. "one per core").
     """
-    metadata = {"help": help, "choices": None if choices is None else tuple(choices), "minimum": minimum, "maximum": maximum}
+    metadata: dict[str, Any] = {
+        "help": help,
+        "choices": None if choices is None else tuple(choices),
+        "minimum": minimum,
+        "maximum": maximum,
+    }
     metadata.update(exclusive_minimum=exclusive_minimum, flag=flag, aliases=tuple(aliases), metavar=metavar)
     metadata.update(parse=parse, show=show, default_text=default_text)
     return dataclasses.field(default=default, default_factory=default_factory, metadata=metadata)

@@ -88,8 +88,8 @@ def _natural_axes(first: _ConvexPart, second: _ConvexPart) -> np.ndarray:
     flat faces and edges meet, the best direction is one of these (the separating-axis theorem)."""
     own = [part.rotation.T if isinstance(part.shape, Cuboid) else part.rotation.T[2:] for part in (first, second)]
     own = [axes if not isinstance(part.shape, Sphere) else axes[:0] for axes, part in zip(own, (first, second), strict=True)]
-    axes = [*own[0], *own[1], *(np.cross(a, b) for a in own[0] for b in own[1]), second.centre - first.centre]
-    axes = np.array([axis for axis in axes if np.linalg.norm(axis) > 1e-9]).reshape(-1, 3)
+    candidates = [*own[0], *own[1], *(np.cross(a, b) for a in own[0] for b in own[1]), second.centre - first.centre]
+    axes = np.array([axis for axis in candidates if np.linalg.norm(axis) > 1e-9]).reshape(-1, 3)
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
     return np.concatenate([axes, -axes])
 

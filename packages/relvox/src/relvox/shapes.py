@@ -236,7 +236,9 @@ class Knife(Shape):
             box = trimesh.creation.box(extents=size)
             box.apply_translation((centre_x, 0.0, 0.0))
             parts.append(box)
-        return trimesh.util.concatenate(parts)
+        mesh = trimesh.util.concatenate(parts)
+        assert isinstance(mesh, trimesh.Trimesh), "boxes concatenate to one Trimesh"
+        return mesh
 
     def to_spec(self) -> dict[str, Any]:
         return {"kind": self.kind, "blade_size": list(self.blade_size), "handle_size": list(self.handle_size)}

@@ -11,7 +11,7 @@ import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, overload
 
 import numpy as np
 
@@ -162,8 +162,8 @@ def _lattice_window(obj: SceneObject, grid: Grid) -> Grid:
     bounds = transformed_bounds(obj.shape.local_bounds(), pose_in_grid(obj, grid))
     lower = np.floor((bounds[0] - grid.lower) / grid.voxel_size) - 1
     upper = np.ceil((bounds[1] - grid.lower) / grid.voxel_size) + 1
-    shape = tuple(int(n) for n in upper - lower)
-    return Grid(shape, grid.voxel_size, tuple(grid.lower + lower * grid.voxel_size), grid.frame)
+    nx, ny, nz = (int(n) for n in upper - lower)
+    return Grid((nx, ny, nz), grid.voxel_size, tuple(grid.lower + lower * grid.voxel_size), grid.frame)
 
 
 def overlaps_grid(obj: SceneObject, grid: Grid) -> bool:
@@ -176,6 +176,34 @@ def within_grid(obj: SceneObject, grid: Grid) -> bool:
     """Whether the object's bounding box lies wholly inside the grid."""
     bounds = transformed_bounds(obj.shape.local_bounds(), pose_in_grid(obj, grid))
     return bool(np.all(bounds[0] >= grid.lower) and np.all(bounds[1] <= grid.upper))
+
+
+@overload
+def pair_grid(
+    anchor: SceneObject,
+    referrant: SceneObject,
+    *,
+    grid: Grid | None = None,
+    remove_yaw: bool = False,
+    outside: Outside = "clip",
+    samples: int = 1,
+    fill_threshold: float = 0.5,
+    return_coverage: Literal[False] = ...,
+) -> np.ndarray: ...
+
+
+@overload
+def pair_grid(
+    anchor: SceneObject,
+    referrant: SceneObject,
+    *,
+    grid: Grid | None = None,
+    remove_yaw: bool = False,
+    outside: Outside = "clip",
+    samples: int = 1,
+    fill_threshold: float = 0.5,
+    return_coverage: Literal[True],
+) -> tuple[np.ndarray, float]: ...
 
 
 def pair_grid(
@@ -204,9 +232,10 @@ def pair_grid(
     """
     layout = grid if grid is not None else Grid.centered()
     placed = layout.with_frame(pair_frame(anchor, remove_yaw=remove_yaw))
-    options = {"outside": outside, "samples": samples, "fill_threshold": fill_threshold}
-    anchor_mask = voxelize(anchor, placed, name="anchor", **options)
-    referrant_mask = voxelize(referrant, placed, name="referrant", allow_empty=True, **options)
+    anchor_mask = voxelize(anchor, placed, name="anchor", outside=outside, samples=samples, fill_threshold=fill_threshold)
+    referrant_mask = voxelize(
+        referrant, placed, name="referrant", allow_empty=True, outside=outside, samples=samples, fill_threshold=fill_threshold
+    )
     stacked = np.stack([anchor_mask | referrant_mask, anchor_mask, referrant_mask])
     if not return_coverage:
         return stacked
@@ -456,7 +485,7 @@ def _sampled_mask(
             return np.zeros(shape, dtype=bool)
         first, last = int(reached[0]), int(reached[-1]) + 1
         spans.append((first, last))
-        total = None
+        total: np.ndarray | None = None
         for sub in range(len(indices[axis])):
             index = indices[axis][sub, first:last] - low[axis]
             inside = hits[sub, first:last]
@@ -464,6 +493,7 @@ def _sampled_mask(
             if not inside.all():
                 part = part * inside.reshape([-1 if a == axis else 1 for a in range(3)])
             total = part if total is None else total + part
+        assert total is not None, "indices holds at least one sub-point per voxel"
         block = total
     out = np.zeros(shape, dtype=bool)
     out[tuple(slice(first, last) for first, last in spans)] = block >= needed

@@ -41,10 +41,10 @@ class Camera:
     @classmethod
     def look_at(
         cls,
-        eye: Sequence[float],
-        target: Sequence[float],
+        eye: Sequence[float] | np.ndarray,
+        target: Sequence[float] | np.ndarray,
         *,
-        up: Sequence[float] = (0.0, 0.0, 1.0),
+        up: Sequence[float] | np.ndarray = (0.0, 0.0, 1.0),
         width: int = 320,
         height: int = 240,
         fov_y_deg: float = 50.0,

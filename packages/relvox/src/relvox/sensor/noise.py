@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, fields, replace
+from typing import Any
 
 import numpy as np
 
@@ -63,15 +64,16 @@ class DepthNoise:
     def at_level(cls, level: float) -> DepthNoise:
         """The defaults with every magnitude and probability scaled by ``level`` (probabilities capped at 1)."""
         level = non_negative("noise level", level)
-        scaled = {}
+        defaults = cls()
+        scaled: dict[str, Any] = {}
         for field in fields(cls):
             if field.name in ("edge_jump", "mask_bleed_px"):
                 continue  # thresholds and radii, not magnitudes
-            value = field.default * level
+            value = getattr(defaults, field.name) * level
             scaled[field.name] = (
                 min(value, 1.0) if field.name in ("grazing_cosine", "edge_dropout", "dropout", "mask_bleed") else value
             )
-        return replace(cls(), **scaled)
+        return replace(defaults, **scaled)
 
     def perturb_cameras(self, cameras: Sequence[Camera], rng: np.random.Generator) -> list[Camera]:
         """The poses the fusion believes: each camera's pose with its calibration error."""

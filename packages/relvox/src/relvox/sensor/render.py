@@ -41,19 +41,20 @@ def _cast_kernel() -> Any:
     def cast_rays(
         mesh: wp.uint64,
         origin: wp.vec3,
-        directions: wp.array(dtype=wp.vec3),
+        directions: wp.array(dtype=wp.vec3),  # type: ignore[valid-type]  # warp kernel DSL annotation
         max_distance: float,
-        distance: wp.array(dtype=float),
-        face: wp.array(dtype=int),
-        incidence: wp.array(dtype=float),
+        distance: wp.array(dtype=float),  # type: ignore[valid-type]  # warp kernel DSL annotation
+        face: wp.array(dtype=int),  # type: ignore[valid-type]  # warp kernel DSL annotation
+        incidence: wp.array(dtype=float),  # type: ignore[valid-type]  # warp kernel DSL annotation
     ):
         tid = wp.tid()
         direction = directions[tid]
         query = wp.mesh_query_ray(mesh, origin, direction, max_distance)
-        if query.result:
-            distance[tid] = query.t
-            face[tid] = query.face
-            incidence[tid] = wp.abs(wp.dot(wp.normalize(query.normal), direction))
+        # warp's stubs give MeshQueryRay none of the fields its kernels read.
+        if query.result:  # type: ignore[attr-defined]
+            distance[tid] = query.t  # type: ignore[attr-defined]
+            face[tid] = query.face  # type: ignore[attr-defined]
+            incidence[tid] = wp.abs(wp.dot(wp.normalize(query.normal), direction))  # type: ignore[attr-defined]
         else:
             distance[tid] = -1.0
             face[tid] = -1
