@@ -80,7 +80,7 @@ def save_checkpoint(run: Run, path: Path) -> None:
         stream.write(CHECKPOINT_HEADER + b"0" * 64 + b"\n")  # the digest goes here once the state is written
         sealed = _HashingWriter(stream)
         try:
-            torch.save(state, sealed)
+            torch.save(state, sealed)  # type: ignore[arg-type]  # torch takes any object with write(); its stubs say IO
         except RuntimeError:
             if sealed.error is not None:  # torch's zip writer hides a failed write (a full disk) behind its own error
                 raise sealed.error from None
@@ -151,7 +151,8 @@ def _read_state(path: Path, device: str) -> dict[str, Any]:
         else:
             raise ValueError(f"{path} is not a relembed checkpoint")
         try:
-            state = torch.load(_Window(file, start), map_location=device, weights_only=True)
+            # torch reads any readable, seekable object; its stubs say IO.
+            state = torch.load(_Window(file, start), map_location=device, weights_only=True)  # type: ignore[arg-type]
         except pickle.UnpicklingError:
             # torch's own message advises weights_only=False, which would run the file's code: never.
             raise ValueError(

@@ -40,8 +40,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--preset", choices=sorted(PRESETS), help="starting point of the options below (default paper; not with --config)"
     )
     add_options(train, TrainConfig, defaults=PRESETS["paper"])
-    no_residual = {"dest": "residual", "action": "store_false", "default": argparse.SUPPRESS}
-    train.add_argument("--direct-displacement", **no_residual, help="the same as --no-residual")
+    train.add_argument(
+        "--direct-displacement",
+        dest="residual",
+        action="store_false",
+        default=argparse.SUPPRESS,
+        help="the same as --no-residual",
+    )
     train.add_argument("--device", type=device, default="cpu", help="torch device: cpu or cuda:N (default cpu)")
     train.add_argument(
         "--compile",

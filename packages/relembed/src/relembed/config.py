@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal, cast
 
 import torch
 
@@ -118,7 +118,8 @@ class TrainConfig:
 
     @property
     def loss_config(self) -> LossConfig:
-        return dataclasses.replace(LOSS_PRESETS[self.losses], orientation_norm=self.orientation_loss)
+        norm = cast(Literal["l1", "l2"], self.orientation_loss)  # __post_init__ checked it
+        return dataclasses.replace(LOSS_PRESETS[self.losses], orientation_norm=norm)
 
 
 def _grid_fits(model: str, grid: int) -> bool:

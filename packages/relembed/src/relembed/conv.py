@@ -9,6 +9,7 @@ checkpoints load unchanged. Derivation and measurements: docs/design/stem.md.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import torch
@@ -144,14 +145,16 @@ def space_to_depth_conv3d(
     channels_last = as_2d or x.is_contiguous(memory_format=torch.channels_last_3d)
     layout = torch.channels_last_3d if channels_last else torch.contiguous_format
     kernel = space_to_depth(functional.pad(weight, [0, blocks * stride - k] * 3), stride, channels=channels, memory_format=layout)
-    options = {"kernel_size": k, "stride": stride, "padding": padding, "channels": channels, "dtype": dtype, "triton": triton}
+    gather = functools.partial(
+        gathered_blocks, x, kernel_size=k, stride=stride, padding=padding, channels=channels, dtype=dtype, triton=triton
+    )
     if as_2d:
-        images = gathered_blocks(x, taps=blocks, **options)  # (N D', K C', Hb, Wb)
+        images = gather(taps=blocks)  # (N D', K C', Hb, Wb)
         kernel = kernel.transpose(1, 2).reshape(weight.shape[0], blocks * channels, blocks, blocks)  # (O, K C', K, K), same order
         out = functional.conv2d(images, kernel.contiguous(memory_format=torch.channels_last), bias)  # (N D', O, H', W')
         return out.unflatten(0, (x.shape[0], outputs[0])).transpose(1, 2)
     if channels_last:
-        cut = gathered_blocks(x, taps=1, **options).unflatten(0, (x.shape[0], -1)).transpose(1, 2)  # (N, C', Db, Hb, Wb)
+        cut = gather(taps=1).unflatten(0, (x.shape[0], -1)).transpose(1, 2)  # (N, C', Db, Hb, Wb)
     else:
         cut = _padded_blocks(
             x,
@@ -228,6 +231,7 @@ class SpaceToDepthConv3d(nn.Conv3d):
         """The convolution of ``x``; without adding the bias if not ``bias`` (for a caller that adds it later,
         where it costs less: :class:`relembed.stem.ResNetStem` adds it after the max pool)."""
         with_bias = self.bias if bias else None
+        assert not isinstance(self.padding, str), "__init__ takes one int"
         if not self._rewrite_pays(x):
             return self._conv_forward(x, self.weight, with_bias)
         return space_to_depth_conv3d(

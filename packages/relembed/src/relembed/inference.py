@@ -7,6 +7,7 @@ settings, each batch voxelized while the one before is embedded.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import overload
 
 import numpy as np
 import torch
@@ -16,6 +17,30 @@ from relembed.config import encoder_autocast, uses_channels_last
 from relembed.data import Batch, SceneTable, make_batch
 from relembed.models import EMBEDDING_SIZE, EffectHead, RelationEncoder, embed
 from relembed.prefetch import prefetched
+
+
+@overload
+def embed_table(
+    run: Run,
+    table: SceneTable,
+    rows: np.ndarray,
+    *,
+    device: str,
+    batch_size: int | None = None,
+    encoders: None = None,
+) -> torch.Tensor: ...
+
+
+@overload
+def embed_table(
+    run: Run,
+    table: SceneTable,
+    rows: np.ndarray,
+    *,
+    device: str,
+    batch_size: int | None = None,
+    encoders: Sequence[RelationEncoder],
+) -> list[torch.Tensor]: ...
 
 
 def embed_table(

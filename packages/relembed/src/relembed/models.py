@@ -102,7 +102,7 @@ class SmallConv3D(nn.Module):
 class RelationEncoder(nn.Module):
     """f_rel: a (N, 3, L, W, H) pair grid -> (N, 256) relation embedding (trunk, FC 512, ReLU, FC 256)."""
 
-    def __init__(self, trunk: nn.Module) -> None:
+    def __init__(self, trunk: ResNet3D | SmallConv3D) -> None:
         super().__init__()
         self.trunk = trunk
         self.head = nn.Sequential(nn.Linear(trunk.features, 512), nn.ReLU(inplace=True), nn.Linear(512, EMBEDDING_SIZE))
@@ -139,8 +139,10 @@ class EffectHead(nn.Module):
             nn.ReLU(inplace=True),
             nn.Linear(64, EFFECT_SIZE),
         )
-        nn.init.normal_(self.net[-1].weight, std=1e-3)
-        nn.init.zeros_(self.net[-1].bias)
+        last = self.net[-1]
+        assert isinstance(last, nn.Linear)
+        nn.init.normal_(last.weight, std=1e-3)
+        nn.init.zeros_(last.bias)
 
     def forward(self, embedding: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """embedding (N, 256) and actions (N, A, 5) -> (N, A, 9)."""

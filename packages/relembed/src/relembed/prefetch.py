@@ -10,7 +10,7 @@ the same cores).
 from __future__ import annotations
 
 import concurrent.futures
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Generator, Sequence
 from typing import Any
 
 import torch
@@ -25,7 +25,9 @@ def _record_on(value: Any, stream: Any) -> None:
             _record_on(getattr(value, name), stream)
 
 
-def prefetched(make: Callable[[Any], Any], items: Sequence[Any], *, device: str, ahead: bool = True) -> Iterator[Any]:
+def prefetched(
+    make: Callable[[Any], Any], items: Sequence[Any], *, device: str, ahead: bool = True
+) -> Generator[Any, None, None]:
     """``make(item)`` for every item, in order; on CUDA (with ``ahead``) each is made while the previous one is used."""
     if not ahead or not device.startswith("cuda") or len(items) < 2:
         for item in items:

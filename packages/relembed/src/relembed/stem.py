@@ -46,17 +46,26 @@ class ResNetStem(nn.Sequential):
         if not self.pool_first or not isinstance(conv, SpaceToDepthConv3d):
             return pool(relu(conv(x)))  # also where another layer was put in conv1's place (comparisons)
         out = conv(x, bias=False)
-        if self.fused and out.is_cuda and out.is_contiguous(memory_format=torch.channels_last_3d) and _plain_pool(pool):
+        fusable = self.fused and out.is_cuda and out.is_contiguous(memory_format=torch.channels_last_3d)
+        if fusable and (options := _plain_pool_options(pool)) is not None:
+            kernel_size, stride, padding = options
             bias = conv.bias if conv.bias is not None else out.new_zeros(out.shape[1])
-            return kernels.pool_bias_relu(out, bias, kernel_size=pool.kernel_size, stride=pool.stride, padding=pool.padding)
+            return kernels.pool_bias_relu(out, bias, kernel_size=kernel_size, stride=stride, padding=padding)
         out = pool(out)
         if conv.bias is not None:
             out = out + conv.bias.to(out.dtype).view(1, -1, 1, 1, 1)  # in the convolution's dtype, as it would add it
         return relu(out)
 
 
-def _plain_pool(pool: nn.MaxPool3d) -> bool:
-    """Whether the Triton kernel computes ``pool`` (one int per option, no dilation or ceil mode), and can run."""
-    options = (pool.kernel_size, pool.stride, pool.padding)
-    cubic = all(isinstance(v, int) and not isinstance(v, bool) for v in options)
-    return cubic and pool.dilation in (1, (1, 1, 1)) and not pool.ceil_mode and not pool.return_indices and kernels.available()
+def _plain_pool_options(pool: nn.Module) -> tuple[int, int, int] | None:
+    """``pool``'s (kernel size, stride, padding) where the Triton kernel computes it (a max pool of one int per
+    option, no dilation or ceil mode) and can run, else None."""
+    if not isinstance(pool, nn.MaxPool3d):
+        return None
+    kernel_size, stride, padding = pool.kernel_size, pool.stride, pool.padding
+    if not (isinstance(kernel_size, int) and isinstance(stride, int) and isinstance(padding, int)):
+        return None  # a tuple per axis
+    if any(isinstance(v, bool) for v in (kernel_size, stride, padding)):
+        return None
+    plain = pool.dilation in (1, (1, 1, 1)) and not pool.ceil_mode and not pool.return_indices and kernels.available()
+    return (kernel_size, stride, padding) if plain else None

@@ -86,7 +86,7 @@ def train(
     run.encoder.to(device)
     run.head.to(device)
     if uses_channels_last(config, device):
-        run.encoder.to(memory_format=torch.channels_last_3d)
+        run.encoder.to(memory_format=torch.channels_last_3d)  # type: ignore[call-overload]  # torch's stubs lack memory_format
     if compiled:
         run.encoder.compile()
     table = load_scenes(data, progress=progress, workers=decode_workers)

@@ -13,8 +13,12 @@ import sys
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from relvox.argtypes import bounded, device, output_file, output_folder
+
+if TYPE_CHECKING:
+    from relprecond.make import TaskDatasetConfig
 
 _non_negative_int = bounded(int, minimum=0)
 _positive_int = bounded(int, minimum=1)
@@ -149,7 +153,7 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def _configs(args: argparse.Namespace) -> list[tuple[Path, object]]:
+def _configs(args: argparse.Namespace) -> list[tuple[Path, TaskDatasetConfig]]:
     """(output path, TaskDatasetConfig) of every dataset the command asks for."""
     from relprecond.make import TaskDatasetConfig
     from relprecond.splits import preset_pools
@@ -176,7 +180,7 @@ def _configs(args: argparse.Namespace) -> list[tuple[Path, object]]:
     if args.scenes_from is not None:
         if args.counts:
             raise ValueError("--scenes-from gives the scenes: leave out --counts")
-        pools = (Pool(0, args.family, args.part, 1),)  # replaced by the specs' own
+        pools: tuple[Pool, ...] = (Pool(0, args.family, args.part, 1),)  # replaced by the specs' own
     else:
         if not args.counts:
             raise ValueError("give --counts (e.g. --counts 3 4), --scenes-from or --preset")
@@ -320,7 +324,7 @@ def _check_device(device: str) -> None:
             raise ValueError(f"--device {device}: CUDA is not available here")
 
 
-def _fit_config(args: argparse.Namespace, **extra: object):
+def _fit_config(args: argparse.Namespace, **extra: Any):
     from relprecond.evaluate import EvalConfig
 
     _check_device(args.device)

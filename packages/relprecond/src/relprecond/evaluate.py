@@ -15,12 +15,12 @@ import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
 from relprecond.inputs import RELATION_SOURCES, Encoder, SceneInputs, build_inputs, cached_relations, file_digest
-from relprecond.plugins import ModelContext, PluginRegistry, RegisteredModel, load_registry
+from relprecond.plugins import ModelContext, PluginRegistry, RegisteredModel, SelectingEstimator, load_registry
 from relprecond.schema import TASK_FORMAT, TaskScene
 from relprecond.splits import Split, split_named
 from relprecond.stats import METRICS, bootstrap_interval, f1_scores
@@ -206,17 +206,19 @@ def open_cell(
 def _read_test_task(config: EvalConfig, task: str, split: Split) -> tuple[list[TaskScene], list[TaskScene], str]:
     """(all scenes, the scenes to test, digest) of the test task; refused unless it is a task file of
     ``task`` with scenes to test."""
-    metadata, scenes = read_task_file(config.test_task)
-    kind = task_of(metadata, config.test_task)
+    path = config.test_task
+    assert path is not None, "read only for a --test-task"
+    metadata, scenes = read_task_file(path)
+    kind = task_of(metadata, path)
     if kind != task:
-        raise ValueError(f"--test-task {config.test_task} holds {kind} scenes, but the model is trained on {task}")
+        raise ValueError(f"--test-task {path} holds {kind} scenes, but the model is trained on {task}")
     chosen = [s for s in scenes if config.test_part == "all" or split.is_test(s)]
     if not chosen:
         raise ValueError(
-            f"--test-task {config.test_task} holds no test scenes of split {split.name} ({split.describe()}); "
+            f"--test-task {path} holds no test scenes of split {split.name} ({split.describe()}); "
             "give --test-part all to test on every scene"
         )
-    return scenes, chosen, file_digest(config.test_task)
+    return scenes, chosen, file_digest(path)
 
 
 def fit_models(
@@ -238,15 +240,15 @@ def fit_models(
     choice, selection = None, None
     if selects:
         folds = selection_folds(labels, config.folds, config.seeds[0])
-        choice = first.select(train_inputs, labels, folds)
+        choice = cast(SelectingEstimator, first).select(train_inputs, labels, folds)
         selection = {"folds": len(folds), "choice": choice}
         if bar is not None:
             bar.update()
     estimators = []
     for context in contexts:
         estimator = first if context is contexts[0] else cell.model.factory(context)
-        if choice is not None:
-            estimator.adopt(choice)
+        if choice is not None:  # a selecting model's factory made it
+            cast(SelectingEstimator, estimator).adopt(choice)
         estimator.fit(train_inputs, labels, [], np.zeros(0, dtype=bool))
         estimators.append(estimator)
         if bar is not None:
@@ -265,6 +267,7 @@ def scenes_to_test(
     if cell.test_file is None:
         return cell.test, None, cell.relations
     scenes, chosen, digest = cell.test_file
+    assert config.test_task is not None, "a cell has a test file only for a --test-task"
     relations = None
     if cell.encoder is not None:
         relations = cached_relations(

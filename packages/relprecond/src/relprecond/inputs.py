@@ -242,6 +242,7 @@ def compute_relations(
         if not pairs:
             continue
         if source == "exact":
+            assert scene.task_scene is not None  # refused above
             objects = scene.task_scene.objects
             made = [_exact_pair_grid(objects[visible[a]], objects[visible[b]], config) for a, b in pairs]
             grids, covered = torch.as_tensor(np.stack([g for g, _ in made])), np.array([c for _, c in made])
@@ -324,10 +325,12 @@ def build_inputs(
         node_labels = np.array([[float(label == name) for name in label_names] for label in labels], dtype=np.float32)
         inputs = SceneInputs(scene.index, scene.label, visible, node_labels.reshape(len(visible), len(label_names)))
         masks = [scene.masks[i] for i in visible]
-        if "relations" in consumes:
-            inputs.relations = relations[scene.index][0]
-        if "coverage" in consumes:
-            inputs.coverage = relations[scene.index][1]
+        if consumes & {"relations", "coverage"}:
+            assert relations is not None  # refused above
+            if "relations" in consumes:
+                inputs.relations = relations[scene.index][0]
+            if "coverage" in consumes:
+                inputs.coverage = relations[scene.index][1]
         if "discrete" in consumes:
             discrete = np.zeros((len(visible), len(visible), 26), dtype=np.float32)
             for a in range(len(visible)):

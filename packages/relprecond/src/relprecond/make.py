@@ -102,7 +102,7 @@ class TaskDatasetConfig:
         """Inverse of :meth:`identity` (the config a dataset was made with)."""
         try:
             generation = dict(data["generation"])
-            physics = {k: tuple(v) if isinstance(v, list) else v for k, v in generation.pop("physics").items()}
+            physics: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in generation.pop("physics").items()}
             sensing = generation.pop("sensing")
             return cls(
                 task=data["task"],

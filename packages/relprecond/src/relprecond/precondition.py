@@ -15,14 +15,14 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
 from relprecond.evaluate import THRESHOLD, Cell, EvalConfig, fit_models, open_cell, resolve_encoder, task_of
 from relprecond.inputs import Encoder, SensedScene, build_inputs, compute_relations, visible_objects
 from relprecond.modelfile import MODEL_FORMAT, read_model, write_model
-from relprecond.plugins import ModelContext, PluginRegistry, RegisteredModel, load_registry
+from relprecond.plugins import ModelContext, PluginRegistry, RegisteredModel, SavableEstimator, load_registry
 from relprecond.schema import TaskScene
 from relprecond.stats import f1_scores
 from relsim.provenance import package_versions, source_revision
@@ -187,7 +187,7 @@ class Precondition:
         for seed, seed_context in contexts.items():
             prefix = f"seed{seed}/"
             seed_arrays = {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}
-            estimator = registered.factory(seed_context)
+            estimator = cast(SavableEstimator, registered.factory(seed_context))  # its plugin saved it
             try:
                 estimator.restore(metas[str(seed)], seed_arrays)
             except (KeyError, ValueError) as error:
@@ -322,7 +322,8 @@ def train_precondition(config: EvalConfig, *, registry: PluginRegistry | None = 
     grid_channels = train_inputs[0].grid.shape[0] if train_inputs[0].grid is not None else None
     estimators, selection = fit_models(cell, config, train_inputs, progress=progress)
     truth = np.array([s.label for s in cell.train])
-    seeds, states, models = [], {}, {}
+    seeds, states = [], {}
+    models: dict[int, SavableEstimator] = {}
     for seed, estimator in zip(config.seeds, estimators, strict=True):
         probability = np.asarray(estimator.predict(train_inputs), dtype=np.float64)
         f1, weighted = f1_scores(truth, probability >= THRESHOLD)
@@ -332,7 +333,7 @@ def train_precondition(config: EvalConfig, *, registry: PluginRegistry | None = 
         states[seed] = estimator.state()
     # The models handed back are restored from the states, as a loaded file's are (and keep no scene).
     for context in cell.contexts(config, grid_channels):
-        models[context.seed] = cell.model.factory(context)
+        models[context.seed] = cast(SavableEstimator, cell.model.factory(context))  # savable() checked the plugin
         models[context.seed].restore(*states[context.seed])
     chosen = min(seeds, key=lambda entry: entry["train_log_loss"])["seed"]
     model = cell.model

@@ -9,6 +9,7 @@ files: docs/design/preconditions.md.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from collections.abc import Callable, Sequence
@@ -458,14 +459,14 @@ def reproduce(
     ablated = {
         losses: stages.run(
             f"train encoder ({losses})",
-            lambda losses=losses: _train_encoder(folder / f"encoder-{losses}", pairs, preset, device, losses),
+            functools.partial(_train_encoder, folder / f"encoder-{losses}", pairs, preset, device, losses),
         )
         for losses in preset.ablations
     }
     files = stages.run("make tasks", lambda: _make_tasks(folder / "tasks", preset, device, workers))
     registry = load_registry()
     names = list(plugins) if plugins is not None else sorted(registry.models)
-    cells: dict[tuple[str, str, str], dict[str, dict[str, Any]]] = {}
+    cells: dict[tuple[str, str, str], dict[str, dict[str, Any] | None]] = {}
     summaries: dict[tuple[str, str, str], SplitSummary] = {}
     failures: dict[str, str] = {}
 
@@ -489,7 +490,8 @@ def reproduce(
                 split = _split(task, split_name)
                 train = [s for s in scenes if split.is_train(s)]
                 test = [s for s in scenes if split.is_test(s)]
-                targets = [("", None, digest, test)]  # (tested on, test task, its digest, its scenes)
+                # (tested on, test task, its digest, its scenes)
+                targets: list[tuple[str, Path | None, str, list[TaskScene]]] = [("", None, digest, test)]
                 if not _is_showcase(task, split_name):
                     for other, kind, other_digest, other_scenes in others:
                         chosen_scenes = [s for s in other_scenes if test_part == "all" or split.is_test(s)]
@@ -499,12 +501,12 @@ def reproduce(
                 jobs += [(f"{name}@exact", checkpoint, name, "exact") for name in preset.oracle_plugins if name in chosen]
                 ablation = preset.ablation_plugins.get((task, split_name))
                 jobs += [(f"{ablation}@{losses}", ablated[losses], ablation, "sensed") for losses in ablated if ablation in names]
-                for tested_on, other, tested_digest, tested in targets:
+                for tested_on, test_task, tested_digest, tested in targets:
                     summaries[(task, split_name, tested_on)] = split_summary(train, tested)
                     row = cells.setdefault((task, split_name, tested_on), {})
                     results = folder / "results" / task / split_name
-                    if other is not None:
-                        results = results / f"on-{other.stem}-{tested_digest[:12]}"
+                    if test_task is not None:
+                        results = results / f"on-{test_task.stem}-{tested_digest[:12]}"
                     for label, encoder_path, plugin, source in jobs:
                         config = EvalConfig(
                             plugin,
@@ -517,8 +519,8 @@ def reproduce(
                             grid_pool=preset.grid_pool,
                             relations=source,
                             device=device,
-                            test_task=other,
-                            test_part=test_part if other is not None else "test",
+                            test_task=test_task,
+                            test_part=test_part if test_task is not None else "test",
                         )
                         say(f"  {task} {split_name} {label}" + (f" on {tested_on}" if tested_on else ""))
                         try:

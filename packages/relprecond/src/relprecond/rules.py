@@ -24,7 +24,7 @@ from relvox import Grid, voxelize
 CONTACT_LAYERS = 2
 
 #: A bit of a scene: (masks (N, L, W, H), the objects' task labels, the grid, the skill's parameters) -> bool.
-Bit = Callable[[np.ndarray, Sequence[str], Grid, dict], bool]
+Bit = Callable[[np.ndarray, Sequence[str | None], Grid, dict], bool]
 
 
 def _rests_on(lower: np.ndarray, upper: np.ndarray, layers: int = CONTACT_LAYERS) -> bool:
@@ -37,20 +37,20 @@ def _rests_on(lower: np.ndarray, upper: np.ndarray, layers: int = CONTACT_LAYERS
     return False
 
 
-def nothing_on_removed(masks: np.ndarray, labels: Sequence[str], grid: Grid, skill: dict) -> bool:
+def nothing_on_removed(masks: np.ndarray, labels: Sequence[str | None], grid: Grid, skill: dict) -> bool:
     """Unstacking: no other block rests on the block to be removed (its voxels start 1 or 2 voxels above it)."""
     removed = [i for i, label in enumerate(labels) if label == "remove"]
     return not any(_rests_on(masks[r], masks[j]) for r in removed for j in range(len(masks)) if j not in removed)
 
 
-def edge_over_food(masks: np.ndarray, labels: Sequence[str], grid: Grid, skill: dict) -> bool:
+def edge_over_food(masks: np.ndarray, labels: Sequence[str | None], grid: Grid, skill: dict) -> bool:
     """Cutting: some voxel of the knife lies 1 or 2 voxels straight above the food."""
     knives = [masks[i] for i, label in enumerate(labels) if label == "knife"]
     foods = [masks[i] for i, label in enumerate(labels) if label == "food"]
     return any(_rests_on(food, knife) for food in foods for knife in knives)
 
 
-def stroke_clear(masks: np.ndarray, labels: Sequence[str], grid: Grid, skill: dict) -> bool:
+def stroke_clear(masks: np.ndarray, labels: Sequence[str | None], grid: Grid, skill: dict) -> bool:
     """Cutting: no distractor inside the knife's footprint box widened by the stroke (5 cm) each side,
     from the table to the knife's top."""
     knife = np.zeros(grid.shape, dtype=bool)
@@ -67,7 +67,7 @@ def stroke_clear(masks: np.ndarray, labels: Sequence[str], grid: Grid, skill: di
     return not any(masks[i, lo[0] : hi[0], lo[1] : hi[1], :top].any() for i, label in enumerate(labels) if label == "distractor")
 
 
-def all_in_path(masks: np.ndarray, labels: Sequence[str], grid: Grid, skill: dict) -> bool:
+def all_in_path(masks: np.ndarray, labels: Sequence[str | None], grid: Grid, skill: dict) -> bool:
     """Sweeping: every seen object has a voxel inside the band the stick sweeps (its y and z extent)."""
     centre, size = np.asarray(skill["tool_start"], float), np.asarray(skill["tool_size"], float)
     y = grid.axis_centers(1)

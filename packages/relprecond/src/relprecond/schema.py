@@ -143,7 +143,8 @@ def decode_task_scene(data: bytes) -> TaskScene:
             message.grid.voxel_size,
             (message.grid.origin.x, message.grid.origin.y, message.grid.origin.z),
         )
-        objects, masks = [], []
+        objects: list[SceneObject] = []
+        masks: list[np.ndarray] = []
         for item in message.objects:
             q = item.pose.orientation
             pose = Pose(

@@ -93,6 +93,7 @@ def preset_pools(task: str, preset: str, *, splits: Sequence[str] | None = None)
         raise ValueError(f"unknown preset {preset!r}; known presets: {', '.join(PRESET_SIZES)}")
     chosen = [split_named(task, name) for name in splits] if splits is not None else list(SPLITS[task].values())
     train, test = PRESET_SIZES[preset][task]
+    training: tuple[Pool, ...]
     if task == "sweep":
         training = (Pool(3, S, "train", train - train // 2), Pool(4, S, "train", train // 2))
     else:

@@ -18,14 +18,14 @@ RESAMPLES = 2000
 METRICS = ("f1", "weighted_f1")
 
 
-def f1_scores(truth: Sequence[bool], predicted: Sequence[bool]) -> tuple[float, float]:
+def f1_scores(truth: Sequence[bool] | np.ndarray, predicted: Sequence[bool] | np.ndarray) -> tuple[float, float]:
     """(F1 of the positive class, weighted F1) as scikit-learn computes them (zero_division=0)."""
     from sklearn.metrics import f1_score
 
-    truth, predicted = np.asarray(truth, bool), np.asarray(predicted, bool)
+    truth_array, predicted_array = np.asarray(truth, bool), np.asarray(predicted, bool)
     return (
-        float(f1_score(truth, predicted, zero_division=0)),
-        float(f1_score(truth, predicted, average="weighted", zero_division=0)),
+        float(f1_score(truth_array, predicted_array, zero_division=0)),
+        float(f1_score(truth_array, predicted_array, average="weighted", zero_division=0)),
     )
 
 

@@ -115,6 +115,7 @@ class TorchEstimator:
         torch.manual_seed(self.seed)
         rng = np.random.default_rng(self.seed)
         collate = self.prepare(train)
+        assert collate is not None, "__init__ was given a collate or a prepare"
         module = self.build().to(self.device)
         optimizer = torch.optim.Adam(module.parameters(), lr=rate)
         schedule = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=self.options.lr_decay)

@@ -54,7 +54,12 @@ def default_worlds(scenes: int, device: str) -> int:
     return max(1, min(DEFAULT_WORLDS["cpu"], math.ceil(scenes / CPU_BATCHES)))
 
 
-def _check_range(name: str, value: tuple[float, float], *, low: float, high: float) -> tuple[float, float]:
+def _lists_as_tuples(section: dict[str, Any]) -> dict[str, Any]:
+    """A config section read from JSON with its lists as the tuples the dataclass fields hold."""
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in section.items()}
+
+
+def _check_range(name: str, value: tuple[float, ...], *, low: float, high: float) -> tuple[float, float]:
     numeric = len(value) == 2 and all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in value)
     if not numeric or not all(math.isfinite(v) for v in value) or not low <= value[0] <= value[1] <= high:
         raise ValueError(f"{name} must be (low, high) with {low} <= low <= high <= {high} [m], got {value!r}")
@@ -382,8 +387,8 @@ class RecordConfig:
                 scenes=data["scenes"],
                 seed=data["seed"],
                 worlds=data["worlds"],
-                scene=SceneConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data["scene"].items()}),
-                actions=ActionConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data["actions"].items()}),
+                scene=SceneConfig(**_lists_as_tuples(data["scene"])),
+                actions=ActionConfig(**_lists_as_tuples(data["actions"])),
                 physics=PhysicsConfig.from_dict(data["physics"]),
                 trajectories=data["trajectories"],
             )

@@ -95,7 +95,7 @@ class SceneArrays:
         """The batch of the parts' scenes, in order (at least one part)."""
         most = max(p.displacements.shape[1] for p in parts)
         padded = [np.pad(p.displacements, ((0, 0), (0, most - p.displacements.shape[1]), (0, 0))) for p in parts]
-        joined = {"displacements": np.concatenate(padded)}
+        joined: dict[str, Any] = {"displacements": np.concatenate(padded)}
         for f in fields(SceneArrays):
             values = [getattr(p, f.name) for p in parts]
             if f.name != "displacements":
@@ -205,9 +205,9 @@ def build_model(
             angular_gains=(physics.angular_stiffness, physics.angular_damping),
         )
         referrants = [scene.referrant.shape] if not reuse else [_slot_shape(scene.referrant.shape, k) for k in range(3)]
-        poses = [None] if not reuse else [_referrant_slot_pose(scene.referrant.shape, k) for k in range(3)]
+        in_body: list[Pose | None] = [None] if not reuse else [_referrant_slot_pose(scene.referrant.shape, k) for k in range(3)]
         referrant_slots.append(
-            [add_shape(builder, body, shape, pose, shape_cfg) for shape, pose in zip(referrants, poses, strict=True)]
+            [add_shape(builder, body, shape, pose, shape_cfg) for shape, pose in zip(referrants, in_body, strict=True)]
         )
         builder.end_world()
     return builder.finalize(device=device), anchor_slots, referrant_slots
@@ -275,7 +275,9 @@ class PairWorld:
         #: The batch in the model.
         self.arrays = arrays if arrays is not None else scene_arrays(scenes, physics)
         # Each world's (anchor, referrant) slot in use: 0 in the built layout (one shape each).
-        self.kinds = self.arrays.kinds if reuse else np.zeros((self.worlds, 2), dtype=np.int64)
+        kinds = self.arrays.kinds if reuse else np.zeros((self.worlds, 2), dtype=np.int64)
+        assert kinds is not None, "a reusable model is built of primitives only (the build refuses others)"
+        self.kinds: np.ndarray = kinds
         if reuse:
             self._types = model.shape_type.numpy()
             # Every slot parked; load() puts each world's two shapes in.
@@ -310,6 +312,8 @@ class PairWorld:
             raise ValueError(f"load needs {self.worlds} scenes of cuboids, cylinders and spheres and a reusable model")
         _, newton = warp_and_newton()
         model = self.model
+        inertia, positions, quaternions = arrays.referrant_inertia, arrays.referrant_positions, arrays.referrant_quaternions
+        assert inertia is not None and positions is not None and quaternions is not None, "arrays with kinds hold them all"
         self.arrays, self.kinds = arrays, arrays.kinds
         worlds = np.arange(self.worlds)
         active_anchor = self.anchor_slots[worlds, self.kinds[:, 0]]
@@ -327,12 +331,15 @@ class PairWorld:
         model.shape_collision_aabb_upper.assign(half)
         model._shape_voxel_resolution.assign(voxels)
         # The referrant: body i is world i's (its initial pose, inertia and D6 joint frames, as built).
-        model.body_inertia.assign(arrays.referrant_inertia)
-        model.body_inv_inertia.assign(_inverse_inertia(arrays.referrant_inertia))
-        quaternions, positions = arrays.referrant_quaternions, arrays.referrant_positions
+        model.body_inertia.assign(inertia)
+        model.body_inv_inertia.assign(_inverse_inertia(inertia))
         model.body_q.assign(np.concatenate([positions, quaternions], axis=1))
-        model.joint_X_p.assign(np.concatenate([positions, np.tile(np.float32([0, 0, 0, 1]), (self.worlds, 1))], axis=1))
-        model.joint_X_c.assign(np.concatenate([np.zeros_like(positions), quaternions * np.float32([-1, -1, -1, 1])], axis=1))
+        model.joint_X_p.assign(
+            np.concatenate([positions, np.tile(np.array([0, 0, 0, 1], dtype=np.float32), (self.worlds, 1))], axis=1)
+        )
+        model.joint_X_c.assign(
+            np.concatenate([np.zeros_like(positions), quaternions * np.array([-1, -1, -1, 1], dtype=np.float32)], axis=1)
+        )
         # Steel refreshes what it derives from these into buffers of its own, at fixed addresses: the graph
         # captured when the model was built replays the rewritten model as it is.
         flags = newton.ModelFlags
@@ -439,13 +446,18 @@ def _referrant_slot_pose(shape: Any, slot: int) -> Pose:
 
 def _transform_values(pose: Pose) -> np.ndarray:
     """(7,) float32 of the warp transform the builder makes of ``pose`` (position, quaternion x y z w)."""
-    return np.concatenate([np.float32(pose.position), np.float32(quaternion_from_rotation(pose.rotation))])
+    position, quaternion = (
+        np.asarray(pose.position, dtype=np.float32),
+        np.asarray(quaternion_from_rotation(pose.rotation), dtype=np.float32),
+    )
+    return np.concatenate([position, quaternion])
 
 
 def _scale(shape: Any) -> tuple[float, float, float]:
     """Newton's ``shape_scale`` of a primitive: box half extents, (radius, half height, 0), (radius, 0, 0)."""
     if isinstance(shape, Cuboid):
-        return tuple(0.5 * s for s in shape.size)
+        size_x, size_y, size_z = shape.size
+        return (0.5 * size_x, 0.5 * size_y, 0.5 * size_z)
     if isinstance(shape, Cylinder):
         return (shape.radius, 0.5 * shape.height, 0.0)
     return (shape.radius, 0.0, 0.0)

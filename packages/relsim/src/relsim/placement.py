@@ -17,7 +17,9 @@ from relvox import Cuboid, Cylinder, SceneObject, Sphere
 
 def _rectangle(obj: SceneObject) -> np.ndarray:
     """(4, 2) footprint corners of an upright cuboid, counter-clockwise [m]."""
-    hx, hy = 0.5 * obj.shape.size[0], 0.5 * obj.shape.size[1]
+    shape = obj.shape
+    assert isinstance(shape, Cuboid), "the prisms of a footprint are cuboids or cylinders"
+    hx, hy = 0.5 * shape.size[0], 0.5 * shape.size[1]
     corners = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
     return corners @ obj.pose.rotation[:2, :2].T + obj.pose.position[:2]
 

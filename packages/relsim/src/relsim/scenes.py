@@ -250,6 +250,7 @@ def _shrunk(obj: SceneObject, margin: float) -> SceneObject:
     elif isinstance(shape, Cylinder):
         smaller = Cylinder(radius=shape.radius - margin, height=shape.height - 2 * margin)
     else:
+        assert isinstance(shape, Sphere), "pair scenes hold primitives only"
         smaller = Sphere(radius=shape.radius - margin)
     return SceneObject(smaller, obj.pose)
 
@@ -302,7 +303,7 @@ def read_spec_lines(path: Path) -> list[tuple[int, dict[str, Any]]]:
 def read_scene_specs(path: Path, *, actions: ActionConfig) -> list[PairScene]:
     """Pair scenes from a JSON-lines file of specs (:func:`read_spec_lines`); a bad spec raises
     ``ValueError`` naming the file, the line and the field."""
-    scenes = []
+    scenes: list[PairScene] = []
     for number, spec in read_spec_lines(path):
         try:
             scenes.append(scene_from_spec(len(scenes), spec, actions=actions))

@@ -7,12 +7,16 @@ import dataclasses
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from relviz.detect import Detected, detect, refuse_not_yet
 from relviz.recording import Output, Recording, recording_id
 from relviz.selection import parse_selection
 from relviz.voxels import VoxelConfig
 from relvox.argtypes import bounded, device
+
+if TYPE_CHECKING:
+    from relviz.embeddings import EmbeddingTable
 
 DEFAULT_PAIR_SCENES = "0:50"
 DEFAULT_TASK_SCENES = "0:50"
@@ -277,7 +281,7 @@ def run_training(args: argparse.Namespace, detected: Detected) -> int:
     return 0
 
 
-def _show_embeddings(table: object, output: Output, selection_text: str, progress: bool) -> int:
+def _show_embeddings(table: EmbeddingTable, output: Output, selection_text: str, progress: bool) -> int:
     from relviz.embeddings import APPLICATION, embeddings_blueprint, log_embeddings, project
 
     coords, explained = project(table.embeddings)

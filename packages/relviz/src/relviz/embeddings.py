@@ -11,6 +11,7 @@ import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import rerun as rr
@@ -21,6 +22,9 @@ from relviz.layout import PAIR_EYE, panels
 from relviz.selection import SceneSelection
 from relviz.shapes import shape_archetypes, shape_summary, transform
 from relvox import SceneObject
+
+if TYPE_CHECKING:
+    from relembed.data import SceneTable
 
 APPLICATION = "relviz-embeddings"
 #: The projected points lie within about +-1 (see :func:`display_scale`).
@@ -59,13 +63,11 @@ def _selected_rows(sources: Sequence[tuple[str, int]], selection: SceneSelection
     return rows
 
 
-def _effects(table: object, rows: np.ndarray, reading: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+def _effects(table: SceneTable, rows: np.ndarray, reading: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(contact fraction, mean |dp_r|) per row; ``reading`` is the run's position-ratio reading, if it has one."""
     contact = np.asarray(table.contact)[rows].astype(np.float64).mean(axis=1)
-    ratio = table.position_ratio  # an (N, A, 3) array, or (newer relembed) a method taking the reading
-    if callable(ratio):
-        ratio = ratio(reading) if reading else ratio()
-    ratio = np.linalg.norm(np.asarray(ratio)[rows], axis=-1).mean(axis=1)
+    ratios = table.position_ratio(reading) if reading else table.position_ratio()  # (N, A, 3)
+    ratio = np.linalg.norm(np.asarray(ratios)[rows], axis=-1).mean(axis=1)
     return contact, ratio
 
 

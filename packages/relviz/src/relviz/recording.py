@@ -191,6 +191,7 @@ class Recording:
             stream.disconnect()
             if self._temporary is not None:
                 if kind is None:
+                    assert self.output.save is not None, "a temporary file is made only for --save"
                     replace_file(self._temporary, Path(self.output.save))
                 else:
                     self._temporary.unlink(missing_ok=True)

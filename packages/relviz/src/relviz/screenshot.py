@@ -196,6 +196,7 @@ def screenshot(
         if timeline is not None:
             if value is None:
                 value = next((t.end for t in current.timelines if t.name == timeline), None)
+            assert value is not None, "the viewer lists the timeline it shows"
             client.set_time(timeline, sequence=int(value), play_state="paused")
         png = _settled_screenshot(client, timeout=timeout)
         state = client.get_state()

@@ -123,7 +123,8 @@ class EntityTracker:
 def _grown(shape: Any, margin: float) -> Any:
     """``shape`` larger by ``margin`` [m] on every side (for highlights around it)."""
     if isinstance(shape, Cuboid):
-        return Cuboid(tuple(v + 2 * margin for v in shape.size))
+        size_x, size_y, size_z = (v + 2 * margin for v in shape.size)
+        return Cuboid((size_x, size_y, size_z))
     if isinstance(shape, Cylinder):
         return Cylinder(radius=shape.radius + margin, height=shape.height + 2 * margin)
     if isinstance(shape, Sphere):

@@ -84,10 +84,10 @@ def _without_head_fit(history: list[dict[str, Any]], info: dict[str, Any]) -> li
 
 def load_checkpoint_run(path: Path) -> TrainingRun:
     """The history of a relembed checkpoint (through relembed's public loader)."""
-    from relembed.train import load_checkpoint
+    from relembed.checkpoint import load_checkpoint
 
     run = load_checkpoint(Path(path))
-    config = dataclasses.asdict(run.config) if dataclasses.is_dataclass(run.config) else dict(run.config)
+    config = dataclasses.asdict(run.config)
     info = {"epochs": run.epoch, "steps": run.step, "fingerprint": run.fingerprint}
     history = _without_head_fit([dict(m) for m in run.history], info)
     return TrainingRun(history, Path(path), config, info)

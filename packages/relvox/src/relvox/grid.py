@@ -60,7 +60,14 @@ class Grid:
         return cls(dims, size, tuple(origin), frame if frame is not None else Pose.identity())
 
     @classmethod
-    def from_bounds(cls, lower: Sequence[float], upper: Sequence[float], voxel_size: float, *, frame: Pose | None = None) -> Grid:
+    def from_bounds(
+        cls,
+        lower: Sequence[float] | np.ndarray,
+        upper: Sequence[float] | np.ndarray,
+        voxel_size: float,
+        *,
+        frame: Pose | None = None,
+    ) -> Grid:
         """The grid of ``voxel_size`` voxels that covers the box [lower, upper] (grid frame, m), rounded up."""
         size = positive("grid.voxel_size", voxel_size)
         low, high = finite_array("grid.lower", lower, (3,)), finite_array("grid.upper", upper, (3,))

@@ -213,7 +213,7 @@ def accept_candidates(
     ``verdict.outcome["attempt"]``."""
     stats = GenerationStats()
     pool_of = dict(zip(indices, pools, strict=True))
-    targets = dict(zip(indices, targets, strict=True))
+    target_of = dict(zip(indices, targets, strict=True))
     accepted: dict[int, tuple[Candidate, Verdict]] = {}
     fallback: dict[int, tuple[Candidate, Verdict]] = {}
     pending = list(indices)
@@ -232,7 +232,7 @@ def accept_candidates(
                 stats.unsettled += 1
                 continue
             verdict = Verdict(verdict.settle_displacement, verdict.label, {**verdict.outcome, "attempt": attempt})
-            if verdict.label == targets[index]:
+            if verdict.label == target_of[index]:
                 accepted[index] = (candidate, verdict)
             else:
                 fallback[index] = (candidate, verdict)

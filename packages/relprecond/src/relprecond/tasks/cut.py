@@ -46,7 +46,8 @@ class CutConfig:
 def _shape(rng: np.random.Generator, kinds: Sequence[str], size: tuple[float, float]) -> Shape:
     kind = kinds[int(rng.integers(len(kinds)))]
     if kind == "cuboid":
-        return Cuboid(tuple(float(v) for v in rng.uniform(*size, 3)))
+        size_x, size_y, size_z = (float(v) for v in rng.uniform(*size, 3))
+        return Cuboid((size_x, size_y, size_z))
     if kind == "cylinder":
         return Cylinder(radius=0.5 * uniform(rng, size), height=uniform(rng, size))
     return Sphere(radius=0.5 * uniform(rng, size))
@@ -77,7 +78,8 @@ class CutTask:
             raise ValueError(f"a cutting scene has 0 to 4 distractors (at most 6 objects), got a pool of {pool.count}")
         knife = config.knife
         food_shape = _shape(rng, config.food_kinds, config.food_size)
-        food = _on_table(food_shape, *rng.uniform(-0.15, 0.15, 2), uniform(rng, (-math.pi, math.pi)))
+        food_x, food_y = rng.uniform(-0.15, 0.15, 2)
+        food = _on_table(food_shape, food_x, food_y, uniform(rng, (-math.pi, math.pi)))
         food = SceneObject(food.shape, food.pose, label="food", name="food")
         top = float(food.world_bounds()[1, 2])
         blade = knife.blade_size[0]
@@ -103,7 +105,7 @@ class CutTask:
             knife, knife_pose_for_edge(knife, yaw=yaw, roll=roll, pitch=pitch, edge_middle=middle), "knife", "knife"
         )
         objects = [knife_object, food]
-        distractors = []
+        distractors: list[SceneObject] = []
         for number in range(pool.count):
             blocking = number == 0 and "block" in applied
             for _ in range(200):

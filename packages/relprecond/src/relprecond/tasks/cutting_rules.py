@@ -67,6 +67,7 @@ def _food_half_width(food: SceneObject) -> float:
     shape = food.shape
     if isinstance(shape, Cuboid):
         return 0.5 * min(shape.size[0], shape.size[1])
+    assert isinstance(shape, Cylinder | Sphere), "food is a cuboid, cylinder or sphere"
     return shape.radius
 
 

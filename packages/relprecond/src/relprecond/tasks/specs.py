@@ -112,8 +112,8 @@ def check_contacts(objects: list[SceneObject], line: int, *, held: frozenset[int
         for i in floating:
             gaps[i, "the table"] = heights[i]
             for j in sorted(resting):
-                distance = signed_distance(objects[i], objects[j])
-                gaps[i, f"objects[{j}]"] = _bounds_gap(objects[i], objects[j]) if distance is None else distance
+                signed = signed_distance(objects[i], objects[j])
+                gaps[i, f"objects[{j}]"] = _bounds_gap(objects[i], objects[j]) if signed is None else signed
         (lowest, support), gap = min(gaps.items(), key=lambda item: item[1])
         raise ValueError(
             f"line {line}: objects[{lowest}] floats {gap * 1e3:.1f} mm clear of its nearest support ({support}); "

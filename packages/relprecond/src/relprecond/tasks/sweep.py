@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -72,7 +72,16 @@ def _shape(rng: np.random.Generator, family: SweepFamily) -> Shape:
     return Sphere(radius=0.5 * uniform(rng, family.footprint))
 
 
-def tool_for(objects: Sequence[SceneObject], config: SweepConfig) -> tuple[SceneObject, np.ndarray, dict[str, Any]]:
+class RowObject(Protocol):
+    """What :func:`tool_for` reads of an object: its world bounds ((2, 3) [m]) and its pose."""
+
+    @property
+    def pose(self) -> Pose: ...
+
+    def world_bounds(self) -> np.ndarray: ...
+
+
+def tool_for(objects: Sequence[RowObject], config: SweepConfig) -> tuple[SceneObject, np.ndarray, dict[str, Any]]:
     """The stick and its displacement for a row of objects (the paper's rule: front at min-x minus the
     start gap, y and z at the median of the object centres), and the skill parameters."""
     corners = np.stack([obj.world_bounds() for obj in objects])
@@ -145,6 +154,7 @@ class SweepTask:
         results = simulator.simulate(scenes, duration=duration, delay=settle_time, move_time=config.move_time)
         verdicts = []
         for result in results:
+            assert result.tool is not None, "every sweeping scene drives its stick"
             tool = result.tool[-1]
             front = tool[:3] + Pose.from_quaternion(tool[:3], tool[3:]).rotation @ np.array([0.5 * config.tool_size[0], 0.0, 0.0])
             ahead = result.final[:, 0] > front[0]

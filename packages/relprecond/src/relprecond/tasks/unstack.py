@@ -20,7 +20,7 @@ import numpy as np
 
 from relprecond.tasks.common import Candidate, Pool, Verdict, settle_worlds, uniform
 from relsim.multibody import MultiBodyScene, MultiBodySimulator, RigidBody
-from relvox import Cuboid, Cylinder, Pose, SceneObject, Shape
+from relvox import Cuboid, Cylinder, Pose, SceneObject
 from relvox.scene import transformed_bounds
 
 
@@ -94,7 +94,7 @@ class UnstackConfig:
 
 @dataclass
 class _Block:
-    shape: Shape
+    shape: Cuboid | Cylinder
     x: float
     y: float
     yaw: float
@@ -103,7 +103,7 @@ class _Block:
 
 def _draw_block(
     rng: np.random.Generator, family: BlockFamily, *, long: bool = False, height: float | None = None, round_ok: bool = False
-) -> Shape:
+) -> Cuboid | Cylinder:
     """A block of the family: a beam (the upper part of the length range) with ``long``; with ``height``
     a block of that height (rows and pillars that must carry something level), a cylinder only with ``round_ok``."""
     if not long and (height is None or round_ok) and rng.random() < family.cylinder_share:
@@ -115,11 +115,11 @@ def _draw_block(
     return Cuboid((length, uniform(rng, family.width), uniform(rng, family.height) if height is None else height))
 
 
-def _half_length(shape: Shape) -> float:
+def _half_length(shape: Cuboid | Cylinder) -> float:
     return shape.size[0] / 2 if isinstance(shape, Cuboid) else shape.radius
 
 
-def _half_width(shape: Shape) -> float:
+def _half_width(shape: Cuboid | Cylinder) -> float:
     return shape.size[1] / 2 if isinstance(shape, Cuboid) else shape.radius
 
 
@@ -129,7 +129,7 @@ def _half_x(block: _Block) -> float:
     return _half_width(block.shape) if turned else _half_length(block.shape)
 
 
-def _height(shape: Shape) -> float:
+def _height(shape: Cuboid | Cylinder) -> float:
     return shape.size[2] if isinstance(shape, Cuboid) else shape.height
 
 
@@ -424,11 +424,11 @@ def _objects(groups: list[list[_Block]], places: list[tuple[float, float, float]
 
 def _footprint_radius(group: list[_Block]) -> tuple[float, float, float]:
     """(centre x, centre y, radius) of a circle around a group's blocks in its own frame [m]."""
-    points = []
+    corners = []
     for block in group:
         bounds = transformed_bounds(block.shape.local_bounds(), Pose.from_xyz_yaw((block.x, block.y, 0.0), block.yaw))
-        points += [bounds[0, :2], bounds[1, :2], (bounds[0, 0], bounds[1, 1]), (bounds[1, 0], bounds[0, 1])]
-    points = np.array(points)
+        corners += [bounds[0, :2], bounds[1, :2], (bounds[0, 0], bounds[1, 1]), (bounds[1, 0], bounds[0, 1])]
+    points = np.array(corners)
     centre = 0.5 * (points.min(axis=0) + points.max(axis=0))
     return float(centre[0]), float(centre[1]), float(np.linalg.norm(points - centre, axis=1).max())
 

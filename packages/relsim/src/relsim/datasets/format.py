@@ -12,11 +12,14 @@ import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from relsim.physics import Effect
 from relsim.scenes import PairScene
 from relsim.schema import SCENE_MESSAGE, SCHEMA_VERSION, PairSceneMessage, decode_scene, encode_scene
+
+if TYPE_CHECKING:
+    from google.protobuf.message import Message
 
 #: Log time of scene i in a dataset file [ns]: i seconds, so that viewers show scenes on a timeline.
 SCENE_TIME_NS = 1_000_000_000
@@ -77,7 +80,7 @@ class DatasetFormat:
     topic: str
     metadata_name: str
     schema_version: int
-    message_class: type
+    message_class: type[Message]
     encode: Callable[[Any], tuple[int, bytes]]
     decode: Callable[[bytes], Any]
     writer: str

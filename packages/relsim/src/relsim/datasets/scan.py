@@ -203,7 +203,7 @@ class _Resync:
 
 # Records read only to check their layout: a damaged opcode turning a chunk into one of these (a message
 # index, say) then fails to parse instead of hiding the chunk.
-_CHECKED_ONLY = {
+_CHECKED_ONLY: dict[int, Callable[[ReadDataStream], Any]] = {
     Opcode.HEADER: Header.read,
     Opcode.MESSAGE_INDEX: MessageIndex.read,
     Opcode.ATTACHMENT: Attachment.read,

@@ -52,7 +52,7 @@ class ShardedReader(DatasetReader):
             raise
 
     def _open_shards(self) -> None:
-        manifest_file = self.path
+        manifest_file: Path | None = self.path
         files: list[Path] = []
         if self.path.is_dir():
             found, files = folder_contents(self.path)
@@ -60,14 +60,14 @@ class ShardedReader(DatasetReader):
         elif not self.path.is_file():
             raise ValueError(f"{self.path} does not exist or is not a file")
         manifest = read_manifest(manifest_file) if manifest_file is not None else None
-        if manifest is not None:
+        if manifest_file is not None and manifest is not None:
             files = [manifest_file.parent / shard.file for shard in manifest.shards]
             if manifest.dataset != self.format.name:
                 raise DatasetFormatError(f"{manifest_file} lists shards of a {manifest.dataset}, not of a {self.format.name}")
         damaged: list[DamagedPart] = []
         opened: list[tuple[DatasetReader, range | None]] = []
         for position, file in enumerate(files):
-            listed = manifest.shards[position].scenes if manifest is not None else None
+            listed: range | None = manifest.shards[position].scenes if manifest is not None else None
             try:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", DatasetRecoveredWarning)
@@ -75,7 +75,8 @@ class ShardedReader(DatasetReader):
             except ValueError as error:
                 if manifest is None:
                     raise ValueError(f"{self.path}: {error}") from None
-                damaged.append(DamagedPart(0, 0, listed, f"the shard cannot be read ({error})", file.name))
+                lost = manifest.shards[position].scenes
+                damaged.append(DamagedPart(0, 0, lost, f"the shard cannot be read ({error})", file.name))
                 continue
             self._readers.append(reader)
             opened.append((reader, listed))
@@ -145,9 +146,9 @@ class ShardedReader(DatasetReader):
             mine = owned if wanted is None else [i for i in owned if i in wanted]
             if mine:
                 parts.append((mine[0], reader, set(mine)))
-        for _, reader, mine in sorted(parts, key=lambda part: part[0]):
-            for index, data in reader.iter_raw(reader.position_of(min(mine)), reader.position_of(max(mine)) + 1):
-                if index in mine:
+        for _, reader, wanted_here in sorted(parts, key=lambda part: part[0]):
+            for index, data in reader.iter_raw(reader.position_of(min(wanted_here)), reader.position_of(max(wanted_here)) + 1):
+                if index in wanted_here:
                     yield index, data
 
     def close(self) -> None:
