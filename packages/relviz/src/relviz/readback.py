@@ -104,7 +104,7 @@ def read_recording(path: Path, *, blueprint: bool = False) -> RecordingContents:
             for row, value in enumerate(batch.column(f.name).to_pylist()):
                 if value is None:
                     continue
-                point = tuple((name, time) for name in timelines if (time := times[name][row]) is not None)
+                point = tuple((name, stamp) for name in timelines if (stamp := times[name][row]) is not None)
                 gathered[(entity, f.name)].append((point, row_ids[row], value))
         archetypes.setdefault(entity, set())
     for key, rows in gathered.items():
