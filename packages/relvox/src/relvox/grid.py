@@ -60,14 +60,21 @@ class Grid:
         return cls(dims, size, tuple(origin), frame if frame is not None else Pose.identity())
 
     @classmethod
-    def from_bounds(cls, lower: Sequence[float], upper: Sequence[float], voxel_size: float, *, frame: Pose | None = None) -> Grid:
+    def from_bounds(
+        cls,
+        lower: Sequence[float] | np.ndarray,
+        upper: Sequence[float] | np.ndarray,
+        voxel_size: float,
+        *,
+        frame: Pose | None = None,
+    ) -> Grid:
         """The grid of ``voxel_size`` voxels that covers the box [lower, upper] (grid frame, m), rounded up."""
         size = positive("grid.voxel_size", voxel_size)
         low, high = finite_array("grid.lower", lower, (3,)), finite_array("grid.upper", upper, (3,))
         if np.any(high <= low):
             raise ValueError(f"grid.upper must exceed grid.lower on every axis, got {low.tolist()} and {high.tolist()}")
-        dims = tuple(int(n) for n in np.ceil((high - low) / size - 1e-9))
-        return cls(dims, size, tuple(low), frame if frame is not None else Pose.identity())
+        nx, ny, nz = (int(n) for n in np.ceil((high - low) / size - 1e-9))
+        return cls((nx, ny, nz), size, tuple(low), frame if frame is not None else Pose.identity())
 
     @property
     def lower(self) -> np.ndarray:
