@@ -58,3 +58,4 @@ def relprecond_models() -> Sequence[ModelSpec]:
     Historic: relprecond's loader asks every plugin as it is registered, so each model is known to come
     from the plugin that returned it.
     """
+    raise NotImplementedError  # a hook specification: plugins implement it

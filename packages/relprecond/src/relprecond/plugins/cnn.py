@@ -32,7 +32,16 @@ CNN_TRAINING = ScaledOptions(
 
 def grid_batch(scenes: Sequence[SceneInputs], device: str) -> torch.Tensor:
     """(B, C, L, W, H) float32 scene grids."""
-    return torch.as_tensor(np.stack([s.grid for s in scenes]), device=device)
+    grids = [s.grid for s in scenes]
+    if any(grid is None for grid in grids):
+        raise ValueError("a CNN baseline needs the scene grid input (consumes 'grid')")
+    return torch.as_tensor(np.stack([grid for grid in grids if grid is not None]), device=device)
+
+
+def _grid_channels(context: ModelContext) -> int:
+    if context.grid_channels is None:
+        raise ValueError("a CNN baseline needs the scene grid input (consumes 'grid')")
+    return context.grid_channels
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -45,7 +54,7 @@ class ResNetBaselineConfig:
     training: ScaledOptions = CNN_TRAINING
 
     def estimator(self, context: ModelContext) -> TorchEstimator:
-        build = partial(ResNetBaseline, self, context.grid_channels)
+        build = partial(ResNetBaseline, self, _grid_channels(context))
         return TorchEstimator(build, grid_batch, self.training.at(context.scale), seed=context.seed, device=context.device)
 
 
@@ -63,7 +72,7 @@ class VGGBaselineConfig:
     training: ScaledOptions = CNN_TRAINING
 
     def estimator(self, context: ModelContext) -> TorchEstimator:
-        build = partial(VGGBaseline, self, context.grid_channels)
+        build = partial(VGGBaseline, self, _grid_channels(context))
         return TorchEstimator(build, grid_batch, self.training.at(context.scale), seed=context.seed, device=context.device)
 
 

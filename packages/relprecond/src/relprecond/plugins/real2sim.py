@@ -36,7 +36,7 @@ THRESHOLDS = (0.0005, 0.001, 0.0015, 0.002, 0.003, 0.004)
 #: The most scene results the module keeps (least recently used ones go first).
 CACHE_SIZE = 100_000
 
-_CACHE: OrderedDict[str, object] = OrderedDict()
+_CACHE: OrderedDict[str, float] = OrderedDict()
 #: What the module's simulations took: scenes simulated, cache hits, seconds and boxes (for reports).
 STATS: dict[str, float] = {"simulated": 0, "cached": 0, "seconds": 0.0, "bodies": 0, "boxes": 0}
 
@@ -171,14 +171,14 @@ def _digest(kind: str, grid: Grid, masks: Sequence[np.ndarray], settings: str) -
     return digest.hexdigest()
 
 
-def _cached(key: str) -> object | None:
+def _cached(key: str) -> float | None:
     if key in _CACHE:
         _CACHE.move_to_end(key)
         return _CACHE[key]
     return None
 
 
-def _store(key: str, value: object) -> None:
+def _store(key: str, value: float) -> None:
     _CACHE[key] = value
     _CACHE.move_to_end(key)
     while len(_CACHE) > CACHE_SIZE:
@@ -332,6 +332,8 @@ def sensed_objects(masks: Sequence[np.ndarray], grid: Grid) -> list[_SensedObjec
 def sweep_success(result: MultiBodyResult, centroids: np.ndarray, config: SweepConfig) -> bool:
     """The sweep task's judgement (:meth:`SweepTask.judge`) on voxel bodies: every body's centre of mass
     ends ahead (in x) of the tool's front."""
+    if result.tool is None:
+        raise ValueError("the sweep's simulation holds no tool poses")
     tool = result.tool[-1]
     front = tool[:3] + _rotate(tool[3:], np.array([0.5 * config.tool_size[0], 0.0, 0.0]))
     _, paths = centroid_paths(result, centroids)

@@ -8,7 +8,7 @@ from the task's one-hot labels. Architectures and readouts: docs/design/precondi
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from functools import partial
 
@@ -94,11 +94,14 @@ class _SceneGraph:
 
 
 def _scene_graph(scene: SceneInputs, *, edges: str, nodes: str, sparse: bool) -> _SceneGraph:
+    distances = scene.distances
+    if sparse and distances is None:
+        raise ValueError("a sparse graph needs the distances input (consumes 'distances')")
     pairs = [
         (i, j)
         for i in range(scene.objects)
         for j in range(scene.objects)
-        if i != j and not (sparse and scene.distances[i, j] >= SPARSE_DISTANCE)
+        if i != j and not (sparse and distances is not None and distances[i, j] >= SPARSE_DISTANCE)
     ]
     senders = np.array([i for i, _ in pairs], dtype=np.int64)
     receivers = np.array([j for _, j in pairs], dtype=np.int64)
@@ -371,6 +374,7 @@ class GraphModelConfig:
 
     def estimator(self, context: ModelContext) -> TorchEstimator:
         edge_size, node_size = self.sizes(context)
+        build: Callable[[], nn.Module]
         if self.network == "rn":
             build = partial(RelationNetwork, edge_size, node_size, replace(self.relation_network, readout=context.readout))
         else:
