@@ -83,14 +83,14 @@ def test_the_trained_encoder_beats_the_untrained_one_and_the_trivial_features_on
     assert triplets["trained"] > max(triplets["untrained"], triplets["centre distance"], noise_triplets[0] / noise_triplets[1])
 
 
-def test_checkpoint_round_trip_and_resume_continue_the_same_run(pairs, tmp_path):
-    straight = train([pairs], tmp_path / "straight", TINY, progress=False)
-    once = train([pairs], tmp_path / "split", dataclasses.replace(TINY, epochs=1), progress=False)
+def test_checkpoint_round_trip_and_resume_continue_the_same_run(few_pairs, tmp_path):
+    straight = train([few_pairs], tmp_path / "straight", TINY, progress=False)
+    once = train([few_pairs], tmp_path / "split", dataclasses.replace(TINY, epochs=1), progress=False)
     assert once.epoch == 1
     with pytest.raises(ValueError, match="another config"):
-        train([pairs], tmp_path / "split", dataclasses.replace(TINY, lr=1.0), resume=True, progress=False)
+        train([few_pairs], tmp_path / "split", dataclasses.replace(TINY, lr=1.0), resume=True, progress=False)
     # Resuming with more epochs continues the 1-epoch run where it stopped.
-    resumed = train([pairs], tmp_path / "split", TINY, resume=True, progress=False)
+    resumed = train([few_pairs], tmp_path / "split", TINY, resume=True, progress=False)
     assert resumed.epoch == 2 and resumed.step == straight.step
     for a, b in zip(straight.encoder.state_dict().values(), resumed.encoder.state_dict().values(), strict=True):
         assert torch.equal(a, b)
@@ -99,10 +99,10 @@ def test_checkpoint_round_trip_and_resume_continue_the_same_run(pairs, tmp_path)
     for a, b in zip(straight.encoder.state_dict().values(), loaded.encoder.state_dict().values(), strict=True):
         assert torch.equal(a, b)
     with pytest.raises(ValueError, match="exists; pass --resume"):
-        train([pairs], tmp_path / "straight", TINY, progress=False)
+        train([few_pairs], tmp_path / "straight", TINY, progress=False)
 
 
-def test_a_compiled_run_compiles_its_encoder_and_writes_the_same_checkpoint_keys(pairs, tmp_path, monkeypatch):
+def test_a_compiled_run_compiles_its_encoder_and_writes_the_same_checkpoint_keys(few_pairs, tmp_path, monkeypatch):
     """--compile reaches train(), which compiles the encoder in place (nn.Module.compile: here with the eager
     backend, so that the test does not spend minutes compiling on the CPU); the checkpoint loads into a plain run."""
     compiled = []
@@ -115,44 +115,44 @@ def test_a_compiled_run_compiles_its_encoder_and_writes_the_same_checkpoint_keys
     monkeypatch.setattr(torch.nn.Module, "compile", compile_eagerly)
     out = tmp_path / "compiled"
     common = ["--preset", "cpu-small", "--grid", "40", "--epochs", "1", "--batch-size", "24", "--no-progress"]
-    assert main(["train", "--data", str(pairs), "--out", str(out), "--compile", *common]) == 0
+    assert main(["train", "--data", str(few_pairs), "--out", str(out), "--compile", *common]) == 0
     assert compiled == ["RelationEncoder"]
     loaded = load_checkpoint(out / "checkpoint.pt")
     assert loaded.encoder.state_dict().keys() == new_run(loaded.config, fingerprint="").encoder.state_dict().keys()
 
 
-def test_command_line(pairs, tmp_path, capsys):
+def test_command_line(few_pairs, tmp_path, capsys):
     out = tmp_path / "cli"
     common = ["--preset", "cpu-small", "--grid", "40", "--epochs", "1", "--batch-size", "24", "--no-progress"]
-    assert main(["train", "--data", str(pairs), "--out", str(out), *common]) == 0
+    assert main(["train", "--data", str(few_pairs), "--out", str(out), *common]) == 0
     assert "trained 1 epochs" in capsys.readouterr().out
     checkpoint = out / "checkpoint.pt"
-    assert main(["embed", "--checkpoint", str(checkpoint), "--data", str(pairs), "--out", str(tmp_path / "e.npz")]) == 0
+    assert main(["embed", "--checkpoint", str(checkpoint), "--data", str(few_pairs), "--out", str(tmp_path / "e.npz")]) == 0
     saved = np.load(tmp_path / "e.npz")
-    assert saved["embeddings"].shape == (240, 256) and np.all(np.isfinite(saved["embeddings"]))
-    assert main(["eval", "--checkpoint", str(checkpoint), "--data", str(pairs)]) == 0
+    assert saved["embeddings"].shape == (60, 256) and np.all(np.isfinite(saved["embeddings"]))
+    assert main(["eval", "--checkpoint", str(checkpoint), "--data", str(few_pairs)]) == 0
     table = capsys.readouterr().out
     assert "position triplets: all" in table and "k-NN contact F1" in table and "margin" in table
-    assert main(["train", "--data", str(pairs), "--out", str(out), "--device", "cuda:0", *common]) == 2
+    assert main(["train", "--data", str(few_pairs), "--out", str(out), "--device", "cuda:0", *common]) == 2
     assert "CUDA is not available" in capsys.readouterr().err or torch.cuda.is_available()
-    assert main(["eval", "--checkpoint", str(tmp_path / "none.pt"), "--data", str(pairs)]) == 2
+    assert main(["eval", "--checkpoint", str(tmp_path / "none.pt"), "--data", str(few_pairs)]) == 2
     with pytest.raises(SystemExit):
-        main(["train", "--data", str(pairs), "--out", str(out), "--model", "vgg"])
+        main(["train", "--data", str(few_pairs), "--out", str(out), "--model", "vgg"])
     with pytest.raises(ValueError, match="batch_size must be >= 2"):
         TrainConfig(batch_size=1)
 
 
-def test_a_run_saves_its_config_and_trains_from_it(pairs, tmp_path, capsys):
+def test_a_run_saves_its_config_and_trains_from_it(few_pairs, tmp_path, capsys):
     out = tmp_path / "made" / "run"  # the folders are made
     flags = ["--preset", "cpu-small", "--grid", "40", "--epochs", "1", "--batch-size", "24", "--no-residual", "--no-progress"]
-    assert main(["train", "--data", str(pairs), "--out", str(out), *flags]) == 0
+    assert main(["train", "--data", str(few_pairs), "--out", str(out), *flags]) == 0
     saved = out / "config.json"
     config = load_checkpoint(out / "checkpoint.pt").config
     assert read_config(TrainConfig, saved) == config and not config.residual and config.grid == 40
     assert config == dataclasses.replace(PRESETS["cpu-small"], grid=40, epochs=1, batch_size=24, residual=False)
 
     def parsed(*argv):
-        return train_config(build_parser().parse_args(["train", "--data", str(pairs), "--out", str(tmp_path / "b"), *argv]))
+        return train_config(build_parser().parse_args(["train", "--data", str(few_pairs), "--out", str(tmp_path / "b"), *argv]))
 
     assert parsed("--config", str(saved)) == config
     assert parsed("--config", str(saved), "--epochs", "3", "--residual") == dataclasses.replace(config, epochs=3, residual=True)
@@ -163,14 +163,18 @@ def test_a_run_saves_its_config_and_trains_from_it(pairs, tmp_path, capsys):
     capsys.readouterr()
     for text, message in (("[]", "must be a JSON object"), ('{"grid": 40}', "missing keys model"), ("{", "not a JSON file")):
         (tmp_path / "bad.json").write_text(text)
-        assert main(["train", "--data", str(pairs), "--out", str(tmp_path / "c"), "--config", str(tmp_path / "bad.json")]) == 2
+        assert (
+            main(["train", "--data", str(few_pairs), "--out", str(tmp_path / "c"), "--config", str(tmp_path / "bad.json")]) == 2
+        )
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1, err
-    assert main(["train", "--data", str(pairs), "--out", str(tmp_path / "c"), "--config", str(saved), "--preset", "paper"]) == 2
+    assert (
+        main(["train", "--data", str(few_pairs), "--out", str(tmp_path / "c"), "--config", str(saved), "--preset", "paper"]) == 2
+    )
     assert "leave out --preset" in capsys.readouterr().err and not (tmp_path / "c").exists()
 
 
-def test_the_effect_head_fitted_alone_learns_and_leaves_the_encoder(pairs, tmp_path):
+def test_the_effect_head_fitted_alone_learns_and_leaves_the_encoder(pairs, few_pairs, tmp_path):
     """fit_head: the head's errors on its scenes fall, the encoder is untouched, the same seed gives the
     same head; in train() it is the run's last history line, made once (again only for another count)."""
     table = load_scenes([pairs])
@@ -197,19 +201,19 @@ def test_the_effect_head_fitted_alone_learns_and_leaves_the_encoder(pairs, tmp_p
     assert all(torch.equal(v, again.head.state_dict()[k]) for k, v in run.head.state_dict().items())
 
     one = dataclasses.replace(config, epochs=1, head_epochs=2)
-    trained = train([pairs], tmp_path / "run", one, progress=False)
+    trained = train([few_pairs], tmp_path / "run", one, progress=False)
     assert len(trained.history) == 2 and trained.history[-1]["head_epochs"] == 2 and "head_epochs" not in trained.history[0]
     assert load_checkpoint(tmp_path / "run" / "checkpoint.pt").history == trained.history
-    same = train([pairs], tmp_path / "run", one, resume=True, progress=False)
+    same = train([few_pairs], tmp_path / "run", one, resume=True, progress=False)
     assert len(same.history) == 2  # nothing left to do
     # Another count fits again from the jointly trained head: as a run fitted with that count at once.
-    more = train([pairs], tmp_path / "run", dataclasses.replace(one, head_epochs=3), resume=True, progress=False)
-    at_once = train([pairs], tmp_path / "once", dataclasses.replace(one, head_epochs=3), progress=False)
+    more = train([few_pairs], tmp_path / "run", dataclasses.replace(one, head_epochs=3), resume=True, progress=False)
+    at_once = train([few_pairs], tmp_path / "once", dataclasses.replace(one, head_epochs=3), progress=False)
     assert len(more.history) == 3 and more.history[-1]["head_epochs"] == 3
     assert all(torch.equal(v, at_once.head.state_dict()[k]) for k, v in more.head.state_dict().items())
     # More joint epochs start from the joint head too: a 2-epoch run without a fit, exactly.
-    longer = train([pairs], tmp_path / "run", dataclasses.replace(one, epochs=2, head_epochs=0), resume=True, progress=False)
-    straight = train([pairs], tmp_path / "straight", dataclasses.replace(one, epochs=2, head_epochs=0), progress=False)
+    longer = train([few_pairs], tmp_path / "run", dataclasses.replace(one, epochs=2, head_epochs=0), resume=True, progress=False)
+    straight = train([few_pairs], tmp_path / "straight", dataclasses.replace(one, epochs=2, head_epochs=0), progress=False)
     assert all(torch.equal(v, straight.head.state_dict()[k]) for k, v in longer.head.state_dict().items())
     assert all(torch.equal(v, straight.encoder.state_dict()[k]) for k, v in longer.encoder.state_dict().items())
     with pytest.raises(ValueError, match="needs a prediction loss"):

@@ -14,32 +14,35 @@ from relsim.record import record
 
 
 @pytest.fixture(scope="session")
-def encoder(tmp_path_factory):
+def encoder(built_once):
     """A small encoder (the authors' small model at 40^3) trained briefly on 400 contact-rich pair scenes
     (measured: the sparse GNN on it separates the unstacking scenes below perfectly; with 200 scenes of
     fixed actions only and 5 epochs it did not)."""
-    folder = tmp_path_factory.mktemp("encoder")
-    pairs = folder / "pairs.mcap"
-    config = RecordConfig(
-        scenes=400,
-        seed=11,
-        worlds=400,
-        scene=SceneConfig(placement="near"),
-        actions=ActionConfig(),
-        physics=PhysicsConfig(move_time=0.3, hold_time=0.2),
-    )
-    record(pairs, config, workers=1)
-    settings = dataclasses.replace(PRESETS["cpu-small"], grid=40, batch_size=24, epochs=6, validation_fraction=0.1)
-    train([pairs], folder / "run", settings, progress=False)
-    return folder / "run" / "checkpoint.pt"
+
+    def build(folder):
+        config = RecordConfig(
+            scenes=400,
+            seed=11,
+            worlds=400,
+            scene=SceneConfig(placement="near"),
+            actions=ActionConfig(),
+            physics=PhysicsConfig(move_time=0.3, hold_time=0.2),
+        )
+        record(folder / "pairs.mcap", config, workers=1)
+        settings = dataclasses.replace(PRESETS["cpu-small"], grid=40, batch_size=24, epochs=6, validation_fraction=0.1)
+        train([folder / "pairs.mcap"], folder / "run", settings, progress=False)
+
+    return built_once("relprecond-encoder", build) / "run" / "checkpoint.pt"
 
 
 @pytest.fixture(scope="session")
-def unstack_file(tmp_path_factory):
+def unstack_file(built_once):
     """48 scenes of two or three blocks where the relation decides the label: a tower loses its base or
     its top, a block beside another goes; sizes and offsets vary. Parts: 32 train (count 3), 16 test (3)."""
-    specs = write_specs(tmp_path_factory.mktemp("unstack") / "specs.jsonl", relations_decide_specs(48, train=32))
-    path = specs.with_name("unstack.mcap")
-    config = TaskDatasetConfig("unstack", (Pool(3, "standard", "test", 1),), GenerationConfig(), batch_size=48)
-    make_task(path, config, workers=1, specs=specs)
-    return path
+
+    def build(folder):
+        specs = write_specs(folder / "specs.jsonl", relations_decide_specs(48, train=32))
+        config = TaskDatasetConfig("unstack", (Pool(3, "standard", "test", 1),), GenerationConfig(), batch_size=48)
+        make_task(folder / "unstack.mcap", config, workers=1, specs=specs)
+
+    return built_once("relprecond-unstack", build) / "unstack.mcap"

@@ -244,9 +244,20 @@ def test_f1_and_weighted_f1_against_hand_computed_values():
     assert f1 == pytest.approx(positive) and weighted == pytest.approx(0.5 * positive + 0.5 * negative)
 
 
+#: The plugins that read no relation embeddings need no encoder: their tests may run beside the encoder's group.
+WITHOUT_ENCODER = {"resnet18", "resnet34", "vgg", "real2sim", "centroid", "centroid_box", "discrete_rel"}
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("plugin", sorted(BUILTINS))
-def test_every_built_in_plugin_fits_and_predicts_on_a_tiny_task(plugin, unstack_file, encoder, tmp_path):
+@pytest.mark.parametrize(
+    "plugin",
+    [
+        pytest.param(name, marks=pytest.mark.xdist_group("relprecond-task")) if name in WITHOUT_ENCODER else name
+        for name in sorted(BUILTINS)
+    ],
+)
+def test_every_built_in_plugin_fits_and_predicts_on_a_tiny_task(plugin, unstack_file, request):
+    encoder = None if plugin in WITHOUT_ENCODER else request.getfixturevalue("encoder")
     config = EvalConfig(plugin, unstack_file, CUSTOM, encoder, seeds=(0,), folds=2, scale="demo", grid_pool=4)
     result = evaluate_plugin(config)
     assert result["applicable"] and result["train_scenes"] == 32 and result["test_scenes"] == 16

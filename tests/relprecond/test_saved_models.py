@@ -198,8 +198,9 @@ def test_train_on_the_command_line_and_what_it_refuses(unstack_file, tmp_path, c
     assert model.encoder is None and model.card["training"]["split"]["name"] == "345-7"
     assert main([*args, str(tmp_path), *options]) == 2
     assert "is a folder" in capsys.readouterr().err
-    assert main([*args, str(tmp_path / "missing" / "m.relp"), *options]) == 2
-    assert "does not exist" in capsys.readouterr().err
+    assert main([*args, str(tmp_path / "missing" / "m.relp"), *options]) == 0  # --out makes missing folders
+    assert (tmp_path / "missing" / "m.relp").is_file()
+    capsys.readouterr()
     registry = load_registry(external=False)
     registry.models["plain"] = RegisteredModel("plain", lambda context: Plain(), frozenset(), "", "tests", "tests", "0")
     with pytest.raises(ValueError, match="plugin plain cannot be saved: its model has no state"):
@@ -233,11 +234,13 @@ def test_predict_refuses_a_model_of_another_task_and_a_scene_with_one_object(sav
     write_model(forged, {**card, "task": {**card["task"], "kind": "cut"}}, arrays)
     assert main(["predict", "--model", str(forged), "--task", str(unstack_file), "--out", str(out)]) == 2
     assert "holds unstack scenes, but the model answers for cut" in capsys.readouterr().err
-    spec = {"objects": [{"shape": {"kind": "cuboid", "size": [0.08, 0.05, 0.04]}, "position": [0, 0, 0.02]}], "remove": 0}
+    block = {"shape": {"kind": "cuboid", "size": [0.08, 0.05, 0.04]}, "position": [0, 0, 0.02]}
+    far = {**block, "position": [0.9, 0, 0.02]}  # beyond the workspace: the sensor sees only the first block
+    spec = {"objects": [block, far], "remove": 0}
     specs = tmp_path / "lonely.jsonl"
     specs.write_text(json.dumps(spec) + "\n")
     lonely = tmp_path / "lonely.mcap"
-    make_task(lonely, TaskDatasetConfig("unstack", (Pool(1, "standard", "test", 1),)), workers=1, specs=specs)
+    make_task(lonely, TaskDatasetConfig("unstack", (Pool(2, "standard", "test", 1),)), workers=1, specs=specs)
     assert main(["predict", "--model", str(saved[0]), "--task", str(lonely), "--out", str(out)]) == 2
     assert "scene 0: 1 object seen (a non-empty mask); a precondition needs at least 2" in capsys.readouterr().err
     assert not out.exists() and not list(tmp_path.glob("lonely.mcap.relations-*"))
