@@ -154,3 +154,23 @@ def test_a_required_field_must_be_given():
     with pytest.raises(ValueError, match=r"give --name \(or --config FILE\)"):
         parse_config(Needs, parser.parse_args([]))
     assert parse_config(Needs, parser.parse_args(["--name", "x"])) == Needs("x")
+
+
+@dataclass(frozen=True)
+class Plan:
+    steps: dict[str, tuple[int, ...]] = field(default_factory=lambda: {"a": (1, 2)})
+    names: tuple[str, ...] = option((), help="names")
+
+
+def test_a_dict_of_typed_values_and_a_config_inside_another_file_are_read(tmp_path):
+    path = tmp_path / "plan.json"
+    write_config(Plan(steps={"b": (3,)}), path)
+    assert read_config(Plan, path) == Plan(steps={"b": (3,)})  # the lists read back as tuples
+    path.write_text(json.dumps({"steps": {"b": ["3"]}, "names": []}))
+    with pytest.raises(ValueError, match=r"steps\.b\[0\] must be an integer, got '3'"):
+        read_config(Plan, path)
+    path.write_text(json.dumps({"result": 1, "config": {"steps": {}, "names": ["x"]}}))
+    assert read_config(Plan, path, unwrap=lambda data: data["config"]) == Plan(steps={}, names=("x",))
+    parser = argparse.ArgumentParser()
+    add_options(parser, Plan)
+    assert "names" in parser.format_help() and "(default" not in parser.format_help()  # no default of an empty tuple

@@ -190,7 +190,8 @@ def add_options(
         if flag.meta["default_text"] is not None:
             default = f" (default {flag.meta['default_text']})"
         else:
-            default = "" if value is dataclasses.MISSING or value is None else f" (default {_shown(flag, value)})"
+            unset = value is dataclasses.MISSING or value is None or (isinstance(value, tuple) and not value)
+            default = "" if unset else f" (default {_shown(flag, value)})"
         names = [flag.name, *flag.meta["aliases"]]
         parser.add_argument(*names, help=flag.meta["help"] + default, **_argparse_options(flag))
 
@@ -272,8 +273,12 @@ def write_config(config: Any, path: Path) -> None:
     os.replace(temporary, path)
 
 
-def read_config(cls: type[Config], path: Path) -> Config:
+def read_config(cls: type[Config], path: Path, *, unwrap: Callable[[Any], Any] | None = None) -> Config:
     """The config of class ``cls`` saved at ``path`` (:func:`write_config`); every field must be there.
+
+    Args:
+        unwrap: takes the file's JSON data to the config's (a file that holds its config among other
+            things); it raises ValueError for a file without one.
 
     Raises:
         ValueError: in one line, naming the file: unreadable, not JSON, a missing or unknown key, a value
@@ -286,7 +291,7 @@ def read_config(cls: type[Config], path: Path) -> Config:
     except (UnicodeDecodeError, json.JSONDecodeError) as error:
         raise ValueError(f"--config {path}: not a JSON file ({error})") from None
     try:
-        return config_from_dict(cls, data)
+        return config_from_dict(cls, data if unwrap is None else unwrap(data))
     except ValueError as error:
         raise ValueError(f"--config {path}: {error}") from None
 
@@ -338,6 +343,8 @@ def _typed(hint: Any, value: Any, name: str) -> Any:
         if value in args and not isinstance(value, bool):
             return value
     elif origin is dict or hint is dict:
+        if isinstance(value, dict) and args:  # dict[str, V]: each value a V
+            return {key: _typed(args[1], item, f"{name}.{key}") for key, item in value.items()}
         if isinstance(value, dict):
             return value
     elif hint is type(None):
