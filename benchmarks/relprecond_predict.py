@@ -25,7 +25,8 @@ import torch
 
 from relembed.checkpoint import new_run, save_checkpoint
 from relembed.config import PRESETS
-from relprecond.evaluate import EvalConfig, evaluate_plugin
+from relprecond.config import EvalConfig
+from relprecond.evaluate import evaluate_plugin
 from relprecond.inputs import Encoder, SensedScene, compute_relations, embed_pairs
 from relprecond.precondition import Precondition, train_precondition
 from relprecond.predict import predict_task_file

@@ -19,7 +19,8 @@ import os
 import time
 from pathlib import Path
 
-from relprecond.evaluate import EvalConfig, read_task_file
+from relprecond.config import EvalConfig
+from relprecond.evaluate import read_task_file
 from relprecond.inputs import Encoder, cached_relations, file_digest
 from relprecond.paper import PAPER
 from relprecond.plugins import load_registry

@@ -10,7 +10,8 @@ import torch
 
 import relprecond
 from relprecond.cli import main
-from relprecond.evaluate import EvalConfig, evaluate_plugin, read_task_file
+from relprecond.config import EvalConfig
+from relprecond.evaluate import evaluate_plugin, read_task_file
 from relprecond.inputs import Encoder, build_inputs, cached_relations, file_digest, relation_cache_path
 from relprecond.plugins import load_registry
 from relprecond.plugins.relational import SPARSE_DISTANCE, GraphNetwork, RelationNetwork, graph_batch

@@ -9,7 +9,8 @@ import torch
 from sklearn.metrics import f1_score
 
 import relprecond.evaluate
-from relprecond.evaluate import EvalConfig, evaluate_plugin, read_task_file
+from relprecond.config import EvalConfig
+from relprecond.evaluate import evaluate_plugin, read_task_file
 from relprecond.inputs import SceneInputs
 from relprecond.plugins.relational import GraphCollate, GraphNetwork, GraphNetworkConfig, graph_batch
 from relprecond.rules import Rule, best_rule, decided_share, exact_masks, scene_bits

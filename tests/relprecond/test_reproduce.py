@@ -7,7 +7,9 @@ import json
 import pytest
 
 from relprecond.cli import main
-from relprecond.reproduce import ReproducePreset, reproduce
+from relprecond.config import REPRODUCE_PRESETS, ReproduceConfig, ReproducePreset
+from relprecond.reproduce import reproduce
+from relvox.options import read_config, write_config
 
 #: 48 + 24 pair scenes, one epoch of the small encoder, the tiny unstacking pools of one split, one seed.
 TINY = ReproducePreset(
@@ -30,7 +32,9 @@ TINY = ReproducePreset(
 @pytest.mark.slow
 def test_every_stage_runs_into_a_new_folder_and_a_second_run_recomputes_nothing(tmp_path, monkeypatch):
     folder = tmp_path / "not" / "yet" / "there"
-    report = reproduce(folder, TINY, workers=1, plugins=["centroid", "gnn_sparse"], say=lambda message: None)
+    config = ReproduceConfig(preset=TINY, workers=1, plugins=("centroid", "gnn_sparse"))
+    report = reproduce(folder, config, say=lambda message: None)
+    assert read_config(ReproduceConfig, folder / "config.json") == config  # kept beside the report
     text = report.read_text()
     assert "## unstack: train 3, 4, 5 -> test 7 (" in text
     rows = [line for line in text.splitlines() if line.startswith("| ")]
@@ -71,7 +75,7 @@ def test_every_stage_runs_into_a_new_folder_and_a_second_run_recomputes_nothing(
         ("relprecond.reproduce", "evaluate_plugin"),
     ):
         monkeypatch.setattr(importlib.import_module(module), name, refuse)
-    again = reproduce(folder, TINY, workers=1, plugins=["centroid", "gnn_sparse"], say=lambda message: None)
+    again = reproduce(folder, config, say=lambda message: None)
     assert "Cells that failed" not in again.read_text()
     assert [line for line in again.read_text().splitlines() if line.startswith("| centroid")] == [
         line for line in text.splitlines() if line.startswith("| centroid")
@@ -79,9 +83,8 @@ def test_every_stage_runs_into_a_new_folder_and_a_second_run_recomputes_nothing(
     monkeypatch.undo()
     # Another task file of the task: every split's models are also tested on all its scenes.
     other = folder / "tasks" / "unstack-relations.mcap"
-    tested = reproduce(
-        folder, TINY, workers=1, plugins=["centroid"], test_tasks=[other], test_part="all", say=lambda message: None
-    ).read_text()
+    config = ReproduceConfig(preset=TINY, workers=1, plugins=("centroid",), test_tasks=(other,), test_part="all")
+    tested = reproduce(folder, config, say=lambda message: None).read_text()
     assert "## unstack: train 3, 4, 5 -> test 7 (" in tested and f", tested on {other}" in tested
     on_other = next((folder / "results" / "unstack" / "345-7").glob("on-unstack-relations-*"))
     cell = json.loads((on_other / "centroid.json").read_text())
@@ -97,3 +100,35 @@ def test_the_command_refuses_an_output_that_is_a_file_and_unknown_plugins(tmp_pa
     assert main(["reproduce", "--out", str(tmp_path / "new"), "--plugins", "no_such_model"]) == 2
     assert "no_such_model" in capsys.readouterr().err
     assert not (tmp_path / "new").exists()  # refused before anything was made
+
+
+@pytest.fixture
+def asked(monkeypatch):
+    """The (folder, config) that each `relprecond reproduce` command line would run (nothing is run)."""
+    calls = []
+
+    def record(folder, config):
+        calls.append((folder, config))
+        (folder / "report.md").write_text("a report\n")
+        return folder / "report.md"
+
+    monkeypatch.setattr(importlib.import_module("relprecond.reproduce"), "reproduce", record)
+    return calls
+
+
+def test_the_command_runs_a_preset_or_a_saved_config_with_the_flags_given_in_place(tmp_path, asked, capsys):
+    out = tmp_path / "made" / "here"
+    assert main(["reproduce", "--out", str(out)]) == 0  # the README's demo: the demo preset, every plugin, on cpu
+    assert asked[-1] == (out, ReproduceConfig(preset=REPRODUCE_PRESETS["demo"])) and out.is_dir()
+    assert main(["reproduce", "--preset", "quick", "--out", str(out), "--device", "cuda:1", "--workers", "3"]) == 0
+    assert asked[-1][1] == ReproduceConfig(preset=REPRODUCE_PRESETS["quick"], device="cuda:1", workers=3)
+    saved = tmp_path / "config.json"
+    write_config(ReproduceConfig(preset=TINY, plugins=("centroid",), test_part="all"), saved)
+    assert main(["reproduce", "--config", str(saved), "--out", str(out), "--test-part", "test"]) == 0
+    assert asked[-1][1] == ReproduceConfig(preset=TINY, plugins=("centroid",))
+    assert main(["reproduce", "--config", str(saved), "--preset", "demo", "--out", str(out)]) == 2
+    assert "--config holds its preset: leave out --preset" in capsys.readouterr().err
+    saved.write_text(saved.read_text().replace('"workers": null', '"workers": 0'))
+    assert main(["reproduce", "--config", str(saved), "--out", str(out)]) == 2
+    assert f"--config {saved}: workers must be an integer >= 1 or null, got 0" in capsys.readouterr().err
+    assert len(asked) == 3

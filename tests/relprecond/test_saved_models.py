@@ -7,7 +7,8 @@ import pytest
 
 from relembed.checkpoint import load_checkpoint, save_checkpoint
 from relprecond.cli import main
-from relprecond.evaluate import EvalConfig, evaluate_plugin, read_task_file
+from relprecond.config import EvalConfig, read_eval_config
+from relprecond.evaluate import evaluate_plugin, read_task_file
 from relprecond.make import TaskDatasetConfig, make_task
 from relprecond.plugins import RegisteredModel, load_registry
 from relprecond.precondition import Precondition, check_task_file, train_precondition
@@ -15,6 +16,7 @@ from relprecond.splits import Split
 from relprecond.tasks import GenerationConfig, Pool
 from relprecond.tasks.showcase import relations_decide_specs, write_specs
 from relvox import Grid
+from relvox.options import write_config
 
 # The session fixtures these tests share are built once, by one xdist worker (pyproject: --dist loadgroup).
 pytestmark = pytest.mark.xdist_group("relprecond-encoder")
@@ -198,8 +200,8 @@ def test_train_on_the_command_line_and_what_it_refuses(unstack_file, tmp_path, c
     assert model.encoder is None and model.card["training"]["split"]["name"] == "345-7"
     assert main([*args, str(tmp_path), *options]) == 2
     assert "is a folder" in capsys.readouterr().err
-    assert main([*args, str(tmp_path / "missing" / "m.relp"), *options]) == 2
-    assert "does not exist" in capsys.readouterr().err
+    assert main([*args, str(tmp_path / "missing" / "m.relp"), *options]) == 0  # a missing folder is made
+    assert Precondition.load(tmp_path / "missing" / "m.relp").card["training"]["split"]["name"] == "345-7"
     registry = load_registry(external=False)
     registry.models["plain"] = RegisteredModel("plain", lambda context: Plain(), frozenset(), "", "tests", "tests", "0")
     with pytest.raises(ValueError, match="plugin plain cannot be saved: its model has no state"):
@@ -255,3 +257,30 @@ def test_eval_refuses_a_bad_test_task_before_it_computes_or_writes_anything(unst
     assert main([*args, "--test-part", "all"]) == 2
     assert "--test-part goes with --test-task" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["unstack.mcap"]  # no relations cache, no result
+
+
+def test_eval_and_train_start_from_a_saved_config_or_an_eval_result(unstack_file, tmp_path, capsys):
+    first = tmp_path / "r.json"
+    args = ["--plugin", "centroid", "--task", str(unstack_file), "--split", "345-7", "--test-task", str(unstack_file)]
+    options = ["--test-part", "all", "--seeds", "2", "--folds", "2", "--scale", "demo", "--no-progress"]
+    assert main(["eval", *args, *options, "--out", str(first)]) == 0
+    result = json.loads(first.read_text())
+    wanted = EvalConfig(
+        "centroid", unstack_file, "345-7", seeds=SEEDS, folds=2, scale="demo", test_task=unstack_file, test_part="all"
+    )
+    assert read_eval_config(first) == wanted
+    again = tmp_path / "new" / "r.json"
+    assert main(["eval", "--config", str(first), "--seeds", "1", "--out", str(again), "--no-progress"]) == 0
+    assert json.loads(again.read_text())["config"] == {**result["config"], "seeds": [0]}
+    saved = tmp_path / "config.json"
+    write_config(wanted, saved)
+    model = tmp_path / "m.relp"
+    assert main(["train", "--config", str(saved), "--out", str(model), "--no-progress"]) == 0  # its test task is not read
+    assert Precondition.load(model).card["training"]["split"]["name"] == "345-7"
+    capsys.readouterr()
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({**result, "config": {**result["config"], "folds": 1}}))
+    assert main(["eval", "--config", str(bad)]) == 2
+    assert f"--config {bad}: folds must be an integer >= 2, got 1" in capsys.readouterr().err
+    assert main(["eval", "--task", str(unstack_file)]) == 2
+    assert "give --plugin, --split (or --config FILE)" in capsys.readouterr().err

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from relprecond.evaluate import RESULT_FORMAT
+from relprecond.config import RESULT_FORMAT
 from relprecond.inputs import file_digest
 from relviz import colors
 from relviz.readback import blueprint_views, read_recording

@@ -2,28 +2,36 @@
 
 ``make-task`` generates a task dataset, ``info`` describes one (``--baselines``: trivial baselines per
 split); ``eval`` scores a plugin on a split; ``train`` saves a fitted model (.relp) and ``predict`` answers
-with it; ``plugins`` lists the models; ``reproduce`` runs the whole pipeline into one folder.
+with it; ``plugins`` lists the models; ``reproduce`` runs the whole pipeline into one folder. The flags of
+``make-task``'s generation, ``eval``, ``train`` and ``reproduce`` are the fields of their configs
+(:mod:`relprecond.config`, :class:`relprecond.tasks.GenerationConfig`; :mod:`relvox.options`).
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import sys
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from relvox.argtypes import bounded, device, output_file, output_folder
+from relvox.options import add_options, given_options, parse_config, replace_options
+
+if TYPE_CHECKING:
+    from relprecond.config import EvalConfig, ReproduceConfig
 
 _non_negative_int = bounded(int, minimum=0)
 _positive_int = bounded(int, minimum=1)
-_non_negative_float = bounded(float, minimum=0)
-_fraction = bounded(float, minimum=0, maximum=1)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from relprecond.tasks import FAMILIES, PARTS, TASKS
+    from relprecond.config import REPRODUCE_PRESETS, EvalConfig, ReproduceConfig
+    from relprecond.splits import PRESET_SIZES
+    from relprecond.tasks import FAMILIES, PARTS, TASKS, GenerationConfig
 
     parser = argparse.ArgumentParser(prog="relprecond", description="Skill preconditions from object relations.")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -34,23 +42,18 @@ def build_parser() -> argparse.ArgumentParser:
     target = make.add_mutually_exclusive_group(required=True)
     target.add_argument("--out", type=Path, help="the dataset to write (.mcap); missing folders are made")
     target.add_argument("--out-dir", type=Path, help="with --preset: one dataset per task into this folder (made if missing)")
-    make.add_argument(
-        "--preset", choices=("paper", "quick", "demo", "tiny"), help="every pool of the paper's splits, for every task"
-    )
-    make.add_argument("--seed", type=_non_negative_int, default=0, help="master seed; scene i depends only on (seed, i)")
+    make.add_argument("--preset", choices=tuple(PRESET_SIZES), help="every pool of the paper's splits, for every task")
     make.add_argument("--counts", type=_non_negative_int, nargs="+", help="object counts (distractors for cut) of the pools")
     make.add_argument("--scenes", type=_positive_int, default=20, help="scenes per count (default 20)")
     make.add_argument("--family", choices=FAMILIES, default="standard", help="shapes and sizes (default standard)")
     make.add_argument("--part", choices=PARTS, default="train", help="which part of the splits the scenes are (default train)")
-    make.add_argument("--noise", type=_non_negative_float, default=1.0, help="sensor noise level: 0 perfect, 1 default")
-    make.add_argument("--positive-fraction", type=_fraction, default=0.5, help="share of positive scenes drawn (default 0.5)")
+    add_options(make, GenerationConfig, config_file=False)
     make.add_argument("--scenes-from", type=Path, help="label and sense the explicit scenes of this JSON-lines file")
-    make.add_argument("--device", type=device, default="cpu", help="warp device of the physics and ray casting: cpu or cuda:N")
     make.add_argument("--workers", type=_positive_int, help="CPU worker processes (default one per core)")
     state = make.add_mutually_exclusive_group()
     state.add_argument("--resume", action="store_true", help="continue an interrupted run of the same settings")
     state.add_argument("--force", action="store_true", help="overwrite an existing file")
-    make.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_no_progress(make)
     info = commands.add_parser("info", help="task, class balance per pool, sensor settings; trivial baselines per split")
     info.add_argument("file", type=Path)
     info.add_argument(
@@ -60,92 +63,58 @@ def build_parser() -> argparse.ArgumentParser:
         "and the share of each pool that the task's one-feature rule decides",
     )
     evaluate = commands.add_parser("eval", help="train a plugin's model on a split and score it on the split's test scenes")
-    _add_fit_options(evaluate)
-    evaluate.add_argument(
-        "--test-task",
-        type=Path,
-        help="test on this task file (same task; e.g. another seed or hand-built scenes) instead of the split's test pools",
-    )
-    evaluate.add_argument(
-        "--test-part",
-        choices=("test", "all"),
-        default="test",
-        help="with --test-task: its scenes of the split's test pools (default), or all of them",
-    )
-    evaluate.add_argument("--out", type=Path, help="write the result (scores, predictions, fingerprints) as JSON here")
+    _add_eval_config(evaluate)
+    add_options(evaluate, EvalConfig, config_file=False)
+    evaluate.add_argument("--out", type=Path, help="write the result (scores, predictions, fingerprints, config) as JSON here")
+    _add_no_progress(evaluate)
     fit = commands.add_parser("train", help="fit a plugin's model on a split's training scenes and save it (.relp)")
-    _add_fit_options(fit)
-    fit.add_argument("--out", type=Path, required=True, help="the model file to write (.relp)")
+    _add_eval_config(fit)
+    add_options(fit, EvalConfig, skip=_EVAL_ONLY, config_file=False)
+    fit.add_argument("--out", type=Path, required=True, help="the model file to write (.relp); missing folders are made")
+    _add_no_progress(fit)
     predict = commands.add_parser("predict", help="a saved model's probability and answer for every scene of a task file")
     predict.add_argument("--model", type=Path, required=True, help="a model of `relprecond train` (.relp)")
     predict.add_argument("--task", type=Path, required=True, help="a task file of the model's task (make-task, --scenes-from)")
     predict.add_argument("--encoder", type=Path, help="the model's encoder checkpoint (default: the one its card names)")
     predict.add_argument("--seed", type=_non_negative_int, help="answer with this seed's model (default: the card's)")
-    predict.add_argument("--device", type=device, default="cpu", help="torch device: cpu or cuda:N")
+    predict.add_argument("--device", type=device, default="cpu", help="torch device: cpu or cuda:N (default cpu)")
     predict.add_argument("--out", type=Path, help="write the predictions as JSON here (`relviz replay TASK --predictions`)")
-    predict.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_no_progress(predict)
     commands.add_parser("plugins", help="list the precondition models: name, plugin, distribution, version, inputs")
     again = commands.add_parser(
         "reproduce", help="the whole pipeline: pairs, encoder, tasks, every plugin on every split, a report beside the paper's"
     )
-    again.add_argument("--preset", choices=("demo", "quick", "paper"), default="demo", help="how big (default demo)")
+    again.add_argument(
+        "--preset", choices=tuple(REPRODUCE_PRESETS), help="how big (default demo; not with --config, which holds its own)"
+    )
+    again.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE.json",
+        help="rerun the config.json of an earlier run (its preset and options); flags given override it",
+    )
     again.add_argument(
         "--out", type=Path, required=True, help="the folder of everything it makes, created if missing (resumes what is there)"
     )
-    again.add_argument("--plugins", nargs="+", help="only these plugins (default: every registered one)")
-    again.add_argument("--device", type=device, default="cpu", help="cpu or cuda:N (the paper preset wants a GPU)")
-    again.add_argument("--workers", type=_positive_int, help="CPU worker processes (default one per core)")
-    again.add_argument(
-        "--test-task",
-        type=Path,
-        nargs="+",
-        default=[],
-        help="task files of one's own: every split of their task is also tested on each of them",
-    )
-    again.add_argument(
-        "--test-part",
-        choices=("test", "all"),
-        default="test",
-        help="with --test-task: their scenes of each split's test pools (default), or all of them",
-    )
+    add_options(again, ReproduceConfig, config_file=False)
     return parser
 
 
-def _add_fit_options(parser: argparse.ArgumentParser) -> None:
-    """The options of a training cell, shared by ``eval`` and ``train`` (:class:`relprecond.evaluate.EvalConfig`)."""
-    parser.add_argument("--plugin", required=True, help="the model (`relprecond plugins` lists them)")
-    parser.add_argument("--task", type=Path, required=True, help="the task dataset (.mcap of relprecond make-task)")
-    parser.add_argument("--split", required=True, help="the split (e.g. 345-7; `relprecond info FILE` names the task's)")
+#: The options of an evaluation that ``train`` has not: it reads the training split only.
+_EVAL_ONLY = ("test_task", "test_part")
+
+
+def _add_eval_config(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--encoder", type=Path, help="relembed checkpoint (default: $RELPRECOND_ENCODER, runs/encoder/checkpoint.pt)"
+        "--config",
+        type=Path,
+        metavar="FILE.json",
+        help="start from this config: a saved one, or the config of an eval result (`relprecond eval --out`); "
+        "flags given override it",
     )
-    parser.add_argument("--seeds", type=_positive_int, default=10, help="training runs with seeds 0..N-1 (default 10)")
-    parser.add_argument(
-        "--folds",
-        type=bounded(int, minimum=2),
-        default=5,
-        help="k of the k-fold CV that selects on the training split (default 5)",
-    )
-    parser.add_argument(
-        "--readout",
-        choices=("mean", "sum"),
-        default="mean",
-        help="the relational models' pooling (default mean; sum: the paper's)",
-    )
-    parser.add_argument(
-        "--scale",
-        choices=("paper", "quick", "demo"),
-        default="paper",
-        help="training settings (quick: for CPUs; demo: a few epochs)",
-    )
-    parser.add_argument(
-        "--relations",
-        choices=("sensed", "exact"),
-        default="sensed",
-        help="pair grids of the relations: the sensed masks (default) or the exact objects (an oracle)",
-    )
-    parser.add_argument("--grid-pool", type=_positive_int, default=1, help="max-pool the CNN baselines' scene grid by this")
-    parser.add_argument("--device", type=device, default="cpu", help="torch device: cpu or cuda:N")
+
+
+def _add_no_progress(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -153,11 +122,9 @@ def _configs(args: argparse.Namespace) -> list[tuple[Path, object]]:
     """(output path, TaskDatasetConfig) of every dataset the command asks for."""
     from relprecond.make import TaskDatasetConfig
     from relprecond.splits import preset_pools
-    from relprecond.tasks import TASKS, GenerationConfig, Pool, SensingConfig
+    from relprecond.tasks import TASKS, GenerationConfig, Pool
 
-    generation = GenerationConfig(
-        seed=args.seed, positive_fraction=args.positive_fraction, sensing=SensingConfig(noise=args.noise, device=args.device)
-    )
+    generation = parse_config(GenerationConfig, args)
     if args.preset is not None:
         if args.out_dir is None:
             raise ValueError("--preset writes one dataset per task: give --out-dir, not --out")
@@ -320,32 +287,27 @@ def _check_device(device: str) -> None:
             raise ValueError(f"--device {device}: CUDA is not available here")
 
 
-def _fit_config(args: argparse.Namespace, **extra: object):
-    from relprecond.evaluate import EvalConfig
+def _eval_config(args: argparse.Namespace, *, skip: Sequence[str] = ()) -> EvalConfig:
+    """The config of ``eval`` (``train``: ``skip`` its options that only evaluations have): ``--config`` (its
+    test task left out for ``train``), else the defaults, with the flags given in place of their values."""
+    from relprecond.config import EvalConfig, read_eval_config
 
-    _check_device(args.device)
+    if args.config is None:
+        config = parse_config(EvalConfig, args, skip=skip)
+    else:
+        config = replace_options(read_eval_config(args.config), given_options(EvalConfig, args, skip=skip))
+        if skip:
+            config = dataclasses.replace(config, test_task=None, test_part="test")
+    _check_device(config.device)
     _check_out(args.out)
-    return EvalConfig(
-        args.plugin,
-        args.task,
-        args.split,
-        args.encoder,
-        tuple(range(args.seeds)),
-        folds=args.folds,
-        scale=args.scale,
-        grid_pool=args.grid_pool,
-        readout=args.readout,
-        relations=args.relations,
-        device=args.device,
-        **extra,
-    )
+    return config
 
 
 def run_eval(args: argparse.Namespace) -> int:
     from relprecond.evaluate import evaluate_plugin, format_table, write_result
 
-    config = _fit_config(args, test_task=args.test_task, test_part=args.test_part)
-    if args.test_task is None and args.test_part != "test":
+    config = _eval_config(args)
+    if config.test_task is None and config.test_part != "test":
         raise ValueError("--test-part goes with --test-task")
     result = evaluate_plugin(config, progress=not args.no_progress)
     print(format_table([result]))
@@ -358,7 +320,7 @@ def run_eval(args: argparse.Namespace) -> int:
 def run_train(args: argparse.Namespace) -> int:
     from relprecond.precondition import train_precondition
 
-    config = _fit_config(args)
+    config = _eval_config(args, skip=_EVAL_ONLY)
     precondition = train_precondition(config, progress=not args.no_progress)
     precondition.save(args.out)
     print(f"wrote {args.out}: {precondition.describe()}")
@@ -412,30 +374,36 @@ def run_plugins(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_reproduce(args: argparse.Namespace) -> int:
-    from relprecond.reproduce import PRESETS, reproduce
+def reproduce_config(args: argparse.Namespace) -> ReproduceConfig:
+    """The config of ``reproduce``: ``--config`` or ``--preset`` (default demo), with the flags given in place
+    of their values."""
+    from relprecond.config import REPRODUCE_PRESETS, ReproduceConfig
 
+    if args.config is not None and args.preset is not None:
+        raise ValueError("--config holds its preset: leave out --preset")
+    if args.config is not None:
+        return parse_config(ReproduceConfig, args)
+    return parse_config(ReproduceConfig, args, base=ReproduceConfig(preset=REPRODUCE_PRESETS[args.preset or "demo"]))
+
+
+def run_reproduce(args: argparse.Namespace) -> int:
+    from relprecond.reproduce import reproduce
+
+    config = reproduce_config(args)
     if args.out.exists() and not args.out.is_dir():
         raise ValueError(f"--out: {args.out} exists and is not a folder")
-    if args.plugins:
+    if config.plugins:
         from relprecond.plugins import load_registry
 
         registry = load_registry()
-        for name in args.plugins:
+        for name in config.plugins:
             registry.get(name)  # unknown names fail now, with the known ones, not after hours of work
     from relprecond.evaluate import read_task_file
 
-    for path in args.test_task:
+    for path in config.test_tasks:
         read_task_file(path)  # a missing, damaged or foreign file fails now, not after hours of work
-    report = reproduce(
-        args.out,
-        PRESETS[args.preset],
-        device=args.device,
-        workers=args.workers,
-        plugins=args.plugins,
-        test_tasks=args.test_task,
-        test_part=args.test_part,
-    )
+    output_folder(args.out, flag="--out")
+    report = reproduce(args.out, config)
     print(report.read_text())
     print(f"wrote {report}")
     return 0

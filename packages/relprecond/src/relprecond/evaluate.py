@@ -13,13 +13,14 @@ import os
 import time
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from relprecond.inputs import RELATION_SOURCES, Encoder, SceneInputs, build_inputs, cached_relations, file_digest
+from relprecond.config import DEFAULT_ENCODER, ENCODER_VARIABLE, RESULT_FORMAT, EvalConfig
+from relprecond.inputs import Encoder, SceneInputs, build_inputs, cached_relations, file_digest
 from relprecond.plugins import ModelContext, PluginRegistry, RegisteredModel, load_registry
 from relprecond.schema import TASK_FORMAT, TaskScene
 from relprecond.splits import Split, split_named
@@ -29,61 +30,8 @@ from relprecond.training import selection_folds
 from relsim.files import replace_when_complete
 from relsim.provenance import package_versions, source_revision
 
-RESULT_FORMAT = "relprecond-eval-1"
-#: Where the encoder is looked for when none is given: this variable, then this path (from the working folder).
-ENCODER_VARIABLE = "RELPRECOND_ENCODER"
-DEFAULT_ENCODER = Path("runs/encoder/checkpoint.pt")
 #: A scene is predicted to satisfy the precondition where the model's probability is at least this.
 THRESHOLD = 0.5
-#: Which scenes of a --test-task file are tested: the split's test pools, or every scene.
-TEST_PARTS = ("test", "all")
-
-
-@dataclass(frozen=True)
-class EvalConfig:
-    """One evaluation.
-
-    Attributes:
-        plugin: the model's registered name.
-        task_file: the task dataset; split: the name of one of its task's splits (:data:`relprecond.SPLITS`),
-            or a :class:`relprecond.Split` of one's own.
-        encoder: the relembed checkpoint of the relation embeddings (see :func:`resolve_encoder`).
-        seeds: one training run per seed.
-        folds: the k of the k-fold cross-validation that selects the hyper-parameters (on the training split).
-        scale: "paper", "quick" or "demo" (see :class:`relprecond.plugins.ModelContext`); grid_pool:
-            max-pooling factor of the CNN baselines' scene grid.
-        readout: the relational models' pooling, "mean" or "sum" (the paper's).
-        relations: the pair grids of the relation embeddings, "sensed" (the sensor's masks) or "exact"
-            (the exact objects: an oracle that tells the sensor's errors from the representation's).
-        device: torch device.
-        test_task: test on this task file's scenes (of the same task) instead of the split's test pools of
-            ``task_file``; test_part: which of its scenes, "test" (the split's test pools) or "all".
-    """
-
-    plugin: str
-    task_file: Path
-    split: str | Split
-    encoder: Path | None = None
-    seeds: tuple[int, ...] = tuple(range(10))
-    folds: int = 5
-    scale: str = "paper"
-    grid_pool: int = 1
-    readout: str = "mean"
-    relations: str = "sensed"
-    device: str = "cpu"
-    test_task: Path | None = None
-    test_part: str = "test"
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        if not self.seeds:
-            raise ValueError("seeds: give at least one seed")
-        if isinstance(self.folds, bool) or not isinstance(self.folds, int) or self.folds < 2:
-            raise ValueError(f"folds must be an integer >= 2, got {self.folds!r}")
-        if self.test_part not in TEST_PARTS:
-            raise ValueError(f"test_part must be one of {', '.join(TEST_PARTS)}, got {self.test_part!r}")
-        if self.relations not in RELATION_SOURCES:
-            raise ValueError(f"relations must be one of {', '.join(RELATION_SOURCES)}, got {self.relations!r}")
 
 
 def resolve_encoder(path: Path | None) -> Path:

@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from relprecond.evaluate import THRESHOLD, Cell, EvalConfig, fit_models, open_cell, resolve_encoder, task_of
+from relprecond.config import EvalConfig
+from relprecond.evaluate import THRESHOLD, Cell, fit_models, open_cell, resolve_encoder, task_of
 from relprecond.inputs import Encoder, SensedScene, build_inputs, compute_relations, visible_objects
 from relprecond.modelfile import MODEL_FORMAT, read_model, write_model
 from relprecond.plugins import ModelContext, PluginRegistry, RegisteredModel, load_registry

@@ -12,13 +12,14 @@ import dataclasses
 import json
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from relprecond.evaluate import EvalConfig, evaluate_plugin, read_task_file, score_text, write_result
+from relprecond.config import EvalConfig, ReproduceConfig, ReproducePreset
+from relprecond.evaluate import evaluate_plugin, read_task_file, score_text, write_result
 from relprecond.paper import PAPER, TABLES
 from relprecond.plugins import PluginRegistry, load_registry
 from relprecond.rules import decided_shares
@@ -28,91 +29,7 @@ from relprecond.stats import METRICS, Difference, bootstrap_interval, paired_dif
 from relprecond.tasks import GenerationConfig, SensingConfig, task_generator
 from relprecond.trivial import Baseline, trivial_baselines
 from relsim.files import replace_when_complete
-
-
-@dataclass(frozen=True, kw_only=True)
-class ReproducePreset:
-    """How big each stage is.
-
-    Attributes:
-        pair_scenes, held_scenes: pair scenes of the encoder's training data and held-out data.
-        encoder: relembed preset name; encoder_epochs: its epochs.
-        task_preset: the pools of the task datasets (:data:`relprecond.splits.PRESET_SIZES`).
-        splits: the splits evaluated, per task (None: all of the paper's).
-        seeds: training runs per cell; folds: the k of the selection's k-fold CV; scale: the plugins'
-        training scale ("paper", "quick" or "demo"); grid_pool: the CNNs' grid pooling.
-        ablations: loss presets of extra encoders (Table 4), evaluated with ``ablation_plugins``.
-        oracle_plugins: plugins evaluated a second time on the exact objects' relations (row ``NAME@exact``).
-        showcase_scenes: scenes of the relations-decide split (:mod:`relprecond.tasks.showcase`, half of
-            them for training; 0: none), evaluated with ``showcase_plugins``.
-        measures: whether the preset's own splits are large enough to measure anything (else the report
-            says that they only exercise the pipeline).
-    """
-
-    name: str
-    pair_scenes: int
-    held_scenes: int
-    encoder: str
-    encoder_epochs: int
-    task_preset: str
-    splits: dict[str, tuple[str, ...]] | None = None
-    seeds: int
-    folds: int = 5
-    scale: str
-    grid_pool: int = 1
-    ablations: tuple[str, ...] = ()
-    oracle_plugins: tuple[str, ...] = ("gnn_sparse",)
-    showcase_scenes: int = 0
-    showcase_plugins: tuple[str, ...] = ("gnn_sparse", "discrete_rel", "centroid")
-    measures: bool = True
-    ablation_plugins: dict[tuple[str, str], str] = field(
-        default_factory=lambda: {("cut", "012-4"): "gnn", ("unstack", "345-7"): "gnn_sparse"}
-    )
-
-
-PRESETS: dict[str, ReproducePreset] = {
-    "demo": ReproducePreset(
-        name="demo",
-        pair_scenes=600,
-        held_scenes=300,
-        encoder="cpu-small",
-        encoder_epochs=4,
-        task_preset="demo",
-        splits={"sweep": ("34-4",), "cut": ("01-2",), "unstack": ("345-7",)},
-        seeds=1,
-        folds=2,
-        scale="demo",
-        grid_pool=4,
-        showcase_scenes=48,
-        measures=False,
-    ),
-    # every split of the paper on two CPU cores: small pools, one seed, short training
-    "quick": ReproducePreset(
-        name="quick",
-        pair_scenes=1500,
-        held_scenes=500,
-        encoder="cpu-small",
-        encoder_epochs=4,
-        task_preset="quick",
-        seeds=1,
-        folds=3,
-        scale="quick",
-        grid_pool=4,
-        measures=False,
-    ),
-    "paper": ReproducePreset(
-        name="paper",
-        pair_scenes=100_000,
-        held_scenes=2000,
-        encoder="paper",
-        encoder_epochs=10,
-        task_preset="paper",
-        seeds=10,
-        folds=5,
-        scale="paper",
-        ablations=("predictive-only", "no-contact-predictive", "contrastive-only", "position-only"),
-    ),
-}
+from relvox.options import write_config
 
 
 class Stages:
@@ -433,22 +350,14 @@ def write_report(
     return report
 
 
-def reproduce(
-    folder: Path,
-    preset: ReproducePreset,
-    *,
-    device: str = "cpu",
-    workers: int | None = None,
-    plugins: Sequence[str] | None = None,
-    test_tasks: Sequence[Path] = (),
-    test_part: str = "test",
-    say: Callable[[str], None] = print,
-) -> Path:
-    """Run (or continue) the whole pipeline into ``folder``; returns the report's path.
+def reproduce(folder: Path, config: ReproduceConfig, *, say: Callable[[str], None] = print) -> Path:
+    """Run (or continue) the whole pipeline of ``config`` into ``folder``; returns the report's path.
 
-    ``test_tasks``: task files of one's own (another seed, hand-built scenes); every split of their task
-    is also tested on each of them (``test_part``: its scenes of the split's test pools, or "all")."""
+    ``folder/config.json`` keeps ``config`` (``relprecond reproduce --config`` reads it). Every split of the
+    test tasks' task is also tested on each of them."""
     folder.mkdir(parents=True, exist_ok=True)
+    write_config(config, folder / "config.json")
+    preset, device, workers, test_part = config.preset, config.device, config.workers, config.test_part
     stages = Stages(folder, say)
     pairs, held = folder / "pairs.mcap", folder / "pairs-held.mcap"
     stages.run("record pairs", lambda: _record(pairs, preset.pair_scenes, 0, device, workers))
@@ -464,7 +373,7 @@ def reproduce(
     }
     files = stages.run("make tasks", lambda: _make_tasks(folder / "tasks", preset, device, workers))
     registry = load_registry()
-    names = list(plugins) if plugins is not None else sorted(registry.models)
+    names = list(config.plugins) if config.plugins is not None else sorted(registry.models)
     cells: dict[tuple[str, str, str], dict[str, dict[str, Any]]] = {}
     summaries: dict[tuple[str, str, str], SplitSummary] = {}
     failures: dict[str, str] = {}
@@ -474,7 +383,7 @@ def reproduce(
         from relprecond.inputs import file_digest
 
         others = []  # (path, task, digest, scenes) of each test task
-        for other in test_tasks:
+        for other in config.test_tasks:
             metadata, scenes = read_task_file(other)
             kind = task_of(metadata, Path(other))
             if not any(job.task == kind for job in files):
@@ -497,7 +406,7 @@ def reproduce(
                             targets.append((str(other), other, other_digest, chosen_scenes))
                 jobs = [(name, checkpoint, name, "sensed") for name in chosen]
                 jobs += [(f"{name}@exact", checkpoint, name, "exact") for name in preset.oracle_plugins if name in chosen]
-                ablation = preset.ablation_plugins.get((task, split_name))
+                ablation = preset.ablation_plugins.get(task, {}).get(split_name)
                 jobs += [(f"{ablation}@{losses}", ablated[losses], ablation, "sensed") for losses in ablated if ablation in names]
                 for tested_on, other, tested_digest, tested in targets:
                     summaries[(task, split_name, tested_on)] = split_summary(train, tested)
@@ -506,7 +415,7 @@ def reproduce(
                     if other is not None:
                         results = results / f"on-{other.stem}-{tested_digest[:12]}"
                     for label, encoder_path, plugin, source in jobs:
-                        config = EvalConfig(
+                        cell = EvalConfig(
                             plugin,
                             path,
                             split,
@@ -523,7 +432,7 @@ def reproduce(
                         say(f"  {task} {split_name} {label}" + (f" on {tested_on}" if tested_on else ""))
                         try:
                             row[label] = cached_cell(
-                                results / f"{label}.json", config, registry, tested_digest, train_digest=digest
+                                results / f"{label}.json", cell, registry, tested_digest, train_digest=digest
                             )
                         except Exception as error:  # one failing cell must not lose the others
                             failures[f"{task} {split_name} {label} {tested_on}".strip()] = f"{type(error).__name__}: {error}"

@@ -74,7 +74,7 @@ class EvalResult:
 
 
 def _result_formats() -> tuple[str, ...]:
-    from relprecond.evaluate import RESULT_FORMAT
+    from relprecond.config import RESULT_FORMAT
     from relprecond.predict import PREDICT_FORMAT
 
     return RESULT_FORMAT, PREDICT_FORMAT

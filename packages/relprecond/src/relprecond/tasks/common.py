@@ -18,8 +18,9 @@ import numpy as np
 from relprecond.schema import TaskScene
 from relsim.config import MultiBodyPhysics
 from relsim.multibody import MultiBodyScene, MultiBodySimulator, RigidBody
-from relvox import Grid, SceneObject, scene_channels
+from relvox import Grid, SceneObject, argtypes, scene_channels
 from relvox.checks import non_negative, positive, positive_int, probability
+from relvox.options import option
 from relvox.sensor import DepthNoise, Sensor, SensorConfig, default_rig, workspace_grid
 
 #: The shape families of the tasks' splits.
@@ -58,12 +59,12 @@ class SensingConfig:
         device: warp device of the ray casting.
     """
 
-    noise: float = 1.0
+    noise: float = option(1.0, help="sensor noise level: 0 perfect, 1 default", minimum=0)
     cameras: int = 5
     half_width: float = 0.5
     height: float = 0.5
     voxel_size: float = 0.01
-    device: str = "cpu"
+    device: str = option("cpu", help="warp device of the physics and ray casting: cpu or cuda:N", parse=argtypes.device)
 
     def __post_init__(self) -> None:
         non_negative("sensing.noise", self.noise)
@@ -101,8 +102,8 @@ class GenerationConfig:
         sensing: the sensor.
     """
 
-    seed: int = 0
-    positive_fraction: float = 0.5
+    seed: int = option(0, help="master seed; scene i depends only on (seed, i)", minimum=0)
+    positive_fraction: float = option(0.5, help="share of positive scenes drawn", minimum=0, maximum=1)
     max_attempts: int = 40
     per_round: int = 4
     settle_time: float = 0.5

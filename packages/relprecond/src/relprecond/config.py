@@ -1,0 +1,244 @@
+"""The settings of relprecond's commands, from which their flags are made (:mod:`relvox.options`).
+
+:class:`EvalConfig`: one evaluation (``eval``) or saved model (``train``); :class:`ReproduceConfig`: one run
+of ``reproduce``, its sizes a :class:`ReproducePreset` (named ones in :data:`REPRODUCE_PRESETS`). This
+module imports no torch, so that every command, ``--help`` too, starts in well under a second.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from relprecond.inputs import RELATION_SOURCES
+from relprecond.splits import PRESET_SIZES, Split
+from relvox import argtypes
+from relvox.options import option, read_config
+
+#: The format of an evaluation's result file (``relprecond eval --out``).
+RESULT_FORMAT = "relprecond-eval-1"
+#: Where the encoder is looked for when none is given: this variable, then this path (from the working folder).
+ENCODER_VARIABLE = "RELPRECOND_ENCODER"
+DEFAULT_ENCODER = Path("runs/encoder/checkpoint.pt")
+#: Which scenes of a --test-task file are tested: the split's test pools, or every scene.
+TEST_PARTS = ("test", "all")
+#: The plugins' training settings (:class:`relprecond.plugins.ModelContext`): the paper's, fewer epochs for
+#: CPUs, a few epochs.
+SCALES = ("paper", "quick", "demo")
+#: The relational models' pooling (the models check the same names): "mean", or "sum" (the paper's).
+READOUTS = ("mean", "sum")
+
+_positive_int = argtypes.bounded(int, minimum=1)
+
+
+def _seed_count(text: str) -> tuple[int, ...]:
+    """The seeds 0..N-1 of ``--seeds N``."""
+    return tuple(range(int(_positive_int(text))))
+
+
+def _choice(name: str, value: Any, known: tuple[str, ...]) -> None:
+    if value not in known:
+        raise ValueError(f"{name} must be one of {', '.join(known)}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """One evaluation.
+
+    Attributes:
+        plugin: the model's registered name.
+        task_file: the task dataset; split: the name of one of its task's splits (:data:`relprecond.SPLITS`),
+            or a :class:`relprecond.Split` of one's own.
+        encoder: the relembed checkpoint of the relation embeddings (see :func:`relprecond.evaluate.resolve_encoder`).
+        seeds: one training run per seed.
+        folds: the k of the k-fold cross-validation that selects the hyper-parameters (on the training split).
+        scale: one of :data:`SCALES` (see :class:`relprecond.plugins.ModelContext`); grid_pool:
+            max-pooling factor of the CNN baselines' scene grid.
+        readout: the relational models' pooling, "mean" or "sum" (the paper's).
+        relations: the pair grids of the relation embeddings, "sensed" (the sensor's masks) or "exact"
+            (the exact objects: an oracle that tells the sensor's errors from the representation's).
+        device: torch device.
+        test_task: test on this task file's scenes (of the same task) instead of the split's test pools of
+            ``task_file``; test_part: which of its scenes, "test" (the split's test pools) or "all".
+    """
+
+    plugin: str = option(help="the model (`relprecond plugins` lists them)")
+    task_file: Path = option(help="the task dataset (.mcap of relprecond make-task)", flag="task")
+    split: str | Split = option(help="the split (e.g. 345-7; `relprecond info FILE` names the task's)")
+    encoder: Path | None = option(None, help=f"relembed checkpoint (default: ${ENCODER_VARIABLE}, {DEFAULT_ENCODER})")
+    seeds: tuple[int, ...] = option(
+        tuple(range(10)), help="training runs with seeds 0..N-1", parse=_seed_count, show=lambda seeds: [str(len(seeds))]
+    )
+    folds: int = option(5, help="k of the k-fold CV that selects on the training split", minimum=2)
+    scale: str = option("paper", help="training settings (quick: for CPUs; demo: a few epochs)", choices=SCALES)
+    grid_pool: int = option(1, help="max-pool the CNN baselines' scene grid by this", minimum=1)
+    readout: str = option("mean", help="the relational models' pooling (sum: the paper's)", choices=READOUTS)
+    relations: str = option(
+        "sensed",
+        help="pair grids of the relations: the sensed masks or the exact objects (an oracle)",
+        choices=RELATION_SOURCES,
+    )
+    device: str = option("cpu", help="torch device: cpu or cuda:N", parse=argtypes.device)
+    test_task: Path | None = option(
+        None, help="test on this task file (same task; e.g. another seed or hand-built scenes) instead of the split's test pools"
+    )
+    test_part: str = option(
+        "test", help="with --test-task: its scenes of the split's test pools, or all of them", choices=TEST_PARTS
+    )
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.seeds:
+            raise ValueError("seeds: give at least one seed")
+        if isinstance(self.folds, bool) or not isinstance(self.folds, int) or self.folds < 2:
+            raise ValueError(f"folds must be an integer >= 2, got {self.folds!r}")
+        _choice("scale", self.scale, SCALES)
+        _choice("readout", self.readout, READOUTS)
+        _choice("test_part", self.test_part, TEST_PARTS)
+        _choice("relations", self.relations, RELATION_SOURCES)
+
+
+def _config_of_result(data: Any) -> Any:
+    """The config of an evaluation's result (which names its split apart from it), or ``data`` itself."""
+    if not (isinstance(data, dict) and data.get("format") == RESULT_FORMAT):
+        return data
+    config, split = data.get("config"), data.get("split")
+    if not isinstance(config, dict) or not isinstance(split, dict) or not isinstance(split.get("name"), str):
+        raise ValueError(f"a {RESULT_FORMAT} result without its config and split name")
+    return {**config, "split": split["name"]}
+
+
+def read_eval_config(path: Path) -> EvalConfig:
+    """The :class:`EvalConfig` of a file: a saved config (:func:`relvox.options.write_config`) or the result
+    of ``relprecond eval --out``.
+
+    Raises:
+        ValueError: in one line naming the file, for a file that is neither or a bad value.
+    """
+    return read_config(EvalConfig, path, unwrap=_config_of_result)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReproducePreset:
+    """How big each stage of ``relprecond reproduce`` is.
+
+    Attributes:
+        pair_scenes, held_scenes: pair scenes of the encoder's training data and held-out data.
+        encoder: relembed preset name; encoder_epochs: its epochs.
+        task_preset: the pools of the task datasets (:data:`relprecond.splits.PRESET_SIZES`).
+        splits: the splits evaluated, per task (None: all of the paper's).
+        seeds: training runs per cell; folds: the k of the selection's k-fold CV; scale: the plugins'
+        training scale (one of :data:`SCALES`); grid_pool: the CNNs' grid pooling.
+        ablations: loss presets of extra encoders (Table 4), evaluated with ``ablation_plugins``
+            ({task: {split: plugin}}).
+        oracle_plugins: plugins evaluated a second time on the exact objects' relations (row ``NAME@exact``).
+        showcase_scenes: scenes of the relations-decide split (:mod:`relprecond.tasks.showcase`, half of
+            them for training; 0: none), evaluated with ``showcase_plugins``.
+        measures: whether the preset's own splits are large enough to measure anything (else the report
+            says that they only exercise the pipeline).
+    """
+
+    name: str
+    pair_scenes: int
+    held_scenes: int
+    encoder: str
+    encoder_epochs: int
+    task_preset: str
+    splits: dict[str, tuple[str, ...]] | None = None
+    seeds: int
+    folds: int = 5
+    scale: str
+    grid_pool: int = 1
+    ablations: tuple[str, ...] = ()
+    oracle_plugins: tuple[str, ...] = ("gnn_sparse",)
+    showcase_scenes: int = 0
+    showcase_plugins: tuple[str, ...] = ("gnn_sparse", "discrete_rel", "centroid")
+    measures: bool = True
+    ablation_plugins: dict[str, dict[str, str]] = field(
+        default_factory=lambda: {"cut": {"012-4": "gnn"}, "unstack": {"345-7": "gnn_sparse"}}
+    )
+
+    def __post_init__(self) -> None:
+        _choice("preset.task_preset", self.task_preset, tuple(PRESET_SIZES))
+        _choice("preset.scale", self.scale, SCALES)
+
+
+REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
+    "demo": ReproducePreset(
+        name="demo",
+        pair_scenes=600,
+        held_scenes=300,
+        encoder="cpu-small",
+        encoder_epochs=4,
+        task_preset="demo",
+        splits={"sweep": ("34-4",), "cut": ("01-2",), "unstack": ("345-7",)},
+        seeds=1,
+        folds=2,
+        scale="demo",
+        grid_pool=4,
+        showcase_scenes=48,
+        measures=False,
+    ),
+    # every split of the paper on two CPU cores: small pools, one seed, short training
+    "quick": ReproducePreset(
+        name="quick",
+        pair_scenes=1500,
+        held_scenes=500,
+        encoder="cpu-small",
+        encoder_epochs=4,
+        task_preset="quick",
+        seeds=1,
+        folds=3,
+        scale="quick",
+        grid_pool=4,
+        measures=False,
+    ),
+    "paper": ReproducePreset(
+        name="paper",
+        pair_scenes=100_000,
+        held_scenes=2000,
+        encoder="paper",
+        encoder_epochs=10,
+        task_preset="paper",
+        seeds=10,
+        folds=5,
+        scale="paper",
+        ablations=("predictive-only", "no-contact-predictive", "contrastive-only", "position-only"),
+    ),
+}
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReproduceConfig:
+    """One run of ``relprecond reproduce`` (saved as ``config.json`` beside its report).
+
+    Attributes:
+        preset: how big each stage is (default :data:`REPRODUCE_PRESETS` ``demo``).
+        plugins: the plugins evaluated (None: every registered one).
+        device: the device of every stage: "cpu" or "cuda:N".
+        workers: CPU worker processes of the recordings and the task datasets (None: one per core).
+        test_tasks: task files of one's own: every split of their task is also tested on each of them.
+        test_part: which of their scenes: "test" (those of the split's test pools) or "all".
+    """
+
+    preset: ReproducePreset = field(default_factory=lambda: REPRODUCE_PRESETS["demo"])
+    plugins: tuple[str, ...] | None = option(None, help="only these plugins (default: every registered one)")
+    device: str = option("cpu", help="cpu or cuda:N (the paper preset wants a GPU)", parse=argtypes.device)
+    workers: int | None = option(None, help="CPU worker processes", minimum=1, default_text="one per core")
+    test_tasks: tuple[Path, ...] = option(
+        (), help="task files of one's own: every split of their task is also tested on each of them", flag="test_task"
+    )
+    test_part: str = option(
+        "test", help="with --test-task: their scenes of each split's test pools, or all of them", choices=TEST_PARTS
+    )
+
+    def __post_init__(self) -> None:
+        if self.plugins is not None:
+            object.__setattr__(self, "plugins", tuple(self.plugins))
+            if not self.plugins:
+                raise ValueError("plugins: give at least one (or null for every registered one)")
+        object.__setattr__(self, "test_tasks", tuple(Path(p) for p in self.test_tasks))
+        if self.workers is not None and (isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1):
+            raise ValueError(f"workers must be an integer >= 1 or null, got {self.workers!r}")
+        _choice("test_part", self.test_part, TEST_PARTS)
