@@ -9,10 +9,11 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from relviz.detect import Detected, detect, refuse_not_yet
+from relviz.pairs import PairViewConfig
 from relviz.recording import Output, Recording, recording_id
 from relviz.selection import parse_selection
-from relviz.voxels import VoxelConfig
 from relvox.argtypes import bounded, device
+from relvox.options import add_options, parse_config
 
 DEFAULT_PAIR_SCENES = "0:50"
 DEFAULT_TASK_SCENES = "0:50"
@@ -82,27 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
         "each plugin was right, per plugin and split",
     )
     _add_scenes(replay, f"{DEFAULT_PAIR_SCENES} for datasets, the predicted scenes with --predictions, all for embeddings")
-    replay.add_argument(
-        "--voxels",
-        choices=("boxes", "points", "off"),
-        default="boxes",
-        help="pair voxels, or a task's sensed voxels (default boxes)",
-    )
-    replay.add_argument("--grid", type=bounded(int, minimum=2), default=100, help="pair grid voxels per axis (default 100)")
-    replay.add_argument(
-        "--extent",
-        type=bounded(float, minimum=0, exclusive_minimum=True),
-        default=0.5,
-        help="pair grid half width [m] (default 0.5)",
-    )
-    replay.add_argument("--voxel-samples", type=bounded(int, minimum=1), default=1, help="voxelizer sub-points per axis")
-    replay.add_argument(
-        "--voxel-fill",
-        type=bounded(float, minimum=0, maximum=1, exclusive_minimum=True),
-        default=0.5,
-        help="voxel fill threshold",
-    )
-    replay.add_argument("--no-trajectories", action="store_true", help="leave recorded trajectories out")
+    add_options(replay, PairViewConfig, config_file=False)
     replay.add_argument("--allow-damaged", action="store_true", help="show the intact scenes of a damaged or unfinished dataset")
     replay.add_argument("--data", type=Path, nargs="+", help="datasets of an embeddings .npz (default: the shards it names)")
     replay.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -181,7 +162,7 @@ def run_tasks(args: argparse.Namespace, task_file: Path, prediction_files: list[
     from relviz.selection import SceneSelection, choose_scenes
     from relviz.tasks import APPLICATION, TaskViewConfig, log_tasks, open_task_file, tasks_blueprint
 
-    config = TaskViewConfig(voxels=args.voxels)
+    config = TaskViewConfig(voxels=parse_config(PairViewConfig, args).voxels.style)
     output = _output(args)
     with open_task_file(task_file, allow_damaged=args.allow_damaged) as reader:
         results, overlay = [], None
@@ -236,11 +217,11 @@ def run_tasks(args: argparse.Namespace, task_file: Path, prediction_files: list[
 
 
 def run_pairs(args: argparse.Namespace, detected: Detected) -> int:
-    from relviz.pairs import APPLICATION, PairViewConfig, choose_scenes, log_pairs, open_pairs, pairs_blueprint
+    from relviz.pairs import APPLICATION, choose_scenes, log_pairs, open_pairs, pairs_blueprint
 
     selection = parse_selection(args.scenes or DEFAULT_PAIR_SCENES)
-    voxels = VoxelConfig(grid=args.grid, extent=args.extent, samples=args.voxel_samples, fill=args.voxel_fill, style=args.voxels)
-    config = PairViewConfig(voxels=voxels, trajectories=not args.no_trajectories)
+    config = parse_config(PairViewConfig, args)
+    voxels = config.voxels
     output = _output(args)
     with open_pairs(detected.path, allow_damaged=args.allow_damaged) as reader:
         chosen = choose_scenes(reader, selection)

@@ -28,6 +28,7 @@ from relviz.shapes import shape_archetypes, shape_summary, transform
 from relviz.voxels import VoxelConfig, pair_masks, voxel_archetype
 from relvox import Pose, pair_frame
 from relvox.checks import positive
+from relvox.options import option
 from relvox.pose import rotation_from_quaternion
 
 APPLICATION = "relviz-pairs"
@@ -45,7 +46,7 @@ class PairViewConfig:
 
     voxels: VoxelConfig = field(default_factory=VoxelConfig)
     normal_length: float = 0.03
-    trajectories: bool = True
+    trajectories: bool = option(True, help="draw recorded trajectories (when the file has them)")
 
     def __post_init__(self) -> None:
         positive("normal_length", self.normal_length)

@@ -15,6 +15,7 @@ import rerun as rr
 
 from relvox import Grid, SceneObject, pair_grid
 from relvox.checks import positive, positive_int, probability
+from relvox.options import option
 
 VoxelStyle = Literal["boxes", "points", "off"]
 
@@ -30,11 +31,11 @@ class VoxelConfig:
         style: "boxes" (one cube per voxel), "points" (one dot per voxel centre) or "off".
     """
 
-    grid: int = 100
-    extent: float = 0.5
-    samples: int = 1
-    fill: float = 0.5
-    style: VoxelStyle = "boxes"
+    grid: int = option(100, help="pair grid voxels per axis", minimum=2)
+    extent: float = option(0.5, help="pair grid half width [m]", minimum=0, exclusive_minimum=True)
+    samples: int = option(1, help="voxelizer sub-points per axis", minimum=1, flag="voxel_samples")
+    fill: float = option(0.5, help="voxel fill threshold", minimum=0, maximum=1, exclusive_minimum=True, flag="voxel_fill")
+    style: VoxelStyle = option("boxes", help="pair voxels, or a task's sensed voxels", flag="voxels")
 
     def __post_init__(self) -> None:
         positive_int("voxels.grid", self.grid)
