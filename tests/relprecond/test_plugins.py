@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from relprecond.cli import main
-from relprecond.evaluate import EvalConfig, evaluate_plugin, read_task_file
+from relprecond.config import EvalConfig
+from relprecond.evaluate import evaluate_plugin, read_task_file
 from relprecond.inputs import INPUTS, Encoder, build_inputs, cached_relations, file_digest, relation_cache_path
 from relprecond.make import TaskDatasetConfig, task_metadata
 from relprecond.plugins import BUILTIN_PLUGINS, DISABLE_EXTERNAL, load_registry

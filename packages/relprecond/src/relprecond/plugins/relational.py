@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from relprecond import ModelSpec, hookimpl
+from relprecond.config import READOUTS
 from relprecond.inputs import SceneInputs
 from relprecond.plugins import ModelContext
 from relprecond.training import ScaledOptions, TorchEstimator, TrainOptions
@@ -237,10 +238,6 @@ def _pool(
 def _mlp(inputs: int, hidden: int, outputs: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(inputs, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, outputs))
 
-
-#: How a model pools its graph: "mean" (the default: does not grow with the object count; the nodes
-#: without an edge are left out, so isolated far-away objects change nothing) or "sum" (the paper's).
-READOUTS = ("mean", "sum")
 
 
 def _readout(value: str) -> str:
