@@ -20,6 +20,8 @@ from relvox.options import read_config
 pytestmark = pytest.mark.xdist_group("relembed-pairs")
 
 TINY = dataclasses.replace(PRESETS["cpu-small"], grid=40, batch_size=24, epochs=2, validation_fraction=0.2)
+#: TINY for the 60 scenes of ``few_pairs``: half of them held out, so that every held-out metric has triplets.
+FEW = dataclasses.replace(TINY, validation_fraction=0.5)
 
 
 def test_scenes_decode_with_consistent_targets(pairs):
@@ -84,22 +86,22 @@ def test_the_trained_encoder_beats_the_untrained_one_and_the_trivial_features_on
 
 
 def test_checkpoint_round_trip_and_resume_continue_the_same_run(few_pairs, tmp_path):
-    straight = train([few_pairs], tmp_path / "straight", TINY, progress=False)
-    once = train([few_pairs], tmp_path / "split", dataclasses.replace(TINY, epochs=1), progress=False)
+    straight = train([few_pairs], tmp_path / "straight", FEW, progress=False)
+    once = train([few_pairs], tmp_path / "split", dataclasses.replace(FEW, epochs=1), progress=False)
     assert once.epoch == 1
     with pytest.raises(ValueError, match="another config"):
-        train([few_pairs], tmp_path / "split", dataclasses.replace(TINY, lr=1.0), resume=True, progress=False)
+        train([few_pairs], tmp_path / "split", dataclasses.replace(FEW, lr=1.0), resume=True, progress=False)
     # Resuming with more epochs continues the 1-epoch run where it stopped.
-    resumed = train([few_pairs], tmp_path / "split", TINY, resume=True, progress=False)
+    resumed = train([few_pairs], tmp_path / "split", FEW, resume=True, progress=False)
     assert resumed.epoch == 2 and resumed.step == straight.step
     for a, b in zip(straight.encoder.state_dict().values(), resumed.encoder.state_dict().values(), strict=True):
         assert torch.equal(a, b)
     loaded = load_checkpoint(tmp_path / "straight" / "checkpoint.pt")
-    assert loaded.config == TINY and loaded.history == straight.history
+    assert loaded.config == FEW and loaded.history == straight.history
     for a, b in zip(straight.encoder.state_dict().values(), loaded.encoder.state_dict().values(), strict=True):
         assert torch.equal(a, b)
     with pytest.raises(ValueError, match="exists; pass --resume"):
-        train([few_pairs], tmp_path / "straight", TINY, progress=False)
+        train([few_pairs], tmp_path / "straight", FEW, progress=False)
 
 
 def test_a_compiled_run_compiles_its_encoder_and_writes_the_same_checkpoint_keys(few_pairs, tmp_path, monkeypatch):
@@ -200,7 +202,7 @@ def test_the_effect_head_fitted_alone_learns_and_leaves_the_encoder(pairs, few_p
     fit_head(again, table, rows, device="cpu")
     assert all(torch.equal(v, again.head.state_dict()[k]) for k, v in run.head.state_dict().items())
 
-    one = dataclasses.replace(config, epochs=1, head_epochs=2)
+    one = dataclasses.replace(config, epochs=1, head_epochs=2, validation_fraction=FEW.validation_fraction)
     trained = train([few_pairs], tmp_path / "run", one, progress=False)
     assert len(trained.history) == 2 and trained.history[-1]["head_epochs"] == 2 and "head_epochs" not in trained.history[0]
     assert load_checkpoint(tmp_path / "run" / "checkpoint.pt").history == trained.history
