@@ -15,9 +15,9 @@ from relsim.record import record
 
 @pytest.fixture(scope="session")
 def encoder(built_once):
-    """A small encoder (the authors' small model at 40^3) trained briefly on 400 contact-rich pair scenes
-    (measured: the sparse GNN on it separates the unstacking scenes below perfectly; with 200 scenes of
-    fixed actions only and 5 epochs it did not)."""
+    """A small encoder (the authors' small model at 40^3) trained for 4 epochs on 400 contact-rich pair scenes
+    (measured: the sparse GNN on it scores wt-F1 0.97 on the unstacking scenes below, the majority 0.56; 6
+    epochs gave 1.0, 4 epochs at 36^3 0.82, 200 scenes at 36^3 0.75)."""
 
     def build(folder):
         config = RecordConfig(
@@ -29,7 +29,7 @@ def encoder(built_once):
             physics=PhysicsConfig(move_time=0.3, hold_time=0.2),
         )
         record(folder / "pairs.mcap", config, workers=1)
-        settings = dataclasses.replace(PRESETS["cpu-small"], grid=40, batch_size=24, epochs=6, validation_fraction=0.1)
+        settings = dataclasses.replace(PRESETS["cpu-small"], grid=40, batch_size=24, epochs=4, validation_fraction=0.1)
         train([folder / "pairs.mcap"], folder / "run", settings, progress=False)
 
     return built_once("relprecond-encoder", build) / "run" / "checkpoint.pt"
