@@ -1,15 +1,38 @@
-"""Imports run one way: the modules of the five packages import each other without a cycle.
+"""Imports run one way: the modules of the five packages import each other without a cycle; and every
+module a package imports is installed by what its pyproject declares (directly, or through the
+distributions it declares): a missing declaration works in a developer's environment, where the test
+tools brought it along (pytest brings pluggy), and fails on a user's fresh install.
 
 Every ``import`` and ``from ... import`` counts, at the top of a module or inside a function (a lazy
-import hides a cycle from Python, not from the design). An edge goes to the module imported: for
-``from a.b import c`` to ``a.b.c`` where that is a module, else to ``a.b``.
+import hides a cycle from Python, not from the design), except under ``if TYPE_CHECKING:``, which runs
+only in a type checker (annotations that name a module's types). An edge goes to the module imported:
+for ``from a.b import c`` to ``a.b.c`` where that is a module, else to ``a.b``.
 """
 
 import ast
+import importlib.metadata as metadata
+import re
+import sys
+import tomllib
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = sorted((ROOT / "packages").glob("*/src"))
+
+
+def runtime_nodes(tree: ast.AST) -> list[ast.AST]:
+    """Every node of ``tree`` but those under ``if TYPE_CHECKING:`` (their ``else`` kept)."""
+    found, todo = [], [tree]
+    while todo:
+        node = todo.pop()
+        found.append(node)
+        if isinstance(node, ast.If) and ast.unparse(node.test) in ("TYPE_CHECKING", "typing.TYPE_CHECKING"):
+            todo.extend(node.orelse)
+        else:
+            todo.extend(ast.iter_child_nodes(node))
+    return found
 
 
 def module_names(sources: list[Path]) -> dict[str, Path]:
@@ -54,7 +77,7 @@ def import_graph(sources: list[Path]) -> dict[str, set[str]]:
     for module, path in modules.items():
         is_package = path.name == "__init__.py"
         targets = set()
-        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        for node in runtime_nodes(ast.parse(path.read_text(), filename=str(path))):
             targets.update(_imported(node, module, is_package, known))
         graph[module] = targets - {module}
     return graph
@@ -151,3 +174,76 @@ def test_a_cycle_is_found_and_named(tmp_path):
     # Two modules importing each other, one of them lazily: a cycle too.
     (package / "c.py").write_text("def g():\n    from toy.sub.b import f\n")
     assert import_cycles(import_graph([tmp_path / "src"])) == [["toy.c", "toy.sub.b", "toy.c"]]
+    # An import for annotations only (under TYPE_CHECKING) runs in no program: no edge; its else branch does.
+    (package / "c.py").write_text(
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from toy.a import x\nelse:\n    import os\n"
+    )
+    assert import_graph([tmp_path / "src"])["toy.c"] == set() and import_cycles(import_graph([tmp_path / "src"])) == []
+    (package / "c.py").write_text("import typing\nif typing.TYPE_CHECKING:\n    pass\nelse:\n    from toy import a\n")
+    assert import_graph([tmp_path / "src"])["toy.c"] == {"toy.a"}
+
+
+PACKAGES = sorted(p.parent.name for p in (ROOT / "packages").glob("*/pyproject.toml"))
+#: Imports that are optional on purpose, by package: imported only where the optional tool is used.
+OPTIONAL = {
+    "relsim": {"mujoco"},  # the independent physics reference of tests and benchmarks (root dev group)
+    "relembed": {"triton"},  # the GPU kernels' language: torch's GPU builds bring it, and it is used only there
+}
+
+
+def _name(requirement: str) -> str:
+    return re.split(r"[\s\[<>=!~;]", requirement.strip(), maxsplit=1)[0].lower().replace("_", "-")
+
+
+def _declared(package: str) -> set[str]:
+    project = tomllib.loads((ROOT / "packages" / package / "pyproject.toml").read_text())["project"]
+    requirements = list(project.get("dependencies", []))
+    for extra in project.get("optional-dependencies", {}).values():
+        requirements += extra
+    return {_name(r) for r in requirements}
+
+
+def _closure(package: str) -> set[str]:
+    """Distributions installed with ``package``: its declarations and theirs, through installed metadata."""
+    seen: set[str] = set()
+    todo = [package]
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        if name in PACKAGES:
+            todo += sorted(_declared(name))
+            continue
+        try:
+            requires = metadata.requires(name) or []
+        except metadata.PackageNotFoundError:
+            continue
+        todo += [_name(r) for r in requires if "extra ==" not in r]
+    return seen
+
+
+def _imports(package: str) -> set[str]:
+    modules = set()
+    for path in (ROOT / "packages" / package / "src").rglob("*.py"):
+        for node in runtime_nodes(ast.parse(path.read_text())):  # type-only imports need no distribution
+            if isinstance(node, ast.Import):
+                modules |= {alias.name.split(".")[0] for alias in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                modules.add(node.module.split(".")[0])
+    return modules - set(sys.stdlib_module_names) - {"__future__"}
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_every_import_is_installed_by_the_declared_dependencies(package):
+    distributions = metadata.packages_distributions()
+    installed = _closure(package)
+    missing = []
+    for module in sorted(_imports(package) - OPTIONAL.get(package, set())):
+        if module in PACKAGES:
+            owners = {module}
+        else:
+            owners = {d.lower().replace("_", "-") for d in distributions.get(module, [])}
+        if not owners & installed:
+            missing.append(f"{module} (from {', '.join(sorted(owners)) or 'no installed distribution'})")
+    assert not missing, f"packages/{package}/pyproject.toml does not install: {', '.join(missing)}"

@@ -181,5 +181,5 @@ def test_outputs_are_replaced_whole_and_leave_nothing_beside(tmp_path, capsys):
     assert relembed(["eval", "--checkpoint", str(checkpoint), "--data", str(data), "--json", str(report)]) == 0
     assert "rows" in json.loads(report.read_text())
     assert sorted(p.name for p in tmp_path.iterdir()) == ["e.npz", "pairs.mcap", "report.json", "run"]
-    assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt", "log.jsonl"]
+    assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt", "config.json", "log.jsonl"]
     capsys.readouterr()

@@ -259,7 +259,7 @@ WITHOUT_ENCODER = {"resnet18", "resnet34", "vgg", "real2sim", "centroid", "centr
 )
 def test_every_built_in_plugin_fits_and_predicts_on_a_tiny_task(plugin, unstack_file, request):
     encoder = None if plugin in WITHOUT_ENCODER else request.getfixturevalue("encoder")
-    config = EvalConfig(plugin, unstack_file, CUSTOM, encoder, seeds=(0,), folds=2, scale="demo", grid_pool=4)
+    config = EvalConfig(plugin, unstack_file, CUSTOM, encoder, seeds=(0,), folds=2, scale="demo", grid_pool=8)
     result = evaluate_plugin(config)
     assert result["applicable"] and result["train_scenes"] == 32 and result["test_scenes"] == 16
     assert len(result["predictions"]) == 16 and 0.0 <= result["weighted_f1"]["mean"] <= 1.0

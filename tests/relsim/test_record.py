@@ -153,13 +153,15 @@ def test_scenes_from_a_spec_file(tmp_path, capsys):
 
 def test_a_saved_config_records_the_same_file(tmp_path, capsys):
     first, second, third = tmp_path / "a.mcap", tmp_path / "b.mcap", tmp_path / "c.mcap"
-    assert main(["record", str(first), "--scenes", "2", "--seed", "4", "--trajectories", *FAST_FLAGS]) == 0
+    assert main(["record", str(first), "--scenes", "2", "--seed", "4", "--trajectories", "--workers", "1", *FAST_FLAGS]) == 0
     saved = tmp_path / "saved" / "config.json"
     assert main(["info", str(first), "--config-out", str(saved)]) == 0 and saved.is_file()
     capsys.readouterr()
-    assert main(["record", str(second), "--config", str(saved), "--no-progress"]) == 0
+    assert main(["record", str(second), "--config", str(saved), "--workers", "1", "--no-progress"]) == 0
     assert second.read_bytes() == first.read_bytes()
-    assert main(["record", str(third), "--config", str(saved), "--seed", "5", "--no-progress"]) == 0  # a flag overrides it
+    assert (
+        main(["record", str(third), "--config", str(saved), "--seed", "5", "--workers", "1", "--no-progress"]) == 0
+    )  # a flag overrides it
     with DatasetReader(first) as a, DatasetReader(third) as c:
         assert c.config == {**a.config, "seed": 5}
     capsys.readouterr()

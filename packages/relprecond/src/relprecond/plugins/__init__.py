@@ -20,7 +20,8 @@ from typing import Any, Protocol
 import numpy as np
 import pluggy
 
-from relprecond import ModelSpec, hookspecs
+from relprecond import hookspecs
+from relprecond.hookspecs import ModelSpec
 from relprecond.inputs import INPUTS, SceneInputs
 from relprecond.tasks import TASKS
 
