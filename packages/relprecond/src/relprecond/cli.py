@@ -86,22 +86,22 @@ def build_parser() -> argparse.ArgumentParser:
     commands.add_parser(
         "plugins", help="list the plugins (built-in, or their distribution and version) and their models' names and inputs"
     )
-    again = commands.add_parser(
+    reproduce_parser = commands.add_parser(
         "reproduce", help="the whole pipeline: pairs, encoder, tasks, every plugin on every split, a report beside the paper's"
     )
-    again.add_argument(
+    reproduce_parser.add_argument(
         "--preset", choices=tuple(REPRODUCE_PRESETS), help="how big (default demo; not with --config, which holds its own)"
     )
-    again.add_argument(
+    reproduce_parser.add_argument(
         "--config",
         type=Path,
         metavar="FILE.json",
         help="rerun the config.json of an earlier run (its preset and options); flags given override it",
     )
-    again.add_argument(
+    reproduce_parser.add_argument(
         "--out", type=Path, required=True, help="the folder of everything it makes, created if missing (resumes what is there)"
     )
-    add_options(again, ReproduceConfig, config_file=False)
+    add_options(reproduce_parser, ReproduceConfig, config_file=False)
     return parser
 
 
