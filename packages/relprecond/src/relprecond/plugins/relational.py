@@ -239,7 +239,6 @@ def _mlp(inputs: int, hidden: int, outputs: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(inputs, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, outputs))
 
 
-
 def _readout(value: str) -> str:
     if value not in READOUTS:
         raise ValueError(f"readout must be one of {', '.join(READOUTS)}, got {value!r}")
