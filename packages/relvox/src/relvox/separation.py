@@ -3,7 +3,7 @@
 For convex bodies the signed distance is the largest gap between their projections over all directions
 (positive: the distance; negative: minus the penetration depth). It is found from the shapes' support
 functions: a coarse search over directions and the separating axes of flat faces and edges, refined by
-a local ascent (box pairs come out exact; curved ones to within about 0.05 mm). A knife is the union of
+a local ascent (box pairs exact; the tests' sphere and cylinder cases within 1 um). A knife is the union of
 its boxes; mesh shapes are not handled. Derivation: docs/design/separation.md.
 """
 
