@@ -12,7 +12,7 @@ import torch
 from relprecond.cli import main
 from relprecond.config import EvalConfig
 from relprecond.evaluate import evaluate_plugin, read_task_file
-from relprecond.inputs import INPUTS, Encoder, build_inputs, cached_relations, file_digest, relation_cache_path
+from relprecond.inputs import ENCODER_INPUTS, INPUTS, Encoder, build_inputs, cached_relations, file_digest, relation_cache_path
 from relprecond.make import TaskDatasetConfig, task_metadata
 from relprecond.plugins import BUILTIN_PLUGINS, DISABLE_EXTERNAL, load_registry
 from relprecond.plugins.relational import SPARSE_DISTANCE, GraphNetwork, RelationNetwork, graph_batch
@@ -246,7 +246,7 @@ def test_f1_and_weighted_f1_against_hand_computed_values():
 
 
 #: The plugins that read no relation embeddings need no encoder: their tests may run beside the encoder's group.
-WITHOUT_ENCODER = {"resnet18", "resnet34", "vgg", "real2sim", "centroid", "centroid_box", "discrete_rel"}
+WITHOUT_ENCODER = {m.name for m in load_registry(external=False).models.values() if not m.consumes & ENCODER_INPUTS}
 
 
 @pytest.mark.slow

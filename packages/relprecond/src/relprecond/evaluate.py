@@ -20,7 +20,7 @@ from typing import Any, cast
 import numpy as np
 
 from relprecond.config import DEFAULT_ENCODER, ENCODER_VARIABLE, RESULT_FORMAT, EvalConfig
-from relprecond.inputs import Encoder, SceneInputs, build_inputs, cached_relations, file_digest
+from relprecond.inputs import ENCODER_INPUTS, Encoder, SceneInputs, build_inputs, cached_relations, file_digest
 from relprecond.plugins import ModelContext, PluginRegistry, RegisteredModel, SelectingEstimator, load_registry
 from relprecond.schema import TASK_FORMAT, TaskScene
 from relprecond.splits import Split, split_named
@@ -139,7 +139,7 @@ def open_cell(
     if config.test_task is not None:
         cell.test_file = _read_test_task(config, task, split)
     applies = model.applies_to(task)
-    if applies and model.consumes & {"relations", "coverage"}:
+    if applies and model.consumes & ENCODER_INPUTS:
         cell.encoder = Encoder.load(resolve_encoder(config.encoder), device=config.device)
     if check is not None:
         check(cell)

@@ -28,6 +28,8 @@ from relvox import (
 )
 
 INPUTS = ("relations", "coverage", "discrete", "centroids", "boxes", "distances", "grid", "scene")
+#: The inputs computed by the relation encoder: a model consuming any of them needs one.
+ENCODER_INPUTS = frozenset({"relations", "coverage"})
 
 
 @dataclass
@@ -316,7 +318,7 @@ def build_inputs(
 ) -> list[SceneInputs]:
     """The inputs ``consumes`` of every scene (``relations`` from :func:`cached_relations` when needed)."""
     consumes = set(consumes)
-    if consumes & {"relations", "coverage"} and relations is None:
+    if consumes & ENCODER_INPUTS and relations is None:
         raise ValueError("relations are consumed but no encoder's relations were given")
     result = []
     for scene in map(SensedScene.of, scenes):
@@ -325,7 +327,7 @@ def build_inputs(
         node_labels = np.array([[float(label == name) for name in label_names] for label in labels], dtype=np.float32)
         inputs = SceneInputs(scene.index, scene.label, visible, node_labels.reshape(len(visible), len(label_names)))
         masks = [scene.masks[i] for i in visible]
-        if consumes & {"relations", "coverage"}:
+        if consumes & ENCODER_INPUTS:
             assert relations is not None  # refused above
             if "relations" in consumes:
                 inputs.relations = relations[scene.index][0]

@@ -21,7 +21,7 @@ import numpy as np
 
 from relprecond.config import EvalConfig
 from relprecond.evaluate import THRESHOLD, Cell, fit_models, open_cell, resolve_encoder, task_of
-from relprecond.inputs import Encoder, SensedScene, build_inputs, compute_relations, visible_objects
+from relprecond.inputs import ENCODER_INPUTS, Encoder, SensedScene, build_inputs, compute_relations, visible_objects
 from relprecond.modelfile import MODEL_FORMAT, read_model, write_model
 from relprecond.plugins import ModelContext, PluginRegistry, RegisteredModel, SavableEstimator, load_registry
 from relprecond.schema import TaskScene
@@ -242,7 +242,7 @@ class Precondition:
         for scene in sensed:
             self.check_scene(scene)
         consumes = self.registered.consumes
-        if consumes & {"relations", "coverage"} and relations is None:
+        if consumes & ENCODER_INPUTS and relations is None:
             assert self.encoder is not None
             source = self.card["inputs"]["relations"]
             relations = compute_relations(sensed, self.encoder, device=self.device, progress=progress, source=source)

@@ -49,6 +49,15 @@ class _ConvexPart:
             return reach + 0.5 * self.shape.height * along + self.shape.radius * across
         return reach + self.shape.radius
 
+    def axes(self) -> np.ndarray:
+        """(A, 3) the part's own directions in the world frame: a box's face normals, a cylinder's axis, none
+        for a sphere."""
+        if isinstance(self.shape, Cuboid):
+            return self.rotation.T
+        if isinstance(self.shape, Cylinder):
+            return self.rotation.T[2:]
+        return np.empty((0, 3))
+
 
 def _convex_parts(obj: SceneObject) -> list[_ConvexPart] | None:
     """The convex primitives whose union is ``obj``, or None for a mesh shape (not checked)."""
@@ -86,9 +95,8 @@ def _refine(first: _ConvexPart, second: _ConvexPart, direction: np.ndarray, gap:
 def _natural_axes(first: _ConvexPart, second: _ConvexPart) -> np.ndarray:
     """Face normals of boxes, axes of cylinders, their cross products and the centres' difference: where
     flat faces and edges meet, the best direction is one of these (the separating-axis theorem)."""
-    own = [part.rotation.T if isinstance(part.shape, Cuboid) else part.rotation.T[2:] for part in (first, second)]
-    own = [axes if not isinstance(part.shape, Sphere) else axes[:0] for axes, part in zip(own, (first, second), strict=True)]
-    candidates = [*own[0], *own[1], *(np.cross(a, b) for a in own[0] for b in own[1]), second.centre - first.centre]
+    mine, theirs = first.axes(), second.axes()
+    candidates = [*mine, *theirs, *(np.cross(a, b) for a in mine for b in theirs), second.centre - first.centre]
     axes = np.array([axis for axis in candidates if np.linalg.norm(axis) > 1e-9]).reshape(-1, 3)
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
     return np.concatenate([axes, -axes])
