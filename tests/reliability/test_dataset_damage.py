@@ -35,7 +35,7 @@ def assert_never_silently_wrong(path, reference, quiet_reader) -> str:
         assert str(error)
         return "refused"
     with reader:
-        assert reader.metadata == {**reference.metadata, "schema_version": "1"}
+        assert reader.metadata == {**reference.metadata, "schema_version": "2"}
         scenes = dict(reader.iter_raw())
         assert list(scenes) == reader.indices and len(scenes) == len(reader)
         assert all(data == reference.encoded[index] for index, data in scenes.items())
@@ -126,7 +126,7 @@ def test_a_zeroed_stretch_over_the_start_keeps_a_file_readable_and_resumable(tmp
         zeroed[1024 : 1024 + 4096] = bytes(4096)
         path.write_bytes(bytes(zeroed))
         with quiet_reader(path) as reader:
-            assert reader.metadata == {**reference.metadata, "schema_version": "1"}
+            assert reader.metadata == {**reference.metadata, "schema_version": "2"}
             assert all(raw == reference.encoded[i] for i, raw in reader.iter_raw()) and len(reader) >= 6
         reference.write(path, resume=True)
         assert path.read_bytes() == reference.data
@@ -192,7 +192,7 @@ def test_an_unchunked_mcap_file_reads_all_its_scenes(tmp_path, reference):
         descriptor = build_file_descriptor_set(PAIR_FORMAT.message_class).SerializeToString()
         schema = writer.register_schema(PAIR_FORMAT.message_name, "protobuf", descriptor)
         channel = writer.register_channel(PAIR_FORMAT.topic, "protobuf", schema)
-        fields = {**reference.metadata, "schema_version": "1"}
+        fields = {**reference.metadata, "schema_version": "2"}
         writer.add_metadata("relsim", {**fields, DIGEST_FIELD: metadata_digest("relsim", fields)})
         for index, data in reference.encoded.items():
             writer.add_message(channel, log_time=index * 10**9, data=data, publish_time=index * 10**9)

@@ -4,14 +4,17 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from foxglove_schemas_protobuf import Pose_pb2, Vector3_pb2
 from mcap.writer import Writer
 
 from relsim import RecordConfig
+from relsim.batches import _recover
 from relsim.datasets.check import check_dataset
 from relsim.datasets.format import PAIR_FORMAT, DatasetDamagedError, DatasetFormatError, DatasetRecoveredWarning, SceneRecord
 from relsim.datasets.reader import DatasetReader, detect_format
 from relsim.datasets.writer import DatasetWriter
 from relsim.record import record_metadata
+from relsim.schema import encode_scene
 
 
 def write(path, records, *, sync_every=10, finish=True, metadata=None):
@@ -45,11 +48,13 @@ def assert_same(record, scene, effects):
             "trajectory",
         ):
             assert np.array_equal(getattr(got, name), getattr(want, name)), name
-        assert (got.contact, got.contact_samples, got.peak_penetration) == (
+        assert (got.contact, got.contact_samples, got.peak_penetration, got.outcome) == (
             want.contact,
             want.contact_samples,
             want.peak_penetration,
+            want.outcome,
         )
+    assert record.scene.placement == scene.placement
 
 
 def test_round_trip_random_access_and_batches(tmp_path, synthetic_records):
@@ -57,7 +62,7 @@ def test_round_trip_random_access_and_batches(tmp_path, synthetic_records):
     write(path, synthetic_records)
     with DatasetReader(path) as reader:
         assert len(reader) == 40 and reader.indices == list(range(40)) and not reader.recovered
-        assert reader.config["scenes"] == 40 and reader.metadata["schema_version"] == "1"
+        assert reader.config["scenes"] == 40 and reader.metadata["schema_version"] == "2"
         for position in (0, 17, 39, -1):
             scene, effects = synthetic_records[position]
             assert_same(reader[position], scene, effects)
@@ -164,9 +169,9 @@ def test_other_schema_versions_and_foreign_files_are_refused(tmp_path, synthetic
     future = tmp_path / "future.mcap"
     # Written by a later version (a metadata record edited by hand would fail its digest instead).
     DatasetWriter(
-        future, metadata=record_metadata(config, scenes_from=None, device="cpu"), format=replace(PAIR_FORMAT, schema_version=2)
+        future, metadata=record_metadata(config, scenes_from=None, device="cpu"), format=replace(PAIR_FORMAT, schema_version=3)
     ).close()
-    with pytest.raises(DatasetFormatError, match="schema version 2; this version reads 1"):
+    with pytest.raises(DatasetFormatError, match="schema version 3; this version reads 1, 2"):
         DatasetReader(future)
     foreign = tmp_path / "foreign.mcap"
     with open(foreign, "wb") as stream:
@@ -188,6 +193,45 @@ def test_other_schema_versions_and_foreign_files_are_refused(tmp_path, synthetic
     with pytest.raises(ValueError, match="does not exist"):
         DatasetReader(tmp_path / "missing.mcap")
     assert not check_dataset(text).ok
+
+
+def version_1_format():
+    """The pair format as version 1 wrote it: its message table without the fields version 2 added."""
+    from relsim.schema import _FIELDS, build_messages
+
+    def older(name):
+        return name.replace("relsim.v2", "relsim.v1") if name else name
+
+    added = {("Effect", "outcome"), ("PairScene", "placement")}
+    fields = {
+        message: [(f, n, t, older(m), r) for f, n, t, m, r in rows if (message, f) not in added]
+        for message, rows in _FIELDS.items()
+    }
+    classes = build_messages("relsim/v1/pair_scene.proto", "relsim.v1", fields, (Pose_pb2, Vector3_pb2))
+
+    def encode(record):  # a version 2 message without its new fields is a version 1 message, byte for byte
+        data = classes["PairScene"].FromString(encode_scene(replace(record.scene, placement=""), record.effects))
+        return record.scene.index, data.SerializeToString(deterministic=True)
+
+    return replace(PAIR_FORMAT, schema_version=1, message_class=classes["PairScene"], encode=encode)
+
+
+def test_version_1_files_still_read_but_do_not_resume(tmp_path, synthetic_records):
+    path = tmp_path / "old.mcap"
+    config = RecordConfig(scenes=4, worlds=4)
+    writer = DatasetWriter(path, metadata=record_metadata(config, scenes_from=None, device="cpu"), format=version_1_format())
+    for scene, effects in synthetic_records[:4]:
+        writer.write(SceneRecord(scene, effects))
+    writer.close()
+    with DatasetReader(path) as reader:
+        assert reader.schema_version == 1 and len(reader) == 4
+        for index, (scene, effects) in enumerate(synthetic_records[:4]):
+            record = reader[index]
+            assert record.scene.placement == "" and all(e.outcome == "" for e in record.effects)
+            assert_same(record, replace(scene, placement=""), effects)
+    assert check_dataset(path).ok
+    with pytest.raises(ValueError, match="written with schema version 1, and this version writes 2"):
+        _recover(path, PAIR_FORMAT, record_metadata(config, scenes_from=None, device="cpu"))
 
 
 def test_the_writer_refuses_to_overwrite(tmp_path, synthetic_records):

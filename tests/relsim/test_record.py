@@ -207,6 +207,6 @@ def test_command_line_errors_are_clear(tmp_path, capsys):
     assert main(["check", str(out)]) == 0 and "OK, 1 of 1" in capsys.readouterr().out
     assert main(["info", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "schema: relsim.v1.PairScene (version 1)" in text and "contact" in text
+    assert "schema: relsim.v2.PairScene (version 2)" in text and "contact" in text
     result = subprocess.run([sys.executable, "-m", "relsim", "record", str(out), "--seed", "-3"], capture_output=True, text=True)
     assert result.returncode == 2 and "Traceback" not in result.stderr

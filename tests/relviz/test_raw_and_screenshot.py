@@ -29,7 +29,7 @@ def test_rerun_reads_the_protobuf_messages(pairs, tmp_path, relviz):
     assert code == 0 and "6 scenes" in text
     contents = read_recording(out)
     assert contents.application_id == "relviz-raw" and contents.recording_id.startswith("raw-")
-    messages = contents.values("/relsim/scenes", raw.SCENE_COMPONENT)
+    messages = contents.values("/relsim/scenes", raw.scene_component("relsim.v2.PairScene"))
     assert len(messages) == 6
     assert {"index", "anchor", "referrant", "effects"} <= set(messages[1][0]) and messages[1][0]["index"] == 1
     assert "/__mcap_metadata" in contents.entities

@@ -125,6 +125,11 @@ def _recover(path: Path, format: DatasetFormat, metadata: dict[str, str]) -> dic
                 raise ValueError(f"--resume: {error}") from None
             continue  # an unreadable leftover, or a file cut off before its metadata, adds nothing
         with reader:
+            if reader.schema_version != format.schema_version:
+                raise ValueError(
+                    f"--resume: {source} was written with schema version {reader.schema_version}, and this version writes "
+                    f"{format.schema_version}; finish it with the version that wrote it, or pass --force to start over"
+                )
             mismatch = _identity_mismatch(source, reader.metadata, metadata)
             found.append((source, {} if mismatch else dict(reader.iter_raw()), mismatch))
     forced = any(source != path and mismatch is None for source, _, mismatch in found)

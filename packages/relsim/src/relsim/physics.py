@@ -49,6 +49,8 @@ class Effect:
         trajectory: (T, 7) referrant pose in the anchor frame at every sample (every ``sample_period``, the
             last at the end of the hold), or (0, 7): position R_a^T (p - p_a) [m] and the quaternion
             (x, y, z, w) of R_a^T R, where (p_a, R_a) is the anchor's pose and (p, R) the referrant's.
+        outcome: what a release action did to the referrant ("stays", "slides", "tips" or "falls"); "" for
+            a push.
     """
 
     delta_position_world: np.ndarray
@@ -63,6 +65,7 @@ class Effect:
     contact_samples: int
     peak_penetration: float
     trajectory: np.ndarray
+    outcome: str = ""
 
 
 def minimum_jerk(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -40,12 +40,15 @@ class PairScene:
         referrant: the moved object; its pose is a world pose too.
         actions: the perturbations, each an independent rollout from this initial state; their directions
             are in the anchor frame.
+        placement: the placement that drew the scene (see :class:`relsim.config.SceneConfig`); "" for a
+            scene from a spec.
     """
 
     index: int
     anchor: SceneObject
     referrant: SceneObject
     actions: tuple[Action, ...]
+    placement: str = ""
 
     @property
     def centre_distance(self) -> float:
@@ -110,7 +113,13 @@ def sample_scene(index: int, *, seed: int, scene: SceneConfig, actions: ActionCo
                 directions=actions.directions,
                 adaptive=actions.adaptive,
             )
-            return PairScene(index, anchor, SceneObject(shape, referrant.pose, name="referrant"), tuple(scene_actions))
+            return PairScene(
+                index,
+                anchor,
+                SceneObject(shape, referrant.pose, name="referrant"),
+                tuple(scene_actions),
+                placement="near" if near else "uniform",
+            )
     raise ValueError(f"scene {index}: could not place the referrant within {scene.max_distance} m after {max_tries} tries")
 
 

@@ -1,9 +1,11 @@
-"""The relsim dataset schema (protobuf, version 1) and conversion to and from Python objects.
+"""The relsim dataset schema (protobuf, version 2) and conversion to and from Python objects.
 
-One ``relsim.v1.PairScene`` per scene: the two bodies and one ``Effect`` per action, with Foxglove's
+One ``relsim.v2.PairScene`` per scene: the two bodies and one ``Effect`` per action, with Foxglove's
 ``Pose`` / ``Vector3`` (SI units), built from a descriptor at import that travels inside every file. Body
 poses are world poses; an effect's vectors, contacts and trajectory poses are in the anchor frame, only
-``delta_position_world`` in the world frame (docs/design/physics.md).
+``delta_position_world`` in the world frame (docs/design/physics.md). Version 2 adds the scene's
+``placement`` and an effect's ``outcome``; version 1 files hold the same fields but those two, and read as
+version 2 messages with both empty (:data:`OLDER_VERSIONS`).
 """
 
 from __future__ import annotations
@@ -21,9 +23,12 @@ from relsim.scenes import PairScene
 from relvox import Cuboid, Cylinder, Pose, SceneObject, Sphere
 from relvox.pose import quaternion_from_rotation, rotation_from_quaternion
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 PACKAGE = f"relsim.v{SCHEMA_VERSION}"
 SCENE_MESSAGE = f"{PACKAGE}.PairScene"
+#: Older schema versions still read, by version: their scene message name. Each is wire-compatible with this
+#: version (fields were only added), so this version's message class decodes it.
+OLDER_VERSIONS = {1: "relsim.v1.PairScene"}
 _FILE = f"relsim/v{SCHEMA_VERSION}/pair_scene.proto"
 
 _F = descriptor_pb2.FieldDescriptorProto
@@ -50,12 +55,14 @@ _FIELDS: dict[str, list[tuple[str, int, int, str | None, bool]]] = {
         ("contact_samples", 12, _F.TYPE_UINT32, None, False),
         ("peak_penetration", 13, _F.TYPE_DOUBLE, None, False),
         ("trajectory", 14, _F.TYPE_MESSAGE, ".foxglove.Pose", True),  # referrant poses in the anchor frame
+        ("outcome", 15, _F.TYPE_STRING, None, False),  # what a release did ("stays", ...); "" for a push (v2)
     ],
     "PairScene": [
         ("index", 1, _F.TYPE_UINT64, None, False),
         ("anchor", 2, _F.TYPE_MESSAGE, f".{PACKAGE}.Body", False),
         ("referrant", 3, _F.TYPE_MESSAGE, f".{PACKAGE}.Body", False),
         ("effects", 4, _F.TYPE_MESSAGE, f".{PACKAGE}.Effect", True),
+        ("placement", 5, _F.TYPE_STRING, None, False),  # the placement that drew the scene; "" for specs (v2)
     ],
 }
 
@@ -141,7 +148,7 @@ def encode_scene(scene: PairScene, effects: list[Effect]) -> bytes:
     """Serialise a scene and its effects (one per action) to protobuf bytes."""
     if len(effects) != len(scene.actions):
         raise ValueError(f"scene {scene.index}: {len(effects)} effects for {len(scene.actions)} actions")
-    message = PairSceneMessage(index=scene.index)
+    message = PairSceneMessage(index=scene.index, placement=scene.placement)
     for body, obj in ((message.anchor, scene.anchor), (message.referrant, scene.referrant)):
         body.shape.kind, dims = _shape_dims(obj.shape)
         body.shape.dims.extend(dims)
@@ -161,6 +168,7 @@ def encode_scene(scene: PairScene, effects: list[Effect]) -> bytes:
         item.contact_covariance.extend(float(v) for v in np.asarray(effect.contact_covariance).ravel())
         item.contact_samples = int(effect.contact_samples)
         item.peak_penetration = float(effect.peak_penetration)
+        item.outcome = effect.outcome
         for row in effect.trajectory:
             pose = item.trajectory.add()
             _vector(pose.position, row[:3])
@@ -210,6 +218,7 @@ def decode_scene(data: bytes) -> tuple[PairScene, list[Effect]]:
                 contact_samples=item.contact_samples,
                 peak_penetration=item.peak_penetration,
                 trajectory=trajectory,
+                outcome=item.outcome,
             )
         )
-    return PairScene(int(message.index), anchor, referrant, tuple(actions)), effects
+    return PairScene(int(message.index), anchor, referrant, tuple(actions), placement=message.placement), effects

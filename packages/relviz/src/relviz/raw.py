@@ -21,7 +21,11 @@ from relviz.readback import read_recording
 from relviz.recording import recording_id, viewer_executable
 
 APPLICATION = "relviz-raw"
-SCENE_COMPONENT = "relsim.v1.PairScene:message"
+
+
+def scene_component(message_name: str) -> str:
+    """The Rerun component Rerun's MCAP importer logs a scene message under (``relsim.v2.PairScene:message``)."""
+    return f"{message_name}:message"
 
 
 @dataclass(frozen=True)
@@ -49,6 +53,7 @@ def convert_mcap(path: Path, out: Path, *, timeout: float = 120.0) -> ConvertRes
     path, out = Path(path), Path(out)
     with open_pairs(path, allow_damaged=False) as reader:
         expected = len(reader)
+        component = scene_component(reader.format.message_name_of(reader.schema_version) or reader.format.message_name)
     report = check_dataset(path)  # every record, CRCs included: the converter must never see a damaged chunk
     if not report.ok:
         raise ValueError(f"{path} is damaged: {'; '.join(report.problems[:2])} (`relsim check {path}` lists it all)")
@@ -77,7 +82,7 @@ def convert_mcap(path: Path, out: Path, *, timeout: float = 120.0) -> ConvertRes
         if not temporary.is_file() or temporary.stat().st_size == 0:
             raise ValueError("rerun mcap convert exited 0 but wrote nothing")
         contents = read_recording(temporary)
-        scenes = len(contents.rows("/relsim/scenes", SCENE_COMPONENT))
+        scenes = len(contents.rows("/relsim/scenes", component))
         if scenes != expected:
             raise ValueError(f"rerun mcap convert exited 0 but loaded {scenes} of the {expected} scenes of {path}")
         replace_file(temporary, out)

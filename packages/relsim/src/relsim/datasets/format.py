@@ -1,6 +1,6 @@
 """Dataset formats: what a kind of relsim dataset holds, its errors, and the metadata digest.
 
-relsim's own format (:data:`PAIR_FORMAT`) holds ``relsim.v1.PairScene`` messages; other packages register
+relsim's own format (:data:`PAIR_FORMAT`) holds ``relsim.v2.PairScene`` messages (and reads version 1); other packages register
 formats of their own (relprecond's task scenes) and share the writer, reader and checks. The file
 layout and its integrity rules are described in docs/design/datasets.md.
 """
@@ -10,13 +10,13 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from relsim.physics import Effect
 from relsim.scenes import PairScene
-from relsim.schema import SCENE_MESSAGE, SCHEMA_VERSION, PairSceneMessage, decode_scene, encode_scene
+from relsim.schema import OLDER_VERSIONS, SCENE_MESSAGE, SCHEMA_VERSION, PairSceneMessage, decode_scene, encode_scene
 
 if TYPE_CHECKING:
     from google.protobuf.message import Message
@@ -74,6 +74,9 @@ class DatasetFormat:
         encode: record -> (scene index, message bytes).
         decode: message bytes -> record; raises ``ValueError`` on a damaged message.
         writer: the command that writes such files (for messages: "relsim record").
+        older_versions: older schema versions this code still reads, each with its message name; their
+            messages must decode with ``message_class`` (fields only added). Files of them are read, never
+            resumed.
     """
 
     name: str
@@ -84,11 +87,18 @@ class DatasetFormat:
     encode: Callable[[Any], tuple[int, bytes]]
     decode: Callable[[bytes], Any]
     writer: str
+    older_versions: dict[int, str] = field(default_factory=dict)
 
     @property
     def message_name(self) -> str:
         """Full name of the protobuf message (the MCAP schema name)."""
         return self.message_class.DESCRIPTOR.full_name
+
+    def message_name_of(self, version: int) -> str | None:
+        """The message name of schema ``version``, or None for a version this code does not read."""
+        if version == self.schema_version:
+            return self.message_name
+        return self.older_versions.get(version)
 
 
 def _encode_pair(record: SceneRecord) -> tuple[int, bytes]:
@@ -109,6 +119,7 @@ PAIR_FORMAT = DatasetFormat(
     encode=_encode_pair,
     decode=_decode_pair,
     writer="relsim record",
+    older_versions=dict(OLDER_VERSIONS),
 )
 assert PAIR_FORMAT.message_name == SCENE_MESSAGE
 

@@ -85,10 +85,11 @@ def detect_format(path: Path) -> DatasetFormat:
     raise DatasetFormatError(f"{path} is an MCAP file of no known dataset format (metadata {names}; known: {known})")
 
 
-def _check_schema(schema: Schema | None, path: Path, format: DatasetFormat) -> None:
-    if schema is None or schema.name != format.message_name or schema.encoding != "protobuf":
+def _check_schema(schema: Schema | None, path: Path, format: DatasetFormat, version: int) -> None:
+    expected = format.message_name_of(version)
+    if schema is None or schema.name != expected or schema.encoding != "protobuf":
         name = None if schema is None else schema.name
-        raise DatasetFormatError(f"{path}: topic {format.topic} has schema {name!r}, expected {format.message_name!r}")
+        raise DatasetFormatError(f"{path}: topic {format.topic} has schema {name!r}, expected {expected!r}")
 
 
 @dataclass(frozen=True)
@@ -169,7 +170,7 @@ class DatasetReader:
             raise DatasetFormatError(f"{self.path}: not a {self.format.name} (no {self.format.topic} topic)")
         schemas = layout.of_kind(Schema)
         for channel in channels.values():
-            _check_schema(schemas.get(channel.schema_id), self.path, self.format)
+            _check_schema(schemas.get(channel.schema_id), self.path, self.format, self.schema_version)
         self._channels = set(channels)
         self._units, self.duplicates = _index_units(layout.units, self._channels)
         self._in_order = all(a.last < b.first for a, b in pairwise(self._units))
@@ -219,12 +220,19 @@ class DatasetReader:
                 f"{self.path} is an MCAP file but not a {self.format.name} (no '{name}' metadata record){hint}"
             )
         version = chosen.get("schema_version")
-        if version != str(self.format.schema_version):
+        readable = [self.format.schema_version, *self.format.older_versions]
+        if version not in {str(v) for v in readable}:
+            shown = ", ".join(str(v) for v in sorted(readable))
             raise DatasetFormatError(
-                f"{self.path} has {self.format.name} schema version {version}; this version reads {self.format.schema_version} "
+                f"{self.path} has {self.format.name} schema version {version}; this version reads {shown} "
                 f"(re-make it with `{self.format.writer}`, or read it with the version that wrote it)"
             )
         return chosen
+
+    @property
+    def schema_version(self) -> int:
+        """The schema version the file was written with (this code's, or an older one it reads)."""
+        return int(self.metadata["schema_version"])
 
     def _damaged_parts(self, layout: ScanLayout) -> list[DamagedPart]:
         """Each damaged byte range and the scenes lost there: those between the intact scenes around it."""
