@@ -173,6 +173,8 @@ def _read_state(path: Path, device: str) -> dict[str, Any]:
 def _config_of(data: Any, path: Path) -> TrainConfig:
     if not isinstance(data, dict):
         raise ValueError(f"{path}: its config is not a mapping")
+    if "augment" not in data:  # a run of before the augmentation trained on the exact grids
+        data = {**data, "augment": "none"}
     try:
         return TrainConfig(**data)
     except TypeError as error:

@@ -90,7 +90,8 @@ def _decode_workers(args: argparse.Namespace) -> int:
 
 def train_config(args: argparse.Namespace) -> TrainConfig:
     """The config of ``relembed train``: ``--config`` or ``--preset`` (default paper), with the flags given
-    in place of their values; on ``--resume`` without ``--config``, epochs and head epochs not given are the run's own."""
+    in place of their values; on ``--resume`` without ``--config``, epochs, head epochs and the augmentation not
+    given are the run's own (a run of before ``--augment`` trained without it)."""
     if args.config is not None and args.preset is not None:
         raise ValueError("--config holds every option: leave out --preset")
     given = given_options(TrainConfig, args)
@@ -98,11 +99,11 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
         return replace_options(read_config(TrainConfig, args.config), given)
     saved = Path(args.out) / "checkpoint.pt"
     if args.resume and saved.is_file():
-        # Not given on --resume: the run's own epochs and head fit, not the preset's.
+        # Not given on --resume: the run's own epochs, head fit and augmentation, not the preset's.
         from relembed.checkpoint import load_checkpoint
 
         own = load_checkpoint(saved).config  # a damaged one: main() reports it
-        for name in ("epochs", "head_epochs"):
+        for name in ("epochs", "head_epochs", "augment"):
             given.setdefault(name, getattr(own, name))
     return replace_options(PRESETS[args.preset or "paper"], given)
 

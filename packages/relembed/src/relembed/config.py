@@ -7,11 +7,12 @@ how a config runs the encoder on a device (bf16 and channels-last on CUDA only).
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal, cast
 
 import torch
 
+from relembed.augment import AUGMENTATIONS, AugmentConfig
 from relembed.data import POSITION_RATIOS
 from relembed.losses import LOSS_PRESETS, LossConfig
 from relembed.models import ENCODERS, build_encoder
@@ -42,6 +43,8 @@ class TrainConfig:
         head_epochs: after the joint epochs, epochs of fitting the effect head alone on the trained
             encoder's frozen embeddings of the training scenes, L2 on every target (0, the paper: none;
             see :func:`relembed.train.fit_head`).
+        augment: "sensor" (default) trains on grids with the sensor's errors (:mod:`relembed.augment`,
+            probabilities ``sensor_errors``), "none" on the exact grids (the paper, and runs of before).
     """
 
     model: str = option("resnet18", help="the encoder", choices=ENCODERS)
@@ -80,6 +83,12 @@ class TrainConfig:
         "target; 0: the paper; with --resume also on a finished run, from its joint head)",
         minimum=0,
     )
+    augment: str = option(
+        "sensor",
+        help="training grids: sensor (with the sensor's holes, bleeding and calibration offsets) or none (exact, the paper)",
+        choices=AUGMENTATIONS,
+    )
+    sensor_errors: AugmentConfig = field(default_factory=AugmentConfig)
 
     def __post_init__(self) -> None:
         if self.losses not in LOSS_PRESETS:
@@ -88,6 +97,10 @@ class TrainConfig:
             raise ValueError(f"orientation_loss must be 'l1' (the paper) or 'l2', got {self.orientation_loss!r}")
         if self.position_ratio not in POSITION_RATIOS:
             raise ValueError(f"position_ratio must be one of {', '.join(POSITION_RATIOS)}, got {self.position_ratio!r}")
+        if self.augment not in AUGMENTATIONS:
+            raise ValueError(f"augment must be one of {', '.join(AUGMENTATIONS)}, got {self.augment!r}")
+        if isinstance(self.sensor_errors, dict):  # as a checkpoint stores it
+            object.__setattr__(self, "sensor_errors", AugmentConfig(**self.sensor_errors))
         object.__setattr__(self, "pool", tuple(int(v) for v in self.pool))
         if len(self.pool) != 3 or min(self.pool) < 1:
             raise ValueError(f"pool must be three integers >= 1, got {self.pool!r}")

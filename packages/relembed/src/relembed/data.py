@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from relembed.augment import AugmentConfig, augment_grids
 from relembed.losses import EffectTargets
 from relembed.models import ACTION_SCALE, TARGET_VOXEL
 from relsim.datasets.manifest import dataset_files
@@ -288,11 +289,18 @@ def make_batch(
     samples: int = 1,
     fill_threshold: float = 0.5,
     position_ratio: str = "commanded",
+    sensor_errors: tuple[AugmentConfig, torch.Generator, int] | None = None,
 ) -> Batch:
-    """Pair grids (voxelized on ``device``, float32 coordinates on GPUs) and targets of the scenes ``rows``."""
+    """Pair grids (voxelized on ``device``, float32 coordinates on GPUs) and targets of the scenes ``rows``.
+
+    ``sensor_errors``: (config, generator, index of ``rows[0]`` in its global batch) of
+    :func:`relembed.augment.augment_grids`, for training batches; None (default) gives the exact grids."""
     pairs = [(table.anchors[r], table.referrants[r]) for r in rows]
     dtype = torch.float32 if device != "cpu" else None
     grids = pair_grids_batch(pairs, grid=grid, device=device, dtype=dtype, samples=samples, fill_threshold=fill_threshold).float()
+    if sensor_errors is not None:
+        config, generator, first_scene = sensor_errors
+        grids = augment_grids(grids, config=config, generator=generator, first_scene=first_scene)
     if channels_last:
         grids = grids.contiguous(memory_format=torch.channels_last_3d)
     actions = torch.as_tensor(table.actions[rows], device=device)

@@ -259,16 +259,18 @@ def _train_epoch(
         bar = tqdm(total=len(batches), desc=f"epoch {run.epoch + 1}/{config.epochs}", unit="batch", leave=False)
     sums: dict[str, float] = {}
 
-    def batch_of(batch_rows: np.ndarray) -> Batch:
+    def batch_of(position: int, batch_rows: np.ndarray) -> Batch:
+        rows = parallel.rows(batch_rows) if parallel is not None else batch_rows
         batch = make_batch(
             table,
-            parallel.rows(batch_rows) if parallel is not None else batch_rows,
+            rows,
             grid,
             device=device,
             channels_last=uses_channels_last(config, device),
             samples=config.voxel_samples,
             fill_threshold=config.voxel_fill,
             position_ratio=config.position_ratio,
+            sensor_errors=_sensor_errors(config, run.epoch, position, first_scene=_first_row(parallel, batch_rows)),
         )
         if parallel is not None:  # the losses see the whole global batch
             targets = batch_targets(table, batch_rows, device=device, position_ratio=config.position_ratio)
@@ -276,7 +278,7 @@ def _train_epoch(
         return batch
 
     # On CUDA the next batch is voxelized while this one trains (relembed.prefetch).
-    made = prefetched(batch_of, batches, device=device)
+    made = prefetched(lambda numbered: batch_of(*numbered), list(enumerate(batches)), device=device)
     try:
         for position in range(len(batches)):
             started = time.perf_counter()
@@ -308,3 +310,25 @@ def _train_epoch(
     metrics["data_wait_fraction"] = wait / max(wait + compute, 1e-9)
     metrics["samples_per_second"] = len(rows) / max(wait + compute, 1e-9)
     return metrics
+
+
+#: Stream id of the augmentation's generator under (seed, epoch, batch) (the batch order uses (seed, epoch)).
+_AUGMENT_STREAM = 2
+
+
+def _sensor_errors(
+    config: TrainConfig, epoch: int, position: int, *, first_scene: int
+) -> tuple[Any, torch.Generator, int] | None:
+    """The augmentation of training batch ``position`` of ``epoch`` (:func:`relembed.data.make_batch`), or None:
+    a generator seeded from (seed, epoch, batch), so that a resumed run draws the same errors."""
+    if config.augment == "none":
+        return None
+    seed = int(np.random.SeedSequence([config.seed, epoch, position, _AUGMENT_STREAM]).generate_state(1, np.uint64)[0] >> 1)
+    return config.sensor_errors, torch.Generator().manual_seed(seed), first_scene
+
+
+def _first_row(parallel: DataParallel | None, batch_rows: np.ndarray) -> int:
+    """The index of this rank's first row in the global batch ``batch_rows`` (0 in one process)."""
+    if parallel is None:
+        return 0
+    return sum(parallel.sizes(len(batch_rows))[: parallel.launch.rank])
