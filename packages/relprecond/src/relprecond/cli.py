@@ -2,8 +2,9 @@
 
 ``make-task`` generates a task dataset, ``info`` describes one (``--baselines``: trivial baselines per
 split); ``eval`` scores a plugin on a split; ``train`` saves a fitted model (.relp) and ``predict`` answers
-with it; ``plugins`` lists the models; ``reproduce`` runs the whole pipeline into one folder. The flags of
-``make-task``'s generation, ``eval``, ``train`` and ``reproduce`` are the fields of their configs
+with it; ``probe`` fits linear probes of relation features on task scenes' object pairs; ``plugins`` lists
+the models; ``reproduce`` runs the whole pipeline into one folder. The flags of ``make-task``'s generation,
+``eval``, ``train``, ``probe`` and ``reproduce`` are the fields of their configs
 (:mod:`relprecond.config`, :class:`relprecond.tasks.GenerationConfig`; :mod:`relvox.options`).
 """
 
@@ -32,7 +33,7 @@ _positive_int = bounded(int, minimum=1)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from relprecond.config import REPRODUCE_PRESETS, EvalConfig, ReproduceConfig
+    from relprecond.config import REPRODUCE_PRESETS, EvalConfig, ProbeConfig, ReproduceConfig
     from relprecond.splits import PRESET_SIZES
     from relprecond.tasks import FAMILIES, PARTS, TASKS, GenerationConfig
 
@@ -83,6 +84,12 @@ def build_parser() -> argparse.ArgumentParser:
     predict.add_argument("--device", type=device, default="cpu", help="torch device: cpu or cuda:N (default cpu)")
     predict.add_argument("--out", type=Path, help="write the predictions as JSON here (`relviz replay TASK --predictions`)")
     _add_no_progress(predict)
+    probe = commands.add_parser(
+        "probe", help="linear probes of relation features (learned, untrained, DiscreteRel, centroids) on task scenes' pairs"
+    )
+    add_options(probe, ProbeConfig, config_file=False)
+    probe.add_argument("--out", type=Path, help="write the result as JSON here and its table as Markdown beside it (.md)")
+    _add_no_progress(probe)
     commands.add_parser(
         "plugins", help="list the plugins (built-in, or their distribution and version) and their models' names and inputs"
     )
@@ -353,6 +360,21 @@ def run_predict(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_probe(args: argparse.Namespace) -> int:
+    from relprecond.config import ProbeConfig
+    from relprecond.probe import probe_markdown, probe_task_files, write_probe
+
+    config = parse_config(ProbeConfig, args)
+    _check_device(config.device)
+    _check_out(args.out)
+    result = probe_task_files(config, progress=not args.no_progress)
+    print(probe_markdown(result))
+    if args.out is not None:
+        markdown = write_probe(result, args.out)
+        print(f"wrote {args.out} and {markdown}")
+    return 0
+
+
 def _table(rows: Sequence[tuple[str, ...]]) -> list[str]:
     """Rows as left-aligned columns (the last one as it is)."""
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]) - 1)]
@@ -419,6 +441,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "eval": run_eval,
         "train": run_train,
         "predict": run_predict,
+        "probe": run_probe,
         "plugins": run_plugins,
         "reproduce": run_reproduce,
     }

@@ -1,8 +1,9 @@
 """The settings of relprecond's commands, from which their flags are made (:mod:`relvox.options`).
 
-:class:`EvalConfig`: one evaluation (``eval``) or saved model (``train``); :class:`ReproduceConfig`: one run
-of ``reproduce``, its sizes a :class:`ReproducePreset` (named ones in :data:`REPRODUCE_PRESETS`). This
-module imports no torch, so that every command, ``--help`` too, starts in well under a second.
+:class:`EvalConfig`: one evaluation (``eval``) or saved model (``train``); :class:`ProbeConfig`: one
+``probe``; :class:`ReproduceConfig`: one run of ``reproduce``, its sizes a :class:`ReproducePreset` (named ones
+in :data:`REPRODUCE_PRESETS`). This module imports no torch, so that every command, ``--help`` too, starts in
+well under a second.
 """
 
 from __future__ import annotations
@@ -98,6 +99,34 @@ class EvalConfig:
         _choice("readout", self.readout, READOUTS)
         _choice("test_part", self.test_part, TEST_PARTS)
         _choice("relations", self.relations, RELATION_SOURCES)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ProbeConfig:
+    """One run of ``relprecond probe`` (:mod:`relprecond.probe`).
+
+    Attributes:
+        task_files: the task datasets whose scenes' ordered object pairs are probed (any mix of tasks).
+        encoder: the relembed checkpoint of the learned relations (see :func:`relprecond.evaluate.resolve_encoder`).
+        folds: the k of the k-fold cross-validation by scene.
+        untrained_seed: the seed of the untrained encoder of the same architecture.
+        device: torch device of the relation embeddings.
+    """
+
+    task_files: tuple[Path, ...] = option(help="task files (.mcap of make-task): any mix of sweep, cut, unstack", flag="task")
+    encoder: Path | None = option(None, help=f"relembed checkpoint (default: ${ENCODER_VARIABLE}, {DEFAULT_ENCODER})")
+    folds: int = option(5, help="k of the k-fold cross-validation by scene", minimum=2)
+    untrained_seed: int = option(0, help="seed of the untrained encoder of the same architecture", minimum=0)
+    device: str = option("cpu", help="torch device: cpu or cuda:N", parse=argtypes.device)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "task_files", tuple(Path(p) for p in self.task_files))
+        if not self.task_files:
+            raise ValueError("task_files: give at least one task file")
+        if isinstance(self.folds, bool) or not isinstance(self.folds, int) or self.folds < 2:
+            raise ValueError(f"folds must be an integer >= 2, got {self.folds!r}")
+        if isinstance(self.untrained_seed, bool) or not isinstance(self.untrained_seed, int) or self.untrained_seed < 0:
+            raise ValueError(f"untrained_seed must be an integer >= 0, got {self.untrained_seed!r}")
 
 
 def _config_of_result(data: Any) -> Any:

@@ -50,32 +50,42 @@ def edge_over_food(masks: np.ndarray, labels: Sequence[str | None], grid: Grid, 
     return any(_rests_on(food, knife) for food in foods for knife in knives)
 
 
-def stroke_clear(masks: np.ndarray, labels: Sequence[str | None], grid: Grid, skill: dict) -> bool:
-    """Cutting: no distractor inside the knife's footprint box widened by the stroke (5 cm) each side,
-    from the table to the knife's top."""
-    knife = np.zeros(grid.shape, dtype=bool)
-    for i, label in enumerate(labels):
-        if label == "knife":
-            knife |= masks[i]
+def in_knife_stroke(knife: np.ndarray, mask: np.ndarray, grid: Grid) -> bool:
+    """Cutting: some voxel of ``mask`` lies inside the footprint box of the ``knife`` mask widened by the
+    stroke (5 cm) each side, from the table to the knife's top (False without a knife voxel)."""
     if not knife.any():
-        return True
+        return False
     points = np.argwhere(knife)
     reach = int(np.ceil(STROKE / grid.voxel_size))
     lo = np.maximum(points.min(axis=0)[:2] - reach, 0)
     hi = points.max(axis=0)[:2] + reach + 1
     top = points[:, 2].max() + 1
-    return not any(masks[i, lo[0] : hi[0], lo[1] : hi[1], :top].any() for i, label in enumerate(labels) if label == "distractor")
+    return bool(mask[lo[0] : hi[0], lo[1] : hi[1], :top].any())
 
 
-def all_in_path(masks: np.ndarray, labels: Sequence[str | None], grid: Grid, skill: dict) -> bool:
-    """Sweeping: every seen object has a voxel inside the band the stick sweeps (its y and z extent)."""
+def stroke_clear(masks: np.ndarray, labels: Sequence[str | None], grid: Grid, skill: dict) -> bool:
+    """Cutting: no distractor in the knife's stroke (:func:`in_knife_stroke`)."""
+    knife = np.zeros(grid.shape, dtype=bool)
+    for i, label in enumerate(labels):
+        if label == "knife":
+            knife |= masks[i]
+    return not any(in_knife_stroke(knife, masks[i], grid) for i, label in enumerate(labels) if label == "distractor")
+
+
+def in_stick_path(mask: np.ndarray, grid: Grid, skill: dict) -> bool:
+    """Sweeping: some voxel of ``mask`` lies inside the band the stick sweeps (its y and z extent)."""
     centre, size = np.asarray(skill["tool_start"], float), np.asarray(skill["tool_size"], float)
     y = grid.axis_centers(1)
     z = grid.axis_centers(2)
     half = 0.5 * grid.voxel_size
     rows = (y >= centre[1] - 0.5 * size[1] - half) & (y <= centre[1] + 0.5 * size[1] + half)
     layers = (z >= centre[2] - 0.5 * size[2] - half) & (z <= centre[2] + 0.5 * size[2] + half)
-    return all(mask[:, rows][:, :, layers].any() for mask in masks if mask.any())
+    return bool(mask[:, rows][:, :, layers].any())
+
+
+def all_in_path(masks: np.ndarray, labels: Sequence[str | None], grid: Grid, skill: dict) -> bool:
+    """Sweeping: every seen object is in the stick's path (:func:`in_stick_path`)."""
+    return all(in_stick_path(mask, grid, skill) for mask in masks if mask.any())
 
 
 #: The bits of each task, the one the audit reads first; True predicts that the precondition holds.

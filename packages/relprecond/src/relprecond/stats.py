@@ -2,8 +2,10 @@
 
 A cell's predictions are a (R, S) bool array: R seeds (training runs) by S test scenes. The bootstrap
 draws S scenes with replacement and R seeds with replacement, and scores the mean over the drawn seeds
-of each seed's score on the drawn scenes. A paired comparison of two models draws the same scenes for
-both (seeds independently), so their difference keeps only what the models disagree on.
+of each seed's score on the drawn scenes. Where the items are several per scene (a scene's object pairs),
+``groups`` names each item's scene and the bootstrap draws scenes, each with all its items. A paired
+comparison of two models draws the same scenes for both (seeds independently), so their difference keeps
+only what the models disagree on.
 """
 
 from __future__ import annotations
@@ -84,24 +86,47 @@ def scene_draws(scenes: int, resamples: int, rng: np.random.Generator) -> np.nda
     return rng.multinomial(scenes, np.full(scenes, 1.0 / scenes), size=resamples).astype(np.float64)
 
 
-def _resampled(truth: np.ndarray, predictions: np.ndarray, draws: np.ndarray, seeds: np.ndarray, metric: str) -> np.ndarray:
-    """(B,) the mean over the drawn seeds ``seeds`` (B, R) of each seed's score on the drawn scenes ``draws`` (B, S)."""
-    counts = np.einsum("bs,srk->brk", draws, _confusion(truth, predictions))  # (B, R, 4)
+def _grouped(confusion: np.ndarray, groups: np.ndarray | None) -> np.ndarray:
+    """(G, R, 4) the (S, R, 4) confusion indicators summed over the items of each of the G groups (None:
+    every item its own group)."""
+    if groups is None:
+        return confusion
+    groups = np.asarray(groups)
+    if groups.shape != confusion.shape[:1]:
+        raise ValueError(f"groups must be ({len(confusion)},), got shape {groups.shape}")
+    _, inverse = np.unique(groups, return_inverse=True)
+    summed = np.zeros((int(inverse.max()) + 1, *confusion.shape[1:]))
+    np.add.at(summed, inverse, confusion)
+    return summed
+
+
+def _resampled(confusion: np.ndarray, draws: np.ndarray, seeds: np.ndarray, metric: str) -> np.ndarray:
+    """(B,) the mean over the drawn seeds ``seeds`` (B, R) of each seed's score on the drawn scenes ``draws``
+    (B, G) of (G, R, 4) confusion counts per scene."""
+    counts = np.einsum("bs,srk->brk", draws, confusion)  # (B, R, 4)
     scores = _scores(counts, metric)  # (B, R)
     return np.take_along_axis(scores, seeds, axis=1).mean(axis=1)
 
 
 def bootstrap_interval(
-    truth: np.ndarray, predictions: np.ndarray, *, metric: str = "weighted_f1", resamples: int = RESAMPLES, seed: int = 0
+    truth: np.ndarray,
+    predictions: np.ndarray,
+    *,
+    metric: str = "weighted_f1",
+    resamples: int = RESAMPLES,
+    seed: int = 0,
+    groups: np.ndarray | None = None,
 ) -> Interval:
     """The score of (R, S) ``predictions`` of (S,) ``truth``: mean and std over the R seeds, and the
-    2.5 and 97.5 percentiles of the bootstrap over scenes and seeds (see the module docstring)."""
+    2.5 and 97.5 percentiles of the bootstrap over scenes and seeds (see the module docstring; ``groups``:
+    (S,) each item's scene, drawn together)."""
     truth, predictions = _check(truth, predictions)
     rng = np.random.default_rng(seed)
     per_seed = _per_seed(truth, predictions, metric)
-    draws = scene_draws(len(truth), resamples, rng)
+    confusion = _grouped(_confusion(truth, predictions), groups)
+    draws = scene_draws(len(confusion), resamples, rng)
     seeds = rng.integers(0, len(predictions), size=(resamples, len(predictions)))
-    values = _resampled(truth, predictions, draws, seeds, metric)
+    values = _resampled(confusion, draws, seeds, metric)
     low, high = np.percentile(values, [2.5, 97.5])
     return Interval(float(per_seed.mean()), float(per_seed.std()), float(low), float(high))
 
@@ -140,7 +165,7 @@ def paired_difference(
     draws = scene_draws(len(truth), resamples, rng)
     seeds_a = rng.integers(0, len(a), size=(resamples, len(a)))
     seeds_b = rng.integers(0, len(b), size=(resamples, len(b)))
-    values = _resampled(truth, a, draws, seeds_a, metric) - _resampled(truth, b, draws, seeds_b, metric)
+    values = _resampled(_confusion(truth, a), draws, seeds_a, metric) - _resampled(_confusion(truth, b), draws, seeds_b, metric)
     mean = _per_seed(truth, a, metric).mean() - _per_seed(truth, b, metric).mean()
     low, high = np.percentile(values, [2.5, 97.5])
     return Difference(float(mean), float(low), float(high))

@@ -542,5 +542,12 @@ class UnstackTask:
                 "stability_threshold": config.stability_threshold,
             }
             settle = float(results[k].largest_displacement(until=settle_time).max(initial=0.0))
-            verdicts.append(Verdict(settle, bool(moved.max(initial=0.0) <= config.stability_threshold), outcome))
+            verdicts.append(Verdict(settle, not moved_blocks(outcome), outcome))
         return verdicts
+
+
+def moved_blocks(outcome: dict[str, Any]) -> set[str]:
+    """Names of the blocks that moved more than the outcome's ``stability_threshold`` [m] once the marked
+    block was taken away (none: the structure is stable, the label)."""
+    threshold = float(outcome["stability_threshold"])
+    return {name for name, move in outcome["moved"].items() if float(move) > threshold}
