@@ -21,7 +21,8 @@ pytestmark = pytest.mark.xdist_group("relprecond-encoder")
 def unstack_scene(objects, outcome):
     grid = workspace_grid()
     masks = np.stack([voxelize(o, grid) for o in objects])
-    return TaskScene(0, "unstack", tuple(objects), True, len(objects), "standard", "test", {}, outcome, {}, grid, masks, masks[:0])
+    count = len(objects)
+    return TaskScene(0, "unstack", tuple(objects), True, count, "standard", "test", {}, outcome, {}, grid, masks, masks[:0])
 
 
 def targets_by_pair(scene):
