@@ -95,7 +95,8 @@ def _stick_mask(scene: TaskScene, stick: Any) -> np.ndarray:
 def _stick_scenes(scenes: Sequence[TaskScene]) -> tuple[list[SensedScene], dict[tuple[int, int], int]]:
     """Two-object scenes (stick, b) of every visible object b of sweeping scenes whose stick lies in the grid,
     and their ids by (scene index, b); the stick's exact voxels stand in for its sensed ones in both columns."""
-    made, ids = [], {}
+    made: list[SensedScene] = []
+    ids: dict[tuple[int, int], int] = {}
     for scene in scenes:
         stick = stick_of(scene)
         stick_mask = _stick_mask(scene, stick)
@@ -130,18 +131,26 @@ def pair_table(
             targets_of.append((number, scene, visible, exact, scene_pair_targets(scene, shown, masks=exact)))
     if not any(value is not None for *_, rows in targets_of for row in rows for value in row.targets.values()):
         raise ValueError(f"no pair of {', '.join(str(f.path) for f in files)} has any target: no objects seen, or one each")
-    learned, blank, sticks, stick_ids = {}, {}, {}, {}
+    Relations = dict[int, tuple[np.ndarray, np.ndarray]]
+    learned: dict[tuple[int, str], Relations] = {}
+    blank: dict[tuple[int, str], Relations] = {}
+    sticks: dict[tuple[str, int, str], Relations] = {}
+    stick_ids: dict[int, dict[tuple[int, int], int]] = {}
+
+    def computed(scenes: Sequence[TaskScene | SensedScene], chosen: Encoder, source: str) -> Relations:
+        return compute_relations(scenes, chosen, device=device, progress=progress, source=source)
+
     for number, file in enumerate(files):
         for source in RELATION_SOURCES:
-            options = {"device": device, "progress": progress, "source": source}
-            learned[number, source] = cached_relations(file.path, file.digest, file.scenes, encoder, **options)
-            blank[number, source] = compute_relations(file.scenes, untrained, **options)
+            learned[number, source] = cached_relations(
+                file.path, file.digest, file.scenes, encoder, device=device, progress=progress, source=source
+            )
+            blank[number, source] = computed(file.scenes, untrained, source)
         if file.task == "sweep":
             made, stick_ids[number] = _stick_scenes(file.scenes)
             for source in RELATION_SOURCES:
-                options = {"device": device, "progress": progress, "source": source}
-                sticks["learned", number, source] = compute_relations(made, encoder, **options)
-                sticks["untrained", number, source] = compute_relations(made, untrained, **options)
+                sticks["learned", number, source] = computed(made, encoder, source)
+                sticks["untrained", number, source] = computed(made, untrained, source)
     groups: list[int] = []
     values: dict[str, list[float]] = {name: [] for name in TARGETS}
     columns: dict[tuple[str, str], list[np.ndarray]] = {(f, s): [] for f in FEATURES for s in RELATION_SOURCES}
