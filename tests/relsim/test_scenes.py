@@ -158,7 +158,9 @@ def test_specs_round_trip_and_errors(tmp_path):
         "fixed_magnitude": 0.1,
     }
     scene = scene_from_spec(0, short, actions=ActionConfig())
-    assert len(scene.actions) == 36 and scene.referrant.pose.yaw == pytest.approx(0.1)
+    assert len(scene.actions) == 37 and scene.referrant.pose.yaw == pytest.approx(0.1)
+    assert scene.actions[-1].is_release and not any(a.is_release for a in scene.actions[:-1])
+    assert len(scene_from_spec(0, short, actions=ActionConfig(release=False)).actions) == 36
     bad = tmp_path / "bad.jsonl"
     bad.write_text(json.dumps(short) + "\n{not json\n")
     with pytest.raises(ValueError, match=r"bad.jsonl:2: not valid JSON"):
@@ -177,11 +179,16 @@ def test_configs_validate_and_round_trip():
     config = RecordConfig(scenes=10, seed=3, worlds=4, actions=ActionConfig(directions=26))
     assert RecordConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
     assert [list(b) for b in RecordConfig(scenes=5, worlds=2).batches()] == [[0, 1], [2, 3], [4]]
-    assert PhysicsConfig().steps == 250 and ActionConfig().per_scene == 36
+    assert PhysicsConfig().steps == 250 and ActionConfig().per_scene == 37 and ActionConfig(release=False).per_scene == 36
+    # A config written before the release existed (every older file) has no release action.
+    older = config.to_dict()
+    del older["actions"]["release"]
+    assert RecordConfig.from_dict(older).actions == ActionConfig(directions=26, release=False)
     for build, field in (
         (lambda: SceneConfig(size_range=(0.2, 0.1)), "scene.size_range"),
         (lambda: SceneConfig(kinds=("torus",)), "scene.kinds"),
         (lambda: ActionConfig(directions=6), "actions.directions"),
+        (lambda: ActionConfig(release="yes"), "actions.release"),
         (lambda: PhysicsConfig(dt=0.0), "physics.dt"),
         (lambda: PhysicsConfig(sample_period=0.03), "physics.sample_period"),
         (lambda: RecordConfig(scenes=0), "scenes must be"),

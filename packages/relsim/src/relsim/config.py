@@ -118,15 +118,19 @@ class ActionConfig:
         directions: 18 (6 axes + 12 planar diagonals, the paper) or 26 (+ the 8 3-D diagonals, the authors' code).
         magnitude_range: the scene's fixed action magnitude is uniform in this range [m].
         adaptive: add one adaptive action per direction, of magnitude = the distance between the centres.
+        release: add one release action after the pushes (the robot lets go; see relsim.actions).
     """
 
     directions: int = option(18, help="directions: 18 (paper) or 26 (+ 3-D diagonals)", choices=(18, 26), flag="actions")
     magnitude_range: tuple[float, float] = (0.05, 0.20)
     adaptive: bool = option(True, help="an adaptive action per direction besides the fixed-magnitude one")
+    release: bool = option(True, help="a release action after the pushes: the robot lets go and gravity acts")
 
     def __post_init__(self) -> None:
         if self.directions not in (18, 26):
             raise ValueError(f"actions.directions must be 18 or 26, got {self.directions!r}")
+        if not isinstance(self.release, bool):
+            raise ValueError(f"actions.release must be true or false, got {self.release!r}")
         object.__setattr__(
             self,
             "magnitude_range",
@@ -136,7 +140,15 @@ class ActionConfig:
     @property
     def per_scene(self) -> int:
         """Actions (independent rollouts) per scene."""
-        return self.directions * (2 if self.adaptive else 1)
+        return self.directions * (2 if self.adaptive else 1) + (1 if self.release else 0)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ActionConfig:
+        """A config from :func:`dataclasses.asdict` output, also of datasets written before ``release``
+        existed: those have no release action."""
+        data = _lists_as_tuples(data)
+        data.setdefault("release", False)
+        return cls(**data)
 
 
 @dataclass(frozen=True)
@@ -388,7 +400,7 @@ class RecordConfig:
                 seed=data["seed"],
                 worlds=data["worlds"],
                 scene=SceneConfig(**_lists_as_tuples(data["scene"])),
-                actions=ActionConfig(**_lists_as_tuples(data["actions"])),
+                actions=ActionConfig.from_dict(data["actions"]),
                 physics=PhysicsConfig.from_dict(data["physics"]),
                 trajectories=data["trajectories"],
             )

@@ -62,6 +62,8 @@ class SceneArrays:
         action_counts: (n,) actions of each scene.
         displacements: (n, actions, 3) float32 commanded displacement of every action in world axes [m]
             (zero past a scene's last action).
+        releases: (n, actions) bool: whether the action is a release (the robot lets go; False past a
+            scene's last action).
         kinds: (n, 2) the slots of each anchor's and referrant's kind in the reusable layout; None when a
             scene has another shape (then so are the fields below: only a model built for the batch fits).
         anchor_transforms: (n, 7) float32 anchor poses, world frame (position [m], quaternion x y z w).
@@ -74,6 +76,7 @@ class SceneArrays:
     indices: np.ndarray
     action_counts: np.ndarray
     displacements: np.ndarray
+    releases: np.ndarray
     kinds: np.ndarray | None = None
     anchor_transforms: np.ndarray | None = None
     anchor_scales: np.ndarray | None = None
@@ -95,10 +98,11 @@ class SceneArrays:
         """The batch of the parts' scenes, in order (at least one part)."""
         most = max(p.displacements.shape[1] for p in parts)
         padded = [np.pad(p.displacements, ((0, 0), (0, most - p.displacements.shape[1]), (0, 0))) for p in parts]
-        joined: dict[str, Any] = {"displacements": np.concatenate(padded)}
+        releases = [np.pad(p.releases, ((0, 0), (0, most - p.releases.shape[1]))) for p in parts]
+        joined: dict[str, Any] = {"displacements": np.concatenate(padded), "releases": np.concatenate(releases)}
         for f in fields(SceneArrays):
             values = [getattr(p, f.name) for p in parts]
-            if f.name != "displacements":
+            if f.name not in joined:
                 joined[f.name] = None if any(v is None for v in values) else np.concatenate(values)
         if joined["kinds"] is None:  # one part has other shapes: the whole batch needs a built model
             joined.update({f.name: None for f in fields(SceneArrays) if f.default is None})
@@ -109,14 +113,17 @@ def scene_arrays(scenes: Sequence[PairScene], physics: PhysicsConfig) -> SceneAr
     """The :class:`SceneArrays` of ``scenes`` (the values a model built for them holds, bit for bit)."""
     most = max((len(s.actions) for s in scenes), default=0)
     displacements = np.zeros((len(scenes), most, 3))
+    releases = np.zeros((len(scenes), most), dtype=bool)
     for index, scene in enumerate(scenes):
         for action, command in enumerate(scene.actions):
             # Commanded in the anchor frame, driven along world axes.
             displacements[index, action] = scene.anchor.pose.rotation @ command.displacement
+            releases[index, action] = command.is_release
     base = SceneArrays(
         indices=np.array([s.index for s in scenes], dtype=np.int64),
         action_counts=np.array([len(s.actions) for s in scenes], dtype=np.int64),
         displacements=displacements.astype(np.float32),
+        releases=releases,
     )
     if not reusable(scenes):
         return base
@@ -259,6 +266,9 @@ class PairWorld:
         joint_f = np.zeros(model.joint_dof_count, dtype=np.float32)
         joint_f[self.dof_start + 2] = physics.referrant_mass * physics.gravity  # the robot carries the weight
         self.engine.control.joint_f.assign(joint_f)
+        # The robot's drives and weight compensation as built, and the worlds where they are off now (a release).
+        self._held = (model.joint_target_ke.numpy().copy(), model.joint_target_kd.numpy().copy(), joint_f)
+        self._released = np.zeros(self.worlds, dtype=bool)
         self.contacts, self.shape_world = self.engine.contacts, self.engine.shape_world
         self.read_seconds = 0.0
         # The contacts of every sample of an action are appended on the device to these buffers (a sample
@@ -367,11 +377,32 @@ class PairWorld:
             device=self.device,
         )
 
+    def _let_go(self, released: np.ndarray) -> None:
+        """Switch the virtual robot off in the worlds ``released`` (worlds,) bool and on in the others: zero
+        stiffness and damping on all six drives and no weight compensation, so that only gravity and the
+        contacts act on the referrant. Rewrites the model in place only where the worlds change."""
+        if np.array_equal(released, self._released):
+            return
+        _, newton = warp_and_newton()
+        stiffness, damping, joint_f = (values.copy() for values in self._held)
+        dofs = (self.dof_start[released, None] + np.arange(6)).ravel()
+        stiffness[dofs], damping[dofs] = 0.0, 0.0
+        joint_f[self.dof_start[released] + 2] = 0.0
+        self.model.joint_target_ke.assign(stiffness)
+        self.model.joint_target_kd.assign(damping)
+        self.engine.control.joint_f.assign(joint_f)
+        # The drive gains enter Steel's factored mass matrix.
+        self.engine.solver.notify_model_changed(newton.ModelFlags.JOINT_DOF_FORCE_PROPERTIES)
+        self._released = released.copy()
+
     def run_action(self, action: int) -> RawAction:
-        """Roll out action ``action`` of every scene (worlds whose scene has fewer actions stay still)."""
+        """Roll out action ``action`` of every scene (worlds whose scene has fewer actions stay still; in
+        worlds where it is a release, the robot lets go for the whole rollout)."""
         wp, contacts, samples = self.wp, self.contacts, self.physics.samples
         commanded = self.arrays.displacements
-        self.displacement.assign(commanded[:, action] if action < commanded.shape[1] else np.zeros((self.worlds, 3), np.float32))
+        past = action >= commanded.shape[1]
+        self.displacement.assign(np.zeros((self.worlds, 3), np.float32) if past else commanded[:, action])
+        self._let_go(np.zeros(self.worlds, dtype=bool) if past else self.arrays.releases[:, action])
         self.engine.reset()
         self.cursor.zero_()
         append, count_appended = kernels().append_contacts, kernels().count_appended

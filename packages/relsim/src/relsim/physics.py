@@ -11,7 +11,7 @@ from __future__ import annotations
 import itertools
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -25,6 +25,20 @@ from relvox.pose import quaternion_from_rotation
 #: Pair-grid layout used for the recorded voxel displacement (the paper's 1 cm grid), placed in the pair
 #: frame :func:`relvox.pair_frame` of the anchor, the frame of the relation input.
 VOXEL_GRID = Grid.centered()
+
+# What a release did, judged from the referrant's largest motion over the rollout (docs/design/physics.md,
+# "The release action"), worst first. A referrant that stays settles into the contact by well under a
+# millimetre and turns by a few mrad at most, while one left without support falls 4.9 m in the 1 s
+# rollout: the thresholds lie far from both, a few times the 1 cm voxel and the orientation triplets'
+# 8 mrad, so that an outcome is what the voxels and the relation are about, not solver noise.
+#: Release outcomes, in precedence order: the first whose test passes is the outcome.
+RELEASE_OUTCOMES = ("falls", "tips", "slides", "stays")
+#: Drop of the referrant's centre along gravity beyond which it falls [m].
+FALL_DROP = 0.02
+#: Turn of the referrant beyond which it tips [rad] (about 6 degrees).
+TIP_ANGLE = 0.1
+#: Horizontal travel of the referrant's centre (across gravity) beyond which it slides [m].
+SLIDE_DISTANCE = 0.005
 
 
 @dataclass(frozen=True)
@@ -120,6 +134,29 @@ def quaternion_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         ],
         axis=-1,
     )
+
+
+def release_outcomes(initial_positions: np.ndarray, initial_rotations: np.ndarray, poses: np.ndarray) -> list[str]:
+    """What a release did in every world, from the referrant's world poses (``RELEASE_OUTCOMES``).
+
+    Args:
+        initial_positions: (worlds, 3) referrant centres before the release, world frame [m].
+        initial_rotations: (worlds, 3, 3) its orientations then.
+        poses: (samples, worlds, 7) its poses at the samples of the rollout (position [m], quaternion
+            x y z w), world frame; gravity acts along -z.
+    Returns:
+        one outcome per world: "falls" if the centre dropped more than ``FALL_DROP`` at some sample, else
+        "tips" if it turned by more than ``TIP_ANGLE``, else "slides" if it moved more than
+        ``SLIDE_DISTANCE`` horizontally, else "stays".
+    """
+    moved = poses[..., :3] - initial_positions
+    drop = (-moved[..., 2]).max(axis=0, initial=0.0)
+    horizontal = np.linalg.norm(moved[..., :2], axis=-1).max(axis=0, initial=0.0)
+    change = np.einsum("twij,wkj->twik", quaternion_matrices(poses[..., 3:]), initial_rotations)
+    # The angle from the trace, right up to pi (a tumbling referrant turns that far).
+    turn = np.arccos(np.clip((np.trace(change, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)).max(axis=0, initial=0.0)
+    tests = np.stack([drop > FALL_DROP, turn > TIP_ANGLE, horizontal > SLIDE_DISTANCE, np.ones_like(drop, dtype=bool)])
+    return [RELEASE_OUTCOMES[i] for i in np.argmax(tests, axis=0)]
 
 
 def farthest_points(points: np.ndarray, count: int) -> np.ndarray:
@@ -278,6 +315,15 @@ class BatchRun:
         results: list[list[Effect]] = [[] for _ in self.scenes]
         for action, raw in enumerate(self.actions):
             effects = _action_effects(frames, self.layout, raw, self.physics, trajectories=trajectories)
+            released = [index for index, s in enumerate(self.scenes) if action < len(s.actions) and s.actions[action].is_release]
+            if released:
+                outcomes = release_outcomes(
+                    frames.initial_positions[released],
+                    frames.initial_rotations[released],
+                    raw.body_q[:, released].astype(np.float64),
+                )
+                for index, outcome in zip(released, outcomes, strict=True):
+                    effects[index] = replace(effects[index], outcome=outcome)
             for index, scene in enumerate(self.scenes):
                 if action < len(scene.actions):
                     results[index].append(effects[index])

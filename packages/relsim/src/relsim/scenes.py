@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from relsim.actions import Action, make_actions
+from relsim.actions import PUSH_KINDS, Action, make_actions, release_action
 from relsim.config import MAX_DIMENSION, MAX_MAGNITUDE, MAX_OFFSET, MAX_POSITION, MIN_DIMENSION, ActionConfig, SceneConfig
 from relsim.placement import is_upright, separation
 from relvox import Cuboid, Cylinder, Pose, SceneObject, Sphere, sample_primitive
@@ -112,6 +112,7 @@ def sample_scene(index: int, *, seed: int, scene: SceneConfig, actions: ActionCo
                 centre_distance=distance,
                 directions=actions.directions,
                 adaptive=actions.adaptive,
+                release=actions.release,
             )
             return PairScene(
                 index,
@@ -130,7 +131,10 @@ def scene_to_spec(scene: PairScene) -> dict[str, Any]:
         "anchor": scene.anchor.to_spec(),
         "referrant": scene.referrant.to_spec(),
         "fixed_magnitude": fixed[0].magnitude if fixed else None,
-        "actions": [{"kind": a.kind, "direction": a.direction.tolist(), "magnitude": a.magnitude} for a in scene.actions],
+        "actions": [
+            {"kind": a.kind} if a.is_release else {"kind": a.kind, "direction": a.direction.tolist(), "magnitude": a.magnitude}
+            for a in scene.actions
+        ],
     }
 
 
@@ -138,7 +142,8 @@ def scene_from_spec(index: int, spec: dict[str, Any], *, actions: ActionConfig) 
     """A scene from a spec: ``anchor`` and ``referrant`` as :meth:`relvox.SceneObject.to_spec` writes them
     (``rotation`` may be replaced by ``yaw`` [rad]; ``position`` [m] defaults to the origin), and either
     explicit ``actions`` (kind, direction, magnitude [m]; an adaptive action without a magnitude gets the
-    centre distance) or a ``fixed_magnitude`` [m] for the standard action set.
+    centre distance; ``{"kind": "release"}``, without direction or magnitude, lets go) or a
+    ``fixed_magnitude`` [m] for the standard action set (with a release when ``actions.release``).
 
     Both poses are world poses; action directions are in the anchor frame, so the anchor's rotation turns
     them (an anchor at the origin without rotation, as sampled scenes have, makes the two frames one).
@@ -168,6 +173,7 @@ def scene_from_spec(index: int, spec: dict[str, Any], *, actions: ActionConfig) 
             centre_distance=distance,
             directions=actions.directions,
             adaptive=actions.adaptive,
+            release=actions.release,
         )
     return PairScene(index, anchor, referrant, tuple(scene_actions))
 
@@ -191,6 +197,12 @@ def _actions_from_spec(index: int, items: Any, distance: float) -> list[Action]:
         where = f"scene spec {index}, action {number}"
         if not isinstance(item, dict):
             raise ValueError(f"{where}: an action must be an object with direction and magnitude, got {item!r:.60}")
+        if item.get("kind") == "release":
+            extra = sorted(set(item) - {"kind"})
+            if extra:
+                raise ValueError(f"{where}: a release takes no {' or '.join(extra)} (the robot lets go), got {item!r:.80}")
+            scene_actions.append(release_action())
+            continue
         try:
             direction = np.asarray(item.get("direction"), dtype=np.float64)
         except (TypeError, ValueError):
@@ -198,8 +210,8 @@ def _actions_from_spec(index: int, items: Any, distance: float) -> list[Action]:
         if direction.shape != (3,) or not np.all(np.isfinite(direction)) or np.linalg.norm(direction) == 0:
             raise ValueError(f"{where}: direction must be 3 finite numbers, not all zero")
         kind = item.get("kind", "fixed")
-        if kind not in ("fixed", "adaptive"):
-            raise ValueError(f"{where}: kind must be fixed or adaptive, got {kind!r}")
+        if kind not in PUSH_KINDS:
+            raise ValueError(f"{where}: kind must be fixed, adaptive or release, got {kind!r}")
         magnitude = _magnitude(f"{where}: magnitude", item["magnitude"]) if "magnitude" in item else distance
         norm = float(np.linalg.norm(direction))
         # Unit directions are kept bit for bit, so that specs round-trip exactly.
