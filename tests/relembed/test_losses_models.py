@@ -1,11 +1,14 @@
 """Losses against brute force, known geometries and gradients; model shapes and parameter counts."""
 
+import dataclasses
 import itertools
 
 import numpy as np
 import pytest
 import torch
 
+from relembed.config import TrainConfig
+from relembed.data import _scene_row
 from relembed.losses import (
     LOSS_PRESETS,
     EffectTargets,
@@ -13,8 +16,13 @@ from relembed.losses import (
     batch_all_triplet_loss,
     relation_losses,
     similarity_masks,
+    support_masks,
 )
 from relembed.models import EFFECT_SIZE, EffectHead, build_encoder, count_parameters, embed
+from relsim import ActionConfig
+from relsim.physics import RELEASE_OUTCOMES, Effect
+from relsim.scenes import scene_from_spec
+from relsim.schema import encode_scene
 
 
 def random_effects(rng, batch=9, actions=4):
@@ -156,6 +164,83 @@ def test_loss_presets_are_the_paper_and_its_ablations():
     assert LOSS_PRESETS["predictive-only"].position_triplet == 0 and LOSS_PRESETS["no-contact-predictive"].contact_prediction == 0
     with pytest.raises(ValueError, match="average"):
         LossConfig(average="max")
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_support_triplet_loss_matches_a_loop_over_all_triplets(seed):
+    rng = np.random.default_rng(seed)
+    support = torch.tensor(rng.integers(-1, len(RELEASE_OUTCOMES), 11))
+    support[:3] = torch.tensor([0, 0, 1])  # similar and different pairs both occur
+    embeddings = torch.tensor(rng.normal(size=(11, 4)))
+    similar, different = support_masks(support)
+    for average in ("positive", "all"):
+        loss, info = batch_all_triplet_loss(embeddings, similar, different, margin=2.0, average=average)
+        terms = []
+        for a, p, n in itertools.product(range(11), repeat=3):
+            if min(support[a], support[p], support[n]) < 0 or a == p:
+                continue
+            if support[a] == support[p] and support[a] != support[n]:
+                d_ap = float(((embeddings[a] - embeddings[p]) ** 2).sum())
+                d_an = float(((embeddings[a] - embeddings[n]) ** 2).sum())
+                terms.append(max(d_ap - d_an + 2.0, 0.0))
+        positive = [t for t in terms if t > 0]
+        expected = sum(terms) / (len(positive) if average == "positive" else len(terms))
+        assert info["triplets"] == len(terms) > 0
+        assert float(loss) == pytest.approx(expected, rel=1e-6)
+
+
+def test_a_batch_without_releases_gives_the_papers_loss_bit_for_bit():
+    rng = np.random.default_rng(3)
+    targets = synthetic_targets(rng, 9)
+    embeddings = torch.tensor(rng.normal(size=(9, 6))).float()
+    predictions = torch.tensor(rng.normal(size=(9, 4, 9))).float()
+    paper, paper_stats = relation_losses(embeddings, predictions, targets, dataclasses.replace(LossConfig(), support_triplet=0))
+    for support in (None, torch.full((9,), -1)):
+        total, stats = relation_losses(embeddings, predictions, dataclasses.replace(targets, support=support), LossConfig())
+        assert torch.equal(total, paper) and stats == paper_stats
+    # With releases the term is there, weighted as configured, and the other terms are unchanged.
+    support = torch.tensor([0, 0, 3, 3, 1, -1, 0, 3, -1])
+    total, stats = relation_losses(embeddings, predictions, dataclasses.replace(targets, support=support), LossConfig())
+    assert stats["support_triplet"] > 0
+    assert float(total) == pytest.approx(paper_stats["total"] + LossConfig().support_triplet * stats["support_triplet"], rel=1e-6)
+    assert all(stats[k] == v for k, v in paper_stats.items() if k != "total")
+
+
+def test_support_weight_presets_and_the_train_flag():
+    assert LOSS_PRESETS["paper"].support_triplet == 1.0 and LOSS_PRESETS["predictive-only"].support_triplet == 0
+    assert TrainConfig().loss_config == LOSS_PRESETS["paper"]
+    assert TrainConfig(support_triplet=0).loss_config == dataclasses.replace(LOSS_PRESETS["paper"], support_triplet=0.0)
+    assert TrainConfig(losses="contrastive-only", support_triplet=0.5).loss_config.position_triplet == 1.0
+    with pytest.raises(ValueError, match="support_triplet"):
+        TrainConfig(support_triplet=-1.0)
+    with pytest.raises(ValueError, match="loss.support_triplet"):
+        LossConfig(support_triplet=-1.0)
+
+
+def test_release_effects_stay_out_of_the_action_inputs_and_targets():
+    spec = {
+        "anchor": {"shape": {"kind": "cuboid", "size": [0.2, 0.2, 0.1]}},
+        "referrant": {"shape": {"kind": "cuboid", "size": [0.06, 0.06, 0.06]}, "position": [0.0, 0.0, 0.08]},
+        "fixed_magnitude": 0.1,
+    }
+
+    def effect(dz, outcome=""):
+        zero = np.zeros(3)
+        return Effect(
+            zero + [0, 0, dz], zero + [0, 0, dz], zero, np.array([0, 0, int(dz * 100)]), False,
+            np.zeros((0, 3)), np.zeros((0, 3)), zero, np.zeros((3, 3)), 0, 0.0, np.zeros((0, 7)), outcome,
+        )  # fmt: skip
+
+    rows = {}
+    for release in (False, True):
+        scene = scene_from_spec(0, spec, actions=ActionConfig(adaptive=False, release=release))
+        effects = [effect(-4.9, "falls") if a.is_release else effect(0.01) for a in scene.actions]
+        rows[release] = _scene_row(encode_scene(scene, effects))
+    without, with_release = rows[False], rows[True]
+    assert without[-1] == -1 and with_release[-1] == RELEASE_OUTCOMES.index("falls")
+    for index, (a, b) in enumerate(zip(without[2:-1], with_release[2:-1], strict=True)):
+        assert np.array_equal(a, b), index  # 18 pushes, the same arrays: no trace of the release
+    assert with_release[2].shape == (18, 5)
 
 
 def conv(cin, cout, k):

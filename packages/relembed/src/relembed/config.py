@@ -32,6 +32,8 @@ class TrainConfig:
         pool: adaptive average pooling cells of the ResNet trunk (features = 512 * prod(pool)); the paper's
             1536 features are ``(3, 1, 1)`` at 100^3 (its ``paper`` preset).
         losses: name of a loss preset (``relembed.losses.LOSS_PRESETS``).
+        support_triplet: weight of the support triplet loss on the release outcomes, in place of the
+            preset's (None: the preset's; 0: off, the ablation).
         position_ratio: "commanded" (default) or "literal", the reading of the paper's position ratio
             (see :mod:`relembed.data`).
         residual: the effect head predicts the voxel displacement as a correction of the commanded one
@@ -59,6 +61,12 @@ class TrainConfig:
     lr: float = option(3e-4, help="learning rate of Adam", minimum=0, exclusive_minimum=True)
     epochs: int = option(10, help="epochs of joint training", minimum=1)
     losses: str = option("paper", help="loss preset (ablations of the paper's Table 5)", choices=sorted(LOSS_PRESETS))
+    support_triplet: float | None = option(
+        None,
+        help="weight of the support triplet loss on the release outcomes (0: off, the ablation)",
+        minimum=0,
+        default_text="the loss preset's",
+    )
     validation_fraction: float = 0.1
     seed: int = option(0, help="seed of the initialisation, the split and the batch order", minimum=0)
     position_ratio: str = option(
@@ -84,6 +92,10 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.losses not in LOSS_PRESETS:
             raise ValueError(f"unknown loss preset {self.losses!r}; known: {', '.join(LOSS_PRESETS)}")
+        if self.support_triplet is not None and not (
+            isinstance(self.support_triplet, (int, float)) and not isinstance(self.support_triplet, bool) and self.support_triplet >= 0
+        ):
+            raise ValueError(f"support_triplet must be a number >= 0, got {self.support_triplet!r}")
         if self.orientation_loss not in ("l1", "l2"):
             raise ValueError(f"orientation_loss must be 'l1' (the paper) or 'l2', got {self.orientation_loss!r}")
         if self.position_ratio not in POSITION_RATIOS:
@@ -119,7 +131,9 @@ class TrainConfig:
     @property
     def loss_config(self) -> LossConfig:
         norm = cast(Literal["l1", "l2"], self.orientation_loss)  # __post_init__ checked it
-        return dataclasses.replace(LOSS_PRESETS[self.losses], orientation_norm=norm)
+        preset = LOSS_PRESETS[self.losses]
+        support = preset.support_triplet if self.support_triplet is None else float(self.support_triplet)
+        return dataclasses.replace(preset, orientation_norm=norm, support_triplet=support)
 
 
 def _grid_fits(model: str, grid: int) -> bool:

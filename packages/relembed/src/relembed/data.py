@@ -4,7 +4,8 @@ The scenes are decoded once into compact arrays (about 1 kB a scene); the pair g
 the training device by relvox's batched voxelizer. The split into train and validation is by scene, fixed by
 the seed. Targets: voxel displacement and contact mean in 1 cm pair-grid voxels, orientation change in rad;
 the position ratio dp_r (observed / commanded displacement, dimensionless) or the paper's literal reading as
-an ablation (docs/design/encoder.md says why).
+an ablation (docs/design/encoder.md says why). The actions are the pushes; a release action's outcome is
+the scene's ``support`` label, apart, for the support triplet loss only.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from relsim.datasets.manifest import dataset_files
 from relsim.datasets.reader import DatasetReader
 from relsim.datasets.shards import open_dataset
 from relsim.distributed import cores_per_rank, torchrun_launch
+from relsim.physics import RELEASE_OUTCOMES
 from relsim.placement import separation
 from relsim.schema import decode_scene
 from relvox import Grid, SceneObject
@@ -45,7 +47,7 @@ class SceneTable:
 
     anchors: list[SceneObject]
     referrants: list[SceneObject]
-    actions: np.ndarray  # (N, A, 5) displacement [ACTION_SCALE m] and one-hot fixed/adaptive
+    actions: np.ndarray  # (N, A, 5) displacement [ACTION_SCALE m] and one-hot fixed/adaptive, of the A pushes
     kinds: np.ndarray  # (N, A) 0 fixed, 1 adaptive
     magnitudes: np.ndarray  # (N, A) commanded magnitudes [m]
     delta_position: np.ndarray  # (N, A, 3) observed change of the referrant centre [m]
@@ -55,6 +57,7 @@ class SceneTable:
     contact: np.ndarray  # (N, A) bool
     centre_distance: np.ndarray  # (N,) distance between the object centres [m]
     surface_gap: np.ndarray  # (N,) distance between the object surfaces [m]
+    support: np.ndarray  # (N,) int release outcome (index into RELEASE_OUTCOMES), -1 for a scene without a release
     sources: list[tuple[str, int]]  # (shard, scene index) per row
 
     def __len__(self) -> int:
@@ -126,6 +129,7 @@ _ROW_FIELDS = (
     "contact",
     "distance",
     "gap",
+    "support",
 )
 
 
@@ -135,7 +139,8 @@ def default_load_workers() -> int:
 
 
 def load_scenes(paths: Sequence[Path], *, progress: bool = False, workers: int = 1) -> SceneTable:
-    """Decode every scene of the shards; all scenes must have the same number of actions.
+    """Decode every scene of the shards; all scenes must have the same number of pushes (a release, where a
+    scene has one, is its ``support`` label).
 
     The records are read (and their CRCs checked) here. Decoding them, the slow part (about 2 ms a scene),
     runs in ``workers`` spawned processes when there are more than one and the dataset has at least
@@ -162,7 +167,7 @@ def load_scenes(paths: Sequence[Path], *, progress: bool = False, workers: int =
                 counts.add(len(row[2]))
                 if len(counts) > 1:
                     raise ValueError(
-                        f"{path}: scenes have different action counts {sorted(counts)}; use datasets of one action set"
+                        f"{path}: scenes have different push counts {sorted(counts)}; use datasets of one action set"
                     )
                 for name, value in zip(_ROW_FIELDS, row, strict=True):
                     rows[name].append(value)
@@ -190,6 +195,7 @@ def load_scenes(paths: Sequence[Path], *, progress: bool = False, workers: int =
         contact=np.array(rows["contact"]),
         centre_distance=np.array(rows["distance"], f32),
         surface_gap=np.array(rows["gap"], f32),
+        support=np.array(rows["support"], dtype=np.int64),
         sources=rows["sources"],
     )
 
@@ -232,14 +238,20 @@ def _scene_rows(records: list[bytes]) -> list[tuple]:
 
 
 def _scene_row(data: bytes) -> tuple:
-    """One encoded scene's values for the table, in the order of :data:`_ROW_FIELDS`."""
-    scene, effects = decode_scene(data)
+    """One encoded scene's values for the table, in the order of :data:`_ROW_FIELDS`: the pushes' actions and
+    effects, and the release's outcome (-1 without one)."""
+    scene, all_effects = decode_scene(data)
+    pushes = [(a, e) for a, e in zip(scene.actions, all_effects, strict=True) if not a.is_release]
+    actions, effects = [a for a, _ in pushes], [e for _, e in pushes]
+    outcomes = {e.outcome for a, e in zip(scene.actions, all_effects, strict=True) if a.is_release}
+    if len(outcomes) > 1 or not outcomes <= set(RELEASE_OUTCOMES):
+        raise ValueError(f"scene {scene.index}: its releases' outcomes {sorted(outcomes)} are not one of {list(RELEASE_OUTCOMES)}")
     return (
         scene.anchor,
         scene.referrant,
-        np.array([np.concatenate([a.displacement / ACTION_SCALE, a.one_hot]) for a in scene.actions]),
-        np.array([0 if a.kind == "fixed" else 1 for a in scene.actions]),
-        np.array([a.magnitude for a in scene.actions]),
+        np.array([np.concatenate([a.displacement / ACTION_SCALE, a.one_hot]) for a in actions]),
+        np.array([0 if a.kind == "fixed" else 1 for a in actions]),
+        np.array([a.magnitude for a in actions]),
         np.array([e.delta_position for e in effects]),
         np.array([e.delta_rotation for e in effects]),
         np.array([e.voxel_displacement for e in effects], dtype=np.float64),
@@ -247,6 +259,7 @@ def _scene_row(data: bytes) -> tuple:
         np.array([e.contact for e in effects]),
         scene.centre_distance,
         _surface_gap(scene.anchor, scene.referrant),
+        RELEASE_OUTCOMES.index(outcomes.pop()) if outcomes else -1,
     )
 
 
@@ -313,4 +326,5 @@ def batch_targets(table: SceneTable, rows: np.ndarray, *, device: str, position_
         contact=tensor(table.contact),
         kinds=tensor(table.kinds),
         magnitudes=tensor(table.magnitudes),
+        support=tensor(table.support),
     )

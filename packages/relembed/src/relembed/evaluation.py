@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from relembed.data import SceneTable
-from relembed.losses import LossConfig, similarity_masks
+from relembed.losses import SUPPORT_THRESHOLD, LossConfig, similarity_masks, support_values
 from relembed.models import ROTATION_UNIT
 
 #: Surface-gap bands of the anchor scene: (name, upper bound of the gap [m]).
@@ -228,7 +228,8 @@ def triplet_counts(
     position_ratio: str = "commanded",
     oracle: bool = False,
 ) -> dict[str, dict[str, dict[str, tuple[int, int]]]]:
-    """(correct, valid) counts of :func:`triplet_accuracy` by criterion ("position", "orientation"), then
+    """(correct, valid) counts of :func:`triplet_accuracy` by criterion ("position", "orientation", and
+    "support" where some scenes have a release: among those scenes, by equal release outcome), then
     feature name, then band ("all" and each of :data:`BANDS`). ``oracle`` adds the feature "oracle": each
     criterion's own effect values."""
     bands = band_of(table.surface_gap)
@@ -254,7 +255,30 @@ def triplet_counts(
             )
             for name, vectors in scored.items()
         }
+    released = support_rows(table)
+    if len(released):
+        outcome_values, outcome_kinds, outcome_magnitudes = support_values(torch.as_tensor(table.support[released]))
+        # The oracle feature of the support criterion: the outcome index itself.
+        scored = {**features, **({"oracle": torch.as_tensor(table.support, dtype=torch.float32)[:, None]} if oracle else {})}
+        counts["support"] = {
+            name: triplet_accuracy(
+                vectors.cpu()[released],
+                outcome_values,
+                outcome_kinds,
+                outcome_magnitudes,
+                bands[released],
+                similar=SUPPORT_THRESHOLD,
+                different=SUPPORT_THRESHOLD,
+                tolerance=1.0,
+            )
+            for name, vectors in scored.items()
+        }
     return counts
+
+
+def support_rows(table: SceneTable) -> np.ndarray:
+    """The rows of the scenes with a release (the support criterion's scenes)."""
+    return np.flatnonzero(table.support >= 0)
 
 
 def scene_features(table: SceneTable) -> dict[str, torch.Tensor]:
@@ -289,9 +313,10 @@ def evaluation_table(
     bands = band_of(table.surface_gap)
     counts = triplet_counts(table, loss_config, {**embeddings, **trivial}, position_ratio=position_ratio, oracle=True)
     for criterion, by_feature in counts.items():
+        scene_bands = bands[support_rows(table)] if criterion == "support" else bands
         for band in ["all", *(name for name, _ in BANDS)]:
             valid = by_feature["oracle"][band][1]
-            anchors = int((bands == [n for n, _ in BANDS].index(band)).sum()) if band != "all" else len(table)
+            anchors = int((scene_bands == [n for n, _ in BANDS].index(band)).sum()) if band != "all" else len(scene_bands)
             result.add(
                 f"{criterion} triplets: {band}",
                 {name: _fraction(*per_band[band]) for name, per_band in by_feature.items()},

@@ -1,9 +1,11 @@
-"""The paper's losses: batch-all triplet losses on position and orientation effects, and prediction losses.
+"""The paper's losses: batch-all triplet losses on position and orientation effects, and prediction losses;
+and a support triplet loss on what a release did.
 
 Two scenes are similar or different action by action: by the position ratio dp_r (dimensionless) against
 ``position_similar`` / ``position_different``, and by the rotation vectors [rad] against
-``orientation_similar`` / ``orientation_different``. Triplets are batch-all on squared L2 distances with a
-margin, averaged over the positive ones (``average="positive"``) or all. docs/design/encoder.md has the rules.
+``orientation_similar`` / ``orientation_different``; by support when their release outcomes are equal or not.
+Triplets are batch-all on squared L2 distances with a margin, averaged over the positive ones
+(``average="positive"``) or all. docs/design/encoder.md has the rules.
 """
 
 from __future__ import annotations
@@ -22,12 +24,16 @@ class LossConfig:
 
     Attributes:
         position_triplet, orientation_triplet: weights of the two triplet losses (0 switches off).
+        support_triplet: weight of the support triplet loss on the release outcomes (0 switches it off, the
+            ablation); scenes without a release take no part in it.
         position_prediction, orientation_prediction, contact_prediction: weights of the prediction losses.
         orientation_norm: "l1" (the paper) or "l2" for the orientation prediction loss.
     """
 
     position_triplet: float = 2.0
     orientation_triplet: float = 2.0
+    # Half the paper's triplet weights: one label per scene, where the others compare every action.
+    support_triplet: float = 1.0
     position_prediction: float = 1.0
     orientation_prediction: float = 10.0
     contact_prediction: float = 1.0
@@ -44,6 +50,7 @@ class LossConfig:
         for name in (
             "position_triplet",
             "orientation_triplet",
+            "support_triplet",
             "position_prediction",
             "orientation_prediction",
             "contact_prediction",
@@ -58,14 +65,15 @@ class LossConfig:
             raise ValueError(f"loss.average must be 'positive' or 'all', got {self.average!r}")
 
 
-#: The paper's configurations (Table 5 ablations are presets, not code copies).
+#: The paper's configurations (Table 5 ablations are presets, not code copies). The support triplet is on in
+#: all with a triplet loss, off in the predictive ones (they have no contrastive loss).
 LOSS_PRESETS: dict[str, LossConfig] = {
     "paper": LossConfig(),
     "contrastive-only": LossConfig(
         position_triplet=1.0, orientation_triplet=1.0, position_prediction=0, orientation_prediction=0, contact_prediction=0
     ),
-    "predictive-only": LossConfig(position_triplet=0, orientation_triplet=0),
-    "no-contact-predictive": LossConfig(position_triplet=0, orientation_triplet=0, contact_prediction=0),
+    "predictive-only": LossConfig(position_triplet=0, orientation_triplet=0, support_triplet=0),
+    "no-contact-predictive": LossConfig(position_triplet=0, orientation_triplet=0, support_triplet=0, contact_prediction=0),
     "position-only": LossConfig(orientation_triplet=0, orientation_prediction=0, contact_prediction=0),
 }
 
@@ -144,6 +152,33 @@ def similarity_masks(
     return (largest >= 0) & (largest < similar**2) & ~self_pairs, (largest > different**2) & ~self_pairs
 
 
+#: Support outcomes as one comparable "action" of one value per scene, so that :func:`similarity_masks`
+#: (and the evaluation's triplet accuracy) compare them: equal outcomes differ by 0, others by at least 1.
+SUPPORT_THRESHOLD = 0.5
+
+
+def support_values(support: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(values (B, 1, 3), kinds (B, 1), magnitudes (B, 1)) of the release outcomes ``support`` (B,) (indices
+    into ``relsim.physics.RELEASE_OUTCOMES``) for :func:`similarity_masks` with similar = different =
+    ``SUPPORT_THRESHOLD`` and any magnitude tolerance > 0 (the magnitudes are all zero): two scenes are
+    similar when their outcomes are equal and different otherwise."""
+    values = torch.zeros((len(support), 1, 3), dtype=torch.float32, device=support.device)
+    values[:, 0, 0] = support.float()
+    zeros = torch.zeros((len(support), 1), dtype=torch.long, device=support.device)
+    return values, zeros, zeros.float()
+
+
+def support_masks(support: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, B) bool similar and different masks by release outcome; ``support`` (B,) holds -1 for a scene
+    without a release, which is neither similar nor different to any."""
+    values, kinds, magnitudes = support_values(support)
+    released = support >= 0
+    neither = ~(released[:, None] & released[None, :]) | torch.eye(len(support), dtype=torch.bool, device=support.device)
+    return similarity_masks(
+        values, kinds, magnitudes, similar=SUPPORT_THRESHOLD, different=SUPPORT_THRESHOLD, tolerance=1.0, self_pairs=neither
+    )
+
+
 def batch_all_triplet_loss(
     embeddings: torch.Tensor, similar: torch.Tensor, different: torch.Tensor, *, margin: float, average: str = "positive"
 ) -> tuple[torch.Tensor, dict[str, float]]:
@@ -180,6 +215,8 @@ class EffectTargets:
         voxel_displacement: (B, A, 3) float voxels (1 cm).
         contact_mean: (B, A, 3) voxels (1 cm) from the anchor's centre; contact: (B, A) bool.
         kinds: (B, A) 0 fixed / 1 adaptive; magnitudes (B, A) [m].
+        support: (B,) release outcome of each scene (index into ``relsim.physics.RELEASE_OUTCOMES``), -1
+            for a scene without a release; None: no scene has one. The A actions are the pushes only.
     """
 
     position_ratio: torch.Tensor
@@ -189,6 +226,7 @@ class EffectTargets:
     contact: torch.Tensor
     kinds: torch.Tensor
     magnitudes: torch.Tensor
+    support: torch.Tensor | None = None
 
 
 def loss_terms(
@@ -218,6 +256,15 @@ def loss_terms(
             stats[f"{name}_active"] = info["active_fraction"]
             stats[f"{name}_triplet_mean_all"] = info["mean_all"]
             stats[f"{name}_triplet_mean_active"] = info["mean_active"]
+    # Only batches with a release take part: without one the loss is the paper's, term for term.
+    if config.support_triplet > 0 and targets.support is not None and bool((targets.support >= 0).any()):
+        similar, different = support_masks(targets.support)
+        terms["support_triplet"], info = batch_all_triplet_loss(
+            embeddings, similar, different, margin=config.margin, average=config.average
+        )
+        stats["support_active"] = info["active_fraction"]
+        stats["support_triplet_mean_all"] = info["mean_all"]
+        stats["support_triplet_mean_active"] = info["mean_active"]
     if predictions is not None:
         predictions = predictions.float()
         if config.position_prediction > 0:

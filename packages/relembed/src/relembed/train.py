@@ -148,7 +148,9 @@ def fit_head(run: Run, table: SceneTable, rows: np.ndarray, *, device: str, prog
     the held-out RMSE measures; the joint L1 term has done its part, shaping the embedding, by then."""
     config = run.config
     started = time.perf_counter()
-    loss_config = dataclasses.replace(config.loss_config, position_triplet=0.0, orientation_triplet=0.0, orientation_norm="l2")
+    loss_config = dataclasses.replace(
+        config.loss_config, position_triplet=0.0, orientation_triplet=0.0, support_triplet=0.0, orientation_norm="l2"
+    )
     embeddings = embed_table(run, table, rows, device=device)
     targets = batch_targets(table, rows, device=device, position_ratio=config.position_ratio)
     actions = torch.as_tensor(table.actions[rows], device=device)
@@ -165,7 +167,9 @@ def fit_head(run: Run, table: SceneTable, rows: np.ndarray, *, device: str, prog
         batches = 0
         for start in range(0, len(order), config.batch_size):
             pick = torch.as_tensor(order[start : start + config.batch_size], device=device)
-            chosen = EffectTargets(**{f.name: getattr(targets, f.name)[pick] for f in dataclasses.fields(targets)})
+            chosen = EffectTargets(
+                **{f.name: None if (value := getattr(targets, f.name)) is None else value[pick] for f in dataclasses.fields(targets)}
+            )
             predictions = run.head(embeddings[pick], actions[pick]).float()
             terms, _ = loss_terms(embeddings[pick], predictions, chosen, loss_config)
             loss = weighted_total(terms, loss_config, predictions)
