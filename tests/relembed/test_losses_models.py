@@ -227,7 +227,7 @@ def test_release_effects_stay_out_of_the_action_inputs_and_targets():
     def effect(dz, outcome=""):
         zero = np.zeros(3)
         return Effect(
-            zero + [0, 0, dz], zero + [0, 0, dz], zero, np.array([0, 0, int(dz * 100)]), False,
+            np.array([0, 0, dz]), np.array([0, 0, dz]), zero, np.array([0, 0, int(dz * 100)]), False,
             np.zeros((0, 3)), np.zeros((0, 3)), zero, np.zeros((3, 3)), 0, 0.0, np.zeros((0, 7)), outcome,
         )  # fmt: skip
 

@@ -93,7 +93,9 @@ class TrainConfig:
         if self.losses not in LOSS_PRESETS:
             raise ValueError(f"unknown loss preset {self.losses!r}; known: {', '.join(LOSS_PRESETS)}")
         if self.support_triplet is not None and not (
-            isinstance(self.support_triplet, (int, float)) and not isinstance(self.support_triplet, bool) and self.support_triplet >= 0
+            isinstance(self.support_triplet, (int, float))
+            and not isinstance(self.support_triplet, bool)
+            and self.support_triplet >= 0
         ):
             raise ValueError(f"support_triplet must be a number >= 0, got {self.support_triplet!r}")
         if self.orientation_loss not in ("l1", "l2"):

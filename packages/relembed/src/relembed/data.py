@@ -245,7 +245,9 @@ def _scene_row(data: bytes) -> tuple:
     actions, effects = [a for a, _ in pushes], [e for _, e in pushes]
     outcomes = {e.outcome for a, e in zip(scene.actions, all_effects, strict=True) if a.is_release}
     if len(outcomes) > 1 or not outcomes <= set(RELEASE_OUTCOMES):
-        raise ValueError(f"scene {scene.index}: its releases' outcomes {sorted(outcomes)} are not one of {list(RELEASE_OUTCOMES)}")
+        raise ValueError(
+            f"scene {scene.index}: its releases' outcomes {sorted(outcomes)} are not one of {list(RELEASE_OUTCOMES)}"
+        )
     return (
         scene.anchor,
         scene.referrant,

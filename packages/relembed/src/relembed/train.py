@@ -168,7 +168,10 @@ def fit_head(run: Run, table: SceneTable, rows: np.ndarray, *, device: str, prog
         for start in range(0, len(order), config.batch_size):
             pick = torch.as_tensor(order[start : start + config.batch_size], device=device)
             chosen = EffectTargets(
-                **{f.name: None if (value := getattr(targets, f.name)) is None else value[pick] for f in dataclasses.fields(targets)}
+                **{
+                    f.name: None if (value := getattr(targets, f.name)) is None else value[pick]
+                    for f in dataclasses.fields(targets)
+                }
             )
             predictions = run.head(embeddings[pick], actions[pick]).float()
             terms, _ = loss_terms(embeddings[pick], predictions, chosen, loss_config)

@@ -28,6 +28,10 @@ _PARKED = (Cuboid((0.01, 0.01, 0.01)), Cylinder(0.005, 0.01), Sphere(0.005))
 #: Where parked shapes wait [m]: the anchors' below the world origin (static), the referrant's above its
 #: body (they move with it, by at most a metre). Scenes lie within 10 m of the origin (relsim.config).
 _PARKED_ANCHOR_Z, _PARKED_REFERRANT_Z = -100.0, 100.0
+#: Armature of the referrant's revolute coordinates while released [kg m^2]: a tenth of the inertia of the
+#: smallest referrant of the default sampler (a 4 cm sphere of 0.5 kg: 8e-5), enough to keep the
+#: mass matrix of a tumbling referrant invertible at the coordinates' singularity.
+RELEASE_ARMATURE = 1e-5
 
 
 def solid_inertia(shape: Any, mass: float) -> np.ndarray:
@@ -267,7 +271,12 @@ class PairWorld:
         joint_f[self.dof_start + 2] = physics.referrant_mass * physics.gravity  # the robot carries the weight
         self.engine.control.joint_f.assign(joint_f)
         # The robot's drives and weight compensation as built, and the worlds where they are off now (a release).
-        self._held = (model.joint_target_ke.numpy().copy(), model.joint_target_kd.numpy().copy(), joint_f)
+        self._held = (
+            model.joint_target_ke.numpy().copy(),
+            model.joint_target_kd.numpy().copy(),
+            joint_f,
+            model.joint_armature.numpy().copy(),
+        )
         self._released = np.zeros(self.worlds, dtype=bool)
         self.contacts, self.shape_world = self.engine.contacts, self.engine.shape_world
         self.read_seconds = 0.0
@@ -384,15 +393,20 @@ class PairWorld:
         if np.array_equal(released, self._released):
             return
         _, newton = warp_and_newton()
-        stiffness, damping, joint_f = (values.copy() for values in self._held)
+        stiffness, damping, joint_f, armature = (values.copy() for values in self._held)
         dofs = (self.dof_start[released, None] + np.arange(6)).ravel()
         stiffness[dofs], damping[dofs] = 0.0, 0.0
         joint_f[self.dof_start[released] + 2] = 0.0
+        # The turn is three revolute coordinates, singular where the middle one reaches +-pi/2: without the
+        # drives a tumbling referrant gets there and the mass matrix with it. RELEASE_ARMATURE keeps it invertible.
+        armature[(self.dof_start[released, None] + np.arange(3, 6)).ravel()] = RELEASE_ARMATURE
         self.model.joint_target_ke.assign(stiffness)
         self.model.joint_target_kd.assign(damping)
+        self.model.joint_armature.assign(armature)
         self.engine.control.joint_f.assign(joint_f)
-        # The drive gains enter Steel's factored mass matrix.
-        self.engine.solver.notify_model_changed(newton.ModelFlags.JOINT_DOF_FORCE_PROPERTIES)
+        # The drive gains and the armature enter Steel's factored mass matrix.
+        flags = newton.ModelFlags
+        self.engine.solver.notify_model_changed(flags.JOINT_DOF_FORCE_PROPERTIES | flags.JOINT_DOF_INERTIAL_PROPERTIES)
         self._released = released.copy()
 
     def run_action(self, action: int) -> RawAction:
