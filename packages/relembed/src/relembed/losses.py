@@ -10,6 +10,7 @@ Triplets are batch-all on squared L2 distances with a margin, averaged over the 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Literal
 
@@ -227,6 +228,13 @@ class EffectTargets:
     kinds: torch.Tensor
     magnitudes: torch.Tensor
     support: torch.Tensor | None = None
+
+    def take(self, rows: torch.Tensor) -> EffectTargets:
+        """The targets of the scenes ``rows`` (a (k,) index tensor on their device)."""
+        return dataclasses.replace(
+            self,
+            **{f.name: value[rows] for f in dataclasses.fields(self) if (value := getattr(self, f.name)) is not None},
+        )
 
 
 def loss_terms(

@@ -27,7 +27,7 @@ from relembed.config import TrainConfig, encoder_autocast, uses_channels_last
 from relembed.data import Batch, SceneTable, batch_targets, data_fingerprint, load_scenes, make_batch, split_rows
 from relembed.ddp import DataParallel, wrap
 from relembed.inference import embed_table
-from relembed.losses import EffectTargets, loss_terms, weighted_total
+from relembed.losses import loss_terms, weighted_total
 from relembed.prefetch import prefetched
 from relembed.validation import evaluate
 from relsim.distributed import Launch, rank_device, torchrun_launch
@@ -167,12 +167,7 @@ def fit_head(run: Run, table: SceneTable, rows: np.ndarray, *, device: str, prog
         batches = 0
         for start in range(0, len(order), config.batch_size):
             pick = torch.as_tensor(order[start : start + config.batch_size], device=device)
-            chosen = EffectTargets(
-                **{
-                    f.name: None if (value := getattr(targets, f.name)) is None else value[pick]
-                    for f in dataclasses.fields(targets)
-                }
-            )
+            chosen = targets.take(pick)
             predictions = run.head(embeddings[pick], actions[pick]).float()
             terms, _ = loss_terms(embeddings[pick], predictions, chosen, loss_config)
             loss = weighted_total(terms, loss_config, predictions)
