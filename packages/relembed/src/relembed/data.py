@@ -2,7 +2,7 @@
 
 The scenes are decoded once into compact arrays (about 1 kB a scene); the pair grids are built per batch on
 the training device by relvox's batched voxelizer. The split into train and validation is by scene, fixed by
-the seed. Targets: voxel displacement and contact mean in 1 cm pair-grid voxels, orientation change in rad;
+the seed. Targets, world-aligned like the pair grid: voxel displacement and contact mean in 1 cm voxels, turn in rad;
 the position ratio dp_r (observed / commanded displacement, dimensionless) or the paper's literal reading as
 an ablation (docs/design/encoder.md says why).
 """
@@ -24,6 +24,7 @@ import torch
 
 from relembed.losses import EffectTargets
 from relembed.models import ACTION_SCALE, TARGET_VOXEL
+from relsim.actions import Action
 from relsim.datasets.manifest import dataset_files
 from relsim.datasets.reader import DatasetReader
 from relsim.datasets.shards import open_dataset
@@ -45,13 +46,13 @@ class SceneTable:
 
     anchors: list[SceneObject]
     referrants: list[SceneObject]
-    actions: np.ndarray  # (N, A, 5) displacement [ACTION_SCALE m] and one-hot fixed/adaptive
+    actions: np.ndarray  # (N, A, 5) world-aligned displacement [ACTION_SCALE m] and one-hot fixed/adaptive
     kinds: np.ndarray  # (N, A) 0 fixed, 1 adaptive
     magnitudes: np.ndarray  # (N, A) commanded magnitudes [m]
-    delta_position: np.ndarray  # (N, A, 3) observed change of the referrant centre [m]
-    rotation: np.ndarray  # (N, A, 3) [rad]
+    delta_position: np.ndarray  # (N, A, 3) observed change of the referrant centre, world frame [m]
+    rotation: np.ndarray  # (N, A, 3) rotation vector of the referrant's turn, world-aligned [rad]
     voxel_displacement: np.ndarray  # (N, A, 3) [voxels of TARGET_VOXEL]
-    contact_mean: np.ndarray  # (N, A, 3) [voxels of TARGET_VOXEL], zeros without contact
+    contact_mean: np.ndarray  # (N, A, 3) from the anchor's centre, world-aligned [voxels of TARGET_VOXEL], zeros without contact
     contact: np.ndarray  # (N, A) bool
     centre_distance: np.ndarray  # (N,) distance between the object centres [m]
     surface_gap: np.ndarray  # (N,) distance between the object surfaces [m]
@@ -232,22 +233,37 @@ def _scene_rows(records: list[bytes]) -> list[tuple]:
 
 
 def _scene_row(data: bytes) -> tuple:
-    """One encoded scene's values for the table, in the order of :data:`_ROW_FIELDS`."""
+    """One encoded scene's values for the table, in the order of :data:`_ROW_FIELDS`. Every vector is
+    world-aligned (the pair grid's axes), so that action i and its effects mean the same in every scene
+    whatever the anchor's turn: the recorded anchor-frame vectors are turned by the anchor's rotation."""
     scene, effects = decode_scene(data)
+    rotation = scene.anchor.pose.rotation
     return (
         scene.anchor,
         scene.referrant,
-        np.array([np.concatenate([a.displacement / ACTION_SCALE, a.one_hot]) for a in scene.actions]),
+        np.array([np.concatenate([a.displacement / ACTION_SCALE, a.one_hot]) for a in _world_aligned(scene.actions, rotation)]),
         np.array([0 if a.kind == "fixed" else 1 for a in scene.actions]),
         np.array([a.magnitude for a in scene.actions]),
-        np.array([e.delta_position for e in effects]),
-        np.array([e.delta_rotation for e in effects]),
+        np.array([e.delta_position_world for e in effects]),
+        _turned(rotation, np.array([e.delta_rotation for e in effects])),
         np.array([e.voxel_displacement for e in effects], dtype=np.float64),
-        np.array([e.contact_mean for e in effects]) / TARGET_VOXEL,
+        _turned(rotation, np.array([e.contact_mean for e in effects])) / TARGET_VOXEL,
         np.array([e.contact for e in effects]),
         scene.centre_distance,
         _surface_gap(scene.anchor, scene.referrant),
     )
+
+
+def _turned(rotation: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """(A, 3) anchor-frame ``vectors`` in world-aligned axes (R_a v); unchanged, bit for bit, for an unturned anchor."""
+    return vectors if np.array_equal(rotation, np.eye(3)) else vectors @ rotation.T
+
+
+def _world_aligned(actions: Sequence[Action], rotation: np.ndarray) -> Sequence[Action]:
+    """The actions with world-aligned directions (R_a d)."""
+    if np.array_equal(rotation, np.eye(3)):
+        return actions
+    return [Action(a.kind, rotation @ a.direction, a.magnitude) for a in actions]
 
 
 def _surface_gap(anchor: SceneObject, referrant: SceneObject) -> float:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+import typing
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -17,7 +18,20 @@ from relvox.grid import RELATION_GRID_SHAPE, RELATION_VOXEL_SIZE
 from relvox.options import option
 from relvox.shapes import PRIMITIVE_KINDS
 
-Placement = Literal["uniform", "near", "mixed"]
+Placement = Literal["mix", "mixed", "uniform", "near", "touching", "resting", "overhanging", "leaning", "stacked", "supporting"]
+#: The placements a mix draws from (``mix`` and the paper's ``mixed`` are mixes themselves).
+MIX_PLACEMENTS = ("uniform", "near", "touching", "resting", "overhanging", "leaning", "stacked", "supporting")
+#: The placements of block-on-block stacks, which draw two cuboids.
+STACK_PLACEMENTS = ("stacked", "supporting")
+#: The default mix (docs/design/physics.md, "Placements"): half the paper's near and uniform placements.
+DEFAULT_PLACEMENT_MIX = (
+    "near=0.35,uniform=0.15,touching=0.12,resting=0.1,overhanging=0.07,leaning=0.07,stacked=0.07,supporting=0.07"
+)
+#: The values of the fields added with the placement mix that reproduce the sampler before them: a
+#: dataset's config without these fields was drawn with them.
+LEGACY_SCENE_FIELDS = {"thin_fraction": 0.0, "turned_fraction": 0.0}
+#: Most a mix's shares may miss a sum of 1 by.
+SHARE_TOLERANCE = 1e-6
 
 # What the pair grid and the simulation support; configs and scene specs beyond these bounds are refused.
 #: Smallest and largest object dimension (edge, diameter, height) [m]: one voxel of the 1 cm pair grid (a
@@ -54,6 +68,31 @@ def default_worlds(scenes: int, device: str) -> int:
     return max(1, min(DEFAULT_WORLDS["cpu"], math.ceil(scenes / CPU_BATCHES)))
 
 
+def placement_shares(text: str) -> dict[str, float]:
+    """The shares of a ``"name=share,..."`` placement mix (names from :data:`MIX_PLACEMENTS`, each once,
+    shares >= 0 summing to 1); raises ``ValueError`` naming ``scene.placement_mix``."""
+    shares: dict[str, float] = {}
+    for item in str(text).split(","):
+        name, equals, value = (part.strip() for part in item.partition("="))
+        if not equals or name not in MIX_PLACEMENTS:
+            raise ValueError(
+                f"scene.placement_mix must be name=share items, names from {', '.join(MIX_PLACEMENTS)}, got {item.strip()!r}"
+            )
+        if name in shares:
+            raise ValueError(f"scene.placement_mix names {name} twice")
+        try:
+            share = float(value)
+        except ValueError:
+            raise ValueError(f"scene.placement_mix: the share of {name} must be a number, got {value!r}") from None
+        if not math.isfinite(share) or share < 0:
+            raise ValueError(f"scene.placement_mix: the share of {name} must be finite and >= 0, got {value!r}")
+        shares[name] = share
+    total = sum(shares.values())
+    if abs(total - 1.0) > SHARE_TOLERANCE:
+        raise ValueError(f"scene.placement_mix: the shares must sum to 1, they sum to {total:.9g}")
+    return shares
+
+
 def _lists_as_tuples(section: dict[str, Any]) -> dict[str, Any]:
     """A config section read from JSON with its lists as the tuples the dataclass fields hold."""
     return {k: tuple(v) if isinstance(v, list) else v for k, v in section.items()}
@@ -68,26 +107,51 @@ def _check_range(name: str, value: tuple[float, ...], *, low: float, high: float
 
 @dataclass(frozen=True)
 class SceneConfig:
-    """How anchor/referrant pairs are drawn.
+    """How anchor/referrant pairs are drawn (docs/design/physics.md, "Placements").
+
+    The anchor is at the origin, upright; the referrant is placed around it by one of the placements:
+    "uniform" in the ball of ``max_distance``; "near": a surface gap U[2 mm, ``near_gap``] along a random
+    direction; "touching": a gap U[0, 2 mm] along a random direction; "resting": its bottom on the
+    anchor's top, its centre over the top face; "overhanging": resting with its centre beyond the top's
+    edge; "leaning": tilted 10-40 deg about a horizontal axis, touching the anchor's top or side;
+    "stacked" / "supporting": two cuboids near the table's axes, the referrant on top of / below the
+    anchor. "mixed" is the paper's mix ("near" with probability ``near_fraction``, else "uniform"); "mix"
+    (the default) draws each scene's placement by the shares of ``placement_mix``: 35 % near, 15 %
+    uniform, 12 % touching, 10 % resting, 7 % each overhanging, leaning, stacked and supporting. Thin
+    objects and turned anchors come on top of any placement. ``placement="mixed"`` with
+    ``thin_fraction=0`` and ``turned_fraction=0`` is the paper's sampler (and every dataset's before).
 
     Attributes:
-        kinds: shape kinds of both objects (cuboid, cylinder, sphere).
+        kinds: shape kinds of both objects (cuboid, cylinder, sphere); stacks are cuboids.
         size_range: every dimension (edge, diameter, height) uniform in this range [m].
         max_distance: the referrant centre lies within this distance of the anchor centre [m].
-        yaw_range: the referrant turns about z by U[-yaw_range, yaw_range] [rad]; it stays upright.
-        placement: "uniform" in the ball of ``max_distance``; "near": a surface gap U[0, ``near_gap``]
-            from the anchor along a random direction; "mixed": "near" with probability ``near_fraction``.
+        yaw_range: the referrant turns about z by U[-yaw_range, yaw_range] [rad] (stacks: at most 5 deg).
+        placement: the placement (above).
+        placement_mix: shares of the placements of "mix", "name=share,..." summing to 1.
         near_gap: largest gap of near placements [m].
         near_fraction: share of near placements in the mixed mode.
+        thin_fraction: chance that an object (each of the two on its own) is thin: its height (a sphere's
+            diameter) drawn in ``thin_range`` instead.
+        thin_range: (low, high) height of thin objects [m].
+        turned_fraction: chance that the anchor turns about z by U[-anchor_yaw_range, anchor_yaw_range]
+            (not in stacks); action directions then turn with it, so that they stay the same in the world.
+        anchor_yaw_range: largest turn of a turned anchor [rad].
     """
 
     kinds: tuple[str, ...] = PRIMITIVE_KINDS
     size_range: tuple[float, float] = (0.04, 0.20)
     max_distance: float = 0.5
     yaw_range: float = math.pi / 6
-    placement: Placement = option("mixed", help="referrant placement")
+    placement: Placement = option("mix", help="referrant placement (docs/design/physics.md, Placements)")
+    placement_mix: str = option(
+        DEFAULT_PLACEMENT_MIX, help="shares of the placements of --placement mix, name=share,... summing to 1"
+    )
     near_gap: float = 0.05
     near_fraction: float = option(0.7, help="share of near placements in mixed mode", minimum=0, maximum=1)
+    thin_fraction: float = option(0.3, help="chance that each object is thin (height in the thin range)", minimum=0, maximum=1)
+    thin_range: tuple[float, float] = (0.015, 0.04)
+    turned_fraction: float = option(0.4, help="chance that the anchor turns about z", minimum=0, maximum=1)
+    anchor_yaw_range: float = math.pi / 2
 
     def __post_init__(self) -> None:
         unknown = [k for k in self.kinds if k not in PRIMITIVE_KINDS]
@@ -103,11 +167,35 @@ class SceneConfig:
             )
         if not 0 <= self.yaw_range <= math.pi:
             raise ValueError(f"scene.yaw_range must be in [0, pi], got {self.yaw_range!r}")
-        if self.placement not in ("uniform", "near", "mixed"):
-            raise ValueError(f"scene.placement must be 'uniform', 'near' or 'mixed', got {self.placement!r}")
+        if self.placement not in typing.get_args(Placement):
+            raise ValueError(f"scene.placement must be one of {', '.join(typing.get_args(Placement))}, got {self.placement!r}")
+        shares = self.placement_shares
+        stacks = self.placement in STACK_PLACEMENTS or (
+            self.placement == "mix" and any(shares[k] for k in STACK_PLACEMENTS if k in shares)
+        )
+        if stacks and "cuboid" not in self.kinds:
+            raise ValueError("scene.kinds must hold cuboid for the stacked and supporting placements (block-on-block stacks)")
         if non_negative("scene.near_gap", self.near_gap) > MAX_OFFSET:
-            raise ValueError(f"scene.near_gap must be at most {MAX_OFFSET} m, got {self.near_gap!r}")
+            raise ValueError(f"scene.near_gap must be at most {MAX_OFFSET} m (the pair grid's half width), got {self.near_gap!r}")
         probability("scene.near_fraction", self.near_fraction)
+        probability("scene.thin_fraction", self.thin_fraction)
+        probability("scene.turned_fraction", self.turned_fraction)
+        object.__setattr__(
+            self, "thin_range", _check_range("scene.thin_range", tuple(self.thin_range), low=MIN_DIMENSION, high=MAX_DIMENSION)
+        )
+        if not 0 <= self.anchor_yaw_range <= math.pi:
+            raise ValueError(f"scene.anchor_yaw_range must be in [0, pi], got {self.anchor_yaw_range!r}")
+
+    @property
+    def placement_shares(self) -> dict[str, float]:
+        """The shares of :attr:`placement_mix` by placement name."""
+        return placement_shares(self.placement_mix)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SceneConfig:
+        """A config from :func:`dataclasses.asdict` output; a dict without the fields added with the placement
+        mix (every dataset written before) loads as the sampler that wrote it (:data:`LEGACY_SCENE_FIELDS`)."""
+        return cls(**{**LEGACY_SCENE_FIELDS, **_lists_as_tuples(data)})
 
 
 @dataclass(frozen=True)
@@ -387,7 +475,7 @@ class RecordConfig:
                 scenes=data["scenes"],
                 seed=data["seed"],
                 worlds=data["worlds"],
-                scene=SceneConfig(**_lists_as_tuples(data["scene"])),
+                scene=SceneConfig.from_dict(data["scene"]),
                 actions=ActionConfig(**_lists_as_tuples(data["actions"])),
                 physics=PhysicsConfig.from_dict(data["physics"]),
                 trajectories=data["trajectories"],

@@ -1,7 +1,8 @@
 """Pair scenes: an anchor, a referrant around it, and the actions to try.
 
-Poses are world poses. Sampled scenes put the anchor at the world origin without rotation, so there the
-anchor frame is the world frame; scenes from specs may place and turn the anchor anywhere.
+Poses are world poses [m]. Sampled scenes put the anchor at the world origin, upright, turned about z or
+not, and the referrant by one of the placements (docs/design/physics.md, "Placements"); scenes from specs
+may place and turn the anchor anywhere.
 
 Every scene is a pure function of (seed, scene index), so any scene can be regenerated alone, a resumed
 recording repeats exactly the scenes it lost, and scenes do not depend on how they were batched.
@@ -18,7 +19,16 @@ from typing import Any
 import numpy as np
 
 from relsim.actions import Action, make_actions
-from relsim.config import MAX_DIMENSION, MAX_MAGNITUDE, MAX_OFFSET, MAX_POSITION, MIN_DIMENSION, ActionConfig, SceneConfig
+from relsim.config import (
+    MAX_DIMENSION,
+    MAX_MAGNITUDE,
+    MAX_OFFSET,
+    MAX_POSITION,
+    MIN_DIMENSION,
+    STACK_PLACEMENTS,
+    ActionConfig,
+    SceneConfig,
+)
 from relsim.placement import is_upright, separation
 from relvox import Cuboid, Cylinder, Pose, SceneObject, Sphere, sample_primitive
 
@@ -26,6 +36,20 @@ from relvox import Cuboid, Cylinder, Pose, SceneObject, Sphere, sample_primitive
 MIN_GAP = 0.002
 #: Overlap of the objects of a scene spec that is refused [m] (touching is fine; see :func:`overlapping`).
 OVERLAP_TOLERANCE = 0.001
+#: Largest surface gap of a touching placement [m] (where the near placement's gaps start).
+TOUCH_GAP = MIN_GAP
+#: Tilt of a leaning referrant about a horizontal axis [rad].
+LEAN_TILT_RANGE = (math.radians(10.0), math.radians(40.0))
+#: How far an overhanging referrant's centre lies beyond the anchor's top edge, as a share of the
+#: referrant's own reach in that direction (below 1: part of it is still over the top).
+OVERHANG_RANGE = (0.1, 0.9)
+#: Largest yaw of either block of a stack [rad]: both near the table's axes.
+STACK_YAW = math.radians(5.0)
+#: Largest offset of a stacked block's centre from the other's, per axis, as a share of the smaller half size.
+STACK_OFFSET = 0.25
+#: Stream of a scene's generator that the placements added after the paper draw from (the placement of a
+#: mix, thin objects, turned anchors), so that the paper's placements draw the scenes they always drew.
+_EXTRA_STREAM = 1
 
 
 @dataclass(frozen=True)
@@ -36,10 +60,12 @@ class PairScene:
 
     Attributes:
         index: scene index in the dataset.
-        anchor: the static anchor; its pose is a world pose (sampled scenes: the world origin, no rotation).
+        anchor: the static anchor; its pose is a world pose (sampled scenes: the world origin, upright,
+            turned about z or not).
         referrant: the moved object; its pose is a world pose too.
         actions: the perturbations, each an independent rollout from this initial state; their directions
-            are in the anchor frame.
+            are in the anchor frame (sampled scenes: turned with the anchor, so that action i pushes along
+            the same world direction in every scene).
         placement: the placement that drew the scene (see :class:`relsim.config.SceneConfig`); "" for a
             scene from a spec.
     """
@@ -91,20 +117,26 @@ def _place_near(
 def sample_scene(index: int, *, seed: int, scene: SceneConfig, actions: ActionConfig, max_tries: int = 1000) -> PairScene:
     """Scene ``index``: shapes, placement (see :class:`SceneConfig`) and actions, all drawn from (seed, index)."""
     rng = scene_rng(seed, index)
-    anchor = SceneObject(sample_primitive(rng, size_range=scene.size_range, kinds=scene.kinds), name="anchor")
-    shape = sample_primitive(rng, size_range=scene.size_range, kinds=scene.kinds)
+    extra = np.random.default_rng(np.random.SeedSequence([int(seed), int(index), _EXTRA_STREAM]))
+    placement = scene.placement
+    if placement == "mix":
+        shares = scene.placement_shares
+        placement = str(extra.choice(list(shares), p=np.array(list(shares.values())) / sum(shares.values())))
+    kinds = ("cuboid",) if placement in STACK_PLACEMENTS else scene.kinds
+    anchor_shape = _thin(sample_primitive(rng, size_range=scene.size_range, kinds=kinds), extra, scene)
+    shape = _thin(sample_primitive(rng, size_range=scene.size_range, kinds=kinds), extra, scene)
     fixed_magnitude = float(rng.uniform(*actions.magnitude_range))
+    turned = extra.random() < scene.turned_fraction
+    anchor_yaw = float(extra.uniform(-scene.anchor_yaw_range, scene.anchor_yaw_range))
+    if placement in STACK_PLACEMENTS:
+        anchor_yaw, turned = float(rng.uniform(-STACK_YAW, STACK_YAW)), True
+    # An unturned anchor keeps the identity pose bit for bit (the paper's scenes).
+    anchor = SceneObject(anchor_shape, Pose.from_xyz_yaw(np.zeros(3), anchor_yaw) if turned else Pose.identity(), name="anchor")
     for _ in range(max_tries):
-        yaw = float(rng.uniform(-scene.yaw_range, scene.yaw_range))
-        near = scene.placement == "near" or (scene.placement == "mixed" and rng.random() < scene.near_fraction)
-        if near:
-            gap = float(rng.uniform(MIN_GAP, max(MIN_GAP, scene.near_gap)))
-            referrant = _place_near(anchor, shape, yaw, _random_direction(rng), gap, scene.max_distance)
+        if placement in ("uniform", "near", "mixed"):
+            referrant, drawn = _place_paper(anchor, shape, rng, scene, placement)
         else:
-            position = _random_direction(rng) * scene.max_distance * rng.random() ** (1 / 3)  # uniform in the ball
-            referrant = SceneObject(shape, Pose.from_xyz_yaw(position, yaw))
-            if separation(anchor, referrant) < MIN_GAP:
-                referrant = None
+            referrant, drawn = _PLACERS[placement](anchor, shape, rng, scene), placement
         if referrant is not None and np.linalg.norm(referrant.pose.position) <= scene.max_distance:
             distance = float(np.linalg.norm(referrant.pose.position))
             scene_actions = make_actions(
@@ -117,10 +149,200 @@ def sample_scene(index: int, *, seed: int, scene: SceneConfig, actions: ActionCo
                 index,
                 anchor,
                 SceneObject(shape, referrant.pose, name="referrant"),
-                tuple(scene_actions),
-                placement="near" if near else "uniform",
+                _turned_with(scene_actions, anchor) if turned else tuple(scene_actions),
+                placement=drawn,
             )
     raise ValueError(f"scene {index}: could not place the referrant within {scene.max_distance} m after {max_tries} tries")
+
+
+def _turned_with(scene_actions: list[Action], anchor: SceneObject) -> tuple[Action, ...]:
+    """The actions with their directions d turned into the anchor frame (R_a^T d): each then pushes along
+    the same world direction whatever the anchor's turn (the pair grid's axes are the world's)."""
+    rotation = anchor.pose.rotation
+    return tuple(Action(a.kind, rotation.T @ a.direction, a.magnitude) for a in scene_actions)
+
+
+def _thin(shape: Any, extra: np.random.Generator, scene: SceneConfig) -> Any:
+    """``shape``, or with chance ``thin_fraction`` a thin one: its height (a sphere's diameter) in ``thin_range``."""
+    if not extra.random() < scene.thin_fraction:
+        return shape
+    height = float(extra.uniform(*scene.thin_range))
+    if isinstance(shape, Cuboid):
+        return Cuboid((shape.size[0], shape.size[1], height))
+    if isinstance(shape, Cylinder):
+        return Cylinder(radius=shape.radius, height=height)
+    return Sphere(radius=0.5 * height)
+
+
+def _place_paper(
+    anchor: SceneObject, shape: Any, rng: np.random.Generator, scene: SceneConfig, placement: str
+) -> tuple[SceneObject | None, str]:
+    """One try of the paper's placements ("near", "uniform" or their mix "mixed"): the referrant or None,
+    and the placement drawn."""
+    yaw = float(rng.uniform(-scene.yaw_range, scene.yaw_range))
+    near = placement == "near" or (placement == "mixed" and rng.random() < scene.near_fraction)
+    if near:
+        gap = float(rng.uniform(MIN_GAP, max(MIN_GAP, scene.near_gap)))
+        return _place_near(anchor, shape, yaw, _random_direction(rng), gap, scene.max_distance), "near"
+    position = _random_direction(rng) * scene.max_distance * rng.random() ** (1 / 3)  # uniform in the ball
+    referrant = SceneObject(shape, Pose.from_xyz_yaw(position, yaw))
+    return (None if separation(anchor, referrant) < MIN_GAP else referrant), "uniform"
+
+
+def _top(anchor: SceneObject) -> float:
+    """Height of the (upright) anchor's top [m]."""
+    return float(anchor.pose.position[2] + anchor.shape.local_bounds()[1, 2])
+
+
+def _top_point(anchor: SceneObject, rng: np.random.Generator) -> np.ndarray:
+    """A point drawn uniformly on the upright anchor's top face (a sphere's: its top point), world frame [m]."""
+    shape = anchor.shape
+    if isinstance(shape, Cuboid):
+        local = np.array([*(rng.uniform(-0.5, 0.5, 2) * np.asarray(shape.size[:2])), 0.5 * shape.size[2]])
+    elif isinstance(shape, Cylinder):
+        radius, angle = shape.radius * math.sqrt(rng.random()), rng.uniform(-math.pi, math.pi)
+        local = np.array([radius * math.cos(angle), radius * math.sin(angle), 0.5 * shape.height])
+    else:
+        local = np.array([0.0, 0.0, shape.radius])
+    return anchor.pose.transform_points(local[None])[0]
+
+
+def _reach(obj_shape: Any, yaw: float, direction: np.ndarray) -> float:
+    """Distance from an upright shape's centre to the edge of its footprint along the horizontal unit
+    ``direction`` when turned by ``yaw`` [m] (a sphere's: its radius)."""
+    if isinstance(obj_shape, Cuboid):
+        local = Pose.from_xyz_yaw(np.zeros(3), yaw).rotation.T @ direction
+        halves = 0.5 * np.asarray(obj_shape.size[:2])
+        return float(min(h / abs(c) for h, c in zip(halves, local[:2], strict=True) if abs(c) > 1e-12))
+    return float(obj_shape.radius)
+
+
+def _above(anchor: SceneObject, shape: Any, xy: np.ndarray, rotation: np.ndarray) -> SceneObject:
+    """The upright referrant at ``xy`` lowered onto the anchor from above until they touch (bisection of the
+    exact separation; the gap left is below a nanometre)."""
+
+    def at(z: float) -> SceneObject:
+        return SceneObject(shape, Pose.trusted(np.array([xy[0], xy[1], z]), rotation))
+
+    low = float(anchor.pose.position[2])  # the footprints overlap, so the objects do too
+    high = _top(anchor) - float(shape.local_bounds()[0, 2]) + 0.001  # its bottom 1 mm above the anchor's top
+    for _ in range(40):
+        middle = 0.5 * (low + high)
+        if separation(anchor, at(middle)) > 0.0:
+            high = middle
+        else:
+            low = middle
+    return SceneObject(shape, Pose(at(high).pose.position, rotation))
+
+
+def _place_resting(anchor: SceneObject, shape: Any, rng: np.random.Generator, scene: SceneConfig) -> SceneObject:
+    """The referrant's bottom on the anchor's top (gap 0), its centre over a point of the top face."""
+    yaw = float(rng.uniform(-scene.yaw_range, scene.yaw_range))
+    centre = _top_point(anchor, rng)
+    centre[2] = _top(anchor) - float(shape.local_bounds()[0, 2])
+    return SceneObject(shape, Pose.from_xyz_yaw(centre, yaw))
+
+
+def _place_overhanging(anchor: SceneObject, shape: Any, rng: np.random.Generator, scene: SceneConfig) -> SceneObject:
+    """Resting on the anchor with its centre beyond the top face's edge, along a random horizontal
+    direction, by a share :data:`OVERHANG_RANGE` of its own reach (so part of it is still over the top)."""
+    yaw = float(rng.uniform(-scene.yaw_range, scene.yaw_range))
+    angle = rng.uniform(-math.pi, math.pi)
+    direction = np.array([math.cos(angle), math.sin(angle), 0.0])
+    anchor_yaw = math.atan2(anchor.pose.rotation[1, 0], anchor.pose.rotation[0, 0])
+    edge = 0.0 if isinstance(anchor.shape, Sphere) else _reach(anchor.shape, anchor_yaw, direction)
+    beyond = float(rng.uniform(*OVERHANG_RANGE)) * _reach(shape, yaw, direction)
+    xy = anchor.pose.position[:2] + (edge + beyond) * direction[:2]
+    return _above(anchor, shape, xy, Pose.from_xyz_yaw(np.zeros(3), yaw).rotation)
+
+
+def _place_touching(anchor: SceneObject, shape: Any, rng: np.random.Generator, scene: SceneConfig) -> SceneObject | None:
+    """A surface gap U[0, TOUCH_GAP] from the anchor along a random direction."""
+    yaw = float(rng.uniform(-scene.yaw_range, scene.yaw_range))
+    gap = float(rng.uniform(0.0, TOUCH_GAP))
+    return _place_near(anchor, shape, yaw, _random_direction(rng), gap, scene.max_distance)
+
+
+def _support(shape: Any, rotation: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """The point of ``shape`` (centred at the origin, turned by ``rotation``) farthest along the unit
+    ``direction`` [m]; one of them where a face or an edge is farthest."""
+    local = rotation.T @ direction
+    if isinstance(shape, Cuboid):
+        point = np.sign(local) * 0.5 * np.asarray(shape.size)
+    elif isinstance(shape, Cylinder):
+        across = float(np.linalg.norm(local[:2]))
+        rim = shape.radius * local[:2] / across if across > 1e-12 else np.zeros(2)
+        point = np.array([rim[0], rim[1], np.sign(local[2]) * 0.5 * shape.height])
+    else:
+        point = shape.radius * local
+    return rotation @ point
+
+
+def _anchor_side_point(anchor: SceneObject, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A point drawn on the upright anchor's side and the horizontal outward normal there, world frame."""
+    shape, rotation = anchor.shape, anchor.pose.rotation
+    if isinstance(shape, Cuboid):
+        axis, sign = int(rng.integers(2)), float(rng.choice([-1.0, 1.0]))
+        halves = 0.5 * np.asarray(shape.size)
+        local = rng.uniform(-1.0, 1.0, 3) * halves
+        local[axis] = sign * halves[axis]
+        normal = np.zeros(3)
+        normal[axis] = sign
+    else:
+        angle = rng.uniform(-math.pi, math.pi)
+        normal = np.array([math.cos(angle), math.sin(angle), 0.0])
+        if isinstance(shape, Cylinder):
+            local = np.array([*(shape.radius * normal[:2]), rng.uniform(-0.5, 0.5) * shape.height])
+        else:
+            local = shape.radius * normal
+    return anchor.pose.transform_points(local[None])[0], rotation @ normal
+
+
+def _place_leaning(anchor: SceneObject, shape: Any, rng: np.random.Generator, scene: SceneConfig) -> SceneObject:
+    """Tilted by :data:`LEAN_TILT_RANGE` about a horizontal axis, touching the anchor's top (its lowest point
+    on the top face) or side (its top leaning towards the anchor). The referrant's point farthest towards
+    the anchor is put at a point of the anchor's surface: the tangent plane there separates the two convex
+    objects, so they touch without overlapping."""
+    yaw = float(rng.uniform(-scene.yaw_range, scene.yaw_range))
+    tilt = float(rng.uniform(*LEAN_TILT_RANGE))
+    if rng.random() < 0.5:
+        contact, normal = _top_point(anchor, rng), np.array([0.0, 0.0, 1.0])
+        angle = rng.uniform(-math.pi, math.pi)
+        axis = np.array([math.cos(angle), math.sin(angle), 0.0])
+    else:
+        contact, normal = _anchor_side_point(anchor, rng)
+        axis = np.cross(normal, [0.0, 0.0, 1.0])  # turns the referrant's top towards the anchor
+        axis /= np.linalg.norm(axis)
+    rotation = _axis_rotation(axis, tilt) @ Pose.from_xyz_yaw(np.zeros(3), yaw).rotation
+    return SceneObject(shape, Pose(contact - _support(shape, rotation, -normal), rotation))
+
+
+def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """(3, 3) rotation by ``angle`` [rad] about the unit ``axis`` (Rodrigues)."""
+    cross = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * cross + (1.0 - math.cos(angle)) * cross @ cross
+
+
+def _place_stack(anchor: SceneObject, shape: Any, rng: np.random.Generator, scene: SceneConfig, *, on_top: bool) -> SceneObject:
+    """Block on block: the referrant (a cuboid, yaw at most :data:`STACK_YAW`) on top of or below the
+    anchor, face to face (gap 0), its centre off the anchor's by at most :data:`STACK_OFFSET` of the
+    smaller half size per axis."""
+    yaw = float(rng.uniform(-STACK_YAW, STACK_YAW))
+    halves = 0.5 * np.minimum(np.asarray(anchor.shape.size[:2]), np.asarray(shape.size[:2]))
+    offset = rng.uniform(-STACK_OFFSET, STACK_OFFSET, 2) * halves
+    anchor_half, half = 0.5 * anchor.shape.size[2], 0.5 * shape.size[2]
+    height = anchor_half + half if on_top else -(anchor_half + half)
+    return SceneObject(shape, Pose.from_xyz_yaw(anchor.pose.position + np.array([*offset, height]), yaw))
+
+
+_PLACERS: dict[str, Any] = {
+    "touching": _place_touching,
+    "resting": _place_resting,
+    "overhanging": _place_overhanging,
+    "leaning": _place_leaning,
+    "stacked": lambda anchor, shape, rng, scene: _place_stack(anchor, shape, rng, scene, on_top=True),
+    "supporting": lambda anchor, shape, rng, scene: _place_stack(anchor, shape, rng, scene, on_top=False),
+}
 
 
 def scene_to_spec(scene: PairScene) -> dict[str, Any]:
