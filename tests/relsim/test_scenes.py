@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from relsim import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig, action_directions, read_scene_specs, sample_scene
+from relsim.config import LEGACY_SCENE_FIELDS
 from relsim.placement import separation
 from relsim.scenes import MIN_GAP, scene_from_spec, scene_to_spec
 from relvox import Cuboid, Cylinder, Pose, SceneObject, Sphere
@@ -108,7 +109,7 @@ def test_separation_matches_a_brute_force_surface_distance():
 
 
 def test_sampled_scenes_follow_the_config():
-    config = SceneConfig()
+    config = SceneConfig(placement="mixed", **LEGACY_SCENE_FIELDS)  # the paper's sampler
     for index in range(60):
         scene = sample_scene(index, seed=1, scene=config, actions=ActionConfig())
         referrant = scene.referrant

@@ -363,7 +363,7 @@ def scene_from_spec(index: int, spec: dict[str, Any], *, actions: ActionConfig) 
     centre distance) or a ``fixed_magnitude`` [m] for the standard action set.
 
     Both poses are world poses; action directions are in the anchor frame, so the anchor's rotation turns
-    them (an anchor at the origin without rotation, as sampled scenes have, makes the two frames one).
+    them (an anchor at the origin without rotation makes the two frames one).
 
     What the pair grid and the simulation cannot represent is refused with a ``ValueError`` naming the
     field (see the bounds in :mod:`relsim.config`): dimensions outside ``MIN_DIMENSION..MAX_DIMENSION``,
