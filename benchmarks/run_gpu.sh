@@ -12,6 +12,12 @@
 #   train:   ResNet-18 at 100^3, batch 256, bf16: training and embedding rates, plain and compiled
 #   stem:    the stem's first convolution alone, every way of computing it (benchmarks/relembed_stem.py)
 #   predict: a saved precondition model answering for one 7-object scene (benchmarks/relprecond_predict.py)
+#   relations-data:  SCENES (default 50,000) pair scenes of each record preset (paper, relations), and 4,000
+#                    held-out scenes of each (seed 1)
+#   relations-train: the paper-preset encoder on them, EPOCHS (default 2) each, in the variants VARIANTS
+#                    (default: paper data; relations data with and without augmentation and support triplets)
+#   relations-probe: each variant's held-out table (relembed eval) and its probe on the task files TASKS
+#                    (relprecond probe): docs/design/probe.md
 set -euo pipefail
 export PYTHONUNBUFFERED=1
 out=${OUT:-runs/gpu/out}
@@ -56,8 +62,40 @@ case "${1:-card}" in
     python3 benchmarks/relprecond_predict.py --device cuda:0 --encoders cpu-small paper --repeats 20 --throughput-scenes 100 \
       --out "benchmarks/results/relprecond_predict-cuda-$card.md"
     ;;
+  relations-data)
+    for preset in paper relations; do
+      ( time python3 -m relsim record "$work/$preset.mcap" --preset "$preset" --scenes "${SCENES:-50000}" --device cuda:0 \
+          --no-progress --force ) 2>&1 | tail -5 | tee "$out/record-$preset.txt"
+      python3 -m relsim record "$work/$preset-heldout.mcap" --preset "$preset" --scenes 4000 --seed 1 --device cuda:0 \
+        --no-progress --force | tail -1 | tee -a "$out/record-$preset.txt"
+    done
+    ;;
+  relations-train)
+    for variant in ${VARIANTS:-paper relations relations-exact relations-nosupport}; do
+      case "$variant" in
+        paper) flags=(--data "$work/paper.mcap" --augment none) ;;
+        relations) flags=(--data "$work/relations.mcap") ;;
+        relations-exact) flags=(--data "$work/relations.mcap" --augment none) ;;
+        relations-nosupport) flags=(--data "$work/relations.mcap" --support-triplet 0) ;;
+        *) echo "unknown variant $variant" >&2; exit 2 ;;
+      esac
+      ( time python3 -m relembed train --preset paper --epochs "${EPOCHS:-2}" --device cuda:0 --no-progress \
+          --out "$work/encoder-$variant" "${flags[@]}" ) 2>&1 | tail -8 | tee "$out/train-$variant.txt"
+    done
+    ;;
+  relations-probe)
+    for variant in ${VARIANTS:-paper relations relations-exact relations-nosupport}; do
+      python3 -m relembed eval --checkpoint "$work/encoder-$variant/checkpoint.pt" --device cuda:0 \
+        --data "$work/paper-heldout.mcap" --json "$out/eval-$variant-paper.json" > "$out/eval-$variant-paper.txt"
+      python3 -m relembed eval --checkpoint "$work/encoder-$variant/checkpoint.pt" --device cuda:0 \
+        --data "$work/relations-heldout.mcap" --json "$out/eval-$variant-relations.json" > "$out/eval-$variant-relations.txt"
+      python3 -m relprecond probe --task ${TASKS:?the task files to probe on} --encoder "$work/encoder-$variant/checkpoint.pt" \
+        --device cuda:0 --no-progress --out "$out/probe-$variant.json" | tee "$out/probe-$variant.txt"
+    done
+    ;;
   *)
-    echo "unknown part '$1': card, voxels, record, mjwarp, paper, train, stem or predict" >&2
+    echo "unknown part '$1': card, voxels, record, mjwarp, paper, train, stem, predict, relations-data," \
+      "relations-train or relations-probe" >&2
     exit 2
     ;;
 esac

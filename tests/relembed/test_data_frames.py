@@ -10,7 +10,7 @@ from relsim import ActionConfig, SceneConfig, action_directions, sample_scene
 from relsim.physics import Effect
 from relsim.schema import encode_scene
 
-ACTIONS = ActionConfig()
+ACTIONS = ActionConfig(release=False)  # the pushes: a release has no direction to turn
 PAPER = SceneConfig(placement="mixed", thin_fraction=0.0, turned_fraction=0.0)
 
 
@@ -18,7 +18,7 @@ def effects_of(scene, rng):
     """Well-formed effects whose world and anchor-frame changes agree (as the simulator's do)."""
     rotation = scene.anchor.pose.rotation
     effects = []
-    for _ in scene.actions:
+    for action in scene.actions:
         anchor_frame = rng.normal(size=3)
         effects.append(
             Effect(
@@ -34,6 +34,7 @@ def effects_of(scene, rng):
                 contact_samples=1,
                 peak_penetration=0.0,
                 trajectory=np.zeros((0, 7)),
+                outcome="falls" if action.is_release else "",
             )
         )
     return effects

@@ -116,7 +116,7 @@ def test_incomplete_and_mismatched_checkpoints_are_named(tmp_path):
 
 def synthetic_dataset(path, value: float, scenes: int = 12) -> None:
     """Scenes whose effects are all ``value`` (no physics)."""
-    config = RecordConfig(scenes=scenes, worlds=scenes, actions=ActionConfig(adaptive=False))
+    config = RecordConfig(scenes=scenes, worlds=scenes, actions=ActionConfig(adaptive=False, release=False))
     with DatasetWriter(path, metadata=record_metadata(config, scenes_from=None, device="cpu")) as writer:
         for index in range(scenes):
             scene = sample_scene(index, seed=0, scene=SceneConfig(), actions=config.actions)

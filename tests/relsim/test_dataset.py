@@ -7,7 +7,7 @@ import pytest
 from foxglove_schemas_protobuf import Pose_pb2, Vector3_pb2
 from mcap.writer import Writer
 
-from relsim import RecordConfig
+from relsim import ActionConfig, RecordConfig
 from relsim.batches import _recover
 from relsim.datasets.check import check_dataset
 from relsim.datasets.format import PAIR_FORMAT, DatasetDamagedError, DatasetFormatError, DatasetRecoveredWarning, SceneRecord
@@ -216,9 +216,10 @@ def version_1_format():
     return replace(PAIR_FORMAT, schema_version=1, message_class=classes["PairScene"], encode=encode)
 
 
-def test_version_1_files_still_read_but_do_not_resume(tmp_path, synthetic_records):
+def test_version_1_files_still_read_but_do_not_resume(tmp_path, push_records):
     path = tmp_path / "old.mcap"
-    config = RecordConfig(scenes=4, worlds=4)
+    config = RecordConfig(scenes=4, worlds=4, actions=ActionConfig(release=False))  # version 1 knew pushes only
+    synthetic_records = push_records
     writer = DatasetWriter(path, metadata=record_metadata(config, scenes_from=None, device="cpu"), format=version_1_format())
     for scene, effects in synthetic_records[:4]:
         writer.write(SceneRecord(scene, effects))

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from relsim import ActionConfig, RecordConfig, SceneConfig, action_directions, sample_scene
-from relsim.config import LEGACY_SCENE_FIELDS, MIX_PLACEMENTS
+from relsim.config import LEGACY_SCENE_FIELDS, MIX_PLACEMENTS, RECORD_PRESETS
 from relsim.placement import separation
 from relsim.scenes import LEAN_TILT_RANGE, STACK_YAW, TOUCH_GAP, overlapping, scene_to_spec
 from relvox import Cuboid, Cylinder, Sphere, signed_distance
 
-ACTIONS = ActionConfig()
+ACTIONS = ActionConfig(release=False)  # the actions the digests below were taken with: the paper's pushes
 #: SHA-256 of the specs (JSON, sorted keys) of scenes 0..49 of seed 0, drawn by the sampler before the
 #: placement mix with its default config (placement "mixed") and with "near" and "uniform".
 PAPER_DIGESTS = {
@@ -206,6 +206,7 @@ def test_a_config_written_before_the_placement_mix_loads_as_the_sampler_that_wro
     old["scene"] = {k: v for k, v in old["scene"].items() if k not in ("placement_mix", "thin_fraction", "thin_range")}
     old["scene"] = {k: v for k, v in old["scene"].items() if k not in ("turned_fraction", "anchor_yaw_range")}
     old["scene"]["placement"] = "mixed"  # every recording before the mix stored one of the paper's placements
+    old["actions"] = {k: v for k, v in old["actions"].items() if k != "release"}
     loaded = RecordConfig.from_dict(json.loads(json.dumps(old)))
     assert loaded.scene.thin_fraction == 0.0 and loaded.scene.turned_fraction == 0.0
     assert loaded.scene.placement == "mixed"
@@ -213,3 +214,11 @@ def test_a_config_written_before_the_placement_mix_loads_as_the_sampler_that_wro
     assert hashlib.sha256(json.dumps(specs, sort_keys=True).encode()).hexdigest() == PAPER_DIGESTS["mixed"]
     new = RecordConfig()
     assert RecordConfig.from_dict(json.loads(json.dumps(new.to_dict()))) == new
+
+
+def test_the_paper_preset_draws_the_paper_scenes_with_pushes_only():
+    paper = RECORD_PRESETS["paper"]
+    assert not paper.actions.release and paper.actions.per_scene == 36
+    specs = [scene_to_spec(sample_scene(i, seed=0, scene=paper.scene, actions=paper.actions)) for i in range(50)]
+    assert hashlib.sha256(json.dumps(specs, sort_keys=True).encode()).hexdigest() == PAPER_DIGESTS["mixed"]
+    assert RECORD_PRESETS["relations"] == RecordConfig()

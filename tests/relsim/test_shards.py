@@ -57,7 +57,17 @@ def test_split_batches_is_contiguous_and_even():
 
 @pytest.mark.slow
 def test_two_ranks_record_what_one_process_records_and_resume_per_shard(tmp_path):
-    common = ["--scenes", "12", "--worlds", "3", "--seed", "4", *FAST_FLAGS]
+    common = [
+        "--preset",
+        "paper",
+        "--scenes",
+        "12",
+        "--worlds",
+        "3",
+        "--seed",
+        "4",
+        *FAST_FLAGS,
+    ]  # small scenes: a cut keeps a chunk
     done = torchrun("record", "out.mcap", *common, cwd=tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "wrote out.shards.json: 12 scenes (12 simulated" in done.stdout

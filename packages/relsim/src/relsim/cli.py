@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from relsim.config import RecordConfig, default_worlds
+from relsim.config import RECORD_PRESETS, RecordConfig, default_worlds
 from relvox.argtypes import bounded, device, output_file
 from relvox.options import add_options, given_options, parse_config, write_config
 
@@ -32,6 +32,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     record_parser = commands.add_parser("record", help="simulate pair scenes and write them to an MCAP dataset")
     record_parser.add_argument("out", type=Path, help="the dataset to write (.mcap); missing folders are made")
+    record_parser.add_argument(
+        "--preset",
+        choices=sorted(RECORD_PRESETS),
+        help="starting point of the options below: relations (the defaults) or paper (the paper's sampling, pushes "
+        "only); not with --config",
+    )
     add_options(record_parser, RecordConfig)
     record_parser.add_argument("--device", type=device, default="cpu", help="warp device: cpu or cuda:N (default cpu)")
     record_parser.add_argument(
@@ -80,7 +86,9 @@ def run_record(args: argparse.Namespace) -> int:
     launch = torchrun_launch()  # under torchrun: this rank writes its shard (relsim.datasets.manifest)
     device = _check_device(rank_device(args.device, launch))
     try:
-        config = parse_config(RecordConfig, args)
+        if args.config is not None and args.preset is not None:
+            raise ValueError("--config holds every option: leave out --preset")
+        config = parse_config(RecordConfig, args, base=None if args.preset is None else RECORD_PRESETS[args.preset])
     except ValueError as error:
         flags = " (flags --dt, --move-time, --hold-time)" if str(error).startswith("physics.") else ""
         raise ValueError(f"{error}{flags}") from None

@@ -498,3 +498,12 @@ class RecordConfig:
     def batches(self) -> list[range]:
         """Scene index ranges of the batches; fixed by (scenes, worlds) so that a resumed run repeats them."""
         return [range(start, min(start + self.worlds, self.scenes)) for start in range(0, self.scenes, self.worlds)]
+
+
+#: Starting points of ``relsim record --preset``: "relations" (the defaults: the placement mix, thin and turned
+#: objects, the release action) and "paper" (the paper's sampling: the near/uniform mix, every dimension in
+#: ``size_range``, an unturned anchor, pushes only), which is what every dataset before them was made with.
+RECORD_PRESETS: dict[str, RecordConfig] = {
+    "relations": RecordConfig(),
+    "paper": RecordConfig(scene=SceneConfig(placement="mixed", **LEGACY_SCENE_FIELDS), actions=ActionConfig(release=False)),
+}
