@@ -505,5 +505,7 @@ class RecordConfig:
 #: ``size_range``, an unturned anchor, pushes only), which is what every dataset before them was made with.
 RECORD_PRESETS: dict[str, RecordConfig] = {
     "relations": RecordConfig(),
-    "paper": RecordConfig(scene=SceneConfig(placement="mixed", **LEGACY_SCENE_FIELDS), actions=ActionConfig(release=False)),
+    "paper": RecordConfig(
+        scene=SceneConfig(placement="mixed", thin_fraction=0.0, turned_fraction=0.0), actions=ActionConfig(release=False)
+    ),
 }
