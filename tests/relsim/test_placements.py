@@ -132,10 +132,11 @@ def test_thin_objects_have_a_height_in_the_thin_range():
         for name in heights:
             obj = getattr(scene, name)
             height = float(np.diff(obj.shape.local_bounds()[:, 2])[0])
+            if isinstance(obj.shape, Sphere):  # a ball is never flat
+                assert height >= 0.04
+                continue
             assert 0.015 <= height <= 0.04
             heights[name].append(height)
-            if isinstance(obj.shape, Sphere):
-                assert 2 * obj.shape.radius == pytest.approx(height)
     assert all(min(h) < 0.02 and max(h) > 0.035 for h in heights.values())
     none = scenes_of("uniform", count=20, thin_fraction=0.0)
     assert all(np.diff(s.referrant.shape.local_bounds(), axis=0).min() >= 0.04 for s in none)
@@ -159,8 +160,9 @@ def test_the_default_mix_draws_its_shares():
     )
     expected = config.turned_fraction * (count - stacks)
     assert abs(turned - expected) <= 4 * math.sqrt(expected)
-    thin = sum(float(np.diff(s.referrant.shape.local_bounds()[:, 2])[0]) <= config.thin_range[1] for s in scenes)
-    assert thin / count >= 0.9 * config.thin_fraction
+    flat = [s for s in scenes if not isinstance(s.referrant.shape, Sphere)]  # a ball is never made flat
+    thin = sum(float(np.diff(s.referrant.shape.local_bounds()[:, 2])[0]) <= config.thin_range[1] for s in flat)
+    assert thin / len(flat) >= 0.9 * config.thin_fraction and thin / count >= 0.1
     assert config.placement_shares["resting"] >= 0.05 and config.turned_fraction >= 0.2 and config.thin_fraction >= 0.1
 
 

@@ -164,7 +164,10 @@ def _turned_with(scene_actions: list[Action], anchor: SceneObject) -> tuple[Acti
 
 
 def _thin(shape: Any, extra: np.random.Generator, scene: SceneConfig) -> Any:
-    """``shape``, or with chance ``thin_fraction`` a thin one: its height (a sphere's diameter) in ``thin_range``."""
+    """``shape``, or with chance ``thin_fraction`` a flat one: a cuboid's or cylinder's height in ``thin_range``.
+
+    A sphere stays as it is: a ball cannot be flat, and one under 1.8 cm across can fall between the sample
+    points of a 1 cm grid and occupy no voxel (a slab of 1.5 cm always holds a layer of them)."""
     if not extra.random() < scene.thin_fraction:
         return shape
     height = float(extra.uniform(*scene.thin_range))
@@ -172,7 +175,7 @@ def _thin(shape: Any, extra: np.random.Generator, scene: SceneConfig) -> Any:
         return Cuboid((shape.size[0], shape.size[1], height))
     if isinstance(shape, Cylinder):
         return Cylinder(radius=shape.radius, height=height)
-    return Sphere(radius=0.5 * height)
+    return shape
 
 
 def _place_paper(
