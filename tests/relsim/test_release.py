@@ -102,3 +102,28 @@ def test_release_specs_round_trip_and_errors():
         scene_from_spec(0, spec((0.0, 0.0, 0.08), actions=({**PUSH, "kind": "drop"},)), actions=ActionConfig())
     with pytest.raises(ValueError, match="action-type input"):
         scene.actions[1].one_hot  # noqa: B018
+
+
+def test_a_release_that_diverges_is_cut_at_its_last_finite_sample():
+    from relsim.pair_world import BatchLayout, RawAction, RawContacts
+    from relsim.physics import _Frames, cut_diverged
+
+    scenes = [scene_from_spec(i, spec((0.0, 0.3 + 0.1 * i, 0.0)), actions=ActionConfig()) for i in range(3)]
+    frames = _Frames(scenes)
+    poses = np.tile(np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0], np.float32), (5, 3, 1))
+    poses[:, :, 2] = -np.arange(5, dtype=np.float32)[:, None] * 0.01
+    poses[3:, 0] = np.nan  # world 0 diverges at sample 3
+    poses[0:, 1] = np.nan  # world 1 at once
+    poses[4:, 2] = np.nan  # world 2 too, but it is not released here
+    # One contact per sample in each world (shape w is world w's).
+    contact = RawContacts(
+        np.arange(3), np.zeros((3, 3), np.float32), np.zeros((3, 3), np.float32), np.tile([0, 0, 1.0], (3, 1)), *np.zeros((2, 3))
+    )
+    layout = BatchLayout(anchor_shapes=np.arange(3), shape_world=np.arange(3))
+    raw, diverged = cut_diverged(RawAction(poses, (contact,) * 5), [0, 1], frames, layout)
+    assert diverged.tolist() == [True, True, False]
+    assert np.array_equal(raw.body_q[3:, 0], np.broadcast_to(poses[2, 0], (2, 7)))
+    np.testing.assert_allclose(raw.body_q[:, 1, :3], np.broadcast_to(frames.initial_positions[1], (5, 3)))
+    assert np.isnan(raw.body_q[4, 2]).all()  # a held world is the simulator's to refuse
+    assert [c.shape0.tolist() for c in raw.contacts] == [[0, -1, 2]] * 3 + [[-1, -1, 2]] * 2
+    assert cut_diverged(RawAction(poses, (contact,) * 5), [2], frames, layout)[1].tolist() == [False, False, True]

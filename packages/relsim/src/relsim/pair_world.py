@@ -449,7 +449,10 @@ class PairWorld:
             RawContacts(*(fields[name][end - count : end] for name in CONTACT_FIELDS)) if count else None
             for count, end in zip(counts, ends, strict=True)
         )
-        check_finite(poses[-1], np.arange(self.worlds), self.arrays.indices.tolist())  # body i is the referrant of world i
+        # Body i is the referrant of world i. A released referrant may tumble into the turn where its drive
+        # chain is singular; its rollout is cut there when the effects are made (relsim.physics.cut_diverged).
+        held = np.flatnonzero(~self._released)
+        check_finite(poses[-1, held], np.arange(len(held)), self.arrays.indices[held].tolist())
         return RawAction(poses, per_sample)
 
 

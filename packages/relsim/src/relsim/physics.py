@@ -314,8 +314,10 @@ class BatchRun:
         frames = _Frames(self.scenes)
         results: list[list[Effect]] = [[] for _ in self.scenes]
         for action, raw in enumerate(self.actions):
-            effects = _action_effects(frames, self.layout, raw, self.physics, trajectories=trajectories)
             released = [index for index, s in enumerate(self.scenes) if action < len(s.actions) and s.actions[action].is_release]
+            if released:
+                raw, diverged = cut_diverged(raw, released, frames, self.layout)
+            effects = _action_effects(frames, self.layout, raw, self.physics, trajectories=trajectories)
             if released:
                 outcomes = release_outcomes(
                     frames.initial_positions[released],
@@ -323,11 +325,54 @@ class BatchRun:
                     raw.body_q[:, released].astype(np.float64),
                 )
                 for index, outcome in zip(released, outcomes, strict=True):
+                    # Cut at the singular turn of the drive chain, which lies 90 degrees from the start.
+                    if diverged[index] and outcome in ("slides", "stays"):
+                        outcome = "tips"
                     effects[index] = replace(effects[index], outcome=outcome)
             for index, scene in enumerate(self.scenes):
                 if action < len(scene.actions):
                     results[index].append(effects[index])
         return results
+
+
+def cut_diverged(
+    raw: RawAction, released: Sequence[int], frames: _Frames, layout: BatchLayout
+) -> tuple[RawAction, np.ndarray]:
+    """A release's samples with each released world cut where its simulation stopped being finite, and the
+    (worlds,) bool of the worlds cut.
+
+    Without the robot's drives a tumbling referrant can reach the turn where its three revolute coordinates
+    are singular (the middle one at 90 degrees from the start) and the solver gives NaN there. From that sample
+    on the world holds its last finite pose (its initial pose if none was finite) and no contacts, so that its
+    effect is finite; :meth:`BatchRun.effects` judges a cut world at least "tips", since it turned that far.
+    """
+    body_q = raw.body_q.copy()
+    worlds = body_q.shape[1]
+    finite = np.isfinite(body_q).all(axis=2)  # (samples, worlds)
+    diverged = np.zeros(worlds, dtype=bool)
+    first_bad = np.full(worlds, len(body_q))
+    for world in released:
+        bad = np.flatnonzero(~finite[:, world])
+        if not len(bad):
+            continue
+        diverged[world], first_bad[world] = True, bad[0]
+        if bad[0] > 0:
+            body_q[bad[0] :, world] = body_q[bad[0] - 1, world]
+        else:
+            rotation = frames.initial_rotations[world]
+            body_q[:, world] = np.concatenate([frames.initial_positions[world], quaternion_from_rotation(rotation)])
+    if not diverged.any():
+        return raw, diverged
+    contacts: list[RawContacts | None] = []
+    for sample, sampled in enumerate(raw.contacts):
+        if sampled is None:
+            contacts.append(None)
+            continue
+        shape0 = sampled.shape0.copy()
+        cut = (shape0 >= 0) & (sample >= first_bad[layout.shape_world[np.maximum(shape0, 0)]])
+        shape0[cut] = -1
+        contacts.append(replace(sampled, shape0=shape0))
+    return RawAction(body_q, tuple(contacts)), diverged
 
 
 def split_worlds(

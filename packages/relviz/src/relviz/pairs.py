@@ -134,12 +134,19 @@ def _scene_text(
 def _action_text(scene: PairScene, number: int, effect: Effect) -> str:
     action = scene.actions[number]
     moved = float(np.linalg.norm(effect.delta_position))
+    if action.is_release:
+        commanded = [f"- released: the robot lets go; the referrant {effect.outcome}"]
+        commanded.append(f"- delta p: {_vector(effect.delta_position)} m (anchor frame), |delta p| {moved:.3f} m")
+    else:
+        commanded = [
+            f"- commanded: direction {_vector(action.direction, 2)}, {action.magnitude:.3f} m",
+            f"- delta p: {_vector(effect.delta_position)} m (anchor frame), |delta p| {moved:.3f} m = "
+            f"{moved / action.magnitude:.2f} of the commanded",
+        ]
     lines = [
         f"### Scene {scene.index}, action {number + 1} of {len(scene.actions)} ({action.kind})",
         "",
-        f"- commanded: direction {_vector(action.direction, 2)}, {action.magnitude:.3f} m",
-        f"- delta p: {_vector(effect.delta_position)} m (anchor frame), |delta p| {moved:.3f} m = "
-        f"{moved / action.magnitude:.2f} of the commanded",
+        *commanded,
         f"- delta theta: {_vector(effect.delta_rotation, 4)} rad, |delta theta| {np.linalg.norm(effect.delta_rotation):.4f} rad",
         f"- voxel displacement: {tuple(int(v) for v in effect.voxel_displacement)}",
     ]
@@ -306,7 +313,7 @@ def _log_scene(
         columns["effects/delta_theta"].append(effect.delta_rotation)
         columns["effects/delta_theta_norm"].append([float(np.linalg.norm(effect.delta_rotation))])
         columns["effects/contact"].append([float(effect.contact)])
-        columns["effects/moved_fraction"].append([moved / action.magnitude])
+        columns["effects/moved_fraction"].append([np.nan if action.is_release else moved / action.magnitude])
         clock.action += 1
     return len(effects), samples
 
