@@ -17,7 +17,7 @@ import numpy as np
 from relprecond.rules import exact_masks, in_knife_stroke, in_stick_path
 from relprecond.schema import TaskScene
 from relprecond.tasks.unstack import moved_blocks
-from relvox import Cuboid, Pose, SceneObject, signed_distance
+from relvox import Cuboid, Cylinder, Knife, Pose, SceneObject, Sphere, signed_distance
 
 TARGETS = ("rests_on", "touch", "above", "removal_moves", "in_stroke", "in_path")
 
@@ -101,6 +101,18 @@ def _geometric(lower: _Extent, upper: _Extent, gap: float | None) -> dict[str, b
     }
 
 
+def _surface_gap(first: SceneObject, second: SceneObject) -> float | None:
+    """The surface gap of two objects [m] as the targets need it (None where either is a mesh shape): exact
+    up to ``REST_GAP``; beyond, the gap of their bounding boxes, a lower bound that is already larger than
+    every tolerance (and about a hundred times cheaper than :func:`relvox.signed_distance`)."""
+    (low_a, high_a), (low_b, high_b) = first.world_bounds(), second.world_bounds()
+    box_gap = float(np.linalg.norm(np.maximum(0.0, np.maximum(low_b - high_a, low_a - high_b))))
+    if box_gap > REST_GAP:
+        primitives = all(isinstance(obj.shape, (Cuboid, Cylinder, Knife, Sphere)) for obj in (first, second))
+        return box_gap if primitives else None  # signed_distance's shapes
+    return signed_distance(first, second)
+
+
 def scene_pair_targets(scene: TaskScene, visible: Sequence[int], *, masks: np.ndarray | None = None) -> list[PairTargets]:
     """The targets of every ordered pair (a, b), a != b, of the ``visible`` objects of ``scene``, and for a
     sweeping scene of every (stick, visible object); ``masks``: the scene's :func:`relprecond.rules.exact_masks`
@@ -110,7 +122,7 @@ def scene_pair_targets(scene: TaskScene, visible: Sequence[int], *, masks: np.nd
     gaps: dict[tuple[int, int], float | None] = {}
     for k, a in enumerate(visible):
         for b in visible[k + 1 :]:
-            gaps[a, b] = gaps[b, a] = signed_distance(scene.objects[a], scene.objects[b])
+            gaps[a, b] = gaps[b, a] = _surface_gap(scene.objects[a], scene.objects[b])
     moved = moved_blocks(scene.outcome) if scene.task == "unstack" and "moved" in scene.outcome else None
     names = [obj.name for obj in scene.objects]
     rows = []
