@@ -6,14 +6,16 @@ from relsim import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig
 from relsim.record import record
 
 
-def _record_near(path, *, scenes, seed):
-    """``scenes`` pair scenes of 18 fixed actions, near placement (contact-rich), short episodes."""
+def _record_near(path, *, scenes, seed, release):
+    """``scenes`` pair scenes of 18 fixed actions (and a release if ``release``), the paper's near placement
+    (contact-rich; no flat objects or turned anchors: the learning thresholds were measured there), short
+    episodes."""
     config = RecordConfig(
         scenes=scenes,
         seed=seed,
         worlds=scenes,
-        scene=SceneConfig(placement="near"),
-        actions=ActionConfig(adaptive=False),
+        scene=SceneConfig(placement="near", thin_fraction=0.0, turned_fraction=0.0),
+        actions=ActionConfig(adaptive=False, release=release),
         physics=PhysicsConfig(move_time=0.3, hold_time=0.2),
     )
     record(path, config, workers=1)
@@ -23,11 +25,11 @@ def _record_near(path, *, scenes, seed):
 @pytest.fixture(scope="session")
 def pairs(tmp_path_factory):
     """240 scenes, 18 fixed actions each, near placement (contact-rich), short episodes."""
-    return _record_near(tmp_path_factory.mktemp("relembed") / "pairs.mcap", scenes=240, seed=5)
+    return _record_near(tmp_path_factory.mktemp("relembed") / "pairs.mcap", scenes=240, seed=5, release=False)
 
 
 @pytest.fixture(scope="session")
 def few_pairs(tmp_path_factory):
-    """60 scenes as :func:`pairs`: for the tests of a run's mechanics (resume, checkpoints, the command line),
-    which need two batches an epoch, not a dataset to learn from."""
-    return _record_near(tmp_path_factory.mktemp("relembed-few") / "pairs.mcap", scenes=60, seed=6)
+    """60 scenes as :func:`pairs` with a release each: for the tests of a run's mechanics (resume, checkpoints,
+    the command line), which need two batches an epoch, not a dataset to learn from."""
+    return _record_near(tmp_path_factory.mktemp("relembed-few") / "pairs.mcap", scenes=60, seed=6, release=True)

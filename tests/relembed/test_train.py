@@ -1,6 +1,7 @@
 """Training from relsim data: the loss falls, held-out triplets beat chance; checkpoints and resume; the CLI."""
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -19,9 +20,11 @@ from relvox.options import read_config
 # The session fixtures these tests share are built once, by one xdist worker (pyproject: --dist loadgroup).
 pytestmark = pytest.mark.xdist_group("relembed-pairs")
 
-TINY = dataclasses.replace(PRESETS["cpu-small"], grid=40, batch_size=24, epochs=2, validation_fraction=0.2)
-#: TINY for the 60 scenes of ``few_pairs``: half of them held out, so that every held-out metric has triplets.
-FEW = dataclasses.replace(TINY, validation_fraction=0.5)
+#: Exact training grids: the learning thresholds below were measured without the sensor's errors.
+TINY = dataclasses.replace(PRESETS["cpu-small"], grid=40, batch_size=24, epochs=2, validation_fraction=0.2, augment="none")
+#: TINY for the 60 scenes of ``few_pairs``: half of them held out, so that every held-out metric has triplets;
+#: with the sensor's errors, so that a resumed run must draw them again as the uninterrupted one did.
+FEW = dataclasses.replace(TINY, validation_fraction=0.5, augment="sensor")
 
 
 def test_scenes_decode_with_consistent_targets(pairs):
@@ -97,7 +100,8 @@ def test_checkpoint_round_trip_and_resume_continue_the_same_run(few_pairs, tmp_p
     for a, b in zip(straight.encoder.state_dict().values(), resumed.encoder.state_dict().values(), strict=True):
         assert torch.equal(a, b)
     loaded = load_checkpoint(tmp_path / "straight" / "checkpoint.pt")
-    assert loaded.config == FEW and loaded.history == straight.history
+    # A metric without triplets in a batch is NaN, which equals nothing: compare the histories as written.
+    assert loaded.config == FEW and json.dumps(loaded.history) == json.dumps(straight.history)
     for a, b in zip(straight.encoder.state_dict().values(), loaded.encoder.state_dict().values(), strict=True):
         assert torch.equal(a, b)
     with pytest.raises(ValueError, match="exists; pass --resume"):

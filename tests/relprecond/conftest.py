@@ -24,12 +24,15 @@ def encoder(built_once):
             scenes=400,
             seed=11,
             worlds=400,
-            scene=SceneConfig(placement="near"),
-            actions=ActionConfig(),
+            # The paper's near sampling, pushes only, exact grids: what the numbers above were measured on.
+            scene=SceneConfig(placement="near", thin_fraction=0.0, turned_fraction=0.0),
+            actions=ActionConfig(release=False),
             physics=PhysicsConfig(move_time=0.3, hold_time=0.2),
         )
         record(folder / "pairs.mcap", config, workers=1)
-        settings = dataclasses.replace(PRESETS["cpu-small"], grid=40, batch_size=24, epochs=4, validation_fraction=0.1)
+        settings = dataclasses.replace(
+            PRESETS["cpu-small"], grid=40, batch_size=24, epochs=4, validation_fraction=0.1, augment="none"
+        )
         train([folder / "pairs.mcap"], folder / "run", settings, progress=False)
 
     return built_once("relprecond-encoder", build) / "run" / "checkpoint.pt"

@@ -12,7 +12,7 @@ from relsim import PhysicsConfig, RecordConfig, SceneConfig
 from relsim.record import record
 from relviz.cli import main
 
-#: 6 scenes x 36 actions (18 fixed, 18 adaptive), 0.2 s episodes, a trajectory sample every 20 ms (10 per action).
+#: 6 scenes x 37 actions (18 fixed, 18 adaptive, a release), 0.2 s episodes, a trajectory sample every 20 ms (10 per action).
 PAIRS = RecordConfig(
     scenes=6,
     seed=3,

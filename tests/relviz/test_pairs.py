@@ -91,7 +91,7 @@ def test_effects_per_action_as_scalars_and_contacts(saved, records):
     contents = read_recording(saved)
     effects = [e for r in records for e in r.effects]
     delta_p = contents.rows("/effects/delta_p", "Scalars:scalars")
-    assert len(delta_p) == len(effects) == 6 * 36
+    assert len(delta_p) == len(effects) == 6 * 37
     assert [dict(point)["action"] for point, _ in delta_p] == list(range(len(effects)))
     np.testing.assert_allclose([v for _, v in delta_p], [e.delta_position for e in effects], atol=1e-9)
     contact = contents.values("/effects/contact", "Scalars:scalars")
@@ -108,17 +108,17 @@ def test_trajectories_on_the_sample_timeline(saved, records):
     contents = read_recording(saved)
     effects = [e for r in records for e in r.effects]
     poses = contents.rows("/scene/anchor_frame/action/referrant", "Transform3D:translation")
-    assert len(poses) == sum(len(e.trajectory) for e in effects) == 6 * 36 * 10
+    assert len(poses) == sum(len(e.trajectory) for e in effects) == 6 * 37 * 10
     assert [dict(point)["sample"] for point, _ in poses] == list(range(len(poses)))
     np.testing.assert_allclose([v[0] for _, v in poses[:10]], effects[0].trajectory[:, :3], atol=1e-6)
     paths = contents.values("/scene/anchor_frame/actions/paths", "LineStrips3D:strips")
-    assert len(paths) == len(records) and all(len(strips) == 36 for strips in paths)
+    assert len(paths) == len(records) and all(len(strips) == 37 for strips in paths)
 
 
 def test_two_runs_give_the_same_recording(pairs, saved, tmp_path, relviz):
     again = tmp_path / "again.rrd"
     code, out, _ = relviz("replay", pairs, "--save", again, "--no-progress")
-    assert code == 0 and "6 scenes, 216 actions, 2160 trajectory samples" in out
+    assert code == 0 and "6 scenes, 222 actions, 2220 trajectory samples" in out
     first, second = read_recording(saved), read_recording(again)
     assert first.recording_id == second.recording_id
     assert first.comparable() == second.comparable()
@@ -141,7 +141,7 @@ def test_a_selection_points_and_no_trajectories(pairs, records, tmp_path, relviz
         out,
         "--no-progress",
     )
-    assert code == 0 and "2 scenes, 72 actions, 0 trajectory samples" in out_text
+    assert code == 0 and "2 scenes, 74 actions, 0 trajectory samples" in out_text
     contents = read_recording(out)
     assert [dict(p)["scene"] for p, _ in contents.rows("/scene/anchor", "Transform3D:translation")] == [2, 4]
     assert "rerun.archetypes.Points3D" in contents.archetypes["/scene/voxels/anchor"]
@@ -178,7 +178,7 @@ def test_a_sharded_recording_replays_as_the_one_file(pairs, saved, tmp_path, rel
     again = tmp_path / "sharded.rrd"
     code, out, err = relviz("replay", manifest, "--save", again, "--no-progress")
     assert code == 0, err
-    assert "6 scenes, 216 actions, 2160 trajectory samples" in out
+    assert "6 scenes, 222 actions, 2220 trajectory samples" in out
     one, sharded = read_recording(saved).comparable(), read_recording(again).comparable()
     panel = ("/text/dataset", "TextDocument:text")
     assert "### pairs.shards.json" in sharded.pop(panel)[0][1][0] and "### pairs.mcap" in one.pop(panel)[0][1][0]
