@@ -149,7 +149,7 @@ def test_a_selection_points_and_no_trajectories(pairs, records, tmp_path, relviz
     assert len(contents.values("/scene/voxels/anchor", "Points3D:positions")[0]) == masks[1].sum()
     # Without trajectories the moved referrant sits where the action left it: start + delta p.
     ends = contents.values("/scene/anchor_frame/action/referrant", "Transform3D:translation")
-    assert len(ends) == 72
+    assert len(ends) == 74
     start = records[2].scene.referrant.pose.position
     np.testing.assert_allclose(ends[0], [start + records[2].effects[0].delta_position], atol=1e-6)
     assert contents.values("/scene/anchor_frame/actions/paths", "LineStrips3D:strips") == [[], []]

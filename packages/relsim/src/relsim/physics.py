@@ -335,9 +335,7 @@ class BatchRun:
         return results
 
 
-def cut_diverged(
-    raw: RawAction, released: Sequence[int], frames: _Frames, layout: BatchLayout
-) -> tuple[RawAction, np.ndarray]:
+def cut_diverged(raw: RawAction, released: Sequence[int], frames: _Frames, layout: BatchLayout) -> tuple[RawAction, np.ndarray]:
     """A release's samples with each released world cut where its simulation stopped being finite, and the
     (worlds,) bool of the worlds cut.
 

@@ -322,13 +322,15 @@ def _send_scalars(stream: rr.RecordingStream, columns: dict[str, list]) -> None:
     if not columns["time"]:
         return
     time = np.array(columns["time"], dtype=np.int64)
-    indexes = [
-        rr.TimeColumn("action", sequence=time[:, 0]),
-        rr.TimeColumn("sample", sequence=time[:, 1]),
-        rr.TimeColumn("scene", sequence=time[:, 2]),
-    ]
     for path in _SCALARS:
-        stream.send_columns(path, indexes=indexes, columns=rr.Scalars.columns(scalars=np.array(columns[path], dtype=np.float64)))
+        values = np.array(columns[path], dtype=np.float64)
+        rows = ~np.isnan(values).any(axis=1)  # a release has no moved fraction: nothing was commanded
+        indexes = [
+            rr.TimeColumn("action", sequence=time[rows, 0]),
+            rr.TimeColumn("sample", sequence=time[rows, 1]),
+            rr.TimeColumn("scene", sequence=time[rows, 2]),
+        ]
+        stream.send_columns(path, indexes=indexes, columns=rr.Scalars.columns(scalars=values[rows]))
 
 
 def log_pairs(
