@@ -209,7 +209,8 @@ def test_the_effect_head_fitted_alone_learns_and_leaves_the_encoder(pairs, few_p
     one = dataclasses.replace(config, epochs=1, head_epochs=2, validation_fraction=FEW.validation_fraction)
     trained = train([few_pairs], tmp_path / "run", one, progress=False)
     assert len(trained.history) == 2 and trained.history[-1]["head_epochs"] == 2 and "head_epochs" not in trained.history[0]
-    assert load_checkpoint(tmp_path / "run" / "checkpoint.pt").history == trained.history
+    # A metric without triplets in a batch is NaN, which equals nothing: compare the histories as written.
+    assert json.dumps(load_checkpoint(tmp_path / "run" / "checkpoint.pt").history) == json.dumps(trained.history)
     same = train([few_pairs], tmp_path / "run", one, resume=True, progress=False)
     assert len(same.history) == 2  # nothing left to do
     # Another count fits again from the jointly trained head: as a run fitted with that count at once.
