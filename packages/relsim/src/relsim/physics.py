@@ -344,23 +344,22 @@ def cut_diverged(raw: RawAction, released: Sequence[int], frames: _Frames, layou
     on the world holds its last finite pose (its initial pose if none was finite) and no contacts, so that its
     effect is finite; :meth:`BatchRun.effects` judges a cut world at least "tips", since it turned that far.
     """
-    body_q = raw.body_q.copy()
-    worlds = body_q.shape[1]
-    finite = np.isfinite(body_q).all(axis=2)  # (samples, worlds)
+    samples, worlds = raw.body_q.shape[:2]
+    columns = np.asarray(released, dtype=np.int64)
+    bad = ~np.isfinite(raw.body_q[:, columns]).all(axis=2)  # (samples, released worlds)
     diverged = np.zeros(worlds, dtype=bool)
-    first_bad = np.full(worlds, len(body_q))
-    for world in released:
-        bad = np.flatnonzero(~finite[:, world])
-        if not len(bad):
-            continue
-        diverged[world], first_bad[world] = True, bad[0]
-        if bad[0] > 0:
-            body_q[bad[0] :, world] = body_q[bad[0] - 1, world]
+    diverged[columns] = bad.any(axis=0)
+    if not diverged.any():
+        return raw, diverged
+    first_bad = np.full(worlds, samples)
+    first_bad[columns] = np.where(diverged[columns], bad.argmax(axis=0), samples)
+    body_q = raw.body_q.copy()
+    for world in np.flatnonzero(diverged):  # rare: only these worlds are rewritten
+        if first_bad[world] > 0:
+            body_q[first_bad[world] :, world] = body_q[first_bad[world] - 1, world]
         else:
             rotation = frames.initial_rotations[world]
             body_q[:, world] = np.concatenate([frames.initial_positions[world], quaternion_from_rotation(rotation)])
-    if not diverged.any():
-        return raw, diverged
     contacts: list[RawContacts | None] = []
     for sample, sampled in enumerate(raw.contacts):
         if sampled is None:
