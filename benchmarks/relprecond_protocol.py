@@ -74,7 +74,8 @@ def main() -> None:
     parser.add_argument("--folds", type=int, default=5)
     parser.add_argument("--scale", default="paper", choices=("paper", "quick", "demo"))
     parser.add_argument("--processes", type=int, default=os.cpu_count() or 1)
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--device", default="cpu", help="torch device of the encoder (the relation caches)")
+    parser.add_argument("--cell-device", default="cpu", help="torch device of the precondition models (tiny: cpu)")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     start = time.perf_counter()
@@ -99,7 +100,7 @@ def main() -> None:
                 tuple(range(args.seeds)),
                 folds=args.folds,
                 scale=args.scale,
-                device=args.device,
+                device=args.cell_device,
                 **options,
             )
             jobs[(split_name, label)] = (args.out / split_name / f"{label}.json", config)

@@ -18,6 +18,8 @@
 #                    (default: paper data; relations data with and without augmentation and support triplets)
 #   relations-probe: each variant's held-out table (relembed eval) and its probe on the task files TASKS
 #                    (relprecond probe): docs/design/probe.md
+#   relations-unstack: the precondition protocol (benchmarks/relprecond_protocol.py) on the unstacking task
+#                    file UNSTACK with each variant's encoder, cells on every host core
 set -euo pipefail
 export PYTHONUNBUFFERED=1
 out=${OUT:-runs/gpu/out}
@@ -93,9 +95,18 @@ case "${1:-card}" in
         --device cuda:0 --no-progress --out "$out/probe-$variant.json" | tee "$out/probe-$variant.txt"
     done
     ;;
+  relations-unstack)
+    for variant in ${VARIANTS:-paper relations relations-exact relations-nosupport}; do
+      python3 benchmarks/relprecond_protocol.py --task "${UNSTACK:?the unstacking task file}" \
+        --encoder "$work/encoder-$variant/checkpoint.pt" --device cuda:0 --cell-device cpu \
+        --splits 345-7 3457-6 67-4 345-diff --plugins gnn_sparse gnn rn discrete_rel centroid_box \
+        --processes "$(nproc)" --out "$out/protocol-$variant" > "$out/protocol-$variant.txt"
+      tail -3 "$out/protocol-$variant.txt"
+    done
+    ;;
   *)
     echo "unknown part '$1': card, voxels, record, mjwarp, paper, train, stem, predict, relations-data," \
-      "relations-train or relations-probe" >&2
+      "relations-train, relations-probe or relations-unstack" >&2
     exit 2
     ;;
 esac
