@@ -36,3 +36,20 @@ def built_once(tmp_path_factory):
         return folder
 
     return folder_of
+
+
+@pytest.fixture
+def flags_follow_config():
+    """``check(parser, argv, cls)``: the command line ``argv`` (only what it requires) gives every field of the
+    config dataclass ``cls`` its dataclass default, and every flag reads back the words that give it that
+    default (:func:`relvox.options.config_flags`), so no command keeps a default of its own."""
+    from relvox.options import config_flags, parse_config
+
+    def check(parser, argv, cls):
+        defaults = cls()
+        assert parse_config(cls, parser.parse_args(argv)) == defaults
+        words = config_flags(defaults)
+        assert parse_config(cls, parser.parse_args([*argv, *words])) == defaults
+        return words
+
+    return check

@@ -251,11 +251,12 @@ def parse_config(cls: type[Config], args: argparse.Namespace, *, base: Config | 
 
 
 def config_flags(config: Any, *, skip: Sequence[str] = ()) -> list[str]:
-    """The command-line words that give every flag of ``config`` its value (fields of value None are left out)."""
+    """The command-line words that give every flag of ``config`` its value (fields of value None or an empty
+    tuple, which no flag can give, are left out)."""
     words: list[str] = []
     for flag in _flags_of(type(config), skip):
         value = _value_of(config, flag.path)
-        if value is None:
+        if value is None or (isinstance(value, tuple) and not value and flag.meta["show"] is None):
             continue
         if isinstance(value, bool) and flag.meta["show"] is None:
             words.append(flag.name if value else "--no-" + flag.name[2:])
