@@ -125,7 +125,7 @@ def test_drawn_cutting_scenes_follow_the_rules_and_hold_the_knife_over_the_table
     from relprecond.tasks.common import Pool
 
     for count in range(5):
-        candidate: Candidate = task.draw(rng, Pool(count))
+        candidate: Candidate = task.draw(rng, Pool(count, "standard", "train", 1))
         labels = [o.label for o in candidate.objects]
         assert labels == ["knife", "food"] + ["distractor"] * count and candidate.free == list(range(1, count + 2))
         assert candidate.objects[0].world_bounds()[0, 2] > 0  # in the air

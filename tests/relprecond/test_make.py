@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 import relprecond.make
-from relprecond.cli import main
+from relprecond.cli import build_parser, main
+from relprecond.config import MakeTaskConfig
 from relprecond.make import TaskDatasetConfig, make_task
 from relprecond.schema import TASK_FORMAT, decode_task_scene, encode_task_scene
 from relprecond.tasks import GenerationConfig, Pool, SensingConfig
@@ -195,3 +196,34 @@ def test_make_task_out_dir_is_made_when_missing(tmp_path, monkeypatch, capsys):
     out = tmp_path / "new" / "tasks"
     assert main(["make-task", "--preset", "tiny", "--out-dir", str(out), "--no-progress"]) == 0
     assert out.is_dir() and {path.parent for path in made} == {out} and len(made) == 3
+
+
+def test_the_make_task_flags_are_make_task_config(flags_follow_config, tmp_path, monkeypatch, capsys):
+    parser = build_parser()
+    words = flags_follow_config(parser, ["make-task", "cut", "--out", "a.mcap"], MakeTaskConfig)
+    assert words[:6] == ["--scenes", "20", "--family", "standard", "--part", "train"]  # --counts () gives no words
+    made = []
+
+    def make(path, config, **options):
+        made.append((config, options["workers"]))
+        return SimpleNamespace(path=path, scenes=config.scenes, computed=0, seconds=0.0, counters={})
+
+    monkeypatch.setattr(relprecond.make, "make_task", make)
+    assert main(["make-task", "cut", "--counts", "1", "2", "--out", str(tmp_path / "a.mcap"), "--no-progress"]) == 0
+    ((config, workers),) = made
+    assert config.pools == (Pool(1, "standard", "train", 20), Pool(2, "standard", "train", 20)) and workers is None
+    assert config.generation == GenerationConfig()
+    argv = ["make-task", "cut", "--counts", "0", "--out", str(tmp_path / "b.mcap"), "--no-progress"]
+    assert main([*argv, "--scenes", "3", "--part", "test", "--seed", "2", "--workers", "1"]) == 0
+    assert made[1][0].pools == (Pool(0, "standard", "test", 3),) and made[1][0].generation.seed == 2 and made[1][1] == 1
+    for flag, value, message in (
+        ("--scenes", "0", "must be >= 1, got 0"),
+        ("--counts", "-1", "must be >= 0, got -1"),
+        ("--family", "odd", "invalid choice"),
+        ("--workers", "0", "must be >= 1, got 0"),
+    ):
+        with pytest.raises(SystemExit):
+            main([*argv, flag, value])
+        assert f"argument {flag}: {message}" in capsys.readouterr().err.splitlines()[-1]
+    assert main(["make-task", "--preset", "tiny", "--out-dir", str(tmp_path), "--scenes", "5"]) == 2
+    assert "--preset defines the pools itself: leave out --scenes" in capsys.readouterr().err

@@ -41,7 +41,7 @@ def carries(objects, index):
 def test_the_marked_block_mostly_carries_something_and_groups_stand_along_the_axes():
     task, jitter = UnstackTask(), UnstackConfig().yaw_jitter
     for count, family in ((3, "standard"), (6, "standard"), (5, "different")):
-        drawn = [task.draw(candidate_rng(3, i, 0), Pool(count, family)) for i in range(150)]
+        drawn = [task.draw(candidate_rng(3, i, 0), Pool(count, family, "train", 1)) for i in range(150)]
         assert all(len(c.objects) == count for c in drawn)
         share = np.mean([carries(c.objects, c.extra["removed"]) for c in drawn])
         assert 0.8 < share < 0.97, (count, family, share)
@@ -53,7 +53,7 @@ def test_the_marked_block_mostly_carries_something_and_groups_stand_along_the_ax
 
 def test_draws_are_deterministic():
     task = UnstackTask()
-    a, b = (task.draw(candidate_rng(5, 2, 1), Pool(5)) for _ in range(2))
+    a, b = (task.draw(candidate_rng(5, 2, 1), Pool(5, "standard", "train", 1)) for _ in range(2))
     assert a.skill == b.skill
     assert all(np.array_equal(p.pose.position, q.pose.position) for p, q in zip(a.objects, b.objects, strict=True))
 

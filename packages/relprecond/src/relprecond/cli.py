@@ -29,13 +29,12 @@ if TYPE_CHECKING:
     from relprecond.make import TaskDatasetConfig
 
 _non_negative_int = bounded(int, minimum=0)
-_positive_int = bounded(int, minimum=1)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from relprecond.config import REPRODUCE_PRESETS, EvalConfig, ProbeConfig, ReproduceConfig
+    from relprecond.config import REPRODUCE_PRESETS, EvalConfig, MakeTaskConfig, ProbeConfig, ReproduceConfig
     from relprecond.splits import PRESET_SIZES
-    from relprecond.tasks import FAMILIES, PARTS, TASKS, GenerationConfig
+    from relprecond.tasks import TASKS
 
     parser = argparse.ArgumentParser(prog="relprecond", description="Skill preconditions from object relations.")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -47,13 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     target.add_argument("--out", type=Path, help="the dataset to write (.mcap); missing folders are made")
     target.add_argument("--out-dir", type=Path, help="with --preset: one dataset per task into this folder (made if missing)")
     make.add_argument("--preset", choices=tuple(PRESET_SIZES), help="every pool of the paper's splits, for every task")
-    make.add_argument("--counts", type=_non_negative_int, nargs="+", help="object counts (distractors for cut) of the pools")
-    make.add_argument("--scenes", type=_positive_int, default=20, help="scenes per count (default 20)")
-    make.add_argument("--family", choices=FAMILIES, default="standard", help="shapes and sizes (default standard)")
-    make.add_argument("--part", choices=PARTS, default="train", help="which part of the splits the scenes are (default train)")
-    add_options(make, GenerationConfig, config_file=False)
+    add_options(make, MakeTaskConfig, config_file=False)
     make.add_argument("--scenes-from", type=Path, help="label and sense the explicit scenes of this JSON-lines file")
-    make.add_argument("--workers", type=_positive_int, help="CPU worker processes (default one per core)")
     state = make.add_mutually_exclusive_group()
     state.add_argument("--resume", action="store_true", help="continue an interrupted run of the same settings")
     state.add_argument("--force", action="store_true", help="overwrite an existing file")
@@ -130,44 +124,49 @@ def _add_no_progress(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def _configs(args: argparse.Namespace) -> list[tuple[Path, TaskDatasetConfig]]:
-    """(output path, TaskDatasetConfig) of every dataset the command asks for."""
+def _configs(args: argparse.Namespace) -> tuple[list[tuple[Path, TaskDatasetConfig]], int | None]:
+    """(output path, TaskDatasetConfig) of every dataset the command asks for, and the worker processes."""
+    from relprecond.config import MakeTaskConfig
     from relprecond.make import TaskDatasetConfig
     from relprecond.splits import preset_pools
-    from relprecond.tasks import TASKS, GenerationConfig, Pool
+    from relprecond.tasks import TASKS, Pool
 
-    generation = parse_config(GenerationConfig, args)
+    options = parse_config(MakeTaskConfig, args)
+    pool_flags = [f"--{name}" for name in ("counts", "scenes", "family", "part") if name in given_options(MakeTaskConfig, args)]
     if args.preset is not None:
         if args.out_dir is None:
             raise ValueError("--preset writes one dataset per task: give --out-dir, not --out")
-        if args.counts or args.scenes_from:
-            raise ValueError("--preset defines the pools itself: leave out --counts and --scenes-from")
+        if pool_flags or args.scenes_from:
+            given = ", ".join([*pool_flags, *(["--scenes-from"] if args.scenes_from else [])])
+            raise ValueError(f"--preset defines the pools itself: leave out {given}")
         output_folder(args.out_dir, flag="--out-dir")
         tasks = [args.task] if args.task else list(TASKS)
-        return [
-            (args.out_dir / f"{task}.mcap", TaskDatasetConfig(task, preset_pools(task, args.preset), generation))
+        configs = [
+            (args.out_dir / f"{task}.mcap", TaskDatasetConfig(task, preset_pools(task, args.preset), options.generation))
             for task in tasks
         ]
+        return configs, options.workers
     if args.task is None:
         raise ValueError("name the task (sweep, cut or unstack), or give --preset")
     if args.out is None:
         raise ValueError("--out-dir goes with --preset; give --out FILE.mcap")
     if args.scenes_from is not None:
-        if args.counts:
+        if options.counts:
             raise ValueError("--scenes-from gives the scenes: leave out --counts")
-        pools: tuple[Pool, ...] = (Pool(0, args.family, args.part, 1),)  # replaced by the specs' own
+        pools: tuple[Pool, ...] = (Pool(0, options.family, options.part, 1),)  # replaced by the specs' own
     else:
-        if not args.counts:
+        if not options.counts:
             raise ValueError("give --counts (e.g. --counts 3 4), --scenes-from or --preset")
-        pools = tuple(Pool(count, args.family, args.part, args.scenes) for count in args.counts)
-    config = TaskDatasetConfig(args.task, pools, generation)
-    return [(output_file(args.out, flag="--out"), config)]
+        pools = options.pools()
+    config = TaskDatasetConfig(args.task, pools, options.generation)
+    return [(output_file(args.out, flag="--out"), config)], options.workers
 
 
 def run_make(args: argparse.Namespace) -> int:
     from relprecond.make import make_task
 
-    for path, config in _configs(args):
+    configs, workers = _configs(args)
+    for path, config in configs:
         bar = None
         if not args.no_progress:
             from tqdm import tqdm
@@ -184,7 +183,7 @@ def run_make(args: argparse.Namespace) -> int:
             result = make_task(
                 path,
                 config,
-                workers=args.workers,
+                workers=workers,
                 resume=args.resume,
                 force=args.force,
                 specs=args.scenes_from,

@@ -1,9 +1,9 @@
 """The settings of relprecond's commands, from which their flags are made (:mod:`relvox.options`).
 
 :class:`EvalConfig`: one evaluation (``eval``) or saved model (``train``); :class:`ProbeConfig`: one
-``probe``; :class:`ReproduceConfig`: one run of ``reproduce``, its sizes a :class:`ReproducePreset` (named ones
-in :data:`REPRODUCE_PRESETS`). This module imports no torch, so that every command, ``--help`` too, starts in
-well under a second.
+``probe``; :class:`MakeTaskConfig`: the pools of one ``make-task``; :class:`ReproduceConfig`: one run of
+``reproduce``, its sizes a :class:`ReproducePreset` (named ones in :data:`REPRODUCE_PRESETS`). This module
+imports no torch, so that every command, ``--help`` too, starts in well under a second.
 """
 
 from __future__ import annotations
@@ -14,7 +14,8 @@ from typing import Any
 
 from relprecond.inputs import RELATION_SOURCES
 from relprecond.splits import PRESET_SIZES, Split
-from relvox import argtypes
+from relprecond.tasks.common import FAMILIES, PARTS, GenerationConfig, Pool
+from relvox import argtypes, checks
 from relvox.options import option, read_config
 
 #: The format of an evaluation's result file (``relprecond eval --out``).
@@ -127,6 +128,41 @@ class ProbeConfig:
             raise ValueError(f"folds must be an integer >= 2, got {self.folds!r}")
         if isinstance(self.untrained_seed, bool) or not isinstance(self.untrained_seed, int) or self.untrained_seed < 0:
             raise ValueError(f"untrained_seed must be an integer >= 0, got {self.untrained_seed!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class MakeTaskConfig:
+    """One ``make-task`` run of its own pools (not ``--preset``, not ``--scenes-from``).
+
+    Attributes:
+        counts: the object counts (distractors for cut) of the pools, one pool each.
+        scenes: scenes per pool; family: their shapes and sizes (one of :data:`relprecond.tasks.FAMILIES`);
+            part: the part of the splits they are (one of :data:`relprecond.tasks.PARTS`).
+        generation: seeds, acceptance, settle check, physics and sensor.
+        workers: CPU worker processes (None: one per core; it does not change the scenes).
+    """
+
+    counts: tuple[int, ...] = option((), help="object counts (distractors for cut) of the pools", minimum=0)
+    scenes: int = option(20, help="scenes per count", minimum=1)
+    family: str = option("standard", help="shapes and sizes", choices=FAMILIES)
+    part: str = option("train", help="which part of the splits the scenes are", choices=PARTS)
+    generation: GenerationConfig = field(default_factory=GenerationConfig)
+    workers: int | None = option(None, help="CPU worker processes", minimum=1, default_text="one per core")
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "counts", tuple(self.counts))
+        for count in self.counts:
+            if isinstance(count, bool) or not isinstance(count, int) or count < 0:
+                raise ValueError(f"counts must be integers >= 0, got {count!r}")
+        checks.positive_int("scenes", self.scenes)
+        _choice("family", self.family, FAMILIES)
+        _choice("part", self.part, PARTS)
+        if self.workers is not None and (isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1):
+            raise ValueError(f"workers must be an integer >= 1 or null, got {self.workers!r}")
+
+    def pools(self) -> tuple[Pool, ...]:
+        """One pool of ``scenes`` scenes per count, in the order of ``counts``."""
+        return tuple(Pool(count, self.family, self.part, self.scenes) for count in self.counts)
 
 
 def _config_of_result(data: Any) -> Any:

@@ -31,12 +31,13 @@ PARTS = ("train", "test")
 
 @dataclass(frozen=True)
 class Pool:
-    """``scenes`` scenes of one object (or distractor) ``count``, shape ``family`` and ``part``."""
+    """``scenes`` scenes of one object (or distractor) ``count``, shape ``family`` and ``part`` (no defaults:
+    ``make-task``'s are those of :class:`relprecond.config.MakeTaskConfig`)."""
 
     count: int
-    family: str = "standard"
-    part: str = "train"
-    scenes: int = 10
+    family: str
+    part: str
+    scenes: int
 
     def __post_init__(self) -> None:
         if isinstance(self.count, bool) or not isinstance(self.count, int) or self.count < 0:
