@@ -4,8 +4,9 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
-from relvox.cli import main
+from relvox.cli import DemoConfig, build_parser, main
 
 
 def test_demo_prints_what_it_did(capsys, tmp_path):
@@ -27,3 +28,13 @@ def test_demo_rejects_bad_input_without_a_traceback(capsys, tmp_path):
     assert (
         result.returncode == 2 and "argument --noise: must be >= 0, got -1" in result.stderr and "Traceback" not in result.stderr
     )
+
+
+def test_the_demo_flags_are_demo_config(flags_follow_config, capsys):
+    parser = build_parser()
+    words = flags_follow_config(parser, ["demo"], DemoConfig)
+    assert words == "--objects 6 --seed 0 --noise 1.0 --cameras 5 --device cpu".split()
+    for flag, value, message in (("--objects", "0", "must be >= 1"), ("--seed", "-1", "must be >= 0"), ("--noise", "x", "")):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["demo", flag, value])
+        assert f"argument {flag}: {message}" in capsys.readouterr().err.splitlines()[-1]

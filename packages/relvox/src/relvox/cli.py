@@ -6,18 +6,30 @@ import argparse
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from relvox.argtypes import bounded, device, output_file
+from relvox.argtypes import device, output_file
 from relvox.codec import pack_voxels
 from relvox.features import DISCRETE_REGIONS, discrete_relation, region_name
+from relvox.options import add_options, option, parse_config
 from relvox.tabletop import sample_tabletop
 from relvox.voxelize import pair_grid, voxelize
 
-_non_negative_float = bounded(float, minimum=0)
-_positive_int = bounded(int, minimum=1)
+
+@dataclass(frozen=True, kw_only=True)
+class DemoConfig:
+    """One ``relvox demo``: a scene of ``objects`` objects (seed ``seed``) seen by ``cameras`` depth cameras
+    at noise level ``noise`` on warp ``device``; the masks saved to ``out`` (.npz) if given."""
+
+    objects: int = option(6, help="objects on the table", minimum=1)
+    seed: int = option(0, help="seed of the scene and the noise", minimum=0)
+    noise: float = option(1.0, help="noise level: 0 perfect, 1 default", minimum=0)
+    cameras: int = option(5, help="depth cameras around the table", minimum=1)
+    device: str = option("cpu", help="warp device of the ray casting: cpu or cuda:N", parse=device)
+    out: Path | None = option(None, help="write the ground-truth and sensed masks to this .npz file (folders made)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -26,29 +38,27 @@ def build_parser() -> argparse.ArgumentParser:
     demo = commands.add_parser(
         "demo", help="sample a table-top scene, sense it with 5 noisy depth cameras, compare with ground truth"
     )
-    demo.add_argument("--objects", type=_positive_int, default=6, help="objects on the table (default 6)")
-    demo.add_argument("--seed", type=int, default=0, help="seed of the scene and the noise (default 0)")
-    demo.add_argument("--noise", type=_non_negative_float, default=1.0, help="noise level: 0 perfect, 1 default (default 1)")
-    demo.add_argument("--cameras", type=_positive_int, default=5, help="depth cameras around the table (default 5)")
-    demo.add_argument("--device", type=device, default="cpu", help="warp device of the ray casting: cpu or cuda:N (default cpu)")
-    demo.add_argument("--out", type=Path, help="write the ground-truth and sensed masks to this .npz file (folders made)")
+    add_options(demo, DemoConfig, config_file=False)
     return parser
 
 
-def run_demo(args: argparse.Namespace) -> int:
+def run_demo(config: DemoConfig) -> int:
     from relvox.sensor import DepthNoise, Sensor, SensorConfig, default_rig, workspace_grid
 
-    rng = np.random.default_rng(args.seed)
-    objects = sample_tabletop(rng, args.objects)
+    rng = np.random.default_rng(config.seed)
+    objects = sample_tabletop(rng, config.objects)
     grid = workspace_grid()
-    print(f"scene: {len(objects)} objects on the table, seed {args.seed}; grid {grid.shape} at {grid.voxel_size} m")
+    print(f"scene: {len(objects)} objects on the table, seed {config.seed}; grid {grid.shape} at {grid.voxel_size} m")
     start = time.perf_counter()
     truth = np.stack([voxelize(obj, grid, name=obj.name or "object") for obj in objects])
     truth_seconds = time.perf_counter() - start
-    config = SensorConfig(
-        cameras=tuple(default_rig(args.cameras)), noise=DepthNoise.at_level(args.noise), seed=args.seed, device=args.device
+    sensor = SensorConfig(
+        cameras=tuple(default_rig(config.cameras)),
+        noise=DepthNoise.at_level(config.noise),
+        seed=config.seed,
+        device=config.device,
     )
-    observation = Sensor(config).observe(objects, grid)
+    observation = Sensor(sensor).observe(objects, grid)
     sensed = observation.masks
     print(f"\n{'object':<12}{'size [m]':<22}{'position [m]':<24}{'true vox':>9}{'sensed':>8}{'IoU':>7}{'in others':>10}")
     for i, obj in enumerate(objects):
@@ -79,9 +89,9 @@ def run_demo(args: argparse.Namespace) -> int:
         f"noise {seconds['noise']:.2f} s, fuse {seconds['fuse']:.2f} s"
     )
     print(f"one 3x100^3 pair grid packs to {len(blob)} bytes (dense bool: {3 * 100**3} bytes)")
-    if args.out is not None:
-        np.savez_compressed(args.out, truth=truth, sensed=sensed, origin=grid.lower, voxel_size=grid.voxel_size)
-        print(f"wrote {args.out}")
+    if config.out is not None:
+        np.savez_compressed(config.out, truth=truth, sensed=sensed, origin=grid.lower, voxel_size=grid.voxel_size)
+        print(f"wrote {config.out}")
     return 0
 
 
@@ -94,9 +104,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.command == "demo":
-            if args.out is not None:
-                output_file(args.out, flag="--out")
-            return run_demo(args)
+            config = parse_config(DemoConfig, args)
+            if config.out is not None:
+                output_file(config.out, flag="--out")
+            return run_demo(config)
     except ValueError as error:
         print(f"relvox: error: {error}", file=sys.stderr)
         return 2
