@@ -1,6 +1,7 @@
 """Bad input: a clear one-line message and exit code 2, and no output file left behind."""
 
 import json
+from pathlib import Path
 
 import pytest
 from mcap.writer import Writer
@@ -9,6 +10,7 @@ from relsim.datasets.reader import DatasetReader
 from relsim.datasets.writer import DatasetWriter
 from relviz.detect import detect
 from relviz.selection import parse_selection
+from relvox.options import config_flags
 
 # The session fixtures these tests share are built once, by one xdist worker (pyproject: --dist loadgroup).
 pytestmark = pytest.mark.xdist_group("relviz-data")
@@ -119,3 +121,31 @@ def test_one_output_is_required(pairs, relviz):
     with pytest.raises(SystemExit) as exit_:
         relviz("replay", pairs)
     assert exit_.value.code == 2
+
+
+def test_the_flags_of_screenshot_and_of_the_output_are_their_configs(flags_follow_config, capsys):
+    from relviz.cli import _output, build_parser
+    from relviz.recording import Output
+    from relviz.screenshot import ScreenshotConfig
+
+    parser = build_parser()
+    assert flags_follow_config(parser, ["screenshot", "a.rrd", "b.png"], ScreenshotConfig) == [
+        "--size",
+        "1600x1000",
+        "--timeout",
+        "120.0",
+    ]
+    chosen = ["replay", "a.mcap", "--save", "a.rrd"]
+    assert _output(parser.parse_args(chosen)) == Output(save=Path("a.rrd"))
+    words = ["--web-port", "9090", "--grpc-port", "9876"]
+    assert config_flags(Output(save=Path("a.rrd"))) == words
+    assert _output(parser.parse_args([*chosen, "--web-port", "8080"])) == Output(save=Path("a.rrd"), web_port=8080)
+    for argv, message in (
+        (["screenshot", "a.rrd", "b.png", "--size", "10x10"], "argument --size: must be at least 64x64, got 10x10"),
+        (["screenshot", "a.rrd", "b.png", "--at", "action"], "argument --at: must be TIMELINE=INTEGER"),
+        (["screenshot", "a.rrd", "b.png", "--timeout", "0"], "argument --timeout: must be >= 1"),
+        ([*chosen, "--grpc-port", "70000"], "argument --grpc-port: must be <= 65535"),
+    ):
+        with pytest.raises(SystemExit):
+            parser.parse_args(argv)
+        assert message in capsys.readouterr().err.splitlines()[-1], argv

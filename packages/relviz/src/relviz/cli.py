@@ -11,34 +11,19 @@ from typing import TYPE_CHECKING
 
 from relviz.detect import Detected, detect, refuse_not_yet
 from relviz.pairs import PairViewConfig
+from relviz.raw import CONVERT_TIMEOUT
 from relviz.recording import Output, Recording, recording_id
+from relviz.screenshot import ScreenshotConfig
 from relviz.selection import parse_selection
 from relvox.argtypes import bounded, device
-from relvox.options import add_options, parse_config
+from relvox.options import add_options, given_options, parse_config, replace_options
 
 if TYPE_CHECKING:
     from relviz.embeddings import EmbeddingTable
 
 DEFAULT_PAIR_SCENES = "0:50"
 DEFAULT_TASK_SCENES = "0:50"
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        width, height = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be WIDTHxHEIGHT, e.g. 1600x1000, got {text!r}") from None
-    if width < 64 or height < 64:
-        raise argparse.ArgumentTypeError(f"must be at least 64x64, got {text}")
-    return width, height
-
-
-def _time_point(text: str) -> tuple[str, int]:
-    name, _, value = text.partition("=")
-    try:
-        return name, int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be TIMELINE=INTEGER, e.g. action=40, got {text!r}") from None
+DEFAULT_EMBEDDING_SCENES = "0:"
 
 
 def _add_output(parser: argparse.ArgumentParser) -> None:
@@ -49,13 +34,7 @@ def _add_output(parser: argparse.ArgumentParser) -> None:
         "--serve-web", action="store_true", help="serve the web viewer (HTTP --web-port, data on gRPC --grpc-port) until Ctrl-C"
     )
     choice.add_argument("--spawn", action="store_true", help="open the native viewer on this machine (needs a display)")
-    group.add_argument("--web-port", type=bounded(int, minimum=1, maximum=65535), default=9090, help="HTTP port of --serve-web")
-    group.add_argument(
-        "--grpc-port",
-        type=bounded(int, minimum=1, maximum=65535),
-        default=9876,
-        help="data port of --serve-web, and the viewer's port for --spawn (a viewer already there is reused)",
-    )
+    add_options(group, Output, config_file=False)  # type: ignore[arg-type]  # an argument group adds arguments as a parser does
 
 
 def _add_scenes(parser: argparse.ArgumentParser, default: str) -> None:
@@ -106,19 +85,23 @@ def build_parser() -> argparse.ArgumentParser:
     raw = commands.add_parser("raw", help="a relsim .mcap as Rerun's own MCAP importer reads it (rerun mcap convert, checked)")
     raw.add_argument("file", type=Path)
     raw.add_argument("--save", type=Path, required=True, metavar="OUT.rrd")
-    raw.add_argument("--timeout", type=bounded(float, minimum=1), default=120.0, help="seconds before the converter is stopped")
+    raw.add_argument(
+        "--timeout",
+        type=bounded(float, minimum=1),
+        default=CONVERT_TIMEOUT,
+        help=f"seconds before the converter is stopped (default {CONVERT_TIMEOUT:g})",
+    )
 
     shot = commands.add_parser("screenshot", help="PNG of a saved .rrd in the headless viewer (needs Vulkan, no display)")
     shot.add_argument("file", type=Path, metavar="FILE.rrd")
     shot.add_argument("out", type=Path, metavar="OUT.png")
-    shot.add_argument("--size", type=_size, default=(1600, 1000), help="window size in points (default 1600x1000)")
-    shot.add_argument("--at", type=_time_point, metavar="TIMELINE=VALUE", help="time cursor, e.g. action=40 (default: the end)")
-    shot.add_argument("--timeout", type=bounded(float, minimum=1), default=120.0)
+    add_options(shot, ScreenshotConfig, config_file=False)
     return parser
 
 
 def _output(args: argparse.Namespace) -> Output:
-    return Output(save=args.save, serve_web=args.serve_web, spawn=args.spawn, web_port=args.web_port, grpc_port=args.grpc_port)
+    chosen = Output(save=args.save, serve_web=args.serve_web, spawn=args.spawn)
+    return replace_options(chosen, given_options(Output, args))
 
 
 def _report(output: Output, what: str) -> None:
@@ -276,7 +259,7 @@ def _show_embeddings(table: EmbeddingTable, output: Output, selection_text: str,
 def run_embeddings_file(args: argparse.Namespace, detected: Detected) -> int:
     from relviz.embeddings import from_npz
 
-    selection = parse_selection(args.scenes or "0:")
+    selection = parse_selection(args.scenes or DEFAULT_EMBEDDING_SCENES)
     table = from_npz(detected.path, args.data, selection)
     return _show_embeddings(table, _output(args), selection.text, not args.no_progress)
 
@@ -297,7 +280,7 @@ def run_replay(args: argparse.Namespace) -> int:
 
 
 def run_embeddings(args: argparse.Namespace) -> int:
-    selection = parse_selection(args.scenes or "0:")
+    selection = parse_selection(args.scenes or DEFAULT_EMBEDDING_SCENES)
     if args.checkpoint is not None:
         from relviz.embeddings import from_checkpoint
 
@@ -343,7 +326,7 @@ def run_raw(args: argparse.Namespace) -> int:
 def run_screenshot(args: argparse.Namespace) -> int:
     from relviz.screenshot import screenshot
 
-    shot = screenshot(args.file, args.out, size=args.size, at=args.at, timeout=args.timeout)
+    shot = screenshot(args.file, args.out, config=parse_config(ScreenshotConfig, args))
     where = f" at {shot.timeline}={shot.time}" if shot.timeline is not None else ""
     print(f"relviz: wrote {shot.path}{where}: {len(shot.views)} views", flush=True)
     for report in shot.reports:

@@ -21,6 +21,8 @@ from relviz.readback import read_recording
 from relviz.recording import recording_id, viewer_executable
 
 APPLICATION = "relviz-raw"
+#: How long ``rerun mcap convert`` may run before it is stopped [s] (``relviz raw --timeout``).
+CONVERT_TIMEOUT = 120.0
 
 
 def scene_component(message_name: str) -> str:
@@ -48,7 +50,7 @@ def run_bounded(command: list[str], *, timeout: float) -> subprocess.CompletedPr
     return subprocess.CompletedProcess(command, process.returncode, stdout, stderr)
 
 
-def convert_mcap(path: Path, out: Path, *, timeout: float = 120.0) -> ConvertResult:
+def convert_mcap(path: Path, out: Path, *, timeout: float = CONVERT_TIMEOUT) -> ConvertResult:
     """Convert a relsim dataset to ``out`` (.rrd) with Rerun's own importer, and check the result."""
     path, out = Path(path), Path(out)
     with open_pairs(path, allow_damaged=False) as reader:

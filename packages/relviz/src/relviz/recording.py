@@ -26,6 +26,7 @@ from typing import Any
 import rerun as rr
 
 from relsim.files import replace_file
+from relvox.options import option
 
 #: How long a spawned viewer may take to accept everything logged [s].
 _FLUSH_SECONDS = 120.0
@@ -47,8 +48,13 @@ class Output:
     save: Path | None = None
     serve_web: bool = False
     spawn: bool = False
-    web_port: int = 9090
-    grpc_port: int = 9876
+    web_port: int = option(9090, help="HTTP port of --serve-web", minimum=1, maximum=65535)
+    grpc_port: int = option(
+        9876,
+        help="data port of --serve-web, and the viewer's port for --spawn (a viewer already there is reused)",
+        minimum=1,
+        maximum=65535,
+    )
     server_memory_limit: str = "25%"
 
     def __post_init__(self) -> None:

@@ -9,6 +9,7 @@ Rerun's ``ViewerClient``: open the file, wait until it is loaded, move the time 
 
 from __future__ import annotations
 
+import argparse
 import ctypes
 import ctypes.util
 import glob
@@ -27,6 +28,57 @@ from typing import Any
 import numpy as np
 
 from relviz.recording import viewer_executable
+from relvox.options import option
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be WIDTHxHEIGHT, e.g. 1600x1000, got {text!r}") from None
+    if width < 64 or height < 64:
+        raise argparse.ArgumentTypeError(f"must be at least 64x64, got {text}")
+    return width, height
+
+
+def _time_point(text: str) -> tuple[str, int]:
+    name, _, value = text.partition("=")
+    try:
+        return name, int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be TIMELINE=INTEGER, e.g. action=40, got {text!r}") from None
+
+
+@dataclass(frozen=True, kw_only=True)
+class ScreenshotConfig:
+    """How a screenshot is taken.
+
+    Attributes:
+        size: (width, height) of the window in points, each at least 64.
+        at: (timeline, sequence value) for the time cursor; None: the end of the timeline the blueprint's
+            time panel shows (for pairs: the last action of the last scene).
+        timeout: seconds for the whole job, after which the viewer is stopped.
+    """
+
+    size: tuple[int, int] = option(
+        (1600, 1000), help="window size in points", parse=_size, show=lambda size: [f"{size[0]}x{size[1]}"], metavar="WxH"
+    )
+    at: tuple[str, int] | None = option(
+        None,
+        help="time cursor, e.g. action=40",
+        parse=_time_point,
+        show=lambda at: [f"{at[0]}={at[1]}"],
+        metavar="TIMELINE=VALUE",
+        default_text="the end",
+    )
+    timeout: float = option(120.0, help="seconds for the whole job, after which the viewer is stopped", minimum=1)
+
+    def __post_init__(self) -> None:
+        if min(self.size) < 64:
+            raise ValueError(f"size must be at least 64x64, got {self.size[0]}x{self.size[1]}")
+        if self.timeout < 1:
+            raise ValueError(f"timeout must be >= 1 s, got {self.timeout!r}")
+
 
 _ICD_FOLDERS = ("/usr/share/vulkan/icd.d", "/usr/local/share/vulkan/icd.d", "/etc/vulkan/icd.d")
 _PR_SET_PDEATHSIG = 1
@@ -94,7 +146,9 @@ def _stop(process: subprocess.Popen) -> None:
 
 
 @contextmanager
-def headless_viewer(*, size: tuple[int, int] = (1600, 1000), timeout: float = 60.0, port: int | None = None) -> Iterator[Any]:
+def headless_viewer(
+    *, size: tuple[int, int] = ScreenshotConfig.size, timeout: float = 60.0, port: int | None = None
+) -> Iterator[Any]:
     """A headless Rerun viewer on ``port`` (default a free one), as a connected ``ViewerClient``; stopped on exit.
 
     Raises:
@@ -166,25 +220,17 @@ def _settled_screenshot(client: Any, *, timeout: float, pause: float = 0.5) -> b
         previous = png
 
 
-def screenshot(
-    recording: Path,
-    out: Path,
-    *,
-    size: tuple[int, int] = (1600, 1000),
-    at: tuple[str, int] | None = None,
-    timeout: float = 120.0,
-) -> Screenshot:
+def screenshot(recording: Path, out: Path, *, config: ScreenshotConfig | None = None) -> Screenshot:
     """Save a PNG of the viewer showing ``recording`` with its default blueprint.
 
     Args:
-        size: window size in pixels.
-        at: (timeline, sequence value) for the time cursor; default the end of the timeline the
-            blueprint's time panel shows (for pairs: the last action of the last scene).
-        timeout: seconds for the whole job, after which the viewer is stopped.
+        config: the window size, time cursor and timeout (default :class:`ScreenshotConfig`'s).
 
     Raises:
         ValueError: no .rrd, no Vulkan, or the viewer failed or timed out.
     """
+    config = config or ScreenshotConfig()
+    size, at, timeout = config.size, config.at, config.timeout
     recording, out = Path(recording).resolve(), Path(out)
     if not recording.is_file():
         raise ValueError(f"{recording} does not exist")
