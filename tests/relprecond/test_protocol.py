@@ -17,7 +17,7 @@ from relprecond.rules import Rule, best_rule, decided_share, exact_masks, scene_
 from relprecond.schema import TaskScene
 from relprecond.splits import Split
 from relprecond.stats import bootstrap_interval, paired_difference, scene_draws
-from relprecond.training import selection_folds
+from relprecond.training import FoldCurves, TrainOptions, selection_folds
 from relprecond.trivial import trivial_baselines
 from relvox import Cuboid, Knife, Pose, SceneObject, voxelize
 from relvox.sensor import workspace_grid
@@ -147,6 +147,24 @@ def test_selection_folds_are_stratified_disjoint_and_repeatable():
     assert len(selection_folds(labels[:3], 5, seed=0)) == 3
     with pytest.raises(ValueError, match="at least 2"):
         selection_folds(labels[:1], 5, seed=0)
+
+
+def test_selection_ranks_epochs_by_the_mean_fold_score_and_breaks_ties_by_the_loss():
+    # Two folds over 5 epochs: the loss rises from epoch 1 (overconfident) while the score climbs to epoch 4.
+    loss = np.array([[0.69, 0.70, 0.9, 1.5, 2.0], [0.69, 0.71, 0.8, 1.2, 1.9]])
+    score = np.array([[0.4, 0.5, 0.6, 0.7, 0.7], [0.4, 0.5, 0.6, 0.7, 0.7]])
+    assert FoldCurves(loss, score).choose("weighted_f1") == (4, pytest.approx(1.35), pytest.approx(0.7))
+    assert FoldCurves(loss, score).choose("loss")[0] == 1
+    # Equal scores: the lower loss wins, then the fewer epochs.
+    assert FoldCurves(np.ones((2, 5)), np.full((2, 5), 0.5)).choose("weighted_f1")[0] == 1
+    lower_late = np.array([[1.0, 1.0, 1.0, 0.5, 1.0]] * 2)
+    assert FoldCurves(lower_late, np.full((2, 5), 0.5)).choose("weighted_f1")[0] == 4
+    # An epoch one fold never reached (it stopped at epoch 2) cannot be chosen.
+    stopped = score.copy()
+    stopped[1, 2:] = -np.inf
+    assert FoldCurves(np.where(np.isinf(stopped), np.inf, loss), stopped).choose("weighted_f1")[0] == 2
+    with pytest.raises(ValueError, match="select_by"):
+        TrainOptions(select_by="accuracy")
 
 
 def test_model_selection_never_reads_the_test_scenes(unstack_file, monkeypatch):

@@ -66,8 +66,8 @@ def _scores(counts: np.ndarray, metric: str) -> np.ndarray:
         return np.where(total > 0, (support_positive * positive + support_negative * negative) / total, 0.0)
 
 
-def _per_seed(truth: np.ndarray, predictions: np.ndarray, metric: str) -> np.ndarray:
-    """(R,) each seed's score on all the test scenes."""
+def per_seed_scores(truth: np.ndarray, predictions: np.ndarray, metric: str) -> np.ndarray:
+    """(R,) each seed's score of (R, S) bool ``predictions`` on all the (S,) bool ``truth`` scenes."""
     return _scores(_confusion(truth, predictions).sum(axis=0), metric)
 
 
@@ -122,7 +122,7 @@ def bootstrap_interval(
     (S,) each item's scene, drawn together)."""
     truth, predictions = _check(truth, predictions)
     rng = np.random.default_rng(seed)
-    per_seed = _per_seed(truth, predictions, metric)
+    per_seed = per_seed_scores(truth, predictions, metric)
     confusion = _grouped(_confusion(truth, predictions), groups)
     draws = scene_draws(len(confusion), resamples, rng)
     seeds = rng.integers(0, len(predictions), size=(resamples, len(predictions)))
@@ -166,7 +166,7 @@ def paired_difference(
     seeds_a = rng.integers(0, len(a), size=(resamples, len(a)))
     seeds_b = rng.integers(0, len(b), size=(resamples, len(b)))
     values = _resampled(_confusion(truth, a), draws, seeds_a, metric) - _resampled(_confusion(truth, b), draws, seeds_b, metric)
-    mean = _per_seed(truth, a, metric).mean() - _per_seed(truth, b, metric).mean()
+    mean = per_seed_scores(truth, a, metric).mean() - per_seed_scores(truth, b, metric).mean()
     low, high = np.percentile(values, [2.5, 97.5])
     return Difference(float(mean), float(low), float(high))
 

@@ -4,9 +4,11 @@
 epoch, binary cross-entropy on the logit, a grid over learning rates and batch sizes (RN/GNN: {1e-3,
 3e-4} x {8}; the 3-D CNN baselines: {1e-3, 1e-4} x {4, 8, 16}). Selection (:meth:`TorchEstimator.select`)
 uses only the training split: every grid point is trained on each fold's training rows, its validation
-loss read after every epoch (a fold stops ``patience`` epochs after its best), and the grid point and
-epoch count with the lowest mean validation loss over the folds win (never epoch 0, the untrained
-model). The model is then trained on the whole training split for that many epochs.
+weighted F1 and loss read after every epoch (a fold stops ``patience`` epochs after its best score), and
+the grid point and epoch count with the highest mean validation weighted F1 over the folds win, the
+lower mean loss breaking ties (never epoch 0, the untrained model; ``select_by="loss"`` ranks by the loss
+alone). The model is then trained on the whole training split for that many epochs. Why the score and
+not the loss: docs/design/benchmark.md ("Selection").
 """
 
 from __future__ import annotations
@@ -20,6 +22,10 @@ import torch
 from torch import nn
 
 from relprecond.inputs import SceneInputs
+from relprecond.stats import per_seed_scores
+
+#: What model selection can rank the epochs of the folds by.
+SELECTION_CRITERIA = ("weighted_f1", "loss")
 
 #: A batch function: (scenes, device) -> the module's batch.
 Collate = Callable[[Sequence[SceneInputs], str], Any]
@@ -35,6 +41,12 @@ class TrainOptions:
     patience: int = 40
     lr_decay: float = 0.995
     folds: int = 5
+    #: What selection ranks epochs by: "weighted_f1" (the benchmark's score, the loss breaking ties) or "loss".
+    select_by: str = "weighted_f1"
+
+    def __post_init__(self) -> None:
+        if self.select_by not in SELECTION_CRITERIA:
+            raise ValueError(f"select_by must be one of {', '.join(SELECTION_CRITERIA)}, got {self.select_by!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -49,6 +61,26 @@ class ScaledOptions:
     def at(self, scale: str) -> TrainOptions:
         """The options at ``scale`` (any other than "paper" or "quick" is "demo")."""
         return {"paper": self.paper, "quick": self.quick}.get(scale, self.demo)
+
+
+@dataclass(frozen=True)
+class FoldCurves:
+    """Every fold's validation curves of one grid point: (K, E) loss and weighted F1 after each epoch
+    (inf and -inf past the epoch where a fold stopped)."""
+
+    loss: np.ndarray
+    weighted_f1: np.ndarray
+
+    def choose(self, select_by: str) -> tuple[int, float, float]:
+        """(epochs, mean validation loss, mean validation weighted F1) of the epoch count ranked best over
+        the folds (an epoch that some fold never reached cannot be chosen)."""
+        loss, score = self.loss.mean(axis=0), self.weighted_f1.mean(axis=0)
+        if select_by == "loss":
+            epoch = int(np.argmin(loss))
+        else:
+            # Highest mean score; among equal ones the lowest loss, then the fewest epochs (lexsort's last key leads).
+            epoch = int(np.lexsort((np.arange(len(loss)), loss, -score))[0])
+        return epoch + 1, float(loss[epoch]), float(score[epoch])
 
 
 def selection_folds(labels: np.ndarray, folds: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -123,9 +155,10 @@ class TorchEstimator:
         epochs: int,
         validation: Sequence[SceneInputs] = (),
         validation_labels: np.ndarray | None = None,
-    ) -> tuple[nn.Module, Collate, list[float]]:
+    ) -> tuple[nn.Module, Collate, tuple[list[float], list[float]]]:
         """Train for ``epochs`` (with a validation part: until ``patience`` epochs after its best loss);
-        returns the module, its collate and the validation loss after every epoch run."""
+        returns the module, its collate and the validation loss and weighted F1 after every epoch run (the
+        patience counts from the best of the selection's criterion)."""
         torch.manual_seed(self.seed)
         rng = np.random.default_rng(self.seed)
         collate = self.prepare(train)
@@ -135,8 +168,10 @@ class TorchEstimator:
         schedule = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=self.options.lr_decay)
         target_of = torch.as_tensor(labels, dtype=torch.float32, device=self.device)
         if len(validation):
-            validation_target = torch.as_tensor(validation_labels, dtype=torch.float32, device=self.device)
-        curve: list[float] = []
+            validation_truth = np.asarray(validation_labels, bool)
+            validation_target = torch.as_tensor(validation_truth, dtype=torch.float32, device=self.device)
+        losses: list[float] = []
+        scores: list[float] = []
         for _ in range(epochs):
             module.train()
             order = rng.permutation(len(train))
@@ -150,10 +185,13 @@ class TorchEstimator:
             schedule.step()
             if len(validation):
                 logits = self._logits(module, collate, validation)
-                curve.append(float(nn.functional.binary_cross_entropy_with_logits(logits, validation_target)))
-                if len(curve) - 1 - int(np.argmin(curve)) >= self.options.patience:
+                losses.append(float(nn.functional.binary_cross_entropy_with_logits(logits, validation_target)))
+                predicted = (logits >= 0).cpu().numpy()[None]  # probability >= 0.5, as evaluation thresholds
+                scores.append(float(per_seed_scores(validation_truth, predicted, "weighted_f1")[0]))
+                best = int(np.argmin(losses)) if self.options.select_by == "loss" else int(np.argmax(scores))
+                if len(losses) - 1 - best >= self.options.patience:
                     break
-        return module, collate, curve
+        return module, collate, (losses, scores)
 
     def select(
         self, train: Sequence[SceneInputs], labels: np.ndarray, folds: Sequence[tuple[np.ndarray, np.ndarray]]
@@ -164,22 +202,29 @@ class TorchEstimator:
         trials = []
         for rate in self.options.learning_rates:
             for batch_size in self.options.batch_sizes:
-                curves = np.full((len(folds), self.options.epochs), np.inf)
+                curves = FoldCurves(
+                    np.full((len(folds), self.options.epochs), np.inf), np.full((len(folds), self.options.epochs), -np.inf)
+                )
                 for k, (rows, held) in enumerate(folds):
-                    _, _, curve = self._train(
+                    _, _, (losses, scores) = self._train(
                         rate, batch_size, [train[i] for i in rows], labels[rows], self.options.epochs,
                         [train[i] for i in held], labels[held],
                     )  # fmt: skip
-                    curves[k, : len(curve)] = curve
-                # An epoch that some fold never reached (it stopped earlier) cannot be chosen.
-                mean = curves.mean(axis=0)
-                epoch = int(np.argmin(mean))
+                    curves.loss[k, : len(losses)] = losses
+                    curves.weighted_f1[k, : len(scores)] = scores
+                epochs, loss, score = curves.choose(self.options.select_by)
                 trials.append(
-                    {"learning_rate": rate, "batch_size": batch_size, "epochs": epoch + 1, "cv_loss": float(mean[epoch])}
+                    {"learning_rate": rate, "batch_size": batch_size, "epochs": epochs, "cv_loss": loss, "cv_weighted_f1": score}
                 )
-        best = min(trials, key=lambda t: t["cv_loss"])
+        best = self.best_trial(trials)
         self.choice = {**best, "folds": len(folds), "trials": trials}
         return self.choice
+
+    def best_trial(self, trials: Sequence[dict[str, Any]]) -> dict[str, Any]:
+        """The grid point ranked best by the options' criterion (the first of equals)."""
+        if self.options.select_by == "loss":
+            return min(trials, key=lambda t: t["cv_loss"])
+        return min(trials, key=lambda t: (-t["cv_weighted_f1"], t["cv_loss"]))
 
     def adopt(self, choice: dict[str, Any]) -> None:
         """Use a choice made by :meth:`select` (of another seed's estimator of the same model)."""
