@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import json
+import multiprocessing
 import os
 import time
 from pathlib import Path
@@ -106,7 +107,9 @@ def main() -> None:
             jobs[(split_name, label)] = (args.out / split_name / f"{label}.json", config)
             jobs[(split_name, label)][0].parent.mkdir(parents=True, exist_ok=True)
     results = {}
-    with concurrent.futures.ProcessPoolExecutor(args.processes) as pool:
+    # Spawned, not forked: the parent may hold a CUDA context (the encoder), which a fork cannot use.
+    spawn = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(args.processes, mp_context=spawn) as pool:
         futures = {pool.submit(_run_cell, path, config, digest): key for key, (path, config) in jobs.items()}
         for future in concurrent.futures.as_completed(futures):
             key = futures[future]
