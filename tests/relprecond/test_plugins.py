@@ -42,6 +42,20 @@ def test_the_registry_holds_every_built_in_model_with_what_it_consumes():
         registry.get("nope")
 
 
+def test_a_source_checkout_that_is_not_installed_still_loads_its_models(monkeypatch):
+    # Running from the packages' src folders on PYTHONPATH: no relprecond distribution metadata.
+    installed = importlib.metadata.version
+
+    def version(name):
+        if name == "relprecond":
+            raise importlib.metadata.PackageNotFoundError(name)
+        return installed(name)
+
+    monkeypatch.setattr(importlib.metadata, "version", version)
+    registry = load_registry(external=False)
+    assert set(registry.models) == BUILTINS and registry.get("gnn").version == "not installed"
+
+
 EXTERNAL_PLUGIN = Path(__file__).parent / "external_plugin"  # a module and its dist-info: an installed distribution
 EXAMPLE = ("relprecond-example-plugin", "0.2.0")
 

@@ -24,6 +24,7 @@ from relprecond import hookspecs
 from relprecond.hookspecs import ModelSpec
 from relprecond.inputs import INPUTS, SceneInputs
 from relprecond.tasks import TASKS
+from relsim.provenance import package_versions
 
 ENTRY_POINT_GROUP = hookspecs.PROJECT
 #: Set (to anything but "" or "0") to load no external plugins.
@@ -212,7 +213,9 @@ def _add_plugin(registry: PluginRegistry, name: str, load: Callable[[], object],
     if not manager.has_plugin(name):  # nothing was registered under the name: no models
         return
     installed = registry.plugin_origins()[name]
-    distribution, version = installed if installed is not None else ("relprecond", importlib.metadata.version("relprecond"))
+    # A source checkout on the path (not installed) has no version: relsim.provenance says "not installed".
+    own = ("relprecond", package_versions(("relprecond",))["relprecond"])
+    distribution, version = installed if installed is not None else own
     for spec in specs:
         if spec.name in registry.conflicts:
             continue
