@@ -238,6 +238,30 @@ def hand_scene(offset, index):
     )
 
 
+def test_the_exact_objects_pair_grids_come_batched_as_the_cpu_path_makes_them_one_by_one():
+    from types import SimpleNamespace
+
+    from relprecond.inputs import _exact_pair_grid, _exact_pair_grids
+    from relvox import Grid
+
+    config = SimpleNamespace(voxel_grid=Grid.centered(32, 0.01), voxel_samples=1, voxel_fill=0.5)
+    table = [
+        SceneObject(Cuboid((0.06, 0.05, 0.04)), Pose.from_xyz_yaw((0.0, 0.0, 0.02), 0.4)),
+        SceneObject(Cuboid((0.05, 0.05, 0.05)), Pose.from_xyz_yaw((0.02, 0.01, 0.065))),
+        SceneObject(Cuboid((0.04, 0.04, 0.04)), Pose.from_xyz_yaw((0.16, 0.0, 0.02))),  # partly past the grid
+    ]
+    # A plate thinner than a voxel between sample points occupies none: the pair-by-pair supersampling.
+    thin = [*table[:2], SceneObject(Cuboid((0.05, 0.05, 0.003)), Pose.from_xyz_yaw((0.0, 0.08, 0.0035)))]
+    for objects in (table, thin):
+        visible = np.arange(len(objects))
+        pairs = [(a, b) for a in visible for b in visible if a != b]
+        grids, coverage = _exact_pair_grids(objects, visible, pairs, config, device="cpu")
+        for (a, b), grid, covered in zip(pairs, grids, coverage, strict=True):
+            expected, expected_coverage = _exact_pair_grid(objects[a], objects[b], config)
+            assert np.array_equal(grid.numpy(), expected) and covered == expected_coverage
+    assert 0 < _exact_pair_grids(table, np.arange(3), [(0, 2)], config, device="cpu")[1][0] < 1
+
+
 def test_discrete_relations_are_the_same_input_for_scenes_whose_regions_agree():
     """Two scenes whose top block sits 0 or 1.5 cm off centre: one DiscreteRel input, two geometries."""
     scenes = [hand_scene(0.0, 0), hand_scene(0.015, 1), hand_scene(0.09, 2)]

@@ -30,10 +30,13 @@ def random_pairs(rng, count, *, spread=0.25):
 
 
 def assert_as_cpu_path(pairs, layout, **options):
-    batched = pair_grids_batch(pairs, grid=layout, **options)
-    assert batched.shape == (len(pairs), 3, *layout.shape) and batched.dtype == torch.bool
-    for (anchor, referrant), grid in zip(pairs, batched, strict=True):
-        assert np.array_equal(grid.numpy(), pair_grid(anchor, referrant, grid=layout, **options))
+    """The batched grids and referrant coverages equal the CPU path's, pair by pair."""
+    batched, coverage = pair_grids_batch(pairs, grid=layout, return_coverage=True, **options)
+    assert batched.shape == (len(pairs), 3, *layout.shape) and batched.dtype == torch.bool and coverage.shape == (len(pairs),)
+    for (anchor, referrant), grid, covered in zip(pairs, batched, coverage, strict=True):
+        expected, expected_coverage = pair_grid(anchor, referrant, grid=layout, return_coverage=True, **options)
+        assert np.array_equal(grid.numpy(), expected) and covered == expected_coverage
+    assert torch.equal(pair_grids_batch(pairs, grid=layout, **options), batched)
     return batched
 
 
@@ -92,6 +95,8 @@ def test_batched_referrants_past_the_grid_match_the_cpu_path():
     ]
     batched = assert_as_cpu_path(pairs, layout)
     assert batched[0, 2].any() and not batched[1, 2].any() and batched[1, 1].any()
+    coverage = pair_grids_batch(pairs, grid=layout, return_coverage=True)[1]
+    assert 0 < coverage[0] < 1 and coverage[1] == 0 and coverage[2] == 1
 
 
 def test_pair_poses_are_the_cpu_paths_poses_bit_for_bit():

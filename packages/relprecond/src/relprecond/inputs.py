@@ -178,6 +178,25 @@ def _exact_pair_grid(anchor: Any, referrant: Any, config: Any) -> tuple[np.ndarr
         return pair_grid(anchor, referrant, return_coverage=True, **{**options, "samples": 4, "fill_threshold": 1 / 64})
 
 
+def _exact_pair_grids(
+    objects: Sequence[Any], visible: np.ndarray, pairs: Sequence[tuple[int, int]], config: Any, *, device: str
+) -> tuple[Any, np.ndarray]:
+    """((P, 3, l, w, h) bool tensor, (P,) coverage) of the exact objects' ``pairs`` (indices into
+    ``visible``): all at once by relvox's batched voxelizer on ``device`` (bit for bit
+    :func:`_exact_pair_grid`), or pair by pair where an anchor is too thin for the grid's samples."""
+    import torch
+
+    from relvox.batch import pair_grids_batch
+
+    chosen = [(objects[visible[a]], objects[visible[b]]) for a, b in pairs]
+    options = {"grid": config.voxel_grid, "samples": config.voxel_samples, "fill_threshold": config.voxel_fill}
+    try:
+        return pair_grids_batch(chosen, device=device, return_coverage=True, **options)
+    except ValueError:  # an object that occupies no voxel: supersampled pair by pair, as the sensor shows it
+        made = [_exact_pair_grid(anchor, referrant, config) for anchor, referrant in chosen]
+        return torch.as_tensor(np.stack([g for g, _ in made])), np.array([c for _, c in made])
+
+
 def embed_pairs(encoder: Encoder, grids: Any, *, device: str = "cpu", batch_size: int = 64) -> np.ndarray:
     """(P, D) float32 embeddings of (P, 3, l, w, h) pair grids (a tensor, on any device); on a GPU in bf16
     where the encoder's config trained it so."""
@@ -245,9 +264,7 @@ def compute_relations(
             continue
         if source == "exact":
             assert scene.task_scene is not None  # refused above
-            objects = scene.task_scene.objects
-            made = [_exact_pair_grid(objects[visible[a]], objects[visible[b]], config) for a, b in pairs]
-            grids, covered = torch.as_tensor(np.stack([g for g, _ in made])), np.array([c for _, c in made])
+            grids, covered = _exact_pair_grids(scene.task_scene.objects, visible, pairs, config, device=device)
         elif on_device:  # every pair of the scene at once, on the device (bit for bit the CPU's grids)
             from relvox.batch import mask_pair_grids
 

@@ -21,7 +21,7 @@ from relvox.grid import Grid
 from relvox.pose import Pose
 from relvox.scene import SceneObject, transformed_bounds_array
 from relvox.shapes import Cuboid, Cylinder, Shape, Sphere, cuboid_inside, cylinder_inside, sphere_inside
-from relvox.voxelize import Outside, body_coordinates, index_window, pose_in_grid
+from relvox.voxelize import Outside, body_coordinates, index_window, pair_coverage, pair_frame, pose_in_grid
 
 if TYPE_CHECKING:
     import torch
@@ -469,10 +469,13 @@ def pair_grids_batch(
     outside: Outside = "clip",
     samples: int = 1,
     fill_threshold: float = 0.5,
-) -> torch.Tensor:
+    return_coverage: bool = False,
+) -> Any:
     """Boolean (B, 3, L, W, H) relation inputs of (anchor, referrant) pairs, as :func:`relvox.pair_grid` gives
     (translation only, centred on the anchor's bounding box; a referrant wholly outside leaves its
-    channel empty).
+    channel empty); with ``return_coverage`` also the (B,) float64 coverage of each referrant, as
+    ``pair_grid(..., return_coverage=True)`` gives it (1.0 where its box lies in the grid; the others
+    counted on the host).
 
     ``samples`` / ``fill_threshold`` supersample as in :func:`relvox.voxelize.voxelize` (coarse grids need
     it for small objects). Raises ``ValueError`` where the CPU path does: an anchor that occupies no
@@ -487,7 +490,17 @@ def pair_grids_batch(
     if empty.any():
         b, which = divmod(int(np.argmax(empty)), 2)
         raise ValueError(f"{('anchor', 'referrant')[which]} of pair {b} occupies no voxel of the grid")
-    return out.view(len(pairs), 3, *layout.shape)
+    grids = out.view(len(pairs), 3, *layout.shape)
+    if not return_coverage:
+        return grids
+    coverage = np.ones(len(pairs))
+    # Only a referrant whose box reaches past the grid can have voxels outside it: those are counted on the host.
+    for b in np.flatnonzero(plan.reaching[1::2]):
+        anchor, referrant = pairs[b]
+        placed = layout.with_frame(pair_frame(anchor))
+        inside = int(grids[b, 2].sum())
+        coverage[b] = pair_coverage(referrant, placed, inside, samples=samples, fill_threshold=fill_threshold)
+    return grids, coverage
 
 
 def mask_pair_grids(

@@ -239,13 +239,19 @@ def pair_grid(
     stacked = np.stack([anchor_mask | referrant_mask, anchor_mask, referrant_mask])
     if not return_coverage:
         return stacked
-    inside = int(referrant_mask.sum())
-    total = int(
-        voxelize(
-            referrant, _lattice_window(referrant, placed), name="referrant", samples=samples, fill_threshold=fill_threshold
-        ).sum()
-    )
-    return stacked, inside / total
+    return stacked, pair_coverage(referrant, placed, int(referrant_mask.sum()), samples=samples, fill_threshold=fill_threshold)
+
+
+def pair_coverage(referrant: SceneObject, placed: Grid, inside: int, *, samples: int = 1, fill_threshold: float = 0.5) -> float:
+    """The fraction of the referrant's voxels that lie in the pair grid ``placed`` (the layout in the pair
+    frame), given the ``inside`` voxels of its channel: 1.0 for a referrant whose bounding box lies in the
+    grid, else its voxels on the same lattice counted over a window that holds it whole."""
+    if within_grid(referrant, placed):
+        # Counting again on the window could round a face that lies on voxel centres the other way.
+        return 1.0
+    window = _lattice_window(referrant, placed)
+    total = int(voxelize(referrant, window, name="referrant", samples=samples, fill_threshold=fill_threshold).sum())
+    return inside / total
 
 
 def scene_channels(
