@@ -21,7 +21,7 @@ import numpy as np
 
 from relprecond.config import DEFAULT_ENCODER, ENCODER_VARIABLE, RESULT_FORMAT, EvalConfig
 from relprecond.inputs import ENCODER_INPUTS, Encoder, SceneInputs, build_inputs, cached_relations, file_digest
-from relprecond.plugins import ModelContext, PluginRegistry, RegisteredModel, SelectingEstimator, load_registry
+from relprecond.plugins import JointEstimator, ModelContext, PluginRegistry, RegisteredModel, SelectingEstimator, load_registry
 from relprecond.schema import TASK_FORMAT, TaskScene
 from relprecond.splits import Split, split_named
 from relprecond.stats import METRICS, bootstrap_interval, f1_scores
@@ -174,7 +174,8 @@ def fit_models(
 ) -> tuple[list[Any], dict[str, Any] | None]:
     """Every seed's model trained on the training split, and the selection (None for a model that does not
     select): a selecting model chooses once, by stratified k-fold CV of the training split, and every seed
-    adopts that choice (``progress``: a bar over the selection and the seeds)."""
+    adopts that choice; a model with ``fit_together`` (:class:`relprecond.plugins.JointEstimator`) fits its
+    seeds at once (``progress``: a bar over the selection and the seeds)."""
     labels = np.array([s.label for s in cell.train])
     grid_channels = train_inputs[0].grid.shape[0] if train_inputs[0].grid is not None else None
     contexts = cell.contexts(config, grid_channels)
@@ -192,15 +193,19 @@ def fit_models(
         selection = {"folds": len(folds), "choice": choice}
         if bar is not None:
             bar.update()
-    estimators = []
-    for context in contexts:
-        estimator = first if context is contexts[0] else cell.model.factory(context)
-        if choice is not None:  # a selecting model's factory made it
+    estimators = [first, *(cell.model.factory(context) for context in contexts[1:])]
+    if choice is not None:  # a selecting model's factory made them
+        for estimator in estimators:
             cast(SelectingEstimator, estimator).adopt(choice)
-        estimator.fit(train_inputs, labels, [], np.zeros(0, dtype=bool))
-        estimators.append(estimator)
+    if callable(getattr(first, "fit_together", None)):
+        cast(JointEstimator, first).fit_together(estimators, train_inputs, labels)
         if bar is not None:
-            bar.update()
+            bar.update(len(estimators))
+    else:
+        for estimator in estimators:
+            estimator.fit(train_inputs, labels, [], np.zeros(0, dtype=bool))
+            if bar is not None:
+                bar.update()
     if bar is not None:
         bar.close()
     return estimators, selection

@@ -155,6 +155,23 @@ class TorchEstimator:
                     break
         return module, collate, curve
 
+    def _fold_curves(
+        self, train: Sequence[SceneInputs], labels: np.ndarray, folds: Sequence[tuple[np.ndarray, np.ndarray]]
+    ) -> list[tuple[float, int, list[list[float]]]]:
+        """(learning rate, batch size, every fold's validation curve) of every grid point."""
+        points = []
+        for rate in self.options.learning_rates:
+            for batch_size in self.options.batch_sizes:
+                curves = []
+                for rows, held in folds:
+                    _, _, curve = self._train(
+                        rate, batch_size, [train[i] for i in rows], labels[rows], self.options.epochs,
+                        [train[i] for i in held], labels[held],
+                    )  # fmt: skip
+                    curves.append(curve)
+                points.append((rate, batch_size, curves))
+        return points
+
     def select(
         self, train: Sequence[SceneInputs], labels: np.ndarray, folds: Sequence[tuple[np.ndarray, np.ndarray]]
     ) -> dict[str, Any]:
@@ -162,21 +179,14 @@ class TorchEstimator:
         keeps and returns the choice (JSON-compatible)."""
         labels = np.asarray(labels, bool)
         trials = []
-        for rate in self.options.learning_rates:
-            for batch_size in self.options.batch_sizes:
-                curves = np.full((len(folds), self.options.epochs), np.inf)
-                for k, (rows, held) in enumerate(folds):
-                    _, _, curve = self._train(
-                        rate, batch_size, [train[i] for i in rows], labels[rows], self.options.epochs,
-                        [train[i] for i in held], labels[held],
-                    )  # fmt: skip
-                    curves[k, : len(curve)] = curve
-                # An epoch that some fold never reached (it stopped earlier) cannot be chosen.
-                mean = curves.mean(axis=0)
-                epoch = int(np.argmin(mean))
-                trials.append(
-                    {"learning_rate": rate, "batch_size": batch_size, "epochs": epoch + 1, "cv_loss": float(mean[epoch])}
-                )
+        for rate, batch_size, fold_curves in self._fold_curves(train, labels, folds):
+            curves = np.full((len(folds), self.options.epochs), np.inf)
+            for k, curve in enumerate(fold_curves):
+                curves[k, : len(curve)] = curve
+            # An epoch that some fold never reached (it stopped earlier) cannot be chosen.
+            mean = curves.mean(axis=0)
+            epoch = int(np.argmin(mean))
+            trials.append({"learning_rate": rate, "batch_size": batch_size, "epochs": epoch + 1, "cv_loss": float(mean[epoch])})
         best = min(trials, key=lambda t: t["cv_loss"])
         self.choice = {**best, "folds": len(folds), "trials": trials}
         return self.choice
@@ -185,6 +195,13 @@ class TorchEstimator:
         """Use a choice made by :meth:`select` (of another seed's estimator of the same model)."""
         self.choice = choice
 
+    def chosen(self, train: Sequence[SceneInputs], labels: np.ndarray) -> dict[str, Any]:
+        """The adopted choice, else the one :meth:`select` makes by k-fold CV of ``train`` under this seed."""
+        if self.choice is None:
+            self.select(train, labels, selection_folds(labels, self.options.folds, self.seed))
+        assert self.choice is not None
+        return self.choice
+
     def fit(
         self, train: Sequence[SceneInputs], labels: np.ndarray, validation: Sequence[SceneInputs], validation_labels: np.ndarray
     ) -> None:
@@ -192,10 +209,7 @@ class TorchEstimator:
         them when none was adopted)."""
         scenes = [*train, *validation]
         labels = np.concatenate([np.asarray(labels, bool), np.asarray(validation_labels, bool)])
-        if self.choice is None:
-            self.select(scenes, labels, selection_folds(labels, self.options.folds, self.seed))
-        assert self.choice is not None
-        choice = self.choice
+        choice = self.chosen(scenes, labels)
         self.module, self.collate, _ = self._train(
             choice["learning_rate"], choice["batch_size"], scenes, labels, choice["epochs"]
         )

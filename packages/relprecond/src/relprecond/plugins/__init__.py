@@ -94,6 +94,16 @@ class SelectingEstimator(Estimator, Protocol):
         ...
 
 
+class JointEstimator(Estimator, Protocol):
+    """A model whose seeds train faster together: ``relprecond eval`` calls ``fit_together`` on the first
+    seed's model (after every seed adopted the selection) in place of each seed's ``fit``."""
+
+    def fit_together(self, estimators: Sequence[Estimator], train: Sequence[SceneInputs], labels: np.ndarray) -> None:
+        """Fit ``estimators`` (of this model's factory, each with its own seed and the same choice; this
+        one among them) on ``train`` ((N,) bool ``labels``) at once, each as its own ``fit`` would."""
+        ...
+
+
 class SavableEstimator(Estimator, Protocol):
     """A model that can be saved once fitted (``relprecond train``) and used again (``relprecond predict``):
     a fresh estimator of the same factory and context, given what ``state`` returned, predicts exactly

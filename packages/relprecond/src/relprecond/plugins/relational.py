@@ -20,7 +20,9 @@ from relprecond import ModelSpec, hookimpl
 from relprecond.config import READOUTS
 from relprecond.inputs import SceneInputs
 from relprecond.plugins import ModelContext
-from relprecond.training import ScaledOptions, TorchEstimator, TrainOptions
+from relprecond.plugins.dense import DenseGraphs, DenseStack, StackedGraphNetwork, StackedRelationNetwork, dense_graphs
+from relprecond.stacked import StackedEstimator
+from relprecond.training import Collate, ScaledOptions, TrainOptions
 from relvox import DISCRETE_REGIONS
 
 #: Edges of the sparse GNN join objects whose masks are closer than this [m] (the paper's 0.1 m).
@@ -191,6 +193,23 @@ class GraphCollate:
         if remember:
             self._graphs[key] = (scene, graph)
         return graph
+
+    def dense(self, scenes: Sequence[SceneInputs], device: str) -> DenseGraphs:
+        """The scenes' graphs padded to one size, for the stacked trainer."""
+        return dense_graphs([self.graph(s) for s in scenes], device)
+
+    def stacked(
+        self,
+        network: type[StackedGraphNetwork] | type[StackedRelationNetwork],
+        modules: Sequence[nn.Module],
+        collates: Sequence[Collate],
+        scenes: Sequence[SceneInputs],
+        device: str,
+    ) -> DenseStack:
+        """``modules`` (of ``network``'s kind) stacked on the padded graphs of ``scenes``, each standardised
+        by its collate's (a :class:`ScaledCollate`'s) scale."""
+        scales = [c.scale for c in collates] if self.standardise else None  # type: ignore[attr-defined]
+        return DenseStack(network(modules, device), self.dense(scenes, device), scales, node_edges=self.edges == "nodes")
 
     def fitted(self, train: Sequence[SceneInputs]) -> ScaledCollate:
         return ScaledCollate(self, FeatureScale.fit([self.graph(s) for s in train]) if self.standardise else None)
@@ -368,7 +387,7 @@ class GraphModelConfig:
         edge = {"relations": context.embedding_size or 0, "discrete": len(DISCRETE_REGIONS), "nodes": 2 * node}[self.edges]
         return edge, node
 
-    def estimator(self, context: ModelContext) -> TorchEstimator:
+    def estimator(self, context: ModelContext) -> StackedEstimator:
         edge_size, node_size = self.sizes(context)
         build: Callable[[], nn.Module]
         if self.network == "rn":
@@ -376,10 +395,11 @@ class GraphModelConfig:
         else:
             build = partial(GraphNetwork, edge_size, node_size, replace(self.graph_network, readout=context.readout))
         collate = GraphCollate(edges=self.edges, nodes=self.nodes, sparse=self.sparse)
-        return TorchEstimator(
+        network = StackedRelationNetwork if self.network == "rn" else StackedGraphNetwork
+        return StackedEstimator(
             build,
-            None,
             self.training.at(context.scale),
+            stack=partial(collate.stacked, network),
             seed=context.seed,
             device=context.device,
             prepare=collate.fitted,

@@ -1,0 +1,211 @@
+"""M models of one architecture trained together: the shared loop's recipe on stacked parameters.
+
+Each model keeps its own initialisation, batch order, learning rate, training and validation rows and
+patience, exactly as :meth:`relprecond.training.TorchEstimator._train` gives them one at a time; every
+step runs one forward and backward pass for all M (docs/design/preconditions.md, "The stacked trainer").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch import nn
+
+from relprecond.inputs import SceneInputs
+from relprecond.training import Collate, TorchEstimator, TrainOptions
+
+
+class Stack(Protocol):
+    """M models on a fixed list of scenes: ``parameters.flat`` (M, P) the leaf tensor of their weights."""
+
+    parameters: Any
+
+    def logits(self, index: torch.Tensor) -> torch.Tensor:
+        """(M, B) logits of the scenes ``index`` (M, B), model m's batch in row m."""
+        ...
+
+
+#: (modules, their collates, the scenes, device) -> the stack of the modules on those scenes.
+StackBuilder = Callable[[Sequence[nn.Module], Sequence[Collate], Sequence[SceneInputs], str], Stack]
+
+
+class StackedAdam:
+    """torch.optim.Adam (betas 0.9, 0.999, eps 1e-8, no weight decay) on the rows of a (M, P) tensor, each
+    row with its own learning rate and step count; a row left out of a step keeps its weights and moments."""
+
+    BETAS = (0.9, 0.999)
+    EPS = 1e-8
+
+    def __init__(self, flat: torch.Tensor) -> None:
+        self.flat = flat
+        self.exp_avg, self.exp_avg_sq = torch.zeros_like(flat), torch.zeros_like(flat)
+        self.steps = np.zeros(len(flat), np.int64)
+
+    def step(self, rates: np.ndarray, active: np.ndarray) -> None:
+        """One step of the rows ``active`` (M,) bool at learning rates ``rates`` (M,)."""
+        rows = np.flatnonzero(active)
+        if not len(rows):
+            return
+        beta1, beta2 = self.BETAS
+        self.steps[rows] += 1
+        steps = self.steps[rows].astype(np.float64)
+        # torch's formulas: step size lr / (1 - beta1^t), denominator sqrt(v) / sqrt(1 - beta2^t) + eps.
+        step_size = torch.as_tensor(rates[rows] / (1 - beta1**steps), dtype=self.flat.dtype, device=self.flat.device)[:, None]
+        root = torch.as_tensor(np.sqrt(1 - beta2**steps), dtype=self.flat.dtype, device=self.flat.device)[:, None]
+        grad = self.flat.grad
+        assert grad is not None, "step after backward"
+        every = len(rows) == len(self.flat)
+        index = torch.as_tensor(rows, device=self.flat.device)
+        exp_avg = self.exp_avg if every else self.exp_avg[index]
+        exp_avg_sq = self.exp_avg_sq if every else self.exp_avg_sq[index]
+        grad = grad if every else grad[index]
+        exp_avg.lerp_(grad, 1 - beta1)
+        exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+        update = step_size * exp_avg / (exp_avg_sq.sqrt() / root + self.EPS)
+        with torch.no_grad():
+            if every:
+                self.flat.sub_(update)
+            else:
+                self.exp_avg[index], self.exp_avg_sq[index] = exp_avg, exp_avg_sq
+                self.flat[index] -= update
+
+
+def _padded(batches: Sequence[np.ndarray], device: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """(index (M, B), mask (M, B)) of M row lists (B the longest; padded with row 0, masked out)."""
+    width = max(1, *(len(b) for b in batches))
+    index, mask = np.zeros((len(batches), width), np.int64), np.zeros((len(batches), width), bool)
+    for m, rows in enumerate(batches):
+        index[m, : len(rows)], mask[m, : len(rows)] = rows, True
+    return torch.as_tensor(index, device=device), torch.as_tensor(mask, device=device)
+
+
+def _mean_losses(logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(M,) each model's mean binary cross-entropy over its real scenes (mask (M, B))."""
+    losses = nn.functional.binary_cross_entropy_with_logits(logits.float(), targets, reduction="none")
+    return torch.where(mask, losses, 0.0).sum(dim=1) / mask.sum(dim=1).clamp(min=1)
+
+
+@dataclass(frozen=True, kw_only=True)
+class StackedRun:
+    """What each of M models trains on: ``rows`` and ``validation`` (row indices into the stack's scenes),
+    ``seeds`` (its batch order), ``rates`` (initial learning rates), ``batch_sizes``, ``epochs`` (M,)."""
+
+    rows: Sequence[np.ndarray]
+    validation: Sequence[np.ndarray] | None
+    seeds: Sequence[int]
+    rates: Sequence[float]
+    batch_sizes: Sequence[int]
+    epochs: Sequence[int]
+
+
+def train_stacked(stack: Stack, labels: np.ndarray, run: StackedRun, options: TrainOptions, device: str) -> list[list[float]]:
+    """Train the stack's M models (``labels`` (S,) of its scenes); returns every model's validation loss
+    after each of its epochs (empty without validation rows), as ``TorchEstimator._train`` does."""
+    count = len(run.rows)
+    flat = stack.parameters.flat
+    optimizer = StackedAdam(flat)
+    generators = [np.random.default_rng(seed) for seed in run.seeds]
+    rates = np.array(run.rates, np.float64)
+    targets = torch.as_tensor(labels, dtype=torch.float32, device=device)
+    training = np.ones(count, bool)
+    curves: list[list[float]] = [[] for _ in range(count)]
+    if run.validation is not None:
+        held_index, held_mask = _padded(run.validation, device)
+    for epoch in range(max(run.epochs)):
+        training &= epoch < np.asarray(run.epochs)
+        if not training.any():
+            break
+        batches = [[] for _ in range(count)]
+        for m in np.flatnonzero(training):
+            order = run.rows[m][generators[m].permutation(len(run.rows[m]))]
+            batches[m] = [order[i : i + run.batch_sizes[m]] for i in range(0, len(order), run.batch_sizes[m])]
+        for step in range(max(len(b) for b in batches)):
+            index, mask = _padded([b[step] if step < len(b) else np.zeros(0, np.int64) for b in batches], device)
+            active = mask.any(dim=1).cpu().numpy()
+            losses = _mean_losses(stack.logits(index), targets[index], mask)
+            flat.grad = None
+            losses.sum().backward()  # the models share no weight: each gets its own loss's gradient
+            optimizer.step(rates, active)
+        rates = np.where(training, rates * options.lr_decay, rates)
+        if run.validation is None:
+            continue
+        with torch.no_grad():
+            losses = _mean_losses(stack.logits(held_index), targets[held_index], held_mask).cpu().numpy()
+        for m in np.flatnonzero(training):
+            curves[m].append(float(losses[m]))
+            if len(curves[m]) - 1 - int(np.argmin(curves[m])) >= options.patience:
+                training[m] = False
+    return curves
+
+
+class StackedEstimator(TorchEstimator):
+    """A :class:`TorchEstimator` whose selection trains every (grid point, fold) model as one stack and
+    whose seeds train together (:meth:`fit_together`); its fitted modules, ``predict``, ``state`` and
+    ``restore`` are the shared loop's.
+
+    Args:
+        stack: (modules, their collates, scenes, device) -> the stack of those modules on the scenes.
+        (the others): as :class:`TorchEstimator` (``prepare`` required).
+    """
+
+    def __init__(self, build: Callable[[], nn.Module], options: TrainOptions, *, stack: StackBuilder, seed: int,
+                 device: str = "cpu", prepare: Callable[[Sequence[SceneInputs]], Collate],
+                 restore_collate: Callable[[dict[str, np.ndarray]], Collate]) -> None:  # fmt: skip
+        super().__init__(build, None, options, seed=seed, device=device, prepare=prepare, restore_collate=restore_collate)
+        self.stack = stack
+
+    def _built(self) -> nn.Module:
+        torch.manual_seed(self.seed)
+        return self.build().to(self.device)
+
+    def _fold_curves(
+        self, train: Sequence[SceneInputs], labels: np.ndarray, folds: Sequence[tuple[np.ndarray, np.ndarray]]
+    ) -> list[tuple[float, int, list[list[float]]]]:
+        points = [(rate, size) for rate in self.options.learning_rates for size in self.options.batch_sizes]
+        models = [(rate, size, rows, held) for rate, size in points for rows, held in folds]
+        modules = [self._built() for _ in models]
+        collates = [self.prepare([train[i] for i in rows]) for _, _, rows, _ in models]
+        run = StackedRun(
+            rows=[np.asarray(rows) for *_, rows, _ in models],
+            validation=[np.asarray(held) for *_, held in models],
+            seeds=[self.seed] * len(models),
+            rates=[rate for rate, *_ in models],
+            batch_sizes=[size for _, size, *_ in models],
+            epochs=[self.options.epochs] * len(models),
+        )
+        curves = train_stacked(self.stack(modules, collates, train, self.device), labels, run, self.options, self.device)
+        return [(rate, size, curves[p * len(folds) : (p + 1) * len(folds)]) for p, (rate, size) in enumerate(points)]
+
+    def fit_together(self, estimators: Sequence[StackedEstimator], train: Sequence[SceneInputs], labels: np.ndarray) -> None:
+        """Fit ``estimators`` (of this factory, each with its seed and choice: selected here by k-fold CV
+        of ``train`` where none was adopted) on ``train`` at once."""
+        labels = np.asarray(labels, bool)
+        choices = [estimator.chosen(train, labels) for estimator in estimators]
+        modules = [estimator._built() for estimator in estimators]
+        collate = self.prepare(train)
+        everything = np.arange(len(train))
+        run = StackedRun(
+            rows=[everything] * len(estimators),
+            validation=None,
+            seeds=[estimator.seed for estimator in estimators],
+            rates=[choice["learning_rate"] for choice in choices],
+            batch_sizes=[choice["batch_size"] for choice in choices],
+            epochs=[choice["epochs"] for choice in choices],
+        )
+        stack = self.stack(modules, [collate] * len(estimators), train, self.device)
+        train_stacked(stack, labels, run, self.options, self.device)
+        for slot, (estimator, module) in enumerate(zip(estimators, modules, strict=True)):
+            module.load_state_dict(stack.parameters.state_dict(slot))
+            estimator.module, estimator.collate = module, collate
+
+    def fit(
+        self, train: Sequence[SceneInputs], labels: np.ndarray, validation: Sequence[SceneInputs], validation_labels: np.ndarray
+    ) -> None:
+        """Train on ``train`` and ``validation`` together, as one stack of one model."""
+        self.fit_together(
+            [self], [*train, *validation], np.concatenate([np.asarray(labels, bool), np.asarray(validation_labels, bool)])
+        )

@@ -1,0 +1,189 @@
+"""The stacked trainer of the relational models against the ragged networks and the per-seed loop."""
+
+import numpy as np
+import pytest
+import torch
+
+from relprecond.inputs import SceneInputs
+from relprecond.plugins import ModelContext
+from relprecond.plugins.dense import DenseStack, StackedGraphNetwork, StackedRelationNetwork, dense_graphs
+from relprecond.plugins.relational import (
+    GraphCollate,
+    GraphModelConfig,
+    GraphNetwork,
+    GraphNetworkConfig,
+    RelationNetwork,
+    RelationNetworkConfig,
+)
+from relprecond.stacked import StackedAdam, StackedRun, train_stacked
+from relprecond.training import ScaledOptions, TrainOptions
+
+EMBEDDING = 6
+
+
+def random_scene(rng, index, objects, *, isolated=False):
+    """A scene of ``objects`` objects with relations and centroids; distances asymmetric (so that some
+    sparse edges lack their reverse), ``isolated``: no pair is near."""
+    distances = rng.uniform(0.0, 0.2, size=(objects, objects))
+    if isolated:
+        distances[:] = 0.5
+    labels = np.eye(2, dtype=np.float32)[rng.integers(0, 2, objects)]
+    return SceneInputs(
+        index,
+        bool(rng.integers(0, 2)),
+        np.arange(objects),
+        labels,
+        relations=rng.normal(size=(objects, objects, EMBEDDING)).astype(np.float32),
+        centroids=rng.normal(size=(objects, 3)),
+        distances=distances,
+    )
+
+
+def random_scenes(seed, count=12):
+    rng = np.random.default_rng(seed)
+    scenes = [random_scene(rng, i, int(rng.integers(1, 6))) for i in range(count - 1)]
+    return [*scenes, random_scene(rng, count - 1, 3, isolated=True)]
+
+
+def built(network, readout, seed, edge_size):
+    torch.manual_seed(seed)
+    if network == "rn":
+        return RelationNetwork(edge_size, 2, RelationNetworkConfig(pair_hidden=12, pair_out=5, head_hidden=4, readout=readout))
+    return GraphNetwork(
+        edge_size, 2 + (3 if edge_size == 10 else 0), GraphNetworkConfig(hidden=10, head_hidden=6, readout=readout)
+    )
+
+
+@pytest.mark.parametrize(
+    ("network", "edges", "sparse", "readout"),
+    [
+        ("gnn", "relations", True, "mean"),
+        ("gnn", "relations", True, "sum"),
+        ("gnn", "relations", False, "mean"),
+        ("gnn", "nodes", True, "mean"),
+        ("rn", "relations", True, "mean"),
+        ("rn", "relations", False, "sum"),
+    ],
+)
+def test_the_dense_stack_computes_every_slot_as_its_ragged_network(network, edges, sparse, readout):
+    scenes = random_scenes(0)
+    graphs = GraphCollate(edges=edges, nodes="centroids" if edges == "nodes" else "labels", sparse=sparse)
+    assert any((graphs.graph(s).reverse < 0).any() for s in scenes) == sparse  # some edges lack their reverse
+    assert len(graphs.graph(scenes[-1]).senders) == 0 or not sparse  # and one scene has no edge
+    edge_size = 10 if edges == "nodes" else EMBEDDING
+    modules = [built(network, readout, seed, edge_size) for seed in range(3)]
+    collates = [graphs.fitted(scenes[m : m + 6]) for m in range(3)]  # each its own training rows and scale
+    stacked = StackedRelationNetwork if network == "rn" else StackedGraphNetwork
+    stack = graphs.stacked(stacked, modules, collates, scenes, "cpu")
+    index = torch.arange(len(scenes)).repeat(3, 1)
+    with torch.no_grad():
+        dense = stack.logits(index)
+        for m, (module, collate) in enumerate(zip(modules, collates, strict=True)):
+            torch.testing.assert_close(dense[m], module(collate(scenes, "cpu")), atol=1e-5, rtol=0)
+    for m, module in enumerate(modules):  # and slot m is module m's state_dict, both ways
+        state = stack.parameters.state_dict(m)
+        assert all(torch.equal(state[k], v) for k, v in module.state_dict().items())
+
+
+def test_padding_and_far_away_isolated_objects_change_nothing_under_the_mean_readout():
+    rng = np.random.default_rng(4)
+    scenes = [random_scene(rng, i, 3) for i in range(4)]
+    far = scenes[1]
+    grown = np.full((4, 4), 0.5)
+    grown[:3, :3] = far.distances
+    relations = rng.normal(size=(4, 4, EMBEDDING)).astype(np.float32)
+    relations[:3, :3] = far.relations
+    crowded = SceneInputs(1, far.label, np.arange(4), np.vstack([far.node_labels, [[0, 1]]]).astype(np.float32),
+                          relations=relations, distances=grown)  # fmt: skip
+    graphs = GraphCollate(edges="relations", sparse=True)
+    modules = [built("gnn", "mean", seed, EMBEDDING) for seed in range(2)]
+    collates = [graphs.fitted(scenes)] * 2
+    network = StackedGraphNetwork(modules, "cpu")
+    scales = [c.scale for c in collates]
+
+    def logits(scene_list, **padding):
+        stack = DenseStack(
+            network, dense_graphs([graphs.graph(s) for s in scene_list], "cpu", **padding), scales, node_edges=False
+        )
+        with torch.no_grad():
+            return stack.logits(torch.arange(len(scene_list)).repeat(2, 1))
+
+    plain = logits(scenes)
+    torch.testing.assert_close(logits([scenes[0], crowded, *scenes[2:]]), plain, atol=1e-6, rtol=0)
+    torch.testing.assert_close(logits(scenes, nodes=9, edges=40), plain, atol=1e-6, rtol=0)
+
+
+def test_stacked_adam_is_torchs_adam_and_leaves_a_model_that_sits_out_a_step_alone():
+    torch.manual_seed(0)
+    start = torch.randn(2, 7)
+    grads = [torch.randn(2, 7) for _ in range(4)]
+    rates = np.array([1e-2, 3e-3])
+    flat = start.clone().requires_grad_(True)
+    optimizer = StackedAdam(flat)
+    sits_out = [True, False, True, True]  # model 1 has no batch at the second step
+    for grad, both in zip(grads, sits_out, strict=True):
+        flat.grad = grad.clone()
+        before = flat.detach()[1].clone()
+        optimizer.step(rates, np.array([True, both]))
+        if not both:
+            assert torch.equal(flat.detach()[1], before)
+    for row, steps in ((0, [0, 1, 2, 3]), (1, [0, 2, 3])):
+        reference = start[row].clone().requires_grad_(True)
+        adam = torch.optim.Adam([reference], lr=float(rates[row]))
+        for s in steps:
+            reference.grad = grads[s][row].clone()
+            adam.step()
+        torch.testing.assert_close(flat.detach()[row], reference.detach(), atol=1e-7, rtol=0)
+    assert optimizer.steps.tolist() == [4, 3]
+
+
+def test_a_stack_trains_each_model_as_the_per_seed_loop_does():
+    scenes = random_scenes(1, count=26)
+    labels = np.array([s.label for s in scenes])
+    options = TrainOptions(epochs=6, patience=2, learning_rates=(1e-2,), batch_sizes=(4,))
+    config = GraphModelConfig(
+        network="gnn", edges="relations", sparse=True, graph_network=GraphNetworkConfig(hidden=10, head_hidden=6),
+        training=ScaledOptions(paper=options, quick=options, demo=options),
+    )  # fmt: skip
+    seeds, rates, sizes = (3, 4, 5), (1e-2, 3e-2, 3e-3), (4, 5, 4)
+    everything = np.arange(len(scenes))
+    rows = [everything[:20], everything[2:17], everything[5:26:2]]  # 5, 3 and 3 batches an epoch
+    held = [np.setdiff1d(everything, r) for r in rows]
+    estimators = [config.estimator(ModelContext("unstack", ("remove", "block"), EMBEDDING, None, seed)) for seed in seeds]
+    reference = [
+        e._train(rate, size, [scenes[i] for i in r], labels[r], options.epochs, [scenes[i] for i in h], labels[h])
+        for e, rate, size, r, h in zip(estimators, rates, sizes, rows, held, strict=True)
+    ]
+    modules = [e._built() for e in estimators]
+    collates = [estimators[0].prepare([scenes[i] for i in r]) for r in rows]
+    stack = estimators[0].stack(modules, collates, scenes, "cpu")
+    run = StackedRun(rows=rows, validation=held, seeds=seeds, rates=rates, batch_sizes=sizes, epochs=[options.epochs] * 3)
+    curves = train_stacked(stack, labels, run, options, "cpu")
+    for m, (module, _, curve) in enumerate(reference):
+        assert len(curves[m]) == len(curve)
+        np.testing.assert_allclose(curves[m], curve, atol=1e-4, rtol=0)
+        for name, value in module.state_dict().items():
+            torch.testing.assert_close(stack.parameters.state_dict(m)[name], value, atol=1e-4, rtol=0)
+    assert (
+        max(len(c) for c in curves) < options.epochs and len({len(c) for c in curves}) > 1
+    )  # patience stopped each at its own epoch
+
+
+def test_fit_together_fits_each_seed_as_its_own_fit():
+    scenes = random_scenes(2, count=14)
+    labels = np.array([s.label for s in scenes])
+    options = TrainOptions(epochs=3, patience=2, learning_rates=(1e-2,), batch_sizes=(4,), folds=2)
+    config = GraphModelConfig(
+        network="rn", edges="relations", relation_network=RelationNetworkConfig(pair_hidden=12, pair_out=5, head_hidden=4),
+        training=ScaledOptions(paper=options, quick=options, demo=options),
+    )  # fmt: skip
+    make = [config.estimator(ModelContext("unstack", ("remove", "block"), EMBEDDING, None, seed)) for seed in (0, 1)]
+    choice = make[0].select(scenes, labels, [(np.arange(7), np.arange(7, 14)), (np.arange(7, 14), np.arange(7))])
+    for e in make:
+        e.adopt(choice)
+    make[0].fit_together(make, scenes, labels)
+    for e in make:
+        module, _, _ = e._train(choice["learning_rate"], choice["batch_size"], scenes, labels, choice["epochs"])
+        expected = torch.sigmoid(e._logits(module, e.prepare(scenes), scenes, chunk=1)).numpy()
+        np.testing.assert_allclose(e.predict(scenes), expected, atol=1e-5, rtol=0)
+    assert not np.allclose(make[0].predict(scenes), make[1].predict(scenes))  # each seed its own model
