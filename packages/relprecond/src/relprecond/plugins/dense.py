@@ -99,45 +99,48 @@ def dense_batch(
 
 class StackedParameters:
     """The parameters of M modules of one architecture as one leaf tensor (M, P), so that an optimiser
-    updates them in a few array operations; :meth:`weight` views one of them as (M, *shape)."""
+    updates them in a few array operations; :meth:`views` gives each as (M, *shape)."""
 
     def __init__(self, modules: Sequence[nn.Module], device: str) -> None:
         template = modules[0].state_dict()
         self.shapes = {name: tuple(value.shape) for name, value in template.items()}
-        sizes = [int(np.prod(shape)) for shape in self.shapes.values()]
-        self.offsets = dict(zip(self.shapes, np.concatenate([[0], np.cumsum(sizes)]).tolist(), strict=False))
-        self.flat = torch.zeros(len(modules), sum(sizes), device=device)
-        with torch.no_grad():
-            for slot, module in enumerate(modules):
-                self.load(slot, module.state_dict())
+        self.sizes = [int(np.prod(shape)) for shape in self.shapes.values()]
+        self.flat = torch.zeros(len(modules), sum(self.sizes), device=device)
+        for slot, module in enumerate(modules):
+            self.load(slot, module.state_dict())
         self.flat.requires_grad_(True)
+
+    def views(self) -> dict[str, torch.Tensor]:
+        """Every parameter as (M, *shape), a view of :attr:`flat`."""
+        # One split, not a slice per parameter: its backward writes the gradient once, where each
+        # slice's would fill a whole (M, P) tensor.
+        pieces = self.flat.split(self.sizes, dim=1)
+        return {
+            name: piece.reshape(len(self.flat), *shape) for (name, shape), piece in zip(self.shapes.items(), pieces, strict=True)
+        }
 
     def load(self, slot: int, state: dict[str, torch.Tensor]) -> None:
         """Set model ``slot`` to an ordinary module's ``state_dict``."""
         if set(state) != set(self.shapes):
             raise ValueError(f"the weights name {sorted(state)[:4]}..., not this stack's {sorted(self.shapes)[:4]}...")
         with torch.no_grad():
-            for name, shape in self.shapes.items():
-                start = self.offsets[name]
-                self.flat[slot, start : start + int(np.prod(shape))] = state[name].reshape(-1).to(self.flat)
+            self.flat[slot] = torch.cat([state[name].reshape(-1).to(self.flat) for name in self.shapes])
 
     def state_dict(self, slot: int) -> dict[str, torch.Tensor]:
         """Model ``slot``'s weights as the ordinary module's ``state_dict``."""
-        return {name: self.weight(name)[slot].detach().clone() for name in self.shapes}
+        return {name: value[slot].detach().clone() for name, value in self.views().items()}
 
-    def weight(self, name: str) -> torch.Tensor:
-        start, shape = self.offsets[name], self.shapes[name]
-        return self.flat[:, start : start + int(np.prod(shape))].reshape(len(self.flat), *shape)
 
-    def linear(self, name: str, values: torch.Tensor) -> torch.Tensor:
-        """nn.Linear ``name`` of every model on ``values`` (M, ..., in) -> (M, ..., out)."""
-        weight, bias = self.weight(f"{name}.weight"), self.weight(f"{name}.bias")
-        rows = values.reshape(len(values), -1, values.shape[-1])
-        return torch.baddbmm(bias[:, None], rows, weight.transpose(1, 2)).reshape(*values.shape[:-1], weight.shape[1])
+def _linear(weights: dict[str, torch.Tensor], name: str, values: torch.Tensor) -> torch.Tensor:
+    """nn.Linear ``name`` of every model on ``values`` (M, ..., in) -> (M, ..., out)."""
+    weight, bias = weights[f"{name}.weight"], weights[f"{name}.bias"]
+    rows = values.reshape(len(values), -1, values.shape[-1])
+    return torch.baddbmm(bias[:, None], rows, weight.transpose(1, 2)).reshape(*values.shape[:-1], weight.shape[1])
 
-    def mlp(self, name: str, values: torch.Tensor) -> torch.Tensor:
-        """The FC, ReLU, FC ``nn.Sequential`` ``name`` (relational's ``_mlp``) of every model."""
-        return self.linear(f"{name}.2", torch.relu(self.linear(f"{name}.0", values)))
+
+def _mlp(weights: dict[str, torch.Tensor], name: str, values: torch.Tensor) -> torch.Tensor:
+    """The FC, ReLU, FC ``nn.Sequential`` ``name`` (relational's ``_mlp``) of every model."""
+    return _linear(weights, f"{name}.2", torch.relu(_linear(weights, f"{name}.0", values)))
 
 
 def _masked_pool(values: torch.Tensor, weights: torch.Tensor, readout: str) -> torch.Tensor:
@@ -161,20 +164,23 @@ class StackedGraphNetwork:
         self.readout = str(modules[0].readout)
         self.parameters = StackedParameters(modules, device)
 
-    def _layer(self, name: str, nodes: torch.Tensor, edges: torch.Tensor, batch: DenseBatch) -> tuple[torch.Tensor, torch.Tensor]:
-        p = self.parameters
-        edges = p.mlp(
-            f"{name}.edge", torch.cat([_gather_rows(nodes, batch.senders), _gather_rows(nodes, batch.receivers), edges], -1)
+    @staticmethod
+    def _layer(
+        w: dict[str, torch.Tensor], name: str, nodes: torch.Tensor, edges: torch.Tensor, batch: DenseBatch
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        edges = _mlp(
+            w, f"{name}.edge", torch.cat([_gather_rows(nodes, batch.senders), _gather_rows(nodes, batch.receivers), edges], -1)
         )
         edges = torch.where(batch.edge_mask[..., None], edges, 0.0)
         incoming = torch.zeros(*nodes.shape[:-1], edges.shape[-1], dtype=edges.dtype, device=edges.device)
         incoming = incoming.scatter_add(2, batch.receivers[..., None].expand_as(edges), edges)
-        return p.mlp(f"{name}.node", torch.cat([nodes, incoming], -1)), edges
+        return _mlp(w, f"{name}.node", torch.cat([nodes, incoming], -1)), edges
 
     def __call__(self, batch: DenseBatch) -> torch.Tensor:
         """(M, B) logits."""
-        nodes, edges = self._layer("first", batch.nodes, batch.edges, batch)
-        nodes, edges = self._layer("second", torch.relu(nodes), torch.relu(edges), batch)
+        w = self.parameters.views()
+        nodes, edges = self._layer(w, "first", batch.nodes, batch.edges, batch)
+        nodes, edges = self._layer(w, "second", torch.relu(nodes), torch.relu(edges), batch)
         node_weights = batch.node_mask.to(nodes.dtype)
         if self.readout == "mean":
             # Nodes with an edge; in a graph with no edge at all, every node.
@@ -186,7 +192,7 @@ class StackedGraphNetwork:
             [_masked_pool(nodes, node_weights, self.readout), _masked_pool(edges, batch.edge_mask.to(nodes.dtype), self.readout)],
             -1,
         )
-        return self.parameters.mlp("head", pooled)[..., 0]
+        return _mlp(w, "head", pooled)[..., 0]
 
 
 class StackedRelationNetwork:
@@ -198,12 +204,13 @@ class StackedRelationNetwork:
 
     def __call__(self, batch: DenseBatch) -> torch.Tensor:
         """(M, B) logits."""
+        w = self.parameters.views()
         backwards = torch.where((batch.reverse >= 0)[..., None], _gather_rows(batch.edges, batch.reverse.clamp(min=0)), 0.0)
         pair = torch.cat(
             [batch.edges, backwards, _gather_rows(batch.nodes, batch.senders), _gather_rows(batch.nodes, batch.receivers)], -1
         )
-        pooled = _masked_pool(torch.relu(self.parameters.mlp("f", pair)), batch.edge_mask.to(pair.dtype), self.readout)
-        return self.parameters.mlp("g", pooled)[..., 0]
+        pooled = _masked_pool(torch.relu(_mlp(w, "f", pair)), batch.edge_mask.to(pair.dtype), self.readout)
+        return _mlp(w, "g", pooled)[..., 0]
 
 
 class DenseStack:
