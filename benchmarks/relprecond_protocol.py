@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import json
+import multiprocessing
 import os
 import time
 from pathlib import Path
@@ -74,7 +75,8 @@ def main() -> None:
     parser.add_argument("--folds", type=int, default=5)
     parser.add_argument("--scale", default="paper", choices=("paper", "quick", "demo"))
     parser.add_argument("--processes", type=int, default=os.cpu_count() or 1)
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--device", default="cpu", help="torch device of the encoder (the relation caches)")
+    parser.add_argument("--cell-device", default="cpu", help="torch device of the precondition models (tiny: cpu)")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     start = time.perf_counter()
@@ -99,13 +101,15 @@ def main() -> None:
                 tuple(range(args.seeds)),
                 folds=args.folds,
                 scale=args.scale,
-                device=args.device,
+                device=args.cell_device,
                 **options,
             )
             jobs[(split_name, label)] = (args.out / split_name / f"{label}.json", config)
             jobs[(split_name, label)][0].parent.mkdir(parents=True, exist_ok=True)
     results = {}
-    with concurrent.futures.ProcessPoolExecutor(args.processes) as pool:
+    # Spawned, not forked: the parent may hold a CUDA context (the encoder), which a fork cannot use.
+    spawn = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(args.processes, mp_context=spawn) as pool:
         futures = {pool.submit(_run_cell, path, config, digest): key for key, (path, config) in jobs.items()}
         for future in concurrent.futures.as_completed(futures):
             key = futures[future]

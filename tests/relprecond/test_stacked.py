@@ -16,7 +16,7 @@ from relprecond.plugins.relational import (
     RelationNetworkConfig,
 )
 from relprecond.stacked import StackedAdam, StackedRun, train_stacked
-from relprecond.training import ScaledOptions, TrainOptions
+from relprecond.training import ScaledOptions, TorchEstimator, TrainOptions, selection_folds
 
 EMBEDDING = 6
 
@@ -137,10 +137,11 @@ def test_stacked_adam_is_torchs_adam_and_leaves_a_model_that_sits_out_a_step_alo
     assert optimizer.steps.tolist() == [4, 3]
 
 
-def test_a_stack_trains_each_model_as_the_per_seed_loop_does():
-    scenes = random_scenes(1, count=26)
+@pytest.mark.parametrize("select_by", ["weighted_f1", "loss"])
+def test_a_stack_trains_each_model_as_the_per_seed_loop_does(select_by):
+    scenes = random_scenes(1, count=40)
     labels = np.array([s.label for s in scenes])
-    options = TrainOptions(epochs=6, patience=2, learning_rates=(1e-2,), batch_sizes=(4,))
+    options = TrainOptions(epochs=10, patience=2, learning_rates=(1e-2,), batch_sizes=(4,), select_by=select_by)
     config = GraphModelConfig(
         network="gnn", edges="relations", sparse=True, graph_network=GraphNetworkConfig(hidden=10, head_hidden=6),
         training=ScaledOptions(paper=options, quick=options, demo=options),
@@ -159,14 +160,37 @@ def test_a_stack_trains_each_model_as_the_per_seed_loop_does():
     stack = estimators[0].stack(modules, collates, scenes, "cpu")
     run = StackedRun(rows=rows, validation=held, seeds=seeds, rates=rates, batch_sizes=sizes, epochs=[options.epochs] * 3)
     curves = train_stacked(stack, labels, run, options, "cpu")
-    for m, (module, _, curve) in enumerate(reference):
-        assert len(curves[m]) == len(curve)
-        np.testing.assert_allclose(curves[m], curve, atol=1e-4, rtol=0)
+    for m, (module, _, (losses, scores)) in enumerate(reference):
+        assert len(curves[m][0]) == len(losses) == len(curves[m][1])
+        np.testing.assert_allclose(curves[m][0], losses, atol=1e-4, rtol=0)
+        np.testing.assert_allclose(curves[m][1], scores, atol=1e-9, rtol=0)
         for name, value in module.state_dict().items():
             torch.testing.assert_close(stack.parameters.state_dict(m)[name], value, atol=1e-4, rtol=0)
-    assert (
-        max(len(c) for c in curves) < options.epochs and len({len(c) for c in curves}) > 1
-    )  # patience stopped each at its own epoch
+    lengths = [len(losses) for _, _, (losses, _) in reference]
+    assert max(lengths) < options.epochs and len(set(lengths)) > 1  # patience stopped each at its own epoch
+
+
+@pytest.mark.parametrize("select_by", ["weighted_f1", "loss"])
+def test_stacked_selection_chooses_as_the_per_seed_loop(select_by):
+    scenes = random_scenes(3, count=30)
+    labels = np.array([s.label for s in scenes])
+    options = TrainOptions(epochs=10, patience=3, learning_rates=(1e-2, 3e-3), batch_sizes=(4, 6), folds=3, select_by=select_by)
+    config = GraphModelConfig(
+        network="rn", edges="relations", sparse=True,
+        relation_network=RelationNetworkConfig(pair_hidden=12, pair_out=5, head_hidden=4),
+        training=ScaledOptions(paper=options, quick=options, demo=options),
+    )  # fmt: skip
+    stacked = config.estimator(ModelContext("unstack", ("remove", "block"), EMBEDDING, None, 7))
+    folds = selection_folds(labels, options.folds, 7)
+    choice = stacked.select(scenes, labels, folds)
+    expected = TorchEstimator.select(stacked, scenes, labels, folds)  # the per-seed loop on the same estimator
+    for trial, reference in zip(choice["trials"], expected["trials"], strict=True):
+        assert trial.keys() == reference.keys()
+        assert trial["epochs"] == reference["epochs"] and trial["cv_weighted_f1"] == pytest.approx(reference["cv_weighted_f1"])
+        assert trial["cv_loss"] == pytest.approx(reference["cv_loss"], abs=1e-5)
+    assert {k: v for k, v in choice.items() if k != "trials"} == pytest.approx(
+        {k: v for k, v in expected.items() if k != "trials"}, abs=1e-5
+    )
 
 
 def test_fit_together_fits_each_seed_as_its_own_fit():

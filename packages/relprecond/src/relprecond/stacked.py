@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from relprecond.inputs import SceneInputs
-from relprecond.training import Collate, TorchEstimator, TrainOptions
+from relprecond.training import Collate, FoldCurves, TorchEstimator, TrainOptions, patience_spent, validation_score
 
 
 class Stack(Protocol):
@@ -102,17 +102,21 @@ class StackedRun:
     epochs: Sequence[int]
 
 
-def train_stacked(stack: Stack, labels: np.ndarray, run: StackedRun, options: TrainOptions, device: str) -> list[list[float]]:
+def train_stacked(
+    stack: Stack, labels: np.ndarray, run: StackedRun, options: TrainOptions, device: str
+) -> list[tuple[list[float], list[float]]]:
     """Train the stack's M models (``labels`` (S,) of its scenes); returns every model's validation loss
-    after each of its epochs (empty without validation rows), as ``TorchEstimator._train`` does."""
+    and weighted F1 after each of its epochs (empty without validation rows), as ``TorchEstimator._train``
+    does (its patience counted from the best of the selection's criterion)."""
     count = len(run.rows)
     flat = stack.parameters.flat
     optimizer = StackedAdam(flat)
     generators = [np.random.default_rng(seed) for seed in run.seeds]
     rates = np.array(run.rates, np.float64)
     targets = torch.as_tensor(labels, dtype=torch.float32, device=device)
+    truth = np.asarray(labels, bool)
     training = np.ones(count, bool)
-    curves: list[list[float]] = [[] for _ in range(count)]
+    curves: list[tuple[list[float], list[float]]] = [([], []) for _ in range(count)]
     if run.validation is not None:
         held_index, held_mask = _padded(run.validation, device)
     for epoch in range(max(run.epochs)):
@@ -134,10 +138,14 @@ def train_stacked(stack: Stack, labels: np.ndarray, run: StackedRun, options: Tr
         if run.validation is None:
             continue
         with torch.no_grad():
-            losses = _mean_losses(stack.logits(held_index), targets[held_index], held_mask).cpu().numpy()
+            logits = stack.logits(held_index)
+            losses = _mean_losses(logits, targets[held_index], held_mask).cpu().numpy()
+        logits = logits.float().cpu().numpy()
         for m in np.flatnonzero(training):
-            curves[m].append(float(losses[m]))
-            if len(curves[m]) - 1 - int(np.argmin(curves[m])) >= options.patience:
+            held = run.validation[m]
+            curves[m][0].append(float(losses[m]))
+            curves[m][1].append(validation_score(truth[held], logits[m, : len(held)]))
+            if patience_spent(*curves[m], options):
                 training[m] = False
     return curves
 
@@ -164,7 +172,7 @@ class StackedEstimator(TorchEstimator):
 
     def _fold_curves(
         self, train: Sequence[SceneInputs], labels: np.ndarray, folds: Sequence[tuple[np.ndarray, np.ndarray]]
-    ) -> list[tuple[float, int, list[list[float]]]]:
+    ) -> list[tuple[float, int, FoldCurves]]:
         points = [(rate, size) for rate in self.options.learning_rates for size in self.options.batch_sizes]
         models = [(rate, size, rows, held) for rate, size in points for rows, held in folds]
         modules = [self._built() for _ in models]
@@ -177,8 +185,15 @@ class StackedEstimator(TorchEstimator):
             batch_sizes=[size for _, size, *_ in models],
             epochs=[self.options.epochs] * len(models),
         )
-        curves = train_stacked(self.stack(modules, collates, train, self.device), labels, run, self.options, self.device)
-        return [(rate, size, curves[p * len(folds) : (p + 1) * len(folds)]) for p, (rate, size) in enumerate(points)]
+        stack = self.stack(modules, collates, train, self.device)
+        curves = iter(train_stacked(stack, labels, run, self.options, self.device))
+        result = []
+        for rate, size in points:
+            point = FoldCurves.unreached(len(folds), self.options.epochs)
+            for k in range(len(folds)):
+                point.record(k, *next(curves))
+            result.append((rate, size, point))
+        return result
 
     def fit_together(self, estimators: Sequence[StackedEstimator], train: Sequence[SceneInputs], labels: np.ndarray) -> None:
         """Fit ``estimators`` (of this factory, each with its seed and choice: selected here by k-fold CV
