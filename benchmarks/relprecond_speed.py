@@ -26,6 +26,9 @@ from relprecond.evaluate import THRESHOLD, Cell, fit_models, open_cell
 from relprecond.stats import f1_scores
 from relprecond.training import TorchEstimator, selection_folds
 
+#: What the table and the JSON keep of each selection's choice.
+CHOICE_KEYS = ("learning_rate", "batch_size", "epochs", "cv_loss", "cv_weighted_f1")
+
 
 def sequential(cell: Cell, config: EvalConfig, train_inputs: list) -> list[TorchEstimator]:
     """The cell's models fitted by the per-seed loop: the same factory's pieces in a plain TorchEstimator."""
@@ -62,6 +65,7 @@ def main() -> None:
     parser.add_argument("--folds", type=int, default=5)
     parser.add_argument("--scale", default="paper", choices=("paper", "quick", "demo"))
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=2, help="runs of each trainer; the table keeps the faster")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
@@ -73,12 +77,14 @@ def main() -> None:
         cell = open_cell(config)
         train_inputs, test_inputs = cell.inputs(cell.train, config), cell.inputs(cell.test, config)
         truth = np.array([s.label for s in cell.test])
-        start = time.perf_counter()
-        old = sequential(cell, config, train_inputs)
-        old_seconds = time.perf_counter() - start
-        start = time.perf_counter()
-        new, _ = fit_models(cell, config, train_inputs)
-        new_seconds = time.perf_counter() - start
+        old_seconds, new_seconds = np.inf, np.inf
+        for _ in range(args.repeats):  # the faster run of each: the machine's other work only slows a run down
+            start = time.perf_counter()
+            old = sequential(cell, config, train_inputs)
+            old_seconds = min(old_seconds, time.perf_counter() - start)
+            start = time.perf_counter()
+            new, _ = fit_models(cell, config, train_inputs)
+            new_seconds = min(new_seconds, time.perf_counter() - start)
         (old_f1, old_choice), (new_f1, new_choice) = scored(old, test_inputs, truth), scored(new, test_inputs, truth)
         row = {
             "plugin": plugin,
@@ -87,8 +93,8 @@ def main() -> None:
             "speedup": old_seconds / new_seconds,
             "sequential_weighted_f1": old_f1,
             "stacked_weighted_f1": new_f1,
-            "sequential_choice": {k: old_choice[k] for k in ("learning_rate", "batch_size", "epochs", "cv_loss")},
-            "stacked_choice": {k: new_choice[k] for k in ("learning_rate", "batch_size", "epochs", "cv_loss")},
+            "sequential_choice": {k: old_choice[k] for k in CHOICE_KEYS},
+            "stacked_choice": {k: new_choice[k] for k in CHOICE_KEYS},
         }
         rows.append(row)
         print(
@@ -102,13 +108,21 @@ def main() -> None:
         "torch": torch.__version__,
         "python": platform.python_version(),
     }
-    settings = {"task": args.task.name, "split": args.split, "seeds": args.seeds, "folds": args.folds, "scale": args.scale}
+    settings = {
+        "task": args.task.name,
+        "split": args.split,
+        "seeds": args.seeds,
+        "folds": args.folds,
+        "scale": args.scale,
+        "repeats": args.repeats,
+    }
     lines = [
         f"# Seconds per relational cell, per-seed loop vs stacked ({args.device}, {machine['cores']} cores, "
         f"{args.threads} thread(s), torch {machine['torch']})",
         "",
         f"{args.task.name}, split {args.split}, {args.seeds} seeds, {args.folds}-fold selection, scale {args.scale}; one "
-        "cell = selection + every seed's fit (the relations cached beforehand). wt-F1: the mean over seeds on the test scenes.",
+        "cell = selection + every seed's fit (the relations cached beforehand); each trainer run "
+        f"{args.repeats} times, the faster run kept. wt-F1: the mean over seeds on the test scenes.",
         "",
         "| plugin | sequential s | stacked s | speed-up | chosen (seq.) | chosen (stacked) | wt-F1 seq. | wt-F1 stacked |",
         "|---|---|---|---|---|---|---|---|",

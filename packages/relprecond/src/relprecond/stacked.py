@@ -14,6 +14,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 from torch import nn
+from torch.optim.adam import adam
 
 from relprecond.inputs import SceneInputs
 from relprecond.training import Collate, FoldCurves, TorchEstimator, TrainOptions, patience_spent, validation_score
@@ -24,8 +25,8 @@ class Stack(Protocol):
 
     parameters: Any
 
-    def logits(self, index: torch.Tensor) -> torch.Tensor:
-        """(M, B) logits of the scenes ``index`` (M, B), model m's batch in row m."""
+    def logits(self, index: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """(M, B) logits of the scenes ``index`` (M, B), model m's batch in row m (``mask`` (M, B) its real ones)."""
         ...
 
 
@@ -35,7 +36,11 @@ StackBuilder = Callable[[Sequence[nn.Module], Sequence[Collate], Sequence[SceneI
 
 class StackedAdam:
     """torch.optim.Adam (betas 0.9, 0.999, eps 1e-8, no weight decay) on the rows of a (M, P) tensor, each
-    row with its own learning rate and step count; a row left out of a step keeps its weights and moments."""
+    row with its own learning rate and step count; a row left out of a step keeps its weights and moments.
+
+    Each row steps by torch's fused Adam (one pass over the row, where the unfused formulas take about
+    nine), the rows of one learning rate in one call.
+    """
 
     BETAS = (0.9, 0.999)
     EPS = 1e-8
@@ -44,34 +49,22 @@ class StackedAdam:
         self.flat = flat
         self.exp_avg, self.exp_avg_sq = torch.zeros_like(flat), torch.zeros_like(flat)
         self.steps = np.zeros(len(flat), np.int64)
+        self._step_counts = [torch.zeros((), dtype=torch.float32, device=flat.device) for _ in range(len(flat))]
 
     def step(self, rates: np.ndarray, active: np.ndarray) -> None:
         """One step of the rows ``active`` (M,) bool at learning rates ``rates`` (M,)."""
-        rows = np.flatnonzero(active)
-        if not len(rows):
-            return
-        beta1, beta2 = self.BETAS
-        self.steps[rows] += 1
-        steps = self.steps[rows].astype(np.float64)
-        # torch's formulas: step size lr / (1 - beta1^t), denominator sqrt(v) / sqrt(1 - beta2^t) + eps.
-        step_size = torch.as_tensor(rates[rows] / (1 - beta1**steps), dtype=self.flat.dtype, device=self.flat.device)[:, None]
-        root = torch.as_tensor(np.sqrt(1 - beta2**steps), dtype=self.flat.dtype, device=self.flat.device)[:, None]
         grad = self.flat.grad
         assert grad is not None, "step after backward"
-        every = len(rows) == len(self.flat)
-        index = torch.as_tensor(rows, device=self.flat.device)
-        exp_avg = self.exp_avg if every else self.exp_avg[index]
-        exp_avg_sq = self.exp_avg_sq if every else self.exp_avg_sq[index]
-        grad = grad if every else grad[index]
-        exp_avg.lerp_(grad, 1 - beta1)
-        exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-        update = step_size * exp_avg / (exp_avg_sq.sqrt() / root + self.EPS)
-        with torch.no_grad():
-            if every:
-                self.flat.sub_(update)
-            else:
-                self.exp_avg[index], self.exp_avg_sq[index] = exp_avg, exp_avg_sq
-                self.flat[index] -= update
+        weights = self.flat.detach()
+        for rate in np.unique(rates[active]):
+            rows = np.flatnonzero(active & (rates == rate))
+            self.steps[rows] += 1
+            adam(
+                [weights[m] for m in rows], [grad[m] for m in rows], [self.exp_avg[m] for m in rows],
+                [self.exp_avg_sq[m] for m in rows], [], [self._step_counts[m] for m in rows], fused=True,
+                amsgrad=False, beta1=self.BETAS[0], beta2=self.BETAS[1], lr=float(rate), weight_decay=0.0, eps=self.EPS,
+                maximize=False,
+            )  # fmt: skip
 
 
 def _padded(batches: Sequence[np.ndarray], device: str) -> tuple[torch.Tensor, torch.Tensor]:
@@ -130,7 +123,7 @@ def train_stacked(
         for step in range(max(len(b) for b in batches)):
             index, mask = _padded([b[step] if step < len(b) else np.zeros(0, np.int64) for b in batches], device)
             active = mask.any(dim=1).cpu().numpy()
-            losses = _mean_losses(stack.logits(index), targets[index], mask)
+            losses = _mean_losses(stack.logits(index, mask), targets[index], mask)
             flat.grad = None
             losses.sum().backward()  # the models share no weight: each gets its own loss's gradient
             optimizer.step(rates, active)
@@ -138,7 +131,7 @@ def train_stacked(
         if run.validation is None:
             continue
         with torch.no_grad():
-            logits = stack.logits(held_index)
+            logits = stack.logits(held_index, held_mask)
             losses = _mean_losses(logits, targets[held_index], held_mask).cpu().numpy()
         logits = logits.float().cpu().numpy()
         for m in np.flatnonzero(training):
