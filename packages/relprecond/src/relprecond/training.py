@@ -71,6 +71,16 @@ class FoldCurves:
     loss: np.ndarray
     weighted_f1: np.ndarray
 
+    @classmethod
+    def unreached(cls, folds: int, epochs: int) -> FoldCurves:
+        """The curves of ``folds`` folds before any epoch ran."""
+        return cls(np.full((folds, epochs), np.inf), np.full((folds, epochs), -np.inf))
+
+    def record(self, fold: int, losses: Sequence[float], scores: Sequence[float]) -> None:
+        """Fold ``fold``'s validation loss and weighted F1 after each epoch it ran."""
+        self.loss[fold, : len(losses)] = losses
+        self.weighted_f1[fold, : len(scores)] = scores
+
     def choose(self, select_by: str) -> tuple[int, float, float]:
         """(epochs, mean validation loss, mean validation weighted F1) of the epoch count ranked best over
         the folds (an epoch that some fold never reached cannot be chosen)."""
@@ -81,6 +91,19 @@ class FoldCurves:
             # Highest mean score; among equal ones the lowest loss, then the fewest epochs (lexsort's last key leads).
             epoch = int(np.lexsort((np.arange(len(loss)), loss, -score))[0])
         return epoch + 1, float(loss[epoch]), float(score[epoch])
+
+
+def validation_score(truth: np.ndarray, logits: np.ndarray) -> float:
+    """The weighted F1 of the (S,) ``logits`` against the (S,) bool ``truth``, thresholded at probability
+    0.5 as evaluation thresholds."""
+    return float(per_seed_scores(truth, (logits >= 0)[None], "weighted_f1")[0])
+
+
+def patience_spent(losses: Sequence[float], scores: Sequence[float], options: TrainOptions) -> bool:
+    """Whether ``options.patience`` epochs have passed since the best one by the selection's criterion
+    (the first of equals)."""
+    best = int(np.argmin(losses)) if options.select_by == "loss" else int(np.argmax(scores))
+    return len(losses) - 1 - best >= options.patience
 
 
 def selection_folds(labels: np.ndarray, folds: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -186,12 +209,27 @@ class TorchEstimator:
             if len(validation):
                 logits = self._logits(module, collate, validation)
                 losses.append(float(nn.functional.binary_cross_entropy_with_logits(logits, validation_target)))
-                predicted = (logits >= 0).cpu().numpy()[None]  # probability >= 0.5, as evaluation thresholds
-                scores.append(float(per_seed_scores(validation_truth, predicted, "weighted_f1")[0]))
-                best = int(np.argmin(losses)) if self.options.select_by == "loss" else int(np.argmax(scores))
-                if len(losses) - 1 - best >= self.options.patience:
+                scores.append(validation_score(validation_truth, logits.cpu().numpy()))
+                if patience_spent(losses, scores, self.options):
                     break
         return module, collate, (losses, scores)
+
+    def _fold_curves(
+        self, train: Sequence[SceneInputs], labels: np.ndarray, folds: Sequence[tuple[np.ndarray, np.ndarray]]
+    ) -> list[tuple[float, int, FoldCurves]]:
+        """(learning rate, batch size, every fold's validation curves) of every grid point."""
+        points = []
+        for rate in self.options.learning_rates:
+            for batch_size in self.options.batch_sizes:
+                curves = FoldCurves.unreached(len(folds), self.options.epochs)
+                for k, (rows, held) in enumerate(folds):
+                    _, _, (losses, scores) = self._train(
+                        rate, batch_size, [train[i] for i in rows], labels[rows], self.options.epochs,
+                        [train[i] for i in held], labels[held],
+                    )  # fmt: skip
+                    curves.record(k, losses, scores)
+                points.append((rate, batch_size, curves))
+        return points
 
     def select(
         self, train: Sequence[SceneInputs], labels: np.ndarray, folds: Sequence[tuple[np.ndarray, np.ndarray]]
@@ -200,22 +238,11 @@ class TorchEstimator:
         keeps and returns the choice (JSON-compatible)."""
         labels = np.asarray(labels, bool)
         trials = []
-        for rate in self.options.learning_rates:
-            for batch_size in self.options.batch_sizes:
-                curves = FoldCurves(
-                    np.full((len(folds), self.options.epochs), np.inf), np.full((len(folds), self.options.epochs), -np.inf)
-                )
-                for k, (rows, held) in enumerate(folds):
-                    _, _, (losses, scores) = self._train(
-                        rate, batch_size, [train[i] for i in rows], labels[rows], self.options.epochs,
-                        [train[i] for i in held], labels[held],
-                    )  # fmt: skip
-                    curves.loss[k, : len(losses)] = losses
-                    curves.weighted_f1[k, : len(scores)] = scores
-                epochs, loss, score = curves.choose(self.options.select_by)
-                trials.append(
-                    {"learning_rate": rate, "batch_size": batch_size, "epochs": epochs, "cv_loss": loss, "cv_weighted_f1": score}
-                )
+        for rate, batch_size, curves in self._fold_curves(train, labels, folds):
+            epochs, loss, score = curves.choose(self.options.select_by)
+            trials.append(
+                {"learning_rate": rate, "batch_size": batch_size, "epochs": epochs, "cv_loss": loss, "cv_weighted_f1": score}
+            )
         best = self.best_trial(trials)
         self.choice = {**best, "folds": len(folds), "trials": trials}
         return self.choice
@@ -230,6 +257,13 @@ class TorchEstimator:
         """Use a choice made by :meth:`select` (of another seed's estimator of the same model)."""
         self.choice = choice
 
+    def chosen(self, train: Sequence[SceneInputs], labels: np.ndarray) -> dict[str, Any]:
+        """The adopted choice, else the one :meth:`select` makes by k-fold CV of ``train`` under this seed."""
+        if self.choice is None:
+            self.select(train, labels, selection_folds(labels, self.options.folds, self.seed))
+        assert self.choice is not None
+        return self.choice
+
     def fit(
         self, train: Sequence[SceneInputs], labels: np.ndarray, validation: Sequence[SceneInputs], validation_labels: np.ndarray
     ) -> None:
@@ -237,10 +271,7 @@ class TorchEstimator:
         them when none was adopted)."""
         scenes = [*train, *validation]
         labels = np.concatenate([np.asarray(labels, bool), np.asarray(validation_labels, bool)])
-        if self.choice is None:
-            self.select(scenes, labels, selection_folds(labels, self.options.folds, self.seed))
-        assert self.choice is not None
-        choice = self.choice
+        choice = self.chosen(scenes, labels)
         self.module, self.collate, _ = self._train(
             choice["learning_rate"], choice["batch_size"], scenes, labels, choice["epochs"]
         )
