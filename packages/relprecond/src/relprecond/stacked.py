@@ -116,8 +116,8 @@ def train_stacked(
         training &= epoch < np.asarray(run.epochs)
         if not training.any():
             break
-        batches = [[] for _ in range(count)]
-        for m in np.flatnonzero(training):
+        batches: list[list[np.ndarray]] = [[] for _ in range(count)]
+        for m in np.flatnonzero(training).tolist():
             order = run.rows[m][generators[m].permutation(len(run.rows[m]))]
             batches[m] = [order[i : i + run.batch_sizes[m]] for i in range(0, len(order), run.batch_sizes[m])]
         for step in range(max(len(b) for b in batches)):
@@ -132,12 +132,12 @@ def train_stacked(
             continue
         with torch.no_grad():
             logits = stack.logits(held_index, held_mask)
-            losses = _mean_losses(logits, targets[held_index], held_mask).cpu().numpy()
-        logits = logits.float().cpu().numpy()
-        for m in np.flatnonzero(training):
+            held_losses = _mean_losses(logits, targets[held_index], held_mask).cpu().numpy()
+        scores = logits.float().cpu().numpy()
+        for m in np.flatnonzero(training).tolist():
             held = run.validation[m]
-            curves[m][0].append(float(losses[m]))
-            curves[m][1].append(validation_score(truth[held], logits[m, : len(held)]))
+            curves[m][0].append(float(held_losses[m]))
+            curves[m][1].append(validation_score(truth[held], scores[m, : len(held)]))
             if patience_spent(*curves[m], options):
                 training[m] = False
     return curves
@@ -159,6 +159,12 @@ class StackedEstimator(TorchEstimator):
         super().__init__(build, None, options, seed=seed, device=device, prepare=prepare, restore_collate=restore_collate)
         self.stack = stack
 
+    def _prepared(self, scenes: Sequence[SceneInputs]) -> Collate:
+        """The collate function of a run that trains on ``scenes``."""
+        collate = self.prepare(scenes)
+        assert collate is not None, "a StackedEstimator is given a prepare"
+        return collate
+
     def _built(self) -> nn.Module:
         torch.manual_seed(self.seed)
         return self.build().to(self.device)
@@ -169,7 +175,7 @@ class StackedEstimator(TorchEstimator):
         points = [(rate, size) for rate in self.options.learning_rates for size in self.options.batch_sizes]
         models = [(rate, size, rows, held) for rate, size in points for rows, held in folds]
         modules = [self._built() for _ in models]
-        collates = [self.prepare([train[i] for i in rows]) for _, _, rows, _ in models]
+        collates = [self._prepared([train[i] for i in rows]) for _, _, rows, _ in models]
         run = StackedRun(
             rows=[np.asarray(rows) for *_, rows, _ in models],
             validation=[np.asarray(held) for *_, held in models],
@@ -194,7 +200,7 @@ class StackedEstimator(TorchEstimator):
         labels = np.asarray(labels, bool)
         choices = [estimator.chosen(train, labels) for estimator in estimators]
         modules = [estimator._built() for estimator in estimators]
-        collate = self.prepare(train)
+        collate = self._prepared(train)
         everything = np.arange(len(train))
         run = StackedRun(
             rows=[everything] * len(estimators),

@@ -495,7 +495,7 @@ def pair_grids_batch(
         return grids
     coverage = np.ones(len(pairs))
     # Only a referrant whose box reaches past the grid can have voxels outside it: those are counted on the host.
-    for b in np.flatnonzero(plan.reaching[1::2]):
+    for b in np.flatnonzero(plan.reaching[1::2]).tolist():
         anchor, referrant = pairs[b]
         placed = layout.with_frame(pair_frame(anchor))
         inside = int(grids[b, 2].sum())
