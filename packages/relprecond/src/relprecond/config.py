@@ -40,6 +40,12 @@ def _seed_count(text: str) -> tuple[int, ...]:
     return tuple(range(int(_positive_int(text))))
 
 
+def _workers(value: Any) -> None:
+    """Refuse a worker count that is neither None (one per core) nor an integer >= 1."""
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+        raise ValueError(f"workers must be an integer >= 1 or null, got {value!r}")
+
+
 def _choice(name: str, value: Any, known: tuple[str, ...]) -> None:
     if value not in known:
         raise ValueError(f"{name} must be one of {', '.join(known)}, got {value!r}")
@@ -157,8 +163,7 @@ class MakeTaskConfig:
         checks.positive_int("scenes", self.scenes)
         _choice("family", self.family, FAMILIES)
         _choice("part", self.part, PARTS)
-        if self.workers is not None and (isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1):
-            raise ValueError(f"workers must be an integer >= 1 or null, got {self.workers!r}")
+        _workers(self.workers)
 
     def pools(self) -> tuple[Pool, ...]:
         """One pool of ``scenes`` scenes per count, in the order of ``counts``."""
@@ -305,6 +310,5 @@ class ReproduceConfig:
             if not self.plugins:
                 raise ValueError("plugins: give at least one (or null for every registered one)")
         object.__setattr__(self, "test_tasks", tuple(Path(p) for p in self.test_tasks))
-        if self.workers is not None and (isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1):
-            raise ValueError(f"workers must be an integer >= 1 or null, got {self.workers!r}")
+        _workers(self.workers)
         _choice("test_part", self.test_part, TEST_PARTS)

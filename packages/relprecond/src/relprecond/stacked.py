@@ -48,8 +48,12 @@ class StackedAdam:
     def __init__(self, flat: torch.Tensor) -> None:
         self.flat = flat
         self.exp_avg, self.exp_avg_sq = torch.zeros_like(flat), torch.zeros_like(flat)
-        self.steps = np.zeros(len(flat), np.int64)
         self._step_counts = [torch.zeros((), dtype=torch.float32, device=flat.device) for _ in range(len(flat))]
+
+    @property
+    def steps(self) -> np.ndarray:
+        """(M,) the steps each row has taken (the counts the fused Adam keeps)."""
+        return np.array([int(count) for count in self._step_counts], np.int64)
 
     def step(self, rates: np.ndarray, active: np.ndarray) -> None:
         """One step of the rows ``active`` (M,) bool at learning rates ``rates`` (M,)."""
@@ -58,7 +62,6 @@ class StackedAdam:
         weights = self.flat.detach()
         for rate in np.unique(rates[active]):
             rows = np.flatnonzero(active & (rates == rate))
-            self.steps[rows] += 1
             adam(
                 [weights[m] for m in rows], [grad[m] for m in rows], [self.exp_avg[m] for m in rows],
                 [self.exp_avg_sq[m] for m in rows], [], [self._step_counts[m] for m in rows], fused=True,

@@ -179,9 +179,9 @@ class TorchEstimator:
         validation: Sequence[SceneInputs] = (),
         validation_labels: np.ndarray | None = None,
     ) -> tuple[nn.Module, Collate, tuple[list[float], list[float]]]:
-        """Train for ``epochs`` (with a validation part: until ``patience`` epochs after its best loss);
-        returns the module, its collate and the validation loss and weighted F1 after every epoch run (the
-        patience counts from the best of the selection's criterion)."""
+        """Train for ``epochs`` (with a validation part: until ``patience`` epochs after its best epoch by
+        the selection's criterion); returns the module, its collate and the validation loss and weighted F1
+        after every epoch run."""
         torch.manual_seed(self.seed)
         rng = np.random.default_rng(self.seed)
         collate = self.prepare(train)

@@ -223,9 +223,9 @@ def _add_plugin(registry: PluginRegistry, name: str, load: Callable[[], object],
     if not manager.has_plugin(name):  # nothing was registered under the name: no models
         return
     installed = registry.plugin_origins()[name]
-    # A source checkout on the path (not installed) has no version: relsim.provenance says "not installed".
-    own = ("relprecond", package_versions(("relprecond",))["relprecond"])
-    distribution, version = installed if installed is not None else own
+    if installed is None:  # a built-in; a source checkout on the path has no version: "not installed"
+        installed = ("relprecond", package_versions(("relprecond",))["relprecond"])
+    distribution, version = installed
     for spec in specs:
         if spec.name in registry.conflicts:
             continue
