@@ -1,33 +1,87 @@
-"""Seconds per relational evaluation cell: the per-seed loop against the stacked trainer, on one task and split.
+"""The decision side's speed on one device: relation pairs/s, seconds per relational cell, make-task seconds.
 
-Each plugin's cell (selection by k-fold CV of the training split, then every seed on the whole split) is
-run twice on the same inputs and threads: by ``TorchEstimator``'s sequential loop, one model after another,
-and by ``relprecond.evaluate.fit_models`` (the stacked trainer); both are scored on the split's test scenes.
-Writes ``--out`` (Markdown) and the same numbers as JSON beside it. The relation cache is made first.
+- ``pairs``: every ordered pair of ``--pair-scenes`` scenes of the task file embedded by the encoder
+  (``relprecond.inputs.compute_relations``: pair grids from the sensed masks, or from the exact objects),
+  ``--batch-sizes`` pairs a batch, no cache.
+- ``cells``: each plugin's cell (selection by k-fold CV of the training split, then every seed on the whole
+  split) by the stacked trainer (``relprecond.evaluate.fit_models``) and, with ``--trainers ... sequential``,
+  by ``TorchEstimator``'s per-seed loop on the same inputs; both scored on the split's test scenes.
+- ``make``: ``make-task`` of each task's paper-preset pools cut to ``--make-scenes`` scenes a pool.
+
+``--encoder`` is a checkpoint, or ``untrained:PRESET`` (a relembed preset, e.g. ``untrained:paper``,
+freshly initialised: it costs what the trained one costs). Writes ``--out`` (Markdown) and JSON beside it;
+``--side-by-side A.json B.json --out X.md`` puts two devices' runs in one table.
 
     python benchmarks/relprecond_speed.py --task tasks/unstack.mcap --split 345-7 --encoder runs/encoder/checkpoint.pt \\
-        --threads 1 --out benchmarks/results/relprecond_speed-cpu.md
+        --threads 2 --out benchmarks/results/relprecond_speed-cpu.md
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
+import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 from relprecond.config import EvalConfig
-from relprecond.evaluate import THRESHOLD, Cell, fit_models, open_cell
+from relprecond.evaluate import THRESHOLD, Cell, fit_models, open_cell, read_task_file
+from relprecond.inputs import Encoder, compute_relations, visible_objects
 from relprecond.stats import f1_scores
 from relprecond.training import TorchEstimator, selection_folds
 
 #: What the table and the JSON keep of each selection's choice.
 CHOICE_KEYS = ("learning_rate", "batch_size", "epochs", "cv_loss", "cv_weighted_f1")
+PARTS = ("pairs", "cells", "make")
+
+
+def encoder_file(spec: str, work: Path) -> Path:
+    """The checkpoint ``spec`` names: a path, or ``untrained:PRESET`` saved freshly initialised under ``work``."""
+    if not spec.startswith("untrained:"):
+        return Path(spec)
+    from relembed.checkpoint import new_run, save_checkpoint
+    from relembed.config import PRESETS
+
+    preset = spec.split(":", 1)[1]
+    path = work / f"untrained-{preset}.pt"
+    save_checkpoint(new_run(PRESETS[preset], fingerprint=f"untrained {preset}"), path)
+    return path
+
+
+def synchronized(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize(device)
+
+
+def pair_rates(task: Path, encoder_path: Path, device: str, *, scenes: int, batch_sizes: list[int], sources: list[str],
+               repeats: int) -> list[dict[str, Any]]:  # fmt: skip
+    """Ordered pairs a second of ``compute_relations`` on the first ``scenes`` scenes, for each source and batch."""
+    _, every = read_task_file(task)
+    chosen = every[:scenes]
+    pairs = sum(len(v) * (len(v) - 1) for v in map(visible_objects, chosen))
+    encoder = Encoder.load(encoder_path, device=device)
+    rows = []
+    for source in sources:
+        compute_relations(chosen[:1], encoder, device=device, source=source)  # warm-up: kernels, autotuning
+        for batch_size in batch_sizes:
+            best = np.inf
+            for _ in range(repeats):
+                synchronized(device)
+                start = time.perf_counter()
+                compute_relations(chosen, encoder, device=device, batch_size=batch_size, source=source)
+                synchronized(device)
+                best = min(best, time.perf_counter() - start)
+            rows.append({"source": source, "batch_size": batch_size, "scenes": len(chosen), "pairs": pairs,
+                         "seconds": best, "pairs_per_s": pairs / best})  # fmt: skip
+            print(f"pairs ({source}, batch {batch_size}): {pairs} in {best:.2f} s, {pairs / best:,.0f} pairs/s", flush=True)
+    return rows
 
 
 def sequential(cell: Cell, config: EvalConfig, train_inputs: list) -> list[TorchEstimator]:
@@ -55,90 +109,191 @@ def scored(estimators: list, test_inputs: list, truth: np.ndarray) -> tuple[floa
     return float(np.mean(weighted)), estimators[0].choice
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--task", type=Path, required=True)
-    parser.add_argument("--split", required=True)
-    parser.add_argument("--encoder", type=Path, required=True)
-    parser.add_argument("--plugins", nargs="+", default=["gnn_sparse", "gnn", "rn", "discrete_rel", "centroid_box"])
-    parser.add_argument("--seeds", type=int, default=10)
-    parser.add_argument("--folds", type=int, default=5)
-    parser.add_argument("--scale", default="paper", choices=("paper", "quick", "demo"))
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--repeats", type=int, default=2, help="runs of each trainer; the table keeps the faster")
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+def cell_seconds(args: argparse.Namespace, encoder_path: Path) -> list[dict[str, Any]]:
+    """Seconds of each plugin's cell by each trainer (the faster of ``--repeats`` runs) and its test wt-F1."""
+    trainers = {"stacked": lambda cell, config, inputs: fit_models(cell, config, inputs)[0], "sequential": sequential}
     rows = []
     for plugin in args.plugins:
-        config = EvalConfig(plugin, args.task, args.split, args.encoder, seeds=tuple(range(args.seeds)), folds=args.folds,
+        config = EvalConfig(plugin, args.task, args.split, encoder_path, seeds=tuple(range(args.seeds)), folds=args.folds,
                             scale=args.scale, device=args.device)  # fmt: skip
         cell = open_cell(config)
         train_inputs, test_inputs = cell.inputs(cell.train, config), cell.inputs(cell.test, config)
         truth = np.array([s.label for s in cell.test])
-        old_seconds, new_seconds = np.inf, np.inf
-        for _ in range(args.repeats):  # the faster run of each: the machine's other work only slows a run down
-            start = time.perf_counter()
-            old = sequential(cell, config, train_inputs)
-            old_seconds = min(old_seconds, time.perf_counter() - start)
-            start = time.perf_counter()
-            new, _ = fit_models(cell, config, train_inputs)
-            new_seconds = min(new_seconds, time.perf_counter() - start)
-        (old_f1, old_choice), (new_f1, new_choice) = scored(old, test_inputs, truth), scored(new, test_inputs, truth)
-        row = {
-            "plugin": plugin,
-            "sequential_s": old_seconds,
-            "stacked_s": new_seconds,
-            "speedup": old_seconds / new_seconds,
-            "sequential_weighted_f1": old_f1,
-            "stacked_weighted_f1": new_f1,
-            "sequential_choice": {k: old_choice[k] for k in CHOICE_KEYS},
-            "stacked_choice": {k: new_choice[k] for k in CHOICE_KEYS},
-        }
+        row: dict[str, Any] = {"plugin": plugin}
+        for name in args.trainers:
+            seconds, fitted = np.inf, None
+            for _ in range(args.repeats):  # the faster run of each: the machine's other work only slows a run down
+                synchronized(args.device)
+                start = time.perf_counter()
+                fitted = trainers[name](cell, config, train_inputs)
+                synchronized(args.device)
+                seconds = min(seconds, time.perf_counter() - start)
+            weighted, choice = scored(fitted, test_inputs, truth)
+            row |= {f"{name}_s": seconds, f"{name}_weighted_f1": weighted,
+                    f"{name}_choice": {k: choice[k] for k in CHOICE_KEYS}}  # fmt: skip
+            print(f"{plugin} ({name}): {seconds:.1f} s, wt-F1 {weighted:.4f}", flush=True)
+        if "stacked_s" in row and "sequential_s" in row:
+            row["speedup"] = row["sequential_s"] / row["stacked_s"]
         rows.append(row)
-        print(
-            f"{plugin}: sequential {old_seconds:.1f} s (wt-F1 {old_f1:.4f}), stacked {new_seconds:.1f} s (wt-F1 {new_f1:.4f})",
-            flush=True,
-        )
-    machine = {
-        "device": args.device,
-        "cores": os.cpu_count(),
-        "threads": args.threads,
-        "torch": torch.__version__,
-        "python": platform.python_version(),
-    }
-    settings = {
-        "task": args.task.name,
-        "split": args.split,
-        "seeds": args.seeds,
-        "folds": args.folds,
-        "scale": args.scale,
-        "repeats": args.repeats,
-    }
+    return rows
+
+
+def make_seconds(tasks: list[str], device: str, *, scenes: int, workers: int | None, work: Path) -> list[dict[str, Any]]:
+    """Seconds of ``make-task`` for each task's paper-preset pools, each cut to ``scenes`` scenes."""
+    from relprecond.make import TaskDatasetConfig, make_task
+    from relprecond.splits import preset_pools
+    from relprecond.tasks import GenerationConfig, SensingConfig
+
+    rows = []
+    for task in tasks:
+        paper = preset_pools(task, "paper")
+        pools = tuple(dataclasses.replace(pool, scenes=min(pool.scenes, scenes)) for pool in paper)
+        config = TaskDatasetConfig(task, pools, GenerationConfig(sensing=SensingConfig(device=device)))
+        start = time.perf_counter()
+        result = make_task(work / f"{task}.mcap", config, workers=workers, force=True)
+        seconds = time.perf_counter() - start
+        rows.append({"task": task, "pools": len(pools), "scenes": result.scenes, "seconds": seconds,
+                     "seconds_per_scene": seconds / result.scenes, "paper_scenes": sum(p.scenes for p in paper)})  # fmt: skip
+        print(f"make-task {task}: {result.scenes} scenes in {seconds:.1f} s", flush=True)
+    return rows
+
+
+def markdown(result: dict[str, Any]) -> list[str]:
+    """The tables of one run."""
+    machine, settings = result["machine"], result["settings"]
     lines = [
-        f"# Seconds per relational cell, per-seed loop vs stacked ({args.device}, {machine['cores']} cores, "
-        f"{args.threads} thread(s), torch {machine['torch']})",
+        f"# The decision side's speed ({machine['device']}, {machine['cores']} cores, {machine['threads']} thread(s), "
+        f"torch {machine['torch']})",
         "",
-        f"{args.task.name}, split {args.split}, {args.seeds} seeds, {args.folds}-fold selection, scale {args.scale}; one "
-        "cell = selection + every seed's fit (the relations cached beforehand); each trainer run "
-        f"{args.repeats} times, the faster run kept. wt-F1: the mean over seeds on the test scenes.",
-        "",
-        "| plugin | sequential s | stacked s | speed-up | chosen (seq.) | chosen (stacked) | wt-F1 seq. | wt-F1 stacked |",
-        "|---|---|---|---|---|---|---|---|",
     ]
-    for row in rows:
-        chosen = [f"lr {c['learning_rate']:g}, {c['epochs']} ep" for c in (row["sequential_choice"], row["stacked_choice"])]
-        lines.append(
-            f"| {row['plugin']} | {row['sequential_s']:.1f} | {row['stacked_s']:.1f} | {row['speedup']:.1f}x | {chosen[0]} | "
-            f"{chosen[1]} | {row['sequential_weighted_f1']:.4f} | {row['stacked_weighted_f1']:.4f} |"
-        )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines) + "\n")
-    args.out.with_suffix(".json").write_text(
-        json.dumps({"machine": machine, "settings": settings, "rows": rows}, indent=1) + "\n"
-    )
+    if result.get("pairs"):
+        lines += [
+            f"Relations: every ordered pair of the first {result['pairs'][0]['scenes']} scenes of {settings['task']}, "
+            f"encoder {settings['encoder']}; the faster of {settings['repeats']} runs.",
+            "",
+            "| pair grids | batch | pairs | s | pairs/s |",
+            "|---|---|---|---|---|",
+            *(
+                f"| {r['source']} | {r['batch_size']} | {r['pairs']} | {r['seconds']:.2f} | {r['pairs_per_s']:,.0f} |"
+                for r in result["pairs"]
+            ),
+            "",
+        ]
+    if result.get("cells"):
+        trainers = settings["trainers"]
+        lines += [
+            f"Cells: {settings['task']}, split {settings['split']}, {settings['seeds']} seeds, {settings['folds']}-fold "
+            f"selection, scale {settings['scale']}, encoder {settings['cell_encoder']}; one cell = selection + every "
+            "seed's fit (the relations cached beforehand). wt-F1: the mean over seeds on the test scenes.",
+            "",
+            "| plugin | " + " | ".join(f"{t} s | chosen ({t}) | wt-F1 {t}" for t in trainers) + " |",
+            "|---|" + "---|---|---|" * len(trainers),
+        ]
+        for row in result["cells"]:
+            cells = []
+            for t in trainers:
+                choice = row[f"{t}_choice"]
+                cells += [f"{row[f'{t}_s']:.1f}", f"lr {choice['learning_rate']:g}, {choice['epochs']} ep",
+                          f"{row[f'{t}_weighted_f1']:.4f}"]  # fmt: skip
+            lines.append(f"| {row['plugin']} | " + " | ".join(cells) + " |")
+        lines.append("")
+    if result.get("make"):
+        lines += [
+            f"make-task: each task's paper-preset pools, at most {settings['make_scenes']} scenes a pool.",
+            "",
+            "| task | pools | scenes | s | s/scene | paper preset's scenes |",
+            "|---|---|---|---|---|---|",
+            *(
+                f"| {r['task']} | {r['pools']} | {r['scenes']} | {r['seconds']:.1f} | {r['seconds_per_scene']:.2f} | "
+                f"{r['paper_scenes']} |"
+                for r in result["make"]
+            ),
+            "",
+        ]
+    return lines
+
+
+def side_by_side(first: dict[str, Any], second: dict[str, Any]) -> list[str]:
+    """Two runs' numbers in one table (pairs/s, stacked cell seconds, make-task seconds per scene)."""
+    names = [f"{r['machine']['device']} ({r['machine']['threads']} thread(s))" for r in (first, second)]
+    lines = [f"# The decision side's speed: {names[0]} and {names[1]}", "", f"| measure | {names[0]} | {names[1]} |",
+             "|---|---|---|"]  # fmt: skip
+
+    def keyed(result: dict[str, Any], part: str, key: Any) -> dict[Any, dict[str, Any]]:
+        return {key(row): row for row in result.get(part, [])}
+
+    for part, key, label, value in (
+        ("pairs", lambda r: (r["source"], r["batch_size"]), lambda k: f"{k[0]} pairs/s, batch {k[1]}",
+         lambda r: f"{r['pairs_per_s']:,.0f}"),
+        ("cells", lambda r: r["plugin"], lambda k: f"{k} cell s (stacked)",
+         lambda r: f"{r['stacked_s']:.1f}" if "stacked_s" in r else "-"),
+        ("make", lambda r: r["task"], lambda k: f"make-task {k} s/scene", lambda r: f"{r['seconds_per_scene']:.2f}"),
+    ):  # fmt: skip
+        rows = [keyed(first, part, key), keyed(second, part, key)]
+        for k in dict.fromkeys([*rows[0], *rows[1]]):
+            lines.append(f"| {label(k)} | " + " | ".join(value(r[k]) if k in r else "-" for r in rows) + " |")
+    return lines
+
+
+def write(lines: list[str], out: Path, result: dict[str, Any] | None) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(lines) + "\n")
+    if result is not None:
+        out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
     print("\n".join(lines))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--parts", nargs="+", default=["pairs", "cells"], choices=PARTS)
+    parser.add_argument("--task", type=Path, help="the task file of the pairs and the cells")
+    parser.add_argument("--split", default="345-7")
+    parser.add_argument("--encoder", default="untrained:paper", help="a checkpoint, or untrained:PRESET")
+    parser.add_argument("--cell-encoder", help="the cells' encoder (default --encoder)")
+    parser.add_argument("--pair-scenes", type=int, default=40, help="scenes whose pairs are embedded")
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[64, 256])
+    parser.add_argument("--sources", nargs="+", default=["sensed", "exact"], choices=("sensed", "exact"))
+    parser.add_argument("--plugins", nargs="+", default=["gnn_sparse", "gnn", "rn", "discrete_rel", "centroid_box"])
+    parser.add_argument("--trainers", nargs="+", default=["stacked", "sequential"], choices=("stacked", "sequential"))
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--folds", type=int, default=5)
+    parser.add_argument("--scale", default="paper", choices=("paper", "quick", "demo"))
+    parser.add_argument("--make-tasks", nargs="+", default=["sweep", "cut", "unstack"])
+    parser.add_argument("--make-scenes", type=int, default=4, help="scenes a pool of make-task's paper-preset pools")
+    parser.add_argument("--workers", type=int, help="make-task's CPU processes (default one per core)")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=2, help="runs of each measurement; the table keeps the faster")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--side-by-side", type=Path, nargs=2, metavar="JSON", help="put two runs' JSON in one table")
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args()
+    if args.side_by_side:
+        first, second = (json.loads(path.read_text()) for path in args.side_by_side)
+        write(side_by_side(first, second), args.out, None)
+        return
+    if {"pairs", "cells"} & set(args.parts) and args.task is None:
+        parser.error("--task: the pairs and the cells read a task file")
+    torch.set_num_threads(args.threads)
+    machine = {"device": args.device, "cores": os.cpu_count(), "threads": args.threads, "torch": torch.__version__,
+               "python": platform.python_version()}  # fmt: skip
+    if args.device.startswith("cuda"):
+        machine["card"] = torch.cuda.get_device_name(args.device)
+    settings = {key: getattr(args, key) for key in ("split", "seeds", "folds", "scale", "repeats", "trainers", "make_scenes")}
+    settings |= {"task": args.task.name if args.task else None, "encoder": args.encoder,
+                 "cell_encoder": args.cell_encoder or args.encoder}  # fmt: skip
+    result: dict[str, Any] = {"machine": machine, "settings": settings}
+    with tempfile.TemporaryDirectory() as work:
+        encoder = encoder_file(args.encoder, Path(work))
+        if "pairs" in args.parts:
+            result["pairs"] = pair_rates(args.task, encoder, args.device, scenes=args.pair_scenes,
+                                         batch_sizes=args.batch_sizes, sources=args.sources, repeats=args.repeats)  # fmt: skip
+        if "cells" in args.parts:
+            cell_encoder = encoder_file(args.cell_encoder, Path(work)) if args.cell_encoder else encoder
+            result["cells"] = cell_seconds(args, cell_encoder)
+        if "make" in args.parts:
+            result["make"] = make_seconds(args.make_tasks, args.device, scenes=args.make_scenes, workers=args.workers,
+                                          work=Path(work))  # fmt: skip
+    write(markdown(result), args.out, result)
 
 
 if __name__ == "__main__":
