@@ -33,7 +33,7 @@ TINY = ReproducePreset(
 def test_every_stage_runs_into_a_new_folder_and_a_second_run_recomputes_nothing(tmp_path, monkeypatch):
     folder = tmp_path / "not" / "yet" / "there"
     config = ReproduceConfig(preset=TINY, workers=1, plugins=("centroid", "gnn_sparse"))
-    report = reproduce(folder, config, say=lambda message: None)
+    report = reproduce(folder, config, say=lambda message: None, progress=True)
     assert read_config(ReproduceConfig, folder / "config.json") == config  # kept beside the report
     text = report.read_text()
     assert "## unstack: train 3, 4, 5 -> test 7 (" in text
@@ -104,31 +104,36 @@ def test_the_command_refuses_an_output_that_is_a_file_and_unknown_plugins(tmp_pa
 
 @pytest.fixture
 def asked(monkeypatch):
-    """The (folder, config) that each `relprecond reproduce` command line would run (nothing is run)."""
-    calls = []
+    """The (folder, config) that each `relprecond reproduce` command line would run, and whether it shows progress
+    (nothing is run)."""
+    calls, shown = [], []
 
-    def record(folder, config):
+    def record(folder, config, *, progress):
         calls.append((folder, config))
+        shown.append(progress)
         (folder / "report.md").write_text("a report\n")
         return folder / "report.md"
 
     monkeypatch.setattr(importlib.import_module("relprecond.reproduce"), "reproduce", record)
-    return calls
+    return calls, shown
 
 
 def test_the_command_runs_a_preset_or_a_saved_config_with_the_flags_given_in_place(tmp_path, asked, capsys):
+    calls, shown = asked
     out = tmp_path / "made" / "here"
     assert main(["reproduce", "--out", str(out)]) == 0  # the README's demo: the demo preset, every plugin, on cpu
-    assert asked[-1] == (out, ReproduceConfig(preset=REPRODUCE_PRESETS["demo"])) and out.is_dir()
+    assert calls[-1] == (out, ReproduceConfig(preset=REPRODUCE_PRESETS["demo"])) and out.is_dir()
     assert main(["reproduce", "--preset", "quick", "--out", str(out), "--device", "cuda:1", "--workers", "3"]) == 0
-    assert asked[-1][1] == ReproduceConfig(preset=REPRODUCE_PRESETS["quick"], device="cuda:1", workers=3)
+    assert calls[-1][1] == ReproduceConfig(preset=REPRODUCE_PRESETS["quick"], device="cuda:1", workers=3)
     saved = tmp_path / "config.json"
     write_config(ReproduceConfig(preset=TINY, plugins=("centroid",), test_part="all"), saved)
     assert main(["reproduce", "--config", str(saved), "--out", str(out), "--test-part", "test"]) == 0
-    assert asked[-1][1] == ReproduceConfig(preset=TINY, plugins=("centroid",))
+    assert calls[-1][1] == ReproduceConfig(preset=TINY, plugins=("centroid",))
     assert main(["reproduce", "--config", str(saved), "--preset", "demo", "--out", str(out)]) == 2
     assert "--config holds its preset: leave out --preset" in capsys.readouterr().err
     saved.write_text(saved.read_text().replace('"workers": null', '"workers": 0'))
     assert main(["reproduce", "--config", str(saved), "--out", str(out)]) == 2
     assert f"--config {saved}: workers must be an integer >= 1 or null, got 0" in capsys.readouterr().err
-    assert len(asked) == 3
+    assert len(calls) == 3 and shown == [True, True, True]
+    assert main(["reproduce", "--out", str(out), "--no-progress"]) == 0
+    assert shown[-1] is False

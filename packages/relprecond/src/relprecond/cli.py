@@ -103,6 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", type=Path, required=True, help="the folder of everything it makes, created if missing (resumes what is there)"
     )
     add_options(reproduce_parser, ReproduceConfig, config_file=False)
+    _add_no_progress(reproduce_parser)
     return parser
 
 
@@ -426,7 +427,7 @@ def run_reproduce(args: argparse.Namespace) -> int:
     for path in config.test_tasks:
         read_task_file(path)  # a missing, damaged or foreign file fails now, not after hours of work
     output_folder(args.out, flag="--out")
-    report = reproduce(args.out, config)
+    report = reproduce(args.out, config, progress=not args.no_progress)
     print(report.read_text())
     print(f"wrote {report}")
     return 0

@@ -8,6 +8,7 @@ files: docs/design/preconditions.md.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
@@ -51,7 +52,27 @@ class Stages:
         return result
 
 
-def _record(path: Path, scenes: int, seed: int, device: str, workers: int | None) -> None:
+class _Bar:
+    """A progress bar that a stage's ``progress(done, total, ...)`` callback moves; nothing when not ``shown``."""
+
+    def __init__(self, shown: bool, total: int, unit: str, desc: str) -> None:
+        self.bar = None
+        if shown:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, unit=unit, desc=desc, dynamic_ncols=True, leave=False)
+
+    def __call__(self, done: int, *_: Any) -> None:
+        if self.bar is not None:
+            self.bar.n = done
+            self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _record(path: Path, scenes: int, seed: int, device: str, workers: int | None, progress: bool) -> None:
     from relsim import RecordConfig
     from relsim.config import default_worlds
     from relsim.datasets.check import check_dataset
@@ -60,10 +81,13 @@ def _record(path: Path, scenes: int, seed: int, device: str, workers: int | None
     config = RecordConfig(scenes=scenes, seed=seed, worlds=default_worlds(scenes, device))
     if path.is_file() and check_dataset(path).ok:
         return
-    record(path, config, device=device, workers=workers, resume=path.exists())
+    with contextlib.closing(_Bar(progress, scenes, "scene", f"relsim record {path.name}")) as bar:
+        record(path, config, device=device, workers=workers, resume=path.exists(), progress=bar)
 
 
-def _train_encoder(folder: Path, data: Path, preset: ReproducePreset, device: str, losses: str | None = None) -> Path:
+def _train_encoder(
+    folder: Path, data: Path, preset: ReproducePreset, device: str, progress: bool, losses: str | None = None
+) -> Path:
     from relembed.checkpoint import load_checkpoint
     from relembed.config import PRESETS as TRAIN_PRESETS
     from relembed.train import train
@@ -75,7 +99,7 @@ def _train_encoder(folder: Path, data: Path, preset: ReproducePreset, device: st
     config = dataclasses.replace(TRAIN_PRESETS[preset.encoder], **overrides)
     if checkpoint.is_file() and load_checkpoint(checkpoint).epoch >= config.epochs:
         return checkpoint
-    train([data], folder, config, device=device, resume=checkpoint.is_file())
+    train([data], folder, config, device=device, resume=checkpoint.is_file(), progress=progress)
     return checkpoint
 
 
@@ -116,7 +140,7 @@ class TaskJob:
     plugins: tuple[str, ...] | None = None
 
 
-def _make_tasks(folder: Path, preset: ReproducePreset, device: str, workers: int | None) -> list[TaskJob]:
+def _make_tasks(folder: Path, preset: ReproducePreset, device: str, workers: int | None, progress: bool) -> list[TaskJob]:
     from relprecond.make import TaskDatasetConfig, make_task
     from relprecond.schema import TASK_FORMAT
     from relprecond.tasks import Pool
@@ -133,7 +157,8 @@ def _make_tasks(folder: Path, preset: ReproducePreset, device: str, workers: int
         path = folder / f"{task}.mcap"
         config = TaskDatasetConfig(task, preset_pools(task, preset.task_preset, splits=splits), generation)
         if not (path.is_file() and check_dataset(path, format=TASK_FORMAT).ok):
-            make_task(path, config, workers=workers, resume=path.exists())
+            with contextlib.closing(_Bar(progress, config.scenes, "scene", f"make-task {task}")) as bar:
+                make_task(path, config, workers=workers, resume=path.exists(), progress=bar)
         jobs.append(TaskJob(task, path, tuple(splits) if splits is not None else tuple(SPLITS[task])))
     if preset.showcase_scenes:
         path = folder / "unstack-relations.mcap"
@@ -141,7 +166,8 @@ def _make_tasks(folder: Path, preset: ReproducePreset, device: str, workers: int
             scenes = preset.showcase_scenes
             specs = write_specs(folder / "unstack-relations.jsonl", relations_decide_specs(scenes, train=scenes // 2))
             config = TaskDatasetConfig("unstack", (Pool(3, "standard", "test", 1),), generation)
-            make_task(path, config, workers=workers, force=path.exists(), specs=specs)
+            with contextlib.closing(_Bar(progress, scenes, "scene", "make-task unstack (relations decide)")) as bar:
+                make_task(path, config, workers=workers, force=path.exists(), specs=specs, progress=bar)
         jobs.append(TaskJob("unstack", path, (SHOWCASE.name,), preset.showcase_plugins))
     return jobs
 
@@ -157,7 +183,13 @@ _KEY_DEFAULTS = {"test_part": "test"}
 
 
 def cached_cell(
-    path: Path, config: EvalConfig, registry: PluginRegistry, digest: str, *, train_digest: str | None = None
+    path: Path,
+    config: EvalConfig,
+    registry: PluginRegistry,
+    digest: str,
+    *,
+    train_digest: str | None = None,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """A cached result when it was made for the same task file (``digest``: the file tested on; with a
     test task, ``train_digest`` the file trained on), seeds and scale; else a new one."""
@@ -175,7 +207,7 @@ def cached_cell(
                 return cached
         except (OSError, json.JSONDecodeError):
             pass  # a damaged cell is recomputed
-    result = evaluate_plugin(config, registry=registry)
+    result = evaluate_plugin(config, registry=registry, progress=progress)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_result(result, path)
     return result
@@ -351,28 +383,28 @@ def write_report(
     return report
 
 
-def reproduce(folder: Path, config: ReproduceConfig, *, say: Callable[[str], None] = print) -> Path:
+def reproduce(folder: Path, config: ReproduceConfig, *, say: Callable[[str], None] = print, progress: bool = False) -> Path:
     """Run (or continue) the whole pipeline of ``config`` into ``folder``; returns the report's path.
 
     ``folder/config.json`` keeps ``config`` (``relprecond reproduce --config`` reads it). Every split of the
-    test tasks' task is also tested on each of them."""
+    test tasks' task is also tested on each of them. ``progress``: a bar over each stage's work."""
     folder.mkdir(parents=True, exist_ok=True)
     write_config(config, folder / "config.json")
     preset, device, workers, test_part = config.preset, config.device, config.workers, config.test_part
     stages = Stages(folder, say)
     pairs, held = folder / "pairs.mcap", folder / "pairs-held.mcap"
-    stages.run("record pairs", lambda: _record(pairs, preset.pair_scenes, 0, device, workers))
-    stages.run("record held-out pairs", lambda: _record(held, preset.held_scenes, 1, device, workers))
-    checkpoint = stages.run("train encoder", lambda: _train_encoder(folder / "encoder", pairs, preset, device))
+    stages.run("record pairs", lambda: _record(pairs, preset.pair_scenes, 0, device, workers, progress))
+    stages.run("record held-out pairs", lambda: _record(held, preset.held_scenes, 1, device, workers, progress))
+    checkpoint = stages.run("train encoder", lambda: _train_encoder(folder / "encoder", pairs, preset, device, progress))
     encoder = stages.run("evaluate encoder", lambda: _encoder_table(checkpoint, held, device))
     ablated = {
         losses: stages.run(
             f"train encoder ({losses})",
-            functools.partial(_train_encoder, folder / f"encoder-{losses}", pairs, preset, device, losses),
+            functools.partial(_train_encoder, folder / f"encoder-{losses}", pairs, preset, device, progress, losses),
         )
         for losses in preset.ablations
     }
-    files = stages.run("make tasks", lambda: _make_tasks(folder / "tasks", preset, device, workers))
+    files = stages.run("make tasks", lambda: _make_tasks(folder / "tasks", preset, device, workers, progress))
     registry = load_registry()
     names = list(config.plugins) if config.plugins is not None else sorted(registry.models)
     cells: dict[tuple[str, str, str], dict[str, dict[str, Any] | None]] = {}
@@ -434,7 +466,7 @@ def reproduce(folder: Path, config: ReproduceConfig, *, say: Callable[[str], Non
                         say(f"  {task} {split_name} {label}" + (f" on {tested_on}" if tested_on else ""))
                         try:
                             row[label] = cached_cell(
-                                results / f"{label}.json", cell, registry, tested_digest, train_digest=digest
+                                results / f"{label}.json", cell, registry, tested_digest, train_digest=digest, progress=progress
                             )
                         except Exception as error:  # one failing cell must not lose the others
                             failures[f"{task} {split_name} {label} {tested_on}".strip()] = f"{type(error).__name__}: {error}"
