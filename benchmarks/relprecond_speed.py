@@ -169,7 +169,7 @@ def markdown(result: dict[str, Any]) -> list[str]:
     if result.get("pairs"):
         lines += [
             f"Relations: every ordered pair of the first {result['pairs'][0]['scenes']} scenes of {settings['task']}, "
-            f"encoder {settings['encoder']}; the faster of {settings['repeats']} runs.",
+            f"encoder {settings['encoder']}; the faster of {settings['pair_repeats']} run(s).",
             "",
             "| pair grids | batch | pairs | s | pairs/s |",
             "|---|---|---|---|---|",
@@ -215,7 +215,10 @@ def markdown(result: dict[str, Any]) -> list[str]:
 
 def side_by_side(first: dict[str, Any], second: dict[str, Any]) -> list[str]:
     """Two runs' numbers in one table (pairs/s, stacked cell seconds, make-task seconds per scene)."""
-    names = [f"{r['machine']['device']} ({r['machine']['threads']} thread(s))" for r in (first, second)]
+    names = [
+        f"{r['machine'].get('card', r['machine']['device'])} ({r['machine']['cores']} cores, {r['machine']['threads']} thread(s))"
+        for r in (first, second)
+    ]
     lines = [f"# The decision side's speed: {names[0]} and {names[1]}", "", f"| measure | {names[0]} | {names[1]} |",
              "|---|---|---|"]  # fmt: skip
 
@@ -263,6 +266,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, help="make-task's CPU processes (default one per core)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=2, help="runs of each measurement; the table keeps the faster")
+    parser.add_argument("--pair-repeats", type=int, help="runs of the pairs (default --repeats)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--side-by-side", type=Path, nargs=2, metavar="JSON", help="put two runs' JSON in one table")
     parser.add_argument("--out", type=Path, required=True)
@@ -279,14 +283,16 @@ def main() -> None:
     if args.device.startswith("cuda"):
         machine["card"] = torch.cuda.get_device_name(args.device)
     settings = {key: getattr(args, key) for key in ("split", "seeds", "folds", "scale", "repeats", "trainers", "make_scenes")}
+    settings["pair_repeats"] = args.pair_repeats or args.repeats
     settings |= {"task": args.task.name if args.task else None, "encoder": args.encoder,
                  "cell_encoder": args.cell_encoder or args.encoder}  # fmt: skip
     result: dict[str, Any] = {"machine": machine, "settings": settings}
     with tempfile.TemporaryDirectory() as work:
         encoder = encoder_file(args.encoder, Path(work))
         if "pairs" in args.parts:
+            repeats = settings["pair_repeats"]
             result["pairs"] = pair_rates(args.task, encoder, args.device, scenes=args.pair_scenes,
-                                         batch_sizes=args.batch_sizes, sources=args.sources, repeats=args.repeats)  # fmt: skip
+                                         batch_sizes=args.batch_sizes, sources=args.sources, repeats=repeats)  # fmt: skip
         if "cells" in args.parts:
             cell_encoder = encoder_file(args.cell_encoder, Path(work)) if args.cell_encoder else encoder
             result["cells"] = cell_seconds(args, cell_encoder)

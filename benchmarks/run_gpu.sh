@@ -18,6 +18,8 @@
 #                    (default: paper data; relations data with and without augmentation and support triplets)
 #   relations-probe: each variant's held-out table (relembed eval) and its probe on the task files TASKS
 #                    (relprecond probe): docs/design/probe.md
+#   decision-speed: relation pairs/s, relational cells and make-task on CUDA (benchmarks/relprecond_speed.py) on
+#                    the unstacking task file UNSTACK, the cells on the relations of the encoder CELL_ENCODER
 #   relations-unstack: the precondition protocol (benchmarks/relprecond_protocol.py) on the unstacking task
 #                    file UNSTACK with each variant's encoder, cells on every host core
 set -euo pipefail
@@ -95,6 +97,12 @@ case "${1:-card}" in
         --device cuda:0 --no-progress --out "$out/probe-$variant.json" | tee "$out/probe-$variant.txt"
     done
     ;;
+  decision-speed)
+    card=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o '[A-Z][0-9]\{2,4\}' | head -1 | tr A-Z a-z)
+    python3 benchmarks/relprecond_speed.py --device cuda:0 --parts pairs cells make --task "${UNSTACK:?the unstacking task file}" \
+      --encoder untrained:paper --cell-encoder "${CELL_ENCODER:?the encoder of the cells}" --pair-scenes 100 \
+      --trainers stacked --out "$out/relprecond_speed-cuda-$card.md" | tee "$out/relprecond_speed.txt"
+    ;;
   relations-unstack)
     for variant in ${VARIANTS:-paper relations relations-exact relations-nosupport}; do
       python3 benchmarks/relprecond_protocol.py --task "${UNSTACK:?the unstacking task file}" \
@@ -106,7 +114,7 @@ case "${1:-card}" in
     ;;
   *)
     echo "unknown part '$1': card, voxels, record, mjwarp, paper, train, stem, predict, relations-data," \
-      "relations-train, relations-probe or relations-unstack" >&2
+      "relations-train, relations-probe, decision-speed or relations-unstack" >&2
     exit 2
     ;;
 esac
