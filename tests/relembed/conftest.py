@@ -1,4 +1,4 @@
-"""Small relsim datasets shared by the relembed tests (simulated once per test session and worker)."""
+"""Small relsim datasets shared by the relembed tests (simulated once a run, for every xdist worker)."""
 
 import pytest
 
@@ -23,13 +23,15 @@ def _record_near(path, *, scenes, seed, release):
 
 
 @pytest.fixture(scope="session")
-def pairs(tmp_path_factory):
+def pairs(built_once):
     """240 scenes, 18 fixed actions each, near placement (contact-rich), short episodes."""
-    return _record_near(tmp_path_factory.mktemp("relembed") / "pairs.mcap", scenes=240, seed=5, release=False)
+    build = lambda folder: _record_near(folder / "pairs.mcap", scenes=240, seed=5, release=False)  # noqa: E731
+    return built_once("relembed-pairs", build) / "pairs.mcap"
 
 
 @pytest.fixture(scope="session")
-def few_pairs(tmp_path_factory):
+def few_pairs(built_once):
     """60 scenes as :func:`pairs` with a release each: for the tests of a run's mechanics (resume, checkpoints,
     the command line), which need two batches an epoch, not a dataset to learn from."""
-    return _record_near(tmp_path_factory.mktemp("relembed-few") / "pairs.mcap", scenes=60, seed=6, release=True)
+    build = lambda folder: _record_near(folder / "pairs.mcap", scenes=60, seed=6, release=True)  # noqa: E731
+    return built_once("relembed-few-pairs", build) / "pairs.mcap"

@@ -187,7 +187,9 @@ class TorchEstimator:
         collate = self.prepare(train)
         assert collate is not None, "__init__ was given a collate or a prepare"
         module = self.build().to(self.device)
-        optimizer = torch.optim.Adam(module.parameters(), lr=rate)
+        # Fused: one pass over each parameter (the CNNs' tens of millions of weights spent more time in the
+        # unfused formulas than in their backward pass on a CPU); the stacked trainer steps the same way.
+        optimizer = torch.optim.Adam(module.parameters(), lr=rate, fused=True)
         schedule = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=self.options.lr_decay)
         target_of = torch.as_tensor(labels, dtype=torch.float32, device=self.device)
         if len(validation):
