@@ -53,35 +53,3 @@ def flags_follow_config():
         return words
 
     return check
-
-
-@pytest.fixture(scope="session")
-def small_encoder(built_once):
-    """A folder of ``pairs.mcap`` (400 contact-rich pair scenes) and ``run/checkpoint.pt``: the authors' small
-    model at 40^3 trained on them for 4 epochs, 10 % held out (measured: the sparse GNN on it scores wt-F1
-    0.97 on relprecond's relations-decide unstacking scenes, the majority 0.56; 6 epochs gave 1.0, 4 epochs
-    at 36^3 0.82, 200 scenes at 36^3 0.75). Built once a run for relembed's and relprecond's tests."""
-    import dataclasses
-
-    from relembed.config import PRESETS
-    from relembed.train import train
-    from relsim import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig
-    from relsim.record import record
-
-    def build(folder):
-        config = RecordConfig(
-            scenes=400,
-            seed=11,
-            worlds=400,
-            # The paper's near sampling, pushes only, exact grids: what the numbers above were measured on.
-            scene=SceneConfig(placement="near", thin_fraction=0.0, turned_fraction=0.0),
-            actions=ActionConfig(release=False),
-            physics=PhysicsConfig(move_time=0.3, hold_time=0.2),
-        )
-        record(folder / "pairs.mcap", config, workers=1)
-        settings = dataclasses.replace(
-            PRESETS["cpu-small"], grid=40, batch_size=24, epochs=4, validation_fraction=0.1, augment="none"
-        )
-        train([folder / "pairs.mcap"], folder / "run", settings, progress=False)
-
-    return built_once("small-encoder", build)

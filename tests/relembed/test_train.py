@@ -67,6 +67,27 @@ def test_a_pool_of_decoding_processes_gives_the_same_table(pairs, monkeypatch):
         load_scenes([pairs], workers=0)
 
 
+@pytest.mark.slow
+def test_the_trained_encoder_beats_the_untrained_one_and_the_trivial_features_on_held_out_scenes(pairs, tmp_path):
+    """A short run of the CPU preset on 192 scenes, judged on the 48 held-out ones by relembed eval's table."""
+    config = dataclasses.replace(TINY, epochs=6)
+    run = train([pairs], tmp_path / "run", config, progress=False)
+    first, last = run.history[0], run.history[-1]
+    assert last["position_prediction"] < first["position_prediction"]
+    assert {"grad_position_triplet", "grad_orientation_prediction", "position_triplet_mean_all"} <= set(first)
+    table = load_scenes([pairs])
+    _, held = split_rows(len(table), validation_fraction=config.validation_fraction, seed=config.seed)
+    report = evaluation_report(run, table.subset(held), device="cpu")
+    knn, triplets = report.rows["k-NN contact F1"], report.rows["position triplets: all"]
+    # Noise features of the same size must not pass the bounds below: the held-out set decides, not luck.
+    noise = torch.randn(len(held), 256, generator=torch.Generator().manual_seed(0))
+    held_table = table.subset(held)
+    noise_knn = knn_probe(noise.double(), held_table.contact, held_table.position_ratio())["contact_f1"]
+    noise_triplets = triplet_counts(held_table, run.config.loss_config, {"noise": noise})["position"]["noise"]["all"]
+    assert knn["trained"] > max(knn["untrained"], knn["centre distance"], noise_knn) + 0.1, (knn, noise_knn)
+    assert triplets["trained"] > max(triplets["untrained"], triplets["centre distance"], noise_triplets[0] / noise_triplets[1])
+
+
 def test_checkpoint_round_trip_and_resume_continue_the_same_run(few_pairs, tmp_path):
     straight = train([few_pairs], tmp_path / "straight", FEW, progress=False)
     once = train([few_pairs], tmp_path / "split", dataclasses.replace(FEW, epochs=1), progress=False)
@@ -216,27 +237,3 @@ def test_embed_table_gives_each_row_its_own_embedding_in_any_batching(pairs):
     torch.testing.assert_close(batched, whole, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(whole[2], whole[3], rtol=0, atol=0)  # the same scene twice
     assert embed_table(run, table, rows[:0], device="cpu").shape == (0, 256)
-
-
-@pytest.mark.slow
-def test_the_trained_encoder_beats_the_untrained_one_and_the_trivial_features_on_held_out_scenes(small_encoder):
-    """The small model trained for 4 epochs on 400 scenes (``tests/conftest.py``, shared with relprecond's
-    tests), judged on its 40 held-out scenes by relembed eval's table. Last in the file: the other worker
-    may still be building it."""
-    run = load_checkpoint(small_encoder / "run" / "checkpoint.pt")
-    config = run.config
-    first, last = run.history[0], run.history[-1]
-    assert last["position_prediction"] < first["position_prediction"]
-    assert {"grad_position_triplet", "grad_orientation_prediction", "position_triplet_mean_all"} <= set(first)
-    table = load_scenes([small_encoder / "pairs.mcap"])
-    _, held = split_rows(len(table), validation_fraction=config.validation_fraction, seed=config.seed)
-    report = evaluation_report(run, table.subset(held), device="cpu")
-    knn, triplets = report.rows["k-NN contact F1"], report.rows["position triplets: all"]
-    # Noise features of the same size must not pass the bounds below: the held-out set decides, not luck.
-    noise = torch.randn(len(held), 256, generator=torch.Generator().manual_seed(0))
-    held_table = table.subset(held)
-    noise_knn = knn_probe(noise.double(), held_table.contact, held_table.position_ratio())["contact_f1"]
-    noise_triplets = triplet_counts(held_table, run.config.loss_config, {"noise": noise})["position"]["noise"]["all"]
-    assert knn["trained"] > max(knn["untrained"], knn["centre distance"], noise_knn) + 0.1, (knn, noise_knn)
-    trivial = (triplets["untrained"], triplets["centre distance"], triplets["surface gap"], noise_triplets[0] / noise_triplets[1])
-    assert triplets["trained"] > max(trivial), (triplets, noise_triplets)

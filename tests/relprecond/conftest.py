@@ -1,16 +1,41 @@
-"""Shared fixtures of the relprecond tests: the small trained encoder and a small unstacking task."""
+"""Shared fixtures of the relprecond tests: a small trained encoder and a small unstacking task."""
+
+import dataclasses
 
 import pytest
 
+from relembed.config import PRESETS
+from relembed.train import train
 from relprecond.make import TaskDatasetConfig, make_task
 from relprecond.tasks import GenerationConfig, Pool
 from relprecond.tasks.showcase import relations_decide_specs, write_specs
+from relsim import ActionConfig, PhysicsConfig, RecordConfig, SceneConfig
+from relsim.record import record
 
 
 @pytest.fixture(scope="session")
-def encoder(small_encoder):
-    """The small trained encoder of ``tests/conftest.py`` (its checkpoint)."""
-    return small_encoder / "run" / "checkpoint.pt"
+def encoder(built_once):
+    """A small encoder (the authors' small model at 40^3) trained for 4 epochs on 400 contact-rich pair scenes
+    (measured: the sparse GNN on it scores wt-F1 0.97 on the unstacking scenes below, the majority 0.56; 6
+    epochs gave 1.0, 4 epochs at 36^3 0.82, 200 scenes at 36^3 0.75)."""
+
+    def build(folder):
+        config = RecordConfig(
+            scenes=400,
+            seed=11,
+            worlds=400,
+            # The paper's near sampling, pushes only, exact grids: what the numbers above were measured on.
+            scene=SceneConfig(placement="near", thin_fraction=0.0, turned_fraction=0.0),
+            actions=ActionConfig(release=False),
+            physics=PhysicsConfig(move_time=0.3, hold_time=0.2),
+        )
+        record(folder / "pairs.mcap", config, workers=1)
+        settings = dataclasses.replace(
+            PRESETS["cpu-small"], grid=40, batch_size=24, epochs=4, validation_fraction=0.1, augment="none"
+        )
+        train([folder / "pairs.mcap"], folder / "run", settings, progress=False)
+
+    return built_once("relprecond-encoder", build) / "run" / "checkpoint.pt"
 
 
 @pytest.fixture(scope="session")
