@@ -55,6 +55,11 @@ def encoder_file(spec: str, work: Path) -> Path:
     return path
 
 
+def rate(value: float) -> str:
+    """A rate as a table shows it: whole numbers from 100, one decimal below."""
+    return f"{value:,.0f}" if value >= 100 else f"{value:.1f}"
+
+
 def synchronized(device: str) -> None:
     if device.startswith("cuda"):
         torch.cuda.synchronize(device)
@@ -174,7 +179,7 @@ def markdown(result: dict[str, Any]) -> list[str]:
             "| pair grids | batch | pairs | s | pairs/s |",
             "|---|---|---|---|---|",
             *(
-                f"| {r['source']} | {r['batch_size']} | {r['pairs']} | {r['seconds']:.2f} | {r['pairs_per_s']:,.0f} |"
+                f"| {r['source']} | {r['batch_size']} | {r['pairs']} | {r['seconds']:.2f} | {rate(r['pairs_per_s'])} |"
                 for r in result["pairs"]
             ),
             "",
@@ -227,7 +232,7 @@ def side_by_side(first: dict[str, Any], second: dict[str, Any]) -> list[str]:
 
     for part, key, label, value in (
         ("pairs", lambda r: (r["source"], r["batch_size"]), lambda k: f"{k[0]} pairs/s, batch {k[1]}",
-         lambda r: f"{r['pairs_per_s']:,.0f}"),
+         lambda r: f"{rate(r['pairs_per_s'])}"),
         ("cells", lambda r: r["plugin"], lambda k: f"{k} cell s (stacked)",
          lambda r: f"{r['stacked_s']:.1f}" if "stacked_s" in r else "-"),
         ("make", lambda r: r["task"], lambda k: f"make-task {k} s/scene", lambda r: f"{r['seconds_per_scene']:.2f}"),
