@@ -73,7 +73,7 @@ def main() -> None:
         for k in ("epochs", "batch_size", "lr", "grid", "losses", "orientation_loss", "head_epochs")
         if getattr(args, k) is not None
     }
-    config = dataclasses.replace(PRESETS[args.preset], seed=args.seed, validation_fraction=0.05, **overrides)
+    config = dataclasses.replace(PRESETS[args.preset], seed=args.seed, validation_fraction=0.05, gradient_norms=True, **overrides)
     name = (
         f"{args.preset}-e{config.epochs}-b{config.batch_size}-lr{config.lr:g}-g{config.grid}-{config.losses}"
         f"-o{config.orientation_loss}-s{args.seed}" + (f"-h{config.head_epochs}" if config.head_epochs else "")

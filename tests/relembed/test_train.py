@@ -74,7 +74,7 @@ def test_the_trained_encoder_beats_the_untrained_one_and_the_trivial_features_on
     run = train([pairs], tmp_path / "run", config, progress=False)
     first, last = run.history[0], run.history[-1]
     assert last["position_prediction"] < first["position_prediction"]
-    assert {"grad_position_triplet", "grad_orientation_prediction", "position_triplet_mean_all"} <= set(first)
+    assert "position_triplet_mean_all" in first and not any(key.startswith("grad_") for key in first)  # cpu-small: off
     table = load_scenes([pairs])
     _, held = split_rows(len(table), validation_fraction=config.validation_fraction, seed=config.seed)
     report = evaluation_report(run, table.subset(held), device="cpu")
@@ -150,12 +150,16 @@ def test_command_line(few_pairs, tmp_path, capsys):
 
 def test_a_run_saves_its_config_and_trains_from_it(few_pairs, tmp_path, capsys):
     out = tmp_path / "made" / "run"  # the folders are made
-    flags = ["--preset", "cpu-small", "--grid", "40", "--epochs", "1", "--batch-size", "24", "--no-residual", "--no-progress"]
-    assert main(["train", "--data", str(few_pairs), "--out", str(out), *flags]) == 0
+    flags = ["--preset", "cpu-small", "--grid", "40", "--epochs", "1", "--batch-size", "24", "--no-residual", "--gradient-norms"]
+    assert main(["train", "--data", str(few_pairs), "--out", str(out), *flags, "--no-progress"]) == 0
     saved = out / "config.json"
-    config = load_checkpoint(out / "checkpoint.pt").config
+    run = load_checkpoint(out / "checkpoint.pt")
+    config = run.config
     assert read_config(TrainConfig, saved) == config and not config.residual and config.grid == 40
-    assert config == dataclasses.replace(PRESETS["cpu-small"], grid=40, epochs=1, batch_size=24, residual=False)
+    expected = dataclasses.replace(PRESETS["cpu-small"], grid=40, epochs=1, batch_size=24, residual=False, gradient_norms=True)
+    assert config == expected
+    # Each weighted term's gradient norm, measured on the epoch's first batch.
+    assert {"grad_position_triplet", "grad_orientation_prediction", "grad_position_prediction"} <= set(run.history[0])
 
     def parsed(*argv):
         return train_config(build_parser().parse_args(["train", "--data", str(few_pairs), "--out", str(tmp_path / "b"), *argv]))

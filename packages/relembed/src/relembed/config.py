@@ -47,6 +47,9 @@ class TrainConfig:
             see :func:`relembed.train.fit_head`).
         augment: "sensor" (default) trains on grids with the sensor's errors (:mod:`relembed.augment`,
             probabilities ``sensor_errors``), "none" on the exact grids (the paper, and runs of before).
+        gradient_norms: each epoch's first batch also records every loss term's gradient norm
+            (``grad_<term>`` in the history), at one extra backward pass a term: about a quarter of a small
+            CPU run's time (8 batches an epoch), so the ``cpu-small`` preset leaves it off.
     """
 
     model: str = option("resnet18", help="the encoder", choices=ENCODERS)
@@ -97,6 +100,9 @@ class TrainConfig:
         choices=AUGMENTATIONS,
     )
     sensor_errors: AugmentConfig = field(default_factory=AugmentConfig)
+    gradient_norms: bool = option(
+        True, help="record each loss term's gradient norm on every epoch's first batch (one backward pass a term)"
+    )
 
     def __post_init__(self) -> None:
         if self.losses not in LOSS_PRESETS:
@@ -176,6 +182,7 @@ PRESETS: dict[str, TrainConfig] = {
         epochs=15,
         bf16=False,
         channels_last=False,
+        gradient_norms=False,
     ),
 }
 

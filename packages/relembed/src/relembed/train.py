@@ -288,8 +288,11 @@ def _train_epoch(
             if device != "cpu":
                 torch.cuda.synchronize()
             ready = time.perf_counter()
-            # The gradient norm of each term, on the first batch of every epoch (they cost a backward pass each).
-            stats = train_step(run, batch, device=device, gradient_norms=position == 0, parallel=parallel)
+            # The gradient norm of each term, on the first batch of every epoch (they cost a backward pass each)
+            # where the config asks for them.
+            stats = train_step(
+                run, batch, device=device, gradient_norms=config.gradient_norms and position == 0, parallel=parallel
+            )
             if device != "cpu":
                 torch.cuda.synchronize()
             wait += ready - started
