@@ -1,5 +1,7 @@
 """The stacked trainer of the relational models against the ragged networks and the per-seed loop."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -83,6 +85,27 @@ def test_the_dense_stack_computes_every_slot_as_its_ragged_network(network, edge
     for m, module in enumerate(modules):  # and slot m is module m's state_dict, both ways
         state = stack.parameters.state_dict(m)
         assert all(torch.equal(state[k], v) for k, v in module.state_dict().items())
+
+
+@pytest.mark.parametrize("network", ["gnn", "rn"])
+def test_the_dense_stack_takes_objects_without_node_features(network):
+    """Sweeping's objects carry no task label: node rows of width 0, which the stack sizes in full."""
+    scenes = [dataclasses.replace(s, node_labels=np.zeros((len(s.visible), 0), np.float32)) for s in random_scenes(1)]
+    graphs = GraphCollate(edges="relations", sparse=True)
+    torch.manual_seed(0)
+    if network == "rn":
+        modules = [
+            RelationNetwork(EMBEDDING, 0, RelationNetworkConfig(pair_hidden=12, pair_out=5, head_hidden=4)) for _ in range(2)
+        ]
+    else:
+        modules = [GraphNetwork(EMBEDDING, 0, GraphNetworkConfig(hidden=10, head_hidden=6)) for _ in range(2)]
+    collates = [graphs.fitted(scenes)] * 2
+    stacked = StackedRelationNetwork if network == "rn" else StackedGraphNetwork
+    stack = graphs.stacked(stacked, modules, collates, scenes, "cpu")
+    with torch.no_grad():
+        dense = stack.logits(torch.arange(len(scenes)).repeat(2, 1))
+        for m, (module, collate) in enumerate(zip(modules, collates, strict=True)):
+            torch.testing.assert_close(dense[m], module(collate(scenes, "cpu")), atol=1e-5, rtol=0)
 
 
 def test_padding_and_far_away_isolated_objects_change_nothing_under_the_mean_readout():

@@ -9,6 +9,7 @@ only across models). The stacked networks compute, for M models at once, the fun
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -138,7 +139,8 @@ class StackedParameters:
 def _linear(weights: dict[str, torch.Tensor], name: str, values: torch.Tensor) -> torch.Tensor:
     """nn.Linear ``name`` of every model on ``values`` (M, ..., in) -> (M, ..., out)."""
     weight, bias = weights[f"{name}.weight"], weights[f"{name}.bias"]
-    rows = values.reshape(len(values), -1, values.shape[-1])
+    # The row count in full, not -1: a task whose objects have no node features has an input width of 0.
+    rows = values.reshape(len(values), math.prod(values.shape[1:-1]), values.shape[-1])
     return torch.baddbmm(bias[:, None], rows, weight.transpose(1, 2)).reshape(*values.shape[:-1], weight.shape[1])
 
 
@@ -264,7 +266,7 @@ class DenseStack:
             edges = (edges - scale["edge_mean"][:, None, None]) / scale["edge_std"][:, None, None]
         nodes = torch.cat([graphs.labels[None].expand(count, -1, -1, -1), extras.float()], dim=-1)
         #: (M, S N, Dn) and (M, S E, De): every model's standardised rows of every scene.
-        self.nodes = nodes.reshape(count, -1, nodes.shape[-1]).contiguous()
+        self.nodes = nodes.reshape(count, nodes.shape[1] * nodes.shape[2], nodes.shape[3]).contiguous()
         self.edges = edges.float().reshape(count, edges.shape[1] * edges.shape[2], edges.shape[3]).contiguous()
 
     def batch(self, index: torch.Tensor, mask: torch.Tensor | None = None) -> PackedBatch:
