@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import platform
@@ -65,6 +66,19 @@ def synchronized(device: str) -> None:
         torch.cuda.synchronize(device)
 
 
+def fastest(work: Any, repeats: int, device: str) -> tuple[float, Any]:
+    """(seconds of the fastest of ``repeats`` runs of ``work()``, the last run's result): the machine's other
+    work only slows a run down."""
+    seconds, result = np.inf, None
+    for _ in range(repeats):
+        synchronized(device)
+        start = time.perf_counter()
+        result = work()
+        synchronized(device)
+        seconds = min(seconds, time.perf_counter() - start)
+    return seconds, result
+
+
 def pair_rates(task: Path, encoder_path: Path, device: str, *, scenes: int, batch_sizes: list[int], sources: list[str],
                repeats: int) -> list[dict[str, Any]]:  # fmt: skip
     """Ordered pairs a second of ``compute_relations`` on the first ``scenes`` scenes, for each source and batch."""
@@ -76,16 +90,11 @@ def pair_rates(task: Path, encoder_path: Path, device: str, *, scenes: int, batc
     for source in sources:
         compute_relations(chosen[:1], encoder, device=device, source=source)  # warm-up: kernels, autotuning
         for batch_size in batch_sizes:
-            best = np.inf
-            for _ in range(repeats):
-                synchronized(device)
-                start = time.perf_counter()
-                compute_relations(chosen, encoder, device=device, batch_size=batch_size, source=source)
-                synchronized(device)
-                best = min(best, time.perf_counter() - start)
+            work = functools.partial(compute_relations, chosen, encoder, device=device, batch_size=batch_size, source=source)
+            best, _ = fastest(work, repeats, device)
             rows.append({"source": source, "batch_size": batch_size, "scenes": len(chosen), "pairs": pairs,
                          "seconds": best, "pairs_per_s": pairs / best})  # fmt: skip
-            print(f"pairs ({source}, batch {batch_size}): {pairs} in {best:.2f} s, {pairs / best:,.0f} pairs/s", flush=True)
+            print(f"pairs ({source}, batch {batch_size}): {pairs} in {best:.2f} s, {rate(pairs / best)} pairs/s", flush=True)
     return rows
 
 
@@ -126,13 +135,7 @@ def cell_seconds(args: argparse.Namespace, encoder_path: Path) -> list[dict[str,
         truth = np.array([s.label for s in cell.test])
         row: dict[str, Any] = {"plugin": plugin}
         for name in args.trainers:
-            seconds, fitted = np.inf, None
-            for _ in range(args.repeats):  # the faster run of each: the machine's other work only slows a run down
-                synchronized(args.device)
-                start = time.perf_counter()
-                fitted = trainers[name](cell, config, train_inputs)
-                synchronized(args.device)
-                seconds = min(seconds, time.perf_counter() - start)
+            seconds, fitted = fastest(functools.partial(trainers[name], cell, config, train_inputs), args.repeats, args.device)
             weighted, choice = scored(fitted, test_inputs, truth)
             row |= {f"{name}_s": seconds, f"{name}_weighted_f1": weighted,
                     f"{name}_choice": {k: choice[k] for k in CHOICE_KEYS}}  # fmt: skip

@@ -56,6 +56,14 @@ def built(network, readout, seed, edge_size):
     )
 
 
+def assert_slots_are_their_networks(stack, modules, collates, scenes):
+    """Slot m of the dense stack gives module m's logits on ``scenes`` (its own collate) to 1e-5."""
+    with torch.no_grad():
+        dense = stack.logits(torch.arange(len(scenes)).repeat(len(modules), 1))
+        for m, (module, collate) in enumerate(zip(modules, collates, strict=True)):
+            torch.testing.assert_close(dense[m], module(collate(scenes, "cpu")), atol=1e-5, rtol=0)
+
+
 @pytest.mark.parametrize(
     ("network", "edges", "sparse", "readout"),
     [
@@ -77,11 +85,7 @@ def test_the_dense_stack_computes_every_slot_as_its_ragged_network(network, edge
     collates = [graphs.fitted(scenes[m : m + 6]) for m in range(3)]  # each its own training rows and scale
     stacked = StackedRelationNetwork if network == "rn" else StackedGraphNetwork
     stack = graphs.stacked(stacked, modules, collates, scenes, "cpu")
-    index = torch.arange(len(scenes)).repeat(3, 1)
-    with torch.no_grad():
-        dense = stack.logits(index)
-        for m, (module, collate) in enumerate(zip(modules, collates, strict=True)):
-            torch.testing.assert_close(dense[m], module(collate(scenes, "cpu")), atol=1e-5, rtol=0)
+    assert_slots_are_their_networks(stack, modules, collates, scenes)
     for m, module in enumerate(modules):  # and slot m is module m's state_dict, both ways
         state = stack.parameters.state_dict(m)
         assert all(torch.equal(state[k], v) for k, v in module.state_dict().items())
@@ -101,11 +105,7 @@ def test_the_dense_stack_takes_objects_without_node_features(network):
         modules = [GraphNetwork(EMBEDDING, 0, GraphNetworkConfig(hidden=10, head_hidden=6)) for _ in range(2)]
     collates = [graphs.fitted(scenes)] * 2
     stacked = StackedRelationNetwork if network == "rn" else StackedGraphNetwork
-    stack = graphs.stacked(stacked, modules, collates, scenes, "cpu")
-    with torch.no_grad():
-        dense = stack.logits(torch.arange(len(scenes)).repeat(2, 1))
-        for m, (module, collate) in enumerate(zip(modules, collates, strict=True)):
-            torch.testing.assert_close(dense[m], module(collate(scenes, "cpu")), atol=1e-5, rtol=0)
+    assert_slots_are_their_networks(graphs.stacked(stacked, modules, collates, scenes, "cpu"), modules, collates, scenes)
 
 
 def test_padding_and_far_away_isolated_objects_change_nothing_under_the_mean_readout():
