@@ -25,6 +25,9 @@ TINY = ReproducePreset(
     scale="demo",
     grid_pool=4,
     showcase_scenes=6,
+    showcase_seeds=3,
+    showcase_folds=2,
+    showcase_scale="demo",
     measures=False,
 )
 
@@ -58,6 +61,8 @@ def test_every_stage_runs_into_a_new_folder_and_a_second_run_recomputes_nothing(
     cells = sorted(p.name for p in (folder / "results" / "unstack" / "345-7").iterdir())
     assert cells == ["centroid.json", "gnn_sparse.json", "gnn_sparse@exact.json"]  # the oracle beside the sensed
     assert "## unstack: train 3 -> test 3 (relprecond.tasks.showcase)" in text  # the split where relations decide
+    showcase = json.loads((folder / "results" / "unstack" / "relations" / "gnn_sparse.json").read_text())
+    assert (showcase["config"]["seeds"], showcase["config"]["scale"]) == ([0, 1, 2], "demo")  # its own budget, not the preset's
     short = text.split("## In short")[1].strip().splitlines()
     assert short[0].startswith("- measured, unstack relations (3 test scenes), wt-F1 [95 % CI]: centroid ")
     assert short[1].startswith("- exercised only (preset `tiny`") and short[1].endswith(": unstack 345-7")
@@ -134,6 +139,9 @@ def test_the_command_runs_a_preset_or_a_saved_config_with_the_flags_given_in_pla
     saved.write_text(saved.read_text().replace('"workers": null', '"workers": 0'))
     assert main(["reproduce", "--config", str(saved), "--out", str(out)]) == 2
     assert f"--config {saved}: workers must be an integer >= 1 or null, got 0" in capsys.readouterr().err
+    saved.write_text(saved.read_text().replace('"workers": 0', '"workers": null').replace('"showcase_folds": 2', '"showcase_folds": 1'))
+    assert main(["reproduce", "--config", str(saved), "--out", str(out)]) == 2
+    assert f"--config {saved}: preset.showcase_folds must be an integer >= 2, got 1" in capsys.readouterr().err
     assert len(calls) == 3 and shown == [True, True, True]
     assert main(["reproduce", "--out", str(out), "--no-progress"]) == 0
     assert shown[-1] is False

@@ -206,6 +206,9 @@ class ReproducePreset:
         oracle_plugins: plugins evaluated a second time on the exact objects' relations (row ``NAME@exact``).
         showcase_scenes: scenes of the relations-decide split (:mod:`relprecond.tasks.showcase`, half of
             them for training; 0: none), evaluated with ``showcase_plugins``.
+        showcase_seeds, showcase_folds, showcase_scale: that split's seeds, k-fold and training scale. It is
+            measured even where the preset's own splits are not, so by default it gets the paper's recipe
+            (10 seeds, 5 folds, up to 200 epochs): its 24 training scenes train in seconds.
         measures: whether the preset's own splits are large enough to measure anything (else the report
             says that they only exercise the pipeline).
     """
@@ -225,6 +228,9 @@ class ReproducePreset:
     oracle_plugins: tuple[str, ...] = ("gnn_sparse",)
     showcase_scenes: int = 0
     showcase_plugins: tuple[str, ...] = ("gnn_sparse", "discrete_rel", "centroid")
+    showcase_seeds: int = 10
+    showcase_folds: int = 5
+    showcase_scale: str = "paper"
     measures: bool = True
     ablation_plugins: dict[str, dict[str, str]] = field(
         default_factory=lambda: {"cut": {"012-4": "gnn"}, "unstack": {"345-7": "gnn_sparse"}}
@@ -233,6 +239,11 @@ class ReproducePreset:
     def __post_init__(self) -> None:
         _choice("preset.task_preset", self.task_preset, tuple(PRESET_SIZES))
         _choice("preset.scale", self.scale, SCALES)
+        _choice("preset.showcase_scale", self.showcase_scale, SCALES)
+        for name, least in (("seeds", 1), ("folds", 2), ("showcase_seeds", 1), ("showcase_folds", 2)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ValueError(f"preset.{name} must be an integer >= {least}, got {value!r}")
 
 
 REPRODUCE_PRESETS: dict[str, ReproducePreset] = {

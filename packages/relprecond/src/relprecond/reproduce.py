@@ -448,15 +448,20 @@ def reproduce(folder: Path, config: ReproduceConfig, *, say: Callable[[str], Non
                     results = folder / "results" / task / split_name
                     if test_task is not None:
                         results = results / f"on-{test_task.stem}-{tested_digest[:12]}"
+                    seeds, folds, scale = (
+                        (preset.showcase_seeds, preset.showcase_folds, preset.showcase_scale)
+                        if _is_showcase(task, split_name)
+                        else (preset.seeds, preset.folds, preset.scale)
+                    )
                     for label, encoder_path, plugin, source in jobs:
                         cell = EvalConfig(
                             plugin,
                             path,
                             split,
                             encoder_path,
-                            tuple(range(preset.seeds)),
-                            folds=preset.folds,
-                            scale=preset.scale,
+                            tuple(range(seeds)),
+                            folds=folds,
+                            scale=scale,
                             grid_pool=preset.grid_pool,
                             relations=source,
                             device=device,
