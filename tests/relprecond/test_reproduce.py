@@ -139,7 +139,9 @@ def test_the_command_runs_a_preset_or_a_saved_config_with_the_flags_given_in_pla
     saved.write_text(saved.read_text().replace('"workers": null', '"workers": 0'))
     assert main(["reproduce", "--config", str(saved), "--out", str(out)]) == 2
     assert f"--config {saved}: workers must be an integer >= 1 or null, got 0" in capsys.readouterr().err
-    saved.write_text(saved.read_text().replace('"workers": 0', '"workers": null').replace('"showcase_folds": 2', '"showcase_folds": 1'))
+    saved.write_text(
+        saved.read_text().replace('"workers": 0', '"workers": null').replace('"showcase_folds": 2', '"showcase_folds": 1')
+    )
     assert main(["reproduce", "--config", str(saved), "--out", str(out)]) == 2
     assert f"--config {saved}: preset.showcase_folds must be an integer >= 2, got 1" in capsys.readouterr().err
     assert len(calls) == 3 and shown == [True, True, True]
