@@ -22,10 +22,12 @@ from relprecond.plugins import ModelContext
 from relprecond.training import ScaledOptions, TorchEstimator, TrainOptions
 
 #: The CNNs' training at each scale: the paper's grid of learning rates {1e-3, 1e-4} and batch sizes
-#: {4, 8, 16}; one learning rate and one batch size at the quick and demo scales; no decay.
+#: {4, 8, 16}; one learning rate and one batch size at the quick and demo scales; no decay. At the quick
+#: scale the folds stop 2 epochs after their best: with 12 epochs and a patience of 4, selection chose
+#: none later than the fifth on its 12 to 32 training scenes, and the CNNs took half its plugin time.
 CNN_TRAINING = ScaledOptions(
     paper=TrainOptions(learning_rates=(1e-3, 1e-4), batch_sizes=(4, 8, 16), epochs=60, patience=15, lr_decay=1.0, folds=5),
-    quick=TrainOptions(learning_rates=(1e-3,), batch_sizes=(8,), epochs=12, patience=4, lr_decay=1.0, folds=3),
+    quick=TrainOptions(learning_rates=(1e-3,), batch_sizes=(8,), epochs=8, patience=2, lr_decay=1.0, folds=3),
     demo=TrainOptions(learning_rates=(1e-3,), batch_sizes=(8,), epochs=6, patience=3, lr_decay=1.0, folds=3),
 )
 
