@@ -1,0 +1,95 @@
+"""Two protocol runs side by side: each row's test weighted F1 in both, and the paired difference.
+
+Both folders are outputs of ``benchmarks/relprecond_protocol.py`` on the same task file (with two encoders,
+say). A row present in both is compared on the same test scenes: every bootstrap sample draws one set of
+scenes for both runs and each run's seeds on its own (:func:`relprecond.stats.paired_difference`).
+
+    python benchmarks/relprecond_versus.py runs/protocol-a runs/protocol-b --names a b --out versus.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from relprecond.stats import paired_difference, predictions_by_seed
+
+
+def _cells(folder: Path) -> dict[tuple[str, str], dict]:
+    """{(split, row): the cell's result} of a protocol folder."""
+    return {(path.parent.name, path.stem): json.loads(path.read_text()) for path in sorted(folder.glob("*/*.json"))}
+
+
+def compare(first: Path, second: Path) -> list[dict]:
+    """Per row of both folders: (split, row, first's and second's mean wt-F1, second minus first [95 % CI]).
+
+    Raises:
+        ValueError: the folders' cells were tested on different task files or scenes.
+    """
+    a, b = _cells(first), _cells(second)
+    rows = []
+    for key in sorted(a.keys() & b.keys()):
+        ra, rb = a[key], b[key]
+        if not (ra.get("applicable", True) and rb.get("applicable", True)):
+            continue
+        if ra["task_file"]["sha256"] != rb["task_file"]["sha256"]:
+            raise ValueError(f"{key[0]} {key[1]}: the two runs were tested on different task files")
+        scenes, truth, predicted_a = predictions_by_seed(ra)
+        other_scenes, _, predicted_b = predictions_by_seed(rb)
+        if not np.array_equal(scenes, other_scenes):
+            raise ValueError(f"{key[0]} {key[1]}: the two runs were tested on different scenes")
+        difference = paired_difference(truth, predicted_b, predicted_a)
+        rows.append(
+            {
+                "split": key[0],
+                "row": key[1],
+                "first": ra["weighted_f1"]["mean"],
+                "second": rb["weighted_f1"]["mean"],
+                "difference": {"mean": difference.mean, "low": difference.low, "high": difference.high},
+                "differs": difference.significant,
+            }
+        )
+    return rows
+
+
+def table(rows: list[dict], names: tuple[str, str]) -> str:
+    """The rows as a markdown table."""
+    lines = [
+        f"| split | row | {names[0]} | {names[1]} | {names[1]} minus {names[0]} [95 % CI] |",
+        "|---|---|---|---|---|",
+    ]
+    for r in rows:
+        d = r["difference"]
+        mark = " **differs**" if r["differs"] else ""
+        lines.append(
+            f"| {r['split']} | {r['row']} | {r['first']:.3f} | {r['second']:.3f} | "
+            f"{d['mean']:+.3f} [{d['low']:+.3f}, {d['high']:+.3f}]{mark} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("first", type=Path)
+    parser.add_argument("second", type=Path)
+    parser.add_argument("--names", nargs=2, default=("first", "second"))
+    parser.add_argument("--out", type=Path, help="write the table here (.md) and its numbers beside (.json)")
+    args = parser.parse_args()
+    for folder in (args.first, args.second):
+        if not folder.is_dir():
+            parser.error(f"{folder} is not a folder of benchmarks/relprecond_protocol.py")
+    rows = compare(args.first, args.second)
+    if not rows:
+        parser.error(f"{args.first} and {args.second} have no row in common")
+    text = table(rows, tuple(args.names))
+    print(text, end="")
+    if args.out is not None:
+        args.out.write_text(text)
+        args.out.with_suffix(".json").write_text(json.dumps({"names": list(args.names), "rows": rows}, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
