@@ -15,7 +15,7 @@ from relprecond.make import TaskDatasetConfig, make_task
 from relprecond.schema import TASK_FORMAT, decode_task_scene, encode_task_scene
 from relprecond.tasks import GenerationConfig, Pool, SensingConfig
 from relsim.datasets.check import check_dataset
-from relsim.datasets.format import DatasetRecoveredWarning
+from relsim.datasets.format import DatasetDamagedError, DatasetRecoveredWarning
 from relsim.datasets.reader import DatasetReader, detect_format
 from relvox import voxelize
 
@@ -90,6 +90,24 @@ def test_round_trip_and_damage(cut_file, tmp_path):
     assert result.computed < 5 and cut.read_bytes() == cut_file.read_bytes()
     with pytest.raises(ValueError, match="exists; pass --resume"):
         make_task(cut, CONFIG, workers=1)
+
+
+def test_a_damaged_task_files_warning_names_the_checker_of_task_files(cut_file, tmp_path, capsys):
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(cut_file.read_bytes()[: int(0.6 * cut_file.stat().st_size)])
+    with pytest.warns(DatasetRecoveredWarning, match=f"`relprecond info {cut}` tells more") as caught:
+        reader = DatasetReader(cut, format=TASK_FORMAT)
+    assert "relsim check" not in str(caught[0].message)
+    with reader:
+        lost = reader.damaged[0].scenes.start
+        with pytest.raises(DatasetDamagedError, match=f"`relprecond info {cut}` lists every damaged part"):
+            reader.raw(lost)
+    # The command it names reads the file and lists each damaged part; relsim check refuses a task file.
+    assert main(["info", str(cut)]) == 0
+    out, err = capsys.readouterr()
+    assert "[recovered: incomplete or damaged]" in out and f"  damaged: {reader.damaged[0].describe()}" in out
+    assert f"`relprecond info {cut}` tells more" in err
+    assert check_dataset(cut).foreign is not None  # what the old hint named refuses a task file
 
 
 def test_the_sensor_is_noisy_at_the_default_level_and_exact_at_level_zero(cut_file):

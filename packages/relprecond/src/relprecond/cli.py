@@ -1,10 +1,10 @@
 """``relprecond`` command line, one command per step of the pipeline.
 
-``make-task`` generates a task dataset, ``info`` describes one (``--baselines``: trivial baselines per
-split); ``eval`` scores a plugin on a split; ``train`` saves a fitted model (.relp) and ``predict`` answers
-with it; ``probe`` fits linear probes of relation features on task scenes' object pairs; ``plugins`` lists
-the models; ``reproduce`` runs the whole pipeline into one folder. The flags of ``make-task``'s generation,
-``eval``, ``train``, ``probe`` and ``reproduce`` are the fields of their configs
+``make-task`` generates a task dataset, ``info`` describes one and lists its damage (``--baselines``: trivial
+baselines per split); ``eval`` scores a plugin on a split; ``train`` saves a fitted model (.relp) and
+``predict`` answers with it; ``probe`` fits linear probes of relation features on task scenes' object
+pairs; ``plugins`` lists the models; ``reproduce`` runs the whole pipeline into one folder. The flags of
+``make-task``'s generation, ``eval``, ``train``, ``probe`` and ``reproduce`` are the fields of their configs
 (:mod:`relprecond.config`, :class:`relprecond.tasks.GenerationConfig`; :mod:`relvox.options`).
 """
 
@@ -27,6 +27,7 @@ if TYPE_CHECKING:
 
 if TYPE_CHECKING:
     from relprecond.make import TaskDatasetConfig
+    from relsim.datasets.reader import DamagedPart
 
 _non_negative_int = bounded(int, minimum=0)
 
@@ -206,8 +207,8 @@ def run_make(args: argparse.Namespace) -> int:
     return 0
 
 
-def read_task_scenes(path: Path) -> tuple[dict[str, str], list]:
-    """(metadata, scenes) of a task dataset; a damaged file is read up to the damage, with a warning."""
+def read_task_scenes(path: Path) -> tuple[dict[str, str], list, list[DamagedPart]]:
+    """(metadata, scenes, damaged parts) of a task dataset; a damaged file is read up to the damage, with a warning."""
     from relprecond.schema import TASK_FORMAT
     from relsim.datasets.format import DatasetRecoveredWarning
     from relsim.datasets.shards import open_dataset
@@ -216,10 +217,10 @@ def read_task_scenes(path: Path) -> tuple[dict[str, str], list]:
         warnings.simplefilter("always", DatasetRecoveredWarning)
         with open_dataset(path, format=TASK_FORMAT) as reader:
             scenes = list(reader)
-            metadata = dict(reader.metadata)
+            metadata, damaged = dict(reader.metadata), list(reader.damaged)
     for warning in caught:
         print(f"relprecond: warning: {warning.message}", file=sys.stderr)
-    return metadata, scenes
+    return metadata, scenes, damaged
 
 
 def _pools_of(scenes: Sequence) -> dict[tuple[str, str, int], list]:
@@ -240,12 +241,16 @@ def run_info(args: argparse.Namespace) -> int:
     from relprecond.tasks import task_generator
     from relprecond.trivial import trivial_baselines
 
-    metadata, scenes = read_task_scenes(args.file)
+    metadata, scenes, damaged = read_task_scenes(args.file)
     config = json.loads(metadata["config"])
     task = config["task"]
+    state = " [recovered: incomplete or damaged]" if damaged else ""
     print(
-        f"file: {args.file} ({args.file.stat().st_size:,} bytes), {metadata.get('schema')}, written by {metadata.get('writer')}"
+        f"file: {args.file} ({args.file.stat().st_size:,} bytes){state}, {metadata.get('schema')}, "
+        f"written by {metadata.get('writer')}"
     )
+    for damage in damaged:
+        print(f"  damaged: {damage.describe()}")
     print(f"task: {task}; scenes: {len(scenes)} of {config['scenes']}; {class_balance([s.label for s in scenes])}")
     print(f"source revision: {metadata.get('source_revision')}")
     groups = {pool: [s.label for s in chosen] for pool, chosen in _pools_of(scenes).items()}

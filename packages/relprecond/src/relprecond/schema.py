@@ -189,5 +189,6 @@ TASK_FORMAT = DatasetFormat(
     encode=encode_task_scene,
     decode=decode_task_scene,
     writer="relprecond make-task",
+    checker="relprecond info",
 )
 register_format(TASK_FORMAT)

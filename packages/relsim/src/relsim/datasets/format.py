@@ -74,6 +74,7 @@ class DatasetFormat:
         encode: record -> (scene index, message bytes).
         decode: message bytes -> record; raises ``ValueError`` on a damaged message.
         writer: the command that writes such files (for messages: "relsim record").
+        checker: the command that reads such a file whole and lists its damage (for messages).
         older_versions: older schema versions this code still reads, each with its message name; their
             messages must decode with ``message_class`` (fields only added). Files of them are read, never
             resumed.
@@ -87,6 +88,7 @@ class DatasetFormat:
     encode: Callable[[Any], tuple[int, bytes]]
     decode: Callable[[bytes], Any]
     writer: str
+    checker: str = "relsim check"
     older_versions: dict[int, str] = field(default_factory=dict)
 
     @property

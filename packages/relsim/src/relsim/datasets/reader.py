@@ -154,7 +154,8 @@ class DatasetReader:
         more = f"; and {len(self.damaged) - 1} more damaged parts" if len(self.damaged) > 1 else ""
         warnings.warn(
             f"{self.path} is incomplete or damaged ({self.damaged[0].reason}{more}); read its {len(self.indices)} intact "
-            f"scenes, {lost} scenes lost. `relsim check` tells more; `{self.format.writer} --resume` completes it.",
+            f"scenes, {lost} scenes lost. `{self.format.checker} {self.path}` tells more; "
+            f"`{self.format.writer} --resume` completes it.",
             DatasetRecoveredWarning,
             stacklevel=3,
         )
@@ -331,7 +332,7 @@ class DatasetReader:
         if part is not None:
             raise DatasetDamagedError(
                 f"{self.path}: scene {index} was lost in a damaged part, scenes {part.scenes.start}..{part.scenes.stop - 1} "
-                f"at {part.where}: {part.reason}; `relsim check` lists every damaged part"
+                f"at {part.where}: {part.reason}; `{self.format.checker} {self.path}` lists every damaged part"
             )
         raise KeyError(f"scene {index} is not in {self.path}")
 

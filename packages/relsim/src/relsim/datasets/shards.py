@@ -132,7 +132,7 @@ class ShardedReader(DatasetReader):
         if part is not None:
             raise DatasetDamagedError(
                 f"{self.path}: scene {index} was lost in a damaged part ({part.where}: {part.reason}); "
-                "`relsim check` lists every damaged part"
+                f"`{self.format.checker} {self.path}` lists every damaged part"
             )
         raise KeyError(f"scene {index} is not in {self.path}")
 
