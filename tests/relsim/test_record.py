@@ -203,7 +203,14 @@ def test_command_line_errors_are_clear(tmp_path, capsys):
     notes = tmp_path / "notes.mcap"
     notes.write_text("not mcap")
     assert main(["info", str(notes)]) == 2 and "not an MCAP file" in capsys.readouterr().err
-    assert main(["check", str(notes)]) == 1 and "bad magic" in capsys.readouterr().out
+    # check refuses a file that is not MCAP at all as info does, in the same one line: it is not damage.
+    for foreign in (notes, tmp_path / "empty.mcap"):
+        foreign.touch()
+        assert main(["info", str(foreign)]) == 2
+        refused = capsys.readouterr().err
+        assert main(["check", str(foreign)]) == 2
+        printed, err = capsys.readouterr()
+        assert err == refused == f"relsim: error: {foreign} is not an MCAP file (bad magic)\n" and printed == ""
     assert main(["check", str(out)]) == 0 and "OK, 1 of 1" in capsys.readouterr().out
     assert main(["info", str(out)]) == 0
     text = capsys.readouterr().out

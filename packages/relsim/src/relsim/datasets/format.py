@@ -46,7 +46,7 @@ class DatasetFormatError(ValueError):
 
 
 class ForeignDatasetError(DatasetFormatError):
-    """The file is an MCAP file of another kind: another dataset format's, or none of ours."""
+    """The file is of another kind: another dataset format's MCAP file, an MCAP file of none, or not MCAP."""
 
 
 class DatasetWriteError(ValueError):

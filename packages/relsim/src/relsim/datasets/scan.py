@@ -39,7 +39,7 @@ from mcap.records import (
 )
 from mcap.stream_reader import CRCValidationError, get_chunk_data_stream
 
-from relsim.datasets.format import SCENE_TIME_NS
+from relsim.datasets.format import SCENE_TIME_NS, ForeignDatasetError
 
 #: The magic number that starts and ends every MCAP file.
 MAGIC = b"\x89MCAP0\r\n"
@@ -329,7 +329,7 @@ class _Scanner:
 
 
 def read_layout(file: IO[bytes], path: Path, names: Sequence[str], *, metadata_only: bool = False) -> ScanLayout:
-    """The layout of the open MCAP file ``file``; raises ``ValueError`` for other files."""
+    """The layout of the open MCAP file ``file``; raises :class:`ForeignDatasetError` for other files."""
     size = os.fstat(file.fileno()).st_size
     file.seek(0)
     head = file.read(len(MAGIC) + 9)
@@ -337,7 +337,7 @@ def read_layout(file: IO[bytes], path: Path, names: Sequence[str], *, metadata_o
     damaged_magic = head[: len(MAGIC)] != MAGIC
     header_follows = len(head) == 17 and head[8] == Opcode.HEADER and int.from_bytes(head[9:17], "little") < 1 << 16
     if size < len(MAGIC) or (damaged_magic and not header_follows):
-        raise ValueError(f"{path} is not an MCAP file (bad magic)")
+        raise ForeignDatasetError(f"{path} is not an MCAP file (bad magic)")
     with mmap.mmap(file.fileno(), 0, access=mmap.ACCESS_READ) as data:
         layout = _Scanner(data, names).run(metadata_only=metadata_only)
     if damaged_magic:
