@@ -174,12 +174,13 @@ def test_outputs_are_replaced_whole_and_leave_nothing_beside(tmp_path, capsys):
     assert relembed(["train", "--data", str(data), "--out", str(run), *common]) == 0
     checkpoint = run / "checkpoint.pt"
     assert checkpoint.read_bytes().startswith(CHECKPOINT_HEADER) and len((run / "log.jsonl").read_text().splitlines()) == 1
-    out, report = tmp_path / "e.npz", tmp_path / "report.json"
+    out, report = tmp_path / "e.npz", tmp_path / "reports" / "report.json"  # a missing folder is made
     out.write_bytes(b"old")
     assert relembed(["embed", "--checkpoint", str(checkpoint), "--data", str(data), "--out", str(out)]) == 0
     assert np.load(out)["embeddings"].shape == (12, 256)
     assert relembed(["eval", "--checkpoint", str(checkpoint), "--data", str(data), "--json", str(report)]) == 0
     assert "rows" in json.loads(report.read_text())
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["e.npz", "pairs.mcap", "report.json", "run"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["e.npz", "pairs.mcap", "reports", "run"]
+    assert [p.name for p in report.parent.iterdir()] == ["report.json"]
     assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt", "config.json", "log.jsonl"]
     capsys.readouterr()

@@ -97,8 +97,13 @@ def test_output_paths_are_checked_before_anything_is_computed(tmp_path, capsys):
     # A missing folder is made when the embeddings are written: not for a run refused before.
     assert relembed(["embed", "--checkpoint", str(checkpoint), "--data", str(data), "--out", str(missing / "e.npz")]) == 2
     assert "none.pt does not exist" in capsys.readouterr().err and not missing.parent.exists()
+    # So for eval's --json (made in test_checkpoints), which is refused, like --out, where it cannot be.
     assert relembed(["eval", "--checkpoint", str(checkpoint), "--data", str(data), "--json", str(missing / "e.json")]) == 2
-    assert "--json: cannot write" in capsys.readouterr().err
+    assert "none.pt does not exist" in capsys.readouterr().err and not missing.parent.exists()
+    assert relembed(["eval", "--checkpoint", str(checkpoint), "--data", str(data), "--json", str(a_file / "e.json")]) == 2
+    assert f"--json: {a_file} is a file, not a folder" in capsys.readouterr().err
+    assert relembed(["eval", "--checkpoint", str(checkpoint), "--data", str(data), "--json", str(tmp_path)]) == 2
+    assert f"--json: {tmp_path} is a folder; give a file" in capsys.readouterr().err
     assert relembed(["train", "--data", str(data), "--out", str(a_file), "--preset", "cpu-small"]) == 2
     assert "--out: " in (error := capsys.readouterr().err) and "is a file, not a folder" in error
     assert relembed(["train", "--data", str(data), "--out", str(a_file / "sub"), "--preset", "cpu-small"]) == 2

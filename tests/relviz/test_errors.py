@@ -83,8 +83,13 @@ def test_empty_and_malformed_selections(pairs, tmp_path, relviz):
     assert "scene indices are >= 0" in _error(relviz("replay", pairs, "--scenes", "-3", "--save", out))
     assert "step must be >= 1" in _error(relviz("replay", pairs, "--scenes", "0:5:0", "--save", out))
     assert "must end in .rrd" in _error(relviz("replay", pairs, "--save", tmp_path / "out.png"))
-    assert "folder" in _error(relviz("replay", pairs, "--save", tmp_path / "no" / "out.rrd"))
+    (tmp_path / "blocker").write_text("a file where a folder is asked for")
+    assert "cannot make the folder" in _error(relviz("replay", pairs, "--save", tmp_path / "blocker" / "out.rrd"))
     assert not out.exists()
+    # A missing folder is made, as for every other output of the workspace.
+    made = tmp_path / "no" / "such" / "out.rrd"
+    code, text, _ = relviz("replay", pairs, "--scenes", "0", "--save", made, "--no-progress")
+    assert code == 0 and [p.name for p in made.parent.iterdir()] == ["out.rrd"], text
 
 
 def test_selection_semantics():

@@ -70,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
                 "--out", type=Path, required=True, help=".npz with embeddings (N, 256) and scene indices; folders are made"
             )
         else:
-            sub.add_argument("--json", type=Path, help="also write the table as JSON here")
+            sub.add_argument("--json", type=Path, help="also write the table as JSON here; folders are made")
     return parser
 
 
@@ -160,14 +160,15 @@ def run_embed_or_eval(args: argparse.Namespace) -> int:
     from relembed.data import data_fingerprint, load_scenes
     from relembed.inference import embed_table
     from relembed.validation import evaluation_report
-    from relsim.files import check_writable, check_writable_folder, replace_when_complete
+    from relsim.files import check_output_file, replace_when_complete
 
     device = _device(args.device)
     # The outputs are checked before anything is computed, and written beside and renamed when complete.
+    # Missing folders are made when the output is written.
     if args.command == "embed":
-        check_writable_folder(args.out.parent, flag="--out")  # made when the embeddings are written
+        check_output_file(args.out, flag="--out")
     elif args.json is not None:
-        check_writable(args.json, flag="--json")
+        check_output_file(args.json, flag="--json")
     run = load_checkpoint(args.checkpoint, device=device)
     table = load_scenes(args.data, workers=_decode_workers(args))
     rows = np.arange(len(table))
@@ -191,7 +192,7 @@ def run_embed_or_eval(args: argparse.Namespace) -> int:
     print(f"held-out evaluation of {args.checkpoint} (epoch {run.epoch}, {run.config.model}, grid {run.config.grid})")
     print(report.render())
     if args.json is not None:
-        with replace_when_complete(args.json) as stream:
+        with replace_when_complete(output_file(args.json, flag="--json")) as stream:
             stream.write((json.dumps(report.to_dict(), indent=2) + "\n").encode())
         print(f"wrote {args.json}")
     return 0

@@ -46,6 +46,15 @@ def check_writable_folder(path: Path, *, flag: str = "") -> None:
     _probe(existing, path, flag)
 
 
+def check_output_file(path: Path, *, flag: str = "") -> None:
+    """Raise ``ValueError`` unless the file ``path`` can be created or replaced once its missing folders are
+    made (``relvox.argtypes.output_file`` makes them when it is written); for checking before computing."""
+    path, prefix = Path(path), f"{flag}: " if flag else ""
+    if path.is_dir():
+        raise ValueError(f"{prefix}{path} is a folder; give a file")
+    check_writable_folder(path.parent, flag=flag)
+
+
 def replace_file(temporary: Path, path: Path) -> None:
     """Rename the complete (synced) file ``temporary`` over ``path`` and sync the folder, so that after a
     crash ``path`` is either the old file or the new one."""

@@ -19,6 +19,7 @@ from relsim.files import replace_file
 from relviz.pairs import open_pairs
 from relviz.readback import read_recording
 from relviz.recording import recording_id, viewer_executable
+from relvox.argtypes import output_file
 
 APPLICATION = "relviz-raw"
 #: How long ``rerun mcap convert`` may run before it is stopped [s] (``relviz raw --timeout``).
@@ -61,7 +62,7 @@ def convert_mcap(path: Path, out: Path, *, timeout: float = CONVERT_TIMEOUT) -> 
         raise ValueError(f"{path} is damaged: {'; '.join(report.problems[:2])} (`relsim check {path}` lists it all)")
     if expected == 0:
         raise ValueError(f"{path} holds no scenes: nothing to convert")
-    temporary = out.with_name(out.name + ".tmp")
+    temporary = output_file(out, flag="--save").with_name(out.name + ".tmp")  # missing folders are made
     temporary.unlink(missing_ok=True)
     rid = recording_id("raw", [path], {})
     command = [

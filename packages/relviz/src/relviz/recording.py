@@ -26,6 +26,7 @@ from typing import Any
 import rerun as rr
 
 from relsim.files import replace_file
+from relvox.argtypes import output_file
 from relvox.options import option
 
 #: How long a spawned viewer may take to accept everything logged [s].
@@ -147,9 +148,7 @@ class Recording:
         stream = rr.RecordingStream(self.application, recording_id=self.rid, send_properties=False)
         stream.set_log_time_enabled(False)
         if output.save is not None:
-            target = Path(output.save)
-            if not target.parent.is_dir():
-                raise ValueError(f"--save {target}: the folder {target.parent} does not exist")
+            target = output_file(Path(output.save), flag="--save")  # missing folders are made
             self._temporary = target.with_name(target.name + ".tmp")
             self._temporary.unlink(missing_ok=True)
             stream.save(self._temporary, default_blueprint=self.blueprint)

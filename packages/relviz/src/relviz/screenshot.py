@@ -27,7 +27,9 @@ from typing import Any
 
 import numpy as np
 
+from relsim.files import check_output_file, replace_when_complete
 from relviz.recording import viewer_executable
+from relvox.argtypes import output_file
 from relvox.options import option
 
 
@@ -234,6 +236,7 @@ def screenshot(recording: Path, out: Path, *, config: ScreenshotConfig | None = 
     recording, out = Path(recording).resolve(), Path(out)
     if not recording.is_file():
         raise ValueError(f"{recording} does not exist")
+    check_output_file(out, flag="out")
     with headless_viewer(size=size, timeout=timeout) as client:
         client.open(str(recording))
         state = wait_loaded(client, timeout=timeout)
@@ -248,7 +251,8 @@ def screenshot(recording: Path, out: Path, *, config: ScreenshotConfig | None = 
         state = client.get_state()
     if not png:
         raise ValueError("the viewer returned an empty screenshot")
-    out.write_bytes(png)
+    with replace_when_complete(output_file(out, flag="out")) as stream:  # missing folders are made
+        stream.write(png)
     views = [(v.name, v.view_class) for v in state.views]
     reports = [f"{v.name}: {r.severity}: {r.summary}" for v in state.views for r in v.reports]
     return Screenshot(out, timeline, None if value is None else int(value), views, reports)
