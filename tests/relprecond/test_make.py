@@ -174,6 +174,9 @@ def test_explicit_scenes_are_judged_and_bad_specs_name_the_line(tmp_path, capsys
     assert not (tmp_path / "f.mcap").exists() and not (tmp_path / "x.mcap").exists()
     assert main(["make-task", "unstack", "--counts", "0", "--out", str(tmp_path / "z.mcap"), "--no-progress"]) == 2
     assert "needs at least 2 blocks" in capsys.readouterr().err and not (tmp_path / "z.mcap").exists()
+    # Nor the folders made for it.
+    assert main(["make-task", "unstack", "--counts", "0", "--out", str(tmp_path / "a" / "b" / "c.mcap")]) == 2
+    assert "needs at least 2 blocks" in capsys.readouterr().err and not (tmp_path / "a").exists()
 
 
 def test_command_line_info_and_errors(cut_file, tmp_path, capsys):

@@ -6,6 +6,7 @@ import sys
 import numpy as np
 import pytest
 
+from relvox.argtypes import folders_removed_if_refused, output_file, output_folder
 from relvox.cli import DemoConfig, build_parser, main
 
 
@@ -19,8 +20,9 @@ def test_demo_prints_what_it_did(capsys, tmp_path):
 
 
 def test_demo_rejects_bad_input_without_a_traceback(capsys, tmp_path):
-    assert main(["demo", "--objects", "50"]) == 2
+    assert main(["demo", "--objects", "50", "--out", str(tmp_path / "a" / "b" / "x.npz")]) == 2
     assert "could not place 50 objects" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []  # the folders made for --out are gone again
     (tmp_path / "file").write_text("")
     assert main(["demo", "--out", str(tmp_path / "file" / "x.npz")]) == 2
     assert "cannot make the folder" in capsys.readouterr().err
@@ -38,3 +40,20 @@ def test_the_demo_flags_are_demo_config(flags_follow_config, capsys):
         with pytest.raises(SystemExit):
             parser.parse_args(["demo", flag, value])
         assert f"argument {flag}: {message}" in capsys.readouterr().err.splitlines()[-1]
+
+
+def test_a_refused_command_leaves_none_of_the_folders_it_made(tmp_path):
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    with pytest.raises(ValueError, match="refused"), folders_removed_if_refused():
+        output_file(tmp_path / "a" / "b" / "c.npz", flag="--out")
+        output_folder(tmp_path / "a" / "b" / "d" / "e", flag="--out-dir")
+        output_folder(kept / "f", flag="--out-dir")
+        output_folder(tmp_path / "g", flag="--out-dir")
+        (tmp_path / "g" / "written").write_text("")
+        raise ValueError("refused")
+    # Folders there before, and those the command wrote into, stay; every other one it made is gone.
+    assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*")) == ["g", "g/written", "kept"]
+    with folders_removed_if_refused():
+        output_folder(tmp_path / "h" / "i", flag="--out-dir")
+    assert (tmp_path / "h" / "i").is_dir()  # a command that succeeds keeps them

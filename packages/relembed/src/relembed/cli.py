@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from relembed.config import PRESETS, TrainConfig
-from relvox.argtypes import bounded, device, output_file
+from relvox.argtypes import bounded, device, folders_removed_if_refused, output_file
 from relvox.options import add_options, given_options, read_config, replace_options
 
 
@@ -211,7 +211,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         warnings.simplefilter("default", DatasetRecoveredWarning)
         warnings.showwarning = _show_warning
         try:
-            return run_train(args) if args.command == "train" else run_embed_or_eval(args)
+            with folders_removed_if_refused():
+                return run_train(args) if args.command == "train" else run_embed_or_eval(args)
         except ValueError as error:
             print(f"relembed: error: {error}", file=sys.stderr)
             return 2

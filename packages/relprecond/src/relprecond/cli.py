@@ -19,7 +19,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from relvox.argtypes import bounded, device, output_file, output_folder
+from relvox.argtypes import bounded, device, folders_removed_if_refused, output_file, output_folder
 from relvox.options import add_options, given_options, parse_config, replace_options
 
 if TYPE_CHECKING:
@@ -451,7 +451,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "reproduce": run_reproduce,
     }
     try:
-        return commands[args.command](args)
+        with folders_removed_if_refused():
+            return commands[args.command](args)
     except ValueError as error:
         print(f"relprecond: error: {error}", file=sys.stderr)
         return 2

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from relsim.config import RECORD_PRESETS, RecordConfig, default_worlds
-from relvox.argtypes import bounded, device, output_file
+from relvox.argtypes import bounded, device, folders_removed_if_refused, output_file
 from relvox.options import add_options, given_options, parse_config, write_config
 
 _positive_int = bounded(int, minimum=1)
@@ -235,7 +235,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         warnings.simplefilter("default", DatasetRecoveredWarning)
         warnings.showwarning = _show_warning
         try:
-            return commands[args.command](args)
+            with folders_removed_if_refused():
+                return commands[args.command](args)
         except ValueError as error:
             print(f"relsim: error: {error}", file=sys.stderr)
             return 2

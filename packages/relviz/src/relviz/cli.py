@@ -15,7 +15,7 @@ from relviz.raw import CONVERT_TIMEOUT
 from relviz.recording import Output, Recording, recording_id
 from relviz.screenshot import ScreenshotConfig
 from relviz.selection import parse_selection
-from relvox.argtypes import bounded, device
+from relvox.argtypes import bounded, device, folders_removed_if_refused
 from relvox.options import add_options, given_options, parse_config, replace_options
 
 if TYPE_CHECKING:
@@ -338,7 +338,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     handlers = {"replay": run_replay, "embeddings": run_embeddings, "raw": run_raw, "screenshot": run_screenshot}
     try:
-        return handlers[args.command](args)
+        with folders_removed_if_refused():
+            return handlers[args.command](args)
     except ValueError as error:
         print(f"relviz: error: {error}", file=sys.stderr)
         return 2

@@ -4,8 +4,10 @@ messages), and the output paths they write to."""
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager, suppress
 from pathlib import Path
 
 
@@ -52,10 +54,34 @@ def output_folder(path: Path, *, flag: str) -> Path:
     """The folder ``path`` for a command to write into, made with its parents if missing; ``ValueError`` if
     it is a file."""
     path = Path(path)
+    missing = list(itertools.takewhile(lambda folder: not folder.exists(), (path, *path.parents)))
     try:
         path.mkdir(parents=True, exist_ok=True)
     except (FileExistsError, NotADirectoryError):
         raise ValueError(f"{flag}: cannot make the folder {path}: it or one above it is a file") from None
     except OSError as error:
         raise ValueError(f"{flag}: cannot make the folder {path} ({error.strerror})") from None
+    if _made:
+        _made[-1].extend(missing)
     return path
+
+
+#: The folders :func:`output_folder` made, one list per open :func:`folders_removed_if_refused` block.
+_made: list[list[Path]] = []
+
+
+@contextmanager
+def folders_removed_if_refused() -> Iterator[None]:
+    """Folders that :func:`output_file` and :func:`output_folder` make inside the block are removed again,
+    where still empty, if it raises: a refused command leaves no empty folders behind."""
+    made: list[Path] = []
+    _made.append(made)
+    try:
+        yield
+    except BaseException:
+        for folder in sorted(made, key=lambda folder: len(folder.absolute().parts), reverse=True):  # deepest first
+            with suppress(OSError):  # not empty: the command wrote there, or another run did
+                folder.rmdir()
+        raise
+    finally:
+        _made.pop()

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from relvox.argtypes import device, output_file
+from relvox.argtypes import device, folders_removed_if_refused, output_file
 from relvox.codec import pack_voxels
 from relvox.features import DISCRETE_REGIONS, discrete_relation, region_name
 from relvox.options import add_options, option, parse_config
@@ -105,9 +105,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "demo":
             config = parse_config(DemoConfig, args)
-            if config.out is not None:
-                output_file(config.out, flag="--out")
-            return run_demo(config)
+            with folders_removed_if_refused():
+                if config.out is not None:
+                    output_file(config.out, flag="--out")
+                return run_demo(config)
     except ValueError as error:
         print(f"relvox: error: {error}", file=sys.stderr)
         return 2
