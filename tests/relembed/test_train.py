@@ -127,6 +127,41 @@ def test_a_compiled_run_compiles_its_encoder_and_writes_the_same_checkpoint_keys
     assert loaded.encoder.state_dict().keys() == new_run(loaded.config, fingerprint="").encoder.state_dict().keys()
 
 
+def test_workers_is_the_decoding_flag_of_every_command_and_decode_workers_still_works(tmp_path, monkeypatch, capsys):
+    import importlib
+
+    import relembed.checkpoint
+    import relembed.data
+
+    training = importlib.import_module("relembed.train")  # the module: the package exports its function train
+    asked = []
+
+    def load_scenes(data, *, workers, **_):
+        asked.append(workers)
+        raise ValueError("decoding stops here")
+
+    def train(data, out, config, *, decode_workers, **_):
+        asked.append(decode_workers)
+        raise ValueError("training stops here")
+
+    monkeypatch.setattr(relembed.checkpoint, "load_checkpoint", lambda *_, **__: None)
+    monkeypatch.setattr(relembed.data, "load_scenes", load_scenes)
+    monkeypatch.setattr(training, "train", train)
+    data = ["--data", str(tmp_path / "pairs.mcap")]
+    commands = (
+        ["train", *data, "--out", str(tmp_path / "run"), "--preset", "cpu-small", "--no-progress"],
+        ["eval", *data, "--checkpoint", "c.pt"],
+        ["embed", *data, "--checkpoint", "c.pt", "--out", str(tmp_path / "e.npz")],
+    )
+    for command in commands:
+        for flag, value in (("--workers", 3), ("--decode-workers", 2)):
+            assert main([*command, flag, str(value)]) == 2
+            assert asked.pop() == value and "stops here" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([*commands[1], "--workers", "0"])
+    assert "argument --workers/--decode-workers: must be >= 1, got 0" in capsys.readouterr().err
+
+
 def test_command_line(few_pairs, tmp_path, capsys):
     out = tmp_path / "cli"
     common = ["--preset", "cpu-small", "--grid", "40", "--epochs", "1", "--batch-size", "24", "--no-progress"]

@@ -54,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="compile the encoder with torch.compile (the same function; about half a minute of compiling first; "
         "the paper preset trained 1,851 against 1,706 samples/s on an H200)",
     )
-    _add_decode_workers(train)
+    _add_workers(train)
     train.add_argument("--resume", action="store_true", help="continue the run in --out")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     for name in ("embed", "eval"):
@@ -64,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
         sub.add_argument("--checkpoint", type=Path, required=True)
         sub.add_argument("--data", type=Path, nargs="+", required=True)
         sub.add_argument("--device", type=device, default="cpu", help="torch device: cpu or cuda:N (default cpu)")
-        _add_decode_workers(sub)
+        _add_workers(sub)
         if name == "embed":
             sub.add_argument(
                 "--out", type=Path, required=True, help=".npz with embeddings (N, 256) and scene indices; folders are made"
@@ -74,18 +74,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _add_decode_workers(parser: argparse.ArgumentParser) -> None:
+def _add_workers(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--decode-workers",
+        "--workers",
+        "--decode-workers",  # its earlier name, still read
+        dest="workers",
         type=bounded(int, minimum=1),
         help="processes decoding the datasets' scenes (default: one per core, shared by torchrun's ranks on a host)",
     )
 
 
-def _decode_workers(args: argparse.Namespace) -> int:
+def _workers(args: argparse.Namespace) -> int:
     from relembed.data import default_load_workers
 
-    return args.decode_workers if args.decode_workers is not None else default_load_workers()
+    return args.workers if args.workers is not None else default_load_workers()
 
 
 def train_config(args: argparse.Namespace) -> TrainConfig:
@@ -143,7 +145,7 @@ def run_train(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             on_epoch=report,
             launch=launch,
-            decode_workers=_decode_workers(args),
+            decode_workers=_workers(args),
             compiled=args.compile,
         )
     finally:
@@ -170,7 +172,7 @@ def run_embed_or_eval(args: argparse.Namespace) -> int:
     elif args.json is not None:
         check_output_file(args.json, flag="--json")
     run = load_checkpoint(args.checkpoint, device=device)
-    table = load_scenes(args.data, workers=_decode_workers(args))
+    table = load_scenes(args.data, workers=_workers(args))
     rows = np.arange(len(table))
     if args.command == "embed":
         embeddings = embed_table(run, table, rows, device=device).cpu().numpy()
