@@ -18,6 +18,7 @@ from relsim.datasets.check import check_dataset
 from relsim.datasets.format import DatasetDamagedError, DatasetRecoveredWarning
 from relsim.datasets.reader import DatasetReader, detect_format
 from relvox import voxelize
+from relvox.options import write_config
 
 CONFIG = TaskDatasetConfig(
     "cut",
@@ -248,3 +249,38 @@ def test_the_make_task_flags_are_make_task_config(flags_follow_config, tmp_path,
         assert f"argument {flag}: {message}" in capsys.readouterr().err.splitlines()[-1]
     assert main(["make-task", "--preset", "tiny", "--out-dir", str(tmp_path), "--scenes", "5"]) == 2
     assert "--preset defines the pools itself: leave out --scenes" in capsys.readouterr().err
+
+
+def test_make_task_reruns_a_task_file_or_a_saved_config_with_the_flags_given_in_place(cut_file, tmp_path, monkeypatch, capsys):
+    made = tmp_path / "made.mcap"
+    argv = ["--counts", "0", "1", "--scenes", "1", "--seed", "4", "--workers", "1", "--no-progress"]
+    assert main(["make-task", "cut", *argv, "--out", str(made)]) == 0
+    # The file's own config makes the same file again.
+    remade = tmp_path / "again.mcap"
+    assert main(["make-task", "--config", str(made), "--workers", "1", "--no-progress", "--out", str(remade)]) == 0
+    assert raw_messages(remade) == raw_messages(made)
+    asked = []
+
+    def make(path, config, **options):
+        asked.append(config)
+        return SimpleNamespace(path=path, scenes=config.scenes, computed=0, seconds=0.0, counters={})
+
+    monkeypatch.setattr(relprecond.make, "make_task", make)
+    assert main(["make-task", "--config", str(made), "--seed", "7", "--scenes", "2", "--out", str(tmp_path / "b.mcap")]) == 0
+    config = asked.pop()
+    assert config.task == "cut" and config.pools == (Pool(0, "standard", "train", 2), Pool(1, "standard", "train", 2))
+    assert config.generation == GenerationConfig(seed=7)
+    saved = tmp_path / "saved.json"
+    write_config(MakeTaskConfig(counts=(2,), scenes=3, part="test"), saved)
+    assert main(["make-task", "unstack", "--config", str(saved), "--counts", "3", "--out", str(tmp_path / "c.mcap")]) == 0
+    assert asked.pop().pools == (Pool(3, "standard", "test", 3),)
+    capsys.readouterr()
+    for extra, message in (
+        (["sweep", "--config", str(made)], f"--config {made} is a cut task file: leave out the task sweep or name cut"),
+        (["--config", str(cut_file)], "its pools differ in size, family or part, which --counts cannot repeat"),
+        (["--config", str(made), "--scenes-from", str(saved)], "gives the pools of a --counts run: leave out --scenes-from"),
+    ):
+        assert main(["make-task", *extra, "--out", str(tmp_path / "d.mcap")]) == 2, extra
+        error = capsys.readouterr().err
+        assert message in error and error.count("\n") == 1, extra
+    assert asked == [] and not (tmp_path / "d.mcap").exists()

@@ -1,17 +1,21 @@
 """relprecond probe: the pair targets on hand-built scenes, the probe where the answer is known, the CLI."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+import relprecond.probe
 from relprecond.cli import main
+from relprecond.config import ProbeConfig
 from relprecond.inputs import Encoder
 from relprecond.probe import FEATURES, PairTable, out_of_fold, probe_target, scene_folds
 from relprecond.probe_targets import TARGETS, scene_pair_targets
 from relprecond.schema import TaskScene
 from relprecond.stats import bootstrap_interval
 from relvox import Cuboid, Pose, SceneObject, voxelize
+from relvox.options import config_to_dict, write_config
 from relvox.sensor import workspace_grid
 
 # The session fixtures these tests share are built once, by one xdist worker (pyproject: --dist loadgroup).
@@ -115,3 +119,30 @@ def test_the_probe_command_writes_its_table_and_caches_no_untrained_relations_be
         assert main([*args, *wrong, "--out", str(refused)]) == 2
         error = capsys.readouterr().err.strip()
         assert error.startswith("relprecond: error: ") and "\n" not in error and not refused.exists()
+
+
+def test_a_probe_reruns_from_its_result_or_a_saved_config_with_the_flags_given_in_place(tmp_path, monkeypatch, capsys):
+    probed = []
+
+    def probe_task_files(config, **_):
+        probed.append(config)
+        raise ValueError("probing stops here")
+
+    monkeypatch.setattr(relprecond.probe, "probe_task_files", probe_task_files)
+    saved = ProbeConfig(task_files=(tmp_path / "u.mcap",), encoder=tmp_path / "e.pt", folds=4, untrained_seed=2)
+    result = tmp_path / "probe.json"  # what `probe --out` writes holds its config among the results
+    result.write_text(json.dumps({"format": "relprecond-probe-1", "config": config_to_dict(saved), "targets": {}}))
+    write_config(saved, tmp_path / "saved.json")
+    for path in (result, tmp_path / "saved.json"):
+        assert main(["probe", "--config", str(path), "--folds", "3", "--no-progress"]) == 2
+        assert "probing stops here" in capsys.readouterr().err
+        assert probed.pop() == ProbeConfig(
+            task_files=(tmp_path / "u.mcap",), encoder=tmp_path / "e.pt", folds=3, untrained_seed=2
+        )
+    assert main(["probe", "--config", str(tmp_path / "saved.json"), "--task", str(tmp_path / "v.mcap")]) == 2
+    assert probed.pop().task_files == (Path(tmp_path / "v.mcap"),)
+    capsys.readouterr()
+    (tmp_path / "other.json").write_text(json.dumps({"format": "relprecond-probe-1", "targets": {}}))
+    assert main(["probe", "--config", str(tmp_path / "other.json")]) == 2
+    error = capsys.readouterr().err
+    assert error == f"relprecond: error: --config {tmp_path / 'other.json'}: a relprecond-probe-1 result without its config\n"

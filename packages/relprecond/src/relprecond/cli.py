@@ -23,7 +23,7 @@ from relvox.argtypes import bounded, device, folders_removed_if_refused, output_
 from relvox.options import add_options, given_options, parse_config, replace_options
 
 if TYPE_CHECKING:
-    from relprecond.config import EvalConfig, ReproduceConfig
+    from relprecond.config import EvalConfig, MakeTaskConfig, ReproduceConfig
 
 if TYPE_CHECKING:
     from relprecond.make import TaskDatasetConfig
@@ -47,6 +47,13 @@ def build_parser() -> argparse.ArgumentParser:
     target.add_argument("--out", type=Path, help="the dataset to write (.mcap); missing folders are made")
     target.add_argument("--out-dir", type=Path, help="with --preset: one dataset per task into this folder (made if missing)")
     make.add_argument("--preset", choices=tuple(PRESET_SIZES), help="every pool of the paper's splits, for every task")
+    make.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE",
+        help="start from a task file that --counts made (its task, pools and generation) or a saved config (JSON); "
+        "flags given override it",
+    )
     add_options(make, MakeTaskConfig, config_file=False)
     make.add_argument("--scenes-from", type=Path, help="label and sense the explicit scenes of this JSON-lines file")
     state = make.add_mutually_exclusive_group()
@@ -81,6 +88,13 @@ def build_parser() -> argparse.ArgumentParser:
     _add_no_progress(predict)
     probe = commands.add_parser(
         "probe", help="linear probes of relation features (learned, untrained, DiscreteRel, centroids) on task scenes' pairs"
+    )
+    probe.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE.json",
+        help="start from this config: a saved one, or the config of a probe result (`relprecond probe --out`); "
+        "flags given override it",
     )
     add_options(probe, ProbeConfig, config_file=False)
     probe.add_argument("--out", type=Path, help="write the result as JSON here and its table as Markdown beside it (.md)")
@@ -133,7 +147,7 @@ def _configs(args: argparse.Namespace) -> tuple[list[tuple[Path, TaskDatasetConf
     from relprecond.splits import preset_pools
     from relprecond.tasks import TASKS, Pool
 
-    options = parse_config(MakeTaskConfig, args)
+    task, options = _make_task_options(args)
     pool_flags = [f"--{name}" for name in ("counts", "scenes", "family", "part") if name in given_options(MakeTaskConfig, args)]
     if args.preset is not None:
         if args.out_dir is None:
@@ -142,13 +156,13 @@ def _configs(args: argparse.Namespace) -> tuple[list[tuple[Path, TaskDatasetConf
             given = ", ".join([*pool_flags, *(["--scenes-from"] if args.scenes_from else [])])
             raise ValueError(f"--preset defines the pools itself: leave out {given}")
         output_folder(args.out_dir, flag="--out-dir")
-        tasks = [args.task] if args.task else list(TASKS)
+        tasks = [task] if task else list(TASKS)
         configs = [
             (args.out_dir / f"{task}.mcap", TaskDatasetConfig(task, preset_pools(task, args.preset), options.generation))
             for task in tasks
         ]
         return configs, options.workers
-    if args.task is None:
+    if task is None:
         raise ValueError("name the task (sweep, cut or unstack), or give --preset")
     if args.out is None:
         raise ValueError("--out-dir goes with --preset; give --out FILE.mcap")
@@ -160,8 +174,59 @@ def _configs(args: argparse.Namespace) -> tuple[list[tuple[Path, TaskDatasetConf
         if not options.counts:
             raise ValueError("give --counts (e.g. --counts 3 4), --scenes-from or --preset")
         pools = options.pools()
-    config = TaskDatasetConfig(args.task, pools, options.generation)
+    config = TaskDatasetConfig(task, pools, options.generation)
     return [(output_file(args.out, flag="--out"), config)], options.workers
+
+
+def _make_task_options(args: argparse.Namespace) -> tuple[str | None, MakeTaskConfig]:
+    """The task and options of ``make-task``: ``--config`` (a task file or a saved config), else the defaults,
+    with the task and the flags given in place of theirs."""
+    from relprecond.config import MakeTaskConfig
+    from relsim.datasets.scan import MAGIC
+
+    if args.config is None:
+        return args.task, parse_config(MakeTaskConfig, args)
+    try:
+        with open(args.config, "rb") as stream:
+            is_task_file = stream.read(len(MAGIC)) == MAGIC
+    except OSError:
+        is_task_file = False  # read_config says why it cannot be read
+    if not is_task_file:
+        return args.task, parse_config(MakeTaskConfig, args)
+    if args.preset is not None or args.scenes_from is not None:
+        leave = "--preset" if args.preset is not None else "--scenes-from"
+        raise ValueError(f"--config {args.config} gives the pools of a --counts run: leave out {leave}")
+    task, saved = _options_of_task_file(args.config)
+    if args.task is not None and args.task != task:
+        raise ValueError(f"--config {args.config} is a {task} task file: leave out the task {args.task} or name {task}")
+    return task, replace_options(saved, given_options(MakeTaskConfig, args))
+
+
+def _options_of_task_file(path: Path) -> tuple[str, MakeTaskConfig]:
+    """The task and the ``make-task`` options that made the task file ``path`` (one of ``--counts``)."""
+    from relprecond.config import MakeTaskConfig
+    from relprecond.make import TaskDatasetConfig
+    from relprecond.schema import TASK_FORMAT
+    from relsim.datasets.format import DatasetRecoveredWarning
+    from relsim.datasets.shards import open_dataset
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DatasetRecoveredWarning)  # its config is whole in a damaged file too
+        with open_dataset(path, format=TASK_FORMAT) as reader:
+            metadata, identity = dict(reader.metadata), reader.config
+    try:
+        config = TaskDatasetConfig.from_identity(identity)
+    except ValueError as error:
+        raise ValueError(f"--config {path}: {error}") from None
+    pools = config.pools
+    if metadata.get("scenes_from_sha256") or len({(p.scenes, p.family, p.part) for p in pools}) > 1:
+        how = "made by --scenes-from" if metadata.get("scenes_from_sha256") else "its pools differ in size, family or part"
+        raise ValueError(f"--config {path}: {how}, which --counts cannot repeat; rerun it the way it was made")
+    first = pools[0]
+    counts = tuple(pool.count for pool in pools)
+    return config.task, MakeTaskConfig(
+        counts=counts, scenes=first.scenes, family=first.family, part=first.part, generation=config.generation
+    )
 
 
 def run_make(args: argparse.Namespace) -> int:
@@ -366,10 +431,13 @@ def run_predict(args: argparse.Namespace) -> int:
 
 
 def run_probe(args: argparse.Namespace) -> int:
-    from relprecond.config import ProbeConfig
+    from relprecond.config import ProbeConfig, read_probe_config
     from relprecond.probe import probe_markdown, probe_task_files, write_probe
 
-    config = parse_config(ProbeConfig, args)
+    if args.config is None:
+        config = parse_config(ProbeConfig, args)
+    else:
+        config = replace_options(read_probe_config(args.config), given_options(ProbeConfig, args))
     _check_device(config.device)
     _check_out(args.out)
     result = probe_task_files(config, progress=not args.no_progress)

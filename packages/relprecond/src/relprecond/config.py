@@ -20,6 +20,8 @@ from relvox.options import option, read_config
 
 #: The format of an evaluation's result file (``relprecond eval --out``).
 RESULT_FORMAT = "relprecond-eval-1"
+#: The format of a probe's result file (``relprecond probe --out``).
+PROBE_FORMAT = "relprecond-probe-1"
 #: Where the encoder is looked for when none is given: this variable, then this path (from the working folder).
 ENCODER_VARIABLE = "RELPRECOND_ENCODER"
 DEFAULT_ENCODER = Path("runs/encoder/checkpoint.pt")
@@ -134,6 +136,25 @@ class ProbeConfig:
             raise ValueError(f"folds must be an integer >= 2, got {self.folds!r}")
         if isinstance(self.untrained_seed, bool) or not isinstance(self.untrained_seed, int) or self.untrained_seed < 0:
             raise ValueError(f"untrained_seed must be an integer >= 0, got {self.untrained_seed!r}")
+
+
+def _config_of_probe(data: Any) -> Any:
+    """The config of a probe's result, or ``data`` itself."""
+    if not (isinstance(data, dict) and data.get("format") == PROBE_FORMAT):
+        return data
+    if not isinstance(data.get("config"), dict):
+        raise ValueError(f"a {PROBE_FORMAT} result without its config")
+    return data["config"]
+
+
+def read_probe_config(path: Path) -> ProbeConfig:
+    """The :class:`ProbeConfig` of a file: a saved config (:func:`relvox.options.write_config`) or the result
+    of ``relprecond probe --out``.
+
+    Raises:
+        ValueError: in one line naming the file, for a file that is neither or a bad value.
+    """
+    return read_config(ProbeConfig, path, unwrap=_config_of_probe)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from relprecond.config import ProbeConfig
+from relprecond.config import PROBE_FORMAT, ProbeConfig
 from relprecond.evaluate import read_task_file, resolve_encoder, task_of, write_result
 from relprecond.inputs import (
     RELATION_SOURCES,
@@ -38,8 +38,6 @@ from relsim.files import replace_when_complete
 from relsim.provenance import package_versions, source_revision
 from relvox import centroid_box_features, discrete_relation, voxelize
 
-#: The format of a probe's result file (``relprecond probe --out``).
-PROBE_FORMAT = "relprecond-probe-1"
 FEATURES = ("learned", "untrained", "discrete", "centroid_box")
 #: The probe's inverse regularisation strength, fixed: tuning it on the folds would tune on the measure itself.
 PROBE_C = 1.0
