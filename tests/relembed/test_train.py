@@ -241,9 +241,9 @@ def test_the_effect_head_fitted_alone_learns_and_leaves_the_encoder(pairs, few_p
     assert after["contact_mean"] < 0.98 * before["contact_mean"], (before, after)
     assert after["orientation"] < before["orientation"], (before, after)
     assert metrics["head_epochs"] == 30 and {"head_position_prediction", "head_orientation_prediction"} <= set(metrics)
-    again = new_run(config, fingerprint="")
-    fit_head(again, table, rows, device="cpu")
-    assert all(torch.equal(v, again.head.state_dict()[k]) for k, v in run.head.state_dict().items())
+    refitted = new_run(config, fingerprint="")
+    fit_head(refitted, table, rows, device="cpu")
+    assert all(torch.equal(v, refitted.head.state_dict()[k]) for k, v in run.head.state_dict().items())
 
     one = dataclasses.replace(config, epochs=1, head_epochs=2, validation_fraction=FEW.validation_fraction)
     trained = train([few_pairs], tmp_path / "run", one, progress=False)

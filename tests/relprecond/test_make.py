@@ -66,9 +66,9 @@ def raw_messages(path):
 
 
 def test_the_same_seed_gives_the_same_scenes_whatever_the_batch_size(cut_file, tmp_path):
-    again = tmp_path / "again.mcap"
-    make_task(again, dataclasses.replace(CONFIG, batch_size=3), workers=1)
-    assert raw_messages(again) == raw_messages(cut_file)  # (the chunks differ: one per batch)
+    rebatched = tmp_path / "rebatched.mcap"
+    make_task(rebatched, dataclasses.replace(CONFIG, batch_size=3), workers=1)
+    assert raw_messages(rebatched) == raw_messages(cut_file)  # (the chunks differ: one per batch)
     other = tmp_path / "other.mcap"
     seed = dataclasses.replace(CONFIG.generation, seed=5)
     make_task(other, dataclasses.replace(CONFIG, pools=(Pool(0, "standard", "train", 1),), generation=seed), workers=1)
@@ -256,7 +256,7 @@ def test_make_task_reruns_a_task_file_or_a_saved_config_with_the_flags_given_in_
     argv = ["--counts", "0", "1", "--scenes", "1", "--seed", "4", "--workers", "1", "--no-progress"]
     assert main(["make-task", "cut", *argv, "--out", str(made)]) == 0
     # The file's own config makes the same file again.
-    remade = tmp_path / "again.mcap"
+    remade = tmp_path / "remade.mcap"
     assert main(["make-task", "--config", str(made), "--workers", "1", "--no-progress", "--out", str(remade)]) == 0
     assert raw_messages(remade) == raw_messages(made)
     asked = []

@@ -303,8 +303,8 @@ def test_every_built_in_plugin_fits_and_predicts_on_a_tiny_task(plugin, unstack_
     assert len(result["predictions"]) == 16 and 0.0 <= result["weighted_f1"]["mean"] <= 1.0
     assert all(0.0 <= p["probability"] <= 1.0 for p in result["predictions"])
     if plugin in ("gnn", "centroid"):  # seeds make runs repeatable
-        again = evaluate_plugin(config)
-        assert [p["probability"] for p in again["predictions"]] == [p["probability"] for p in result["predictions"]]
+        second_run = evaluate_plugin(config)
+        assert [p["probability"] for p in second_run["predictions"]] == [p["probability"] for p in result["predictions"]]
 
 
 @pytest.mark.slow

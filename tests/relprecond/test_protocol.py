@@ -34,9 +34,9 @@ def test_the_bootstrap_interval_is_the_percentile_of_scores_on_resampled_scenes_
     predictions = np.stack([np.where(rng.random(23) < 0.7, truth, ~truth) for _ in range(3)])
     interval = bootstrap_interval(truth, predictions, resamples=200, seed=9)
     # The same draws, scored one by one with scikit-learn's weighted F1 (a drawn scene counts as often as drawn).
-    again = np.random.default_rng(9)
-    draws = scene_draws(23, 200, again)
-    seeds = again.integers(0, 3, size=(200, 3))
+    same_draws = np.random.default_rng(9)
+    draws = scene_draws(23, 200, same_draws)
+    seeds = same_draws.integers(0, 3, size=(200, 3))
     values = [
         np.mean([f1_score(truth, predictions[r], average="weighted", sample_weight=draws[b], zero_division=0) for r in seeds[b]])
         for b in range(200)

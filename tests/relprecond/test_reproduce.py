@@ -80,9 +80,9 @@ def test_every_stage_runs_into_a_new_folder_and_a_second_run_recomputes_nothing(
         ("relprecond.reproduce", "evaluate_plugin"),
     ):
         monkeypatch.setattr(importlib.import_module(module), name, refuse)
-    again = reproduce(folder, config, say=lambda message: None)
-    assert "Cells that failed" not in again.read_text()
-    assert [line for line in again.read_text().splitlines() if line.startswith("| centroid")] == [
+    resumed_report = reproduce(folder, config, say=lambda message: None)
+    assert "Cells that failed" not in resumed_report.read_text()
+    assert [line for line in resumed_report.read_text().splitlines() if line.startswith("| centroid")] == [
         line for line in text.splitlines() if line.startswith("| centroid")
     ]
     monkeypatch.undo()

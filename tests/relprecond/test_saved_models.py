@@ -272,9 +272,9 @@ def test_eval_and_train_start_from_a_saved_config_or_an_eval_result(unstack_file
         "centroid", unstack_file, "345-7", seeds=SEEDS, folds=2, scale="demo", test_task=unstack_file, test_part="all"
     )
     assert read_eval_config(first) == wanted
-    again = tmp_path / "new" / "r.json"
-    assert main(["eval", "--config", str(first), "--seeds", "1", "--out", str(again), "--no-progress"]) == 0
-    assert json.loads(again.read_text())["config"] == {**result["config"], "seeds": [0]}
+    rerun = tmp_path / "new" / "r.json"
+    assert main(["eval", "--config", str(first), "--seeds", "1", "--out", str(rerun), "--no-progress"]) == 0
+    assert json.loads(rerun.read_text())["config"] == {**result["config"], "seeds": [0]}
     saved = tmp_path / "config.json"
     write_config(wanted, saved)
     model = tmp_path / "m.relp"

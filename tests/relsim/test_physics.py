@@ -112,8 +112,8 @@ def test_no_nan_and_penetration_stays_small(handmade):
 
 def test_same_batch_same_effects(handmade):
     scenes, effects = handmade
-    again = PairSimulator(PHYSICS).simulate(scenes)
-    for first, second in zip(effects, again, strict=True):
+    second_run = PairSimulator(PHYSICS).simulate(scenes)
+    for first, second in zip(effects, second_run, strict=True):
         for a, b in zip(first, second, strict=True):
             assert np.array_equal(a.delta_position, b.delta_position) and np.array_equal(a.contact_points, b.contact_points)
 

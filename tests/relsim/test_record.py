@@ -39,8 +39,8 @@ def test_same_seed_same_file_and_resume_of_a_complete_file(tmp_path):
     record(second, fast_config(3, 2), workers=1)
     assert first.read_bytes() == second.read_bytes()
     assert result.scenes == result.simulated == 3 and result.actions == 3 * (18 + 1)  # 18 pushes and the release
-    again = record(first, fast_config(3, 2), workers=1, resume=True)
-    assert again.simulated == 0 and raw_scenes(first) == raw_scenes(second)
+    resume_result = record(first, fast_config(3, 2), workers=1, resume=True)
+    assert resume_result.simulated == 0 and raw_scenes(first) == raw_scenes(second)
     other = tmp_path / "c.mcap"
     record(other, fast_config(3, 2, seed=1), workers=1)
     assert raw_scenes(other) != raw_scenes(first)

@@ -140,8 +140,8 @@ def test_near_placements_sit_within_the_near_gap():
 def test_scenes_depend_only_on_seed_and_index():
     config, actions = SceneConfig(), ActionConfig()
     first = sample_scene(7, seed=3, scene=config, actions=actions)
-    again = sample_scene(7, seed=3, scene=config, actions=actions)
-    assert scene_to_spec(first) == scene_to_spec(again)
+    second = sample_scene(7, seed=3, scene=config, actions=actions)
+    assert scene_to_spec(first) == scene_to_spec(second)
     assert scene_to_spec(sample_scene(7, seed=4, scene=config, actions=actions)) != scene_to_spec(first)
     assert scene_to_spec(sample_scene(8, seed=3, scene=config, actions=actions)) != scene_to_spec(first)
 

@@ -88,8 +88,8 @@ def test_two_ranks_record_what_one_process_records_and_resume_per_shard(tmp_path
     data = shards[1].read_bytes()
     shards[1].write_bytes(data[: len(data) // 2])
     assert not check_dataset(manifest).ok
-    again = torchrun("record", "out.mcap", *common, cwd=tmp_path)
-    assert again.returncode != 0 and "exists; pass --resume" in again.stderr
+    second_launch = torchrun("record", "out.mcap", *common, cwd=tmp_path)
+    assert second_launch.returncode != 0 and "exists; pass --resume" in second_launch.stderr
     resumed = torchrun("record", "out.mcap", *common, "--resume", cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     kept = len(raw_scenes(one)) - int(resumed.stdout.split("(")[1].split(" simulated")[0])

@@ -116,10 +116,10 @@ def test_trajectories_on_the_sample_timeline(saved, records):
 
 
 def test_two_runs_give_the_same_recording(pairs, saved, tmp_path, relviz):
-    again = tmp_path / "again.rrd"
-    code, out, _ = relviz("replay", pairs, "--save", again, "--no-progress")
+    replayed = tmp_path / "replayed.rrd"
+    code, out, _ = relviz("replay", pairs, "--save", replayed, "--no-progress")
     assert code == 0 and "6 scenes, 222 actions, 2220 trajectory samples" in out
-    first, second = read_recording(saved), read_recording(again)
+    first, second = read_recording(saved), read_recording(replayed)
     assert first.recording_id == second.recording_id
     assert first.comparable() == second.comparable()
     assert not list(tmp_path.glob("*.tmp"))
@@ -175,11 +175,11 @@ def test_a_sharded_recording_replays_as_the_one_file(pairs, saved, tmp_path, rel
         entries.append(ShardEntry(shard.name, first, stop))
     manifest = manifest_path(tmp_path / "pairs.mcap")
     write_manifest(manifest, Manifest("relsim pair dataset", 6, tuple(entries)))
-    again = tmp_path / "sharded.rrd"
-    code, out, err = relviz("replay", manifest, "--save", again, "--no-progress")
+    replayed = tmp_path / "sharded.rrd"
+    code, out, err = relviz("replay", manifest, "--save", replayed, "--no-progress")
     assert code == 0, err
     assert "6 scenes, 222 actions, 2220 trajectory samples" in out
-    one, sharded = read_recording(saved).comparable(), read_recording(again).comparable()
+    one, sharded = read_recording(saved).comparable(), read_recording(replayed).comparable()
     panel = ("/text/dataset", "TextDocument:text")
     assert "### pairs.shards.json" in sharded.pop(panel)[0][1][0] and "### pairs.mcap" in one.pop(panel)[0][1][0]
     assert one == sharded  # everything but the dataset's name

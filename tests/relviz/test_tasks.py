@@ -153,9 +153,9 @@ def test_sweep_shows_the_stick_its_travel_and_where_the_objects_ended(saved, tas
 
 
 def test_the_recording_is_reproducible(task_files, saved, tmp_path, relviz):
-    again = tmp_path / "again.rrd"
-    assert relviz("replay", task_files["cut"], "--save", again, "--no-progress")[0] == 0
-    first, second = read_recording(saved["cut"]), read_recording(again)
+    replayed = tmp_path / "replayed.rrd"
+    assert relviz("replay", task_files["cut"], "--save", replayed, "--no-progress")[0] == 0
+    first, second = read_recording(saved["cut"]), read_recording(replayed)
     assert first.recording_id == second.recording_id and first.comparable() == second.comparable()
     other = tmp_path / "other.rrd"
     code, text, _ = relviz("replay", task_files["cut"], "--scenes", "1", "--voxels", "points", "--save", other, "--no-progress")

@@ -32,8 +32,8 @@ def test_pack_round_trips_bit_exactly(shape, compress):
     boolean = rng.random(shape) < 0.1
     assert np.array_equal(unpack_voxels(pack_voxels(boolean, compress=compress)), boolean)
     labels = rng.integers(0, 256, shape, dtype=np.uint8)
-    again = unpack_voxels(pack_voxels(labels, compress=compress))
-    assert again.dtype == np.uint8 and np.array_equal(again, labels)
+    unpacked = unpack_voxels(pack_voxels(labels, compress=compress))
+    assert unpacked.dtype == np.uint8 and np.array_equal(unpacked, labels)
 
 
 def test_packed_pair_grids_are_compact():

@@ -130,13 +130,13 @@ def test_shape_and_object_specs_round_trip():
     rng = np.random.default_rng(3)
     shapes = [sample_primitive(rng) for _ in range(6)] + [Knife(), MeshShape.from_trimesh(trimesh.creation.icosphere(1, 0.05))]
     for shape in shapes:
-        again = shape_from_spec(shape.to_spec())
-        assert type(again) is type(shape)
-        assert again.to_spec() == shape.to_spec()
+        rebuilt = shape_from_spec(shape.to_spec())
+        assert type(rebuilt) is type(shape)
+        assert rebuilt.to_spec() == shape.to_spec()
     obj = SceneObject(Cuboid((0.1, 0.1, 0.1)), Pose.from_xyz_yaw((0.1, 0.2, 0.3), 0.4), label="food", name="apple")
-    again = SceneObject.from_spec(obj.to_spec())
-    assert again.label == "food" and again.name == "apple"
-    np.testing.assert_array_equal(again.pose.rotation, obj.pose.rotation)
+    rebuilt = SceneObject.from_spec(obj.to_spec())
+    assert rebuilt.label == "food" and rebuilt.name == "apple"
+    np.testing.assert_array_equal(rebuilt.pose.rotation, obj.pose.rotation)
     with pytest.raises(ValueError, match="unknown shape kind 'cone'; known kinds: cuboid, cylinder, knife, mesh, sphere"):
         shape_from_spec({"kind": "cone"})
     with pytest.raises(ValueError, match="bad fields for shape kind 'sphere'"):

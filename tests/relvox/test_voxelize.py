@@ -164,10 +164,10 @@ def test_pair_grid_is_invariant_to_moving_the_pair_and_to_turning_it_with_remove
         )
         motion = Pose(turn.position, np.eye(3)).compose(about_anchor)
         moved = [SceneObject(o.shape, motion.compose(o.pose)) for o in (anchor, referrant)]
-        again = pair_grid(*moved, grid=layout, remove_yaw=True)
+        moved_grid = pair_grid(*moved, grid=layout, remove_yaw=True)
         # Rounding in the pose arithmetic (~1e-16 m) may flip a voxel whose centre lies on a surface.
-        assert np.count_nonzero(again != reference) <= 2
-        assert np.array_equal(again[0], again[1] | again[2])
+        assert np.count_nonzero(moved_grid != reference) <= 2
+        assert np.array_equal(moved_grid[0], moved_grid[1] | moved_grid[2])
         shifted = [SceneObject(o.shape, Pose(turn.position, np.eye(3)).compose(o.pose)) for o in (anchor, referrant)]
         assert np.count_nonzero(pair_grid(*shifted, grid=layout) != pair_grid(anchor, referrant, grid=layout)) <= 2
 
