@@ -3,12 +3,10 @@
 :class:`TorchEstimator` runs the paper's recipe: Adam, the learning rate decayed by 0.995 after every
 epoch, binary cross-entropy on the logit, a grid over learning rates and batch sizes (RN/GNN: {1e-3,
 3e-4} x {8}; the 3-D CNN baselines: {1e-3, 1e-4} x {4, 8, 16}). Selection (:meth:`TorchEstimator.select`)
-uses only the training split: every grid point is trained on each fold's training rows, its validation
-weighted F1 and loss read after every epoch (a fold stops ``patience`` epochs after its best score), and
-the grid point and epoch count with the highest mean validation weighted F1 over the folds win, the
-lower mean loss breaking ties (never epoch 0, the untrained model; ``select_by="loss"`` ranks by the loss
-alone). The model is then trained on the whole training split for that many epochs. Why the score and
-not the loss: docs/design/benchmark.md ("Selection").
+uses only the training split: the grid point and epoch count with the highest mean validation weighted F1
+over its folds win (the lower mean loss breaks ties; ``select_by="loss"`` ranks by the loss alone), and
+the model is then trained on the whole split for that many epochs. Each step, early stopping, epoch 0
+never chosen, and why the score and not the loss: docs/design/benchmark.md ("Selection").
 """
 
 from __future__ import annotations
