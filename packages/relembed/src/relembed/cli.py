@@ -51,8 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument(
         "--compile",
         action="store_true",
-        help="compile the encoder with torch.compile (the same function; about half a minute of compiling first; "
-        "the paper preset trained 1,851 against 1,706 samples/s on an H200)",
+        help="compile the encoder with torch.compile (the same function; it compiles first, then trains faster: docs/results.md)",
     )
     _add_workers(train)
     train.add_argument("--resume", action="store_true", help="continue the run in --out")

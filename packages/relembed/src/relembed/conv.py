@@ -193,13 +193,13 @@ class SpaceToDepthConv3d(nn.Conv3d):
     bf16/fp16 is :func:`space_to_depth_conv3d`, its block channels zero-padded to a multiple of ``channel_multiple``.
 
     Same parameters and state-dict keys as the plain layer, so checkpoints move between the two. On the
-    CPU it runs the plain convolution unless ``on_cpu``: there the rewrite measured slower (about 2 x for the
-    stem alone at 64^3, and no gain for a whole ResNet-18 training step; ``benchmarks/relembed_stem.py``).
-    The default of 32 channels is for the 3D form: on an H100 the ResNet-18 training step at 100^3 and batch
-    256 ran 1,246 samples/s with 32 against 1,129 with the bare 24 (``benchmarks/relembed_train.py``,
-    variants s2d32, s2d). ``as_2d`` computes it as a 2D convolution (see :func:`space_to_depth_conv3d`; use
-    24 channels, i.e. ``channel_multiple=1``), which the ResNet stem (:class:`relembed.stem.ResNetStem`)
-    uses: with its pool kernel it trained 1,713.6 samples/s on an H200 against 1,441.7 for the 3D form.
+    CPU it runs the plain convolution unless ``on_cpu``: there the rewrite measured slower, for the stem
+    alone and with no gain for a whole ResNet-18 training step (``benchmarks/relembed_stem.py``). The
+    default of 32 channels is for the 3D form, whose ResNet-18 training step trained faster with 32 than
+    with the bare 24 (``benchmarks/relembed_train.py``, variants s2d32, s2d). ``as_2d`` computes it as a 2D
+    convolution (see :func:`space_to_depth_conv3d`; use 24 channels, i.e. ``channel_multiple=1``), which the
+    ResNet stem (:class:`relembed.stem.ResNetStem`) uses: with its pool kernel it trains faster than the 3D
+    form. The measured rates: docs/results.md and CHANGELOG.md.
     ``triton``: on a GPU the input's blocks are gathered by a Triton kernel (:func:`gathered_blocks`).
     """
 
@@ -248,7 +248,7 @@ class SpaceToDepthConv3d(nn.Conv3d):
     def _rewrite_pays(self, x: torch.Tensor) -> bool:
         """Whether to compute by space to depth: on the CPU only with ``on_cpu``; on a GPU only in 16-bit
         (bf16/fp16 inputs, or autocast to them), where it measured faster. In float32 (TF32) cuDNN's own
-        kernels were faster: 1,735 against 1,573 ResNet-18 embeddings/s on an H100 (benchmark, batch 256)."""
+        kernels embedded faster (the rates: CHANGELOG.md, 2026-12-13)."""
         plain = self.dilation != (1, 1, 1) or self.groups != 1 or self.padding_mode != "zeros" or x.dim() != 5
         if plain or len({*self.kernel_size}) > 1 or len({*self.stride}) > 1 or len({*self.padding}) > 1:
             return False  # what the rewrite does not cover (attributes changed after construction, unbatched input)

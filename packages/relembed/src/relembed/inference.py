@@ -58,8 +58,8 @@ def embed_table(
     On CUDA the encoders run as they were trained: under bf16 autocast when the run's config says ``bf16``,
     on channels-last grids when it says ``channels_last`` (embeddings then differ from float32 ones by
     bf16's rounding, about 1e-2 relative), and each batch is voxelized while the one before is embedded.
-    ``batch_size`` defaults to the run's training batch on CUDA (what training fitted; on an H100 ResNet-18
-    embedded 3,481 pairs/s at 256) and to 64 on the CPU."""
+    ``batch_size`` defaults to the run's training batch on CUDA (what training fitted; the rates at 256:
+    docs/results.md) and to 64 on the CPU."""
     config = run.config
     if batch_size is None:
         batch_size = config.batch_size if device != "cpu" else 64

@@ -15,7 +15,7 @@ import os
 
 import torch
 
-#: Output values per program of the gather, and its warps: the fastest for the 2D form on an H200 (benchmarks/relembed_stem.py).
+#: Output values per program of the gather, and its warps: the fastest for the 2D form (benchmarks/relembed_stem.py).
 GATHER_BLOCK = 1024
 GATHER_WARPS = 4
 #: Output positions (along the last axis) per program of the pool (all channels go into one program), and its warps.

@@ -32,8 +32,8 @@ class ResNetStem(nn.Sequential):
     def __init__(self, in_channels: int = 3, *, pool_first: bool = True, fused: bool = True) -> None:
         super().__init__(
             # The same convolution as nn.Conv3d(in_channels, 64, 7, stride=2, padding=3), faster on a GPU in bf16: its
-            # 2D form on 24 block channels, which trained the ResNet-18 at 1,702 samples/s on an H200 against 1,442
-            # for the 3D form on 32 (benchmarks/relembed_train.py, with this stem's pool kernel).
+            # 2D form on 24 block channels, which trains the ResNet-18 faster than the 3D form on 32
+            # (benchmarks/relembed_train.py, with this stem's pool kernel; the rates: docs/results.md, CHANGELOG.md).
             SpaceToDepthConv3d(in_channels, 64, 7, stride=2, padding=3, channel_multiple=1, as_2d=True),
             nn.ReLU(inplace=True),
             nn.MaxPool3d(3, stride=2, padding=1),
