@@ -15,9 +15,10 @@ from relprecond.make import TaskDatasetConfig, make_task
 from relprecond.schema import TASK_FORMAT, decode_task_scene, encode_task_scene
 from relprecond.tasks import GenerationConfig, Pool, SensingConfig
 from relsim.datasets.check import check_dataset
-from relsim.datasets.format import DatasetRecoveredWarning
+from relsim.datasets.format import DatasetDamagedError, DatasetRecoveredWarning
 from relsim.datasets.reader import DatasetReader, detect_format
 from relvox import voxelize
+from relvox.options import write_config
 
 CONFIG = TaskDatasetConfig(
     "cut",
@@ -65,9 +66,9 @@ def raw_messages(path):
 
 
 def test_the_same_seed_gives_the_same_scenes_whatever_the_batch_size(cut_file, tmp_path):
-    again = tmp_path / "again.mcap"
-    make_task(again, dataclasses.replace(CONFIG, batch_size=3), workers=1)
-    assert raw_messages(again) == raw_messages(cut_file)  # (the chunks differ: one per batch)
+    rebatched = tmp_path / "rebatched.mcap"
+    make_task(rebatched, dataclasses.replace(CONFIG, batch_size=3), workers=1)
+    assert raw_messages(rebatched) == raw_messages(cut_file)  # (the chunks differ: one per batch)
     other = tmp_path / "other.mcap"
     seed = dataclasses.replace(CONFIG.generation, seed=5)
     make_task(other, dataclasses.replace(CONFIG, pools=(Pool(0, "standard", "train", 1),), generation=seed), workers=1)
@@ -90,6 +91,24 @@ def test_round_trip_and_damage(cut_file, tmp_path):
     assert result.computed < 5 and cut.read_bytes() == cut_file.read_bytes()
     with pytest.raises(ValueError, match="exists; pass --resume"):
         make_task(cut, CONFIG, workers=1)
+
+
+def test_a_damaged_task_files_warning_names_the_checker_of_task_files(cut_file, tmp_path, capsys):
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(cut_file.read_bytes()[: int(0.6 * cut_file.stat().st_size)])
+    with pytest.warns(DatasetRecoveredWarning, match=f"`relprecond info {cut}` tells more") as caught:
+        reader = DatasetReader(cut, format=TASK_FORMAT)
+    assert "relsim check" not in str(caught[0].message)
+    with reader:
+        lost = reader.damaged[0].scenes.start
+        with pytest.raises(DatasetDamagedError, match=f"`relprecond info {cut}` lists every damaged part"):
+            reader.raw(lost)
+    # The command it names reads the file and lists each damaged part; relsim check refuses a task file.
+    assert main(["info", str(cut)]) == 0
+    out, err = capsys.readouterr()
+    assert "[recovered: incomplete or damaged]" in out and f"  damaged: {reader.damaged[0].describe()}" in out
+    assert f"`relprecond info {cut}` tells more" in err
+    assert check_dataset(cut).foreign is not None  # what the old hint named refuses a task file
 
 
 def test_the_sensor_is_noisy_at_the_default_level_and_exact_at_level_zero(cut_file):
@@ -156,6 +175,9 @@ def test_explicit_scenes_are_judged_and_bad_specs_name_the_line(tmp_path, capsys
     assert not (tmp_path / "f.mcap").exists() and not (tmp_path / "x.mcap").exists()
     assert main(["make-task", "unstack", "--counts", "0", "--out", str(tmp_path / "z.mcap"), "--no-progress"]) == 2
     assert "needs at least 2 blocks" in capsys.readouterr().err and not (tmp_path / "z.mcap").exists()
+    # Nor the folders made for it.
+    assert main(["make-task", "unstack", "--counts", "0", "--out", str(tmp_path / "a" / "b" / "c.mcap")]) == 2
+    assert "needs at least 2 blocks" in capsys.readouterr().err and not (tmp_path / "a").exists()
 
 
 def test_command_line_info_and_errors(cut_file, tmp_path, capsys):
@@ -227,3 +249,38 @@ def test_the_make_task_flags_are_make_task_config(flags_follow_config, tmp_path,
         assert f"argument {flag}: {message}" in capsys.readouterr().err.splitlines()[-1]
     assert main(["make-task", "--preset", "tiny", "--out-dir", str(tmp_path), "--scenes", "5"]) == 2
     assert "--preset defines the pools itself: leave out --scenes" in capsys.readouterr().err
+
+
+def test_make_task_reruns_a_task_file_or_a_saved_config_with_the_flags_given_in_place(cut_file, tmp_path, monkeypatch, capsys):
+    made = tmp_path / "made.mcap"
+    argv = ["--counts", "0", "1", "--scenes", "1", "--seed", "4", "--workers", "1", "--no-progress"]
+    assert main(["make-task", "cut", *argv, "--out", str(made)]) == 0
+    # The file's own config makes the same file again.
+    remade = tmp_path / "remade.mcap"
+    assert main(["make-task", "--config", str(made), "--workers", "1", "--no-progress", "--out", str(remade)]) == 0
+    assert raw_messages(remade) == raw_messages(made)
+    asked = []
+
+    def make(path, config, **options):
+        asked.append(config)
+        return SimpleNamespace(path=path, scenes=config.scenes, computed=0, seconds=0.0, counters={})
+
+    monkeypatch.setattr(relprecond.make, "make_task", make)
+    assert main(["make-task", "--config", str(made), "--seed", "7", "--scenes", "2", "--out", str(tmp_path / "b.mcap")]) == 0
+    config = asked.pop()
+    assert config.task == "cut" and config.pools == (Pool(0, "standard", "train", 2), Pool(1, "standard", "train", 2))
+    assert config.generation == GenerationConfig(seed=7)
+    saved = tmp_path / "saved.json"
+    write_config(MakeTaskConfig(counts=(2,), scenes=3, part="test"), saved)
+    assert main(["make-task", "unstack", "--config", str(saved), "--counts", "3", "--out", str(tmp_path / "c.mcap")]) == 0
+    assert asked.pop().pools == (Pool(3, "standard", "test", 3),)
+    capsys.readouterr()
+    for extra, message in (
+        (["sweep", "--config", str(made)], f"--config {made} is a cut task file: leave out the task sweep or name cut"),
+        (["--config", str(cut_file)], "its pools differ in size, family or part, which --counts cannot repeat"),
+        (["--config", str(made), "--scenes-from", str(saved)], "gives the pools of a --counts run: leave out --scenes-from"),
+    ):
+        assert main(["make-task", *extra, "--out", str(tmp_path / "d.mcap")]) == 2, extra
+        error = capsys.readouterr().err
+        assert message in error and error.count("\n") == 1, extra
+    assert asked == [] and not (tmp_path / "d.mcap").exists()

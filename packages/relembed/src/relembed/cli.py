@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from relembed.config import PRESETS, TrainConfig
-from relvox.argtypes import bounded, device, output_file
+from relvox.argtypes import bounded, device, folders_removed_if_refused, output_file
 from relvox.options import add_options, given_options, read_config, replace_options
 
 
@@ -51,10 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument(
         "--compile",
         action="store_true",
-        help="compile the encoder with torch.compile (the same function; about half a minute of compiling first; "
-        "the paper preset trained 1,851 against 1,706 samples/s on an H200)",
+        help="compile the encoder with torch.compile (the same function; it compiles first, then trains faster: docs/results.md)",
     )
-    _add_decode_workers(train)
+    _add_workers(train)
     train.add_argument("--resume", action="store_true", help="continue the run in --out")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     for name in ("embed", "eval"):
@@ -64,28 +63,30 @@ def build_parser() -> argparse.ArgumentParser:
         sub.add_argument("--checkpoint", type=Path, required=True)
         sub.add_argument("--data", type=Path, nargs="+", required=True)
         sub.add_argument("--device", type=device, default="cpu", help="torch device: cpu or cuda:N (default cpu)")
-        _add_decode_workers(sub)
+        _add_workers(sub)
         if name == "embed":
             sub.add_argument(
                 "--out", type=Path, required=True, help=".npz with embeddings (N, 256) and scene indices; folders are made"
             )
         else:
-            sub.add_argument("--json", type=Path, help="also write the table as JSON here")
+            sub.add_argument("--json", type=Path, help="also write the table as JSON here; folders are made")
     return parser
 
 
-def _add_decode_workers(parser: argparse.ArgumentParser) -> None:
+def _add_workers(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--decode-workers",
+        "--workers",
+        "--decode-workers",  # its earlier name, still read
+        dest="workers",
         type=bounded(int, minimum=1),
         help="processes decoding the datasets' scenes (default: one per core, shared by torchrun's ranks on a host)",
     )
 
 
-def _decode_workers(args: argparse.Namespace) -> int:
+def _workers(args: argparse.Namespace) -> int:
     from relembed.data import default_load_workers
 
-    return args.decode_workers if args.decode_workers is not None else default_load_workers()
+    return args.workers if args.workers is not None else default_load_workers()
 
 
 def train_config(args: argparse.Namespace) -> TrainConfig:
@@ -143,7 +144,7 @@ def run_train(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             on_epoch=report,
             launch=launch,
-            decode_workers=_decode_workers(args),
+            decode_workers=_workers(args),
             compiled=args.compile,
         )
     finally:
@@ -160,16 +161,17 @@ def run_embed_or_eval(args: argparse.Namespace) -> int:
     from relembed.data import data_fingerprint, load_scenes
     from relembed.inference import embed_table
     from relembed.validation import evaluation_report
-    from relsim.files import check_writable, check_writable_folder, replace_when_complete
+    from relsim.files import check_output_file, replace_when_complete
 
     device = _device(args.device)
     # The outputs are checked before anything is computed, and written beside and renamed when complete.
+    # Missing folders are made when the output is written.
     if args.command == "embed":
-        check_writable_folder(args.out.parent, flag="--out")  # made when the embeddings are written
+        check_output_file(args.out, flag="--out")
     elif args.json is not None:
-        check_writable(args.json, flag="--json")
+        check_output_file(args.json, flag="--json")
     run = load_checkpoint(args.checkpoint, device=device)
-    table = load_scenes(args.data, workers=_decode_workers(args))
+    table = load_scenes(args.data, workers=_workers(args))
     rows = np.arange(len(table))
     if args.command == "embed":
         embeddings = embed_table(run, table, rows, device=device).cpu().numpy()
@@ -191,7 +193,7 @@ def run_embed_or_eval(args: argparse.Namespace) -> int:
     print(f"held-out evaluation of {args.checkpoint} (epoch {run.epoch}, {run.config.model}, grid {run.config.grid})")
     print(report.render())
     if args.json is not None:
-        with replace_when_complete(args.json) as stream:
+        with replace_when_complete(output_file(args.json, flag="--json")) as stream:
             stream.write((json.dumps(report.to_dict(), indent=2) + "\n").encode())
         print(f"wrote {args.json}")
     return 0
@@ -210,7 +212,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         warnings.simplefilter("default", DatasetRecoveredWarning)
         warnings.showwarning = _show_warning
         try:
-            return run_train(args) if args.command == "train" else run_embed_or_eval(args)
+            with folders_removed_if_refused():
+                return run_train(args) if args.command == "train" else run_embed_or_eval(args)
         except ValueError as error:
             print(f"relembed: error: {error}", file=sys.stderr)
             return 2

@@ -46,7 +46,7 @@ class DatasetFormatError(ValueError):
 
 
 class ForeignDatasetError(DatasetFormatError):
-    """The file is an MCAP file of another kind: another dataset format's, or none of ours."""
+    """The file is of another kind: another dataset format's MCAP file, an MCAP file of none, or not MCAP."""
 
 
 class DatasetWriteError(ValueError):
@@ -74,6 +74,7 @@ class DatasetFormat:
         encode: record -> (scene index, message bytes).
         decode: message bytes -> record; raises ``ValueError`` on a damaged message.
         writer: the command that writes such files (for messages: "relsim record").
+        checker: the command that reads such a file whole and lists its damage (for messages).
         older_versions: older schema versions this code still reads, each with its message name; their
             messages must decode with ``message_class`` (fields only added). Files of them are read, never
             resumed.
@@ -87,6 +88,7 @@ class DatasetFormat:
     encode: Callable[[Any], tuple[int, bytes]]
     decode: Callable[[bytes], Any]
     writer: str
+    checker: str = "relsim check"
     older_versions: dict[int, str] = field(default_factory=dict)
 
     @property
