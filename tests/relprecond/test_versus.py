@@ -38,7 +38,8 @@ def test_a_row_is_paired_with_itself_on_the_same_scenes_and_a_better_one_differs
     assert set(rows) == {"gnn", "rn"}  # rows of both runs only
     assert rows["gnn"]["difference"]["mean"] == pytest.approx(1.0) and rows["gnn"]["differs"]
     assert rows["rn"]["difference"] == {"mean": 0.0, "low": 0.0, "high": 0.0} and not rows["rn"]["differs"]
-    assert "| 345-7 | gnn | 0.500 | 0.500 | +1.000 [+1.000, +1.000] **differs** |" in versus.table(list(rows.values()), ("a", "b"))
+    text = versus.table(list(rows.values()), ("a", "b"))
+    assert "| 345-7 | gnn | 0.500 | 0.500 | +1.000 [+1.000, +1.000] **differs** |" in text
 
 
 def test_runs_on_other_scenes_or_another_task_file_are_refused(tmp_path):
