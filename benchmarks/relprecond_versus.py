@@ -1,10 +1,13 @@
-"""Two protocol runs side by side: each row's test weighted F1 in both, and the paired difference.
+"""Two runs side by side, paired on the same scenes: two protocol folders, or two probe results.
 
-Both folders are outputs of ``benchmarks/relprecond_protocol.py`` on the same task file (with two encoders,
-say). A row present in both is compared on the same test scenes: every bootstrap sample draws one set of
-scenes for both runs and each run's seeds on its own (:func:`relprecond.stats.paired_difference`).
+Two folders of ``benchmarks/relprecond_protocol.py`` on the same task file (with two encoders, say): each
+row's test weighted F1 in both and the paired difference, every bootstrap sample drawing one set of
+scenes for both runs and each run's seeds on its own (:func:`relprecond.stats.paired_difference`). Two
+``relprecond probe --out`` results on the same task files: each target's and column's F1 in both and the
+paired difference over scenes (:func:`relprecond.probe.compare_probes`).
 
     python benchmarks/relprecond_versus.py runs/protocol-a runs/protocol-b --names a b --out versus.md
+    python benchmarks/relprecond_versus.py probe-a.json probe-b.json --names a b
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from relprecond.probe import compare_probes
 from relprecond.stats import paired_difference, predictions_by_seed
 
 
@@ -71,6 +75,21 @@ def table(rows: list[dict], names: tuple[str, str]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def probe_table(rows: list[dict], names: tuple[str, str]) -> str:
+    """Two probes' rows (:func:`relprecond.probe.compare_probes`) as a markdown table."""
+    lines = [
+        f"| target | column | {names[0]} | {names[1]} | {names[1]} minus {names[0]} [95 % CI] |",
+        "|---|---|---|---|---|",
+    ]
+    for r in rows:
+        mark = " **differs**" if r["significant"] else ""
+        lines.append(
+            f"| {r['target']} | {r['column']} | {r['first']:.3f} | {r['second']:.3f} | "
+            f"{r['mean']:+.3f} [{r['low']:+.3f}, {r['high']:+.3f}]{mark} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("first", type=Path)
@@ -78,13 +97,21 @@ def main() -> None:
     parser.add_argument("--names", nargs=2, default=("first", "second"))
     parser.add_argument("--out", type=Path, help="write the table here (.md) and its numbers beside (.json)")
     args = parser.parse_args()
-    for folder in (args.first, args.second):
-        if not folder.is_dir():
-            parser.error(f"{folder} is not a folder of benchmarks/relprecond_protocol.py")
-    rows = compare(args.first, args.second)
+    names = tuple(args.names)
+    if args.first.is_file() and args.second.is_file():
+        try:
+            rows = compare_probes(*(json.loads(path.read_text()) for path in (args.first, args.second)))
+        except (ValueError, KeyError) as error:
+            parser.error(f"{args.first} and {args.second}: {error}")
+        text = probe_table(rows, names)
+    else:
+        for folder in (args.first, args.second):
+            if not folder.is_dir():
+                parser.error(f"{folder}: give two folders of benchmarks/relprecond_protocol.py or two probe results")
+        rows = compare(args.first, args.second)
+        text = table(rows, names)
     if not rows:
         parser.error(f"{args.first} and {args.second} have no row in common")
-    text = table(rows, tuple(args.names))
     print(text, end="")
     if args.out is not None:
         args.out.write_text(text)

@@ -10,10 +10,10 @@ import relprecond.probe
 from relprecond.cli import main
 from relprecond.config import ProbeConfig
 from relprecond.inputs import Encoder
-from relprecond.probe import FEATURES, PairTable, out_of_fold, probe_target, scene_folds
+from relprecond.probe import FEATURES, PairTable, compare_probes, out_of_fold, probe_target, scene_folds
 from relprecond.probe_targets import TARGETS, scene_pair_targets
 from relprecond.schema import TaskScene
-from relprecond.stats import bootstrap_interval
+from relprecond.stats import bootstrap_interval, f1_scores, paired_difference
 from relvox import Cuboid, Pose, SceneObject, voxelize
 from relvox.options import config_to_dict, write_config
 from relvox.sensor import workspace_grid
@@ -93,6 +93,47 @@ def test_the_bootstrap_over_groups_draws_whole_scenes():
     assert grouped.mean == alone.mean and grouped.low <= grouped.mean <= grouped.high
     with pytest.raises(ValueError, match=r"groups must be \(60,\)"):
         bootstrap_interval(truth, predicted, groups=np.arange(3))
+
+
+def test_two_probes_on_the_same_pairs_are_compared_paired_by_scene_and_other_pairs_are_refused():
+    rng = np.random.default_rng(2)
+    groups = np.repeat(np.arange(30), 4)
+    truth = rng.random(len(groups)) < 0.4
+    noisy = np.where(rng.random(len(groups)) < 0.6, truth, ~truth)[:, None].astype(float)
+
+    def result(feature, digest="d"):
+        target = probe_target(pair_table(truth, groups, feature), "touch", 5)
+        return {"task_files": [{"sha256": digest}], "columns": ["learned/sensed"], "targets": {"touch": target}}
+
+    weak, exact = result(noisy), result(truth[:, None].astype(float))
+    # each cell keeps its out-of-fold predictions, whose F1 is the cell's
+    cell = weak["targets"]["touch"]["cells"]["learned/sensed"]
+    predicted = np.array([c == "1" for c in cell["predicted"]])
+    assert f1_scores(truth, predicted)[0] == pytest.approx(cell["f1"])
+    rows = {(r["target"], r["column"]): r for r in compare_probes(weak, exact)}
+    row = rows["touch", "learned/sensed"]
+    assert row["second"] == 1.0 and row["mean"] == pytest.approx(1.0 - cell["f1"]) and row["significant"]
+    # the same draws of whole scenes as the paired difference over groups
+    expected = paired_difference(truth, truth[None], predicted[None], metric="f1", groups=groups)
+    assert (row["low"], row["high"]) == (expected.low, expected.high)
+    assert compare_probes(weak, weak)[0]["mean"] == 0.0
+    with pytest.raises(ValueError, match="different task files"):
+        compare_probes(weak, result(noisy, digest="other"))
+    shuffled = result(noisy)
+    shuffled["targets"]["touch"]["truth"] = shuffled["targets"]["touch"]["truth"][::-1]
+    with pytest.raises(ValueError, match="pairs differ"):
+        compare_probes(weak, shuffled)
+    del shuffled["targets"]["touch"]["truth"]
+    with pytest.raises(ValueError, match="no per-pair predictions"):
+        compare_probes(shuffled, weak)
+
+
+def test_a_paired_difference_over_groups_of_one_item_is_the_ungrouped_one():
+    rng = np.random.default_rng(5)
+    truth = rng.random(50) < 0.5
+    a, b = (np.where(rng.random((2, 50)) < q, truth, ~truth) for q in (0.9, 0.6))
+    alone = paired_difference(truth, a, b, metric="f1", resamples=300, seed=1)
+    assert paired_difference(truth, a, b, metric="f1", resamples=300, seed=1, groups=np.arange(50)) == alone
 
 
 def test_the_probe_command_writes_its_table_and_caches_no_untrained_relations_beside_the_task(

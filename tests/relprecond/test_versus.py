@@ -50,3 +50,16 @@ def test_runs_on_other_scenes_or_another_task_file_are_refused(tmp_path):
     _cell(tmp_path / "b", "345-7", "gnn", [TRUTH], digest="other")
     with pytest.raises(ValueError, match="different task files"):
         versus.compare(tmp_path / "a", tmp_path / "b")
+
+
+def test_two_probe_results_are_compared_by_the_same_command(tmp_path, monkeypatch, capsys):
+    truth = "10" * 10
+    target = {"truth": truth, "groups": list(range(20)), "cells": {"learned/sensed": {"f1": 0.0, "predicted": "01" * 10}}}
+    first = {"task_files": [{"sha256": "d"}], "columns": ["learned/sensed"], "targets": {"touch": target}}
+    better = json.loads(json.dumps(first))
+    better["targets"]["touch"]["cells"]["learned/sensed"] = {"f1": 1.0, "predicted": truth}
+    for name, result in (("a.json", first), ("b.json", better)):
+        (tmp_path / name).write_text(json.dumps(result))
+    monkeypatch.setattr("sys.argv", ["versus", str(tmp_path / "a.json"), str(tmp_path / "b.json"), "--names", "a", "b"])
+    versus.main()
+    assert "| touch | learned/sensed | 0.000 | 1.000 | +1.000 [+1.000, +1.000] **differs** |" in capsys.readouterr().out

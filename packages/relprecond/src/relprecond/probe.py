@@ -226,8 +226,57 @@ def probe_target(table: PairTable, name: str, folds: int) -> dict[str, Any]:
     for (feature, source), features in table.features.items():
         predicted = out_of_fold(features[defined], truth, groups, folds)
         interval = bootstrap_interval(truth, predicted[None], metric="f1", groups=groups)
-        cells[f"{feature}/{source}"] = {"f1": interval.mean, "low": interval.low, "high": interval.high}
-    return {**counts, "cells": cells}
+        cells[f"{feature}/{source}"] = {
+            "f1": interval.mean,
+            "low": interval.low,
+            "high": interval.high,
+            "predicted": _bits(predicted),
+        }
+    # The pairs' truth and scenes, and each cell's out-of-fold predictions: what a paired comparison of two
+    # probes on the same task files needs (compare_probes).
+    return {**counts, "truth": _bits(truth), "groups": groups.astype(int).tolist(), "cells": cells}
+
+
+def _bits(values: np.ndarray) -> str:
+    """(P,) bool as a string of "0" and "1"."""
+    return "".join("1" if v else "0" for v in np.asarray(values, bool).tolist())
+
+
+def _unbits(text: str) -> np.ndarray:
+    return np.frombuffer(text.encode(), dtype=np.uint8) == ord("1")
+
+
+def compare_probes(first: dict[str, Any], second: dict[str, Any]) -> list[dict[str, Any]]:
+    """Per target and column of two probe results on the same task files: both F1s and the second's minus
+    the first's with its paired 95 % bootstrap CI over scenes (both probes' predictions on the same draws).
+
+    Raises:
+        ValueError: the probes read other task files or pairs, or one keeps no predictions (made before
+            they were kept).
+    """
+    from relprecond.stats import paired_difference
+
+    digests = [[f["sha256"] for f in result["task_files"]] for result in (first, second)]
+    if digests[0] != digests[1]:
+        raise ValueError("the two probes read different task files: there is nothing to pair")
+    rows = []
+    for name, a in first["targets"].items():
+        b = second["targets"].get(name)
+        if b is None or "reason" in a or "reason" in b:
+            continue
+        if "truth" not in a or "truth" not in b:
+            raise ValueError(f"target {name}: a probe result keeps no per-pair predictions; run the probe again")
+        if a["truth"] != b["truth"] or a["groups"] != b["groups"]:
+            raise ValueError(f"target {name}: the two probes' pairs differ")
+        truth, groups = _unbits(a["truth"]), np.array(a["groups"])
+        for column in a["cells"].keys() & b["cells"].keys():
+            ca, cb = a["cells"][column], b["cells"][column]
+            difference = paired_difference(
+                truth, _unbits(cb["predicted"])[None], _unbits(ca["predicted"])[None], metric="f1", groups=groups
+            )
+            rows.append({"target": name, "column": column, "first": ca["f1"], "second": cb["f1"], **difference.to_dict()})
+    order = {column: k for k, column in enumerate(first["columns"])}
+    return sorted(rows, key=lambda row: (list(first["targets"]).index(row["target"]), order.get(row["column"], 0)))
 
 
 def probe_task_files(config: ProbeConfig, *, progress: bool = False) -> dict[str, Any]:

@@ -156,16 +156,19 @@ def paired_difference(
     metric: str = "weighted_f1",
     resamples: int = RESAMPLES,
     seed: int = 0,
+    groups: np.ndarray | None = None,
 ) -> Difference:
     """Score of (Ra, S) predictions ``a`` minus that of (Rb, S) ``b``, both of (S,) ``truth``: every
-    bootstrap sample draws one set of scenes for both models and each model's seeds on its own."""
+    bootstrap sample draws one set of scenes for both models and each model's seeds on its own (``groups``:
+    (S,) each item's scene, drawn together)."""
     truth, a = _check(truth, a)
     _, b = _check(truth, b)
     rng = np.random.default_rng(seed)
-    draws = scene_draws(len(truth), resamples, rng)
+    confusion_a, confusion_b = _grouped(_confusion(truth, a), groups), _grouped(_confusion(truth, b), groups)
+    draws = scene_draws(len(confusion_a), resamples, rng)
     seeds_a = rng.integers(0, len(a), size=(resamples, len(a)))
     seeds_b = rng.integers(0, len(b), size=(resamples, len(b)))
-    values = _resampled(_confusion(truth, a), draws, seeds_a, metric) - _resampled(_confusion(truth, b), draws, seeds_b, metric)
+    values = _resampled(confusion_a, draws, seeds_a, metric) - _resampled(confusion_b, draws, seeds_b, metric)
     mean = per_seed_scores(truth, a, metric).mean() - per_seed_scores(truth, b, metric).mean()
     low, high = np.percentile(values, [2.5, 97.5])
     return Difference(float(mean), float(low), float(high))
