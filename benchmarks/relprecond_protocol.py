@@ -13,27 +13,18 @@ best. Cells run in parallel processes of one torch thread each and are cached un
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
 import json
-import multiprocessing
 import os
 import time
 from pathlib import Path
 
+from relprecond.cells import CellJob, run_cells
 from relprecond.config import EvalConfig
 from relprecond.evaluate import read_task_file
 from relprecond.inputs import Encoder, cached_relations, file_digest
 from relprecond.paper import PAPER
-from relprecond.plugins import load_registry
-from relprecond.reproduce import cached_cell, paired_to_best, split_lines, split_summary
+from relprecond.reproduce import paired_to_best, split_lines, split_summary
 from relprecond.splits import split_named
-
-
-def _run_cell(path: Path, config: EvalConfig, digest: str) -> tuple[str, dict]:
-    import torch
-
-    torch.set_num_threads(1)  # the models are tiny: one thread each, one process per core
-    return str(path), cached_cell(path, config, load_registry(), digest)
 
 
 def _scores(result: dict | None) -> dict | None:
@@ -104,17 +95,18 @@ def main() -> None:
                 device=args.cell_device,
                 **options,
             )
-            jobs[(split_name, label)] = (args.out / split_name / f"{label}.json", config)
-            jobs[(split_name, label)][0].parent.mkdir(parents=True, exist_ok=True)
+            jobs[(split_name, label)] = CellJob(args.out / split_name / f"{label}.json", config, digest)
     results = {}
-    # Spawned, not forked: the parent may hold a CUDA context (the encoder), which a fork cannot use.
-    spawn = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(args.processes, mp_context=spawn) as pool:
-        futures = {pool.submit(_run_cell, path, config, digest): key for key, (path, config) in jobs.items()}
-        for future in concurrent.futures.as_completed(futures):
-            key = futures[future]
-            results[key] = future.result()[1]
-            print(f"{key[0]} {key[1]}: {results[key]['seconds']:.0f} s", flush=True)
+
+    def ended(job: CellJob, result: dict | None, error: str | None) -> None:
+        key = next(key for key, cell in jobs.items() if cell.path == job.path)
+        if error is not None:
+            raise SystemExit(f"{key[0]} {key[1]}: {error}")
+        results[key] = result
+        print(f"{key[0]} {key[1]}: {result['seconds']:.0f} s", flush=True)
+
+    # Cells in processes of one torch thread each: the models are tiny.
+    run_cells(list(jobs.values()), processes=args.processes, done=ended)
     lines = [f"# The protocol on {args.task.name} ({len(scenes)} scenes), encoder sha256 {encoder.digest[:12]}", ""]
     record = {"task_file": args.task.name, "scenes": len(scenes), "encoder_sha256": encoder.digest, "splits": {}}
     for split_name in args.splits:

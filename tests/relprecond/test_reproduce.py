@@ -77,7 +77,7 @@ def test_every_stage_runs_into_a_new_folder_and_a_second_run_recomputes_nothing(
         ("relsim.record", "record"),
         ("relembed.train", "train"),  # (the package exports a function of the module's name)
         ("relprecond.make", "make_task"),
-        ("relprecond.reproduce", "evaluate_plugin"),
+        ("relprecond.cells", "evaluate_plugin"),
     ):
         monkeypatch.setattr(importlib.import_module(module), name, refuse)
     resumed_report = reproduce(folder, config, say=lambda message: None)

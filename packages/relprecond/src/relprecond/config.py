@@ -320,7 +320,8 @@ class ReproduceConfig:
         preset: how big each stage is (default :data:`REPRODUCE_PRESETS` ``demo``).
         plugins: the plugins evaluated (None: every registered one).
         device: the device of every stage: "cpu" or "cuda:N".
-        workers: CPU worker processes of the recordings and the task datasets (None: one per core).
+        workers: CPU worker processes of the recordings, the task datasets and the cells on the CPU (None:
+            one per core; the cells' processes run one torch thread each, :mod:`relprecond.cells`).
         test_tasks: task files of one's own: every split of their task is also tested on each of them.
         test_part: which of their scenes: "test" (those of the split's test pools) or "all".
     """

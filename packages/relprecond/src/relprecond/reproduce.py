@@ -12,6 +12,7 @@ import contextlib
 import dataclasses
 import functools
 import json
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -20,10 +21,11 @@ from typing import Any
 
 import numpy as np
 
+from relprecond.cells import CellJob, run_cells
 from relprecond.config import EvalConfig, ReproduceConfig, ReproducePreset
-from relprecond.evaluate import evaluate_plugin, read_task_file, score_text, write_result
+from relprecond.evaluate import read_task_file, score_text, write_result
 from relprecond.paper import PAPER, TABLES
-from relprecond.plugins import PluginRegistry, load_registry
+from relprecond.plugins import load_registry
 from relprecond.rules import decided_shares
 from relprecond.schema import TaskScene
 from relprecond.splits import SPLITS, Split, preset_pools, split_named
@@ -170,47 +172,6 @@ def _make_tasks(folder: Path, preset: ReproducePreset, device: str, workers: int
                 make_task(path, config, workers=workers, force=path.exists(), specs=specs, progress=bar)
         jobs.append(TaskJob("unstack", path, (SHOWCASE.name,), preset.showcase_plugins))
     return jobs
-
-
-def _cell_key(config: EvalConfig) -> dict[str, Any]:
-    """What a cached cell must have been made with to be kept."""
-    keys = ("folds", "scale", "readout", "relations", "test_part")
-    return {"seeds": list(config.seeds), **{key: getattr(config, key) for key in keys}}
-
-
-#: The value of a key that cells cached before it existed were made with.
-_KEY_DEFAULTS = {"test_part": "test"}
-
-
-def cached_cell(
-    path: Path,
-    config: EvalConfig,
-    registry: PluginRegistry,
-    digest: str,
-    *,
-    train_digest: str | None = None,
-    progress: bool = False,
-) -> dict[str, Any]:
-    """A cached result when it was made for the same task file (``digest``: the file tested on; with a
-    test task, ``train_digest`` the file trained on), seeds and scale; else a new one."""
-    if path.is_file():
-        try:
-            cached = json.loads(path.read_text())
-            trained_on = cached.get("train_file", cached.get("task_file", {})).get("sha256")
-            if (
-                cached.get("task_file", {}).get("sha256") == digest
-                and (train_digest is None or trained_on == train_digest)
-                and all(
-                    cached.get("config", {}).get(key, _KEY_DEFAULTS.get(key)) == value for key, value in _cell_key(config).items()
-                )
-            ):
-                return cached
-        except (OSError, json.JSONDecodeError):
-            pass  # a damaged cell is recomputed
-    result = evaluate_plugin(config, registry=registry, progress=progress)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_result(result, path)
-    return result
 
 
 def baseline_result(baseline: Baseline, test: Sequence[TaskScene]) -> dict[str, Any]:
@@ -416,6 +377,8 @@ def reproduce(folder: Path, config: ReproduceConfig, *, say: Callable[[str], Non
         from relprecond.inputs import file_digest
 
         others = []  # (path, task, digest, scenes) of each test task
+        pending: list[CellJob] = []
+        places: dict[Path, tuple[str, str, str, str]] = {}  # a cell's result path -> (task, split, tested on, row)
         for other in config.test_tasks:
             metadata, scenes = read_task_file(other)
             kind = task_of(metadata, Path(other))
@@ -454,7 +417,7 @@ def reproduce(folder: Path, config: ReproduceConfig, *, say: Callable[[str], Non
                         else (preset.seeds, preset.folds, preset.scale)
                     )
                     for label, encoder_path, plugin, source in jobs:
-                        cell = EvalConfig(
+                        config_of_cell = EvalConfig(
                             plugin,
                             path,
                             split,
@@ -468,14 +431,20 @@ def reproduce(folder: Path, config: ReproduceConfig, *, say: Callable[[str], Non
                             test_task=test_task,
                             test_part=test_part if test_task is not None else "test",
                         )
-                        say(f"  {task} {split_name} {label}" + (f" on {tested_on}" if tested_on else ""))
-                        try:
-                            row[label] = cached_cell(
-                                results / f"{label}.json", cell, registry, tested_digest, train_digest=digest, progress=progress
-                            )
-                        except Exception as error:  # one failing cell must not lose the others
-                            failures[f"{task} {split_name} {label} {tested_on}".strip()] = f"{type(error).__name__}: {error}"
-                            row[label] = None
+                        row[label] = None  # its place in the table, filled when the cell ends
+                        cell_job = CellJob(results / f"{label}.json", config_of_cell, tested_digest, digest)
+                        places[cell_job.path] = (task, split_name, tested_on, label)
+                        pending.append(cell_job)
+
+        def ended(job: CellJob, result: dict[str, Any] | None, error: str | None) -> None:
+            task, split_name, tested_on, label = places[job.path]
+            say(f"  {task} {split_name} {label}" + (f" on {tested_on}" if tested_on else "") + (f": {error}" if error else ""))
+            cells[(task, split_name, tested_on)][label] = result
+            if error is not None:
+                failures[f"{task} {split_name} {label} {tested_on}".strip()] = error
+
+        run_cells(pending, processes=workers if workers is not None else os.cpu_count() or 1, registry=registry,
+                  progress=progress, done=ended)  # fmt: skip
 
     stages.run("evaluate plugins", evaluate_all)
     return write_report(folder, preset, cells, summaries, encoder, stages.seconds, failures)

@@ -1,0 +1,163 @@
+"""Many evaluation cells at once: cached results read back, the others run, in parallel on CPUs.
+
+A cell is one ``relprecond eval`` (:class:`relprecond.config.EvalConfig`) whose result is kept as JSON at
+its path. A cached result made for the same task files, seeds and settings is kept. The others run one
+after another, or on the CPU in spawned processes of one torch thread each: the models are tiny, so
+processes scale where threads hardly do. The relation caches they read are computed first, in this
+process, so that no two processes write one.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import json
+import multiprocessing
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from relprecond.config import EvalConfig
+from relprecond.evaluate import evaluate_plugin, read_task_file, resolve_encoder, write_result
+from relprecond.inputs import ENCODER_INPUTS, Encoder, cached_relations, file_digest
+from relprecond.plugins import PluginRegistry, load_registry
+
+#: The value of a key that cells cached before it existed were made with.
+_KEY_DEFAULTS = {"test_part": "test"}
+
+
+@dataclass(frozen=True)
+class CellJob:
+    """One cell: its result's path, its config, the SHA-256 of the task file it is tested on and, with a
+    test task, of the one it is trained on."""
+
+    path: Path
+    config: EvalConfig
+    digest: str
+    train_digest: str | None = None
+
+
+#: Called once per cell as it ends: (job, its result or None, the error's text or None).
+Done = Callable[[CellJob, dict[str, Any] | None, str | None], None]
+
+
+def _cell_key(config: EvalConfig) -> dict[str, Any]:
+    """What a cached cell must have been made with to be kept."""
+    keys = ("folds", "scale", "readout", "relations", "test_part")
+    return {"seeds": list(config.seeds), **{key: getattr(config, key) for key in keys}}
+
+
+def cached_result(job: CellJob) -> dict[str, Any] | None:
+    """The result at ``job.path`` when it was made for the same task files, seeds and settings (a damaged
+    file is no result)."""
+    if not job.path.is_file():
+        return None
+    try:
+        cached = json.loads(job.path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    trained_on = cached.get("train_file", cached.get("task_file", {})).get("sha256")
+    if cached.get("task_file", {}).get("sha256") != job.digest:
+        return None
+    if job.train_digest is not None and trained_on != job.train_digest:
+        return None
+    saved = cached.get("config", {})
+    same = all(saved.get(key, _KEY_DEFAULTS.get(key)) == value for key, value in _cell_key(job.config).items())
+    return cached if same else None
+
+
+def run_cell(job: CellJob, *, registry: PluginRegistry | None = None, progress: bool = False) -> dict[str, Any]:
+    """The cached result of ``job``, else a new one, written to its path."""
+    cached = cached_result(job)
+    if cached is not None:
+        return cached
+    result = evaluate_plugin(job.config, registry=registry, progress=progress)
+    job.path.parent.mkdir(parents=True, exist_ok=True)
+    write_result(result, job.path)
+    return result
+
+
+def prepare_relations(jobs: Sequence[CellJob], registry: PluginRegistry, *, progress: bool = False) -> None:
+    """Compute the relation caches that ``jobs`` read: per task file (and test task), encoder and source.
+    What cannot be computed is left to the cell, which then fails with the reason."""
+    wanted: dict[tuple[Path, Path | None, str, str], None] = {}
+    for job in jobs:
+        config = job.config
+        model = registry.models.get(config.plugin)
+        if model is None or not model.consumes & ENCODER_INPUTS:
+            continue
+        for path in (config.task_file, *([config.test_task] if config.test_task is not None else [])):
+            wanted[(Path(path), config.encoder, config.device, config.relations)] = None
+    encoders: dict[tuple[Path, str], Encoder] = {}
+    for path, encoder_path, device, source in wanted:
+        try:
+            _, scenes = read_task_file(path)
+            resolved = resolve_encoder(encoder_path)
+            if (resolved, device) not in encoders:
+                encoders[(resolved, device)] = Encoder.load(resolved, device=device)
+            encoder = encoders[(resolved, device)]
+            cached_relations(path, file_digest(path), scenes, encoder, device=device, progress=progress, source=source)
+        except (OSError, ValueError):
+            continue  # the cell says why
+
+
+def _run_alone(job: CellJob, threads: int) -> dict[str, Any]:
+    import torch
+
+    torch.set_num_threads(threads)
+    return run_cell(job)
+
+
+def run_cells(
+    jobs: Sequence[CellJob],
+    *,
+    processes: int = 1,
+    registry: PluginRegistry | None = None,
+    progress: bool = False,
+    done: Done | None = None,
+) -> None:
+    """Run every job (cached ones are read back), each ending in ``done``; a failing cell does not stop the
+    others. With ``processes`` > 1 the uncached CPU cells run in that many spawned processes, each with
+    one torch thread (cells on a GPU run here, one after another); ``progress``: a bar over the cells."""
+    registry = registry if registry is not None else load_registry()
+    report: Done = done if done is not None else (lambda job, result, error: None)
+    pending = []
+    for job in jobs:
+        cached = cached_result(job)
+        if cached is not None:
+            report(job, cached, None)
+        else:
+            pending.append(job)
+    if not pending:
+        return
+    prepare_relations(pending, registry, progress=progress)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(pending), unit="cell", desc="cells", leave=False)
+    on_cpu = [job for job in pending if job.config.device == "cpu"] if processes > 1 else []
+    alone = [job for job in pending if job not in on_cpu]
+    if len(on_cpu) > 1:
+        # Spawned, not forked: this process may hold a CUDA context (the encoder), which a fork cannot use.
+        spawn = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(min(processes, len(on_cpu)), mp_context=spawn) as pool:
+            futures = {pool.submit(_run_alone, job, 1): job for job in on_cpu}
+            for future in concurrent.futures.as_completed(futures):
+                try:
+                    report(futures[future], future.result(), None)
+                except Exception as error:  # one failing cell must not lose the others
+                    report(futures[future], None, f"{type(error).__name__}: {error}")
+                if bar is not None:
+                    bar.update()
+    else:
+        alone = pending
+    for job in alone:
+        try:
+            report(job, run_cell(job, registry=registry, progress=progress), None)
+        except Exception as error:  # one failing cell must not lose the others
+            report(job, None, f"{type(error).__name__}: {error}")
+        if bar is not None:
+            bar.update()
+    if bar is not None:
+        bar.close()
