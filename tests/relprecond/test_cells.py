@@ -35,7 +35,7 @@ def test_cells_run_in_two_processes_a_failing_one_alone_and_a_second_run_reads_t
         assert result["test_scenes"] == 16 and 0.0 <= result["weighted_f1"]["mean"] <= 1.0
     result, error = ended["no_such_model-sensed.json"]
     assert result is None and "no_such_model" in error and not jobs[3].path.exists()
-    # the relations both sources need are cached beside the task file (computed by the parent, not by the processes)
+    # the relations both sources need are cached beside the task file (computed before the processes start)
     trained = Encoder.load(encoder)
     assert all(relation_cache_path(unstack_file, trained, source).is_file() for source in ("sensed", "exact"))
 

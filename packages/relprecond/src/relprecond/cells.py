@@ -3,14 +3,13 @@
 A cell is one ``relprecond eval`` (:class:`relprecond.config.EvalConfig`) whose result is kept as JSON at
 its path. A cached result made for the same task files, seeds and settings is kept. The others run one
 after another, or on the CPU in spawned processes of one torch thread each: the models are tiny, so
-processes scale where threads hardly do. The relation caches they read are computed in this process,
-while the cells that read none run, so that no two processes write one.
+processes scale where threads hardly do. The relation caches they read are computed first, in this
+process, so that no two processes write one.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
-import functools
 import json
 import multiprocessing
 from collections.abc import Callable, Sequence
@@ -109,11 +108,6 @@ def _run_alone(job: CellJob, threads: int) -> dict[str, Any]:
     return run_cell(job)
 
 
-def _reads_relations(job: CellJob, registry: PluginRegistry) -> bool:
-    model = registry.models.get(job.config.plugin)
-    return model is not None and bool(model.consumes & ENCODER_INPUTS)
-
-
 def run_cells(
     jobs: Sequence[CellJob],
     *,
@@ -124,9 +118,7 @@ def run_cells(
 ) -> None:
     """Run every job (cached ones are read back), each ending in ``done``; a failing cell does not stop the
     others. With ``processes`` > 1 the uncached CPU cells run in that many spawned processes, each with
-    one torch thread: first those that read no relations (the CNNs and Real2Sim, the slow ones), while
-    this process computes the relation caches the others read. Cells on a GPU run here, one after
-    another. ``progress``: a bar over the cells."""
+    one torch thread (cells on a GPU run here, one after another); ``progress``: a bar over the cells."""
     registry = registry if registry is not None else load_registry()
     report: Done = done if done is not None else (lambda job, result, error: None)
     pending = []
@@ -138,36 +130,34 @@ def run_cells(
             pending.append(job)
     if not pending:
         return
+    prepare_relations(pending, registry, progress=progress)
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=len(pending), unit="cell", desc="cells", leave=False)
-
-    def ended(job: CellJob, work: Callable[[], dict[str, Any]]) -> None:
+    on_cpu = [job for job in pending if job.config.device == "cpu"] if processes > 1 else []
+    alone = [job for job in pending if job not in on_cpu]
+    if len(on_cpu) > 1:
+        # Spawned, not forked: this process may hold a CUDA context (the encoder), which a fork cannot use.
+        spawn = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(min(processes, len(on_cpu)), mp_context=spawn) as pool:
+            futures = {pool.submit(_run_alone, job, 1): job for job in on_cpu}
+            for future in concurrent.futures.as_completed(futures):
+                try:
+                    report(futures[future], future.result(), None)
+                except Exception as error:  # one failing cell must not lose the others
+                    report(futures[future], None, f"{type(error).__name__}: {error}")
+                if bar is not None:
+                    bar.update()
+    else:
+        alone = pending
+    for job in alone:
         try:
-            report(job, work(), None)
+            report(job, run_cell(job, registry=registry, progress=progress), None)
         except Exception as error:  # one failing cell must not lose the others
             report(job, None, f"{type(error).__name__}: {error}")
         if bar is not None:
             bar.update()
-
-    on_cpu = [job for job in pending if job.config.device == "cpu"] if processes > 1 else []
-    if len(on_cpu) < 2:
-        on_cpu = []
-    alone = [job for job in pending if job not in on_cpu]
-    if on_cpu:
-        # Spawned, not forked: this process may hold a CUDA context (the encoder), which a fork cannot use.
-        spawn = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(min(processes, len(on_cpu)), mp_context=spawn) as pool:
-            free = [job for job in on_cpu if not _reads_relations(job, registry)]
-            futures = {pool.submit(_run_alone, job, 1): job for job in free}
-            prepare_relations([job for job in on_cpu if job not in free], registry, progress=progress)
-            futures.update({pool.submit(_run_alone, job, 1): job for job in on_cpu if job not in free})
-            for future in concurrent.futures.as_completed(futures):
-                ended(futures[future], future.result)
-    prepare_relations(alone, registry, progress=progress)
-    for job in alone:
-        ended(job, functools.partial(run_cell, job, registry=registry, progress=progress))
     if bar is not None:
         bar.close()
