@@ -63,6 +63,7 @@ def test_every_stage_runs_into_a_new_folder_and_a_second_run_recomputes_nothing(
     assert "## unstack: train 3 -> test 3 (relprecond.tasks.showcase)" in text  # the split where relations decide
     showcase = json.loads((folder / "results" / "unstack" / "relations" / "gnn_sparse.json").read_text())
     assert (showcase["config"]["seeds"], showcase["config"]["scale"]) == ([0, 1, 2], "demo")  # its own budget, not the preset's
+    assert "This split's cells: 3 seed(s), training scale `demo`, 2-fold cross-validation." in text
     short = text.split("## In short")[1].strip().splitlines()
     assert short[0].startswith("- measured, unstack relations (3 test scenes), wt-F1 [95 % CI]: centroid ")
     assert short[1].startswith("- exercised only (preset `tiny`") and short[1].endswith(": unstack 345-7")

@@ -330,7 +330,14 @@ def write_report(
     ]
     for (task, split_name, tested_on), by_plugin in cells.items():
         summary = summaries.get((task, split_name, tested_on), SplitSummary({}, {}))
-        lines += split_lines(task, split_name, by_plugin, summary, tested_on=tested_on)
+        section = split_lines(task, split_name, by_plugin, summary, tested_on=tested_on)
+        if _is_showcase(task, split_name):  # its own budget, not the preset's (ReproducePreset.showcase_*)
+            budget = (
+                f"This split's cells: {preset.showcase_seeds} seed(s), training scale `{preset.showcase_scale}`, "
+                f"{preset.showcase_folds}-fold cross-validation."
+            )
+            section[2:2] = [budget, ""]
+        lines += section
     lines += ["## The relation encoder on held-out pair scenes", "", "```", encoder.get("text", "not run"), "```", ""]
     tail = _in_short(folder, preset, cells, summaries)
     lines += ["## Wall time per stage", "", "| stage | seconds |", "|---|---|"]
