@@ -21,7 +21,7 @@ from pathlib import Path
 from relprecond.cells import CellJob, run_cells
 from relprecond.config import EvalConfig
 from relprecond.evaluate import read_task_file
-from relprecond.inputs import Encoder, cached_relations, file_digest
+from relprecond.inputs import file_digest
 from relprecond.paper import PAPER
 from relprecond.reproduce import paired_to_best, split_lines, split_summary
 from relprecond.splits import split_named
@@ -75,9 +75,7 @@ def main() -> None:
     metadata, scenes = read_task_file(args.task)
     task = json.loads(metadata["config"])["task"]
     digest = file_digest(args.task)
-    encoder = Encoder.load(args.encoder, device=args.device)
-    for source in ("sensed", "exact"):  # once, before the processes read the caches
-        cached_relations(args.task, digest, scenes, encoder, device=args.device, progress=True, source=source)
+    encoder_digest = file_digest(args.encoder)
     jobs = {}
     for split_name in args.splits:
         variants = [(name, name, {}) for name in args.plugins]
@@ -98,17 +96,19 @@ def main() -> None:
             jobs[(split_name, label)] = CellJob(args.out / split_name / f"{label}.json", config, digest)
     results = {}
 
+    keys = {cell.path: key for key, cell in jobs.items()}
+
     def ended(job: CellJob, result: dict | None, error: str | None) -> None:
-        key = next(key for key, cell in jobs.items() if cell.path == job.path)
+        key = keys[job.path]
         if error is not None:
             raise SystemExit(f"{key[0]} {key[1]}: {error}")
         results[key] = result
         print(f"{key[0]} {key[1]}: {result['seconds']:.0f} s", flush=True)
 
-    # Cells in processes of one torch thread each: the models are tiny.
-    run_cells(list(jobs.values()), processes=args.processes, done=ended)
-    lines = [f"# The protocol on {args.task.name} ({len(scenes)} scenes), encoder sha256 {encoder.digest[:12]}", ""]
-    record = {"task_file": args.task.name, "scenes": len(scenes), "encoder_sha256": encoder.digest, "splits": {}}
+    # The relation caches on the encoder's device first, then the cells in processes of one torch thread each.
+    run_cells(list(jobs.values()), processes=args.processes, relations_device=args.device, progress=True, done=ended)
+    lines = [f"# The protocol on {args.task.name} ({len(scenes)} scenes), encoder sha256 {encoder_digest[:12]}", ""]
+    record = {"task_file": args.task.name, "scenes": len(scenes), "encoder_sha256": encoder_digest, "splits": {}}
     for split_name in args.splits:
         split = split_named(task, split_name)
         train = [s for s in scenes if split.is_train(s)]

@@ -10,8 +10,10 @@ process, so that no two processes write one.
 from __future__ import annotations
 
 import concurrent.futures
+import functools
 import json
 import multiprocessing
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -77,9 +79,12 @@ def run_cell(job: CellJob, *, registry: PluginRegistry | None = None, progress: 
     return result
 
 
-def prepare_relations(jobs: Sequence[CellJob], registry: PluginRegistry, *, progress: bool = False) -> None:
-    """Compute the relation caches that ``jobs`` read: per task file (and test task), encoder and source.
-    What cannot be computed is left to the cell, which then fails with the reason."""
+def prepare_relations(
+    jobs: Sequence[CellJob], registry: PluginRegistry, *, device: str | None = None, progress: bool = False
+) -> None:
+    """Compute the relation caches that ``jobs`` read: per task file (and test task), encoder and source, on
+    ``device`` (None: each cell's own). What cannot be computed is left to the cell, which then fails with
+    the reason."""
     wanted: dict[tuple[Path, Path | None, str, str], None] = {}
     for job in jobs:
         config = job.config
@@ -87,16 +92,16 @@ def prepare_relations(jobs: Sequence[CellJob], registry: PluginRegistry, *, prog
         if model is None or not model.consumes & ENCODER_INPUTS:
             continue
         for path in (config.task_file, *([config.test_task] if config.test_task is not None else [])):
-            wanted[(Path(path), config.encoder, config.device, config.relations)] = None
+            wanted[(Path(path), config.encoder, device or config.device, config.relations)] = None
     encoders: dict[tuple[Path, str], Encoder] = {}
-    for path, encoder_path, device, source in wanted:
+    for path, encoder_path, on, source in wanted:
         try:
             _, scenes = read_task_file(path)
             resolved = resolve_encoder(encoder_path)
-            if (resolved, device) not in encoders:
-                encoders[(resolved, device)] = Encoder.load(resolved, device=device)
-            encoder = encoders[(resolved, device)]
-            cached_relations(path, file_digest(path), scenes, encoder, device=device, progress=progress, source=source)
+            if (resolved, on) not in encoders:
+                encoders[(resolved, on)] = Encoder.load(resolved, device=on)
+            encoder = encoders[(resolved, on)]
+            cached_relations(path, file_digest(path), scenes, encoder, device=on, progress=progress, source=source)
         except (OSError, ValueError):
             continue  # the cell says why
 
@@ -111,15 +116,19 @@ def _run_alone(job: CellJob, threads: int) -> dict[str, Any]:
 def run_cells(
     jobs: Sequence[CellJob],
     *,
-    processes: int = 1,
+    processes: int | None = 1,
     registry: PluginRegistry | None = None,
+    relations_device: str | None = None,
     progress: bool = False,
     done: Done | None = None,
 ) -> None:
     """Run every job (cached ones are read back), each ending in ``done``; a failing cell does not stop the
-    others. With ``processes`` > 1 the uncached CPU cells run in that many spawned processes, each with
-    one torch thread (cells on a GPU run here, one after another); ``progress``: a bar over the cells."""
+    others. With ``processes`` > 1 (None: one per core) the uncached CPU cells run in that many spawned
+    processes, each with one torch thread; cells on a GPU run here, one after another. The relation caches
+    are computed first, on ``relations_device`` (None: each cell's device). ``progress``: a bar over the
+    cells."""
     registry = registry if registry is not None else load_registry()
+    processes = processes if processes is not None else os.cpu_count() or 1
     report: Done = done if done is not None else (lambda job, result, error: None)
     pending = []
     for job in jobs:
@@ -130,34 +139,33 @@ def run_cells(
             pending.append(job)
     if not pending:
         return
-    prepare_relations(pending, registry, progress=progress)
+    prepare_relations(pending, registry, device=relations_device, progress=progress)
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=len(pending), unit="cell", desc="cells", leave=False)
+
+    def ended(job: CellJob, work: Callable[[], dict[str, Any]]) -> None:
+        try:
+            report(job, work(), None)
+        except Exception as error:  # one failing cell must not lose the others
+            report(job, None, f"{type(error).__name__}: {error}")
+        if bar is not None:
+            bar.update()
+
     on_cpu = [job for job in pending if job.config.device == "cpu"] if processes > 1 else []
-    alone = [job for job in pending if job not in on_cpu]
-    if len(on_cpu) > 1:
+    if len(on_cpu) < 2:
+        on_cpu = []
+    if on_cpu:
         # Spawned, not forked: this process may hold a CUDA context (the encoder), which a fork cannot use.
         spawn = multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(min(processes, len(on_cpu)), mp_context=spawn) as pool:
             futures = {pool.submit(_run_alone, job, 1): job for job in on_cpu}
             for future in concurrent.futures.as_completed(futures):
-                try:
-                    report(futures[future], future.result(), None)
-                except Exception as error:  # one failing cell must not lose the others
-                    report(futures[future], None, f"{type(error).__name__}: {error}")
-                if bar is not None:
-                    bar.update()
-    else:
-        alone = pending
-    for job in alone:
-        try:
-            report(job, run_cell(job, registry=registry, progress=progress), None)
-        except Exception as error:  # one failing cell must not lose the others
-            report(job, None, f"{type(error).__name__}: {error}")
-        if bar is not None:
-            bar.update()
+                ended(futures[future], future.result)
+    for job in pending:
+        if job not in on_cpu:
+            ended(job, functools.partial(run_cell, job, registry=registry, progress=progress))
     if bar is not None:
         bar.close()

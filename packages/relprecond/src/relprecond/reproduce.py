@@ -12,7 +12,6 @@ import contextlib
 import dataclasses
 import functools
 import json
-import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -450,8 +449,7 @@ def reproduce(folder: Path, config: ReproduceConfig, *, say: Callable[[str], Non
             if error is not None:
                 failures[f"{task} {split_name} {label} {tested_on}".strip()] = error
 
-        run_cells(pending, processes=workers if workers is not None else os.cpu_count() or 1, registry=registry,
-                  progress=progress, done=ended)  # fmt: skip
+        run_cells(pending, processes=workers, registry=registry, progress=progress, done=ended)
 
     stages.run("evaluate plugins", evaluate_all)
     return write_report(folder, preset, cells, summaries, encoder, stages.seconds, failures)
