@@ -52,39 +52,23 @@ def compare(first: Path, second: Path) -> list[dict]:
                 "row": key[1],
                 "first": ra["weighted_f1"]["mean"],
                 "second": rb["weighted_f1"]["mean"],
-                "difference": {"mean": difference.mean, "low": difference.low, "high": difference.high},
-                "differs": difference.significant,
+                **difference.to_dict(),
             }
         )
     return rows
 
 
-def table(rows: list[dict], names: tuple[str, str]) -> str:
-    """The rows as a markdown table."""
+def table(rows: list[dict], names: tuple[str, str], keys: tuple[str, str] = ("split", "row")) -> str:
+    """The rows (of :func:`compare`, or with ``keys`` ("target", "column") of
+    :func:`relprecond.probe.compare_probes`) as a markdown table."""
     lines = [
-        f"| split | row | {names[0]} | {names[1]} | {names[1]} minus {names[0]} [95 % CI] |",
-        "|---|---|---|---|---|",
-    ]
-    for r in rows:
-        d = r["difference"]
-        mark = " **differs**" if r["differs"] else ""
-        lines.append(
-            f"| {r['split']} | {r['row']} | {r['first']:.3f} | {r['second']:.3f} | "
-            f"{d['mean']:+.3f} [{d['low']:+.3f}, {d['high']:+.3f}]{mark} |"
-        )
-    return "\n".join(lines) + "\n"
-
-
-def probe_table(rows: list[dict], names: tuple[str, str]) -> str:
-    """Two probes' rows (:func:`relprecond.probe.compare_probes`) as a markdown table."""
-    lines = [
-        f"| target | column | {names[0]} | {names[1]} | {names[1]} minus {names[0]} [95 % CI] |",
+        f"| {keys[0]} | {keys[1]} | {names[0]} | {names[1]} | {names[1]} minus {names[0]} [95 % CI] |",
         "|---|---|---|---|---|",
     ]
     for r in rows:
         mark = " **differs**" if r["significant"] else ""
         lines.append(
-            f"| {r['target']} | {r['column']} | {r['first']:.3f} | {r['second']:.3f} | "
+            f"| {r[keys[0]]} | {r[keys[1]]} | {r['first']:.3f} | {r['second']:.3f} | "
             f"{r['mean']:+.3f} [{r['low']:+.3f}, {r['high']:+.3f}]{mark} |"
         )
     return "\n".join(lines) + "\n"
@@ -103,7 +87,7 @@ def main() -> None:
             rows = compare_probes(*(json.loads(path.read_text()) for path in (args.first, args.second)))
         except (ValueError, KeyError) as error:
             parser.error(f"{args.first} and {args.second}: {error}")
-        text = probe_table(rows, names)
+        text = table(rows, names, keys=("target", "column"))
     else:
         for folder in (args.first, args.second):
             if not folder.is_dir():

@@ -36,8 +36,8 @@ def test_a_row_is_paired_with_itself_on_the_same_scenes_and_a_better_one_differs
     _cell(tmp_path / "a", "345-7", "only_in_a", [TRUTH])
     rows = {r["row"]: r for r in versus.compare(tmp_path / "a", tmp_path / "b")}
     assert set(rows) == {"gnn", "rn"}  # rows of both runs only
-    assert rows["gnn"]["difference"]["mean"] == pytest.approx(1.0) and rows["gnn"]["differs"]
-    assert rows["rn"]["difference"] == {"mean": 0.0, "low": 0.0, "high": 0.0} and not rows["rn"]["differs"]
+    assert rows["gnn"]["mean"] == pytest.approx(1.0) and rows["gnn"]["significant"]
+    assert (rows["rn"]["mean"], rows["rn"]["low"], rows["rn"]["high"]) == (0.0, 0.0, 0.0) and not rows["rn"]["significant"]
     text = versus.table(list(rows.values()), ("a", "b"))
     assert "| 345-7 | gnn | 0.500 | 0.500 | +1.000 [+1.000, +1.000] **differs** |" in text
 

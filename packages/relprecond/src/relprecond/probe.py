@@ -269,14 +269,13 @@ def compare_probes(first: dict[str, Any], second: dict[str, Any]) -> list[dict[s
         if a["truth"] != b["truth"] or a["groups"] != b["groups"]:
             raise ValueError(f"target {name}: the two probes' pairs differ")
         truth, groups = _unbits(a["truth"]), np.array(a["groups"])
-        for column in a["cells"].keys() & b["cells"].keys():
+        for column in (c for c in first["columns"] if c in a["cells"] and c in b["cells"]):
             ca, cb = a["cells"][column], b["cells"][column]
             difference = paired_difference(
                 truth, _unbits(cb["predicted"])[None], _unbits(ca["predicted"])[None], metric="f1", groups=groups
             )
             rows.append({"target": name, "column": column, "first": ca["f1"], "second": cb["f1"], **difference.to_dict()})
-    order = {column: k for k, column in enumerate(first["columns"])}
-    return sorted(rows, key=lambda row: (list(first["targets"]).index(row["target"]), order.get(row["column"], 0)))
+    return rows
 
 
 def probe_task_files(config: ProbeConfig, *, progress: bool = False) -> dict[str, Any]:
