@@ -266,6 +266,12 @@ class ReproducePreset:
             if isinstance(value, bool) or not isinstance(value, int) or value < least:
                 raise ValueError(f"preset.{name} must be an integer >= {least}, got {value!r}")
 
+    def budget(self, *, showcase: bool) -> tuple[int, int, str]:
+        """(seeds, folds, scale) of the cells of a split: the relations-decide split's own, or the preset's."""
+        if showcase:
+            return self.showcase_seeds, self.showcase_folds, self.showcase_scale
+        return self.seeds, self.folds, self.scale
+
 
 REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
     "demo": ReproducePreset(

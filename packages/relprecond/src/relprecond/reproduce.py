@@ -331,11 +331,9 @@ def write_report(
         summary = summaries.get((task, split_name, tested_on), SplitSummary({}, {}))
         section = split_lines(task, split_name, by_plugin, summary, tested_on=tested_on)
         if _is_showcase(task, split_name):  # its own budget, not the preset's (ReproducePreset.showcase_*)
-            budget = (
-                f"This split's cells: {preset.showcase_seeds} seed(s), training scale `{preset.showcase_scale}`, "
-                f"{preset.showcase_folds}-fold cross-validation."
-            )
-            section[2:2] = [budget, ""]
+            seeds, folds, scale = preset.budget(showcase=True)
+            line = f"This split's cells: {seeds} seed(s), training scale `{scale}`, {folds}-fold cross-validation."
+            section[2:2] = [line, ""]
         lines += section
     lines += ["## The relation encoder on held-out pair scenes", "", "```", encoder.get("text", "not run"), "```", ""]
     tail = _in_short(folder, preset, cells, summaries)
@@ -417,11 +415,7 @@ def reproduce(folder: Path, config: ReproduceConfig, *, say: Callable[[str], Non
                     results = folder / "results" / task / split_name
                     if test_task is not None:
                         results = results / f"on-{test_task.stem}-{tested_digest[:12]}"
-                    seeds, folds, scale = (
-                        (preset.showcase_seeds, preset.showcase_folds, preset.showcase_scale)
-                        if _is_showcase(task, split_name)
-                        else (preset.seeds, preset.folds, preset.scale)
-                    )
+                    seeds, folds, scale = preset.budget(showcase=_is_showcase(task, split_name))
                     for label, encoder_path, plugin, source in jobs:
                         config_of_cell = EvalConfig(
                             plugin,
