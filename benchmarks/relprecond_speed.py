@@ -146,23 +146,31 @@ def cell_seconds(args: argparse.Namespace, encoder_path: Path) -> list[dict[str,
     return rows
 
 
-def make_seconds(tasks: list[str], device: str, *, scenes: int, workers: int | None, work: Path) -> list[dict[str, Any]]:
-    """Seconds of ``make-task`` for each task's paper-preset pools, each cut to ``scenes`` scenes."""
-    from relprecond.make import TaskDatasetConfig, make_task
+def make_seconds(
+    tasks: list[str], device: str, *, scenes: int, workers: list[int | None], batch_size: int, work: Path
+) -> list[dict[str, Any]]:
+    """Seconds of ``make-task`` for each task's paper-preset pools, each cut to ``scenes`` scenes, with each
+    number of ``workers``, and where they went (:data:`relprecond.make.PHASES`, summed over processes)."""
+    from relprecond.make import PHASES, TaskDatasetConfig, make_task
     from relprecond.splits import preset_pools
     from relprecond.tasks import GenerationConfig, SensingConfig
+    from relsim.batches import phase_seconds
 
     rows = []
     for task in tasks:
         paper = preset_pools(task, "paper")
         pools = tuple(dataclasses.replace(pool, scenes=min(pool.scenes, scenes)) for pool in paper)
-        config = TaskDatasetConfig(task, pools, GenerationConfig(sensing=SensingConfig(device=device)))
-        start = time.perf_counter()
-        result = make_task(work / f"{task}.mcap", config, workers=workers, force=True)
-        seconds = time.perf_counter() - start
-        rows.append({"task": task, "pools": len(pools), "scenes": result.scenes, "seconds": seconds,
-                     "seconds_per_scene": seconds / result.scenes, "paper_scenes": sum(p.scenes for p in paper)})  # fmt: skip
-        print(f"make-task {task}: {result.scenes} scenes in {seconds:.1f} s", flush=True)
+        config = TaskDatasetConfig(task, pools, GenerationConfig(sensing=SensingConfig(device=device)), batch_size=batch_size)
+        for count in workers:
+            start = time.perf_counter()
+            result = make_task(work / f"{task}.mcap", config, workers=count, force=True)
+            seconds = time.perf_counter() - start
+            rows.append({"task": task, "workers": count, "batch_size": batch_size, "pools": len(pools),
+                         "scenes": result.scenes, "seconds": seconds, "seconds_per_scene": seconds / result.scenes,
+                         "candidates": result.counters.get("candidates", 0),
+                         "phases": phase_seconds(result.counters, PHASES),
+                         "paper_scenes": sum(p.scenes for p in paper)})  # fmt: skip
+            print(f"make-task {task}, {count or 'default'} workers: {result.scenes} scenes in {seconds:.1f} s", flush=True)
     return rows
 
 
@@ -206,14 +214,21 @@ def markdown(result: dict[str, Any]) -> list[str]:
             lines.append(f"| {row['plugin']} | " + " | ".join(cells) + " |")
         lines.append("")
     if result.get("make"):
+        from relprecond.make import PHASES
+
         lines += [
-            f"make-task: each task's paper-preset pools, at most {settings['make_scenes']} scenes a pool.",
+            f"make-task: each task's paper-preset pools, at most {settings['make_scenes']} scenes a pool; the phases'"
+            " seconds are summed over the worker processes.",
             "",
-            "| task | pools | scenes | s | s/scene | paper preset's scenes |",
-            "|---|---|---|---|---|---|",
+            "| task | workers | batch | scenes | candidates | s | s/scene | "
+            + " | ".join(f"{p} s" for p in PHASES)
+            + " | paper preset's scenes |",
+            "|---|---|---|---|---|---|---|" + "---|" * len(PHASES) + "---|",
             *(
-                f"| {r['task']} | {r['pools']} | {r['scenes']} | {r['seconds']:.1f} | {r['seconds_per_scene']:.2f} | "
-                f"{r['paper_scenes']} |"
+                f"| {r['task']} | {r.get('workers') or 'default'} | {r.get('batch_size', '-')} | {r['scenes']} | "
+                f"{r.get('candidates', '-')} | {r['seconds']:.1f} | {r['seconds_per_scene']:.2f} | "
+                + " | ".join(f"{r['phases'][p]:.1f}" if "phases" in r else "-" for p in PHASES)
+                + f" | {r['paper_scenes']} |"
                 for r in result["make"]
             ),
             "",
@@ -238,7 +253,8 @@ def side_by_side(first: dict[str, Any], second: dict[str, Any]) -> list[str]:
          lambda r: f"{rate(r['pairs_per_s'])}"),
         ("cells", lambda r: r["plugin"], lambda k: f"{k} cell s (stacked)",
          lambda r: f"{r['stacked_s']:.1f}" if "stacked_s" in r else "-"),
-        ("make", lambda r: r["task"], lambda k: f"make-task {k} s/scene", lambda r: f"{r['seconds_per_scene']:.2f}"),
+        ("make", lambda r: (r["task"], r.get("workers")), lambda k: f"make-task {k[0]} s/scene ({k[1] or 'default'} workers)",
+         lambda r: f"{r['seconds_per_scene']:.2f}"),
     ):  # fmt: skip
         rows = [keyed(first, part, key), keyed(second, part, key)]
         for k in dict.fromkeys([*rows[0], *rows[1]]):
@@ -271,7 +287,14 @@ def main() -> None:
     parser.add_argument("--scale", default="paper", choices=("paper", "quick", "demo"))
     parser.add_argument("--make-tasks", nargs="+", default=["sweep", "cut", "unstack"])
     parser.add_argument("--make-scenes", type=int, default=4, help="scenes a pool of make-task's paper-preset pools")
-    parser.add_argument("--workers", type=int, help="make-task's CPU processes (default one per core)")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        nargs="+",
+        default=[None],
+        help="make-task's processes, one run each (default one per core on the CPU, one on CUDA)",
+    )
+    parser.add_argument("--make-batch", type=int, default=16, help="make-task's scenes a batch")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=2, help="runs of each measurement; the table keeps the faster")
     parser.add_argument("--pair-repeats", type=int, help="runs of the pairs (default --repeats)")
@@ -306,7 +329,7 @@ def main() -> None:
             result["cells"] = cell_seconds(args, cell_encoder)
         if "make" in args.parts:
             result["make"] = make_seconds(args.make_tasks, args.device, scenes=args.make_scenes, workers=args.workers,
-                                          work=Path(work))  # fmt: skip
+                                          batch_size=args.make_batch, work=Path(work))  # fmt: skip
     write(markdown(result), args.out, result)
 
 

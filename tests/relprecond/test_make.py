@@ -11,9 +11,10 @@ import pytest
 import relprecond.make
 from relprecond.cli import build_parser, main
 from relprecond.config import MakeTaskConfig
-from relprecond.make import TaskDatasetConfig, make_task
+from relprecond.make import PHASES, TaskDatasetConfig, make_task
 from relprecond.schema import TASK_FORMAT, decode_task_scene, encode_task_scene
 from relprecond.tasks import GenerationConfig, Pool, SensingConfig
+from relsim.batches import phase_seconds
 from relsim.datasets.check import check_dataset
 from relsim.datasets.format import DatasetDamagedError, DatasetRecoveredWarning
 from relsim.datasets.reader import DatasetReader, detect_format
@@ -67,8 +68,11 @@ def raw_messages(path):
 
 def test_the_same_seed_gives_the_same_scenes_whatever_the_batch_size(cut_file, tmp_path):
     rebatched = tmp_path / "rebatched.mcap"
-    make_task(rebatched, dataclasses.replace(CONFIG, batch_size=3), workers=1)
+    result = make_task(rebatched, dataclasses.replace(CONFIG, batch_size=3), workers=1)
     assert raw_messages(rebatched) == raw_messages(cut_file)  # (the chunks differ: one per batch)
+    phases = phase_seconds(result.counters, PHASES)  # where the time went, in this process
+    assert all(phases[p] > 0 for p in ("build", "step", "render", "fuse", "encode", "write"))
+    assert sum(v for p, v in phases.items() if p != "write") <= result.seconds
     other = tmp_path / "other.mcap"
     seed = dataclasses.replace(CONFIG.generation, seed=5)
     make_task(other, dataclasses.replace(CONFIG, pools=(Pool(0, "standard", "train", 1),), generation=seed), workers=1)
@@ -255,6 +259,7 @@ def test_make_task_reruns_a_task_file_or_a_saved_config_with_the_flags_given_in_
     made = tmp_path / "made.mcap"
     argv = ["--counts", "0", "1", "--scenes", "1", "--seed", "4", "--workers", "1", "--no-progress"]
     assert main(["make-task", "cut", *argv, "--out", str(made)]) == 0
+    assert "time by phase (s, summed over processes): draw " in capsys.readouterr().out
     # The file's own config makes the same file again.
     remade = tmp_path / "remade.mcap"
     assert main(["make-task", "--config", str(made), "--workers", "1", "--no-progress", "--out", str(remade)]) == 0

@@ -230,7 +230,8 @@ def _options_of_task_file(path: Path) -> tuple[str, MakeTaskConfig]:
 
 
 def run_make(args: argparse.Namespace) -> int:
-    from relprecond.make import make_task
+    from relprecond.make import PHASES, make_task
+    from relsim.batches import phase_seconds
 
     configs, workers = _configs(args)
     for path, config in configs:
@@ -269,6 +270,9 @@ def run_make(args: argparse.Namespace) -> int:
             f"{result.computed} positive; {counters.get('candidates', 0)} candidates, {counters.get('unsettled', 0)} "
             f"did not settle, {counters.get('label_misses', 0)} scenes missed their target label"
         )
+        if result.computed:
+            phases = phase_seconds(counters, PHASES)
+            print("time by phase (s, summed over processes): " + ", ".join(f"{k} {v:.1f}" for k, v in phases.items()))
     return 0
 
 

@@ -14,6 +14,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +35,7 @@ from relprecond.tasks.common import (
     target_labels,
 )
 from relprecond.tasks.specs import candidate_from_spec
-from relsim.batches import BatchOutput, WriteResult, run_batches, write_batches
+from relsim.batches import BatchOutput, WriteResult, add_phase_seconds, run_batches, write_batches
 from relsim.config import MultiBodyPhysics
 from relsim.multibody import MultiBodySimulator
 from relsim.provenance import WORKSPACE_PACKAGES, package_versions, source_revision
@@ -127,6 +128,13 @@ def task_metadata(config: TaskDatasetConfig, *, scenes_from: str | None) -> dict
     }
 
 
+#: The phases of ``make-task`` whose seconds the batches add up (summed over the worker processes):
+#: "draw" drawing candidates and judging them outside the physics, "build" the physics model (solver and
+#: graph capture included), "step" stepping it, the sensor's "render", "noise" and "fuse", "encode" the
+#: scene grids and the records, "write" writing and syncing the file.
+PHASES = ("draw", "build", "step", "render", "noise", "fuse", "encode", "write")
+
+
 # --- the worker side ---------------------------------------------------------------------------------
 
 _WORKER: dict[str, Any] = {}
@@ -146,6 +154,8 @@ def _make_batch(
     generator: TaskGenerator = _WORKER["generator"]
     simulator: MultiBodySimulator = _WORKER["simulator"]
     generation = config.generation
+    start = time.perf_counter()
+    physics = dict(simulator.total_seconds)
     if explicit is None:
         pools = [config.pool_of(i)[1] for i in indices]
         targets = [config.target_label(i) for i in indices]
@@ -163,11 +173,18 @@ def _make_batch(
         accepted = {i: (c, v) for i, (c, _), v in zip(indices, chosen, verdicts, strict=True)}
         pools = [pool for _, pool in chosen]
         counters = {"candidates": len(chosen), "unsettled": 0, "label_misses": 0}
+    judged = time.perf_counter()
+    spent = {phase: simulator.total_seconds[phase] - physics[phase] for phase in ("build", "step")}
+    spent["draw"] = judged - start - sum(spent.values())
+    sensor: dict[str, float] = {}
     encoded = []
     for index, pool in zip(indices, pools, strict=True):
         candidate, verdict = accepted[index]
-        encoded.append(encode_task_scene(sense(generator, index, pool, candidate, verdict, generation)))
+        encoded.append(encode_task_scene(sense(generator, index, pool, candidate, verdict, generation, seconds=sensor)))
         counters["positive"] = counters.get("positive", 0) + int(verdict.label)
+    spent.update(sensor, encode=time.perf_counter() - judged - sum(sensor.values()))
+    for phase, seconds in spent.items():
+        add_phase_seconds(counters, phase, seconds)
     return encoded, counters
 
 
@@ -182,6 +199,9 @@ def make_task(
     progress: Callable[[int, int, dict[str, int]], None] | None = None,
 ) -> WriteResult:
     """Generate the task dataset ``path`` (or label the explicit scenes of the JSON-lines file ``specs``).
+
+    ``workers`` processes compute the batches (default: one per core on the CPU, one on CUDA). The
+    result's counters hold each of :data:`PHASES` in microseconds (``"{phase}_us"``).
 
     Raises:
         ValueError: with a message for the user (bad specs, an existing file, a mismatched resume, ...).
@@ -198,9 +218,9 @@ def make_task(
         config = dataclasses.replace(config, pools=tuple(pools))
     identity = config.identity()
     batches = config.batches()
-    count = max(1, min(workers or os.cpu_count() or 1, len(batches)))
-    if config.generation.sensing.device != "cpu":
-        count = 1
+    # On CUDA one process steps unless more are asked for: they share the card, each with its own context.
+    default = (os.cpu_count() or 1) if config.generation.sensing.device == "cpu" else 1
+    count = max(1, min(workers or default, len(batches)))
 
     def compute(todo: list[range]) -> Iterator[BatchOutput]:
         return run_batches(

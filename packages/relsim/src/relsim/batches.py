@@ -39,6 +39,16 @@ from relsim.workers import host_pool
 BatchOutput = tuple[list[tuple[int, bytes]], dict[str, int]]
 
 
+def add_phase_seconds(counters: dict[str, int], phase: str, seconds: float) -> None:
+    """Add ``seconds`` of ``phase`` to a batch's integer counters, as the counter ``"{phase}_us"`` [us]."""
+    counters[f"{phase}_us"] = counters.get(f"{phase}_us", 0) + round(seconds * 1e6)
+
+
+def phase_seconds(counters: dict[str, int], phases: Sequence[str]) -> dict[str, float]:
+    """{phase: seconds} of the ``"{phase}_us"`` counters that :func:`add_phase_seconds` added up."""
+    return {phase: counters.get(f"{phase}_us", 0) / 1e6 for phase in phases}
+
+
 @dataclass(frozen=True)
 class WriteResult:
     """What a run of :func:`write_batches` did.
@@ -264,7 +274,7 @@ def _write_all(
                 writer.sync()
                 done += len(encoded)
                 with counting:
-                    counters["write_us"] = counters.get("write_us", 0) + round((time.perf_counter() - written) * 1e6)
+                    add_phase_seconds(counters, "write", time.perf_counter() - written)
                     shown = dict(counters)
                 if progress is not None:
                     progress(done, total, shown, time.perf_counter() - start)

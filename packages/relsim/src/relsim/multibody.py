@@ -150,6 +150,8 @@ class MultiBodySimulator:
         self.use_graph = use_graph
         #: Seconds of the last batch: "build" (model, solver, graph capture) and "step".
         self.last_seconds: dict[str, float] = {}
+        #: The same, summed over every batch this simulator ran.
+        self.total_seconds: dict[str, float] = {"build": 0.0, "step": 0.0}
         check_device(device)
 
     def simulate(
@@ -178,6 +180,8 @@ class MultiBodySimulator:
         poses = np.stack(history)  # (T + 1, all bodies, 7)
         check_finite(poses[-1], world.body_world, [s.index for s in scenes])
         self.last_seconds = {"build": built - start, "step": time.perf_counter() - built}
+        for phase, seconds in self.last_seconds.items():
+            self.total_seconds[phase] += seconds
         times = np.arange(1, samples + 1) * physics.sample_period
         results = []
         for w, ids in enumerate(world.body_ids):

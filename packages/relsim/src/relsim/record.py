@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from relsim.batches import BatchOutput, run_batches, write_batches
+from relsim.batches import BatchOutput, add_phase_seconds, phase_seconds, run_batches, write_batches
 from relsim.config import RecordConfig
 from relsim.datasets.format import PAIR_FORMAT, SHARD_FIELD
 from relsim.datasets.manifest import (
@@ -74,11 +74,6 @@ class RecordResult:
 PHASES = ("sample", "build", "step", "read", "split", "encode", "write", "wait")
 
 
-def _timed(counters: dict[str, int], phase: str, seconds: float) -> None:
-    """Add ``seconds`` of ``phase`` to the (integer) counters of a batch, in microseconds."""
-    counters[f"{phase}_us"] = counters.get(f"{phase}_us", 0) + round(seconds * 1e6)
-
-
 def record_metadata(config: RecordConfig, *, scenes_from: str | None, device: str) -> dict[str, str]:
     """The ``relsim`` metadata record (no wall-clock time, so equal runs write equal files)."""
     return {
@@ -124,10 +119,10 @@ def _simulate_batch(config_dict: dict[str, Any], explicit: Sequence[PairScene] |
     run = _SIMULATOR.run(scenes)
     simulated = time.perf_counter()
     output = _encoded(scenes, run.effects(trajectories=config.trajectories))
-    _timed(output[1], "sample", sampled - start)
+    add_phase_seconds(output[1], "sample", sampled - start)
     for phase in ("build", "step", "read"):
-        _timed(output[1], phase, _SIMULATOR.last_seconds[phase])
-    _timed(output[1], "encode", time.perf_counter() - simulated)
+        add_phase_seconds(output[1], phase, _SIMULATOR.last_seconds[phase])
+    add_phase_seconds(output[1], "encode", time.perf_counter() - simulated)
     return output
 
 
@@ -157,7 +152,7 @@ def _encode_part(
     scenes = pickle.loads(scenes) if isinstance(scenes, bytes) else scenes
     run = BatchRun(tuple(scenes), config.physics, layout, actions)
     output = _encoded(run.scenes, run.effects(trajectories=config.trajectories))
-    _timed(output[1], "encode", time.perf_counter() - start)
+    add_phase_seconds(output[1], "encode", time.perf_counter() - start)
     return output
 
 
@@ -226,7 +221,7 @@ def _pipelined_batches(
                 start = time.perf_counter()
                 parts, batch_counters = encoding.popleft()
                 outputs = [f.result() for f in parts]
-                _timed(batch_counters, "wait", time.perf_counter() - start)
+                add_phase_seconds(batch_counters, "wait", time.perf_counter() - start)
                 yield _merged([([], batch_counters), *outputs])
             if ahead:
                 ranges, parts = ahead.popleft()
@@ -234,23 +229,23 @@ def _pipelined_batches(
                 batch_counters = {}
                 start = time.perf_counter()
                 sampled = [part if isinstance(part, tuple) else part.result() for part in parts]
-                _timed(batch_counters, "wait", time.perf_counter() - start)
+                add_phase_seconds(batch_counters, "wait", time.perf_counter() - start)
                 for _, _, seconds in sampled:
-                    _timed(batch_counters, "sample", seconds)
+                    add_phase_seconds(batch_counters, "sample", seconds)
                 arrays = SceneArrays.concatenate([part_arrays for part_arrays, _, _ in sampled])
                 scenes = None
                 if arrays.kinds is None or not reuse:  # a model is built for these scenes: they are needed here
                     scenes = [s for _, part, _ in sampled for s in (pickle.loads(part) if isinstance(part, bytes) else part)]
                 layout, actions = simulator.step(arrays, scenes=scenes)
                 for phase in ("build", "step", "read"):
-                    _timed(batch_counters, phase, simulator.last_seconds[phase])
+                    add_phase_seconds(batch_counters, phase, simulator.last_seconds[phase])
                 start = time.perf_counter()
                 pieces = split_worlds(layout, actions, ranges)
                 parts = [
                     pool.submit(_encode_part, config_dict, part_scenes, *piece)
                     for (_, part_scenes, _), piece in zip(sampled, pieces, strict=True)
                 ]
-                _timed(batch_counters, "split", time.perf_counter() - start)
+                add_phase_seconds(batch_counters, "split", time.perf_counter() - start)
                 encoding.append((parts, batch_counters))
     finally:
         sys.setswitchinterval(switch)
@@ -347,7 +342,7 @@ def record(
             write_manifest(final, _manifest(config, path, launch.ranks))
         sum_over_ranks([0])  # no rank returns before the manifest is there
     scenes_total, computed, actions, touched = counts
-    phases = {phase: result.counters.get(f"{phase}_us", 0) / 1e6 for phase in PHASES}
+    phases = phase_seconds(result.counters, PHASES)
     return RecordResult(final, scenes_total, computed, actions, touched / max(actions, 1), result.seconds, phases)
 
 

@@ -257,12 +257,19 @@ def sense(
     candidate: Candidate,
     verdict: Verdict,
     config: GenerationConfig,
+    *,
+    seconds: dict[str, float] | None = None,
 ) -> TaskScene:
-    """The stored scene: the candidate seen through the noisy sensor."""
+    """The stored scene: the candidate seen through the noisy sensor. ``seconds``, if given, is added the
+    time of the sensor's stages ("render", "noise", "fuse")."""
     sensing = config.sensing
     grid = sensing.grid
     seed = int(np.random.SeedSequence([config.seed, index, 1 << 21]).generate_state(1)[0])
-    masks = sensing.sensor(seed).observe(candidate.objects, grid).masks
+    observation = sensing.sensor(seed).observe(candidate.objects, grid)
+    masks = observation.masks
+    if seconds is not None:
+        for stage, spent in observation.seconds.items():
+            seconds[stage] = seconds.get(stage, 0.0) + spent
     labels = [obj.label for obj in candidate.objects]
     channels = ("occupancy", "ids", *generator.label_names)
     grid_input = scene_channels(masks, labels=labels, ids=True, label_names=generator.label_names)
