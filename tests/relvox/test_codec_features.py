@@ -14,6 +14,7 @@ from relvox import (
     discrete_region_counts,
     discrete_relation,
     mask_bounds,
+    mask_box,
     mask_centroid,
     pack_voxels,
     pair_grid,
@@ -142,3 +143,18 @@ def test_bounds_centroid_and_box_features():
         mask_centroid(np.zeros(grid.shape, bool), grid)
     with pytest.raises(ValueError, match="mask must have shape"):
         mask_bounds(np.ones((3, 3, 3), bool), grid)
+
+
+def test_mask_box_is_the_extent_of_argwhere():
+    rng = np.random.default_rng(3)
+    for shape, density in (((7, 5, 9), 0.02), ((6, 6, 6), 0.5), ((4, 3, 2), 0.0), ((10, 1, 3), 1.0)):
+        mask = rng.random(shape) < density
+        expected = None if not mask.any() else np.stack([np.argwhere(mask).min(axis=0), np.argwhere(mask).max(axis=0)])
+        box = mask_box(mask)
+        assert (box is None) if expected is None else np.array_equal(box, expected), shape
+    single = np.zeros((5, 6, 7), bool)
+    single[4, 0, 6] = True
+    assert np.array_equal(mask_box(single), [[4, 0, 6], [4, 0, 6]])
+    assert np.array_equal(mask_box(single[::-1]), [[0, 0, 6], [0, 0, 6]])  # a view that is not contiguous
+    with pytest.raises(ValueError, match="3-D"):
+        mask_box(np.ones((2, 2), bool))

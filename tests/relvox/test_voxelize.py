@@ -270,6 +270,10 @@ def test_the_pair_grids_of_a_whole_scene_are_those_of_each_pair_bit_for_bit():
         on_torch, torch_coverage = mask_pair_grids(masks, scene, grid=layout, samples=samples, fill_threshold=fill)
         assert np.array_equal(on_torch.numpy(), grids) and np.array_equal(torch_coverage, coverage)
     chosen, _ = pair_grids_from_masks(masks, scene, pairs=[(2, 0)], grid=Grid.centered(60, 0.01))
+    some = [(2, 0), (1, 3), (2, 1), (0, 2)]  # anchors out of order, one of them twice
+    on_torch, torch_coverage = mask_pair_grids(masks, scene, pairs=some, grid=Grid.centered(60, 0.01))
+    expected, expected_coverage = pair_grids_from_masks(masks, scene, pairs=some, grid=Grid.centered(60, 0.01))
+    assert np.array_equal(on_torch.numpy(), expected) and np.array_equal(torch_coverage, expected_coverage)
     assert np.array_equal(chosen[0], pair_grid_from_masks(masks[2], masks[0], scene, grid=Grid.centered(60, 0.01)))
     masks[3] = False
     with pytest.raises(ValueError, match=r"the masks of objects \[3\] are empty"):

@@ -518,7 +518,9 @@ def mask_pair_grids(
 
     The host plans (:func:`relvox.voxelize.mask_pair_plan`: the sub-points' scene indices, the coverage);
     the device samples every object of an anchor's pairs over the whole window at once, one axis at a
-    time (an ``index_select`` of the ``samples`` sub-point indices, a sum over them), in integers.
+    time (an ``index_select`` of the ``samples`` sub-point indices, a sum over them), in integers. The
+    plan's indices reach the device in one copy with the masks: a copy from the host waits for the
+    device, so one per scene keeps the device's queue full.
     """
     from relvox.voxelize import mask_pair_plan
 
@@ -528,6 +530,45 @@ def mask_pair_grids(
     grids = torch.zeros((len(plan.pairs), 3, *plan.layout.shape), dtype=torch.bool, device=device)
     if not plan.pairs:
         return grids, plan.coverage
+    # Every index of every anchor in one host buffer: (members, rows, referrants, then per axis the
+    # clipped sub-point indices and whether each lies inside the scene).
+    pieces: list[np.ndarray] = []
+    steps = []
+    for anchor, numbers in plan.by_anchor.items():
+        members = sorted({anchor, *(plan.pairs[n][1] for n in numbers)})
+        where = {m: k for k, m in enumerate(members)}
+        pieces += [np.array(members), np.array(numbers), np.array([where[plan.pairs[n][1]] for n in numbers])]
+        axes = []
+        for axis, index in enumerate(plan.indices[anchor]):
+            size = scene.shape[axis]
+            pieces += [np.clip(index, 0, size - 1).reshape(-1), ((index >= 0) & (index < size)).reshape(-1)]
+            axes.append(index.shape)
+        steps.append((where[anchor], len(members), len(numbers), axes))
+    buffer = torch.as_tensor(np.concatenate([piece.astype(np.int64) for piece in pieces]), device=device)
+    on_device = torch.as_tensor(masks, device=device)
+    offset = 0
+
+    def take(length: int) -> Any:
+        nonlocal offset
+        offset += length
+        return buffer[offset - length : offset]
+
+    for anchor_row, member_count, pair_count, axes in steps:
+        members, rows, referrants = take(member_count), take(pair_count), take(pair_count)
+        counts = on_device.index_select(0, members).to(torch.int32)  # (M, L, W, H)
+        for axis, (subs, length) in enumerate(axes):
+            chosen, inside = take(subs * length), take(subs * length).to(torch.int32)
+            part = counts.index_select(axis + 1, chosen)
+            shape = list(part.shape)
+            shape[axis + 1 : axis + 2] = [subs, length]
+            view = [1] * len(shape)
+            view[axis + 1 : axis + 3] = [subs, length]
+            counts = (part.reshape(shape) * inside.reshape(view)).sum(dim=axis + 1, dtype=torch.int32)
+        occupied = counts >= plan.minimum
+        anchor_out = occupied[anchor_row].expand(pair_count, *plan.layout.shape)
+        referrant_out = occupied.index_select(0, referrants)
+        grids[rows] = torch.stack([anchor_out | referrant_out, anchor_out, referrant_out], dim=1)
+    return grids, plan.coverage
     on_device = torch.as_tensor(masks, device=device)
     for anchor, numbers in plan.by_anchor.items():
         members = sorted({anchor, *(plan.pairs[n][1] for n in numbers)})

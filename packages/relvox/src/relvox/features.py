@@ -29,14 +29,16 @@ def _checked(mask: np.ndarray, name: str) -> np.ndarray:
 
 
 def mask_box(mask: np.ndarray, *, name: str = "mask") -> np.ndarray | None:
-    """(2, 3) inclusive [min, max] voxel indices of the occupied voxels, or None for an empty mask (two
-    passes over the mask: an object is a small block of a large grid)."""
+    """(2, 3) inclusive [min, max] voxel indices of the occupied voxels, or None for an empty mask (one
+    pass that finds the occupied voxels: an object is a small part of a large grid)."""
     mask = _checked(mask, name)
-    across = np.asarray(mask.any(axis=2))  # numpy types any(axis=...) as maybe a scalar
-    spans = [np.flatnonzero(across.any(axis=1)), np.flatnonzero(across.any(axis=0)), np.flatnonzero(mask.any(axis=(0, 1)))]
-    if len(spans[0]) == 0:
+    flat = np.flatnonzero(mask)
+    if len(flat) == 0:
         return None
-    return np.array([[span[0] for span in spans], [span[-1] for span in spans]])
+    _, width, height = mask.shape
+    x, rest = np.divmod(flat, width * height)
+    y, z = np.divmod(rest, height)
+    return np.array([[x[0], y.min(), z.min()], [x[-1], y.max(), z.max()]])
 
 
 def occupied_indices(mask: np.ndarray, *, name: str = "mask") -> np.ndarray:
