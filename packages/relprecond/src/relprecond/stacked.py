@@ -79,6 +79,32 @@ def _padded(batches: Sequence[np.ndarray], device: str) -> tuple[torch.Tensor, t
     return torch.as_tensor(index, device=device), torch.as_tensor(mask, device=device)
 
 
+def _epoch_steps(batches: Sequence[Sequence[np.ndarray]], device: str) -> list[tuple[torch.Tensor, torch.Tensor, np.ndarray]]:
+    """(index (M, B), mask (M, B), active (M,) on the host) of every step of an epoch whose model m takes the
+    batches ``batches[m]``: each step as :func:`_padded` gives it, all sent to the device in one copy (a
+    copy from the host waits for the device, so one per step would leave it idle between steps)."""
+    count = len(batches)
+    steps = max(len(b) for b in batches)
+    hosts = []
+    for step in range(steps):
+        rows = [b[step] if step < len(b) else np.zeros(0, np.int64) for b in batches]
+        width = max(1, *(len(r) for r in rows))
+        index, mask = np.zeros((count, width), np.int64), np.zeros((count, width), bool)
+        for m, chosen in enumerate(rows):
+            index[m, : len(chosen)], mask[m, : len(chosen)] = chosen, True
+        hosts.append((index, mask))
+    indices = torch.as_tensor(np.concatenate([index.ravel() for index, _ in hosts]), device=device)
+    masks = torch.as_tensor(np.concatenate([mask.ravel() for _, mask in hosts]), device=device)
+    out, offset = [], 0
+    for index, mask in hosts:
+        size = index.size
+        out.append(
+            (indices[offset : offset + size].view(index.shape), masks[offset : offset + size].view(mask.shape), mask.any(axis=1))
+        )
+        offset += size
+    return out
+
+
 def _mean_losses(logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """(M,) each model's mean binary cross-entropy over its real scenes (mask (M, B))."""
     losses = nn.functional.binary_cross_entropy_with_logits(logits.float(), targets, reduction="none")
@@ -123,9 +149,7 @@ def train_stacked(
         for m in np.flatnonzero(training).tolist():
             order = run.rows[m][generators[m].permutation(len(run.rows[m]))]
             batches[m] = [order[i : i + run.batch_sizes[m]] for i in range(0, len(order), run.batch_sizes[m])]
-        for step in range(max(len(b) for b in batches)):
-            index, mask = _padded([b[step] if step < len(b) else np.zeros(0, np.int64) for b in batches], device)
-            active = mask.any(dim=1).cpu().numpy()
+        for index, mask, active in _epoch_steps(batches, device):
             losses = _mean_losses(stack.logits(index, mask), targets[index], mask)
             flat.grad = None
             losses.sum().backward()  # the models share no weight: each gets its own loss's gradient
