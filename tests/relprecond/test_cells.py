@@ -5,7 +5,7 @@ import json
 import pytest
 
 import relprecond.cells
-from relprecond.cells import CellJob, cached_result, run_cells
+from relprecond.cells import CellJob, cached_result, run_cells, slowest_first
 from relprecond.config import EvalConfig
 from relprecond.inputs import Encoder, file_digest, relation_cache_path
 from relprecond.splits import Split
@@ -49,3 +49,10 @@ def test_cells_run_in_two_processes_a_failing_one_alone_and_a_second_run_reads_t
     # another seed list is another cell
     other = CellJob(jobs[2].path, EvalConfig("centroid", unstack_file, SPLIT, encoder, (0, 1), folds=2, scale="demo"), digest)
     assert cached_result(other) is None and cached_result(jobs[2]) is not None
+
+
+def test_the_cells_of_the_slowest_models_start_first(tmp_path):
+    registry = relprecond.cells.load_registry()
+    plugins = ["gnn", "resnet18", "majority", "real2sim", "rn", "vgg"]
+    jobs = [CellJob(tmp_path / f"{p}.json", EvalConfig(p, tmp_path / "t.mcap", SPLIT, None, (0,)), "0") for p in plugins]
+    assert [j.config.plugin for j in slowest_first(jobs, registry)] == ["resnet18", "real2sim", "vgg", "gnn", "majority", "rn"]

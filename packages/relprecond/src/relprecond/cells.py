@@ -26,6 +26,8 @@ from relprecond.plugins import PluginRegistry, load_registry
 
 #: The value of a key that cells cached before it existed were made with.
 _KEY_DEFAULTS = {"test_part": "test"}
+#: The inputs of the slowest cells by far (the 3-D CNNs read the scene grid, Real2Sim simulates the scene).
+_SLOW_INPUTS = frozenset({"grid", "scene"})
 
 
 @dataclass(frozen=True)
@@ -106,6 +108,17 @@ def prepare_relations(
             continue  # the cell says why
 
 
+def slowest_first(jobs: Sequence[CellJob], registry: PluginRegistry) -> list[CellJob]:
+    """``jobs`` with the cells of the slowest models first (those that read the scene grid or the scene),
+    each part in its order: started last, a slow cell runs on while the other processes idle."""
+
+    def slow(job: CellJob) -> bool:
+        model = registry.models.get(job.config.plugin)
+        return model is not None and bool(model.consumes & _SLOW_INPUTS)
+
+    return sorted(jobs, key=lambda job: not slow(job))
+
+
 def _run_alone(job: CellJob, threads: int) -> dict[str, Any]:
     import torch
 
@@ -161,7 +174,7 @@ def run_cells(
         # Spawned, not forked: this process may hold a CUDA context (the encoder), which a fork cannot use.
         spawn = multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(min(processes, len(on_cpu)), mp_context=spawn) as pool:
-            futures = {pool.submit(_run_alone, job, 1): job for job in on_cpu}
+            futures = {pool.submit(_run_alone, job, 1): job for job in slowest_first(on_cpu, registry)}
             for future in concurrent.futures.as_completed(futures):
                 ended(futures[future], future.result)
     for job in pending:
