@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     make = commands.add_parser(
         "make-task", help="generate a task dataset (sweep, cut, unstack): physics or rules label, a noisy sensor sees"
     )
-    make.add_argument("task", nargs="?", choices=sorted(TASKS), help="the task (not with --preset)")
+    make.add_argument("task", nargs="?", choices=sorted(TASKS), help="the task (with --preset: only its file)")
     target = make.add_mutually_exclusive_group(required=True)
     target.add_argument("--out", type=Path, help="the dataset to write (.mcap); missing folders are made")
     target.add_argument("--out-dir", type=Path, help="with --preset: one dataset per task into this folder (made if missing)")
