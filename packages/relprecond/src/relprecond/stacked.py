@@ -95,12 +95,12 @@ def _epoch_steps(batches: Sequence[Sequence[np.ndarray]], device: str) -> list[t
         hosts.append((index, mask))
     indices = torch.as_tensor(np.concatenate([index.ravel() for index, _ in hosts]), device=device)
     masks = torch.as_tensor(np.concatenate([mask.ravel() for _, mask in hosts]), device=device)
-    out, offset = [], 0
+    out: list[tuple[torch.Tensor, torch.Tensor, np.ndarray]] = []
+    offset = 0
     for index, mask in hosts:
         size = index.size
-        out.append(
-            (indices[offset : offset + size].view(index.shape), masks[offset : offset + size].view(mask.shape), mask.any(axis=1))
-        )
+        active = np.asarray(mask.any(axis=1))
+        out.append((indices[offset : offset + size].view(index.shape), masks[offset : offset + size].view(mask.shape), active))
         offset += size
     return out
 
