@@ -569,25 +569,3 @@ def mask_pair_grids(
         referrant_out = occupied.index_select(0, referrants)
         grids[rows] = torch.stack([anchor_out | referrant_out, anchor_out, referrant_out], dim=1)
     return grids, plan.coverage
-    on_device = torch.as_tensor(masks, device=device)
-    for anchor, numbers in plan.by_anchor.items():
-        members = sorted({anchor, *(plan.pairs[n][1] for n in numbers)})
-        counts = on_device[members].to(torch.int32)  # (M, L, W, H)
-        for axis, index in enumerate(plan.indices[anchor]):
-            size = scene.shape[axis]
-            subs, length = index.shape
-            inside = torch.as_tensor((index >= 0) & (index < size), device=device)
-            chosen = torch.as_tensor(np.clip(index, 0, size - 1).reshape(-1), device=device)
-            part = counts.index_select(axis + 1, chosen)
-            shape = list(part.shape)
-            shape[axis + 1 : axis + 2] = [subs, length]
-            view = [1] * len(shape)
-            view[axis + 1 : axis + 3] = [subs, length]
-            counts = (part.reshape(shape) * inside.reshape(view)).sum(dim=axis + 1, dtype=torch.int32)
-        occupied = counts >= plan.minimum
-        where = {m: k for k, m in enumerate(members)}
-        rows = torch.as_tensor(numbers, device=device)
-        anchor_out = occupied[where[anchor]].expand(len(numbers), *plan.layout.shape)
-        referrant_out = occupied[torch.as_tensor([where[plan.pairs[n][1]] for n in numbers], device=device)]
-        grids[rows] = torch.stack([anchor_out | referrant_out, anchor_out, referrant_out], dim=1)
-    return grids, plan.coverage
