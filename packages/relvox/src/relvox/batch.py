@@ -519,8 +519,8 @@ def mask_pair_grids(
     The host plans (:func:`relvox.voxelize.mask_pair_plan`: the sub-points' scene indices, the coverage);
     the device samples every object of an anchor's pairs over the whole window at once, one axis at a
     time (an ``index_select`` of the ``samples`` sub-point indices, a sum over them), in integers. The
-    plan's indices reach the device in one copy with the masks: a copy from the host waits for the
-    device, so one per scene keeps the device's queue full.
+    plan's indices reach the device in one copy and the masks in another: a copy from the host waits for
+    the device, so two per scene keep its queue full where several per anchor emptied it.
     """
     from relvox.voxelize import mask_pair_plan
 

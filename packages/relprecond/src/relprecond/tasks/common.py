@@ -260,8 +260,8 @@ def sense(
     *,
     seconds: dict[str, float] | None = None,
 ) -> TaskScene:
-    """The stored scene: the candidate seen through the noisy sensor. ``seconds``, if given, is added the
-    time of the sensor's stages ("render", "noise", "fuse")."""
+    """The stored scene: the candidate seen through the noisy sensor. ``seconds``, if given, gets the time
+    of the sensor's stages added ("render", "noise", "fuse")."""
     sensing = config.sensing
     grid = sensing.grid
     seed = int(np.random.SeedSequence([config.seed, index, 1 << 21]).generate_state(1)[0])
