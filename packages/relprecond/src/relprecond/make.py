@@ -155,7 +155,7 @@ def _make_batch(
     simulator: MultiBodySimulator = _WORKER["simulator"]
     generation = config.generation
     start = time.perf_counter()
-    physics = dict(simulator.total_seconds)
+    physics_before = dict(simulator.total_seconds)  # the simulator's totals before this batch
     if explicit is None:
         pools = [config.pool_of(i)[1] for i in indices]
         targets = [config.target_label(i) for i in indices]
@@ -174,7 +174,7 @@ def _make_batch(
         pools = [pool for _, pool in chosen]
         counters = {"candidates": len(chosen), "unsettled": 0, "label_misses": 0}
     judged = time.perf_counter()
-    spent = {phase: simulator.total_seconds[phase] - physics[phase] for phase in ("build", "step")}
+    spent = {phase: simulator.total_seconds[phase] - physics_before[phase] for phase in ("build", "step")}
     spent["draw"] = judged - start - sum(spent.values())
     sensor: dict[str, float] = {}
     encoded = []

@@ -70,29 +70,28 @@ class StackedAdam:
             )  # fmt: skip
 
 
-def _padded(batches: Sequence[np.ndarray], device: str) -> tuple[torch.Tensor, torch.Tensor]:
+def _padded_on_host(batches: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """(index (M, B), mask (M, B)) of M row lists (B the longest; padded with row 0, masked out)."""
     width = max(1, *(len(b) for b in batches))
     index, mask = np.zeros((len(batches), width), np.int64), np.zeros((len(batches), width), bool)
     for m, rows in enumerate(batches):
         index[m, : len(rows)], mask[m, : len(rows)] = rows, True
+    return index, mask
+
+
+def _padded(batches: Sequence[np.ndarray], device: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_padded_on_host` on ``device``."""
+    index, mask = _padded_on_host(batches)
     return torch.as_tensor(index, device=device), torch.as_tensor(mask, device=device)
 
 
 def _epoch_steps(batches: Sequence[Sequence[np.ndarray]], device: str) -> list[tuple[torch.Tensor, torch.Tensor, np.ndarray]]:
     """(index (M, B), mask (M, B), active (M,) on the host) of every step of an epoch whose model m takes the
-    batches ``batches[m]``: each step as :func:`_padded` gives it, all sent to the device in one copy (a
+    batches ``batches[m]``: each step as :func:`_padded_on_host` pads it, all sent to the device in one copy (a
     copy from the host waits for the device, so one per step would leave it idle between steps)."""
-    count = len(batches)
+    empty = np.zeros(0, np.int64)
     steps = max(len(b) for b in batches)
-    hosts = []
-    for step in range(steps):
-        rows = [b[step] if step < len(b) else np.zeros(0, np.int64) for b in batches]
-        width = max(1, *(len(r) for r in rows))
-        index, mask = np.zeros((count, width), np.int64), np.zeros((count, width), bool)
-        for m, chosen in enumerate(rows):
-            index[m, : len(chosen)], mask[m, : len(chosen)] = chosen, True
-        hosts.append((index, mask))
+    hosts = [_padded_on_host([b[step] if step < len(b) else empty for b in batches]) for step in range(steps)]
     indices = torch.as_tensor(np.concatenate([index.ravel() for index, _ in hosts]), device=device)
     masks = torch.as_tensor(np.concatenate([mask.ravel() for _, mask in hosts]), device=device)
     out: list[tuple[torch.Tensor, torch.Tensor, np.ndarray]] = []
