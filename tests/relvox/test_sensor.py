@@ -124,6 +124,49 @@ def test_sensor_is_deterministic_per_seed():
     assert set(first.seconds) == {"render", "noise", "fuse"}
 
 
+def test_the_gpu_fusion_gives_the_bits_of_the_numpy_one():
+    """The fusion's torch path (what a CUDA sensor runs; here on torch's CPU, and on a GPU where one is)
+    against numpy's: touching, stacked and turned blocks under the default noise, every output bit for bit."""
+    torch = pytest.importorskip("torch")
+    from relvox.sensor import fusion
+
+    objects = [
+        SceneObject(Cuboid((0.1, 0.06, 0.04)), Pose.from_xyz_yaw((0.0, 0.0, 0.02), 0.3)),
+        SceneObject(Cuboid((0.08, 0.05, 0.03)), Pose.from_xyz_yaw((0.01, 0.01, 0.055), -0.2)),
+        SceneObject(Cuboid((0.05, 0.05, 0.05)), Pose.from_xyz_yaw((0.1, 0.0, 0.025))),
+        SceneObject(Cuboid((0.02, 0.15, 0.01)), Pose.from_xyz_yaw((-0.12, 0.05, 0.005), 1.0)),
+    ]
+    observation = Sensor(SensorConfig(seed=7)).observe(objects, GRID)
+    expected = observation.fused
+    assert all(mask.any() for mask in expected.masks)
+    frames = observation.frames
+    arrays = (
+        GRID.frame.transform_points(GRID.voxel_centers().reshape(-1, 3)),
+        frames.depth.reshape(len(frames.depth), -1).astype(np.float64),
+        frames.ids.reshape(len(frames.ids), -1).astype(np.int32),
+    )
+    for device in ["cpu"] + (["cuda"] if torch.cuda.is_available() else []):
+        backend = fusion._torch_backend(torch, device)
+        tensors = [torch.from_numpy(a).to(device) for a in arrays]
+        fused = fusion._volume(backend, *tensors, observation.believed_cameras, 4, 0.015, 0.3)
+        masks, tsdf, solid = (a.cpu().numpy() for a in fused)
+        assert np.array_equal(masks.reshape(expected.masks.shape), expected.masks), device
+        assert np.array_equal(solid.reshape(GRID.shape), expected.solid), device
+        assert np.array_equal(tsdf.reshape(GRID.shape), expected.tsdf, equal_nan=True), device
+
+
+def test_projection_follows_the_pinhole_model():
+    camera = Camera.look_at((0.3, -0.2, 0.8), (0.0, 0.05, 0.0), width=320, height=240, fov_y_deg=50)
+    points = np.random.default_rng(0).uniform(-0.3, 0.3, (500, 3))
+    local = (points - camera.pose.position) @ camera.pose.rotation  # world -> camera frame
+    column, row, z = camera.project(points)
+    assert np.allclose(z, local[:, 2], rtol=0, atol=1e-12)
+    assert np.array_equal(column, np.floor(camera.fx * local[:, 0] / local[:, 2] + camera.cx).astype(np.int64))
+    assert np.array_equal(row, np.floor(camera.fy * local[:, 1] / local[:, 2] + camera.cy).astype(np.int64))
+    behind = camera.project(np.array([[0.6, -0.4, 1.6]]))  # beyond the eye, away from the target
+    assert behind[0][0] == -1 and behind[1][0] == -1 and behind[2][0] < 0
+
+
 def test_bad_sensor_input():
     box = SceneObject(Cuboid((0.1, 0.1, 0.1)))
     frames = render([box], [top_down_camera()])

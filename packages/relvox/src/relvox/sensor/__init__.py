@@ -51,7 +51,7 @@ class SensorConfig:
         truncation: TSDF truncation [m].
         table_height: z of the table plane [m], or None for no table.
         seed: seed of the noise.
-        device: warp device of the ray casting.
+        device: the device of the ray casting (a warp device) and of the fusion.
     """
 
     cameras: tuple[Camera, ...] = field(default_factory=lambda: tuple(default_rig()))
@@ -94,6 +94,6 @@ class Sensor:
         frames = config.noise.apply(clean, rng)
         believed = tuple(config.noise.perturb_cameras(config.cameras, rng))
         noised = time.perf_counter()
-        fused = fuse(frames, believed, grid, num_objects=len(objects), truncation=config.truncation)
+        fused = fuse(frames, believed, grid, num_objects=len(objects), truncation=config.truncation, device=config.device)
         seconds = {"render": rendered - start, "noise": noised - rendered, "fuse": time.perf_counter() - noised}
         return Observation(frames, believed, fused, seconds)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -80,13 +81,8 @@ class Camera:
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pixel column, row (int, may be outside the image) and z-depth [m] of (M, 3) world points."""
-        local = (np.asarray(points, dtype=np.float64) - self.pose.position) @ self.pose.rotation
-        z = local[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            column = np.floor(self.fx * local[:, 0] / z + self.cx)
-            row = np.floor(self.fy * local[:, 1] / z + self.cy)
-        bad = ~np.isfinite(column) | ~np.isfinite(row) | (z <= 0)
-        column[bad], row[bad] = -1, -1
+            column, row, z = projection(np, np.asarray(points, dtype=np.float64), self)
         return column.astype(np.int64), row.astype(np.int64), z
 
     def perturbed(self, rng: np.random.Generator, *, translation_sigma: float, rotation_sigma: float) -> Camera:
@@ -104,6 +100,23 @@ class Camera:
         position = self.pose.position + rng.normal(0.0, translation_sigma, 3)
         pose = Pose(position, delta @ self.pose.rotation)
         return Camera(self.width, self.height, self.fx, self.fy, self.cx, self.cy, pose)
+
+
+def projection(xp: Any, points: Any, camera: Camera) -> tuple[Any, Any, Any]:
+    """Pixel column and row (floats, -1 where a point is behind the camera or projects nowhere) and z-depth
+    [m] of (M, 3) float64 world points, with ``xp`` numpy or torch (the points' library).
+
+    Written with elementwise products and sums, in one order, with no matmul (whose BLAS kernels may fuse or
+    reorder them): numpy and torch, on any device, give the same bits.
+    """
+    position, rotation = camera.pose.position.tolist(), camera.pose.rotation.tolist()
+    offsets = [points[:, axis] - position[axis] for axis in range(3)]
+    local = [offsets[0] * rotation[0][j] + offsets[1] * rotation[1][j] + offsets[2] * rotation[2][j] for j in range(3)]
+    z = local[2]
+    column = xp.floor(camera.fx * local[0] / z + camera.cx)
+    row = xp.floor(camera.fy * local[1] / z + camera.cy)
+    bad = ~xp.isfinite(column) | ~xp.isfinite(row) | (z <= 0)
+    return xp.where(bad, -1.0, column), xp.where(bad, -1.0, row), z
 
 
 def default_rig(
