@@ -5,7 +5,7 @@ import json
 import pytest
 
 import relprecond.cells
-from relprecond.cells import CellJob, cached_result, run_cells, slowest_first
+from relprecond.cells import CellJob, cached_result, run_cells, work_units
 from relprecond.config import EvalConfig
 from relprecond.inputs import Encoder, file_digest, relation_cache_path
 from relprecond.splits import Split
@@ -51,8 +51,27 @@ def test_cells_run_in_two_processes_a_failing_one_alone_and_a_second_run_reads_t
     assert cached_result(other) is None and cached_result(jobs[2]) is not None
 
 
-def test_the_cells_of_the_slowest_models_start_first(tmp_path):
+def test_the_cells_of_the_slowest_models_start_first_and_real2sims_of_one_file_share_a_process(tmp_path):
     registry = relprecond.cells.load_registry()
     plugins = ["gnn", "resnet18", "majority", "real2sim", "rn", "vgg"]
     jobs = [CellJob(tmp_path / f"{p}.json", EvalConfig(p, tmp_path / "t.mcap", SPLIT, None, (0,)), "0") for p in plugins]
-    assert [j.config.plugin for j in slowest_first(jobs, registry)] == ["resnet18", "real2sim", "vgg", "gnn", "majority", "rn"]
+    units = work_units(jobs, registry)
+    assert [[j.config.plugin for j in unit] for unit in units] == [
+        ["resnet18"],
+        ["real2sim"],
+        ["vgg"],
+        ["gnn"],
+        ["majority"],
+        ["rn"],
+    ]
+    # Real2Sim's cells of one task file (its other splits) run in one process, which simulates a scene once
+    # for all of them; those of another file, or tested on another file, are other units.
+    other_split = Split("3-4", "unstack", ((3, "standard"),), ((4, "standard"),), "another split")
+
+    def real2sim(name, task, split=SPLIT, test_task=None):
+        return CellJob(tmp_path / name, EvalConfig("real2sim", tmp_path / task, split, None, (0,), test_task=test_task), "0")
+
+    shared = [real2sim("a", "t.mcap"), real2sim("b", "t.mcap", other_split)]
+    alone = [real2sim("c", "u.mcap"), real2sim("d", "t.mcap", test_task=tmp_path / "u.mcap")]
+    units = work_units([jobs[0], shared[0], alone[0], shared[1], alone[1], jobs[1]], registry)
+    assert units == [shared, [alone[0]], [alone[1]], [jobs[1]], [jobs[0]]]

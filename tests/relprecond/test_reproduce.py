@@ -1,23 +1,26 @@
 """``relprecond reproduce`` end to end on a tiny preset: every stage runs, the report holds our cells beside
 the paper's, and a second run recomputes nothing."""
 
+import dataclasses
 import importlib
 import json
 
 import pytest
 
+from relembed.checkpoint import load_checkpoint
 from relprecond.cli import main
 from relprecond.config import REPRODUCE_PRESETS, ReproduceConfig, ReproducePreset
 from relprecond.reproduce import reproduce
 from relvox.options import read_config, write_config
 
-#: 32 + 16 pair scenes, one epoch of the small encoder, the tiny unstacking pools of one split, one seed.
+#: 32 + 16 pair scenes, one epoch of the small encoder at 36^3, the tiny unstacking pools of one split, one seed.
 TINY = ReproducePreset(
     name="tiny",
     pair_scenes=32,
     held_scenes=16,
     encoder="cpu-small",
     encoder_epochs=1,
+    encoder_grid=36,  # the small model's smallest grid
     task_preset="tiny",
     splits={"unstack": ("345-7",)},
     seeds=2,
@@ -96,6 +99,11 @@ def test_every_stage_runs_into_a_new_folder_and_a_second_run_recomputes_nothing(
     cell = json.loads((on_other / "centroid.json").read_text())
     assert cell["test_scenes"] == 6 and cell["train_file"]["path"] == str(folder / "tasks" / "unstack.mcap")
     assert "- exercised only" in tested and f"unstack 345-7 tested on {other}" in tested
+    # The folder's encoder was trained at 36^3: a preset of another grid is refused, not given that encoder.
+    other_grid = dataclasses.replace(TINY, encoder_grid=40)
+    with pytest.raises(ValueError, match="trained with other settings than this run's; choose another --out"):
+        reproduce(folder, ReproduceConfig(preset=other_grid, workers=1, plugins=("centroid",)), say=lambda message: None)
+    assert load_checkpoint(folder / "encoder" / "checkpoint.pt").config.grid == 36
 
 
 def test_the_command_refuses_an_output_that_is_a_file_and_unknown_plugins(tmp_path, capsys):
@@ -145,6 +153,11 @@ def test_the_command_runs_a_preset_or_a_saved_config_with_the_flags_given_in_pla
     )
     assert main(["reproduce", "--config", str(saved), "--out", str(out)]) == 2
     assert f"--config {saved}: preset.showcase_folds must be an integer >= 2, got 1" in capsys.readouterr().err
+    saved.write_text(
+        saved.read_text().replace('"showcase_folds": 1', '"showcase_folds": 2').replace('"encoder_grid": 36', '"encoder_grid": 4')
+    )
+    assert main(["reproduce", "--config", str(saved), "--out", str(out)]) == 2
+    assert f"--config {saved}: preset.encoder_grid must be None or an integer >= 8, got 4" in capsys.readouterr().err
     assert len(calls) == 3 and shown == [True, True, True]
     assert main(["reproduce", "--out", str(out), "--no-progress"]) == 0
     assert shown[-1] is False

@@ -10,7 +10,6 @@ process, so that no two processes write one.
 from __future__ import annotations
 
 import concurrent.futures
-import functools
 import json
 import multiprocessing
 import os
@@ -108,22 +107,48 @@ def prepare_relations(
             continue  # the cell says why
 
 
-def slowest_first(jobs: Sequence[CellJob], registry: PluginRegistry) -> list[CellJob]:
-    """``jobs`` with the cells of the slowest models first (those that read the scene grid or the scene),
-    each part in its order: started last, a slow cell runs on while the other processes idle."""
+def work_units(jobs: Sequence[CellJob], registry: PluginRegistry) -> list[list[CellJob]]:
+    """``jobs`` in the units the cell processes take, the slowest first (started last, a slow cell runs on
+    while the other processes idle): the cells of a model that reads the scene itself (Real2Sim, which
+    simulates it) on one task file form one unit, run one after another in one process, so that the scenes
+    that process simulated serve every split that shares them (the module's cache); every other cell is a
+    unit of its own. Slow units are those of models that read the scene grid or the scene, the longest first;
+    ties keep the order of ``jobs``."""
 
-    def slow(job: CellJob) -> bool:
+    def consumes(job: CellJob) -> frozenset[str]:
         model = registry.models.get(job.config.plugin)
-        return model is not None and bool(model.consumes & _SLOW_INPUTS)
+        return frozenset(model.consumes) if model is not None else frozenset()
 
-    return sorted(jobs, key=lambda job: not slow(job))
+    units: list[list[CellJob]] = []
+    shared: dict[tuple[str, Path, Path | None], list[CellJob]] = {}
+    for job in jobs:
+        if "scene" in consumes(job):
+            key = (job.config.plugin, job.config.task_file, job.config.test_task)
+            if key not in shared:
+                shared[key] = []
+                units.append(shared[key])
+            shared[key].append(job)
+        else:
+            units.append([job])
+    return sorted(units, key=lambda unit: (not consumes(unit[0]) & _SLOW_INPUTS, -len(unit)))
 
 
-def _run_alone(job: CellJob, threads: int) -> dict[str, Any]:
+def _run_unit(jobs: Sequence[CellJob], threads: int) -> list[tuple[dict[str, Any] | None, str | None]]:
+    """Each job's (result, None) or (None, the error's text), one after another in this process."""
     import torch
 
     torch.set_num_threads(threads)
-    return run_cell(job)
+    outcomes: list[tuple[dict[str, Any] | None, str | None]] = []
+    for job in jobs:
+        try:
+            outcomes.append((run_cell(job), None))
+        except Exception as error:  # one failing cell must not lose the others
+            outcomes.append((None, _error_text(error)))
+    return outcomes
+
+
+def _error_text(error: BaseException) -> str:
+    return f"{type(error).__name__}: {error}"
 
 
 def run_cells(
@@ -159,11 +184,8 @@ def run_cells(
 
         bar = tqdm(total=len(pending), unit="cell", desc="cells", leave=False)
 
-    def ended(job: CellJob, work: Callable[[], dict[str, Any]]) -> None:
-        try:
-            report(job, work(), None)
-        except Exception as error:  # one failing cell must not lose the others
-            report(job, None, f"{type(error).__name__}: {error}")
+    def ended(job: CellJob, result: dict[str, Any] | None, error: str | None) -> None:
+        report(job, result, error)
         if bar is not None:
             bar.update()
 
@@ -173,12 +195,22 @@ def run_cells(
     if on_cpu:
         # Spawned, not forked: this process may hold a CUDA context (the encoder), which a fork cannot use.
         spawn = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(min(processes, len(on_cpu)), mp_context=spawn) as pool:
-            futures = {pool.submit(_run_alone, job, 1): job for job in slowest_first(on_cpu, registry)}
+        units = work_units(on_cpu, registry)
+        with concurrent.futures.ProcessPoolExecutor(min(processes, len(units)), mp_context=spawn) as pool:
+            futures = {pool.submit(_run_unit, unit, 1): unit for unit in units}
             for future in concurrent.futures.as_completed(futures):
-                ended(futures[future], future.result)
+                unit = futures[future]
+                try:
+                    outcomes = future.result()
+                except Exception as error:  # the process itself failed: every cell of its unit did
+                    outcomes = [(None, _error_text(error))] * len(unit)
+                for job, (result, error_text) in zip(unit, outcomes, strict=True):
+                    ended(job, result, error_text)
     for job in pending:
         if job not in on_cpu:
-            ended(job, functools.partial(run_cell, job, registry=registry, progress=progress))
+            try:
+                ended(job, run_cell(job, registry=registry, progress=progress), None)
+            except Exception as error:  # one failing cell must not lose the others
+                ended(job, None, _error_text(error))
     if bar is not None:
         bar.close()

@@ -217,7 +217,8 @@ class ReproducePreset:
 
     Attributes:
         pair_scenes, held_scenes: pair scenes of the encoder's training data and held-out data.
-        encoder: relembed preset name; encoder_epochs: its epochs.
+        encoder: relembed preset name; encoder_epochs: its epochs; encoder_grid: its voxels per axis
+            (None: the preset's).
         task_preset: the pools of the task datasets (:data:`relprecond.splits.PRESET_SIZES`).
         splits: the splits evaluated, per task (None: all of the paper's).
         seeds: training runs per cell; folds: the k of the selection's k-fold CV; scale: the plugins'
@@ -239,6 +240,7 @@ class ReproducePreset:
     held_scenes: int
     encoder: str
     encoder_epochs: int
+    encoder_grid: int | None = None
     task_preset: str
     splits: dict[str, tuple[str, ...]] | None = None
     seeds: int
@@ -261,6 +263,9 @@ class ReproducePreset:
         _choice("preset.task_preset", self.task_preset, tuple(PRESET_SIZES))
         _choice("preset.scale", self.scale, SCALES)
         _choice("preset.showcase_scale", self.showcase_scale, SCALES)
+        grid = self.encoder_grid
+        if grid is not None and (isinstance(grid, bool) or not isinstance(grid, int) or grid < 8):
+            raise ValueError(f"preset.encoder_grid must be None or an integer >= 8, got {grid!r}")
         for name, least in (("seeds", 1), ("folds", 2), ("showcase_seeds", 1), ("showcase_folds", 2)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < least:
@@ -296,6 +301,10 @@ REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
         held_scenes=500,
         encoder="cpu-small",
         encoder_epochs=4,
+        # 40^3, not cpu-small's 48^3: 0.58 of the encoder's and the relations' convolutions, for the 20
+        # minutes; at 40^3 and 4 epochs the small model still learns the relations that decide the
+        # relprecond tests' unstacking scenes (tests/relprecond/conftest.py)
+        encoder_grid=40,
         task_preset="quick",
         seeds=1,
         folds=3,

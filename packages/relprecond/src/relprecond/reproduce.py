@@ -95,11 +95,17 @@ def _train_encoder(
 
     checkpoint = folder / "checkpoint.pt"
     overrides: dict[str, Any] = {"epochs": preset.encoder_epochs}
+    if preset.encoder_grid is not None:
+        overrides["grid"] = preset.encoder_grid
     if losses is not None:
         overrides["losses"] = losses
     config = dataclasses.replace(TRAIN_PRESETS[preset.encoder], **overrides)
-    if checkpoint.is_file() and load_checkpoint(checkpoint).epoch >= config.epochs:
-        return checkpoint
+    if checkpoint.is_file():
+        run = load_checkpoint(checkpoint)
+        if dataclasses.replace(run.config, epochs=config.epochs) != config:  # e.g. another version's preset
+            raise ValueError(f"{checkpoint} was trained with other settings than this run's; choose another --out")
+        if run.epoch >= config.epochs:
+            return checkpoint
     train([data], folder, config, device=device, resume=checkpoint.is_file(), progress=progress)
     return checkpoint
 
