@@ -133,18 +133,22 @@ def work_units(jobs: Sequence[CellJob], registry: PluginRegistry) -> list[list[C
     return sorted(units, key=lambda unit: (not consumes(unit[0]) & _SLOW_INPUTS, -len(unit)))
 
 
+def _outcome(
+    job: CellJob, *, registry: PluginRegistry | None = None, progress: bool = False
+) -> tuple[dict[str, Any] | None, str | None]:
+    """(:func:`run_cell`'s result, None), or (None, the error's text): one failing cell must not lose the others."""
+    try:
+        return run_cell(job, registry=registry, progress=progress), None
+    except Exception as error:
+        return None, _error_text(error)
+
+
 def _run_unit(jobs: Sequence[CellJob], threads: int) -> list[tuple[dict[str, Any] | None, str | None]]:
-    """Each job's (result, None) or (None, the error's text), one after another in this process."""
+    """Each job's :func:`_outcome`, one after another in this process."""
     import torch
 
     torch.set_num_threads(threads)
-    outcomes: list[tuple[dict[str, Any] | None, str | None]] = []
-    for job in jobs:
-        try:
-            outcomes.append((run_cell(job), None))
-        except Exception as error:  # one failing cell must not lose the others
-            outcomes.append((None, _error_text(error)))
-    return outcomes
+    return [_outcome(job) for job in jobs]
 
 
 def _error_text(error: BaseException) -> str:
@@ -208,9 +212,6 @@ def run_cells(
                     ended(job, result, error_text)
     for job in pending:
         if job not in on_cpu:
-            try:
-                ended(job, run_cell(job, registry=registry, progress=progress), None)
-            except Exception as error:  # one failing cell must not lose the others
-                ended(job, None, _error_text(error))
+            ended(job, *_outcome(job, registry=registry, progress=progress))
     if bar is not None:
         bar.close()
