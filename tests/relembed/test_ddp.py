@@ -58,8 +58,10 @@ def test_two_ranks_train_the_parameters_of_one_process(tmp_path):
     start = _flat(new_run(one.config, fingerprint=""))
     moved = (_flat(one) - start).abs().mean()
     difference = (_flat(one) - _flat(two)).abs()
-    # Equal within float rounding: Adam's step is about lr per parameter, so a gradient that differs in
-    # its last bits can move a parameter whose gradient is near zero by a fraction of lr; a different
-    # batch split or loss (a rank's own slice alone) moves them all by about lr.
-    assert float(difference.max()) < 0.2 * one.config.lr
-    assert float(difference.mean()) < 1e-4 * float(moved)
+    # Equal within float rounding. Adam's step is about lr per parameter whatever the gradient's size, so
+    # where a gradient is near zero (a weight of the 5^3 convolution that few voxels reach) a difference
+    # in its last bits flips the step's sign: a few parameters in a thousand move up to 2 lr apart (0.1 %
+    # on torch 2.13's CPU kernels). A rank's own slice alone (batches of 3) moves 80 % of them by more
+    # than 0.2 lr, and the mean difference is then 1.1 times the mean movement.
+    assert float((difference > 0.2 * one.config.lr).float().mean()) < 0.01
+    assert float(difference.mean()) < 0.01 * float(moved)

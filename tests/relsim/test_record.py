@@ -51,6 +51,9 @@ def test_same_seed_same_file_and_resume_of_a_complete_file(tmp_path):
 
 def test_kill_9_then_resume_gives_the_uninterrupted_dataset(tmp_path):
     out, reference = tmp_path / "killed.mcap", tmp_path / "reference.mcap"
+    # One scene a batch, and enough of them that the kill lands mid-file: a fast machine writes a
+    # scene in a few tens of milliseconds, several of them between two polls.
+    scenes = 20
     command = [
         sys.executable,
         "-m",
@@ -58,7 +61,7 @@ def test_kill_9_then_resume_gives_the_uninterrupted_dataset(tmp_path):
         "record",
         str(out),
         "--scenes",
-        "6",
+        str(scenes),
         "--worlds",
         "1",
         "--workers",
@@ -73,17 +76,17 @@ def test_kill_9_then_resume_gives_the_uninterrupted_dataset(tmp_path):
                 break
         except ValueError:  # not created yet
             pass
-        time.sleep(0.2)
+        time.sleep(0.05)
     assert process.poll() is None, process.stderr.read().decode()
     process.kill()  # SIGKILL: no cleanup runs
     process.wait()
     process.stderr.close()
     intact = raw_scenes(out)
-    assert 2 <= len(intact) < 6
+    assert 2 <= len(intact) < scenes
     assert not check_dataset(out).ok
     resumed = subprocess.run([*command, "--resume"], capture_output=True, text=True)
     assert resumed.returncode == 0, resumed.stderr
-    assert f"{6 - len(intact)} simulated, {len(intact)} kept" in resumed.stdout
+    assert f"{scenes - len(intact)} simulated, {len(intact)} kept" in resumed.stdout
     with DatasetReader(out) as reader:
         config = RecordConfig.from_dict(reader.config)
     record(reference, config, workers=1)

@@ -257,6 +257,7 @@ def test_the_pair_grids_of_a_whole_scene_are_those_of_each_pair_bit_for_bit():
         (Grid.centered(48, 0.5 / 24), 2, 0.125),
         (Grid.centered(60, 0.01), 1, 0.5),
         (Grid.centered(30, 0.025), 3, 0.4),
+        (Grid.centered(6, 0.12), 7, 0.3),  # 343 sub-points: counts past a byte
     ):
         grids, coverage = pair_grids_from_masks(masks, scene, grid=layout, samples=samples, fill_threshold=fill)
         pairs = [(i, j) for i in range(4) for j in range(4) if i != j]
