@@ -12,7 +12,7 @@ import hashlib
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -26,6 +26,9 @@ from relvox import (
     pair_grids_from_masks,
     scene_channels,
 )
+
+if TYPE_CHECKING:
+    import torch
 
 INPUTS = ("relations", "coverage", "discrete", "centroids", "boxes", "distances", "grid", "scene")
 #: The inputs computed by the relation encoder: a model consuming any of them needs one.
@@ -197,16 +200,16 @@ def _exact_pair_grids(
         return torch.as_tensor(np.stack([g for g, _ in made])), np.array([c for _, c in made])
 
 
-def embed_pairs(encoder: Encoder, grids: Any, *, device: str = "cpu", batch_size: int = 64) -> np.ndarray:
-    """(P, D) float32 embeddings of (P, 3, l, w, h) pair grids (a tensor, on any device); on a GPU in bf16
-    where the encoder's config trained it so."""
+def embed_pairs(encoder: Encoder, grids: Any, *, device: str = "cpu", batch_size: int = 64) -> torch.Tensor:
+    """(P, D) float32 embeddings, on ``device``, of (P, 3, l, w, h) pair grids (a tensor, on any device); on
+    a GPU in bf16 where the encoder's config trained it so."""
     import torch
 
     from relembed.models import embed
 
     on_device = not str(device).startswith("cpu")
     with torch.autocast("cuda", dtype=torch.bfloat16, enabled=on_device and bool(encoder.run.config.bf16)):
-        return embed(encoder.run.encoder, grids, batch_size=batch_size, device=device).float().cpu().numpy()
+        return embed(encoder.run.encoder, grids, batch_size=batch_size, device=device).float()
 
 
 def compute_relations(
@@ -237,19 +240,19 @@ def compute_relations(
         from tqdm import tqdm
 
         bar = tqdm(total=sum(len(v) * (len(v) - 1) for v in visible_of.values()), unit="pair", desc="relation embeddings")
-    # Grids wait here until a batch is full: batches of ``batch_size`` pairs across scenes, in order.
+    # Grids wait here until a batch is full: batches of ``batch_size`` pairs across scenes, in order. The
+    # embeddings stay on the device until the end: reading each batch back would make the host wait for
+    # the device instead of planning the next scenes' grids while it works.
     pending: list[torch.Tensor] = []
-    pending_jobs: list[tuple[int, int, int]] = []
+    jobs: list[tuple[int, int, int]] = []
+    embedded: list[torch.Tensor] = []
 
     def embed_batches(final: bool) -> None:
         waiting = torch.cat(pending) if len(pending) > 1 else pending[0]
         pending.clear()
         while len(waiting) >= batch_size or (final and len(waiting)):
             chunk, waiting = waiting[:batch_size], waiting[batch_size:]
-            vectors = embed_pairs(encoder, chunk, device=device, batch_size=batch_size)
-            for (index, a, b), vector in zip(pending_jobs[: len(chunk)], vectors, strict=True):
-                relations[index][a, b] = vector
-            del pending_jobs[: len(chunk)]
+            embedded.append(embed_pairs(encoder, chunk, device=device, batch_size=batch_size))
             if bar is not None:
                 bar.update(len(chunk))
         if len(waiting):
@@ -275,11 +278,15 @@ def compute_relations(
         for (a, b), value in zip(pairs, covered, strict=True):
             coverage[scene.index][a, b] = value
         pending.append(grids)
-        pending_jobs += [(scene.index, a, b) for a, b in pairs]
+        jobs += [(scene.index, a, b) for a, b in pairs]
         if sum(len(g) for g in pending) >= batch_size:
             embed_batches(final=False)
     if pending:
         embed_batches(final=True)
+    if embedded:
+        vectors = torch.cat(embedded).cpu().numpy()
+        for (index, a, b), vector in zip(jobs, vectors, strict=True):
+            relations[index][a, b] = vector
     if bar is not None:
         bar.close()
     return {index: (relations[index], coverage[index]) for index in relations}

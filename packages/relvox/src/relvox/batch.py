@@ -21,7 +21,16 @@ from relvox.grid import Grid
 from relvox.pose import Pose
 from relvox.scene import SceneObject, transformed_bounds_array
 from relvox.shapes import Cuboid, Cylinder, Shape, Sphere, cuboid_inside, cylinder_inside, sphere_inside
-from relvox.voxelize import Outside, body_coordinates, index_window, pair_coverage, pair_frame, pose_in_grid
+from relvox.voxelize import (
+    MaskPairPlan,
+    Outside,
+    body_coordinates,
+    index_window,
+    mask_pair_plan,
+    pair_coverage,
+    pair_frame,
+    pose_in_grid,
+)
 
 if TYPE_CHECKING:
     import torch
@@ -517,55 +526,95 @@ def mask_pair_grids(
     grids on ``device``, (P,) float64 coverage).
 
     The host plans (:func:`relvox.voxelize.mask_pair_plan`: the sub-points' scene indices, the coverage);
-    the device samples every object of an anchor's pairs over the whole window at once, one axis at a
-    time (an ``index_select`` of the ``samples`` sub-point indices, a sum over them), in integers. The
-    plan's indices reach the device in one copy and the masks in another: a copy from the host waits for
-    the device, so two per scene keep its queue full where several per anchor emptied it.
+    the device samples every (anchor window, member object) row of the scene at once, one axis at a time:
+    each axis is one ``index_select`` of whole planes (the sub-points' rows; a sub-point outside the scene
+    takes an all-zero row appended for it), a sum over the ``samples`` sub-points, and a transpose that
+    brings the next axis first. So a scene costs about a dozen device calls whatever its object count.
+    Both host buffers reach a GPU from pinned memory without waiting: the host plans the next scene while
+    the device works.
     """
-    from relvox.voxelize import mask_pair_plan
-
     torch = _import_torch()
     masks = np.asarray(masks)
     plan = mask_pair_plan(masks, scene, pairs=pairs, grid=grid, samples=samples, fill_threshold=fill_threshold)
-    grids = torch.zeros((len(plan.pairs), 3, *plan.layout.shape), dtype=torch.bool, device=device)
+    layout = plan.layout.shape
     if not plan.pairs:
-        return grids, plan.coverage
-    # Every index of every anchor in one host buffer: (members, rows, referrants, then per axis the
-    # clipped sub-point indices and whether each lies inside the scene).
-    pieces: list[np.ndarray] = []
-    steps = []
-    for anchor, numbers in plan.by_anchor.items():
-        members = sorted({anchor, *(plan.pairs[n][1] for n in numbers)})
-        where = {m: k for k, m in enumerate(members)}
-        pieces += [np.array(members), np.array(numbers), np.array([where[plan.pairs[n][1]] for n in numbers])]
-        axes = []
-        for axis, index in enumerate(plan.indices[anchor]):
-            size = scene.shape[axis]
-            pieces += [np.clip(index, 0, size - 1).reshape(-1), ((index >= 0) & (index < size)).reshape(-1)]
-            axes.append(index.shape)
-        steps.append((where[anchor], len(members), len(numbers), axes))
-    buffer = torch.as_tensor(np.concatenate([piece.astype(np.int64) for piece in pieces]), device=device)
-    on_device = torch.as_tensor(masks, device=device)
-    offset = 0
+        return torch.zeros((0, 3, *layout), dtype=torch.bool, device=device), plan.coverage
+    rows, windows = _mask_rows(plan)
+    count = len(rows.members)
+    # Per axis, the (R, samples, layout length) row of every sub-point in that axis' plane table: row r's
+    # plane (r * size + index), or the zero plane after the table when the sub-point lies outside the scene.
+    extents = [len(masks), count, count]  # the table's leading length before each axis: objects, then rows
+    flat = []
+    for axis in range(3):
+        size = scene.shape[axis]
+        index = windows[axis][rows.windows]  # (R, samples, length)
+        owner = rows.members if axis == 0 else np.arange(count)
+        row = owner[:, None, None] * size + index
+        flat.append(np.where((index >= 0) & (index < size), row, extents[axis] * size).reshape(-1))
+    sizes = [len(a) for a in (rows.anchors, rows.referrants, *flat)]
+    indices = _to_device(torch, np.concatenate([rows.anchors, rows.referrants, *flat]).astype(np.int64), device)
+    anchors, referrants, *flat_indices = torch.split(indices, sizes)
+    length, width, height = scene.shape
+    table = np.zeros((len(masks) * length + 1, width * height), dtype=np.uint8)  # the last plane is the zero one
+    table[:-1] = masks.reshape(len(masks) * length, width * height)
+    dtype = torch.uint8 if samples**3 <= 255 else torch.int32
+    planes = _to_device(torch, table, device).to(dtype)
+    counts = None
+    rest: tuple[int, ...]
+    for axis in range(3):
+        if counts is not None:  # (R, k, rest...) -> a table of (R * scene length of this axis + 1) planes
+            moved = counts.movedim(axis + 1, 1)  # (R, size, ...): this axis' scene index second
+            planes = torch.zeros((count * moved.shape[1] + 1, math.prod(moved.shape[2:])), dtype=dtype, device=device)
+            planes[:-1].view(moved.shape).copy_(moved)
+            rest = tuple(moved.shape[2:])
+        else:
+            rest = (width, height)
+        part = planes.index_select(0, flat_indices[axis]).view(count, samples, layout[axis], *rest)
+        summed = part[:, 0] if samples == 1 else part.sum(dim=1, dtype=dtype)
+        # (R, this axis' layout length, the axes still in scene voxels...), back in axis order
+        counts = summed if axis == 0 else summed.movedim(1, axis + 1)
+    assert counts is not None
+    occupied = counts >= plan.minimum  # (R, l, w, h)
+    anchor_out, referrant_out = occupied.index_select(0, anchors), occupied.index_select(0, referrants)
+    return torch.stack([anchor_out | referrant_out, anchor_out, referrant_out], dim=1), plan.coverage
 
-    def take(length: int) -> Any:
-        nonlocal offset
-        offset += length
-        return buffer[offset - length : offset]
 
-    for anchor_row, member_count, pair_count, axes in steps:
-        members, rows, referrants = take(member_count), take(pair_count), take(pair_count)
-        counts = on_device.index_select(0, members).to(torch.int32)  # (M, L, W, H)
-        for axis, (subs, length) in enumerate(axes):
-            chosen, inside = take(subs * length), take(subs * length).to(torch.int32)
-            part = counts.index_select(axis + 1, chosen)
-            shape = list(part.shape)
-            shape[axis + 1 : axis + 2] = [subs, length]
-            view = [1] * len(shape)
-            view[axis + 1 : axis + 3] = [subs, length]
-            counts = (part.reshape(shape) * inside.reshape(view)).sum(dim=axis + 1, dtype=torch.int32)
-        occupied = counts >= plan.minimum
-        anchor_out = occupied[anchor_row].expand(pair_count, *plan.layout.shape)
-        referrant_out = occupied.index_select(0, referrants)
-        grids[rows] = torch.stack([anchor_out | referrant_out, anchor_out, referrant_out], dim=1)
-    return grids, plan.coverage
+@dataclass(frozen=True)
+class _MaskRows:
+    """The rows the device samples: one per (anchor window, member object) of a scene's plan.
+
+    Attributes:
+        members: (R,) the object of each row; windows: (R,) its anchor's window number.
+        anchors, referrants: (P,) per pair, the row of its anchor and of its referrant in the anchor's window.
+    """
+
+    members: np.ndarray
+    windows: np.ndarray
+    anchors: np.ndarray
+    referrants: np.ndarray
+
+
+def _mask_rows(plan: MaskPairPlan) -> tuple[_MaskRows, list[np.ndarray]]:
+    """The rows of ``plan`` and, per axis, its windows' (K, samples, layout length) scene indices."""
+    members: list[int] = []
+    windows: list[int] = []
+    anchors = np.zeros(len(plan.pairs), dtype=np.int64)
+    referrants = np.zeros(len(plan.pairs), dtype=np.int64)
+    for window, (anchor, numbers) in enumerate(plan.by_anchor.items()):
+        objects = sorted({anchor, *(plan.pairs[n][1] for n in numbers)})
+        row_of = {m: len(members) + k for k, m in enumerate(objects)}
+        members += objects
+        windows += [window] * len(objects)
+        anchors[numbers] = row_of[anchor]
+        referrants[numbers] = [row_of[plan.pairs[n][1]] for n in numbers]
+    axes = [np.stack([plan.indices[anchor][axis] for anchor in plan.by_anchor]) for axis in range(3)]
+    return _MaskRows(np.array(members), np.array(windows), anchors, referrants), axes
+
+
+def _to_device(torch: Any, array: np.ndarray, device: str) -> torch.Tensor:
+    """``array`` on ``device``; to a GPU from pinned memory without waiting for the device's queue (a
+    copy from pageable memory waits for it)."""
+    tensor = torch.from_numpy(array)
+    if torch.device(device).type != "cuda":
+        return tensor.to(device)
+    return tensor.pin_memory().to(device, non_blocking=True)
