@@ -5,6 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from relprecond.inputs import SceneInputs
 from relprecond.plugins import ModelContext
@@ -56,10 +57,16 @@ def built(network, readout, seed, edge_size):
     )
 
 
+def every_scene_logits(stack, models, scenes):
+    """(models, scenes) the stack's logits with every model's batch all the scenes."""
+    index = np.tile(np.arange(scenes), (models, 1))
+    return stack.logits(torch.as_tensor(index), host=(index, None))
+
+
 def assert_slots_are_their_networks(stack, modules, collates, scenes):
     """Slot m of the dense stack gives module m's logits on ``scenes`` (its own collate) to 1e-5."""
     with torch.no_grad():
-        dense = stack.logits(torch.arange(len(scenes)).repeat(len(modules), 1))
+        dense = every_scene_logits(stack, len(modules), len(scenes))
         for m, (module, collate) in enumerate(zip(modules, collates, strict=True)):
             torch.testing.assert_close(dense[m], module(collate(scenes, "cpu")), atol=1e-5, rtol=0)
 
@@ -89,6 +96,47 @@ def test_the_dense_stack_computes_every_slot_as_its_ragged_network(network, edge
     for m, module in enumerate(modules):  # and slot m is module m's state_dict, both ways
         state = stack.parameters.state_dict(m)
         assert all(torch.equal(state[k], v) for k, v in module.state_dict().items())
+
+
+def test_the_host_sizes_a_packed_batch_as_its_masks_on_the_device_do():
+    scenes = random_scenes(2)
+    graphs = GraphCollate(edges="relations", sparse=True)
+    modules = [built("gnn", "mean", seed, EMBEDDING) for seed in range(3)]
+    stack = graphs.stacked(StackedGraphNetwork, modules, [graphs.fitted(scenes)] * 3, scenes, "cpu")
+    rng = np.random.default_rng(0)
+    index, mask = rng.integers(0, len(scenes), (3, 5)), rng.random((3, 5)) < 0.7
+    dense = stack.graphs
+    real = torch.as_tensor(mask)[..., None]
+    nodes = (dense.node_mask[torch.as_tensor(index)] & real).reshape(3, -1).sum(dim=1).max()
+    edges = (dense.edge_mask[torch.as_tensor(index)] & real).reshape(3, -1).sum(dim=1).max()
+    assert stack.widths(index, mask) == (int(nodes) + 1, int(edges) + 1)
+    assert stack.widths(index, None)[0] == int(dense.node_mask[torch.as_tensor(index)].reshape(3, -1).sum(dim=1).max()) + 1
+
+
+class ScalarReads(TorchDispatchMode):
+    """Counts the reads of a tensor's value by the host (``int(t)``, ``t.item()``): each waits for a GPU."""
+
+    def __init__(self):
+        super().__init__()
+        self.count = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.count += func is torch.ops.aten._local_scalar_dense.default
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("network", [StackedGraphNetwork, StackedRelationNetwork])
+def test_training_a_stack_reads_no_value_back_from_the_device_within_an_epoch(network):
+    scenes = random_scenes(2)
+    graphs = GraphCollate(edges="relations", sparse=True)
+    modules = [built("rn" if network is StackedRelationNetwork else "gnn", "mean", seed, EMBEDDING) for seed in range(3)]
+    stack = graphs.stacked(network, modules, [graphs.fitted(scenes)] * 3, scenes, "cpu")
+    run = StackedRun(rows=[np.arange(8)] * 3, validation=[np.arange(8, 12)] * 3, seeds=[0, 1, 2],
+                     rates=[1e-3, 1e-3, 3e-4], batch_sizes=[3, 3, 2], epochs=[4, 4, 3])  # fmt: skip
+    reads = ScalarReads()
+    with reads:
+        curves = train_stacked(stack, np.arange(len(scenes)) % 2 == 0, run, TrainOptions(epochs=4), "cpu")
+    assert [len(losses) for losses, _ in curves] == [4, 4, 3] and reads.count == 0
 
 
 @pytest.mark.parametrize("network", ["gnn", "rn"])
@@ -129,7 +177,7 @@ def test_padding_and_far_away_isolated_objects_change_nothing_under_the_mean_rea
             network, dense_graphs([graphs.graph(s) for s in scene_list], "cpu", **padding), scales, node_edges=False
         )
         with torch.no_grad():
-            return stack.logits(torch.arange(len(scene_list)).repeat(2, 1))
+            return every_scene_logits(stack, 2, len(scene_list))
 
     plain = logits(scenes)
     torch.testing.assert_close(logits([scenes[0], crowded, *scenes[2:]]), plain, atol=1e-6, rtol=0)

@@ -25,8 +25,11 @@ class Stack(Protocol):
 
     parameters: Any
 
-    def logits(self, index: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        """(M, B) logits of the scenes ``index`` (M, B), model m's batch in row m (``mask`` (M, B) its real ones)."""
+    def logits(
+        self, index: torch.Tensor, mask: torch.Tensor | None = None, *, host: tuple[np.ndarray, np.ndarray | None]
+    ) -> torch.Tensor:
+        """(M, B) logits of the scenes ``index`` (M, B), model m's batch in row m (``mask`` (M, B) its real
+        ones); ``host`` the same two on the host."""
         ...
 
 
@@ -79,27 +82,37 @@ def _padded_on_host(batches: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarr
     return index, mask
 
 
-def _padded(batches: Sequence[np.ndarray], device: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`_padded_on_host` on ``device``."""
-    index, mask = _padded_on_host(batches)
-    return torch.as_tensor(index, device=device), torch.as_tensor(mask, device=device)
+@dataclass(frozen=True)
+class _Step:
+    """The batches of M models at one step: ``index`` and ``mask`` (M, B) on the device and on the host
+    (``host_index``, ``host_mask``), and ``active`` (M,) the models with a batch."""
+
+    index: torch.Tensor
+    mask: torch.Tensor
+    host_index: np.ndarray
+    host_mask: np.ndarray
+    active: np.ndarray
+
+    def logits(self, stack: Stack) -> torch.Tensor:
+        """(M, B) the stack's logits of these batches."""
+        return stack.logits(self.index, self.mask, host=(self.host_index, self.host_mask))
 
 
-def _epoch_steps(batches: Sequence[Sequence[np.ndarray]], device: str) -> list[tuple[torch.Tensor, torch.Tensor, np.ndarray]]:
-    """(index (M, B), mask (M, B), active (M,) on the host) of every step of an epoch whose model m takes the
-    batches ``batches[m]``: each step as :func:`_padded_on_host` pads it, all sent to the device in one copy (a
-    copy from the host waits for the device, so one per step would leave it idle between steps)."""
+def _steps(batches: Sequence[Sequence[np.ndarray]], device: str) -> list[_Step]:
+    """Every step of an epoch whose model m takes the batches ``batches[m]``, each as
+    :func:`_padded_on_host` pads it, all sent to the device in one copy (a copy from the host waits for
+    the device, so one per step would leave it idle between steps)."""
     empty = np.zeros(0, np.int64)
     steps = max(len(b) for b in batches)
     hosts = [_padded_on_host([b[step] if step < len(b) else empty for b in batches]) for step in range(steps)]
     indices = torch.as_tensor(np.concatenate([index.ravel() for index, _ in hosts]), device=device)
     masks = torch.as_tensor(np.concatenate([mask.ravel() for _, mask in hosts]), device=device)
-    out: list[tuple[torch.Tensor, torch.Tensor, np.ndarray]] = []
+    out: list[_Step] = []
     offset = 0
     for index, mask in hosts:
         size = index.size
-        active = np.asarray(mask.any(axis=1))
-        out.append((indices[offset : offset + size].view(index.shape), masks[offset : offset + size].view(mask.shape), active))
+        on_device = indices[offset : offset + size].view(index.shape), masks[offset : offset + size].view(mask.shape)
+        out.append(_Step(*on_device, index, mask, np.asarray(mask.any(axis=1))))
         offset += size
     return out
 
@@ -139,7 +152,7 @@ def train_stacked(
     training = np.ones(count, bool)
     curves: list[tuple[list[float], list[float]]] = [([], []) for _ in range(count)]
     if run.validation is not None:
-        held_index, held_mask = _padded(run.validation, device)
+        (validation,) = _steps([[np.asarray(rows)] for rows in run.validation], device)
     for epoch in range(max(run.epochs)):
         training &= epoch < np.asarray(run.epochs)
         if not training.any():
@@ -148,17 +161,17 @@ def train_stacked(
         for m in np.flatnonzero(training).tolist():
             order = run.rows[m][generators[m].permutation(len(run.rows[m]))]
             batches[m] = [order[i : i + run.batch_sizes[m]] for i in range(0, len(order), run.batch_sizes[m])]
-        for index, mask, active in _epoch_steps(batches, device):
-            losses = _mean_losses(stack.logits(index, mask), targets[index], mask)
+        for step in _steps(batches, device):
+            losses = _mean_losses(step.logits(stack), targets[step.index], step.mask)
             flat.grad = None
             losses.sum().backward()  # the models share no weight: each gets its own loss's gradient
-            optimizer.step(rates, active)
+            optimizer.step(rates, step.active)
         rates = np.where(training, rates * options.lr_decay, rates)
         if run.validation is None:
             continue
         with torch.no_grad():
-            logits = stack.logits(held_index, held_mask)
-            held_losses = _mean_losses(logits, targets[held_index], held_mask).cpu().numpy()
+            logits = validation.logits(stack)
+            held_losses = _mean_losses(logits, targets[validation.index], validation.mask).cpu().numpy()
         scores = logits.float().cpu().numpy()
         for m in np.flatnonzero(training).tolist():
             held = run.validation[m]

@@ -89,12 +89,11 @@ def _rows(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return torch.gather(values, 1, index[..., None].expand(*index.shape, values.shape[-1]))
 
 
-def _packing(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _packing(mask: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(source (M, W), position (M, R), real (M, W)) of the True entries of ``mask`` (M, R) packed to the
-    front of each row: W is the most of a row plus one, so that the last slot is padding in every row;
-    ``source`` the entry of each slot, ``position`` the slot of each entry (W - 1 for a False one)."""
+    front of each row: ``width`` W is the most of a row plus one, so that the last slot is padding in every
+    row; ``source`` the entry of each slot, ``position`` the slot of each entry (W - 1 for a False one)."""
     counts = mask.sum(dim=1)
-    width = int(counts.max()) + 1
     position = torch.where(mask, mask.cumsum(dim=1) - 1, width - 1)
     entries = torch.arange(mask.shape[1], device=mask.device).expand_as(position)
     source = torch.zeros(len(mask), width, dtype=torch.long, device=mask.device).scatter_(1, position, entries)
@@ -254,6 +253,8 @@ class DenseStack:
         node_edges: bool,
     ) -> None:
         self.network, self.graphs, self.node_edges = network, graphs, node_edges
+        #: (S,) each scene's real nodes and edges, on the host: they size the packed batches (:meth:`widths`).
+        self.node_counts, self.edge_counts = (m.sum(dim=1).cpu().numpy() for m in (graphs.node_mask, graphs.edge_mask))
         self.parameters = network.parameters
         count = len(network.parameters.flat)
         extras, edges = graphs.extras[None].expand(count, -1, -1, -1), graphs.edges[None].expand(count, -1, -1, -1)
@@ -269,16 +270,25 @@ class DenseStack:
         self.nodes = nodes.reshape(count, nodes.shape[1] * nodes.shape[2], nodes.shape[3]).contiguous()
         self.edges = edges.float().reshape(count, edges.shape[1] * edges.shape[2], edges.shape[3]).contiguous()
 
-    def batch(self, index: torch.Tensor, mask: torch.Tensor | None = None) -> PackedBatch:
-        """The packed batch of the scenes ``index`` (M, B) (model m's in row m; ``mask`` (M, B) its real ones)."""
+    def widths(self, index: np.ndarray, mask: np.ndarray | None = None) -> tuple[int, int]:
+        """(nodes, edges) of a packed batch of the scenes ``index`` (M, B) on the host (``mask`` (M, B)
+        their real ones): the most real nodes and edges of any model's batch, plus the padding slot."""
+        real = np.ones(index.shape, bool) if mask is None else mask
+        nodes = np.where(real, self.node_counts[index], 0).sum(axis=1)
+        edges = np.where(real, self.edge_counts[index], 0).sum(axis=1)
+        return int(nodes.max()) + 1, int(edges.max()) + 1
+
+    def batch(self, index: torch.Tensor, mask: torch.Tensor | None = None, *, widths: tuple[int, int]) -> PackedBatch:
+        """The packed batch of the scenes ``index`` (M, B) (model m's in row m; ``mask`` (M, B) its real ones)
+        of :meth:`widths` ``widths``."""
         graphs = self.graphs
         count, size = index.shape
         nodes_per, edges_per = graphs.node_mask.shape[1], graphs.edge_mask.shape[1]
         node_mask, edge_mask = graphs.node_mask[index], graphs.edge_mask[index]
         if mask is not None:
             node_mask, edge_mask = node_mask & mask[..., None], edge_mask & mask[..., None]
-        node_source, node_position, node_real = _packing(node_mask.reshape(count, -1))
-        edge_source, _, edge_real = _packing(edge_mask.reshape(count, -1))
+        node_source, node_position, node_real = _packing(node_mask.reshape(count, -1), widths[0])
+        edge_source, _, edge_real = _packing(edge_mask.reshape(count, -1), widths[1])
         node_row = index.gather(1, node_source // nodes_per) * nodes_per + node_source % nodes_per
         edge_of = edge_source // edges_per
         edge_row = index.gather(1, edge_of) * edges_per + edge_source % edges_per
@@ -303,7 +313,10 @@ class DenseStack:
             (graphs.linked.reshape(-1)[node_row] & node_real).to(nodes.dtype), size,
         )  # fmt: skip
 
-    def logits(self, index: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    def logits(
+        self, index: torch.Tensor, mask: torch.Tensor | None = None, *, host: tuple[np.ndarray, np.ndarray | None]
+    ) -> torch.Tensor:
         """(M, B) logits of the scenes ``index`` (M, B) (model m's batch in row m; ``mask`` (M, B) its real
-        scenes, the others computed as empty graphs)."""
-        return self.network(self.batch(index, mask))
+        scenes, the others computed as empty graphs); ``host`` the same two on the host, which size the
+        packed batch: reading the sizes from a GPU would make the host wait for it at every step."""
+        return self.network(self.batch(index, mask, widths=self.widths(*host)))
