@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from relprecond.config import EvalConfig
-from relprecond.evaluate import THRESHOLD, Cell, fit_models, open_cell, read_task_file
+from relprecond.evaluate import THRESHOLD, Cell, fit_models, open_cell, read_task_file, scenes_to_test
 from relprecond.inputs import Encoder, compute_relations, visible_objects
 from relprecond.stats import f1_scores
 from relprecond.training import TorchEstimator, selection_folds
@@ -129,10 +129,11 @@ def cell_seconds(args: argparse.Namespace, encoder_path: Path) -> list[dict[str,
     rows = []
     for plugin in args.plugins:
         config = EvalConfig(plugin, args.task, args.split, encoder_path, seeds=tuple(range(args.seeds)), folds=args.folds,
-                            scale=args.scale, device=args.device)  # fmt: skip
+                            scale=args.scale, device=args.device, test_task=args.test_task)  # fmt: skip
         cell = open_cell(config)
-        train_inputs, test_inputs = cell.inputs(cell.train, config), cell.inputs(cell.test, config)
-        truth = np.array([s.label for s in cell.test])
+        test, _, test_relations = scenes_to_test(cell, config)
+        train_inputs, test_inputs = cell.inputs(cell.train, config), cell.inputs(test, config, test_relations)
+        truth = np.array([s.label for s in test])
         row: dict[str, Any] = {"plugin": plugin}
         for name in args.trainers:
             seconds, fitted = fastest(functools.partial(trainers[name], cell, config, train_inputs), args.repeats, args.device)
@@ -198,7 +199,9 @@ def markdown(result: dict[str, Any]) -> list[str]:
     if result.get("cells"):
         trainers = settings["trainers"]
         lines += [
-            f"Cells: {settings['task']}, split {settings['split']}, {settings['seeds']} seeds, {settings['folds']}-fold "
+            f"Cells: {settings['task']}, split {settings['split']}"
+            + (f" tested on {settings['test_task']}" if settings.get("test_task") else "")
+            + f", {settings['seeds']} seeds, {settings['folds']}-fold "
             f"selection, scale {settings['scale']}, encoder {settings['cell_encoder']}; one cell = selection + every "
             "seed's fit (the relations cached beforehand). wt-F1: the mean over seeds on the test scenes.",
             "",
@@ -275,6 +278,7 @@ def main() -> None:
     parser.add_argument("--parts", nargs="+", default=["pairs", "cells"], choices=PARTS)
     parser.add_argument("--task", type=Path, help="the task file of the pairs and the cells")
     parser.add_argument("--split", default="345-7")
+    parser.add_argument("--test-task", type=Path, help="the cells' test scenes from this task file (eval --test-task)")
     parser.add_argument("--encoder", default="untrained:paper", help="a checkpoint, or untrained:PRESET")
     parser.add_argument("--cell-encoder", help="the cells' encoder (default --encoder)")
     parser.add_argument("--pair-scenes", type=int, default=40, help="scenes whose pairs are embedded")
@@ -316,7 +320,8 @@ def main() -> None:
     settings = {key: getattr(args, key) for key in ("split", "seeds", "folds", "scale", "repeats", "trainers", "make_scenes")}
     settings["pair_repeats"] = args.pair_repeats or args.repeats
     settings |= {"task": args.task.name if args.task else None, "encoder": args.encoder,
-                 "cell_encoder": args.cell_encoder or args.encoder}  # fmt: skip
+                 "cell_encoder": args.cell_encoder or args.encoder,
+                 "test_task": args.test_task.name if args.test_task else None}  # fmt: skip
     result: dict[str, Any] = {"machine": machine, "settings": settings}
     with tempfile.TemporaryDirectory() as work:
         encoder = encoder_file(args.encoder, Path(work))
