@@ -12,7 +12,19 @@ import torch
 from relprecond.cli import main
 from relprecond.config import EvalConfig
 from relprecond.evaluate import evaluate_plugin, read_task_file
-from relprecond.inputs import ENCODER_INPUTS, INPUTS, Encoder, build_inputs, cached_relations, file_digest, relation_cache_path
+from relprecond.inputs import (
+    _STORED_EVERY,
+    ENCODER_INPUTS,
+    INPUTS,
+    Encoder,
+    build_inputs,
+    cached_relations,
+    compute_relations,
+    embed_pairs,
+    file_digest,
+    relation_cache_path,
+    visible_objects,
+)
 from relprecond.make import TaskDatasetConfig, task_metadata
 from relprecond.plugins import BUILTIN_PLUGINS, DISABLE_EXTERNAL, load_registry
 from relprecond.plugins.relational import SPARSE_DISTANCE, GraphNetwork, RelationNetwork, graph_batch
@@ -21,7 +33,7 @@ from relprecond.splits import Split
 from relprecond.stats import f1_scores
 from relprecond.tasks import GenerationConfig, Pool
 from relsim.datasets.writer import DatasetWriter
-from relvox import Cuboid, Pose, SceneObject, scene_channels, voxelize
+from relvox import Cuboid, Pose, SceneObject, pair_grids_from_masks, scene_channels, voxelize
 from relvox.sensor import workspace_grid
 
 # The session fixtures these tests share are built once, by one xdist worker (pyproject: --dist loadgroup).
@@ -177,6 +189,27 @@ def graph_inputs(unstack_file, encoder_path, consumes):
     encoder = Encoder.load(encoder_path)
     relations = cached_relations(unstack_file, file_digest(unstack_file), scenes, encoder) if "relations" in consumes else None
     return scenes, build_inputs(scenes, consumes, ("remove", "block"), relations=relations), encoder
+
+
+def test_relations_are_the_embeddings_of_each_pairs_grid_whatever_the_batching(unstack_file, encoder):
+    """Batches of one pair (read back every _STORED_EVERY batches, then the rest) and one batch give the
+    same relations: each pair's embedding alone, in its slot."""
+    _, scenes = read_task_file(unstack_file)
+    scenes, model_encoder = scenes[:12], Encoder.load(encoder)
+    pairs = sum(len(v) * (len(v) - 1) for v in map(visible_objects, scenes))
+    assert pairs > 2 * _STORED_EVERY and pairs % _STORED_EVERY  # stores mid-way and a partial last one
+    one_by_one = compute_relations(scenes, model_encoder, batch_size=1)
+    together = compute_relations(scenes, model_encoder, batch_size=pairs)
+    config = model_encoder.run.config
+    for scene in scenes[:2]:
+        (relations, coverage), (same, same_coverage) = one_by_one[scene.index], together[scene.index]
+        np.testing.assert_allclose(relations, same, atol=1e-5, rtol=0)
+        assert np.array_equal(coverage, same_coverage)
+        masks = scene.masks[visible_objects(scene)]
+        grids, _ = pair_grids_from_masks(masks, scene.grid, pairs=[(1, 0)], grid=config.voxel_grid,
+                                         samples=config.voxel_samples, fill_threshold=config.voxel_fill)  # fmt: skip
+        alone = embed_pairs(model_encoder, torch.as_tensor(grids)).numpy()[0]
+        np.testing.assert_allclose(relations[1, 0], alone, atol=1e-5, rtol=0)
 
 
 def test_relational_models_do_not_depend_on_the_order_of_the_objects(unstack_file, encoder):

@@ -212,6 +212,11 @@ def embed_pairs(encoder: Encoder, grids: Any, *, device: str = "cpu", batch_size
         return embed(encoder.run.encoder, grids, batch_size=batch_size, device=device).float()
 
 
+#: Batches of embeddings that :func:`compute_relations` keeps on the device before reading them back at
+#: once (8 MiB at 256 pairs a batch and 256 floats a pair).
+_STORED_EVERY = 32
+
+
 def compute_relations(
     scenes: Sequence[TaskScene | SensedScene],
     encoder: Encoder,
@@ -241,11 +246,22 @@ def compute_relations(
 
         bar = tqdm(total=sum(len(v) * (len(v) - 1) for v in visible_of.values()), unit="pair", desc="relation embeddings")
     # Grids wait here until a batch is full: batches of ``batch_size`` pairs across scenes, in order. The
-    # embeddings stay on the device until the end: reading each batch back would make the host wait for
-    # the device instead of planning the next scenes' grids while it works.
+    # embeddings stay on the device for _STORED_EVERY batches: reading each batch back would make the host
+    # wait for the device instead of planning the next scenes' grids while it works.
     pending: list[torch.Tensor] = []
-    jobs: list[tuple[int, int, int]] = []
+    jobs: list[tuple[int, int, int]] = []  # (scene, a, b) of every pair in order
     embedded: list[torch.Tensor] = []
+    stored = 0  # the jobs whose embeddings are in ``relations``
+
+    def store() -> None:
+        nonlocal stored
+        vectors = torch.cat(embedded).cpu().numpy()
+        embedded.clear()
+        for (index, a, b), vector in zip(jobs[stored : stored + len(vectors)], vectors, strict=True):
+            relations[index][a, b] = vector
+        stored += len(vectors)
+        if bar is not None:
+            bar.update(len(vectors))
 
     def embed_batches(final: bool) -> None:
         waiting = torch.cat(pending) if len(pending) > 1 else pending[0]
@@ -253,8 +269,8 @@ def compute_relations(
         while len(waiting) >= batch_size or (final and len(waiting)):
             chunk, waiting = waiting[:batch_size], waiting[batch_size:]
             embedded.append(embed_pairs(encoder, chunk, device=device, batch_size=batch_size))
-            if bar is not None:
-                bar.update(len(chunk))
+            if len(embedded) >= _STORED_EVERY:
+                store()
         if len(waiting):
             pending.append(waiting)
 
@@ -284,9 +300,7 @@ def compute_relations(
     if pending:
         embed_batches(final=True)
     if embedded:
-        vectors = torch.cat(embedded).cpu().numpy()
-        for (index, a, b), vector in zip(jobs, vectors, strict=True):
-            relations[index][a, b] = vector
+        store()
     if bar is not None:
         bar.close()
     return {index: (relations[index], coverage[index]) for index in relations}

@@ -575,8 +575,11 @@ def mask_pair_grids(
         counts = summed if axis == 0 else summed.movedim(1, axis + 1)
     assert counts is not None
     occupied = counts >= plan.minimum  # (R, l, w, h)
-    anchor_out, referrant_out = occupied.index_select(0, anchors), occupied.index_select(0, referrants)
-    return torch.stack([anchor_out | referrant_out, anchor_out, referrant_out], dim=1), plan.coverage
+    del counts, planes, part, summed  # the largest tables: not alive beside the output
+    grids = torch.empty((len(anchors), 3, *layout), dtype=torch.bool, device=device)
+    grids[:, 1], grids[:, 2] = occupied.index_select(0, anchors), occupied.index_select(0, referrants)
+    torch.logical_or(grids[:, 1], grids[:, 2], out=grids[:, 0])
+    return grids, plan.coverage
 
 
 @dataclass(frozen=True)
