@@ -85,13 +85,17 @@ def _padded_on_host(batches: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarr
 @dataclass(frozen=True)
 class _Step:
     """The batches of M models at one step: ``index`` and ``mask`` (M, B) on the device and on the host
-    (``host_index``, ``host_mask``), and ``active`` (M,) the models with a batch."""
+    (``host_index``, ``host_mask``)."""
 
     index: torch.Tensor
     mask: torch.Tensor
     host_index: np.ndarray
     host_mask: np.ndarray
-    active: np.ndarray
+
+    @property
+    def active(self) -> np.ndarray:
+        """(M,) the models with a batch at this step."""
+        return np.asarray(self.host_mask.any(axis=1))
 
     def logits(self, stack: Stack) -> torch.Tensor:
         """(M, B) the stack's logits of these batches."""
@@ -112,7 +116,7 @@ def _steps(batches: Sequence[Sequence[np.ndarray]], device: str) -> list[_Step]:
     for index, mask in hosts:
         size = index.size
         on_device = indices[offset : offset + size].view(index.shape), masks[offset : offset + size].view(mask.shape)
-        out.append(_Step(*on_device, index, mask, np.asarray(mask.any(axis=1))))
+        out.append(_Step(*on_device, index, mask))
         offset += size
     return out
 
