@@ -77,6 +77,29 @@ def test_a_scene_gives_the_same_result_alone_and_in_a_batch(simulator):
     assert np.array_equal(alone.poses, batch.poses)
 
 
+def test_steps_replayed_from_graphs_and_shared_kernels_give_the_plain_loops_bits(simulator):
+    # The engine replays each step from one of two warp graphs, and every model's collision pipeline
+    # reuses Newton's narrow-phase kernels (relsim.engine): neither may change a bit. Odd steps a period
+    # (25 here) end on the second state, which the engine copies back.
+    from newton._src.geometry import narrow_phase
+
+    platform = box((0.2, 0.2, 0.1), (0.0, 0.0, 0.05))
+    pushed = MultiBodyScene(
+        0,
+        (RigidBody.of(box((0.05, 0.05, 0.05), (0.05, 0.0, 0.125))),),
+        fixed=(platform,),
+        tool=DrivenTool((box((0.02, 0.1, 0.03), (0.0, 0.0, 0.12)),), np.array([0.2, 0.0, 0.0])),
+    )
+    scenes = [pushed, stack(0.06, 1)]
+    assert PHYSICS.sample_steps % 2 == 1
+    replayed = simulator.simulate(scenes, duration=1.5, delay=0.2, move_time=1.0)
+    plain = MultiBodySimulator(PHYSICS, use_graph=False).simulate(scenes, duration=1.5, delay=0.2, move_time=1.0)
+    for a, b in zip(replayed, plain, strict=True):
+        assert np.array_equal(a.poses, b.poses) and (a.tool is None or np.array_equal(a.tool, b.tool))
+    assert replayed[0].final[0, 0] > 0.1  # the push happened
+    assert narrow_phase.create_narrow_phase_primitive_kernel.made  # kept for the next model
+
+
 def test_stacks_agree_with_an_independent_mujoco_model(simulator):
     """Stand or fall alike, and where they stand, within a millimetre."""
     rng = np.random.default_rng(3)

@@ -4,13 +4,14 @@ model, one scene per world.
 A simulator builds a model with the helpers here (shapes of every kind, compound bodies, the virtual
 robot's D6 drive), then hands it to :class:`Engine`, which owns the solver, the collision pipeline, the
 states and the step counter, resets every world to the model's initial joint state, and advances one
-sample period at a time: the steps of a period (the caller's drive kernels, collision, solve) are
-captured once as a warp graph and replayed, on the CPU and on CUDA.
+sample period at a time: a step (the caller's drive kernels, collision, solve) from each of the two
+states is captured once as a warp graph and replayed, on the CPU and on CUDA.
 """
 
 from __future__ import annotations
 
 import functools
+import inspect
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -27,7 +28,45 @@ def warp_and_newton() -> tuple[Any, Any]:
     wp = init_warp("cpu")
     import newton
 
+    _share_narrow_phase_kernels()
     return wp, newton
+
+
+def _share_narrow_phase_kernels() -> None:
+    """Make Newton's narrow phase reuse its kernels across collision pipelines.
+
+    ``NarrowPhase`` builds its kernels anew, from factories, for every ``CollisionPipeline``; warp then
+    hashes and loads each new kernel at its first launch: about 0.2 s a model on one CPU core, most of a
+    task batch's model build. A factory's kernel depends only on its arguments (warp names the kernel's
+    module after them), so each factory keeps the kernel it made for the same arguments. Newton without
+    this module layout is left as it is.
+    """
+    try:
+        from newton._src.geometry import narrow_phase
+    except ImportError:
+        return
+    for name, factory in list(vars(narrow_phase).items()):
+        if name.lstrip("_").startswith("create_") and inspect.isfunction(factory) and not hasattr(factory, "made"):
+            setattr(narrow_phase, name, _keeping_what_it_made(factory))
+
+
+def _keeping_what_it_made(factory: Callable[..., Any]) -> Callable[..., Any]:
+    """``factory``, returning what it made before for equal (hashable) arguments."""
+    made: dict[Any, Any] = {}
+
+    @functools.wraps(factory)
+    def reuse(*args: Any, **kwargs: Any) -> Any:
+        key = (args, tuple(sorted(kwargs.items())))
+        try:
+            return made[key]
+        except TypeError:  # an unhashable argument: nothing to reuse
+            return factory(*args, **kwargs)
+        except KeyError:
+            made[key] = factory(*args, **kwargs)
+            return made[key]
+
+    reuse.made = made  # type: ignore[attr-defined]
+    return reuse
 
 
 @functools.cache
@@ -141,7 +180,7 @@ class Engine:
         free_body_rows: constraint rows of the free bodies of a world (Steel's ``free_body_constraint_max``):
             bodies made of many boxes (Real2Sim's voxel bodies) touch in many places at once.
         rigid_contact_max: contact capacity of the collision pipeline (default: Newton's estimate).
-        device: warp device; use_graph: capture a period as a warp graph (off for debugging).
+        device: warp device; use_graph: replay each step from a warp graph (off for debugging).
     """
 
     def __init__(
@@ -175,28 +214,31 @@ class Engine:
         self.control = model.control()
         self.step_counter = wp.zeros(1, dtype=int, device=device)
         self.shape_world = model.shape_world.numpy()
-        self.graph = None
+        # One graph per step, from each of the two states: capturing costs Python work per launch (on the
+        # CPU about ten replays of what it records), so two steps are captured, not a whole period.
+        self.graphs: list[Any] = []
         if use_graph:
             self.reset()
-            with wp.ScopedCapture(device=device) as capture:
-                self._steps()
-            self.graph = capture.graph
+            for k in range(min(2, sample_steps)):
+                with wp.ScopedCapture(device=device) as capture:
+                    self._step(k)
+                self.graphs.append(capture.graph)
 
-    def _steps(self) -> None:
-        """``sample_steps`` steps; ends with the newest state in ``states[0]``."""
-        wp = self.wp
-        advance = kernels().advance
-        for k in range(self.sample_steps):
-            current, following = self.states[k % 2], self.states[(k + 1) % 2]
-            if self.before_step is not None:
-                self.before_step(self)
-            self.pipeline.collide(current, self.contacts)
-            self.solver.step(current, following, self.control, self.contacts, self.dt)
-            wp.launch(advance, dim=1, inputs=[self.step_counter], device=self.device)
+    def _step(self, k: int) -> None:
+        """Step ``k`` of a period: from ``states[k % 2]`` to the other state."""
+        current, following = self.states[k % 2], self.states[(k + 1) % 2]
+        if self.before_step is not None:
+            self.before_step(self)
+        self.pipeline.collide(current, self.contacts)
+        self.solver.step(current, following, self.control, self.contacts, self.dt)
+        self.wp.launch(kernels().advance, dim=1, inputs=[self.step_counter], device=self.device)
+
+    def _newest_first(self) -> None:
+        """After an odd number of steps the newest state is ``states[1]``: copy it to ``states[0]``."""
         if self.sample_steps % 2:
             last, first = self.states[1], self.states[0]
             for name in ("joint_q", "joint_qd", "body_q", "body_qd"):
-                wp.copy(getattr(first, name), getattr(last, name))
+                self.wp.copy(getattr(first, name), getattr(last, name))
 
     def reset(self) -> None:
         """Every world back to the model's initial joint coordinates, at rest, step counter 0."""
@@ -209,11 +251,13 @@ class Engine:
         self.step_counter.zero_()
 
     def advance(self) -> None:
-        """One sample period."""
-        if self.graph is not None:
-            self.wp.capture_launch(self.graph)
-        else:
-            self._steps()
+        """One sample period; ends with the newest state in ``states[0]``."""
+        for k in range(self.sample_steps):
+            if self.graphs:
+                self.wp.capture_launch(self.graphs[k % 2])
+            else:
+                self._step(k)
+        self._newest_first()
 
     def body_q(self) -> np.ndarray:
         """(bodies, 7) float64 poses now: position [m], quaternion x y z w."""
