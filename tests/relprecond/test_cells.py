@@ -1,11 +1,12 @@
 """relprecond.cells: many cells in parallel processes, cached ones read back, a failing one reported alone."""
 
 import json
+import time
 
 import pytest
 
 import relprecond.cells
-from relprecond.cells import CellJob, cached_result, run_cells, work_units
+from relprecond.cells import CellJob, cached_result, cell_device, run_cells, work_units
 from relprecond.config import EvalConfig
 from relprecond.inputs import Encoder, file_digest, relation_cache_path
 from relprecond.splits import Split
@@ -75,3 +76,40 @@ def test_the_cells_of_the_slowest_models_start_first_and_real2sims_of_one_file_s
     alone = [real2sim("c", "u.mcap"), real2sim("d", "t.mcap", test_task=tmp_path / "u.mcap")]
     units = work_units([jobs[0], shared[0], alone[0], shared[1], alone[1], jobs[1]], registry)
     assert units == [shared, [alone[0]], [alone[1]], [jobs[1]], [jobs[0]]]
+
+
+def test_the_cells_on_a_gpu_run_here_while_the_processes_run_the_cpus(unstack_file, tmp_path, monkeypatch):
+    digest = file_digest(unstack_file)
+
+    def job(plugin, device):
+        config = EvalConfig(plugin, unstack_file, SPLIT, None, (0,), folds=2, scale="demo", device=device)
+        return CellJob(tmp_path / f"{plugin}-{device}.json", config, digest)
+
+    on_cpu = [job("centroid", "cpu"), job("centroid_box", "cpu")]
+    on_gpu = job("centroid", "cuda:0")  # never run: this process's cell is the fake below
+    seen = {}
+
+    def gpu_cell(cell, **kwargs):
+        assert cell == on_gpu, "only the GPU's cell runs in this process"
+        # It starts before the processes (spawned, importing torch) end a cell, and ends once they have.
+        seen["cpu cells done at its start"] = sum(j.path.exists() for j in on_cpu)
+        deadline = time.monotonic() + 120
+        while not all(j.path.exists() for j in on_cpu) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return {"fake": True}, None
+
+    monkeypatch.setattr(relprecond.cells, "_outcome", gpu_cell)
+    ended = {}
+    run_cells([*on_cpu, on_gpu], processes=2, done=lambda j, result, error: ended.setdefault(j.path.name, (result, error)))
+    assert seen["cpu cells done at its start"] == 0
+    assert ended[on_gpu.path.name] == ({"fake": True}, None)
+    assert all(ended[j.path.name][1] is None and ended[j.path.name][0]["test_scenes"] == 16 for j in on_cpu), ended
+
+
+def test_cells_of_models_on_relations_go_to_the_cpu_and_those_on_grids_or_scenes_stay_on_the_gpu():
+    registry = relprecond.cells.load_registry()
+    where = {name: cell_device(model.consumes, "cuda:0", host=True) for name, model in registry.models.items()}
+    assert {name for name, device in where.items() if device == "cuda:0"} == {"resnet18", "resnet34", "vgg", "real2sim"}
+    assert where["gnn_sparse"] == where["discrete_rel"] == where["centroid"] == "cpu"
+    assert cell_device(registry.models["gnn"].consumes, "cuda:0", host=False) == "cuda:0"
+    assert cell_device(registry.models["vgg"].consumes, "cpu", host=True) == "cpu"

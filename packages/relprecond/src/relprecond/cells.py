@@ -3,8 +3,8 @@
 A cell is one ``relprecond eval`` (:class:`relprecond.config.EvalConfig`) whose result is kept as JSON at
 its path. A cached result made for the same task files, seeds and settings is kept. The others run one
 after another, or on the CPU in spawned processes of one torch thread each: the models are tiny, so
-processes scale where threads hardly do. The relation caches they read are computed first, in this
-process, so that no two processes write one.
+processes scale where threads hardly do. Cells on a GPU run in this process meanwhile. The relation
+caches they read are computed first, in this process, so that no two processes write one.
 """
 
 from __future__ import annotations
@@ -133,6 +133,14 @@ def work_units(jobs: Sequence[CellJob], registry: PluginRegistry) -> list[list[C
     return sorted(units, key=lambda unit: (not consumes(unit[0]) & _SLOW_INPUTS, -len(unit)))
 
 
+def cell_device(consumes: frozenset[str] | set[str], device: str, *, host: bool) -> str:
+    """Where a cell of a model with inputs ``consumes`` runs in a run on ``device``: on the CPU when
+    ``host`` and the model reads neither the scene grid nor the scene (relations and hand features: on one
+    H100 such a cell keeps the card 17 % busy, its time set by launches, benchmarks/README.md), else on
+    ``device``."""
+    return "cpu" if host and not consumes & _SLOW_INPUTS else device
+
+
 def _outcome(
     job: CellJob, *, registry: PluginRegistry | None = None, progress: bool = False
 ) -> tuple[dict[str, Any] | None, str | None]:
@@ -166,9 +174,9 @@ def run_cells(
 ) -> None:
     """Run every job (cached ones are read back), each ending in ``done``; a failing cell does not stop the
     others. With ``processes`` > 1 (None: one per core) the uncached CPU cells run in that many spawned
-    processes, each with one torch thread; cells on a GPU run here, one after another. The relation caches
-    are computed first, on ``relations_device`` (None: each cell's device). ``progress``: a bar over the
-    cells."""
+    processes, each with one torch thread, while the cells on a GPU run here, one after another. The
+    relation caches are computed first, on ``relations_device`` (None: each cell's device). ``progress``: a
+    bar over the cells."""
     registry = registry if registry is not None else load_registry()
     processes = processes if processes is not None else os.cpu_count() or 1
     report: Done = done if done is not None else (lambda job, result, error: None)
@@ -196,22 +204,32 @@ def run_cells(
     on_cpu = [job for job in pending if job.config.device == "cpu"] if processes > 1 else []
     if len(on_cpu) < 2:
         on_cpu = []
-    if on_cpu:
+    here = [job for job in pending if job not in on_cpu]
+    if not on_cpu:
+        for job in here:
+            ended(job, *_outcome(job, registry=registry, progress=progress))
+    else:
         # Spawned, not forked: this process may hold a CUDA context (the encoder), which a fork cannot use.
         spawn = multiprocessing.get_context("spawn")
         units = work_units(on_cpu, registry)
         with concurrent.futures.ProcessPoolExecutor(min(processes, len(units)), mp_context=spawn) as pool:
-            futures = {pool.submit(_run_unit, unit, 1): unit for unit in units}
-            for future in concurrent.futures.as_completed(futures):
-                unit = futures[future]
-                try:
-                    outcomes = future.result()
-                except Exception as error:  # the process itself failed: every cell of its unit did
-                    outcomes = [(None, _error_text(error))] * len(unit)
-                for job, (result, error_text) in zip(unit, outcomes, strict=True):
-                    ended(job, result, error_text)
-    for job in pending:
-        if job not in on_cpu:
-            ended(job, *_outcome(job, registry=registry, progress=progress))
+            running = {pool.submit(_run_unit, unit, 1): unit for unit in units}
+
+            def collect(futures: Sequence[concurrent.futures.Future]) -> None:
+                for future in futures:
+                    unit = running.pop(future)
+                    try:
+                        outcomes = future.result()
+                    except Exception as error:  # the process itself failed: every cell of its unit did
+                        outcomes = [(None, _error_text(error))] * len(unit)
+                    for job, (result, error_text) in zip(unit, outcomes, strict=True):
+                        ended(job, result, error_text)
+
+            # The cells on a GPU run here while the processes run the CPU's.
+            for job in here:
+                ended(job, *_outcome(job, registry=registry, progress=progress))
+                collect([future for future in running if future.done()])
+            for future in concurrent.futures.as_completed(list(running)):
+                collect([future])
     if bar is not None:
         bar.close()

@@ -339,6 +339,9 @@ class ReproduceConfig:
             one per core; the cells' processes run one torch thread each, :mod:`relprecond.cells`).
         test_tasks: task files of one's own: every split of their task is also tested on each of them.
         test_part: which of their scenes: "test" (those of the split's test pools) or "all".
+        host_cells: on a GPU, the cells of the models that read neither the scene grid nor the scene run
+            on the CPU, in ``workers`` processes, while the GPU runs the others' (their small models keep a
+            GPU waiting on its launches: :func:`relprecond.cells.cell_device`).
     """
 
     preset: ReproducePreset = field(default_factory=lambda: REPRODUCE_PRESETS["demo"])
@@ -350,6 +353,9 @@ class ReproduceConfig:
     )
     test_part: str = option(
         "test", help="with --test-task: their scenes of each split's test pools, or all of them", choices=TEST_PARTS
+    )
+    host_cells: bool = option(
+        True, help="on a GPU, run the cells of models that read no grid or scene in CPU processes beside the GPU's"
     )
 
     def __post_init__(self) -> None:

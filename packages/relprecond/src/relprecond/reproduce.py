@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from relprecond.cells import CellJob, run_cells
+from relprecond.cells import CellJob, cell_device, run_cells
 from relprecond.config import EvalConfig, ReproduceConfig, ReproducePreset
 from relprecond.evaluate import read_task_file, score_text, write_result
 from relprecond.paper import PAPER, TABLES
@@ -423,6 +423,8 @@ def reproduce(folder: Path, config: ReproduceConfig, *, say: Callable[[str], Non
                         results = results / f"on-{test_task.stem}-{tested_digest[:12]}"
                     seeds, folds, scale = preset.budget(showcase=_is_showcase(task, split_name))
                     for label, encoder_path, plugin, source in jobs:
+                        model = registry.models.get(plugin)
+                        consumes = frozenset(model.consumes) if model is not None else frozenset()
                         config_of_cell = EvalConfig(
                             plugin,
                             path,
@@ -433,7 +435,7 @@ def reproduce(folder: Path, config: ReproduceConfig, *, say: Callable[[str], Non
                             scale=scale,
                             grid_pool=preset.grid_pool,
                             relations=source,
-                            device=device,
+                            device=cell_device(consumes, device, host=config.host_cells),
                             test_task=test_task,
                             test_part=test_part if test_task is not None else "test",
                         )
@@ -449,7 +451,7 @@ def reproduce(folder: Path, config: ReproduceConfig, *, say: Callable[[str], Non
             if error is not None:
                 failures[f"{task} {split_name} {label} {tested_on}".strip()] = error
 
-        run_cells(pending, processes=workers, registry=registry, progress=progress, done=ended)
+        run_cells(pending, processes=workers, registry=registry, relations_device=device, progress=progress, done=ended)
 
     stages.run("evaluate plugins", evaluate_all)
     return write_report(folder, preset, cells, summaries, encoder, stages.seconds, failures)
