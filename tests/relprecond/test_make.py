@@ -79,6 +79,20 @@ def test_the_same_seed_gives_the_same_scenes_whatever_the_batch_size(cut_file, t
     assert raw_messages(other)[0] != raw_messages(cut_file)[0]
 
 
+def test_candidates_per_round_change_no_scene_and_a_resume_keeps_the_files(cut_file, tmp_path):
+    assert CONFIG.generation.per_round == 1  # the CPU's default (4 on CUDA)
+    assert GenerationConfig(sensing=SensingConfig(device="cuda:0")).per_round == 4
+    four = dataclasses.replace(CONFIG, generation=dataclasses.replace(CONFIG.generation, per_round=4))
+    whole = tmp_path / "four.mcap"
+    result = make_task(whole, four, workers=1)
+    assert raw_messages(whole) == raw_messages(cut_file) and result.counters["candidates"] > 5
+    # A file made with 4 (as before the default depended on the device) resumes under the default.
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(whole.read_bytes()[: int(0.6 * whole.stat().st_size)])
+    make_task(cut, CONFIG, workers=1, resume=True)
+    assert cut.read_bytes() == whole.read_bytes()
+
+
 def test_round_trip_and_damage(cut_file, tmp_path):
     scene = scenes_of(cut_file)[3]
     index, data = encode_task_scene(scene)

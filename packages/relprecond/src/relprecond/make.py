@@ -15,6 +15,7 @@ import hashlib
 import json
 import os
 import time
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -216,6 +217,8 @@ def make_task(
         digest = hashlib.sha256(Path(specs).read_bytes()).hexdigest()
         pools = [pool for _, pool in explicit]
         config = dataclasses.replace(config, pools=tuple(pools))
+    if resume:
+        config = _with_files_per_round(Path(path), config)
     identity = config.identity()
     batches = config.batches()
     # On CUDA one process steps unless more are asked for: they share the card, each with its own context.
@@ -246,6 +249,25 @@ def make_task(
         force=force,
         progress=report,
     )
+
+
+def _with_files_per_round(path: Path, config: TaskDatasetConfig) -> TaskDatasetConfig:
+    """``config`` with the ``per_round`` of the dataset at ``path`` that a resume continues: it changes no
+    scene, and files made before its default depended on the device hold 4 (an unreadable file is left to
+    the resume to refuse)."""
+    from relsim.datasets.format import DatasetRecoveredWarning
+    from relsim.datasets.reader import DatasetReader
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DatasetRecoveredWarning)
+            with DatasetReader(path, format=TASK_FORMAT) as reader:
+                theirs = json.loads(reader.metadata.get("config", "{}"))["generation"]["per_round"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return config
+    if isinstance(theirs, bool) or not isinstance(theirs, int) or theirs < 1 or theirs == config.generation.per_round:
+        return config
+    return dataclasses.replace(config, generation=dataclasses.replace(config.generation, per_round=theirs))
 
 
 def class_balance(labels: Sequence[bool]) -> str:

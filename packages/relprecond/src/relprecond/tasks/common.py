@@ -96,7 +96,9 @@ class GenerationConfig:
         seed: master seed; scene i depends only on (seed, i).
         positive_fraction: share of scenes whose target label is positive.
         max_attempts: candidates a scene may draw before it keeps its last settled one.
-        per_round: candidates of each pending scene simulated together (speed only, not results).
+        per_round: candidates of each pending scene simulated together (speed only, not results; None:
+            1 on the CPU, where each candidate costs its own stepping, 4 on CUDA, where a round of a few
+            hundred worlds costs about what one of a few dozen does).
         settle_time: how long the objects are left alone before the skill [s].
         settle_threshold: the most any free object may move in that time [m].
         physics: the multi-body simulation.
@@ -106,7 +108,7 @@ class GenerationConfig:
     seed: int = option(0, help="master seed; scene i depends only on (seed, i)", minimum=0)
     positive_fraction: float = option(0.5, help="share of positive scenes drawn", minimum=0, maximum=1)
     max_attempts: int = 40
-    per_round: int = 4
+    per_round: int | None = None
     settle_time: float = 0.5
     settle_threshold: float = 0.002
     physics: MultiBodyPhysics = field(default_factory=MultiBodyPhysics)
@@ -117,7 +119,9 @@ class GenerationConfig:
             raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
         probability("positive_fraction", self.positive_fraction)
         positive_int("max_attempts", self.max_attempts)
-        positive_int("per_round", self.per_round)
+        per_round = self.per_round if self.per_round is not None else 1 if self.sensing.device == "cpu" else 4
+        positive_int("per_round", per_round)
+        object.__setattr__(self, "per_round", per_round)
         positive("settle_time", self.settle_time)
         positive("settle_threshold", self.settle_threshold)
 
@@ -219,10 +223,12 @@ def accept_candidates(
     accepted: dict[int, tuple[Candidate, Verdict]] = {}
     fallback: dict[int, tuple[Candidate, Verdict]] = {}
     pending = list(indices)
-    for first in range(0, config.max_attempts, config.per_round):
+    per_round = config.per_round
+    assert per_round is not None, "GenerationConfig resolves per_round"
+    for first in range(0, config.max_attempts, per_round):
         if not pending:
             break
-        attempts = range(first, min(first + config.per_round, config.max_attempts))
+        attempts = range(first, min(first + per_round, config.max_attempts))
         keys = [(index, attempt) for index in pending for attempt in attempts]
         drawn = [generator.draw(candidate_rng(config.seed, index, attempt), pool_of[index]) for index, attempt in keys]
         stats.candidates += len(drawn)
