@@ -97,8 +97,8 @@ class GenerationConfig:
         positive_fraction: share of scenes whose target label is positive.
         max_attempts: candidates a scene may draw before it keeps its last settled one.
         per_round: candidates of each pending scene simulated together (speed only, not results; None:
-            1 on the CPU, where each candidate costs its own stepping, 4 on CUDA, where a round of a few
-            hundred worlds costs about what one of a few dozen does).
+            1 on the CPU, where each candidate costs its own stepping; 4 on CUDA, where the worlds of a
+            round step together: docs/design/tasks.md).
         settle_time: how long the objects are left alone before the skill [s].
         settle_threshold: the most any free object may move in that time [m].
         physics: the multi-body simulation.
