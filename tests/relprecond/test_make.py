@@ -79,18 +79,33 @@ def test_the_same_seed_gives_the_same_scenes_whatever_the_batch_size(cut_file, t
     assert raw_messages(other)[0] != raw_messages(cut_file)[0]
 
 
-def test_candidates_per_round_change_no_scene_and_a_resume_keeps_the_files(cut_file, tmp_path):
-    assert CONFIG.generation.per_round == 1  # the CPU's default (4 on CUDA)
-    assert GenerationConfig(sensing=SensingConfig(device="cuda:0")).per_round == 4
+def test_candidates_per_round_change_no_scene_and_files_that_record_them_resume(cut_file, tmp_path, monkeypatch):
+    assert CONFIG.generation.candidates_per_round == 1  # the CPU's default
+    assert GenerationConfig(sensing=SensingConfig(device="cuda:0")).candidates_per_round == 4
+    assert "per_round" not in CONFIG.identity()["generation"]  # not the file's identity, as batch_size
     four = dataclasses.replace(CONFIG, generation=dataclasses.replace(CONFIG.generation, per_round=4))
     whole = tmp_path / "four.mcap"
-    result = make_task(whole, four, workers=1)
-    assert raw_messages(whole) == raw_messages(cut_file) and result.counters["candidates"] > 5
-    # A file made with 4 (as before the default depended on the device) resumes under the default.
+    make_task(whole, four, workers=1)
+    assert raw_messages(whole) == raw_messages(cut_file) and whole.read_bytes() == cut_file.read_bytes()
+    # A file made before 2026-12-25 records per_round 4 in its config; a resume under today's default
+    # continues it (its config kept), and one of other settings is still refused.
+    with DatasetReader(cut_file, format=TASK_FORMAT) as reader:
+        metadata = dict(reader.metadata)
+    config = json.loads(metadata["config"])
+    config["generation"]["per_round"] = 4
+    recorded = {**metadata, "config": json.dumps(config, sort_keys=True)}
+    monkeypatch.setattr(relprecond.make, "task_metadata", lambda *a, **k: recorded)
+    old = tmp_path / "old.mcap"
+    make_task(old, CONFIG, workers=1)
+    monkeypatch.undo()
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(whole.read_bytes()[: int(0.6 * whole.stat().st_size)])
+    cut.write_bytes(old.read_bytes()[: int(0.6 * old.stat().st_size)])
     make_task(cut, CONFIG, workers=1, resume=True)
-    assert cut.read_bytes() == whole.read_bytes()
+    assert cut.read_bytes() == old.read_bytes()
+    cut.write_bytes(old.read_bytes()[: int(0.6 * old.stat().st_size)])
+    other = dataclasses.replace(CONFIG, generation=dataclasses.replace(CONFIG.generation, seed=5))
+    with pytest.raises(ValueError, match="different settings"):
+        make_task(cut, other, workers=1, resume=True)
 
 
 def test_round_trip_and_damage(cut_file, tmp_path):

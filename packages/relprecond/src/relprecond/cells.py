@@ -212,7 +212,9 @@ def run_cells(
         # Spawned, not forked: this process may hold a CUDA context (the encoder), which a fork cannot use.
         spawn = multiprocessing.get_context("spawn")
         units = work_units(on_cpu, registry)
-        with concurrent.futures.ProcessPoolExecutor(min(processes, len(units)), mp_context=spawn) as pool:
+        # One core drives the GPU's cells, if any.
+        size = max(1, min(processes - 1 if here else processes, len(units)))
+        with concurrent.futures.ProcessPoolExecutor(size, mp_context=spawn) as pool:
             running = {pool.submit(_run_unit, unit, 1): unit for unit in units}
 
             def collect(futures: Sequence[concurrent.futures.Future]) -> None:

@@ -89,8 +89,10 @@ class TaskDatasetConfig:
         return [range(start, min(start + self.batch_size, self.scenes)) for start in range(0, self.scenes, self.batch_size)]
 
     def identity(self) -> dict[str, Any]:
-        """What makes the dataset what it is (stored in the metadata; ``batch_size`` is not part of it)."""
+        """What makes the dataset what it is (stored in the metadata; ``batch_size`` and the generation's
+        ``per_round``, which change no scene, are not part of it)."""
         generation = dataclasses.asdict(self.generation)
+        del generation["per_round"]
         return {
             "task": self.task,
             "scenes": self.scenes,
@@ -104,6 +106,7 @@ class TaskDatasetConfig:
         """Inverse of :meth:`identity` (the config a dataset was made with)."""
         try:
             generation = dict(data["generation"])
+            generation.pop("per_round", None)  # files made before 2026-12-25 hold it; it changes no scene
             physics: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in generation.pop("physics").items()}
             sensing = generation.pop("sensing")
             return cls(
@@ -217,9 +220,8 @@ def make_task(
         digest = hashlib.sha256(Path(specs).read_bytes()).hexdigest()
         pools = [pool for _, pool in explicit]
         config = dataclasses.replace(config, pools=tuple(pools))
-    if resume:
-        config = _with_files_per_round(Path(path), config)
     identity = config.identity()
+    metadata = task_metadata(config, scenes_from=digest)
     batches = config.batches()
     # On CUDA one process steps unless more are asked for: they share the card, each with its own context.
     default = (os.cpu_count() or 1) if config.generation.sensing.device == "cpu" else 1
@@ -242,7 +244,7 @@ def make_task(
     return write_batches(
         Path(path),
         format=TASK_FORMAT,
-        metadata=task_metadata(config, scenes_from=digest),
+        metadata=_as_resumed(Path(path), metadata) if resume else metadata,
         batches=batches,
         compute=compute,
         resume=resume,
@@ -251,23 +253,28 @@ def make_task(
     )
 
 
-def _with_files_per_round(path: Path, config: TaskDatasetConfig) -> TaskDatasetConfig:
-    """``config`` with the ``per_round`` of the dataset at ``path`` that a resume continues: it changes no
-    scene, and files made before its default depended on the device hold 4 (an unreadable file is left to
-    the resume to refuse)."""
+def _as_resumed(path: Path, metadata: dict[str, str]) -> dict[str, str]:
+    """``metadata`` with the config of the file (or interrupted rewrite) that a resume of ``path``
+    continues, where the two differ only in ``generation.per_round``: files made before 2026-12-25 hold
+    it in their identity, and it changes no scene."""
+    from relsim.batches import leftovers
     from relsim.datasets.format import DatasetRecoveredWarning
     from relsim.datasets.reader import DatasetReader
 
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DatasetRecoveredWarning)
-            with DatasetReader(path, format=TASK_FORMAT) as reader:
-                theirs = json.loads(reader.metadata.get("config", "{}"))["generation"]["per_round"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return config
-    if isinstance(theirs, bool) or not isinstance(theirs, int) or theirs < 1 or theirs == config.generation.per_round:
-        return config
-    return dataclasses.replace(config, generation=dataclasses.replace(config.generation, per_round=theirs))
+    ours = json.loads(metadata["config"])
+    for source in [path, *leftovers(path)]:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DatasetRecoveredWarning)
+                with DatasetReader(source, format=TASK_FORMAT) as reader:
+                    text = reader.metadata.get("config", "")
+            theirs = json.loads(text)
+            theirs["generation"].pop("per_round")
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            continue  # unreadable, or no per_round: the resume itself says what is wrong
+        if theirs == ours:
+            return {**metadata, "config": text}
+    return metadata
 
 
 def class_balance(labels: Sequence[bool]) -> str:

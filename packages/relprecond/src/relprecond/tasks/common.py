@@ -96,9 +96,9 @@ class GenerationConfig:
         seed: master seed; scene i depends only on (seed, i).
         positive_fraction: share of scenes whose target label is positive.
         max_attempts: candidates a scene may draw before it keeps its last settled one.
-        per_round: candidates of each pending scene simulated together (speed only, not results; None:
-            1 on the CPU, where each candidate costs its own stepping; 4 on CUDA, where the worlds of a
-            round step together: docs/design/tasks.md).
+        per_round: candidates of each pending scene simulated together (speed only, not results, and not
+            part of a task file's identity; None: 1 on the CPU, where each candidate costs its own
+            stepping, 4 on CUDA, where the worlds of a round step together: docs/design/tasks.md).
         settle_time: how long the objects are left alone before the skill [s].
         settle_threshold: the most any free object may move in that time [m].
         physics: the multi-body simulation.
@@ -114,14 +114,20 @@ class GenerationConfig:
     physics: MultiBodyPhysics = field(default_factory=MultiBodyPhysics)
     sensing: SensingConfig = field(default_factory=SensingConfig)
 
+    @property
+    def candidates_per_round(self) -> int:
+        """``per_round``, or its default on the sensor's device."""
+        if self.per_round is not None:
+            return self.per_round
+        return 1 if self.sensing.device == "cpu" else 4
+
     def __post_init__(self) -> None:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
         probability("positive_fraction", self.positive_fraction)
         positive_int("max_attempts", self.max_attempts)
-        per_round = self.per_round if self.per_round is not None else 1 if self.sensing.device == "cpu" else 4
-        positive_int("per_round", per_round)
-        object.__setattr__(self, "per_round", per_round)
+        if self.per_round is not None:
+            positive_int("per_round", self.per_round)
         positive("settle_time", self.settle_time)
         positive("settle_threshold", self.settle_threshold)
 
@@ -223,8 +229,7 @@ def accept_candidates(
     accepted: dict[int, tuple[Candidate, Verdict]] = {}
     fallback: dict[int, tuple[Candidate, Verdict]] = {}
     pending = list(indices)
-    per_round = config.per_round
-    assert per_round is not None, "GenerationConfig resolves per_round"
+    per_round = config.candidates_per_round
     for first in range(0, config.max_attempts, per_round):
         if not pending:
             break
