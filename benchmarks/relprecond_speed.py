@@ -148,10 +148,18 @@ def cell_seconds(args: argparse.Namespace, encoder_path: Path) -> list[dict[str,
 
 
 def make_seconds(
-    tasks: list[str], device: str, *, scenes: int, workers: list[int | None], batch_size: int, work: Path
+    tasks: list[str],
+    device: str,
+    *,
+    scenes: int,
+    workers: list[int | None],
+    batch_size: int,
+    work: Path,
+    per_round: tuple[int | None, ...] = (None,),
 ) -> list[dict[str, Any]]:
     """Seconds of ``make-task`` for each task's paper-preset pools, each cut to ``scenes`` scenes, with each
-    number of ``workers``, and where they went (:data:`relprecond.make.PHASES`, summed over processes)."""
+    number of ``workers`` and of candidates ``per_round`` (None: the device's default), and where they went
+    (:data:`relprecond.make.PHASES`, summed over processes)."""
     from relprecond.make import PHASES, TaskDatasetConfig, make_task
     from relprecond.splits import preset_pools
     from relprecond.tasks import GenerationConfig, SensingConfig
@@ -161,12 +169,14 @@ def make_seconds(
     for task in tasks:
         paper = preset_pools(task, "paper")
         pools = tuple(dataclasses.replace(pool, scenes=min(pool.scenes, scenes)) for pool in paper)
-        config = TaskDatasetConfig(task, pools, GenerationConfig(sensing=SensingConfig(device=device)), batch_size=batch_size)
-        for count in workers:
+        for count, rounds in ((count, rounds) for count in workers for rounds in per_round):
+            generation = GenerationConfig(per_round=rounds, sensing=SensingConfig(device=device))
+            config = TaskDatasetConfig(task, pools, generation, batch_size=batch_size)
             start = time.perf_counter()
             result = make_task(work / f"{task}.mcap", config, workers=count, force=True)
             seconds = time.perf_counter() - start
             rows.append({"task": task, "workers": count, "batch_size": batch_size, "pools": len(pools),
+                         "per_round": generation.candidates_per_round,
                          "scenes": result.scenes, "seconds": seconds, "seconds_per_scene": seconds / result.scenes,
                          "candidates": result.counters.get("candidates", 0),
                          "phases": phase_seconds(result.counters, PHASES),
@@ -223,12 +233,13 @@ def markdown(result: dict[str, Any]) -> list[str]:
             f"make-task: each task's paper-preset pools, at most {settings['make_scenes']} scenes a pool; the phases'"
             " seconds are summed over the worker processes.",
             "",
-            "| task | workers | batch | scenes | candidates | s | s/scene | "
+            "| task | workers | batch | per round | scenes | candidates | s | s/scene | "
             + " | ".join(f"{p} s" for p in PHASES)
             + " | paper preset's scenes |",
-            "|---|---|---|---|---|---|---|" + "---|" * len(PHASES) + "---|",
+            "|---|---|---|---|---|---|---|---|" + "---|" * len(PHASES) + "---|",
             *(
-                f"| {r['task']} | {r.get('workers') or 'default'} | {r.get('batch_size', '-')} | {r['scenes']} | "
+                f"| {r['task']} | {r.get('workers') or 'default'} | {r.get('batch_size', '-')} | "
+                f"{r.get('per_round', '-')} | {r['scenes']} | "
                 f"{r.get('candidates', '-')} | {r['seconds']:.1f} | {r['seconds_per_scene']:.2f} | "
                 + " | ".join(f"{r['phases'][p]:.1f}" if "phases" in r else "-" for p in PHASES)
                 + f" | {r['paper_scenes']} |"
@@ -256,7 +267,8 @@ def side_by_side(first: dict[str, Any], second: dict[str, Any]) -> list[str]:
          lambda r: f"{rate(r['pairs_per_s'])}"),
         ("cells", lambda r: r["plugin"], lambda k: f"{k} cell s (stacked)",
          lambda r: f"{r['stacked_s']:.1f}" if "stacked_s" in r else "-"),
-        ("make", lambda r: (r["task"], r.get("workers")), lambda k: f"make-task {k[0]} s/scene ({k[1] or 'default'} workers)",
+        ("make", lambda r: (r["task"], r.get("workers"), r.get("per_round")),
+         lambda k: f"make-task {k[0]} s/scene ({k[1] or 'default'} workers" + (f", {k[2]} a round)" if k[2] else ")"),
          lambda r: f"{r['seconds_per_scene']:.2f}"),
     ):  # fmt: skip
         rows = [keyed(first, part, key), keyed(second, part, key)]
@@ -299,6 +311,13 @@ def main() -> None:
         help="make-task's processes, one run each (default one per core on the CPU, one on CUDA)",
     )
     parser.add_argument("--make-batch", type=int, default=16, help="make-task's scenes a batch")
+    parser.add_argument(
+        "--per-round",
+        type=int,
+        nargs="+",
+        default=[None],
+        help="make-task's candidates per scene and round, one run each (default: the device's, 1 CPU, 4 CUDA)",
+    )
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=2, help="runs of each measurement; the table keeps the faster")
     parser.add_argument("--pair-repeats", type=int, help="runs of the pairs (default --repeats)")
@@ -334,7 +353,8 @@ def main() -> None:
             result["cells"] = cell_seconds(args, cell_encoder)
         if "make" in args.parts:
             result["make"] = make_seconds(args.make_tasks, args.device, scenes=args.make_scenes, workers=args.workers,
-                                          batch_size=args.make_batch, work=Path(work))  # fmt: skip
+                                          batch_size=args.make_batch, work=Path(work),
+                                          per_round=tuple(args.per_round))  # fmt: skip
     write(markdown(result), args.out, result)
 
 

@@ -101,7 +101,7 @@ case "${1:-card}" in
     card=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o '[A-Z][0-9]\{2,4\}' | head -1 | tr A-Z a-z)
     python3 benchmarks/relprecond_speed.py --device cuda:0 --parts pairs cells make --task "${UNSTACK:?the unstacking task file}" \
       --encoder untrained:paper --cell-encoder "${CELL_ENCODER:?the encoder of the cells}" --pair-scenes 100 \
-      --trainers stacked --out "$out/relprecond_speed-cuda-$card.md" | tee "$out/relprecond_speed.txt"
+      --trainers stacked --per-round 4 1 --out "$out/relprecond_speed-cuda-$card.md" | tee "$out/relprecond_speed.txt"
     ;;
   relations-unstack)
     for variant in ${VARIANTS:-paper relations relations-exact relations-nosupport}; do
