@@ -108,8 +108,8 @@ def test_the_cells_on_a_gpu_run_here_while_the_processes_run_the_cpus(unstack_fi
 
 def test_cells_of_models_on_relations_go_to_the_cpu_and_those_on_grids_or_scenes_stay_on_the_gpu():
     registry = relprecond.cells.load_registry()
-    where = {name: cell_device(model.consumes, "cuda:0", host=True) for name, model in registry.models.items()}
+    where = {name: cell_device(registry, name, "cuda:0", host=True) for name in registry.models}
     assert {name for name, device in where.items() if device == "cuda:0"} == {"resnet18", "resnet34", "vgg", "real2sim"}
     assert where["gnn_sparse"] == where["discrete_rel"] == where["centroid"] == "cpu"
-    assert cell_device(registry.models["gnn"].consumes, "cuda:0", host=False) == "cuda:0"
-    assert cell_device(registry.models["vgg"].consumes, "cpu", host=True) == "cpu"
+    assert cell_device(registry, "gnn", "cuda:0", host=False) == "cuda:0"
+    assert cell_device(registry, "vgg", "cpu", host=True) == "cpu"

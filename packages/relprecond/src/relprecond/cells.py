@@ -116,8 +116,7 @@ def work_units(jobs: Sequence[CellJob], registry: PluginRegistry) -> list[list[C
     ties keep the order of ``jobs``."""
 
     def consumes(job: CellJob) -> frozenset[str]:
-        model = registry.models.get(job.config.plugin)
-        return frozenset(model.consumes) if model is not None else frozenset()
+        return _consumes(registry, job.config.plugin)
 
     units: list[list[CellJob]] = []
     shared: dict[tuple[str, Path, Path | None], list[CellJob]] = {}
@@ -133,12 +132,17 @@ def work_units(jobs: Sequence[CellJob], registry: PluginRegistry) -> list[list[C
     return sorted(units, key=lambda unit: (not consumes(unit[0]) & _SLOW_INPUTS, -len(unit)))
 
 
-def cell_device(consumes: frozenset[str] | set[str], device: str, *, host: bool) -> str:
-    """Where a cell of a model with inputs ``consumes`` runs in a run on ``device``: on the CPU when
-    ``host`` and the model reads neither the scene grid nor the scene (relations and hand features: on one
-    H100 such a cell keeps the card 17 % busy, its time set by launches, benchmarks/README.md), else on
-    ``device``."""
-    return "cpu" if host and not consumes & _SLOW_INPUTS else device
+def _consumes(registry: PluginRegistry, plugin: str) -> frozenset[str]:
+    """The inputs of the registered model ``plugin`` (none for an unknown one: its cell fails alone)."""
+    model = registry.models.get(plugin)
+    return frozenset(model.consumes) if model is not None else frozenset()
+
+
+def cell_device(registry: PluginRegistry, plugin: str, device: str, *, host: bool) -> str:
+    """Where a cell of ``plugin`` runs in a run on ``device``: on the CPU when ``host`` and the model reads
+    neither the scene grid nor the scene (relations and hand features: on one H100 such a cell keeps the
+    card 17 % busy, its time set by launches, benchmarks/README.md), else on ``device``."""
+    return "cpu" if host and not _consumes(registry, plugin) & _SLOW_INPUTS else device
 
 
 def _outcome(

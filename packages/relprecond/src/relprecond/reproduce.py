@@ -423,8 +423,6 @@ def reproduce(folder: Path, config: ReproduceConfig, *, say: Callable[[str], Non
                         results = results / f"on-{test_task.stem}-{tested_digest[:12]}"
                     seeds, folds, scale = preset.budget(showcase=_is_showcase(task, split_name))
                     for label, encoder_path, plugin, source in jobs:
-                        model = registry.models.get(plugin)
-                        consumes = frozenset(model.consumes) if model is not None else frozenset()
                         config_of_cell = EvalConfig(
                             plugin,
                             path,
@@ -435,7 +433,7 @@ def reproduce(folder: Path, config: ReproduceConfig, *, say: Callable[[str], Non
                             scale=scale,
                             grid_pool=preset.grid_pool,
                             relations=source,
-                            device=cell_device(consumes, device, host=config.host_cells),
+                            device=cell_device(registry, plugin, device, host=config.host_cells),
                             test_task=test_task,
                             test_part=test_part if test_task is not None else "test",
                         )
