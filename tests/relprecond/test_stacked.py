@@ -18,7 +18,7 @@ from relprecond.plugins.relational import (
     RelationNetwork,
     RelationNetworkConfig,
 )
-from relprecond.stacked import StackedAdam, StackedRun, train_stacked
+from relprecond.stacked import MaskedAdam, StackedAdam, StackedRun, train_stacked
 from relprecond.training import ScaledOptions, TorchEstimator, TrainOptions, selection_folds
 
 EMBEDDING = 6
@@ -60,7 +60,7 @@ def built(network, readout, seed, edge_size):
 def every_scene_logits(stack, models, scenes):
     """(models, scenes) the stack's logits with every model's batch all the scenes."""
     index = np.tile(np.arange(scenes), (models, 1))
-    return stack.logits(torch.as_tensor(index), host=(index, None))
+    return stack.logits(torch.as_tensor(index), widths=stack.widths(index, None))
 
 
 def assert_slots_are_their_networks(stack, modules, collates, scenes):
@@ -111,6 +111,13 @@ def test_the_host_sizes_a_packed_batch_as_its_masks_on_the_device_do():
     edges = (dense.edge_mask[torch.as_tensor(index)] & real).reshape(3, -1).sum(dim=1).max()
     assert stack.widths(index, mask) == (int(nodes) + 1, int(edges) + 1)
     assert stack.widths(index, None)[0] == int(dense.node_mask[torch.as_tensor(index)].reshape(3, -1).sum(dim=1).max()) + 1
+    # The widest widths of 5 scenes hold the 5 largest scenes, and so any batch of 5.
+    widest = stack.widest(5)
+    largest = np.argsort(-stack.edge_counts, kind="stable")[:5], np.argsort(-stack.node_counts, kind="stable")[:5]
+    assert widest == (stack.widths(largest[1][None], None)[0], stack.widths(largest[0][None], None)[1])
+    # Batches of distinct scenes, as an epoch deals them.
+    batches = [np.stack([rng.permutation(len(scenes))[:5] for _ in range(3)]) for _ in range(20)]
+    assert all(np.less_equal(stack.widths(batch, None), widest).all() for batch in batches)
 
 
 class ScalarReads(TorchDispatchMode):
@@ -125,8 +132,9 @@ class ScalarReads(TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
+@pytest.mark.parametrize("static", [False, True])
 @pytest.mark.parametrize("network", [StackedGraphNetwork, StackedRelationNetwork])
-def test_training_a_stack_reads_no_value_back_from_the_device_within_an_epoch(network):
+def test_training_a_stack_reads_no_value_back_from_the_device_within_an_epoch(network, static):
     scenes = random_scenes(2)
     graphs = GraphCollate(edges="relations", sparse=True)
     modules = [built("rn" if network is StackedRelationNetwork else "gnn", "mean", seed, EMBEDDING) for seed in range(3)]
@@ -135,7 +143,7 @@ def test_training_a_stack_reads_no_value_back_from_the_device_within_an_epoch(ne
                      rates=[1e-3, 1e-3, 3e-4], batch_sizes=[3, 3, 2], epochs=[4, 4, 3])  # fmt: skip
     reads = ScalarReads()
     with reads:
-        curves = train_stacked(stack, np.arange(len(scenes)) % 2 == 0, run, TrainOptions(epochs=4), "cpu")
+        curves = train_stacked(stack, np.arange(len(scenes)) % 2 == 0, run, TrainOptions(epochs=4), "cpu", static=static)
     assert [len(losses) for losses, _ in curves] == [4, 4, 3] and reads.count == 0
 
 
@@ -184,18 +192,22 @@ def test_padding_and_far_away_isolated_objects_change_nothing_under_the_mean_rea
     torch.testing.assert_close(logits(scenes, nodes=9, edges=40), plain, atol=1e-6, rtol=0)
 
 
-def test_stacked_adam_is_torchs_adam_and_leaves_a_model_that_sits_out_a_step_alone():
+@pytest.mark.parametrize("kind", [StackedAdam, MaskedAdam])
+def test_stacked_adam_is_torchs_adam_and_leaves_a_model_that_sits_out_a_step_alone(kind):
     torch.manual_seed(0)
     start = torch.randn(2, 7)
     grads = [torch.randn(2, 7) for _ in range(4)]
     rates = np.array([1e-2, 3e-3])
     flat = start.clone().requires_grad_(True)
-    optimizer = StackedAdam(flat)
+    optimizer = kind(flat)
     sits_out = [True, False, True, True]  # model 1 has no batch at the second step
     for grad, both in zip(grads, sits_out, strict=True):
-        flat.grad = grad.clone()
         before = flat.detach()[1].clone()
-        optimizer.step(rates, np.array([True, both]))
+        if kind is StackedAdam:
+            flat.grad = grad.clone()
+            optimizer.step(rates, np.array([True, both]))
+        else:  # its gradient, rates and rows given as device tensors
+            optimizer.step(grad.clone(), torch.as_tensor(rates, dtype=torch.float32), torch.tensor([True, both]))
         if not both:
             assert torch.equal(flat.detach()[1], before)
     for row, steps in ((0, [0, 1, 2, 3]), (1, [0, 2, 3])):
@@ -204,12 +216,15 @@ def test_stacked_adam_is_torchs_adam_and_leaves_a_model_that_sits_out_a_step_alo
         for s in steps:
             reference.grad = grads[s][row].clone()
             adam.step()
-        torch.testing.assert_close(flat.detach()[row], reference.detach(), atol=1e-7, rtol=0)
+        # MaskedAdam takes its rates and bias corrections in float32, torch's Adam in float64.
+        torch.testing.assert_close(flat.detach()[row], reference.detach(), atol=1e-7 if kind is StackedAdam else 1e-6, rtol=0)
     assert optimizer.steps.tolist() == [4, 3]
 
 
-@pytest.mark.parametrize("select_by", ["weighted_f1", "loss"])
-def test_a_stack_trains_each_model_as_the_per_seed_loop_does(select_by):
+@pytest.mark.parametrize(("select_by", "static"), [("weighted_f1", False), ("loss", False), ("weighted_f1", True)])
+def test_a_stack_trains_each_model_as_the_per_seed_loop_does(select_by, static):
+    """Packed tight (the CPU's way) or static (every step (M, largest batch) scenes at the widest widths,
+    by MaskedAdam: CUDA's, here run without a graph)."""
     scenes = random_scenes(1, count=40)
     labels = np.array([s.label for s in scenes])
     options = TrainOptions(epochs=10, patience=2, learning_rates=(1e-2,), batch_sizes=(4,), select_by=select_by)
@@ -230,7 +245,7 @@ def test_a_stack_trains_each_model_as_the_per_seed_loop_does(select_by):
     collates = [estimators[0].prepare([scenes[i] for i in r]) for r in rows]
     stack = estimators[0].stack(modules, collates, scenes, "cpu")
     run = StackedRun(rows=rows, validation=held, seeds=seeds, rates=rates, batch_sizes=sizes, epochs=[options.epochs] * 3)
-    curves = train_stacked(stack, labels, run, options, "cpu")
+    curves = train_stacked(stack, labels, run, options, "cpu", static=static)
     for m, (module, _, (losses, scores)) in enumerate(reference):
         assert len(curves[m][0]) == len(losses) == len(curves[m][1])
         np.testing.assert_allclose(curves[m][0], losses, atol=1e-4, rtol=0)
@@ -282,3 +297,28 @@ def test_fit_together_fits_each_seed_as_its_own_fit():
         expected = torch.sigmoid(e._logits(module, e.prepare(scenes), scenes, chunk=1)).numpy()
         np.testing.assert_allclose(e.predict(scenes), expected, atol=1e-5, rtol=0)
     assert not np.allclose(make[0].predict(scenes), make[1].predict(scenes))  # each seed its own model
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+@pytest.mark.parametrize("network", ["gnn", "rn"])
+def test_the_cuda_graph_of_a_step_trains_as_the_same_step_run_on_the_cpu(network):
+    scenes = random_scenes(1, count=40)
+    labels = np.array([s.label for s in scenes])
+    options = TrainOptions(epochs=8, patience=3)
+    everything = np.arange(len(scenes))
+    rows = [everything[:20], everything[2:17], everything[5:26:2]]
+    run = StackedRun(rows=rows, validation=[np.setdiff1d(everything, r) for r in rows], seeds=[3, 4, 5],
+                     rates=[1e-2, 3e-2, 3e-3], batch_sizes=[4, 5, 4], epochs=[8, 8, 6])  # fmt: skip
+    graphs = GraphCollate(edges="relations", sparse=True)
+    stacked = StackedRelationNetwork if network == "rn" else StackedGraphNetwork
+
+    def trained(device):
+        modules = [built(network, "mean", seed, EMBEDDING) for seed in run.seeds]
+        stack = graphs.stacked(stacked, modules, [graphs.fitted([scenes[i] for i in r]) for r in rows], scenes, device)
+        curves = train_stacked(stack, labels, run, options, device, static=True)
+        return curves, stack.parameters.flat.detach().cpu()
+
+    (cpu_curves, cpu_weights), (cuda_curves, cuda_weights) = trained("cpu"), trained("cuda:0")
+    for (cpu_losses, _), (cuda_losses, _) in zip(cpu_curves, cuda_curves, strict=True):
+        np.testing.assert_allclose(cuda_losses, cpu_losses, atol=1e-4, rtol=0)
+    torch.testing.assert_close(cuda_weights, cpu_weights, atol=1e-4, rtol=0)

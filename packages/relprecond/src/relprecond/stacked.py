@@ -2,7 +2,8 @@
 
 Each model keeps its own initialisation, batch order, learning rate, training and validation rows and
 patience, exactly as :meth:`relprecond.training.TorchEstimator._train` gives them one at a time; every
-step runs one forward and backward pass for all M (docs/design/preconditions.md, "The stacked trainer").
+step runs one forward and backward pass for all M, on CUDA as the replay of one CUDA graph
+(docs/design/preconditions.md, "The stacked trainer").
 """
 
 from __future__ import annotations
@@ -25,11 +26,17 @@ class Stack(Protocol):
 
     parameters: Any
 
-    def logits(
-        self, index: torch.Tensor, mask: torch.Tensor | None = None, *, host: tuple[np.ndarray, np.ndarray | None]
-    ) -> torch.Tensor:
+    def widths(self, index: np.ndarray, mask: np.ndarray | None) -> tuple[int, int]:
+        """The packing widths of the batch ``index`` (M, B) (``mask`` its real scenes), sized on the host."""
+        ...
+
+    def widest(self, size: int) -> tuple[int, int]:
+        """Packing widths that hold any batch of ``size`` scenes."""
+        ...
+
+    def logits(self, index: torch.Tensor, mask: torch.Tensor | None = None, *, widths: tuple[int, int]) -> torch.Tensor:
         """(M, B) logits of the scenes ``index`` (M, B), model m's batch in row m (``mask`` (M, B) its real
-        ones); ``host`` the same two on the host."""
+        ones), packed at ``widths``."""
         ...
 
 
@@ -73,9 +80,38 @@ class StackedAdam:
             )  # fmt: skip
 
 
-def _padded_on_host(batches: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """(index (M, B), mask (M, B)) of M row lists (B the longest; padded with row 0, masked out)."""
-    width = max(1, *(len(b) for b in batches))
+class MaskedAdam:
+    """:class:`StackedAdam`'s arithmetic (torch's Adam formulas) in whole-tensor operations on device
+    values: every row of the (M, P) ``flat`` steps at once, a row not ``active`` keeping its weights,
+    moments and count. Nothing goes to the host or changes shape, so a CUDA graph can hold the step."""
+
+    def __init__(self, flat: torch.Tensor) -> None:
+        self.flat = flat
+        self.exp_avg, self.exp_avg_sq = torch.zeros_like(flat), torch.zeros_like(flat)
+        self.counts = torch.zeros(len(flat), dtype=torch.float32, device=flat.device)
+
+    @property
+    def steps(self) -> np.ndarray:
+        """(M,) the steps each row has taken."""
+        return self.counts.cpu().numpy().astype(np.int64)
+
+    def step(self, grad: torch.Tensor, rates: torch.Tensor, active: torch.Tensor) -> None:
+        """One step of the rows ``active`` (M,) bool at learning rates ``rates`` (M,), ``grad`` (M, P)."""
+        beta1, beta2 = StackedAdam.BETAS
+        with torch.no_grad():
+            self.counts.add_(active.to(self.counts.dtype))
+            rows = active[:, None]
+            self.exp_avg.copy_(torch.where(rows, self.exp_avg.lerp(grad, 1 - beta1), self.exp_avg))
+            self.exp_avg_sq.copy_(torch.where(rows, self.exp_avg_sq * beta2 + (1 - beta2) * grad * grad, self.exp_avg_sq))
+            count = self.counts.clamp(min=1.0)[:, None]  # a row that never stepped: any finite value
+            step_size = rates[:, None] / (1 - torch.pow(beta1, count))
+            denom = self.exp_avg_sq.sqrt() / torch.sqrt(1 - torch.pow(beta2, count)) + StackedAdam.EPS
+            self.flat.sub_(torch.where(rows, step_size * self.exp_avg / denom, 0.0))
+
+
+def _padded_on_host(batches: Sequence[np.ndarray], width: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(index (M, B), mask (M, B)) of M row lists (B ``width``, or the longest; padded with row 0, masked out)."""
+    width = max(1, *(len(b) for b in batches)) if width is None else width
     index, mask = np.zeros((len(batches), width), np.int64), np.zeros((len(batches), width), bool)
     for m, rows in enumerate(batches):
         index[m, : len(rows)], mask[m, : len(rows)] = rows, True
@@ -99,16 +135,16 @@ class _Step:
 
     def logits(self, stack: Stack) -> torch.Tensor:
         """(M, B) the stack's logits of these batches."""
-        return stack.logits(self.index, self.mask, host=(self.host_index, self.host_mask))
+        return stack.logits(self.index, self.mask, widths=stack.widths(self.host_index, self.host_mask))
 
 
-def _steps(batches: Sequence[Sequence[np.ndarray]], device: str) -> list[_Step]:
+def _steps(batches: Sequence[Sequence[np.ndarray]], device: str, *, width: int | None = None) -> list[_Step]:
     """Every step of an epoch whose model m takes the batches ``batches[m]``, each as
-    :func:`_padded_on_host` pads it, all sent to the device in one copy (a copy from the host waits for
-    the device, so one per step would leave it idle between steps)."""
+    :func:`_padded_on_host` pads it (to ``width`` scenes), all sent to the device in one copy (a copy
+    from the host waits for the device, so one per step would leave it idle between steps)."""
     empty = np.zeros(0, np.int64)
     steps = max(len(b) for b in batches)
-    hosts = [_padded_on_host([b[step] if step < len(b) else empty for b in batches]) for step in range(steps)]
+    hosts = [_padded_on_host([b[step] if step < len(b) else empty for b in batches], width) for step in range(steps)]
     indices = torch.as_tensor(np.concatenate([index.ravel() for index, _ in hosts]), device=device)
     masks = torch.as_tensor(np.concatenate([mask.ravel() for _, mask in hosts]), device=device)
     out: list[_Step] = []
@@ -127,6 +163,84 @@ def _mean_losses(logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor
     return torch.where(mask, losses, 0.0).sum(dim=1) / mask.sum(dim=1).clamp(min=1)
 
 
+class TightStep:
+    """One training step of a stack's M models packed as tight as the step's batches allow (on the CPU no
+    arithmetic is spent on padding), stepped by :class:`StackedAdam`."""
+
+    #: Steps are padded to their longest batch, not to a fixed number of scenes.
+    width = None
+
+    def __init__(self, stack: Stack, targets: torch.Tensor) -> None:
+        self.stack, self.targets = stack, targets
+        self.optimizer = StackedAdam(stack.parameters.flat)
+        self.rates = np.zeros(0)
+
+    def set_rates(self, rates: np.ndarray) -> None:
+        """The M models' learning rates from the next step on."""
+        self.rates = rates
+
+    def __call__(self, step: _Step) -> None:
+        """One step on ``step``'s batches."""
+        losses = _mean_losses(step.logits(self.stack), self.targets[step.index], step.mask)
+        flat = self.stack.parameters.flat
+        flat.grad = None
+        losses.sum().backward()  # the models share no weight: each gets its own loss's gradient
+        self.optimizer.step(self.rates, step.active)
+
+
+class StaticStep:
+    """One training step of a stack's M models on inputs of one shape: (M, ``size``) scenes packed at the
+    stack's widest widths, stepped by :class:`MaskedAdam`. With ``graph`` (CUDA) the step is recorded once
+    as a CUDA graph and replayed: it is some 500 small kernels, whose launches, not their arithmetic, set
+    a cell's time on a GPU. Without, it runs as it is (the same arithmetic, which the tests check on the CPU).
+    """
+
+    #: Runs before the recording, as torch.cuda.graphs asks (they leave everything as it is: see _recorded).
+    WARMUP = 3
+
+    def __init__(self, stack: Stack, targets: torch.Tensor, size: int, *, graph: bool) -> None:
+        flat = stack.parameters.flat
+        self.stack, self.targets, self.width, self.widths = stack, targets, size, stack.widest(size)
+        self.optimizer = MaskedAdam(flat)
+        self.index = torch.zeros((len(flat), size), dtype=torch.int64, device=flat.device)
+        self.mask = torch.zeros((len(flat), size), dtype=torch.bool, device=flat.device)
+        self.rates = torch.zeros(len(flat), dtype=torch.float32, device=flat.device)
+        self.graph = self._recorded() if graph else None
+
+    def _run(self) -> None:
+        logits = self.stack.logits(self.index, self.mask, widths=self.widths)
+        losses = _mean_losses(logits, self.targets[self.index], self.mask)
+        (grad,) = torch.autograd.grad(losses.sum(), self.stack.parameters.flat)
+        self.optimizer.step(grad, self.rates, self.mask.any(dim=1))
+
+    def _recorded(self) -> torch.cuda.CUDAGraph:
+        # Every batch masked out, so that the warm-up's steps leave weights, moments and counts alone.
+        self.mask.zero_()
+        side = torch.cuda.Stream(self.index.device)
+        side.wait_stream(torch.cuda.current_stream(self.index.device))
+        with torch.cuda.stream(side):
+            for _ in range(self.WARMUP):
+                self._run()
+        torch.cuda.current_stream(self.index.device).wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            self._run()
+        return graph
+
+    def set_rates(self, rates: np.ndarray) -> None:
+        """The M models' learning rates from the next step on."""
+        self.rates.copy_(torch.as_tensor(rates, dtype=torch.float32))
+
+    def __call__(self, step: _Step) -> None:
+        """One step on ``step``'s batches (padded to ``size`` scenes)."""
+        self.index.copy_(step.index)
+        self.mask.copy_(step.mask)
+        if self.graph is None:
+            self._run()
+        else:
+            self.graph.replay()
+
+
 @dataclass(frozen=True, kw_only=True)
 class StackedRun:
     """What each of M models trains on: ``rows`` and ``validation`` (row indices into the stack's scenes),
@@ -141,17 +255,21 @@ class StackedRun:
 
 
 def train_stacked(
-    stack: Stack, labels: np.ndarray, run: StackedRun, options: TrainOptions, device: str
+    stack: Stack, labels: np.ndarray, run: StackedRun, options: TrainOptions, device: str, *, static: bool | None = None
 ) -> list[tuple[list[float], list[float]]]:
     """Train the stack's M models (``labels`` (S,) of its scenes); returns every model's validation loss
     and weighted F1 after each of its epochs (empty without validation rows), as ``TorchEstimator._train``
-    does (its patience counted from the best of the selection's criterion)."""
+    does (its patience counted from the best of the selection's criterion). ``static`` (default: on CUDA)
+    steps by :class:`StaticStep`, a CUDA graph on CUDA; otherwise each step is packed as tight as its
+    batches allow and stepped by :class:`StackedAdam`."""
     count = len(run.rows)
-    flat = stack.parameters.flat
-    optimizer = StackedAdam(flat)
+    static = device.startswith("cuda") if static is None else static
     generators = [np.random.default_rng(seed) for seed in run.seeds]
     rates = np.array(run.rates, np.float64)
     targets = torch.as_tensor(labels, dtype=torch.float32, device=device)
+    stepper: TightStep | StaticStep = (
+        StaticStep(stack, targets, max(run.batch_sizes), graph=device.startswith("cuda")) if static else TightStep(stack, targets)
+    )
     truth = np.asarray(labels, bool)
     training = np.ones(count, bool)
     curves: list[tuple[list[float], list[float]]] = [([], []) for _ in range(count)]
@@ -165,11 +283,9 @@ def train_stacked(
         for m in np.flatnonzero(training).tolist():
             order = run.rows[m][generators[m].permutation(len(run.rows[m]))]
             batches[m] = [order[i : i + run.batch_sizes[m]] for i in range(0, len(order), run.batch_sizes[m])]
-        for step in _steps(batches, device):
-            losses = _mean_losses(step.logits(stack), targets[step.index], step.mask)
-            flat.grad = None
-            losses.sum().backward()  # the models share no weight: each gets its own loss's gradient
-            optimizer.step(rates, step.active)
+        stepper.set_rates(rates)
+        for step in _steps(batches, device, width=stepper.width):
+            stepper(step)
         rates = np.where(training, rates * options.lr_decay, rates)
         if run.validation is None:
             continue

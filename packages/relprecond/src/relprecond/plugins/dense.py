@@ -313,10 +313,16 @@ class DenseStack:
             (graphs.linked.reshape(-1)[node_row] & node_real).to(nodes.dtype), size,
         )  # fmt: skip
 
-    def logits(
-        self, index: torch.Tensor, mask: torch.Tensor | None = None, *, host: tuple[np.ndarray, np.ndarray | None]
-    ) -> torch.Tensor:
+    def widest(self, size: int) -> tuple[int, int]:
+        """(nodes, edges) widths that hold the packed batch of any ``size`` scenes: the ``size`` largest
+        scenes' real nodes and edges, plus the padding slot (one shape for every step, which a CUDA graph
+        of the step needs)."""
+        nodes, edges = (int(np.sort(counts)[::-1][:size].sum()) + 1 for counts in (self.node_counts, self.edge_counts))
+        return nodes, edges
+
+    def logits(self, index: torch.Tensor, mask: torch.Tensor | None = None, *, widths: tuple[int, int]) -> torch.Tensor:
         """(M, B) logits of the scenes ``index`` (M, B) (model m's batch in row m; ``mask`` (M, B) its real
-        scenes, the others computed as empty graphs); ``host`` the same two on the host, which size the
-        packed batch: reading the sizes from a GPU would make the host wait for it at every step."""
-        return self.network(self.batch(index, mask, widths=self.widths(*host)))
+        scenes, the others computed as empty graphs) packed at ``widths`` (:meth:`widths` of the same two
+        on the host, or :meth:`widest`): reading the sizes from a GPU would make the host wait for it at
+        every step."""
+        return self.network(self.batch(index, mask, widths=widths))
