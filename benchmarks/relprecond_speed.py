@@ -308,7 +308,7 @@ def main() -> None:
         type=int,
         nargs="+",
         default=[None],
-        help="make-task's processes, one run each (default one per core on the CPU, one on CUDA)",
+        help="make-task's processes, one run each (default: make-task's)",
     )
     parser.add_argument("--make-batch", type=int, default=16, help="make-task's scenes a batch")
     parser.add_argument(

@@ -11,7 +11,7 @@ import pytest
 import relprecond.make
 from relprecond.cli import build_parser, main
 from relprecond.config import MakeTaskConfig
-from relprecond.make import PHASES, TaskDatasetConfig, make_task
+from relprecond.make import CUDA_WORKERS, PHASES, TaskDatasetConfig, default_workers, make_task
 from relprecond.schema import TASK_FORMAT, decode_task_scene, encode_task_scene
 from relprecond.tasks import GenerationConfig, Pool, SensingConfig
 from relsim.batches import phase_seconds
@@ -318,3 +318,9 @@ def test_make_task_reruns_a_task_file_or_a_saved_config_with_the_flags_given_in_
         error = capsys.readouterr().err
         assert message in error and error.count("\n") == 1, extra
     assert asked == [] and not (tmp_path / "d.mcap").exists()
+
+
+@pytest.mark.parametrize(("cores", "cpu", "cuda"), [(16, 16, CUDA_WORKERS), (32, 32, CUDA_WORKERS), (6, 6, 3), (1, 1, 1)])
+def test_make_task_runs_a_process_per_core_on_the_cpu_and_a_few_sharing_a_gpu(monkeypatch, cores, cpu, cuda):
+    monkeypatch.setattr(relprecond.make.os, "cpu_count", lambda: cores)
+    assert (default_workers("cpu"), default_workers("cuda:0")) == (cpu, cuda)

@@ -166,7 +166,8 @@ class MakeTaskConfig:
         scenes: scenes per pool; family: their shapes and sizes (one of :data:`relprecond.tasks.FAMILIES`);
             part: the part of the splits they are (one of :data:`relprecond.tasks.PARTS`).
         generation: seeds, acceptance, settle check, physics and sensor.
-        workers: CPU worker processes (None: one per core; it does not change the scenes).
+        workers: worker processes (None: one per core; on CUDA :data:`relprecond.make.CUDA_WORKERS`, at most
+            half the cores; it does not change the scenes).
     """
 
     counts: tuple[int, ...] = option((), help="object counts (distractors for cut) of the pools", minimum=0)
@@ -174,7 +175,9 @@ class MakeTaskConfig:
     family: str = option("standard", help="shapes and sizes", choices=FAMILIES)
     part: str = option("train", help="which part of the splits the scenes are", choices=PARTS)
     generation: GenerationConfig = field(default_factory=GenerationConfig)
-    workers: int | None = option(None, help="CPU worker processes", minimum=1, default_text="one per core")
+    workers: int | None = option(
+        None, help="worker processes", minimum=1, default_text="one per core; on CUDA half the cores, at most 8"
+    )
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "counts", tuple(self.counts))
@@ -335,13 +338,14 @@ class ReproduceConfig:
         preset: how big each stage is (default :data:`REPRODUCE_PRESETS` ``demo``).
         plugins: the plugins evaluated (None: every registered one).
         device: the device of every stage: "cpu" or "cuda:N".
-        workers: CPU worker processes of the recordings, the task datasets and the cells on the CPU (None:
-            one per core; the cells' processes run one torch thread each, :mod:`relprecond.cells`).
+        workers: worker processes of the recordings, the task datasets and the cells on the CPU (None: one
+            per core, the task datasets on CUDA as ``make-task``'s; the cells' processes run one torch thread
+            each, :mod:`relprecond.cells`).
         test_tasks: task files of one's own: every split of their task is also tested on each of them.
         test_part: which of their scenes: "test" (those of the split's test pools) or "all".
         host_cells: on a GPU, the cells of the models that read neither the scene grid nor the scene run
-            on the CPU, in ``workers`` processes, while the GPU runs the others' (their small models keep a
-            GPU waiting on its launches: :func:`relprecond.cells.cell_device`).
+            on the CPU, in ``workers`` processes, while the GPU runs the others' (the 3-D CNNs', which
+            need its time most: :func:`relprecond.cells.cell_device`).
     """
 
     preset: ReproducePreset = field(default_factory=lambda: REPRODUCE_PRESETS["demo"])

@@ -192,6 +192,20 @@ def _make_batch(
     return encoded, counters
 
 
+#: make-task's processes on CUDA unless told (at most half the host's cores): they share the card, each
+#: with its own context, and while one builds, renders or fuses on the host another steps. On one H100
+#: with 16 host cores, 8 made the paper preset's three files in 5 min 23 s against 9 min 10 s for one
+#: (docs/results.md).
+CUDA_WORKERS = 8
+
+
+def default_workers(device: str) -> int:
+    """make-task's processes on ``device`` unless told: one per core on the CPU, on CUDA
+    :data:`CUDA_WORKERS` but at most half the cores."""
+    cores = os.cpu_count() or 1
+    return cores if device == "cpu" else max(1, min(CUDA_WORKERS, cores // 2))
+
+
 def make_task(
     path: Path,
     config: TaskDatasetConfig,
@@ -204,7 +218,8 @@ def make_task(
 ) -> WriteResult:
     """Generate the task dataset ``path`` (or label the explicit scenes of the JSON-lines file ``specs``).
 
-    ``workers`` processes compute the batches (default: one per core on the CPU, one on CUDA). The
+    ``workers`` processes compute the batches (default: one per core on the CPU; on CUDA
+    :data:`CUDA_WORKERS`, at most half the cores). The
     result's counters hold each of :data:`PHASES` in microseconds (``"{phase}_us"``).
 
     Raises:
@@ -223,9 +238,7 @@ def make_task(
     identity = config.identity()
     metadata = task_metadata(config, scenes_from=digest)
     batches = config.batches()
-    # On CUDA one process steps unless more are asked for: they share the card, each with its own context.
-    default = (os.cpu_count() or 1) if config.generation.sensing.device == "cpu" else 1
-    count = max(1, min(workers or default, len(batches)))
+    count = max(1, min(workers or default_workers(config.generation.sensing.device), len(batches)))
 
     def compute(todo: list[range]) -> Iterator[BatchOutput]:
         return run_batches(
