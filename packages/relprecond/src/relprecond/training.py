@@ -133,7 +133,8 @@ class TorchEstimator:
         seed: the run's seed; device: torch device.
         prepare: training scenes -> the collate function of a run that trains on them (to standardise
             inputs on the training scenes only); a collate with an ``arrays()`` method has them saved
-            with the model (:meth:`state`).
+            with the model (:meth:`state`), one with a ``release()`` method is told when the run's
+            training ends (to drop what it kept for the run's batches).
         restore_collate: the arrays of a saved collate -> that collate (with ``prepare``).
     """
 
@@ -212,6 +213,9 @@ class TorchEstimator:
                 scores.append(validation_score(validation_truth, logits.cpu().numpy()))
                 if patience_spent(losses, scores, self.options):
                     break
+        release = getattr(collate, "release", None)
+        if callable(release):
+            release()
         return module, collate, (losses, scores)
 
     def _fold_curves(

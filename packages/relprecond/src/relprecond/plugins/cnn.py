@@ -7,7 +7,7 @@ channels. Architectures, our reading of VGG*'s 512 and the training grids: docs/
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
 
@@ -32,12 +32,57 @@ CNN_TRAINING = ScaledOptions(
 )
 
 
+def _grid(scene: SceneInputs) -> np.ndarray:
+    if scene.grid is None:
+        raise ValueError("a CNN baseline needs the scene grid input (consumes 'grid')")
+    return scene.grid
+
+
 def grid_batch(scenes: Sequence[SceneInputs], device: str) -> torch.Tensor:
     """(B, C, L, W, H) float32 scene grids."""
-    grids = [s.grid for s in scenes]
-    if any(grid is None for grid in grids):
-        raise ValueError("a CNN baseline needs the scene grid input (consumes 'grid')")
-    return torch.as_tensor(np.stack([grid for grid in grids if grid is not None]), device=device)
+    return torch.as_tensor(np.stack([_grid(s) for s in scenes]), device=device)
+
+
+class GridCollate:
+    """The collate function of one training run: (B, C, L, W, H) float32 scene grids, as
+    :func:`grid_batch`, each scene's grid sent to the device once and kept until the run's training ends
+    (:meth:`release`), so that a batch is stacked on the device. At the paper's grid (6 MB a scene) the
+    host's stack and copy of a batch of 8 took 28 ms on one H200, the ResNet-18's training step 10 ms."""
+
+    def __init__(self) -> None:
+        self._kept: dict[tuple[int, str], tuple[SceneInputs, torch.Tensor]] | None = {}
+
+    def __call__(self, scenes: Sequence[SceneInputs], device: str) -> torch.Tensor:
+        if self._kept is None:
+            return grid_batch(scenes, device)
+        rows = []
+        for scene in scenes:
+            key = (id(scene), device)  # the scene is kept with its grid, so that its id stays its own
+            if key not in self._kept:
+                self._kept[key] = (scene, torch.as_tensor(_grid(scene), device=device))
+            rows.append(self._kept[key][1])
+        return torch.stack(rows)
+
+    def release(self) -> None:
+        """Drop the kept grids; from now on every batch is made as :func:`grid_batch` makes it."""
+        self._kept = None
+
+
+def _grid_collate(_scenes: Sequence[SceneInputs]) -> GridCollate:
+    """A fresh :class:`GridCollate` for a run (``prepare``: the grids need no standardisation)."""
+    return GridCollate()
+
+
+def _released_collate(_arrays: dict[str, np.ndarray]) -> GridCollate:
+    """The collate of a saved model (``restore_collate``): it keeps no grid."""
+    collate = GridCollate()
+    collate.release()
+    return collate
+
+
+def _estimator(build: Callable[[], nn.Module], training: ScaledOptions, context: ModelContext) -> TorchEstimator:
+    return TorchEstimator(build, None, training.at(context.scale), seed=context.seed, device=context.device,
+                          prepare=_grid_collate, restore_collate=_released_collate)  # fmt: skip
 
 
 def _grid_channels(context: ModelContext) -> int:
@@ -57,7 +102,7 @@ class ResNetBaselineConfig:
 
     def estimator(self, context: ModelContext) -> TorchEstimator:
         build = partial(ResNetBaseline, self, _grid_channels(context))
-        return TorchEstimator(build, grid_batch, self.training.at(context.scale), seed=context.seed, device=context.device)
+        return _estimator(build, self.training, context)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -75,7 +120,7 @@ class VGGBaselineConfig:
 
     def estimator(self, context: ModelContext) -> TorchEstimator:
         build = partial(VGGBaseline, self, _grid_channels(context))
-        return TorchEstimator(build, grid_batch, self.training.at(context.scale), seed=context.seed, device=context.device)
+        return _estimator(build, self.training, context)
 
 
 class ResNetBaseline(nn.Module):
