@@ -54,3 +54,24 @@ def test_a_cnn_trained_on_kept_grids_is_the_cnn_trained_on_stacked_ones():
         estimator.fit(scenes[:8], labels[:8], scenes[8:10], labels[8:10])
     assert kept.choice["trials"] == stacked.choice["trials"]
     np.testing.assert_array_equal(kept.predict(scenes[10:]), stacked.predict(scenes[10:]))
+
+
+def test_the_kept_grids_are_let_go_when_training_ends_and_a_saved_model_keeps_none(monkeypatch):
+    scenes = grid_scenes(8)
+    labels = np.array([s.label for s in scenes])
+    options = TrainOptions(learning_rates=(1e-3,), batch_sizes=(4,), epochs=1, patience=1, lr_decay=1.0, folds=2)
+    config = VGGBaselineConfig(kernels=(3, 3), widths=(4, 4), padding=1, pooled=1, head=(8,),
+                               training=ScaledOptions(paper=options, quick=options, demo=options))  # fmt: skip
+    context = ModelContext("unstack", ("remove", "block"), None, CHANNELS, 3)
+    fitted = config.estimator(context)
+    fitted.adopt({"learning_rate": 1e-3, "batch_size": 4, "epochs": 1})
+    fitted.fit(scenes[:6], labels[:6], [], np.zeros(0, bool))
+    restored = config.estimator(context)
+    restored.restore(*fitted.state())
+    sent = []
+    as_tensor = torch.as_tensor
+    monkeypatch.setattr(cnn.torch, "as_tensor", lambda value, **kw: sent.append(1) or as_tensor(value, **kw))
+    for estimator in (fitted, restored):
+        sent.clear()
+        first, again = estimator.predict(scenes[6:]), estimator.predict(scenes[6:])
+        assert len(sent) == 4 and np.array_equal(first, again)  # each prediction sends its grid: none kept

@@ -324,3 +324,22 @@ def test_make_task_reruns_a_task_file_or_a_saved_config_with_the_flags_given_in_
 def test_make_task_runs_a_process_per_core_on_the_cpu_and_a_few_sharing_a_gpu(monkeypatch, cores, cpu, cuda):
     monkeypatch.setattr(relprecond.make.os, "cpu_count", lambda: cores)
     assert (default_workers("cpu"), default_workers("cuda:0")) == (cpu, cuda)
+
+
+class Asked(Exception):
+    """Stops make_task where it hands its batches to the processes."""
+
+
+@pytest.mark.parametrize(("device", "workers", "expected"), [("cuda:0", None, 3), ("cuda:0", 2, 2), ("cpu", None, 5)])
+def test_make_task_hands_its_batches_to_the_default_processes_of_its_device(monkeypatch, tmp_path, device, workers, expected):
+    monkeypatch.setattr(relprecond.make.os, "cpu_count", lambda: 5 if device == "cpu" else 6)
+
+    def asked(*_args, workers, **_kwargs):
+        raise Asked(workers)
+
+    monkeypatch.setattr(relprecond.make, "run_batches", asked)
+    sensing = dataclasses.replace(CONFIG.generation.sensing, device=device)
+    config = dataclasses.replace(CONFIG, generation=dataclasses.replace(CONFIG.generation, sensing=sensing))  # 5 batches
+    with pytest.raises(Asked) as raised:
+        make_task(tmp_path / "t.mcap", config, workers=workers)
+    assert raised.value.args == (expected,)

@@ -10,7 +10,8 @@ import pytest
 from relembed.checkpoint import load_checkpoint
 from relprecond.cli import main
 from relprecond.config import REPRODUCE_PRESETS, ReproduceConfig, ReproducePreset
-from relprecond.reproduce import reproduce
+from relprecond.plugins import load_registry
+from relprecond.reproduce import plugin_names, reproduce
 from relvox.options import read_config, write_config
 
 #: 32 + 16 pair scenes, one epoch of the small encoder at 36^3, the tiny unstacking pools of one split, one seed.
@@ -161,3 +162,18 @@ def test_the_command_runs_a_preset_or_a_saved_config_with_the_flags_given_in_pla
     assert len(calls) == 3 and shown == [True, True, True]
     assert main(["reproduce", "--out", str(out), "--no-progress"]) == 0
     assert shown[-1] is False
+
+
+def test_the_paper_table_and_its_ablations_are_two_presets_and_a_run_names_its_plugins_first():
+    paper, ablations = REPRODUCE_PRESETS["paper"], REPRODUCE_PRESETS["paper-ablations"]
+    assert paper.ablations == () and paper.splits is None and paper.plugins is None  # every split and plugin
+    assert set(ablations.ablations) == {"predictive-only", "no-contact-predictive", "contrastive-only", "position-only"}
+    # Its splits are those of Table 4's rows, and each row's plugin is evaluated (else the row is left out).
+    assert {task: set(splits) for task, splits in ablations.splits.items()} == {
+        task: set(rows) for task, rows in ablations.ablation_plugins.items()
+    }
+    assert {plugin for rows in ablations.ablation_plugins.values() for plugin in rows.values()} <= set(ablations.plugins)
+    registry = load_registry()
+    assert plugin_names(ReproduceConfig(preset=ablations), registry) == ["gnn", "gnn_sparse"]
+    assert plugin_names(ReproduceConfig(preset=ablations, plugins=("rn",)), registry) == ["rn"]
+    assert plugin_names(ReproduceConfig(preset=paper), registry) == sorted(registry.models)

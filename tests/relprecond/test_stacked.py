@@ -147,6 +147,18 @@ def test_training_a_stack_reads_no_value_back_from_the_device_within_an_epoch(ne
     assert [len(losses) for losses, _ in curves] == [4, 4, 3] and reads.count == 0
 
 
+def test_a_static_step_refuses_a_batch_wider_than_its_widths():
+    scenes = random_scenes(2)
+    graphs = GraphCollate(edges="relations", sparse=False)
+    modules = [built("gnn", "mean", seed, EMBEDDING) for seed in range(2)]
+    stack = graphs.stacked(StackedGraphNetwork, modules, [graphs.fitted(scenes)] * 2, scenes, "cpu")
+    largest = int(np.argmax(stack.edge_counts))
+    run = StackedRun(rows=[np.array([largest] * 4)] * 2, validation=None, seeds=[0, 1], rates=[1e-3, 1e-3],
+                     batch_sizes=[4, 4], epochs=[1, 1])  # fmt: skip
+    with pytest.raises(ValueError, match="are its scenes distinct"):
+        train_stacked(stack, np.arange(len(scenes)) % 2 == 0, run, TrainOptions(epochs=1), "cpu", static=True)
+
+
 @pytest.mark.parametrize("network", ["gnn", "rn"])
 def test_the_dense_stack_takes_objects_without_node_features(network):
     """Sweeping's objects carry no task label: node rows of width 0, which the stack sizes in full."""

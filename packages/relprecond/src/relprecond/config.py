@@ -228,6 +228,7 @@ class ReproducePreset:
         training scale (one of :data:`SCALES`); grid_pool: the CNNs' grid pooling.
         ablations: loss presets of extra encoders (Table 4), evaluated with ``ablation_plugins``
             ({task: {split: plugin}}).
+        plugins: the plugins evaluated unless the run names its own (None: every registered one).
         oracle_plugins: plugins evaluated a second time on the exact objects' relations (row ``NAME@exact``).
         showcase_scenes: scenes of the relations-decide split (:mod:`relprecond.tasks.showcase`, half of
             them for training; 0: none), evaluated with ``showcase_plugins``.
@@ -251,6 +252,7 @@ class ReproducePreset:
     scale: str
     grid_pool: int = 1
     ablations: tuple[str, ...] = ()
+    plugins: tuple[str, ...] | None = None
     oracle_plugins: tuple[str, ...] = ("gnn_sparse",)
     showcase_scenes: int = 0
     showcase_plugins: tuple[str, ...] = ("gnn_sparse", "discrete_rel", "centroid")
@@ -325,7 +327,24 @@ REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
         seeds=10,
         folds=5,
         scale="paper",
+    ),
+    # Table 4 on its own: the encoder and the four ablation encoders at 3 epochs each (what fits beside
+    # the recording, the two task files and the cells in 25 minutes on one H100, by the stages' measured
+    # rates), each through the ablation's plugin on its split
+    "paper-ablations": ReproducePreset(
+        name="paper-ablations",
+        pair_scenes=100_000,
+        held_scenes=2000,
+        encoder="paper",
+        encoder_epochs=3,
+        task_preset="paper",
+        splits={"cut": ("012-4",), "unstack": ("345-7",)},
+        seeds=10,
+        folds=5,
+        scale="paper",
         ablations=("predictive-only", "no-contact-predictive", "contrastive-only", "position-only"),
+        plugins=("gnn", "gnn_sparse"),
+        oracle_plugins=(),
     ),
 }
 

@@ -24,7 +24,7 @@ from relprecond.cells import CellJob, cell_device, run_cells
 from relprecond.config import EvalConfig, ReproduceConfig, ReproducePreset
 from relprecond.evaluate import read_task_file, score_text, write_result
 from relprecond.paper import PAPER, TABLES
-from relprecond.plugins import load_registry
+from relprecond.plugins import PluginRegistry, load_registry
 from relprecond.rules import decided_shares
 from relprecond.schema import TaskScene
 from relprecond.splits import SPLITS, Split, preset_pools, split_named
@@ -145,6 +145,15 @@ class TaskJob:
     path: Path
     splits: tuple[str, ...]
     plugins: tuple[str, ...] | None = None
+
+
+def plugin_names(config: ReproduceConfig, registry: PluginRegistry) -> list[str]:
+    """The plugins a run evaluates: the run's own, else its preset's, else every registered one."""
+    if config.plugins is not None:
+        return list(config.plugins)
+    if config.preset.plugins is not None:
+        return list(config.preset.plugins)
+    return sorted(registry.models)
 
 
 def _make_tasks(folder: Path, preset: ReproducePreset, device: str, workers: int | None, progress: bool) -> list[TaskJob]:
@@ -377,7 +386,7 @@ def reproduce(folder: Path, config: ReproduceConfig, *, say: Callable[[str], Non
     }
     files = stages.run("make tasks", lambda: _make_tasks(folder / "tasks", preset, device, workers, progress))
     registry = load_registry()
-    names = list(config.plugins) if config.plugins is not None else sorted(registry.models)
+    names = plugin_names(config, registry)
     cells: dict[tuple[str, str, str], dict[str, dict[str, Any] | None]] = {}
     summaries: dict[tuple[str, str, str], SplitSummary] = {}
     failures: dict[str, str] = {}

@@ -31,7 +31,7 @@ class Stack(Protocol):
         ...
 
     def widest(self, size: int) -> tuple[int, int]:
-        """Packing widths that hold any batch of ``size`` scenes."""
+        """Packing widths that hold any batch of ``size`` distinct scenes."""
         ...
 
     def logits(self, index: torch.Tensor, mask: torch.Tensor | None = None, *, widths: tuple[int, int]) -> torch.Tensor:
@@ -232,7 +232,10 @@ class StaticStep:
         self.rates.copy_(torch.as_tensor(rates, dtype=torch.float32))
 
     def __call__(self, step: _Step) -> None:
-        """One step on ``step``'s batches (padded to ``size`` scenes)."""
+        """One step on ``step``'s batches (padded to ``size`` scenes, each batch of distinct scenes)."""
+        # Checked on the host: a batch wider than the widths would fail as a device-side assert in the replay.
+        if not np.less_equal(self.stack.widths(step.host_index, step.host_mask), self.widths).all():
+            raise ValueError(f"a batch needs more than the static step's widths {self.widths}: are its scenes distinct?")
         self.index.copy_(step.index)
         self.mask.copy_(step.mask)
         if self.graph is None:

@@ -314,9 +314,9 @@ class DenseStack:
         )  # fmt: skip
 
     def widest(self, size: int) -> tuple[int, int]:
-        """(nodes, edges) widths that hold the packed batch of any ``size`` scenes: the ``size`` largest
-        scenes' real nodes and edges, plus the padding slot (one shape for every step, which a CUDA graph
-        of the step needs)."""
+        """(nodes, edges) widths that hold the packed batch of any ``size`` distinct scenes (as an epoch
+        deals them): the ``size`` largest scenes' real nodes and edges, plus the padding slot (one shape
+        for every step, which a CUDA graph of the step needs)."""
         nodes, edges = (int(np.sort(counts)[::-1][:size].sum()) + 1 for counts in (self.node_counts, self.edge_counts))
         return nodes, edges
 
