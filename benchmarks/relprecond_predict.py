@@ -32,7 +32,7 @@ from relprecond.precondition import Precondition, train_precondition
 from relprecond.predict import predict_task_file
 from relprecond.splits import Split
 from relvox import Cuboid, Pose, SceneObject, pair_grids_from_masks, voxelize
-from relvox.batch import mask_pair_grids
+from relvox.mask_batch import mask_pair_grids
 from relvox.sensor import workspace_grid
 
 SPLIT = Split("3-3", "unstack", ((3, "standard"),), ((3, "standard"),), "the benchmark's small task")

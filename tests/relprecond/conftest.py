@@ -16,8 +16,7 @@ from relsim.record import record
 @pytest.fixture(scope="session")
 def encoder(built_once):
     """A small encoder (the authors' small model at 40^3) trained for 4 epochs on 400 contact-rich pair scenes
-    (measured: the sparse GNN on it scores wt-F1 0.97 on the unstacking scenes below, the majority 0.56; 6
-    epochs gave 1.0, 4 epochs at 36^3 0.82, 200 scenes at 36^3 0.75)."""
+    (the smallest training whose relations decide the unstacking scenes below: CONTRIBUTING.md)."""
 
     def build(folder):
         config = RecordConfig(

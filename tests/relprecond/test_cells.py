@@ -44,9 +44,9 @@ def test_cells_run_in_two_processes_a_failing_one_alone_and_a_second_run_reads_t
         raise AssertionError("a cached cell was recomputed")
 
     monkeypatch.setattr(relprecond.cells, "evaluate_plugin", refuse)
-    again = {}
-    run_cells(jobs[:3], processes=2, done=lambda j, result, error: again.setdefault(j.path.name, (result, error)))
-    assert len(again) == 3 and all(again[name][0] == json.loads(json.dumps(ended[name][0])) for name in again)
+    read_back = {}
+    run_cells(jobs[:3], processes=2, done=lambda j, result, error: read_back.setdefault(j.path.name, (result, error)))
+    assert len(read_back) == 3 and all(read_back[name][0] == json.loads(json.dumps(ended[name][0])) for name in read_back)
     # another seed list is another cell
     other = CellJob(jobs[2].path, EvalConfig("centroid", unstack_file, SPLIT, encoder, (0, 1), folds=2, scale="demo"), digest)
     assert cached_result(other) is None and cached_result(jobs[2]) is not None

@@ -25,7 +25,7 @@ from relvox import (
     scene_grid,
     voxelize,
 )
-from relvox.batch import mask_pair_grids
+from relvox.mask_batch import mask_pair_grids
 from relvox.pose import rotation_about_z
 
 

@@ -140,9 +140,8 @@ def _consumes(registry: PluginRegistry, plugin: str) -> frozenset[str]:
 
 def cell_device(registry: PluginRegistry, plugin: str, device: str, *, host: bool) -> str:
     """Where a cell of ``plugin`` runs in a run on ``device``: on the CPU when ``host`` and the model reads
-    neither the scene grid nor the scene (relations and hand features: on one H100 such a cell takes about
-    a second, a 3-D CNN's five minutes, so the card's time goes to the CNNs; benchmarks/README.md), else
-    on ``device``."""
+    neither the scene grid nor the scene (relations and hand features: small models, so that the card's
+    time goes to the CNNs; docs/design/preconditions.md), else on ``device``."""
     return "cpu" if host and not _consumes(registry, plugin) & _SLOW_INPUTS else device
 
 

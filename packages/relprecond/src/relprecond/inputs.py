@@ -285,7 +285,7 @@ def compute_relations(
             assert scene.task_scene is not None  # refused above
             grids, covered = _exact_pair_grids(scene.task_scene.objects, visible, pairs, config, device=device)
         elif on_device:  # every pair of the scene at once, on the device (bit for bit the CPU's grids)
-            from relvox.batch import mask_pair_grids
+            from relvox.mask_batch import mask_pair_grids
 
             grids, covered = mask_pair_grids(scene.masks[visible], scene.grid, device=device, **options)
         else:  # every pair of the scene at once (bit for bit relvox.pair_grid_from_masks)

@@ -193,9 +193,8 @@ def _make_batch(
 
 
 #: make-task's processes on CUDA unless told (at most half the host's cores): they share the card, each
-#: with its own context, and while one builds, renders or fuses on the host another steps. On one H100
-#: with 16 host cores, 8 made the paper preset's three files in 5 min 23 s against 9 min 10 s for one
-#: (docs/results.md).
+#: with its own context, and while one builds, renders or fuses on the host another steps
+#: (docs/design/tasks.md has the measurement).
 CUDA_WORKERS = 8
 
 

@@ -450,7 +450,7 @@ def pair_grids_from_masks(
     The sub-point test is separable: a pair voxel's count of occupied sub-points is a sum over the
     ``samples`` sub-points of each axis in turn, and a sub-point outside the scene counts on no axis. So
     each object is sampled once per anchor, one axis at a time, and only over the block of the window
-    that its bounding box reaches (:func:`relvox.batch.mask_pair_grids` does the same on a torch device).
+    that its bounding box reaches (:func:`relvox.mask_batch.mask_pair_grids` does the same on a torch device).
 
     Args:
         masks: (N, L, W, H) bool masks of the scene's objects on ``scene``; the masks in ``pairs`` must not

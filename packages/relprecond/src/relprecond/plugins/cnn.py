@@ -46,8 +46,8 @@ def grid_batch(scenes: Sequence[SceneInputs], device: str) -> torch.Tensor:
 class GridCollate:
     """The collate function of one training run: (B, C, L, W, H) float32 scene grids, as
     :func:`grid_batch`, each scene's grid sent to the device once and kept until the run's training ends
-    (:meth:`release`), so that a batch is stacked on the device. At the paper's grid (6 MB a scene) the
-    host's stack and copy of a batch of 8 took 28 ms on one H200, the ResNet-18's training step 10 ms."""
+    (:meth:`release`), so that a batch is stacked on the device: on a GPU the host's stack and copy of a
+    batch cost more than a ResNet-18's training step (docs/design/preconditions.md)."""
 
     def __init__(self) -> None:
         self._kept: dict[tuple[int, str], tuple[SceneInputs, torch.Tensor]] | None = {}
