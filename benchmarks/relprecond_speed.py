@@ -7,6 +7,8 @@
   split) by the stacked trainer (``relprecond.evaluate.fit_models``) and, with ``--trainers ... sequential``,
   by ``TorchEstimator``'s per-seed loop on the same inputs; both scored on the split's test scenes.
 - ``make``: ``make-task`` of each task's paper-preset pools cut to ``--make-scenes`` scenes a pool.
+- ``cnn-step``: a CNN baseline's (``--cnn``) batch and training step at the scene grid ``--grid``: the
+  host's batch against the grids kept on the device, and the step in each precision and layout (CUDA).
 
 ``--encoder`` is a checkpoint, or ``untrained:PRESET`` (a relembed preset, e.g. ``untrained:paper``,
 freshly initialised: it costs what the trained one costs). Writes ``--out`` (Markdown) and JSON beside it;
@@ -40,7 +42,7 @@ from relprecond.training import TorchEstimator, selection_folds
 
 #: What the table and the JSON keep of each selection's choice.
 CHOICE_KEYS = ("learning_rate", "batch_size", "epochs", "cv_loss", "cv_weighted_f1")
-PARTS = ("pairs", "cells", "make")
+PARTS = ("pairs", "cells", "make", "cnn-step")
 
 
 def encoder_file(spec: str, work: Path) -> Path:
@@ -185,6 +187,61 @@ def make_seconds(
     return rows
 
 
+def _training_step_ms(module: torch.nn.Module, grids: torch.Tensor, bf16: bool, repeats: int, device: str) -> float:
+    """Milliseconds of one training step of ``module`` on ``grids`` (the fastest of ``repeats``)."""
+    optimizer = torch.optim.Adam(module.parameters(), lr=1e-4, fused=True)
+    targets = torch.ones(len(grids), device=device)
+
+    def step() -> None:
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=bf16):
+            logits = module(grids)
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(logits.float(), targets)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    return 1e3 * fastest(step, repeats, device)[0]
+
+
+def cnn_step_ms(
+    plugin: str, device: str, *, grid: tuple[int, int, int], channels: int, batch_sizes: list[int], repeats: int
+) -> list[dict[str, Any]]:
+    """Milliseconds of the CNN baseline ``plugin``'s batches and training step on random occupancy grids of
+    ``channels`` x ``grid`` voxels (the fastest of ``repeats`` runs): the host's batch (``grid_batch``: stack
+    and copy), one of grids kept on the device (``GridCollate``), and one step (forward, backward, fused
+    Adam) in fp32, and on CUDA also channels-last, bf16 autocast and both."""
+    from relprecond.inputs import SceneInputs
+    from relprecond.plugins import ModelContext, load_registry
+    from relprecond.plugins.cnn import GridCollate, grid_batch
+
+    rng = np.random.default_rng(0)
+    scenes = [
+        SceneInputs(i, bool(i % 2), np.arange(2), np.eye(2, dtype=np.float32),
+                    grid=(rng.random((channels, *grid)) < 0.05).astype(np.float32))
+        for i in range(max(batch_sizes))
+    ]  # fmt: skip
+    context = ModelContext("unstack", ("remove", "block"), None, channels, 0, device)
+    build = load_registry().models[plugin].factory(context).build
+    variants = [(False, False)] + ([(False, True), (True, False), (True, True)] if device.startswith("cuda") else [])
+    layout = torch.channels_last_3d
+    rows = []
+    for size in batch_sizes:
+        batch = scenes[:size]
+        row: dict[str, Any] = {"plugin": plugin, "batch_size": size, "grid": list(grid), "channels": channels}
+        row["host_batch_ms"] = 1e3 * fastest(functools.partial(grid_batch, batch, device), repeats, device)[0]
+        row["kept_batch_ms"] = 1e3 * fastest(functools.partial(GridCollate(), batch, device), repeats, device)[0]
+        for bf16, channels_last in variants:
+            torch.manual_seed(0)
+            module, grids = build().to(device), grid_batch(batch, device)
+            if channels_last:
+                module, grids = module.to(memory_format=layout), grids.contiguous(memory_format=layout)
+            name = ("bf16" if bf16 else "fp32") + ("_channels_last" if channels_last else "")
+            row[f"step_{name}_ms"] = _training_step_ms(module, grids, bf16, repeats, device)
+        print(f"{plugin}, batch {size}: " + ", ".join(f"{k} {v:.1f}" for k, v in row.items() if k.endswith("_ms")), flush=True)
+        rows.append(row)
+    return rows
+
+
 def markdown(result: dict[str, Any]) -> list[str]:
     """The tables of one run."""
     machine, settings = result["machine"], result["settings"]
@@ -244,6 +301,26 @@ def markdown(result: dict[str, Any]) -> list[str]:
                 + " | ".join(f"{r['phases'][p]:.1f}" if "phases" in r else "-" for p in PHASES)
                 + f" | {r['paper_scenes']} |"
                 for r in result["make"]
+            ),
+            "",
+        ]
+    if result.get("cnn_step"):
+        rows = result["cnn_step"]
+        steps = [key for key in rows[0] if key.startswith("step_")]
+        grid = " x ".join(str(n) for n in [rows[0]["channels"], *rows[0]["grid"]])
+        lines += [
+            f"A CNN baseline's batch and training step on {grid} float32 grids, ms (the fastest of "
+            f"{settings['repeats']} runs): the host's batch (stack and copy), grids kept on the device, the step.",
+            "",
+            "| plugin | batch | host batch | kept batch | "
+            + " | ".join(k.removeprefix("step_").removesuffix("_ms") for k in steps)
+            + " |",
+            "|---|---|---|---|" + "---|" * len(steps),
+            *(
+                f"| {r['plugin']} | {r['batch_size']} | {r['host_batch_ms']:.1f} | {r['kept_batch_ms']:.2f} | "
+                + " | ".join(f"{r[k]:.1f}" for k in steps)
+                + " |"
+                for r in rows
             ),
             "",
         ]
@@ -318,6 +395,10 @@ def main() -> None:
         default=[None],
         help="make-task's candidates per scene and round, one run each (default: the device's, 1 CPU, 4 CUDA)",
     )
+    parser.add_argument("--cnn", default="resnet18", help="the CNN baseline of cnn-step")
+    parser.add_argument("--grid", type=int, nargs=3, default=[100, 100, 50], help="cnn-step's scene grid (voxels)")
+    parser.add_argument("--grid-channels", type=int, default=3, help="cnn-step's grid channels (occupancy and labels)")
+    parser.add_argument("--cnn-batch-sizes", type=int, nargs="+", default=[4, 8, 16])
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=2, help="runs of each measurement; the table keeps the faster")
     parser.add_argument("--pair-repeats", type=int, help="runs of the pairs (default --repeats)")
@@ -355,6 +436,9 @@ def main() -> None:
             result["make"] = make_seconds(args.make_tasks, args.device, scenes=args.make_scenes, workers=args.workers,
                                           batch_size=args.make_batch, work=Path(work),
                                           per_round=tuple(args.per_round))  # fmt: skip
+        if "cnn-step" in args.parts:
+            result["cnn_step"] = cnn_step_ms(args.cnn, args.device, grid=tuple(args.grid), channels=args.grid_channels,
+                                             batch_sizes=args.cnn_batch_sizes, repeats=args.repeats)  # fmt: skip
     write(markdown(result), args.out, result)
 
 

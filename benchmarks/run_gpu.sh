@@ -18,8 +18,11 @@
 #                    (default: paper data; relations data with and without augmentation and support triplets)
 #   relations-probe: each variant's held-out table (relembed eval) and its probe on the task files TASKS
 #                    (relprecond probe): docs/design/probe.md
-#   decision-speed: relation pairs/s, relational cells and make-task on CUDA (benchmarks/relprecond_speed.py) on
-#                    the unstacking task file UNSTACK, the cells on the relations of the encoder CELL_ENCODER
+#   decision-speed: relation pairs/s, relational cells, make-task and a ResNet-18's step on CUDA
+#                    (benchmarks/relprecond_speed.py) on the unstacking task file UNSTACK, the cells on the
+#                    relations of the encoder CELL_ENCODER; then the CUDA tests of the stacked trainer
+#   host-cells:     relprecond reproduce --preset demo on CUDA with its small models' cells on the host, then
+#                    all on the card (--no-host-cells), each from nothing
 #   relations-unstack: the precondition protocol (benchmarks/relprecond_protocol.py) on the unstacking task
 #                    file UNSTACK with each variant's encoder, cells on every host core
 set -euo pipefail
@@ -102,6 +105,17 @@ case "${1:-card}" in
     python3 benchmarks/relprecond_speed.py --device cuda:0 --parts pairs cells make --task "${UNSTACK:?the unstacking task file}" \
       --encoder untrained:paper --cell-encoder "${CELL_ENCODER:?the encoder of the cells}" --pair-scenes 100 \
       --trainers stacked --per-round 4 1 --out "$out/relprecond_speed-cuda-$card.md" | tee "$out/relprecond_speed.txt"
+    python3 benchmarks/relprecond_speed.py --device cuda:0 --parts cnn-step --repeats 10 \
+      --out "$out/relprecond_cnn_step-cuda-$card.md" | tee -a "$out/relprecond_speed.txt"
+    python3 -m pytest -q -o addopts="" -p no:cacheprovider tests/relprecond/test_stacked.py | tail -2 | tee -a "$out/relprecond_speed.txt"
+    ;;
+  host-cells)
+    for flag in --host-cells --no-host-cells; do
+      rm -rf "$work/demo$flag"
+      ( time python3 -m relprecond reproduce --preset demo --device cuda:0 "$flag" --no-progress --out "$work/demo$flag" ) 2>&1 \
+        | tail -4 | tee -a "$out/host-cells.txt"
+      cat "$work/demo$flag/timings.json" | tee -a "$out/host-cells.txt"
+    done
     ;;
   relations-unstack)
     for variant in ${VARIANTS:-paper relations relations-exact relations-nosupport}; do
