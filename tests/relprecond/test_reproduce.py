@@ -105,6 +105,19 @@ def test_every_stage_runs_into_a_new_folder_and_a_second_run_recomputes_nothing(
     with pytest.raises(ValueError, match="trained with other settings than this run's; choose another --out"):
         reproduce(folder, ReproduceConfig(preset=other_grid, workers=1, plugins=("centroid",)), say=lambda message: None)
     assert load_checkpoint(folder / "encoder" / "checkpoint.pt").config.grid == 36
+    # Table 4 in the same folder: one more encoder per loss preset, and the ablation's plugin on its split on
+    # that encoder's relations, beside the paper's number; the finished stages are reused.
+    ablated = dataclasses.replace(
+        TINY, ablations=("position-only",), plugins=("gnn_sparse",), oracle_plugins=(), showcase_scenes=0
+    )
+    for module, name in (("relsim.record", "record"), ("relprecond.make", "make_task")):
+        monkeypatch.setattr(importlib.import_module(module), name, refuse)
+    table = reproduce(folder, ReproduceConfig(preset=ablated, workers=1), say=lambda message: None).read_text()
+    assert load_checkpoint(folder / "encoder-position-only" / "checkpoint.pt").config.losses == "position-only"
+    cell = json.loads((folder / "results" / "unstack" / "345-7" / "gnn_sparse@position-only.json").read_text())
+    assert cell["encoder"]["path"] == str(folder / "encoder-position-only" / "checkpoint.pt")
+    row = next(line for line in table.splitlines() if line.startswith("| gnn_sparse@position-only |"))
+    assert " | 0.672 \\| 0.759 | " in row and "Cells that failed" not in table
 
 
 def test_the_command_refuses_an_output_that_is_a_file_and_unknown_plugins(tmp_path, capsys):
