@@ -24,6 +24,13 @@ def grid_scenes(count=10, seed=0):
     ]  # fmt: skip
 
 
+def tiny_vgg(options):
+    """The vgg plugin's estimator (seed 3) with two small convolutions, trained by ``options``."""
+    config = VGGBaselineConfig(kernels=(3, 3), widths=(4, 4), padding=1, pooled=1, head=(8,),
+                               training=ScaledOptions(paper=options, quick=options, demo=options))  # fmt: skip
+    return config.estimator(ModelContext("unstack", ("remove", "block"), None, CHANNELS, 3))
+
+
 def test_grid_collate_sends_each_grid_once_and_batches_as_stacking_does(monkeypatch):
     scenes = grid_scenes()
     sent = []
@@ -45,10 +52,7 @@ def test_a_cnn_trained_on_kept_grids_is_the_cnn_trained_on_stacked_ones():
     scenes = grid_scenes(12)
     labels = np.array([s.label for s in scenes])
     options = TrainOptions(learning_rates=(1e-3,), batch_sizes=(4,), epochs=3, patience=2, lr_decay=1.0, folds=2)
-    config = VGGBaselineConfig(kernels=(3, 3), widths=(4, 4), padding=1, pooled=1, head=(8,),
-                               training=ScaledOptions(paper=options, quick=options, demo=options))  # fmt: skip
-    context = ModelContext("unstack", ("remove", "block"), None, CHANNELS, 3)
-    kept = config.estimator(context)
+    kept = tiny_vgg(options)
     stacked = TorchEstimator(kept.build, grid_batch, options, seed=3)
     for estimator in (kept, stacked):
         estimator.fit(scenes[:8], labels[:8], scenes[8:10], labels[8:10])
@@ -60,13 +64,10 @@ def test_the_kept_grids_are_let_go_when_training_ends_and_a_saved_model_keeps_no
     scenes = grid_scenes(8)
     labels = np.array([s.label for s in scenes])
     options = TrainOptions(learning_rates=(1e-3,), batch_sizes=(4,), epochs=1, patience=1, lr_decay=1.0, folds=2)
-    config = VGGBaselineConfig(kernels=(3, 3), widths=(4, 4), padding=1, pooled=1, head=(8,),
-                               training=ScaledOptions(paper=options, quick=options, demo=options))  # fmt: skip
-    context = ModelContext("unstack", ("remove", "block"), None, CHANNELS, 3)
-    fitted = config.estimator(context)
+    fitted = tiny_vgg(options)
     fitted.adopt({"learning_rate": 1e-3, "batch_size": 4, "epochs": 1})
     fitted.fit(scenes[:6], labels[:6], [], np.zeros(0, bool))
-    restored = config.estimator(context)
+    restored = tiny_vgg(options)
     restored.restore(*fitted.state())
     sent = []
     as_tensor = torch.as_tensor
