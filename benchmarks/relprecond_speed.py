@@ -8,7 +8,8 @@
   by ``TorchEstimator``'s per-seed loop on the same inputs; both scored on the split's test scenes.
 - ``make``: ``make-task`` of each task's paper-preset pools cut to ``--make-scenes`` scenes a pool.
 - ``cnn-step``: a CNN baseline's (``--cnn``) batch and training step at the scene grid ``--grid``: the
-  host's batch against the grids kept on the device, and the step in each precision and layout (CUDA).
+  host's batch against the grids kept on the device, and the step in each precision and layout, and
+  replayed as a CUDA graph (CUDA).
 
 ``--encoder`` is a checkpoint, or ``untrained:PRESET`` (a relembed preset, e.g. ``untrained:paper``,
 freshly initialised: it costs what the trained one costs). Writes ``--out`` (Markdown) and JSON beside it;
@@ -203,13 +204,25 @@ def _training_step_ms(module: torch.nn.Module, grids: torch.Tensor, bf16: bool, 
     return 1e3 * fastest(step, repeats, device)[0]
 
 
+def _graphed_step_ms(module: torch.nn.Module, grids: torch.Tensor, repeats: int, device: str) -> float:
+    """Milliseconds of one fp32 training step of ``module`` on ``grids`` replayed as a CUDA graph, as the
+    shared training loop steps on CUDA (``relprecond.graphed.GraphedSteps``; the fastest of ``repeats``)."""
+    from relprecond.graphed import GraphedSteps, graph_optimizer
+
+    steps = GraphedSteps(module, graph_optimizer(module, 1e-4))
+    targets = torch.ones(len(grids), device=device)
+    for _ in range(GraphedSteps.WARMUP + 1):  # the warm-up's steps, then the recording's
+        steps(grids, targets)
+    return 1e3 * fastest(functools.partial(steps, grids, targets), repeats, device)[0]
+
+
 def cnn_step_ms(
     plugin: str, device: str, *, grid: tuple[int, int, int], channels: int, batch_sizes: list[int], repeats: int
 ) -> list[dict[str, Any]]:
     """Milliseconds of the CNN baseline ``plugin``'s batches and training step on random occupancy grids of
     ``channels`` x ``grid`` voxels (the fastest of ``repeats`` runs): the host's batch (``grid_batch``: stack
     and copy), one of grids kept on the device (``GridCollate``), and one step (forward, backward, fused
-    Adam) in fp32, and on CUDA also channels-last, bf16 autocast and both."""
+    Adam) in fp32, and on CUDA also channels-last, bf16 autocast, both, and fp32 replayed as a CUDA graph."""
     from relprecond.inputs import SceneInputs
     from relprecond.plugins import ModelContext, load_registry
     from relprecond.plugins.cnn import GridCollate, grid_batch
@@ -237,6 +250,9 @@ def cnn_step_ms(
                 module, grids = module.to(memory_format=layout), grids.contiguous(memory_format=layout)
             name = ("bf16" if bf16 else "fp32") + ("_channels_last" if channels_last else "")
             row[f"step_{name}_ms"] = _training_step_ms(module, grids, bf16, repeats, device)
+        if device.startswith("cuda"):
+            torch.manual_seed(0)
+            row["step_fp32_graphed_ms"] = _graphed_step_ms(build().to(device), grid_batch(batch, device), repeats, device)
         print(f"{plugin}, batch {size}: " + ", ".join(f"{k} {v:.1f}" for k, v in row.items() if k.endswith("_ms")), flush=True)
         rows.append(row)
     return rows

@@ -1,12 +1,15 @@
-"""The CNN baselines' batches: grids sent to the device once a training run, the same batches as stacking them."""
+"""The CNN baselines' batches (grids sent to the device once a training run, the same batches as stacking
+them) and their steps replayed as CUDA graphs (the same training as stepping as written)."""
 
 import dataclasses
 
 import numpy as np
 import pytest
 import torch
+from torch import nn
 
 import relprecond.plugins.cnn as cnn
+from relprecond.graphed import GraphedSteps, eager_step
 from relprecond.inputs import SceneInputs
 from relprecond.plugins import ModelContext
 from relprecond.plugins.cnn import GridCollate, VGGBaselineConfig, grid_batch
@@ -24,11 +27,11 @@ def grid_scenes(count=10, seed=0):
     ]  # fmt: skip
 
 
-def tiny_vgg(options):
+def tiny_vgg(options, device="cpu"):
     """The vgg plugin's estimator (seed 3) with two small convolutions, trained by ``options``."""
     config = VGGBaselineConfig(kernels=(3, 3), widths=(4, 4), padding=1, pooled=1, head=(8,),
                                training=ScaledOptions(paper=options, quick=options, demo=options))  # fmt: skip
-    return config.estimator(ModelContext("unstack", ("remove", "block"), None, CHANNELS, 3))
+    return config.estimator(ModelContext("unstack", ("remove", "block"), None, CHANNELS, 3, device=device))
 
 
 def test_grid_collate_sends_each_grid_once_and_batches_as_stacking_does(monkeypatch):
@@ -76,3 +79,39 @@ def test_the_kept_grids_are_let_go_when_training_ends_and_a_saved_model_keeps_no
         sent.clear()
         first, again = estimator.predict(scenes[6:]), estimator.predict(scenes[6:])
         assert len(sent) == 4 and np.array_equal(first, again)  # each prediction sends its grid: none kept
+
+
+def test_graphed_steps_step_a_batch_that_is_not_on_cuda_as_written():
+    torch.manual_seed(0)
+    modules = [nn.Sequential(nn.Linear(3, 1), nn.Flatten(0)) for _ in range(2)]
+    modules[1].load_state_dict(modules[0].state_dict())
+    optimizers = [torch.optim.Adam(m.parameters(), lr=1e-2) for m in modules]
+    steps = GraphedSteps(modules[0], optimizers[0])
+    for batch in range(4):
+        x, y = torch.randn(5, 3, generator=torch.Generator().manual_seed(batch)), torch.tensor([0.0, 1, 1, 0, 1])
+        steps(x, y)
+        eager_step(modules[1], optimizers[1], x, y)
+    assert steps.recorded == 0
+    for mine, written in zip(modules[0].parameters(), modules[1].parameters(), strict=True):
+        assert torch.equal(mine, written) and not torch.equal(mine, torch.zeros_like(mine))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_a_cnn_trained_by_replayed_cuda_graphs_is_the_cnn_trained_step_by_step(monkeypatch):
+    scenes = grid_scenes(14)
+    labels = np.array([s.label for s in scenes])
+    # 10 training scenes in batches of 4: two shapes (4 and 2), each recorded after its warm-up; a decaying rate,
+    # which a replay must read from the schedule.
+    options = TrainOptions(learning_rates=(1e-2,), batch_sizes=(4,), epochs=6, patience=6, lr_decay=0.8, folds=2)
+    recorded = []
+    record = GraphedSteps._record
+    monkeypatch.setattr(GraphedSteps, "_record", lambda self, b, t: recorded.append(tuple(b.shape)) or record(self, b, t))
+    trained = {}
+    for graphs in (True, False):
+        estimator = tiny_vgg(options, device="cuda:0")
+        estimator.graphs = graphs
+        module, _, curves = estimator._train(1e-2, 4, scenes[:10], labels[:10], 6, scenes[10:], labels[10:])
+        trained[graphs] = curves, torch.cat([p.detach().flatten() for p in module.parameters()]).cpu()
+    assert sorted(recorded) == [(2, CHANNELS, 8, 8, 6), (4, CHANNELS, 8, 8, 6)]
+    np.testing.assert_allclose(trained[True][0][0], trained[False][0][0], atol=1e-5, rtol=0)
+    torch.testing.assert_close(trained[True][1], trained[False][1], atol=1e-5, rtol=0)

@@ -6,19 +6,22 @@ epoch, binary cross-entropy on the logit, a grid over learning rates and batch s
 uses only the training split: the grid point and epoch count with the highest mean validation weighted F1
 over its folds win (the lower mean loss breaks ties; ``select_by="loss"`` ranks by the loss alone), and
 the model is then trained on the whole split for that many epochs. Each step, early stopping, epoch 0
-never chosen, and why the score and not the loss: docs/design/benchmark.md ("Selection").
+never chosen, and why the score and not the loss: docs/design/benchmark.md ("Selection"). On CUDA each
+batch shape's step is replayed as a CUDA graph (:mod:`relprecond.graphed`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
+from relprecond.graphed import GraphedSteps, eager_step, graph_optimizer
 from relprecond.inputs import SceneInputs
 from relprecond.stats import per_seed_scores
 
@@ -136,6 +139,8 @@ class TorchEstimator:
             with the model (:meth:`state`), one with a ``release()`` method is told when the run's
             training ends (to drop what it kept for the run's batches).
         restore_collate: the arrays of a saved collate -> that collate (with ``prepare``).
+        graphs: on CUDA, replay each batch shape's training step as a CUDA graph
+            (:class:`relprecond.graphed.GraphedSteps`); False steps as written, as on the CPU.
     """
 
     def __init__(
@@ -148,10 +153,11 @@ class TorchEstimator:
         device: str = "cpu",
         prepare: Callable[[Sequence[SceneInputs]], Collate] | None = None,
         restore_collate: Callable[[dict[str, np.ndarray]], Collate] | None = None,
+        graphs: bool = True,
     ) -> None:
         if collate is None and prepare is None:
             raise ValueError("a TorchEstimator needs collate or prepare")
-        self.build, self.options, self.seed, self.device = build, options, seed, device
+        self.build, self.options, self.seed, self.device, self.graphs = build, options, seed, device, graphs
         self.prepare = prepare if prepare is not None else (lambda scenes: collate)
         self.restore_collate = restore_collate if restore_collate is not None else (lambda arrays: collate)
         self.module: nn.Module | None = None
@@ -186,9 +192,14 @@ class TorchEstimator:
         collate = self.prepare(train)
         assert collate is not None, "__init__ was given a collate or a prepare"
         module = self.build().to(self.device)
-        # Fused: one pass over each parameter (the CNNs' tens of millions of weights spent more time in the
-        # unfused formulas than in their backward pass on a CPU); the stacked trainer steps the same way.
-        optimizer = torch.optim.Adam(module.parameters(), lr=rate, fused=True)
+        if self.graphs and torch.device(self.device).type == "cuda":
+            optimizer = graph_optimizer(module, rate)
+            step: Callable[[Any, torch.Tensor], None] = GraphedSteps(module, optimizer)
+        else:
+            # Fused: one pass over each parameter (the CNNs' tens of millions of weights spent more time in the
+            # unfused formulas than in their backward pass on a CPU); the stacked trainer steps the same way.
+            optimizer = torch.optim.Adam(module.parameters(), lr=rate, fused=True)
+            step = partial(eager_step, module, optimizer)
         schedule = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=self.options.lr_decay)
         target_of = torch.as_tensor(labels, dtype=torch.float32, device=self.device)
         if len(validation):
@@ -201,11 +212,7 @@ class TorchEstimator:
             order = rng.permutation(len(train))
             for start in range(0, len(order), batch_size):
                 chosen = order[start : start + batch_size]
-                logits = module(collate([train[i] for i in chosen], self.device))
-                loss = nn.functional.binary_cross_entropy_with_logits(logits.float(), target_of[chosen])
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
+                step(collate([train[i] for i in chosen], self.device), target_of[chosen])
             schedule.step()
             if len(validation):
                 logits = self._logits(module, collate, validation)
