@@ -8,8 +8,8 @@
   by ``TorchEstimator``'s per-seed loop on the same inputs; both scored on the split's test scenes.
 - ``make``: ``make-task`` of each task's paper-preset pools cut to ``--make-scenes`` scenes a pool.
 - ``cnn-step``: a CNN baseline's (``--cnn``) batch and training step at the scene grid ``--grid``: the
-  host's batch against the grids kept on the device, and the step in each precision and layout, and
-  replayed as a CUDA graph (CUDA).
+  host's batch against the grids kept on the device, and the step as the plugin builds it (on CUDA in
+  bf16 and fp32, each as written and replayed as a CUDA graph).
 
 ``--encoder`` is a checkpoint, or ``untrained:PRESET`` (a relembed preset, e.g. ``untrained:paper``,
 freshly initialised: it costs what the trained one costs). Writes ``--out`` (Markdown) and JSON beside it;
@@ -188,32 +188,20 @@ def make_seconds(
     return rows
 
 
-def _training_step_ms(module: torch.nn.Module, grids: torch.Tensor, bf16: bool, repeats: int, device: str) -> float:
-    """Milliseconds of one training step of ``module`` on ``grids`` (the fastest of ``repeats``)."""
+def _step_ms(module: torch.nn.Module, grids: torch.Tensor, *, graphed: bool, repeats: int, device: str) -> float:
+    """Milliseconds of one training step of ``module`` on ``grids`` (the fastest of ``repeats``): as written
+    (``eager_step``, fused Adam) or, with ``graphed``, replayed as a CUDA graph as the shared training loop
+    steps on CUDA (``relprecond.graphed.GraphedSteps``)."""
+    from relprecond.graphed import GraphedSteps, eager_step, graph_optimizer
+
+    targets = torch.ones(len(grids), device=device)
+    if graphed:
+        steps = GraphedSteps(module, graph_optimizer(module, 1e-4))
+        for _ in range(GraphedSteps.WARMUP + 1):  # the warm-up's steps, then the recording's
+            steps(grids, targets)
+        return 1e3 * fastest(functools.partial(steps, grids, targets), repeats, device)[0]
     optimizer = torch.optim.Adam(module.parameters(), lr=1e-4, fused=True)
-    targets = torch.ones(len(grids), device=device)
-
-    def step() -> None:
-        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=bf16):
-            logits = module(grids)
-        loss = torch.nn.functional.binary_cross_entropy_with_logits(logits.float(), targets)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-
-    return 1e3 * fastest(step, repeats, device)[0]
-
-
-def _graphed_step_ms(module: torch.nn.Module, grids: torch.Tensor, repeats: int, device: str) -> float:
-    """Milliseconds of one fp32 training step of ``module`` on ``grids`` replayed as a CUDA graph, as the
-    shared training loop steps on CUDA (``relprecond.graphed.GraphedSteps``; the fastest of ``repeats``)."""
-    from relprecond.graphed import GraphedSteps, graph_optimizer
-
-    steps = GraphedSteps(module, graph_optimizer(module, 1e-4))
-    targets = torch.ones(len(grids), device=device)
-    for _ in range(GraphedSteps.WARMUP + 1):  # the warm-up's steps, then the recording's
-        steps(grids, targets)
-    return 1e3 * fastest(functools.partial(steps, grids, targets), repeats, device)[0]
+    return 1e3 * fastest(functools.partial(eager_step, module, optimizer, grids, targets), repeats, device)[0]
 
 
 def cnn_step_ms(
@@ -222,10 +210,11 @@ def cnn_step_ms(
     """Milliseconds of the CNN baseline ``plugin``'s batches and training step on random occupancy grids of
     ``channels`` x ``grid`` voxels (the fastest of ``repeats`` runs): the host's batch (``grid_batch``: stack
     and copy), one of grids kept on the device (``GridCollate``), and one step (forward, backward, fused
-    Adam) in fp32, and on CUDA also channels-last, bf16 autocast, both, and fp32 replayed as a CUDA graph."""
+    Adam) as the plugin builds it for ``device``: on the CPU in fp32; on CUDA in each precision of
+    ``relprecond.plugins.cnn.CUDA_PRECISIONS``, as written and replayed as a CUDA graph."""
     from relprecond.inputs import SceneInputs
-    from relprecond.plugins import ModelContext, load_registry
-    from relprecond.plugins.cnn import GridCollate, grid_batch
+    from relprecond.plugins import ModelContext
+    from relprecond.plugins.cnn import CUDA_PRECISIONS, GridCollate, ResNetBaselineConfig, VGGBaselineConfig, grid_batch
 
     rng = np.random.default_rng(0)
     scenes = [
@@ -234,25 +223,24 @@ def cnn_step_ms(
         for i in range(max(batch_sizes))
     ]  # fmt: skip
     context = ModelContext("unstack", ("remove", "block"), None, channels, 0, device)
-    build = load_registry().models[plugin].factory(context).build
-    variants = [(False, False)] + ([(False, True), (True, False), (True, True)] if device.startswith("cuda") else [])
-    layout = torch.channels_last_3d
+    cuda = device.startswith("cuda")
+    variants = [(p, g) for p in CUDA_PRECISIONS for g in (False, True)] if cuda else [("fp32", False)]
     rows = []
     for size in batch_sizes:
         batch = scenes[:size]
         row: dict[str, Any] = {"plugin": plugin, "batch_size": size, "grid": list(grid), "channels": channels}
         row["host_batch_ms"] = 1e3 * fastest(functools.partial(grid_batch, batch, device), repeats, device)[0]
         row["kept_batch_ms"] = 1e3 * fastest(functools.partial(GridCollate(), batch, device), repeats, device)[0]
-        for bf16, channels_last in variants:
+        for precision, graphed in variants:
+            config = (
+                VGGBaselineConfig(precision=precision)
+                if plugin == "vgg"
+                else ResNetBaselineConfig(depth=plugin, precision=precision)
+            )
             torch.manual_seed(0)
-            module, grids = build().to(device), grid_batch(batch, device)
-            if channels_last:
-                module, grids = module.to(memory_format=layout), grids.contiguous(memory_format=layout)
-            name = ("bf16" if bf16 else "fp32") + ("_channels_last" if channels_last else "")
-            row[f"step_{name}_ms"] = _training_step_ms(module, grids, bf16, repeats, device)
-        if device.startswith("cuda"):
-            torch.manual_seed(0)
-            row["step_fp32_graphed_ms"] = _graphed_step_ms(build().to(device), grid_batch(batch, device), repeats, device)
+            module = config.estimator(context).build().to(device)
+            name = precision + ("_graphed" if graphed else "")
+            row[f"step_{name}_ms"] = _step_ms(module, grid_batch(batch, device), graphed=graphed, repeats=repeats, device=device)
         print(f"{plugin}, batch {size}: " + ", ".join(f"{k} {v:.1f}" for k, v in row.items() if k.endswith("_ms")), flush=True)
         rows.append(row)
     return rows

@@ -12,7 +12,7 @@ import relprecond.plugins.cnn as cnn
 from relprecond.graphed import GraphedSteps, eager_step
 from relprecond.inputs import SceneInputs
 from relprecond.plugins import ModelContext
-from relprecond.plugins.cnn import GridCollate, VGGBaselineConfig, grid_batch
+from relprecond.plugins.cnn import GridCollate, ResNetBaselineConfig, VGGBaselineConfig, grid_batch
 from relprecond.training import ScaledOptions, TorchEstimator, TrainOptions
 
 CHANNELS = 3
@@ -27,9 +27,9 @@ def grid_scenes(count=10, seed=0):
     ]  # fmt: skip
 
 
-def tiny_vgg(options, device="cpu"):
+def tiny_vgg(options, device="cpu", precision="bf16"):
     """The vgg plugin's estimator (seed 3) with two small convolutions, trained by ``options``."""
-    config = VGGBaselineConfig(kernels=(3, 3), widths=(4, 4), padding=1, pooled=1, head=(8,),
+    config = VGGBaselineConfig(kernels=(3, 3), widths=(4, 4), padding=1, pooled=1, head=(8,), precision=precision,
                                training=ScaledOptions(paper=options, quick=options, demo=options))  # fmt: skip
     return config.estimator(ModelContext("unstack", ("remove", "block"), None, CHANNELS, 3, device=device))
 
@@ -108,10 +108,32 @@ def test_a_cnn_trained_by_replayed_cuda_graphs_is_the_cnn_trained_step_by_step(m
     monkeypatch.setattr(GraphedSteps, "_record", lambda self, b, t: recorded.append(tuple(b.shape)) or record(self, b, t))
     trained = {}
     for graphs in (True, False):
-        estimator = tiny_vgg(options, device="cuda:0")
+        estimator = tiny_vgg(options, device="cuda:0", precision="fp32")
         estimator.graphs = graphs
         module, _, curves = estimator._train(1e-2, 4, scenes[:10], labels[:10], 6, scenes[10:], labels[10:])
         trained[graphs] = curves, torch.cat([p.detach().flatten() for p in module.parameters()]).cpu()
     assert sorted(recorded) == [(2, CHANNELS, 8, 8, 6), (4, CHANNELS, 8, 8, 6)]
     np.testing.assert_allclose(trained[True][0][0], trained[False][0][0], atol=1e-5, rtol=0)
     torch.testing.assert_close(trained[True][1], trained[False][1], atol=1e-5, rtol=0)
+
+
+def test_a_cnn_precision_other_than_bf16_or_fp32_is_refused():
+    for config in (VGGBaselineConfig, lambda **kw: ResNetBaselineConfig(depth="resnet18", **kw)):
+        with pytest.raises(ValueError, match="precision must be one of bf16, fp32, got 'fp16'"):
+            config(precision="fp16")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_on_cuda_a_cnn_convolves_channels_last_in_bf16_and_its_logits_are_the_fp32_ones_within_bf16():
+    options = TrainOptions(learning_rates=(1e-3,), batch_sizes=(4,), epochs=1, patience=1, lr_decay=1.0, folds=2)
+    scenes = grid_scenes(6)
+    modules = {p: tiny_vgg(options, device="cuda:0", precision=p).build().cuda() for p in ("bf16", "fp32")}
+    modules["fp32"].load_state_dict(modules["bf16"].state_dict())
+    seen = []
+    modules["bf16"].body[0].register_forward_hook(lambda m, inputs, out: seen.append(out))
+    grids = grid_batch(scenes, "cuda:0")
+    with torch.no_grad():
+        logits = {p: m(grids).float() for p, m in modules.items()}
+    assert modules["bf16"].body[0].weight.is_contiguous(memory_format=torch.channels_last_3d)
+    assert seen[0].dtype == torch.bfloat16 and seen[0].is_contiguous(memory_format=torch.channels_last_3d)
+    torch.testing.assert_close(logits["bf16"], logits["fp32"], atol=2e-2, rtol=2e-2)

@@ -2,7 +2,9 @@
 
 ``resnet18`` and ``resnet34`` (the encoder's 3-D ResNets, pooled to 512, FC 64, FC 1) and ``vgg`` (VGG*: six
 3-D convolutions, flattened to 512, FC 256, 64, 1) read the scene grid with its occupancy and task-label
-channels. Architectures, our reading of VGG*'s 512 and the training grids: docs/design/preconditions.md.
+channels. On CUDA they run in the channels-last layout under bf16 autocast (``precision``; fp32 on the
+CPU). Architectures, our reading of VGG*'s 512, the training grids and the precision's measurements:
+docs/design/preconditions.md.
 """
 
 from __future__ import annotations
@@ -30,6 +32,10 @@ CNN_TRAINING = ScaledOptions(
     quick=TrainOptions(learning_rates=(1e-3,), batch_sizes=(8,), epochs=8, patience=2, lr_decay=1.0, folds=3),
     demo=TrainOptions(learning_rates=(1e-3,), batch_sizes=(8,), epochs=6, patience=3, lr_decay=1.0, folds=3),
 )
+
+
+#: What the CNNs compute in on CUDA: "bf16" (autocast; the weights, Adam and the loss stay float32) or "fp32".
+CUDA_PRECISIONS = ("bf16", "fp32")
 
 
 def _grid(scene: SceneInputs) -> np.ndarray:
@@ -80,9 +86,29 @@ def _released_collate(_arrays: dict[str, np.ndarray]) -> GridCollate:
     return collate
 
 
+def _laid_out(build: Callable[[], nn.Module], device: str) -> nn.Module:
+    """``build()``, its convolutions' weights channels-last on CUDA (where cuDNN's 3-D kernels are
+    channels-last: contiguous tensors are converted at each convolution), as they are on the CPU."""
+    module = build()
+    return module.to(memory_format=torch.channels_last_3d) if torch.device(device).type == "cuda" else module
+
+
 def _estimator(build: Callable[[], nn.Module], training: ScaledOptions, context: ModelContext) -> TorchEstimator:
-    return TorchEstimator(build, None, training.at(context.scale), seed=context.seed, device=context.device,
-                          prepare=_grid_collate, restore_collate=_released_collate)  # fmt: skip
+    return TorchEstimator(partial(_laid_out, build, context.device), None, training.at(context.scale), seed=context.seed,
+                          device=context.device, prepare=_grid_collate, restore_collate=_released_collate)  # fmt: skip
+
+
+def _check_precision(precision: str) -> None:
+    if precision not in CUDA_PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(CUDA_PRECISIONS)}, got {precision!r}")
+
+
+def _on_device(grids: torch.Tensor, precision: str) -> tuple[torch.Tensor, torch.autocast]:
+    """``grids`` and the autocast a CNN runs them under: on CUDA channels-last, and bf16 with "bf16"; on the
+    CPU as they are, in float32."""
+    cuda = grids.is_cuda
+    laid = grids.contiguous(memory_format=torch.channels_last_3d) if cuda else grids
+    return laid, torch.autocast("cuda", dtype=torch.bfloat16, enabled=cuda and precision == "bf16")
 
 
 def _grid_channels(context: ModelContext) -> int:
@@ -94,11 +120,16 @@ def _grid_channels(context: ModelContext) -> int:
 @dataclass(frozen=True, kw_only=True)
 class ResNetBaselineConfig:
     """A 3-D ResNet baseline: the trunk's depth ("resnet18" or "resnet34", :data:`relembed.models.RESNET_LAYERS`),
-    the head FC ``head_hidden``, ReLU, FC 1, and the training at each scale."""
+    the head FC ``head_hidden``, ReLU, FC 1, the training at each scale, and the ``precision`` on CUDA
+    (:data:`CUDA_PRECISIONS`)."""
 
     depth: str
     head_hidden: int = 64
     training: ScaledOptions = CNN_TRAINING
+    precision: str = "bf16"
+
+    def __post_init__(self) -> None:
+        _check_precision(self.precision)
 
     def estimator(self, context: ModelContext) -> TorchEstimator:
         build = partial(ResNetBaseline, self, _grid_channels(context))
@@ -109,7 +140,8 @@ class ResNetBaselineConfig:
 class VGGBaselineConfig:
     """VGG*: 3-D convolutions of ``kernels`` and ``widths`` (padding ``padding``, stride 1), each followed
     by ReLU and a 2^3 max-pool but the last, which is averaged down to ``pooled``^3; then an FC layer of
-    each width of ``head`` with ReLU, and FC 1; and the training at each scale."""
+    each width of ``head`` with ReLU, and FC 1; the training at each scale, and the ``precision`` on CUDA
+    (:data:`CUDA_PRECISIONS`)."""
 
     kernels: tuple[int, ...] = (5, 5, 3, 3, 3, 3)
     widths: tuple[int, ...] = (16, 32, 32, 64, 64, 64)
@@ -117,6 +149,10 @@ class VGGBaselineConfig:
     pooled: int = 2
     head: tuple[int, ...] = (256, 64)
     training: ScaledOptions = CNN_TRAINING
+    precision: str = "bf16"
+
+    def __post_init__(self) -> None:
+        _check_precision(self.precision)
 
     def estimator(self, context: ModelContext) -> TorchEstimator:
         build = partial(VGGBaseline, self, _grid_channels(context))
@@ -128,13 +164,16 @@ class ResNetBaseline(nn.Module):
 
     def __init__(self, config: ResNetBaselineConfig, channels: int) -> None:
         super().__init__()
+        self.precision = config.precision
         self.trunk = ResNet3D(RESNET_LAYERS[config.depth], in_channels=channels)
         self.head = nn.Sequential(
             nn.Linear(self.trunk.features, config.head_hidden), nn.ReLU(inplace=True), nn.Linear(config.head_hidden, 1)
         )
 
     def forward(self, grids: torch.Tensor) -> torch.Tensor:
-        return self.head(self.trunk(grids))[:, 0]
+        grids, autocast = _on_device(grids, self.precision)
+        with autocast:
+            return self.head(self.trunk(grids))[:, 0]
 
 
 class VGGBaseline(nn.Module):
@@ -142,6 +181,7 @@ class VGGBaseline(nn.Module):
 
     def __init__(self, config: VGGBaselineConfig, channels: int) -> None:
         super().__init__()
+        self.precision = config.precision
         layers: list[nn.Module] = []
         for kernel, width in zip(config.kernels, config.widths, strict=True):
             layers += [
@@ -159,7 +199,9 @@ class VGGBaseline(nn.Module):
         self.head = nn.Sequential(*head, nn.Linear(features, 1))
 
     def forward(self, grids: torch.Tensor) -> torch.Tensor:
-        return self.head(torch.flatten(self.body(grids), 1))[:, 0]
+        grids, autocast = _on_device(grids, self.precision)
+        with autocast:
+            return self.head(torch.flatten(self.body(grids), 1))[:, 0]
 
 
 @hookimpl
