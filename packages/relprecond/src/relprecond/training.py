@@ -191,7 +191,10 @@ class TorchEstimator:
         rng = np.random.default_rng(self.seed)
         collate = self.prepare(train)
         assert collate is not None, "__init__ was given a collate or a prepare"
-        module = self.build().to(self.device)
+        # Built where it trains: on one host thread a ResNet-18's initialisation takes a good part of a second,
+        # and a CNN cell builds 40 (docs/design/preconditions.md).
+        with torch.device(self.device):
+            module = self.build().to(self.device)
         if self.graphs and torch.device(self.device).type == "cuda":
             optimizer = graph_optimizer(module, rate)
             step: Callable[[Any, torch.Tensor], None] = GraphedSteps(module, optimizer)
