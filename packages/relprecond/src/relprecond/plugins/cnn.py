@@ -90,7 +90,9 @@ def _laid_out(build: Callable[[], nn.Module], device: str) -> nn.Module:
     """``build()``, its convolutions' weights channels-last on CUDA (where cuDNN's 3-D kernels are
     channels-last: contiguous tensors are converted at each convolution), as they are on the CPU."""
     module = build()
-    return module.to(memory_format=torch.channels_last_3d) if torch.device(device).type == "cuda" else module
+    if torch.device(device).type != "cuda":
+        return module
+    return module.to(memory_format=torch.channels_last_3d)  # type: ignore[call-overload]  # torch's stubs lack it
 
 
 def _estimator(build: Callable[[], nn.Module], training: ScaledOptions, context: ModelContext) -> TorchEstimator:
