@@ -21,6 +21,8 @@
 #   decision-speed: relation pairs/s, relational cells, make-task and a ResNet-18's step on CUDA
 #                    (benchmarks/relprecond_speed.py) on the unstacking task file UNSTACK, the cells on the
 #                    relations of the encoder CELL_ENCODER; then the CUDA tests of the stacked trainer
+#   cnn-cells:      the CNN baselines' paper-scale cells (ResNet-18, ResNet-34, VGG*) on split 345-7 of UNSTACK,
+#                    tested on TEST7 (benchmarks/relprecond_speed.py), their steps, and the CUDA tests of the CNNs
 #   host-cells:     relprecond reproduce --preset demo on CUDA with its small models' cells on the host, then
 #                    all on the card (--no-host-cells), each from nothing
 #   relations-unstack: the precondition protocol (benchmarks/relprecond_protocol.py) on the unstacking task
@@ -109,6 +111,17 @@ case "${1:-card}" in
       --out "$out/relprecond_cnn_step-cuda-$card.md" | tee -a "$out/relprecond_speed.txt"
     python3 -m pytest -q -o addopts="" -p no:cacheprovider tests/relprecond/test_stacked.py | tail -2 | tee -a "$out/relprecond_speed.txt"
     ;;
+  cnn-cells)
+    card=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o '[A-Z][0-9]\{2,4\}' | head -1 | tr A-Z a-z)
+    python3 -m pytest -q -o addopts="" -p no:cacheprovider tests/relprecond/test_cnn.py | tail -2 | tee "$out/cnn-cells.txt"
+    for cnn in resnet18 vgg; do
+      python3 benchmarks/relprecond_speed.py --device cuda:0 --parts cnn-step --cnn "$cnn" --repeats 5 \
+        --out "$out/relprecond_speed-cuda-$card-cnn-step-$cnn.md" | tee -a "$out/cnn-cells.txt"
+    done
+    python3 benchmarks/relprecond_speed.py --device cuda:0 --parts cells --task "${UNSTACK:?the unstacking task file}" \
+      --split 345-7 --test-task "${TEST7:?the 7-block test file}" --plugins resnet18 resnet34 vgg --trainers stacked \
+      --repeats 1 --out "$out/relprecond_speed-cuda-$card-cells-cnn.md" | tee -a "$out/cnn-cells.txt"
+    ;;
   host-cells)
     for flag in --host-cells --no-host-cells; do
       rm -rf "$work/demo$flag"
@@ -128,7 +141,7 @@ case "${1:-card}" in
     ;;
   *)
     echo "unknown part '$1': card, voxels, record, mjwarp, paper, train, stem, predict, relations-data," \
-      "relations-train, relations-probe, decision-speed or relations-unstack" >&2
+      "relations-train, relations-probe, decision-speed, cnn-cells, host-cells or relations-unstack" >&2
     exit 2
     ;;
 esac
