@@ -156,13 +156,13 @@ def make_seconds(
     *,
     scenes: int,
     workers: list[int | None],
-    batch_size: int,
+    batch_sizes: list[int],
     work: Path,
     per_round: tuple[int | None, ...] = (None,),
 ) -> list[dict[str, Any]]:
     """Seconds of ``make-task`` for each task's paper-preset pools, each cut to ``scenes`` scenes, with each
-    number of ``workers`` and of candidates ``per_round`` (None: the device's default), and where they went
-    (:data:`relprecond.make.PHASES`, summed over processes)."""
+    number of ``workers``, of scenes a batch in ``batch_sizes`` and of candidates ``per_round`` (None: the
+    device's default), and where they went (:data:`relprecond.make.PHASES`, summed over processes)."""
     from relprecond.make import PHASES, TaskDatasetConfig, make_task
     from relprecond.splits import preset_pools
     from relprecond.tasks import GenerationConfig, SensingConfig
@@ -172,7 +172,7 @@ def make_seconds(
     for task in tasks:
         paper = preset_pools(task, "paper")
         pools = tuple(dataclasses.replace(pool, scenes=min(pool.scenes, scenes)) for pool in paper)
-        for count, rounds in ((count, rounds) for count in workers for rounds in per_round):
+        for count, batch_size, rounds in ((c, b, r) for c in workers for b in batch_sizes for r in per_round):
             generation = GenerationConfig(per_round=rounds, sensing=SensingConfig(device=device))
             config = TaskDatasetConfig(task, pools, generation, batch_size=batch_size)
             start = time.perf_counter()
@@ -184,7 +184,8 @@ def make_seconds(
                          "candidates": result.counters.get("candidates", 0),
                          "phases": phase_seconds(result.counters, PHASES),
                          "paper_scenes": sum(p.scenes for p in paper)})  # fmt: skip
-            print(f"make-task {task}, {count or 'default'} workers: {result.scenes} scenes in {seconds:.1f} s", flush=True)
+            print(f"make-task {task}, {count or 'default'} workers, batch {batch_size}: {result.scenes} scenes in "
+                  f"{seconds:.1f} s", flush=True)  # fmt: skip
     return rows
 
 
@@ -348,8 +349,9 @@ def side_by_side(first: dict[str, Any], second: dict[str, Any]) -> list[str]:
          lambda r: f"{rate(r['pairs_per_s'])}"),
         ("cells", lambda r: r["plugin"], lambda k: f"{k} cell s (stacked)",
          lambda r: f"{r['stacked_s']:.1f}" if "stacked_s" in r else "-"),
-        ("make", lambda r: (r["task"], r.get("workers"), r.get("per_round")),
-         lambda k: f"make-task {k[0]} s/scene ({k[1] or 'default'} workers" + (f", {k[2]} a round)" if k[2] else ")"),
+        ("make", lambda r: (r["task"], r.get("workers"), r.get("per_round"), r.get("batch_size")),
+         lambda k: f"make-task {k[0]} s/scene ({k[1] or 'default'} workers" + (f", {k[2]} a round" if k[2] else "")
+         + (f", batch {k[3]})" if k[3] else ")"),
          lambda r: f"{r['seconds_per_scene']:.2f}"),
     ):  # fmt: skip
         rows = [keyed(first, part, key), keyed(second, part, key)]
@@ -391,7 +393,7 @@ def main() -> None:
         default=[None],
         help="make-task's processes, one run each (default: make-task's)",
     )
-    parser.add_argument("--make-batch", type=int, default=16, help="make-task's scenes a batch")
+    parser.add_argument("--make-batch", type=int, nargs="+", default=[16], help="make-task's scenes a batch, one run each")
     parser.add_argument(
         "--per-round",
         type=int,
@@ -438,7 +440,7 @@ def main() -> None:
             result["cells"] = cell_seconds(args, cell_encoder)
         if "make" in args.parts:
             result["make"] = make_seconds(args.make_tasks, args.device, scenes=args.make_scenes, workers=args.workers,
-                                          batch_size=args.make_batch, work=Path(work),
+                                          batch_sizes=args.make_batch, work=Path(work),
                                           per_round=tuple(args.per_round))  # fmt: skip
         if "cnn-step" in args.parts:
             result["cnn_step"] = cnn_step_ms(args.cnn, args.device, grid=tuple(args.grid), channels=args.grid_channels,

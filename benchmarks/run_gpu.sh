@@ -21,6 +21,9 @@
 #   decision-speed: relation pairs/s, relational cells, make-task and a ResNet-18's step on CUDA
 #                    (benchmarks/relprecond_speed.py) on the unstacking task file UNSTACK, the cells on the
 #                    relations of the encoder CELL_ENCODER; then the CUDA tests of the stacked trainer
+#   make-batches:   make-task of sweeping's paper-preset pools cut to SCENES (default 32) a pool, with 4 and 8
+#                    processes and 16 and 64 scenes a batch (benchmarks/relprecond_speed.py; its stepping waits
+#                    for the card with 8 processes of 16)
 #   cnn-cells:      the CNN baselines' paper-scale cells (ResNet-18, ResNet-34, VGG*) on split 345-7 of UNSTACK,
 #                    tested on TEST7 (benchmarks/relprecond_speed.py), their steps, and the CUDA tests of the CNNs
 #   host-cells:     relprecond reproduce --preset demo on CUDA with its small models' cells on the host, then
@@ -111,6 +114,12 @@ case "${1:-card}" in
       --out "$out/relprecond_cnn_step-cuda-$card.md" | tee -a "$out/relprecond_speed.txt"
     python3 -m pytest -q -o addopts="" -p no:cacheprovider tests/relprecond/test_stacked.py | tail -2 | tee -a "$out/relprecond_speed.txt"
     ;;
+  make-batches)
+    card=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o '[A-Z][0-9]\{2,4\}' | head -1 | tr A-Z a-z)
+    python3 -m relprecond make-task sweep --counts 3 --scenes 1 --device cuda:0 --out "$work/warm.mcap" --force --no-progress
+    python3 benchmarks/relprecond_speed.py --device cuda:0 --parts make --make-tasks sweep --make-scenes "${SCENES:-32}" \
+      --workers 4 8 --make-batch 16 64 --out "$out/relprecond_make-cuda-$card-batches.md" | tee "$out/make-batches.txt"
+    ;;
   cnn-cells)
     card=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o '[A-Z][0-9]\{2,4\}' | head -1 | tr A-Z a-z)
     python3 -m pytest -q -o addopts="" -p no:cacheprovider tests/relprecond/test_cnn.py | tail -2 | tee "$out/cnn-cells.txt"
@@ -141,7 +150,7 @@ case "${1:-card}" in
     ;;
   *)
     echo "unknown part '$1': card, voxels, record, mjwarp, paper, train, stem, predict, relations-data," \
-      "relations-train, relations-probe, decision-speed, cnn-cells, host-cells or relations-unstack" >&2
+      "relations-train, relations-probe, decision-speed, make-batches, cnn-cells, host-cells or relations-unstack" >&2
     exit 2
     ;;
 esac
