@@ -27,6 +27,15 @@ def grid_scenes(count=10, seed=0):
     ]  # fmt: skip
 
 
+def tiny_cnn(network, options, device="cpu", precision="bf16"):
+    """``tiny_vgg``, or (``network`` "resnet10") the resnet plugins' estimator with a ResNet-10 trunk."""
+    if network == "vgg":
+        return tiny_vgg(options, device=device, precision=precision)
+    config = ResNetBaselineConfig(depth="resnet10", head_hidden=8, precision=precision,
+                                  training=ScaledOptions(paper=options, quick=options, demo=options))  # fmt: skip
+    return config.estimator(ModelContext("unstack", ("remove", "block"), None, CHANNELS, 3, device=device))
+
+
 def tiny_vgg(options, device="cpu", precision="bf16"):
     """The vgg plugin's estimator (seed 3) with two small convolutions, trained by ``options``."""
     config = VGGBaselineConfig(kernels=(3, 3), widths=(4, 4), padding=1, pooled=1, head=(8,), precision=precision,
@@ -97,7 +106,9 @@ def test_graphed_steps_step_a_batch_that_is_not_on_cuda_as_written():
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
-def test_a_cnn_trained_by_replayed_cuda_graphs_is_the_cnn_trained_step_by_step(monkeypatch):
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+@pytest.mark.parametrize("network", ["vgg", "resnet10"])
+def test_a_cnn_trained_by_replayed_cuda_graphs_is_the_cnn_trained_step_by_step(monkeypatch, network, precision):
     scenes = grid_scenes(14)
     labels = np.array([s.label for s in scenes])
     # 10 training scenes in batches of 4: two shapes (4 and 2), each recorded after its warm-up; a decaying rate,
@@ -108,13 +119,31 @@ def test_a_cnn_trained_by_replayed_cuda_graphs_is_the_cnn_trained_step_by_step(m
     monkeypatch.setattr(GraphedSteps, "_record", lambda self, b, t: recorded.append(tuple(b.shape)) or record(self, b, t))
     trained = {}
     for graphs in (True, False):
-        estimator = tiny_vgg(options, device="cuda:0", precision="fp32")
+        estimator = tiny_cnn(network, options, device="cuda:0", precision=precision)
+        assert estimator.graphs  # the plugins' estimators replay their steps
         estimator.graphs = graphs
         module, _, curves = estimator._train(1e-2, 4, scenes[:10], labels[:10], 6, scenes[10:], labels[10:])
         trained[graphs] = curves, torch.cat([p.detach().flatten() for p in module.parameters()]).cpu()
     assert sorted(recorded) == [(2, CHANNELS, 8, 8, 6), (4, CHANNELS, 8, 8, 6)]
-    np.testing.assert_allclose(trained[True][0][0], trained[False][0][0], atol=1e-5, rtol=0)
-    torch.testing.assert_close(trained[True][1], trained[False][1], atol=1e-5, rtol=0)
+    # The same kernels either way; only the order of cuDNN's atomic sums may differ, more visibly in bf16.
+    atol = 1e-5 if precision == "fp32" else 1e-3
+    np.testing.assert_allclose(trained[True][0][0], trained[False][0][0], atol=atol, rtol=0)
+    torch.testing.assert_close(trained[True][1], trained[False][1], atol=atol, rtol=0)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+@pytest.mark.parametrize("network", ["vgg", "resnet10"])
+def test_a_cnn_fitted_on_cuda_and_restored_there_predicts_as_it_did(network):
+    scenes = grid_scenes(10)
+    labels = np.array([s.label for s in scenes])
+    options = TrainOptions(learning_rates=(1e-3,), batch_sizes=(4,), epochs=4, patience=4, lr_decay=1.0, folds=2)
+    fitted = tiny_cnn(network, options, device="cuda:0")
+    fitted.adopt({"learning_rate": 1e-3, "batch_size": 4, "epochs": 4})
+    fitted.fit(scenes[:8], labels[:8], [], np.zeros(0, bool))
+    assert all(p.grad is None for p in fitted.module.parameters())  # nothing kept of the last replay's memory
+    restored = tiny_cnn(network, options, device="cuda:0")
+    restored.restore(*fitted.state())
+    np.testing.assert_allclose(restored.predict(scenes[8:]), fitted.predict(scenes[8:]), atol=1e-6, rtol=0)
 
 
 def test_a_cnn_precision_other_than_bf16_or_fp32_is_refused():

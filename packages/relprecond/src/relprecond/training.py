@@ -6,8 +6,9 @@ epoch, binary cross-entropy on the logit, a grid over learning rates and batch s
 uses only the training split: the grid point and epoch count with the highest mean validation weighted F1
 over its folds win (the lower mean loss breaks ties; ``select_by="loss"`` ranks by the loss alone), and
 the model is then trained on the whole split for that many epochs. Each step, early stopping, epoch 0
-never chosen, and why the score and not the loss: docs/design/benchmark.md ("Selection"). On CUDA each
-batch shape's step is replayed as a CUDA graph (:mod:`relprecond.graphed`).
+never chosen, and why the score and not the loss: docs/design/benchmark.md ("Selection"). With
+``graphs`` (the CNN baselines) each batch shape's step is replayed on CUDA as a CUDA graph
+(:mod:`relprecond.graphed`).
 """
 
 from __future__ import annotations
@@ -140,7 +141,8 @@ class TorchEstimator:
             training ends (to drop what it kept for the run's batches).
         restore_collate: the arrays of a saved collate -> that collate (with ``prepare``).
         graphs: on CUDA, replay each batch shape's training step as a CUDA graph
-            (:class:`relprecond.graphed.GraphedSteps`); False steps as written, as on the CPU.
+            (:class:`relprecond.graphed.GraphedSteps`; for modules of one tensor input whose forward neither
+            reads the host nor changes shape); otherwise each step runs as written, as on the CPU.
     """
 
     def __init__(
@@ -153,7 +155,7 @@ class TorchEstimator:
         device: str = "cpu",
         prepare: Callable[[Sequence[SceneInputs]], Collate] | None = None,
         restore_collate: Callable[[dict[str, np.ndarray]], Collate] | None = None,
-        graphs: bool = True,
+        graphs: bool = False,
     ) -> None:
         if collate is None and prepare is None:
             raise ValueError("a TorchEstimator needs collate or prepare")
@@ -191,10 +193,7 @@ class TorchEstimator:
         rng = np.random.default_rng(self.seed)
         collate = self.prepare(train)
         assert collate is not None, "__init__ was given a collate or a prepare"
-        # Built where it trains: on one host thread a ResNet-18's initialisation takes a good part of a second,
-        # and a CNN cell builds 40 (docs/design/preconditions.md).
-        with torch.device(self.device):
-            module = self.build().to(self.device)
+        module = self.build().to(self.device)
         if self.graphs and torch.device(self.device).type == "cuda":
             optimizer = graph_optimizer(module, rate)
             step: Callable[[Any, torch.Tensor], None] = GraphedSteps(module, optimizer)
@@ -223,6 +222,8 @@ class TorchEstimator:
                 scores.append(validation_score(validation_truth, logits.cpu().numpy()))
                 if patience_spent(losses, scores, self.options):
                     break
+        # No gradient kept: a replayed step's live in its graph's memory, which they would keep from the card.
+        optimizer.zero_grad(set_to_none=True)
         release = getattr(collate, "release", None)
         if callable(release):
             release()

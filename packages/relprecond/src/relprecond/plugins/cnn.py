@@ -86,18 +86,21 @@ def _released_collate(_arrays: dict[str, np.ndarray]) -> GridCollate:
     return collate
 
 
-def _laid_out(build: Callable[[], nn.Module], device: str) -> nn.Module:
-    """``build()``, its convolutions' weights channels-last on CUDA (where cuDNN's 3-D kernels are
-    channels-last: contiguous tensors are converted at each convolution), as they are on the CPU."""
-    module = build()
+def _built_on(build: Callable[[], nn.Module], device: str) -> nn.Module:
+    """``build()`` on CUDA: built on the card (on one host thread a ResNet-18's initialisation takes a good
+    part of a second, and a cell builds 40), its convolutions' weights channels-last (cuDNN's 3-D kernels
+    are: contiguous tensors are converted at each convolution); on the CPU as it is."""
     if torch.device(device).type != "cuda":
-        return module
+        return build()
+    with torch.device(device):
+        module = build()
     return module.to(memory_format=torch.channels_last_3d)  # type: ignore[call-overload]  # torch's stubs lack it
 
 
 def _estimator(build: Callable[[], nn.Module], training: ScaledOptions, context: ModelContext) -> TorchEstimator:
-    return TorchEstimator(partial(_laid_out, build, context.device), None, training.at(context.scale), seed=context.seed,
-                          device=context.device, prepare=_grid_collate, restore_collate=_released_collate)  # fmt: skip
+    return TorchEstimator(partial(_built_on, build, context.device), None, training.at(context.scale), seed=context.seed,
+                          device=context.device, prepare=_grid_collate, restore_collate=_released_collate,
+                          graphs=True)  # fmt: skip
 
 
 def _check_precision(precision: str) -> None:
@@ -106,8 +109,8 @@ def _check_precision(precision: str) -> None:
 
 
 def _on_device(grids: torch.Tensor, precision: str) -> tuple[torch.Tensor, torch.autocast]:
-    """``grids`` and the autocast a CNN runs them under: on CUDA channels-last, and bf16 with "bf16"; on the
-    CPU as they are, in float32."""
+    """``grids`` and the autocast a CNN's convolutions run them under: on CUDA channels-last, and bf16 with
+    "bf16"; on the CPU as they are, in float32. The FC head runs in float32 (:func:`_head`)."""
     cuda = grids.is_cuda
     laid = grids.contiguous(memory_format=torch.channels_last_3d) if cuda else grids
     return laid, torch.autocast("cuda", dtype=torch.bfloat16, enabled=cuda and precision == "bf16")
@@ -117,6 +120,13 @@ def _grid_channels(context: ModelContext) -> int:
     if context.grid_channels is None:
         raise ValueError("a CNN baseline needs the scene grid input (consumes 'grid')")
     return context.grid_channels
+
+
+def _head(head: nn.Module, features: torch.Tensor) -> torch.Tensor:
+    """The (B,) logits of the FC ``head`` on (B, F) ``features``, in float32 also under autocast (bf16 logits
+    would round the loss that selection ranks ties by)."""
+    with torch.autocast("cuda", enabled=False):
+        return head(features.float())[:, 0]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -175,7 +185,8 @@ class ResNetBaseline(nn.Module):
     def forward(self, grids: torch.Tensor) -> torch.Tensor:
         grids, autocast = _on_device(grids, self.precision)
         with autocast:
-            return self.head(self.trunk(grids))[:, 0]
+            features = self.trunk(grids)
+        return _head(self.head, features)
 
 
 class VGGBaseline(nn.Module):
@@ -203,7 +214,8 @@ class VGGBaseline(nn.Module):
     def forward(self, grids: torch.Tensor) -> torch.Tensor:
         grids, autocast = _on_device(grids, self.precision)
         with autocast:
-            return self.head(torch.flatten(self.body(grids), 1))[:, 0]
+            features = torch.flatten(self.body(grids), 1)
+        return _head(self.head, features)
 
 
 @hookimpl
