@@ -1,5 +1,6 @@
 """relprecond.cells: many cells in parallel processes, cached ones read back, a failing one reported alone."""
 
+import dataclasses
 import json
 import time
 
@@ -50,6 +51,21 @@ def test_cells_run_in_two_processes_a_failing_one_alone_and_a_second_run_reads_t
     # another seed list is another cell
     other = CellJob(jobs[2].path, EvalConfig("centroid", unstack_file, SPLIT, encoder, (0, 1), folds=2, scale="demo"), digest)
     assert cached_result(other) is None and cached_result(jobs[2]) is not None
+    # ... and so is the cell of the same plugin with other settings (here the sparse graph's), or one made
+    # before results recorded the settings
+    registry = relprecond.cells.load_registry()
+    assert cached_result(jobs[2], registry=registry) is not None
+    model = registry.models["centroid"]
+    registry.models["centroid"] = dataclasses.replace(
+        model, factory=dataclasses.replace(model.factory.__self__, sparse=not model.factory.__self__.sparse).estimator
+    )
+    assert registry.models["centroid"].settings_digest() != model.settings_digest()
+    assert cached_result(jobs[2], registry=registry) is None
+    registry.models["centroid"] = model
+    saved = json.loads(jobs[2].path.read_text())
+    del saved["plugin"]["settings_sha256"]
+    jobs[2].path.write_text(json.dumps(saved))
+    assert cached_result(jobs[2], registry=registry) is None and cached_result(jobs[2]) is not None
 
 
 def test_the_cells_of_the_slowest_models_start_first_and_real2sims_of_one_file_share_a_process(tmp_path):

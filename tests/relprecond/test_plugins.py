@@ -111,7 +111,8 @@ def test_an_installed_plugin_distribution_is_listed_and_evaluated_as_the_built_i
     assert model.consumes == {"centroids"} and set(registry.models) == BUILTINS | {"example_majority"}
     assert registry.plugin_origins() == {**dict.fromkeys(BUILTIN_PLUGINS), "example": EXAMPLE} and not registry.failures
     result = evaluate_plugin(EvalConfig("example_majority", hand_task_file, CUSTOM, seeds=(0,)), registry=registry)
-    assert result["plugin"] == {"name": "example_majority", "source": "example", "distribution": EXAMPLE[0], "version": "0.2.0"}
+    assert result["plugin"] == {"name": "example_majority", "source": "example", "distribution": EXAMPLE[0], "version": "0.2.0",
+                                "settings_sha256": None}  # its factory holds no settings that can be read  # fmt: skip
     assert [p["probability"] for p in result["predictions"]] == [1.0] * 8  # 5 of the 8 training scenes succeed
     assert main(["plugins"]) == 0
     lines = capsys.readouterr().out.splitlines()

@@ -50,9 +50,11 @@ def _cell_key(config: EvalConfig) -> dict[str, Any]:
     return {"seeds": list(config.seeds), **{key: getattr(config, key) for key in keys}}
 
 
-def cached_result(job: CellJob) -> dict[str, Any] | None:
+def cached_result(job: CellJob, *, registry: PluginRegistry | None = None) -> dict[str, Any] | None:
     """The result at ``job.path`` when it was made for the same task files, seeds and settings (a damaged
-    file is no result)."""
+    file is no result); with ``registry``, also by the same settings of the plugin's model
+    (:meth:`relprecond.plugins.RegisteredModel.settings_digest`; results made before they were recorded are
+    not kept)."""
     if not job.path.is_file():
         return None
     try:
@@ -66,12 +68,16 @@ def cached_result(job: CellJob) -> dict[str, Any] | None:
         return None
     saved = cached.get("config", {})
     same = all(saved.get(key, _KEY_DEFAULTS.get(key)) == value for key, value in _cell_key(job.config).items())
+    model = registry.models.get(job.config.plugin) if registry is not None else None
+    if same and model is not None and (digest := model.settings_digest()) is not None:
+        plugin = cached.get("plugin")
+        same = isinstance(plugin, dict) and plugin.get("settings_sha256") == digest
     return cached if same else None
 
 
 def run_cell(job: CellJob, *, registry: PluginRegistry | None = None, progress: bool = False) -> dict[str, Any]:
     """The cached result of ``job``, else a new one, written to its path."""
-    cached = cached_result(job)
+    cached = cached_result(job, registry=registry if registry is not None else load_registry())
     if cached is not None:
         return cached
     result = evaluate_plugin(job.config, registry=registry, progress=progress)
@@ -186,7 +192,7 @@ def run_cells(
     report: Done = done if done is not None else (lambda job, result, error: None)
     pending = []
     for job in jobs:
-        cached = cached_result(job)
+        cached = cached_result(job, registry=registry)
         if cached is not None:
             report(job, cached, None)
         else:

@@ -2,7 +2,8 @@
 
 Selection reads the training split only (stratified k-fold, once per cell); every seed then trains on the
 whole training split and is scored with F1 and weighted F1 (mean, std over seeds, 95 % bootstrap CI). The
-result keeps every prediction, the config, the versions and the fingerprints of the task file and encoder;
+result keeps every prediction, the config, the versions and the fingerprints of the task file, the
+encoder and the model's settings;
 ``--test-task`` tests on another task file. The protocol: docs/design/benchmark.md.
 """
 
@@ -240,7 +241,13 @@ def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = Non
     trained_on = {"path": str(config.task_file), "sha256": cell.task_digest, "scenes": len(cell.scenes)}
     result: dict[str, Any] = {
         "format": RESULT_FORMAT,
-        "plugin": {"name": model.name, "source": model.source, "distribution": model.distribution, "version": model.version},
+        "plugin": {
+            "name": model.name,
+            "source": model.source,
+            "distribution": model.distribution,
+            "version": model.version,
+            "settings_sha256": model.settings_digest(),
+        },
         "task": cell.task,
         "split": {"name": split.name, "description": split.describe(), "table": split.table},
         # The file whose scenes were predicted (relviz shows the predictions over it).

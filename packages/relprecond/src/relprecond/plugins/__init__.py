@@ -9,8 +9,11 @@ models work; a name that two plugins give is refused, naming both.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import importlib
 import importlib.metadata
+import json
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -134,6 +137,16 @@ class RegisteredModel:
 
     def applies_to(self, task: str) -> bool:
         return self.tasks is None or task in self.tasks
+
+    def settings_digest(self) -> str | None:
+        """SHA-256 of the settings its factory holds, where the factory is a method of a dataclass instance
+        (the built-ins' configs: architecture, training grid, precision), else None: a cached result is
+        kept only where they are the same (:func:`relprecond.cells.cached_result`)."""
+        owner = getattr(self.factory, "__self__", None)
+        if owner is None or not dataclasses.is_dataclass(owner) or isinstance(owner, type):
+            return None
+        text = json.dumps(dataclasses.asdict(owner), sort_keys=True, default=repr)
+        return hashlib.sha256(text.encode()).hexdigest()
 
 
 @dataclass
