@@ -77,7 +77,8 @@ def cached_result(job: CellJob, *, registry: PluginRegistry | None = None) -> di
 
 def run_cell(job: CellJob, *, registry: PluginRegistry | None = None, progress: bool = False) -> dict[str, Any]:
     """The cached result of ``job``, else a new one, written to its path."""
-    cached = cached_result(job, registry=registry if registry is not None else load_registry())
+    registry = registry if registry is not None else load_registry()
+    cached = cached_result(job, registry=registry)
     if cached is not None:
         return cached
     result = evaluate_plugin(job.config, registry=registry, progress=progress)
