@@ -8,10 +8,21 @@ replays it: the same kernels on the same buffers. Measurements: docs/design/prec
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import torch
 from torch import nn
+
+
+def warm_up_aside(side: torch.cuda.Stream, work: Callable[[], None]) -> None:
+    """``work()`` on the stream ``side``, after what the current stream of its device has queued and before
+    what it queues next: the warm-up that torch.cuda.graphs asks for before a recording."""
+    current = torch.cuda.current_stream(side.device)
+    side.wait_stream(current)
+    with torch.cuda.stream(side):
+        work()
+    current.wait_stream(side)
 
 
 def _loss(module: nn.Module, batch: Any, target: torch.Tensor) -> torch.Tensor:
@@ -77,11 +88,7 @@ class GraphedSteps:
     def _warm_up(self, batch: torch.Tensor, target: torch.Tensor) -> None:
         if self._side is None:
             self._side = torch.cuda.Stream(batch.device)
-        current = torch.cuda.current_stream(batch.device)
-        self._side.wait_stream(current)
-        with torch.cuda.stream(self._side):
-            eager_step(self.module, self.optimizer, batch, target)
-        current.wait_stream(self._side)
+        warm_up_aside(self._side, lambda: eager_step(self.module, self.optimizer, batch, target))
 
     def _record(self, batch: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.cuda.CUDAGraph]:
         """The buffers and graph of ``batch``'s shape; the step is recorded, not run (the caller replays it)."""

@@ -17,6 +17,7 @@ import torch
 from torch import nn
 from torch.optim.adam import adam
 
+from relprecond.graphed import warm_up_aside
 from relprecond.inputs import SceneInputs
 from relprecond.training import Collate, FoldCurves, TorchEstimator, TrainOptions, patience_spent, validation_score
 
@@ -213,15 +214,14 @@ class StaticStep:
         (grad,) = torch.autograd.grad(losses.sum(), self.stack.parameters.flat)
         self.optimizer.step(grad, self.rates, self.mask.any(dim=1))
 
+    def _warm_up(self) -> None:
+        for _ in range(self.WARMUP):
+            self._run()
+
     def _recorded(self) -> torch.cuda.CUDAGraph:
         # Every batch masked out, so that the warm-up's steps leave weights, moments and counts alone.
         self.mask.zero_()
-        side = torch.cuda.Stream(self.index.device)
-        side.wait_stream(torch.cuda.current_stream(self.index.device))
-        with torch.cuda.stream(side):
-            for _ in range(self.WARMUP):
-                self._run()
-        torch.cuda.current_stream(self.index.device).wait_stream(side)
+        warm_up_aside(torch.cuda.Stream(self.index.device), self._warm_up)
         graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(graph):
             self._run()
