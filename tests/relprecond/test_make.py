@@ -14,6 +14,7 @@ from relprecond.config import MakeTaskConfig
 from relprecond.make import CUDA_WORKERS, PHASES, TaskDatasetConfig, default_workers, make_task
 from relprecond.schema import TASK_FORMAT, decode_task_scene, encode_task_scene
 from relprecond.tasks import GenerationConfig, Pool, SensingConfig
+from relprecond.tasks.common import CUDA_ROUND_CANDIDATES
 from relsim.batches import phase_seconds
 from relsim.datasets.check import check_dataset
 from relsim.datasets.format import DatasetDamagedError, DatasetRecoveredWarning
@@ -66,6 +67,23 @@ def raw_messages(path):
         return dict(reader.iter_raw())
 
 
+def test_a_round_shares_its_candidates_among_the_pending_scenes_and_no_scene_changes(cut_file, tmp_path):
+    cuda = GenerationConfig(sensing=SensingConfig(device="cuda:0"))
+    assert [cuda.round_width(n) for n in (1, 16, 32, 64)] == [CUDA_ROUND_CANDIDATES, CUDA_ROUND_CANDIDATES // 16, 4, 4]
+    assert GenerationConfig().round_width(1) == 1  # none on the CPU unless asked
+    assert dataclasses.replace(cuda, round_candidates=0).round_width(1) == 4
+    with pytest.raises(ValueError, match="round_candidates"):
+        GenerationConfig(round_candidates=-1)
+    shared = dataclasses.replace(CONFIG, batch_size=5, generation=dataclasses.replace(CONFIG.generation, round_candidates=20))
+    assert "round_candidates" not in shared.identity()["generation"]
+    path = tmp_path / "shared.mcap"
+    result = make_task(path, shared, workers=2)
+    assert raw_messages(path) == raw_messages(cut_file)  # (the chunks differ: one per batch)
+    # The first round drew 4 attempts of each of the 5 scenes, more than one a round draws in all (the
+    # test above: fewer than 20).
+    assert result.counters["candidates"] >= 20
+
+
 def test_the_same_seed_gives_the_same_scenes_whatever_the_batch_size(cut_file, tmp_path):
     rebatched = tmp_path / "rebatched.mcap"
     result = make_task(rebatched, dataclasses.replace(CONFIG, batch_size=3), workers=1)
@@ -83,10 +101,13 @@ def test_candidates_per_round_change_no_scene_and_files_that_record_them_resume(
     assert CONFIG.generation.candidates_per_round == 1  # the CPU's default
     assert GenerationConfig(sensing=SensingConfig(device="cuda:0")).candidates_per_round == 4
     assert "per_round" not in CONFIG.identity()["generation"]  # not the file's identity, as batch_size
+    one = make_task(tmp_path / "one.mcap", CONFIG, workers=1)
     four = dataclasses.replace(CONFIG, generation=dataclasses.replace(CONFIG.generation, per_round=4))
     whole = tmp_path / "four.mcap"
-    make_task(whole, four, workers=1)
+    result = make_task(whole, four, workers=1)
     assert raw_messages(whole) == raw_messages(cut_file) and whole.read_bytes() == cut_file.read_bytes()
+    # The batches did run four a round: more candidates drawn (every scene's first round draws four).
+    assert result.counters["candidates"] >= 4 * CONFIG.scenes > one.counters["candidates"]
     # A file made before 2026-12-25 records per_round 4 in its config; a resume under today's default
     # continues it (its config kept), and one of other settings is still refused.
     with DatasetReader(cut_file, format=TASK_FORMAT) as reader:

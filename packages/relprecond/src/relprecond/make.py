@@ -42,6 +42,10 @@ from relsim.multibody import MultiBodySimulator
 from relsim.provenance import WORKSPACE_PACKAGES, package_versions, source_revision
 from relsim.scenes import read_spec_lines
 
+#: The generation's fields that set how many candidates are simulated together: speed, never a scene.
+#: They are not part of a file's identity, so the workers get them beside it.
+SCHEDULE = ("per_round", "round_candidates")
+
 
 @dataclass(frozen=True)
 class TaskDatasetConfig:
@@ -90,9 +94,10 @@ class TaskDatasetConfig:
 
     def identity(self) -> dict[str, Any]:
         """What makes the dataset what it is (stored in the metadata; ``batch_size`` and the generation's
-        ``per_round``, which change no scene, are not part of it)."""
+        :data:`SCHEDULE` fields, which change no scene, are not part of it)."""
         generation = dataclasses.asdict(self.generation)
-        del generation["per_round"]
+        for name in SCHEDULE:
+            del generation[name]
         return {
             "task": self.task,
             "scenes": self.scenes,
@@ -151,13 +156,20 @@ def _init_worker(identity: dict[str, Any]) -> None:
 
 
 def _make_batch(
-    identity: dict[str, Any], explicit: Sequence[tuple[Candidate, Pool]] | None, lines: Sequence[int], indices: range
+    identity: dict[str, Any],
+    schedule: dict[str, int | None],
+    explicit: Sequence[tuple[Candidate, Pool]] | None,
+    lines: Sequence[int],
+    indices: range,
 ) -> BatchOutput:
-    """The encoded scenes of one batch and the counters of its candidate loop."""
+    """The encoded scenes of one batch and the counters of its candidate loop (``schedule``: the
+    generation's :data:`SCHEDULE` fields)."""
     config = TaskDatasetConfig.from_identity(identity)
     generator: TaskGenerator = _WORKER["generator"]
     simulator: MultiBodySimulator = _WORKER["simulator"]
-    generation = config.generation
+    generation = dataclasses.replace(
+        config.generation, per_round=schedule["per_round"], round_candidates=schedule["round_candidates"]
+    )
     start = time.perf_counter()
     physics_before = dict(simulator.total_seconds)  # the simulator's totals before this batch
     if explicit is None:
@@ -243,7 +255,7 @@ def make_task(
         return run_batches(
             _make_batch,
             todo,
-            arguments=(identity, explicit, lines),
+            arguments=(identity, {name: getattr(config.generation, name) for name in SCHEDULE}, explicit, lines),
             initializer=_init_worker,
             initargs=(identity,),
             workers=min(count, max(1, len(todo))),

@@ -88,6 +88,12 @@ class SensingConfig:
         return {"noise_level": self.noise, "cameras": self.cameras, "seed": seed, "fusion": "tsdf", "voxel_size": self.voxel_size}
 
 
+#: The candidates a round's model holds on CUDA unless ``GenerationConfig.round_candidates`` says: a model
+#: of 16 sweeping candidates stepped in 1.2 s on one H200, one of 256 in 1.7 s (1024: 2.4 s), while
+#: building one costs the host about 12 ms a world (docs/design/tasks.md).
+CUDA_ROUND_CANDIDATES = 128
+
+
 @dataclass(frozen=True)
 class GenerationConfig:
     """How scenes are drawn, accepted and sensed (every number of the tasks lives in the task's config).
@@ -96,9 +102,13 @@ class GenerationConfig:
         seed: master seed; scene i depends only on (seed, i).
         positive_fraction: share of scenes whose target label is positive.
         max_attempts: candidates a scene may draw before it keeps its last settled one.
-        per_round: candidates of each pending scene simulated together (speed only, not results, and not
-            part of a task file's identity; None: 1 on the CPU, where each candidate costs its own
-            stepping, 4 on CUDA, where the worlds of a round step together: docs/design/tasks.md).
+        per_round: candidates of each pending scene simulated together, at the least (speed only, not
+            results, and not part of a task file's identity; None: 1 on the CPU, where each candidate costs
+            its own stepping, 4 on CUDA: docs/design/tasks.md).
+        round_candidates: on CUDA, the candidates one round's model holds: the scenes still pending share
+            them, each at least ``per_round``, so that later rounds, with fewer scenes pending, try more
+            attempts of each (speed only, not results, nor identity; None: :data:`CUDA_ROUND_CANDIDATES`
+            on CUDA, no sharing on the CPU; 0: none anywhere).
         settle_time: how long the objects are left alone before the skill [s].
         settle_threshold: the most any free object may move in that time [m].
         physics: the multi-body simulation.
@@ -109,6 +119,7 @@ class GenerationConfig:
     positive_fraction: float = option(0.5, help="share of positive scenes drawn", minimum=0, maximum=1)
     max_attempts: int = 40
     per_round: int | None = None
+    round_candidates: int | None = None
     settle_time: float = 0.5
     settle_threshold: float = 0.002
     physics: MultiBodyPhysics = field(default_factory=MultiBodyPhysics)
@@ -121,6 +132,14 @@ class GenerationConfig:
             return self.per_round
         return 1 if self.sensing.device == "cpu" else 4
 
+    def round_width(self, pending: int) -> int:
+        """Attempts of each of ``pending`` scenes that one round simulates: ``per_round``, or their share of
+        ``round_candidates`` where that is more."""
+        shared = self.round_candidates
+        if shared is None:
+            shared = 0 if self.sensing.device == "cpu" else CUDA_ROUND_CANDIDATES
+        return max(self.candidates_per_round, shared // max(pending, 1))
+
     def __post_init__(self) -> None:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
@@ -128,6 +147,10 @@ class GenerationConfig:
         positive_int("max_attempts", self.max_attempts)
         if self.per_round is not None:
             positive_int("per_round", self.per_round)
+        if self.round_candidates is not None and (
+            isinstance(self.round_candidates, bool) or not isinstance(self.round_candidates, int) or self.round_candidates < 0
+        ):
+            raise ValueError(f"round_candidates must be an integer >= 0 or None, got {self.round_candidates!r}")
         positive("settle_time", self.settle_time)
         positive("settle_threshold", self.settle_threshold)
 
@@ -220,8 +243,9 @@ def accept_candidates(
     simulator: MultiBodySimulator,
 ) -> tuple[dict[int, tuple[Candidate, Verdict]], GenerationStats]:
     """Run the candidate loop for the scenes ``indices`` (``pools[k]`` is the pool of ``indices[k]`` and
-    ``targets[k]`` its target label): each round judges ``per_round`` candidates of every pending scene in
-    one model. Returns {index: (candidate, verdict)} with the candidate's attempt in
+    ``targets[k]`` its target label): each round judges the next attempts of every pending scene in one
+    model (:meth:`GenerationConfig.round_width` of them; the first match is the same whatever their
+    number). Returns {index: (candidate, verdict)} with the candidate's attempt in
     ``verdict.outcome["attempt"]``."""
     stats = GenerationStats()
     pool_of = dict(zip(indices, pools, strict=True))
@@ -229,11 +253,10 @@ def accept_candidates(
     accepted: dict[int, tuple[Candidate, Verdict]] = {}
     fallback: dict[int, tuple[Candidate, Verdict]] = {}
     pending = list(indices)
-    per_round = config.candidates_per_round
-    for first in range(0, config.max_attempts, per_round):
-        if not pending:
-            break
-        attempts = range(first, min(first + per_round, config.max_attempts))
+    first = 0
+    while pending and first < config.max_attempts:
+        attempts = range(first, min(first + config.round_width(len(pending)), config.max_attempts))
+        first = attempts.stop
         keys = [(index, attempt) for index in pending for attempt in attempts]
         drawn = [generator.draw(candidate_rng(config.seed, index, attempt), pool_of[index]) for index, attempt in keys]
         stats.candidates += len(drawn)
