@@ -7,6 +7,9 @@
   split) by the stacked trainer (``relprecond.evaluate.fit_models``) and, with ``--trainers ... sequential``,
   by ``TorchEstimator``'s per-seed loop on the same inputs; both scored on the split's test scenes.
 - ``make``: ``make-task`` of each task's paper-preset pools cut to ``--make-scenes`` scenes a pool.
+- ``worlds``: one judging of ``--worlds`` candidates of the paper preset's pool of each task's most objects in
+  one physics model (``TaskGenerator.judge``): the seconds of building and of stepping it, by world count
+  (how the stepping grows with the worlds a launch holds decides make-task's batching on CUDA).
 - ``cnn-step``: a CNN baseline's (``--cnn``) batch and training step at the scene grid ``--grid``: the
   host's batch against the grids kept on the device, and the step as the plugin builds it (on CUDA in
   bf16 and fp32, each as written and replayed as a CUDA graph).
@@ -24,6 +27,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import itertools
 import json
 import os
 import platform
@@ -43,7 +47,7 @@ from relprecond.training import TorchEstimator, selection_folds
 
 #: What the table and the JSON keep of each selection's choice.
 CHOICE_KEYS = ("learning_rate", "batch_size", "epochs", "cv_loss", "cv_weighted_f1")
-PARTS = ("pairs", "cells", "make", "cnn-step")
+PARTS = ("pairs", "cells", "make", "worlds", "cnn-step")
 
 
 def encoder_file(spec: str, work: Path) -> Path:
@@ -159,10 +163,12 @@ def make_seconds(
     batch_sizes: list[int],
     work: Path,
     per_round: tuple[int | None, ...] = (None,),
+    round_candidates: tuple[int | None, ...] = (None,),
 ) -> list[dict[str, Any]]:
     """Seconds of ``make-task`` for each task's paper-preset pools, each cut to ``scenes`` scenes, with each
-    number of ``workers``, of scenes a batch in ``batch_sizes`` and of candidates ``per_round`` (None: the
-    device's default), and where they went (:data:`relprecond.make.PHASES`, summed over processes)."""
+    number of ``workers``, of scenes a batch in ``batch_sizes``, of candidates ``per_round`` and of
+    ``round_candidates`` (None: the device's defaults), and where they went (:data:`relprecond.make.PHASES`,
+    summed over processes)."""
     from relprecond.make import PHASES, TaskDatasetConfig, make_task
     from relprecond.splits import preset_pools
     from relprecond.tasks import GenerationConfig, SensingConfig
@@ -172,20 +178,49 @@ def make_seconds(
     for task in tasks:
         paper = preset_pools(task, "paper")
         pools = tuple(dataclasses.replace(pool, scenes=min(pool.scenes, scenes)) for pool in paper)
-        for count, batch_size, rounds in ((c, b, r) for c in workers for b in batch_sizes for r in per_round):
-            generation = GenerationConfig(per_round=rounds, sensing=SensingConfig(device=device))
+        for count, batch_size, rounds, shared in itertools.product(workers, batch_sizes, per_round, round_candidates):
+            generation = GenerationConfig(per_round=rounds, round_candidates=shared, sensing=SensingConfig(device=device))
             config = TaskDatasetConfig(task, pools, generation, batch_size=batch_size)
             start = time.perf_counter()
             result = make_task(work / f"{task}.mcap", config, workers=count, force=True)
             seconds = time.perf_counter() - start
             rows.append({"task": task, "workers": count, "batch_size": batch_size, "pools": len(pools),
-                         "per_round": generation.candidates_per_round,
+                         "per_round": generation.candidates_per_round, "round_candidates": shared,
                          "scenes": result.scenes, "seconds": seconds, "seconds_per_scene": seconds / result.scenes,
                          "candidates": result.counters.get("candidates", 0),
                          "phases": phase_seconds(result.counters, PHASES),
                          "paper_scenes": sum(p.scenes for p in paper)})  # fmt: skip
-            print(f"make-task {task}, {count or 'default'} workers, batch {batch_size}: {result.scenes} scenes in "
+            print(f"make-task {task}, {count or 'default'} workers, batch {batch_size}, {generation.candidates_per_round} "
+                  f"a round, round candidates {'default' if shared is None else shared}: {result.scenes} scenes in "
                   f"{seconds:.1f} s", flush=True)  # fmt: skip
+    return rows
+
+
+def world_seconds(tasks: list[str], device: str, *, counts: list[int], repeats: int) -> list[dict[str, Any]]:
+    """Seconds of building and of stepping one physics model of ``count`` candidates of each task (the
+    fastest of ``repeats``; the first judging on a device also compiles, so a warm-up runs first)."""
+    from relprecond.splits import preset_pools
+    from relprecond.tasks import GenerationConfig, task_generator
+    from relprecond.tasks.common import candidate_rng
+    from relsim.multibody import MultiBodySimulator
+
+    generation = GenerationConfig()
+    simulator = MultiBodySimulator(generation.physics, device=device)
+    rows = []
+    for task in tasks:
+        generator = task_generator(task)
+        pool = max(preset_pools(task, "paper"), key=lambda p: (p.count, p.scenes))
+        drawn = [generator.draw(candidate_rng(0, i, 0), pool) for i in range(max(counts))]
+        generator.judge(drawn[:2], simulator, generation.settle_time)  # compiles the kernels
+        for count in counts:
+            best: dict[str, float] = {}
+            for _ in range(repeats):
+                generator.judge(drawn[:count], simulator, generation.settle_time)
+                seconds = dict(simulator.last_seconds)
+                if not best or seconds["step"] < best["step"]:
+                    best = seconds
+            rows.append({"task": task, "objects": pool.count, "candidates": count, **{f"{k}_s": v for k, v in best.items()}})
+            print(f"worlds {task}: {count} candidates, build {best['build']:.2f} s, step {best['step']:.2f} s", flush=True)
     return rows
 
 
@@ -295,17 +330,31 @@ def markdown(result: dict[str, Any]) -> list[str]:
             f"make-task: each task's paper-preset pools, at most {settings['make_scenes']} scenes a pool; the phases'"
             " seconds are summed over the worker processes.",
             "",
-            "| task | workers | batch | per round | scenes | candidates | s | s/scene | "
+            "| task | workers | batch | per round | round candidates | scenes | candidates | s | s/scene | "
             + " | ".join(f"{p} s" for p in PHASES)
             + " | paper preset's scenes |",
-            "|---|---|---|---|---|---|---|---|" + "---|" * len(PHASES) + "---|",
+            "|---|---|---|---|---|---|---|---|---|" + "---|" * len(PHASES) + "---|",
             *(
                 f"| {r['task']} | {r.get('workers') or 'default'} | {r.get('batch_size', '-')} | "
-                f"{r.get('per_round', '-')} | {r['scenes']} | "
+                f"{r.get('per_round', '-')} | {_shared(r)} | {r['scenes']} | "
                 f"{r.get('candidates', '-')} | {r['seconds']:.1f} | {r['seconds_per_scene']:.2f} | "
                 + " | ".join(f"{r['phases'][p]:.1f}" if "phases" in r else "-" for p in PHASES)
                 + f" | {r['paper_scenes']} |"
                 for r in result["make"]
+            ),
+            "",
+        ]
+    if result.get("worlds"):
+        lines += [
+            "One physics model of a task's candidates (of its paper-preset pool of the most objects): seconds to build"
+            f" it and to step it through the task's whole simulation (the fastest of {settings['repeats']} runs).",
+            "",
+            "| task | objects | candidates | build s | step s | step ms per candidate |",
+            "|---|---|---|---|---|---|",
+            *(
+                f"| {r['task']} | {r['objects']} | {r['candidates']} | {r['build_s']:.2f} | {r['step_s']:.2f} | "
+                f"{1e3 * r['step_s'] / r['candidates']:.1f} |"
+                for r in result["worlds"]
             ),
             "",
         ]
@@ -332,6 +381,13 @@ def markdown(result: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _shared(row: dict[str, Any]) -> str:
+    """A make row's round candidates: the number, "default" or "-" (rows made before they existed)."""
+    if "round_candidates" not in row:
+        return "-"
+    return "default" if row["round_candidates"] is None else str(row["round_candidates"])
+
+
 def side_by_side(first: dict[str, Any], second: dict[str, Any]) -> list[str]:
     """Two runs' numbers in one table (pairs/s, stacked cell seconds, make-task seconds per scene)."""
     names = [
@@ -349,9 +405,9 @@ def side_by_side(first: dict[str, Any], second: dict[str, Any]) -> list[str]:
          lambda r: f"{rate(r['pairs_per_s'])}"),
         ("cells", lambda r: r["plugin"], lambda k: f"{k} cell s (stacked)",
          lambda r: f"{r['stacked_s']:.1f}" if "stacked_s" in r else "-"),
-        ("make", lambda r: (r["task"], r.get("workers"), r.get("per_round"), r.get("batch_size")),
+        ("make", lambda r: (r["task"], r.get("workers"), r.get("per_round"), r.get("batch_size"), _shared(r)),
          lambda k: f"make-task {k[0]} s/scene ({k[1] or 'default'} workers" + (f", {k[2]} a round" if k[2] else "")
-         + (f", batch {k[3]})" if k[3] else ")"),
+         + (f", batch {k[3]}" if k[3] else "") + (f", round candidates {k[4]})" if k[4] != "-" else ")"),
          lambda r: f"{r['seconds_per_scene']:.2f}"),
     ):  # fmt: skip
         rows = [keyed(first, part, key), keyed(second, part, key)]
@@ -401,6 +457,14 @@ def main() -> None:
         default=[None],
         help="make-task's candidates per scene and round, one run each (default: the device's, 1 CPU, 4 CUDA)",
     )
+    parser.add_argument(
+        "--round-candidates",
+        type=int,
+        nargs="+",
+        default=[None],
+        help="make-task's candidates a round shares among its pending scenes, one run each (default: the device's)",
+    )
+    parser.add_argument("--worlds", type=int, nargs="+", default=[16, 64, 256], help="worlds' candidates a model")
     parser.add_argument("--cnn", default="resnet18", help="the CNN baseline of cnn-step")
     parser.add_argument("--grid", type=int, nargs=3, default=[100, 100, 50], help="cnn-step's scene grid (voxels)")
     parser.add_argument("--grid-channels", type=int, default=3, help="cnn-step's grid channels (occupancy and labels)")
@@ -441,7 +505,10 @@ def main() -> None:
         if "make" in args.parts:
             result["make"] = make_seconds(args.make_tasks, args.device, scenes=args.make_scenes, workers=args.workers,
                                           batch_sizes=args.make_batch, work=Path(work),
-                                          per_round=tuple(args.per_round))  # fmt: skip
+                                          per_round=tuple(args.per_round),
+                                          round_candidates=tuple(args.round_candidates))  # fmt: skip
+        if "worlds" in args.parts:
+            result["worlds"] = world_seconds(args.make_tasks, args.device, counts=args.worlds, repeats=args.repeats)
         if "cnn-step" in args.parts:
             result["cnn_step"] = cnn_step_ms(args.cnn, args.device, grid=tuple(args.grid), channels=args.grid_channels,
                                              batch_sizes=args.cnn_batch_sizes, repeats=args.repeats)  # fmt: skip

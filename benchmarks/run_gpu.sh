@@ -24,6 +24,9 @@
 #   make-batches:   make-task of sweeping's paper-preset pools cut to SCENES (default 32) a pool, with 4 and 8
 #                    processes and 16 and 64 scenes a batch (benchmarks/relprecond_speed.py; its stepping waits
 #                    for the card with 8 processes of 16)
+#   worlds:         one physics model of 16 to 1,024 candidates of each task: build and step seconds
+#   make-rounds:    make-task of the whole paper preset (timed), then sweeping's pools cut to SCENES (default
+#                    40) a pool with the rounds' shared candidates and without (--round-candidates 0)
 #   cnn-cells:      the CNN baselines' paper-scale cells (ResNet-18, ResNet-34, VGG*) on split 345-7 of UNSTACK,
 #                    tested on TEST7 (benchmarks/relprecond_speed.py), their steps, and the CUDA tests of the CNNs
 #   host-cells:     relprecond reproduce --preset demo on CUDA with its small models' cells on the host, then
@@ -119,6 +122,24 @@ case "${1:-card}" in
     python3 -m relprecond make-task sweep --counts 3 --scenes 1 --device cuda:0 --out "$work/warm.mcap" --force --no-progress
     python3 benchmarks/relprecond_speed.py --device cuda:0 --parts make --make-tasks sweep --make-scenes "${SCENES:-32}" \
       --workers 4 8 --make-batch 16 64 --out "$out/relprecond_make-cuda-$card-batches.md" | tee "$out/make-batches.txt"
+    ;;
+  worlds)
+    card=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o '[A-Z][0-9]\{2,4\}' | head -1 | tr A-Z a-z)
+    python3 benchmarks/relprecond_speed.py --device cuda:0 --parts worlds --make-tasks sweep unstack cut \
+      --worlds 16 64 256 1024 --repeats 1 --out "$out/relprecond_worlds-cuda-$card.md" | tee "$out/worlds.txt"
+    ;;
+  make-rounds)
+    card=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o '[A-Z][0-9]\{2,4\}' | head -1 | tr A-Z a-z)
+    for t in "cut --counts 0" "unstack --counts 3" "sweep --counts 3"; do
+      python3 -m relprecond make-task $t --scenes 1 --device cuda:0 --out "$work/warm.mcap" --force --no-progress
+    done
+    ( time python3 -m relprecond make-task --preset paper --out-dir "$work/tasks" --device cuda:0 --no-progress --force ) \
+      2>&1 | tail -40 | tee "$out/relprecond_make-cuda-$card-paper.txt"
+    for shared in default 0; do
+      flags=(); [ "$shared" = 0 ] && flags=(--round-candidates 0)
+      python3 benchmarks/relprecond_speed.py --device cuda:0 --parts make --make-tasks sweep --make-scenes "${SCENES:-40}" \
+        --workers 8 "${flags[@]}" --out "$out/relprecond_make-cuda-$card-sweep-rounds-$shared.md" | tee -a "$out/make-rounds.txt"
+    done
     ;;
   cnn-cells)
     card=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o '[A-Z][0-9]\{2,4\}' | head -1 | tr A-Z a-z)
