@@ -74,14 +74,21 @@ def test_a_round_shares_its_candidates_among_the_pending_scenes_and_no_scene_cha
     assert dataclasses.replace(cuda, round_candidates=0).round_width(1) == 4
     with pytest.raises(ValueError, match="round_candidates"):
         GenerationConfig(round_candidates=-1)
-    shared = dataclasses.replace(CONFIG, batch_size=5, generation=dataclasses.replace(CONFIG.generation, round_candidates=20))
+    shared = dataclasses.replace(CONFIG, batch_size=3, generation=dataclasses.replace(CONFIG.generation, round_candidates=20))
     assert "round_candidates" not in shared.identity()["generation"]
     path = tmp_path / "shared.mcap"
-    result = make_task(path, shared, workers=2)
+    result = make_task(path, shared, workers=2)  # two batches in two processes: the schedule reaches them
     assert raw_messages(path) == raw_messages(cut_file)  # (the chunks differ: one per batch)
-    # The first round drew 4 attempts of each of the 5 scenes, more than one a round draws in all (the
-    # test above: fewer than 20).
-    assert result.counters["candidates"] >= 20
+    # The first rounds drew 6 attempts of each of the first batch's 3 scenes and 10 of the second's 2,
+    # more than one a round draws in all (11 here).
+    assert result.counters["candidates"] >= 38
+    # Scenes that run out of attempts keep their last settled candidate, whatever the rounds were.
+    short = dataclasses.replace(CONFIG, generation=dataclasses.replace(CONFIG.generation, max_attempts=2))
+    one, both = tmp_path / "one.mcap", tmp_path / "both.mcap"
+    missed = make_task(one, short, workers=1).counters["label_misses"]
+    wide = dataclasses.replace(short, generation=dataclasses.replace(short.generation, round_candidates=10))
+    assert make_task(both, wide, workers=1).counters["label_misses"] == missed > 0
+    assert raw_messages(both) == raw_messages(one)
 
 
 def test_the_same_seed_gives_the_same_scenes_whatever_the_batch_size(cut_file, tmp_path):

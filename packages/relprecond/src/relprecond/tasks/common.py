@@ -102,13 +102,14 @@ class GenerationConfig:
         seed: master seed; scene i depends only on (seed, i).
         positive_fraction: share of scenes whose target label is positive.
         max_attempts: candidates a scene may draw before it keeps its last settled one.
-        per_round: candidates of each pending scene simulated together, at the least (speed only, not
-            results, and not part of a task file's identity; None: 1 on the CPU, where each candidate costs
-            its own stepping, 4 on CUDA: docs/design/tasks.md).
-        round_candidates: on CUDA, the candidates one round's model holds: the scenes still pending share
-            them, each at least ``per_round``, so that later rounds, with fewer scenes pending, try more
-            attempts of each (speed only, not results, nor identity; None: :data:`CUDA_ROUND_CANDIDATES`
-            on CUDA, no sharing on the CPU; 0: none anywhere).
+        per_round: candidates of each pending scene simulated together, at the least (the accepted attempt
+            is the same whatever it is; not part of a task file's identity; None: 1 on the CPU, where each
+            candidate costs its own stepping, 4 on CUDA: docs/design/tasks.md).
+        round_candidates: the candidates a round's pending scenes share, each taking at least
+            ``per_round`` (so a round holds more where many scenes are pending): later rounds, with fewer
+            scenes pending, try more attempts of each. Like ``per_round`` it changes no scene on the CPU
+            (on CUDA, physics is not bit-reproducible anyway) and is not part of the identity. None:
+            :data:`CUDA_ROUND_CANDIDATES` on CUDA, no sharing on the CPU; 0: no sharing.
         settle_time: how long the objects are left alone before the skill [s].
         settle_threshold: the most any free object may move in that time [m].
         physics: the multi-body simulation.
