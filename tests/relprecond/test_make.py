@@ -11,7 +11,7 @@ import pytest
 import relprecond.make
 from relprecond.cli import build_parser, main
 from relprecond.config import MakeTaskConfig
-from relprecond.make import CUDA_WORKERS, PHASES, TaskDatasetConfig, default_workers, make_task
+from relprecond.make import CUDA_WORKERS, PHASES, TaskDatasetConfig, default_workers, make_task, task_pool
 from relprecond.schema import TASK_FORMAT, decode_task_scene, encode_task_scene
 from relprecond.tasks import GenerationConfig, Pool, SensingConfig
 from relprecond.tasks.common import CUDA_ROUND_CANDIDATES
@@ -371,3 +371,22 @@ def test_make_task_hands_its_batches_to_the_default_processes_of_its_device(monk
     with pytest.raises(Asked) as raised:
         make_task(tmp_path / "t.mcap", config, workers=workers)
     assert raised.value.args == (expected,)
+
+
+def test_files_made_with_one_shared_pool_start_its_processes_once_and_hold_the_same_scenes(cut_file, tmp_path):
+    started = []
+    with task_pool("cpu", 2) as pool:
+        first = pool.executor
+        pool.executor = lambda: started.append(1) or first()  # count the files that use the processes
+        make_task(tmp_path / "a.mcap", CONFIG, pool=pool)
+        make_task(tmp_path / "b.mcap", dataclasses.replace(CONFIG, batch_size=2), pool=pool)
+        assert len(started) == 2 and first() is first()  # one pool, both files
+        make_task(tmp_path / "a.mcap", CONFIG, pool=pool, resume=True)  # nothing to make: not handed out
+        assert len(started) == 2
+        with pytest.raises(ValueError, match="workers or a pool"):
+            make_task(tmp_path / "c.mcap", CONFIG, pool=pool, workers=2)
+    assert raw_messages(tmp_path / "a.mcap") == raw_messages(tmp_path / "b.mcap") == raw_messages(cut_file)
+    with task_pool("cpu", 1) as single:  # one worker: this process computes, no pool starts
+        assert single.executor() is None
+        make_task(tmp_path / "d.mcap", CONFIG, pool=single)
+    assert raw_messages(tmp_path / "d.mcap") == raw_messages(cut_file)

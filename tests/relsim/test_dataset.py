@@ -242,3 +242,34 @@ def test_the_writer_refuses_to_overwrite(tmp_path, synthetic_records):
         write(path, synthetic_records[:2])
     with pytest.raises(ValueError, match="cannot write"):
         write(tmp_path / "no" / "such" / "dir.mcap", synthetic_records[:2])
+
+
+def _batch_output(batch):
+    """A batch's stand-in output: its scene indices encoded, and one counter."""
+    return [(i, bytes([i])) for i in batch], {"batches": 1}
+
+
+def test_batches_in_a_shared_pool_run_a_window_at_a_time_and_a_stopped_run_drops_its_queue():
+    import concurrent.futures
+    import threading
+
+    from relsim.batches import run_batches
+
+    todo = [range(i, i + 1) for i in range(12)]
+    gate, calls = threading.Event(), []
+
+    def held(batch):
+        calls.append(batch.start)
+        if batch.start:  # all but the first wait until the run has been stopped
+            gate.wait(5)
+        return _batch_output(batch)
+
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        outputs = list(run_batches(_batch_output, todo, workers=2, pool=pool))
+        assert sorted(o[0][0][0] for o in outputs) == list(range(12))
+        results = run_batches(held, todo, workers=2, pool=pool)  # a window of 4 submitted: batches 0 to 3
+        assert next(results)[0] == [(0, bytes([0]))]
+        results.close()  # stopped: what still waits in the queue (batch 3 at least) is cancelled
+        gate.set()
+        assert len(list(run_batches(_batch_output, todo[:3], workers=2, pool=pool))) == 3  # the pool goes on
+    assert 3 not in calls and len(calls) <= 3

@@ -26,7 +26,7 @@ if TYPE_CHECKING:
     from relprecond.config import EvalConfig, MakeTaskConfig, ReproduceConfig
 
 if TYPE_CHECKING:
-    from relprecond.make import TaskDatasetConfig
+    from relprecond.make import TaskDatasetConfig, TaskPool
     from relsim.datasets.reader import DamagedPart
 
 _non_negative_int = bounded(int, minimum=0)
@@ -230,10 +230,27 @@ def _options_of_task_file(path: Path) -> tuple[str, MakeTaskConfig]:
 
 
 def run_make(args: argparse.Namespace) -> int:
+    from relprecond.make import task_pool
+
+    configs, workers = _configs(args)
+    if len(configs) == 1:
+        return _make_files(args, configs, workers=workers, pool=None)
+    # --preset: the files share one pool of processes, started once
+    with task_pool(configs[0][1].generation.sensing.device, workers) as pool:
+        return _make_files(args, configs, workers=None, pool=pool)
+
+
+def _make_files(
+    args: argparse.Namespace,
+    configs: list[tuple[Path, TaskDatasetConfig]],
+    *,
+    workers: int | None,
+    pool: TaskPool | None,
+) -> int:
+    """``make-task``'s files, one after another, each with its summary."""
     from relprecond.make import PHASES, make_task
     from relsim.batches import phase_seconds
 
-    configs, workers = _configs(args)
     for path, config in configs:
         bar = None
         if not args.no_progress:
@@ -252,6 +269,7 @@ def run_make(args: argparse.Namespace) -> int:
                 path,
                 config,
                 workers=workers,
+                pool=pool,
                 resume=args.resume,
                 force=args.force,
                 specs=args.scenes_from,

@@ -10,6 +10,8 @@ Explicit scenes (``--scenes-from``) are judged by the same ground truth and sens
 
 from __future__ import annotations
 
+import concurrent.futures
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -41,6 +43,7 @@ from relsim.config import MultiBodyPhysics
 from relsim.multibody import MultiBodySimulator
 from relsim.provenance import WORKSPACE_PACKAGES, package_versions, source_revision
 from relsim.scenes import read_spec_lines
+from relsim.workers import host_pool
 
 #: The generation's fields that set how many candidates are simulated together: speed, never a scene.
 #: They are not part of a file's identity, so the workers get them beside it.
@@ -146,13 +149,21 @@ PHASES = ("draw", "build", "step", "render", "noise", "fuse", "encode", "write")
 
 # --- the worker side ---------------------------------------------------------------------------------
 
-_WORKER: dict[str, Any] = {}
+#: This process's task generators (by task) and simulators (by physics and device), made on first use:
+#: a pool's processes serve every file a :class:`TaskPool` makes.
+_WORKER: dict[Any, Any] = {}
 
 
-def _init_worker(identity: dict[str, Any]) -> None:
-    config = TaskDatasetConfig.from_identity(identity)
-    _WORKER["generator"] = task_generator(config.task)
-    _WORKER["simulator"] = MultiBodySimulator(config.generation.physics, device=config.generation.sensing.device)
+def _worker_parts(config: TaskDatasetConfig) -> tuple[TaskGenerator, MultiBodySimulator]:
+    """This process's generator of ``config``'s task and its simulator of the physics on the device."""
+    generation = config.generation
+    made = ("generator", config.task)
+    if made not in _WORKER:
+        _WORKER[made] = task_generator(config.task)
+    key = ("simulator", generation.physics, generation.sensing.device)
+    if key not in _WORKER:
+        _WORKER[key] = MultiBodySimulator(generation.physics, device=generation.sensing.device)
+    return _WORKER[made], _WORKER[key]
 
 
 def _make_batch(
@@ -165,8 +176,7 @@ def _make_batch(
     """The encoded scenes of one batch and the counters of its candidate loop (``schedule``: the
     generation's :data:`SCHEDULE` fields)."""
     config = TaskDatasetConfig.from_identity(identity)
-    generator: TaskGenerator = _WORKER["generator"]
-    simulator: MultiBodySimulator = _WORKER["simulator"]
+    generator, simulator = _worker_parts(config)
     generation = dataclasses.replace(
         config.generation, per_round=schedule["per_round"], round_candidates=schedule["round_candidates"]
     )
@@ -217,11 +227,36 @@ def default_workers(device: str) -> int:
     return cores if device == "cpu" else max(1, min(CUDA_WORKERS, cores // 2))
 
 
+class TaskPool:
+    """Worker processes that several :func:`make_task` runs share (:func:`task_pool`): started on first
+    use, once for every file, not once a file; none for one worker, which computes in this process."""
+
+    def __init__(self, workers: int, stack: contextlib.ExitStack) -> None:
+        self.workers = workers
+        self._stack = stack
+        self._executor: concurrent.futures.Executor | None = None
+
+    def executor(self) -> concurrent.futures.Executor | None:
+        """The processes, started now if not yet (None for one worker)."""
+        if self.workers > 1 and self._executor is None:
+            self._executor = self._stack.enter_context(host_pool(self.workers))
+        return self._executor
+
+
+@contextlib.contextmanager
+def task_pool(device: str, workers: int | None = None) -> Iterator[TaskPool]:
+    """A :class:`TaskPool` of ``workers`` processes for making task files on ``device`` (default
+    :func:`default_workers`), shut down on leaving the block."""
+    with contextlib.ExitStack() as stack:
+        yield TaskPool(max(1, workers or default_workers(device)), stack)
+
+
 def make_task(
     path: Path,
     config: TaskDatasetConfig,
     *,
     workers: int | None = None,
+    pool: TaskPool | None = None,
     resume: bool = False,
     force: bool = False,
     specs: Path | None = None,
@@ -230,7 +265,7 @@ def make_task(
     """Generate the task dataset ``path`` (or label the explicit scenes of the JSON-lines file ``specs``).
 
     ``workers`` processes compute the batches (default: one per core on the CPU; on CUDA
-    :data:`CUDA_WORKERS`, at most half the cores). The
+    :data:`CUDA_WORKERS`, at most half the cores), or those of ``pool``, which several files share. The
     result's counters hold each of :data:`PHASES` in microseconds (``"{phase}_us"``).
 
     Raises:
@@ -249,16 +284,18 @@ def make_task(
     identity = config.identity()
     metadata = task_metadata(config, scenes_from=digest)
     batches = config.batches()
-    count = max(1, min(workers or default_workers(config.generation.sensing.device), len(batches)))
+    if pool is not None and workers is not None:
+        raise ValueError("give make_task workers or a pool, not both")
+    offered = pool.workers if pool is not None else workers or default_workers(config.generation.sensing.device)
+    count = max(1, min(offered, len(batches)))
 
     def compute(todo: list[range]) -> Iterator[BatchOutput]:
         return run_batches(
             _make_batch,
             todo,
             arguments=(identity, {name: getattr(config.generation, name) for name in SCHEDULE}, explicit, lines),
-            initializer=_init_worker,
-            initargs=(identity,),
             workers=min(count, max(1, len(todo))),
+            pool=pool.executor() if pool is not None and todo else None,
         )
 
     def report(done: int, total: int, counters: dict[str, int], _seconds: float) -> None:

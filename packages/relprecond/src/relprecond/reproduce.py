@@ -16,7 +16,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -33,6 +33,9 @@ from relprecond.tasks import GenerationConfig, SensingConfig, task_generator
 from relprecond.trivial import Baseline, trivial_baselines
 from relsim.files import replace_when_complete
 from relvox.options import write_config
+
+if TYPE_CHECKING:
+    from relprecond.make import TaskPool
 
 
 class Stages:
@@ -157,14 +160,23 @@ def plugin_names(config: ReproduceConfig, registry: PluginRegistry) -> list[str]
 
 
 def _make_tasks(folder: Path, preset: ReproducePreset, device: str, workers: int | None, progress: bool) -> list[TaskJob]:
+    from relprecond.make import task_pool
+
+    folder.mkdir(parents=True, exist_ok=True)
+    generation = GenerationConfig(sensing=SensingConfig(device=device))
+    with task_pool(device, workers) as pool:  # its processes start once, for every file made
+        return _make_task_files(folder, preset, generation, pool, progress)
+
+
+def _make_task_files(
+    folder: Path, preset: ReproducePreset, generation: GenerationConfig, pool: TaskPool, progress: bool
+) -> list[TaskJob]:
     from relprecond.make import TaskDatasetConfig, make_task
     from relprecond.schema import TASK_FORMAT
     from relprecond.tasks import Pool
     from relprecond.tasks.showcase import relations_decide_specs, write_specs
     from relsim.datasets.check import check_dataset
 
-    folder.mkdir(parents=True, exist_ok=True)
-    generation = GenerationConfig(sensing=SensingConfig(device=device))
     jobs = []
     for task in SPLITS:
         splits = preset.splits.get(task) if preset.splits is not None else None
@@ -174,7 +186,7 @@ def _make_tasks(folder: Path, preset: ReproducePreset, device: str, workers: int
         config = TaskDatasetConfig(task, preset_pools(task, preset.task_preset, splits=splits), generation)
         if not (path.is_file() and check_dataset(path, format=TASK_FORMAT).ok):
             with contextlib.closing(_Bar(progress, config.scenes, "scene", f"make-task {task}")) as bar:
-                make_task(path, config, workers=workers, resume=path.exists(), progress=bar)
+                make_task(path, config, pool=pool, resume=path.exists(), progress=bar)
         jobs.append(TaskJob(task, path, tuple(splits) if splits is not None else tuple(SPLITS[task])))
     if preset.showcase_scenes:
         path = folder / "unstack-relations.mcap"
@@ -183,7 +195,7 @@ def _make_tasks(folder: Path, preset: ReproducePreset, device: str, workers: int
             specs = write_specs(folder / "unstack-relations.jsonl", relations_decide_specs(scenes, train=scenes // 2))
             config = TaskDatasetConfig("unstack", (Pool(3, "standard", "test", 1),), generation)
             with contextlib.closing(_Bar(progress, scenes, "scene", "make-task unstack (relations decide)")) as bar:
-                make_task(path, config, workers=workers, force=path.exists(), specs=specs, progress=bar)
+                make_task(path, config, pool=pool, force=path.exists(), specs=specs, progress=bar)
         jobs.append(TaskJob("unstack", path, (SHOWCASE.name,), preset.showcase_plugins))
     return jobs
 

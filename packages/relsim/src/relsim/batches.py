@@ -357,22 +357,39 @@ def run_batches(
     initializer: Callable[..., None] | None = None,
     initargs: tuple[Any, ...] = (),
     workers: int = 1,
+    pool: concurrent.futures.Executor | None = None,
 ) -> Iterator[BatchOutput]:
     """``function(*arguments, batch)`` of every batch, in completion order (in order with one worker).
 
     With several workers the batches run in a :func:`host_pool`, with a bounded look-ahead that keeps
-    memory flat.
+    memory flat; ``pool``: run them in this pool instead (one that several runs share, set up by its
+    owner: ``initializer`` is not used then), at most ``2 x workers`` at a time.
     """
+    if pool is not None:
+        yield from _in_pool(pool, function, todo, arguments, window=2 * workers)
+        return
     if workers == 1:
         if initializer is not None:
             initializer(*initargs)
         for batch in todo:
             yield function(*arguments, batch)
         return
-    with host_pool(workers, initializer=initializer, initargs=initargs) as pool:
-        window = 2 * workers
-        queue = iter(todo)
-        running = set()
+    with host_pool(workers, initializer=initializer, initargs=initargs) as own:
+        yield from _in_pool(own, function, todo, arguments, window=2 * workers)
+
+
+def _in_pool(
+    pool: concurrent.futures.Executor,
+    function: Callable[..., BatchOutput],
+    todo: list[range],
+    arguments: tuple[Any, ...],
+    *,
+    window: int,
+) -> Iterator[BatchOutput]:
+    """The batches submitted to ``pool``, at most ``window`` at a time, yielded as they finish."""
+    queue = iter(todo)
+    running = set()
+    try:
         for batch in queue:
             running.add(pool.submit(function, *arguments, batch))
             if len(running) >= window:
@@ -384,3 +401,6 @@ def run_batches(
                 following = next(queue, None)
                 if following is not None:
                     running.add(pool.submit(function, *arguments, following))
+    finally:
+        for future in running:  # stopped early (an error, an interrupt): a shared pool drops what is queued
+            future.cancel()
