@@ -373,19 +373,23 @@ def test_make_task_hands_its_batches_to_the_default_processes_of_its_device(monk
     assert raised.value.args == (expected,)
 
 
-def test_files_made_with_one_shared_pool_start_its_processes_once_and_hold_the_same_scenes(cut_file, tmp_path):
-    started = []
+def test_files_made_with_one_shared_pool_start_its_processes_once_and_hold_the_same_scenes(cut_file, tmp_path, monkeypatch):
+    started, handed = [], []
+    run_batches = relprecond.make.run_batches
+    monkeypatch.setattr(relprecond.make, "run_batches", lambda *a, **k: handed.append(k["pool"]) or run_batches(*a, **k))
     with task_pool("cpu", 2) as pool:
         first = pool.executor
         pool.executor = lambda: started.append(1) or first()  # count the files that use the processes
         make_task(tmp_path / "a.mcap", CONFIG, pool=pool)
         make_task(tmp_path / "b.mcap", dataclasses.replace(CONFIG, batch_size=2), pool=pool)
-        assert len(started) == 2 and first() is first()  # one pool, both files
+        assert len(started) == 2 and first() is first() is not None and handed == [first(), first()]  # one pool
         make_task(tmp_path / "a.mcap", CONFIG, pool=pool, resume=True)  # nothing to make: not handed out
         assert len(started) == 2
         with pytest.raises(ValueError, match="workers or a pool"):
             make_task(tmp_path / "c.mcap", CONFIG, pool=pool, workers=2)
     assert raw_messages(tmp_path / "a.mcap") == raw_messages(tmp_path / "b.mcap") == raw_messages(cut_file)
+    with pytest.raises(ValueError, match="shut down"):
+        pool.executor()
     with task_pool("cpu", 1) as single:  # one worker: this process computes, no pool starts
         assert single.executor() is None
         make_task(tmp_path / "d.mcap", CONFIG, pool=single)

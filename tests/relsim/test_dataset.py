@@ -252,21 +252,47 @@ def _batch_output(batch):
 def test_batches_in_a_shared_pool_run_a_window_at_a_time_and_a_stopped_run_drops_its_queue():
     import concurrent.futures
     import threading
+    import time
 
     from relsim.batches import run_batches
 
     todo = [range(i, i + 1) for i in range(12)]
     gate, calls = threading.Event(), []
 
+    def held_briefly(batch):
+        time.sleep(0.01)
+        return _batch_output(batch)
+
     def held(batch):
         calls.append(batch.start)
         if batch.start:  # all but the first wait until the run has been stopped
-            gate.wait(5)
+            gate.wait(30)
         return _batch_output(batch)
 
-    with concurrent.futures.ThreadPoolExecutor(2) as pool:
-        outputs = list(run_batches(_batch_output, todo, workers=2, pool=pool))
-        assert sorted(o[0][0][0] for o in outputs) == list(range(12))
+    class Counted(concurrent.futures.ThreadPoolExecutor):
+        """Records the most batches submitted and not yet done at once."""
+
+        outstanding, most = 0, 0
+
+        def submit(self, *args, **kwargs):
+            future = super().submit(*args, **kwargs)
+            with lock:
+                Counted.outstanding += 1
+                Counted.most = max(Counted.most, Counted.outstanding)
+            future.add_done_callback(lambda _: done())
+            return future
+
+    lock = threading.Lock()
+
+    def done():
+        with lock:
+            Counted.outstanding -= 1
+
+    with Counted(2) as pool:
+        outputs = list(run_batches(held_briefly, todo, workers=2, pool=pool))
+        assert sorted(o[0][0][0] for o in outputs) == list(range(12)) and Counted.most == 4  # 2 x workers
+        with pytest.raises(ValueError, match="pool or an initializer"):
+            next(run_batches(_batch_output, todo, workers=2, pool=pool, initializer=print))
         results = run_batches(held, todo, workers=2, pool=pool)  # a window of 4 submitted: batches 0 to 3
         assert next(results)[0] == [(0, bytes([0]))]
         results.close()  # stopped: what still waits in the queue (batch 3 at least) is cancelled

@@ -236,8 +236,12 @@ def run_make(args: argparse.Namespace) -> int:
     if len(configs) == 1:
         return _make_files(args, configs, workers=workers, pool=None)
     # --preset: the files share one pool of processes, started once
-    with task_pool(configs[0][1].generation.sensing.device, workers) as pool:
-        return _make_files(args, configs, workers=None, pool=pool)
+    try:
+        with task_pool(configs[0][1].generation.sensing.device, workers) as pool:
+            return _make_files(args, configs, workers=None, pool=pool)
+    except KeyboardInterrupt:  # a second Ctrl-C while the pool winds down
+        print("\nrelprecond: interrupted; the finished batches are kept; rerun with --resume", file=sys.stderr)
+        return 130
 
 
 def _make_files(

@@ -233,11 +233,15 @@ class TaskPool:
 
     def __init__(self, workers: int, stack: contextlib.ExitStack) -> None:
         self.workers = workers
+        self.closed = False
         self._stack = stack
         self._executor: concurrent.futures.Executor | None = None
 
     def executor(self) -> concurrent.futures.Executor | None:
-        """The processes, started now if not yet (None for one worker)."""
+        """The processes, started now if not yet (None for one worker). Call it from a thread that
+        outlives the pool (the main thread): the processes are tied to the thread that starts them."""
+        if self.closed:
+            raise ValueError("this task pool has been shut down (use it inside its task_pool block)")
         if self.workers > 1 and self._executor is None:
             self._executor = self._stack.enter_context(host_pool(self.workers))
         return self._executor
@@ -248,7 +252,11 @@ def task_pool(device: str, workers: int | None = None) -> Iterator[TaskPool]:
     """A :class:`TaskPool` of ``workers`` processes for making task files on ``device`` (default
     :func:`default_workers`), shut down on leaving the block."""
     with contextlib.ExitStack() as stack:
-        yield TaskPool(max(1, workers or default_workers(device)), stack)
+        pool = TaskPool(max(1, workers or default_workers(device)), stack)
+        try:
+            yield pool
+        finally:
+            pool.closed = True
 
 
 def make_task(

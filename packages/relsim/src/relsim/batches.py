@@ -366,6 +366,8 @@ def run_batches(
     owner: ``initializer`` is not used then), at most ``2 x workers`` at a time.
     """
     if pool is not None:
+        if initializer is not None:
+            raise ValueError("a shared pool is set up by its owner: give run_batches a pool or an initializer")
         yield from _in_pool(pool, function, todo, arguments, window=2 * workers)
         return
     if workers == 1:
