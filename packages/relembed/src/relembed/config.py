@@ -17,7 +17,7 @@ from relembed.data import POSITION_RATIOS
 from relembed.losses import LOSS_PRESETS, LossConfig
 from relembed.models import ENCODERS, build_encoder
 from relvox import Grid
-from relvox.checks import positive, positive_int
+from relvox.checks import non_negative_int, positive, positive_int
 from relvox.options import option
 
 
@@ -126,8 +126,7 @@ class TrainConfig:
             raise ValueError(f"pool must be three integers >= 1, got {self.pool!r}")
         for name in ("grid", "batch_size", "epochs", "voxel_samples"):
             positive_int(name, getattr(self, name))
-        if isinstance(self.head_epochs, bool) or not isinstance(self.head_epochs, int) or self.head_epochs < 0:
-            raise ValueError(f"head_epochs must be an integer >= 0, got {self.head_epochs!r}")
+        non_negative_int("head_epochs", self.head_epochs)
         if self.head_epochs and not any(
             getattr(LOSS_PRESETS[self.losses], f"{name}_prediction") for name in ("position", "orientation", "contact")
         ):

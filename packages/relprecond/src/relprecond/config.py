@@ -134,8 +134,7 @@ class ProbeConfig:
             raise ValueError("task_files: give at least one task file")
         if isinstance(self.folds, bool) or not isinstance(self.folds, int) or self.folds < 2:
             raise ValueError(f"folds must be an integer >= 2, got {self.folds!r}")
-        if isinstance(self.untrained_seed, bool) or not isinstance(self.untrained_seed, int) or self.untrained_seed < 0:
-            raise ValueError(f"untrained_seed must be an integer >= 0, got {self.untrained_seed!r}")
+        checks.non_negative_int("untrained_seed", self.untrained_seed)
 
 
 def _config_of_probe(data: Any) -> Any:

@@ -47,6 +47,13 @@ def finite_array(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray
     return array
 
 
+def non_negative_int(name: str, value: int) -> int:
+    """Return ``value``, or raise if it is not a Python integer >= 0 (a bool is not one)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+    return value
+
+
 def positive_int(name: str, value: int) -> int:
     """Return ``value`` as an int, or raise if it is not an integer >= 1."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:

@@ -19,7 +19,7 @@ from relprecond.schema import TaskScene
 from relsim.config import MultiBodyPhysics
 from relsim.multibody import MultiBodyScene, MultiBodySimulator, RigidBody
 from relvox import Grid, SceneObject, argtypes, scene_channels
-from relvox.checks import non_negative, positive, positive_int, probability
+from relvox.checks import non_negative, non_negative_int, positive, positive_int, probability
 from relvox.options import option
 from relvox.sensor import DepthNoise, Sensor, SensorConfig, default_rig, workspace_grid
 
@@ -40,8 +40,7 @@ class Pool:
     scenes: int
 
     def __post_init__(self) -> None:
-        if isinstance(self.count, bool) or not isinstance(self.count, int) or self.count < 0:
-            raise ValueError(f"pool.count must be an integer >= 0, got {self.count!r}")
+        non_negative_int("pool.count", self.count)
         if self.family not in FAMILIES:
             raise ValueError(f"pool.family must be one of {', '.join(FAMILIES)}, got {self.family!r}")
         if self.part not in PARTS:
@@ -142,16 +141,13 @@ class GenerationConfig:
         return max(self.candidates_per_round, shared // max(pending, 1))
 
     def __post_init__(self) -> None:
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+        non_negative_int("seed", self.seed)
         probability("positive_fraction", self.positive_fraction)
         positive_int("max_attempts", self.max_attempts)
         if self.per_round is not None:
             positive_int("per_round", self.per_round)
-        if self.round_candidates is not None and (
-            isinstance(self.round_candidates, bool) or not isinstance(self.round_candidates, int) or self.round_candidates < 0
-        ):
-            raise ValueError(f"round_candidates must be an integer >= 0 or None, got {self.round_candidates!r}")
+        if self.round_candidates is not None:
+            non_negative_int("round_candidates", self.round_candidates)
         positive("settle_time", self.settle_time)
         positive("settle_threshold", self.settle_threshold)
 
