@@ -4,9 +4,11 @@ import numpy as np
 import pytest
 
 from relsim.config import MultiBodyPhysics
+from relsim.engine import add_shape, new_builder, shape_config, transform
+from relsim.inertia import mass_properties
 from relsim.mujoco_reference import simulate_multibody_reference
 from relsim.multibody import DrivenTool, MultiBodyScene, MultiBodySimulator, RigidBody
-from relvox import Cuboid, Cylinder, Pose, SceneObject, Sphere
+from relvox import Cuboid, Cylinder, Knife, MeshShape, Pose, SceneObject, Sphere
 
 PHYSICS = MultiBodyPhysics()
 
@@ -130,3 +132,29 @@ def test_bad_durations_and_bodies_are_refused(simulator):
         RigidBody(())
     with pytest.raises(ValueError, match="multibody.sample_period"):
         MultiBodyPhysics(sample_period=0.05)
+
+
+def test_body_mass_properties_match_the_builders_own_integration_of_the_shapes():
+    """A turned body of a box, a cylinder, a sphere and a knife: what the simulator hands the builder
+    equals what Newton's builder integrates from the shapes at a density."""
+    density = 700.0
+    frame = Pose.from_euler((0.1, -0.2, 0.3), roll=0.3, pitch=-0.5, yaw=1.1)
+    parts = [
+        (Cuboid((0.1, 0.05, 0.03)), Pose.identity()),
+        (Cylinder(0.02, 0.08), Pose.from_euler((0.07, 0.0, 0.04), roll=1.2)),
+        (Sphere(0.03), Pose.from_xyz_yaw((-0.06, 0.05, 0.0))),
+        (Knife(), Pose.from_euler((0.0, -0.08, 0.02), pitch=0.4, yaw=-0.7)),
+    ]
+    builder = new_builder(gravity=9.81)
+    index = builder.add_body(xform=transform(frame))
+    cfg = shape_config(friction=0.5, contact_gap=0.001, density=density)
+    for shape, pose in parts:
+        add_shape(builder, index, shape, pose, cfg)
+    mass, com, inertia = mass_properties(parts, density)
+    np.testing.assert_allclose(mass, builder.body_mass[index], rtol=1e-6)
+    np.testing.assert_allclose(com, np.array(builder.body_com[index]), atol=1e-7)
+    np.testing.assert_allclose(inertia, np.array(builder.body_inertia[index]).reshape(3, 3), rtol=1e-4, atol=1e-10)
+    assert np.linalg.eigvalsh(inertia).min() > 0
+    box_mesh = Cuboid((0.02, 0.02, 0.02)).mesh()
+    with_mesh = [parts[0], (MeshShape(box_mesh.vertices, box_mesh.faces), Pose.identity())]
+    assert mass_properties(with_mesh, density) is None  # the builder integrates meshes

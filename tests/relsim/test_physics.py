@@ -341,7 +341,7 @@ def test_cuda_requested_without_a_gpu_is_refused():
 
 
 def test_inertia_of_the_solids():
-    from relsim.pair_world import solid_inertia
+    from relsim.inertia import solid_inertia
     from relsim.physics import rotation_vector
 
     np.testing.assert_allclose(solid_inertia(Sphere(0.1), 2.0), np.eye(3) * 0.008)

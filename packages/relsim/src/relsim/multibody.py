@@ -26,6 +26,7 @@ from relsim.engine import (
     transform,
     warp_and_newton,
 )
+from relsim.inertia import mass_properties
 from relvox import Pose, SceneObject
 from relvox.checks import finite_array, positive
 from relvox.scene import transformed_bounds
@@ -227,12 +228,21 @@ class _MultiBodyWorld:
             ids = []
             for body in scene.bodies:
                 density = physics.density if body.density is None else body.density
-                cfg = shape_config(friction=physics.friction, contact_gap=physics.contact_gap, density=density)
                 frame = body.pose
-                index = builder.add_body(xform=transform(frame), label=body.name)
                 to_body = frame.inverse()
-                for part in body.parts:
-                    add_shape(builder, index, part.shape, to_body.compose(part.pose), cfg)
+                # The body frame is the first part's: its pose there is the identity, not a rounded one.
+                first, *others = body.parts
+                parts = [(first.shape, Pose.identity()), *((p.shape, to_body.compose(p.pose)) for p in others)]
+                props = mass_properties(parts, density)
+                if props is None:  # a mesh part: the builder integrates the shapes of this density
+                    cfg = shape_config(friction=physics.friction, contact_gap=physics.contact_gap, density=density)
+                    index = builder.add_body(xform=transform(frame), label=body.name)
+                else:  # given whole, the shapes add no mass of their own
+                    mass, com, inertia = props
+                    cfg = static_cfg
+                    index = builder.add_body(xform=transform(frame), mass=mass, com=tuple(com), inertia=inertia, label=body.name)
+                for shape, pose in parts:
+                    add_shape(builder, index, shape, pose, cfg)
                 ids.append(index)
             self.body_ids.append(ids)
             if scene.tool is None:

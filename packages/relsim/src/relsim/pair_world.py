@@ -18,6 +18,7 @@ import numpy as np
 
 from relsim.config import PhysicsConfig
 from relsim.engine import Engine, add_driven_body, add_shape, check_finite, kernels, new_builder, shape_config, warp_and_newton
+from relsim.inertia import solid_inertia
 from relsim.scenes import PairScene
 from relvox import Cuboid, Cylinder, Pose, SceneObject, Sphere
 from relvox.pose import quaternion_from_rotation
@@ -32,20 +33,6 @@ _PARKED_ANCHOR_Z, _PARKED_REFERRANT_Z = -100.0, 100.0
 #: smallest referrant of the default sampler (a 4 cm sphere of 0.5 kg: 8e-5), enough to keep the
 #: mass matrix of a tumbling referrant invertible at the coordinates' singularity.
 RELEASE_ARMATURE = 1e-5
-
-
-def solid_inertia(shape: Any, mass: float) -> np.ndarray:
-    """(3, 3) inertia [kg m^2] about the centre of a uniform solid primitive of ``mass``."""
-    if isinstance(shape, Cuboid):
-        a, b, c = shape.size
-        return np.diag([b * b + c * c, a * a + c * c, a * a + b * b]) * mass / 12.0
-    if isinstance(shape, Cylinder):
-        r, h = shape.radius, shape.height
-        side = mass * (3 * r * r + h * h) / 12.0
-        return np.diag([side, side, 0.5 * mass * r * r])
-    if isinstance(shape, Sphere):
-        return np.eye(3) * 0.4 * mass * shape.radius**2
-    raise ValueError(f"relsim simulates cuboids, cylinders and spheres, got {shape.kind!r}")
 
 
 def reusable(scenes: Sequence[PairScene]) -> bool:
