@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from relsim.config import MultiBodyPhysics
-from relsim.engine import add_shape, new_builder, shape_config, transform
+from relsim.engine import add_free_body, add_shape, new_builder, shape_config, transform
 from relsim.inertia import mass_properties
 from relsim.mujoco_reference import simulate_multibody_reference
 from relsim.multibody import DrivenTool, MultiBodyScene, MultiBodySimulator, RigidBody
@@ -158,3 +158,41 @@ def test_body_mass_properties_match_the_builders_own_integration_of_the_shapes()
     box_mesh = Cuboid((0.02, 0.02, 0.02)).mesh()
     with_mesh = [parts[0], (MeshShape(box_mesh.vertices, box_mesh.faces), Pose.identity())]
     assert mass_properties(with_mesh, density) is None  # the builder integrates meshes
+
+
+def test_a_free_body_is_the_model_newtons_add_body_makes():
+    """Two turned bodies, one given its mass properties and one left to its shapes' density, in two
+    worlds: every joint, body and articulation array of the finalized model equals add_body's."""
+    poses = [Pose.from_euler((0.1, -0.2, 0.3), roll=0.3, pitch=-0.5, yaw=1.1), Pose.from_xyz_yaw((0.0, 0.4, 0.1), 2.0)]
+    inertia = np.diag([1e-3, 2e-3, 3e-3])
+    cfg = shape_config(friction=0.5, contact_gap=0.001, density=500.0)
+
+    def build(add):
+        builder = new_builder(gravity=9.81)
+        for k, pose in enumerate(poses):
+            builder.begin_world()
+            given = dict(mass=0.7, com=(0.01, 0.0, -0.02), inertia=inertia) if k == 0 else {}
+            index = add(builder, xform=transform(pose), label=f"block_{k}", **given)
+            add_shape(builder, index, Cuboid((0.1, 0.05, 0.03)), None, cfg)
+            builder.end_world()
+        return builder.finalize(device="cpu")
+
+    ours = build(add_free_body)
+    theirs = build(lambda builder, **options: builder.add_body(**options))
+    names = (
+        *("joint_" + n for n in ("type", "parent", "child", "q", "qd", "q_start", "qd_start", "axis", "dof_dim")),
+        *("joint_" + n for n in ("X_p", "X_c", "limit_lower", "limit_upper", "limit_ke", "limit_kd", "target_ke")),
+        *("joint_" + n for n in ("target_kd", "target_mode", "armature", "effort_limit", "velocity_limit")),
+        *("joint_" + n for n in ("friction", "enabled", "world", "articulation")),
+        *("body_" + n for n in ("q", "mass", "com", "inertia", "inv_mass", "world")),
+        "articulation_start",
+        "articulation_world",
+        "shape_collision_filter_pairs",
+    )
+    for name in names:
+        mine, reference = getattr(ours, name), getattr(theirs, name)
+        if hasattr(reference, "numpy"):
+            np.testing.assert_array_equal(mine.numpy(), reference.numpy(), err_msg=name)
+        else:
+            assert mine == reference, name
+    assert ours.joint_label == theirs.joint_label and ours.articulation_label == theirs.articulation_label

@@ -127,6 +127,48 @@ def add_shape(builder: Any, body: int, shape: Shape, pose: Pose | None, cfg: Any
     raise ValueError(f"relsim simulates cuboids, cylinders, spheres, knives and meshes, got {shape.kind!r}")
 
 
+@functools.cache
+def _free_axes() -> tuple[Any, ...]:
+    """The six unlimited, undriven axes of a free joint (x, y, z linear, then angular), made once: Newton
+    makes them anew for every free joint, normalising each axis with warp's Python-scope operators,
+    about a third of a task batch's model build on the host. ``add_joint`` reads their values and keeps
+    none of them but the axis vector, which nothing writes."""
+    _, newton = warp_and_newton()
+    unit = (newton.Axis.X, newton.Axis.Y, newton.Axis.Z)
+    return tuple(newton.ModelBuilder.JointDofConfig.create_unlimited(axis) for axis in (*unit, *unit))
+
+
+def add_free_body(
+    builder: Any,
+    *,
+    xform: Any,
+    mass: float = 0.0,
+    com: tuple[float, float, float] | None = None,
+    inertia: np.ndarray | None = None,
+    label: str | None = None,
+) -> int:
+    """A body at the warp transform ``xform`` on a free joint to the world, in an articulation of its own:
+    what ``ModelBuilder.add_body`` makes (``mass`` [kg], ``com`` [m] in the body frame, (3, 3)
+    ``inertia`` [kg m^2] about the centre of mass; 0 and None leave them to the shapes), with the free
+    joint's axes made once (:func:`_free_axes`). Returns the body's index."""
+    _, newton = warp_and_newton()
+    axes = _free_axes()
+    body = builder.add_link(xform=xform, com=com, inertia=inertia, mass=mass, label=label)
+    joint = builder.add_joint(
+        newton.JointType.FREE,
+        -1,
+        body,
+        label=f"{label}_free_joint" if label else None,
+        linear_axes=list(axes[:3]),
+        angular_axes=list(axes[3:]),
+    )
+    # A free joint to the world with identity anchors: its coordinates are the body's pose (position, xyzw).
+    start = builder.joint_q_start[joint]
+    builder.joint_q[start : start + 7] = list(xform)
+    builder.add_articulation([joint], label=f"{label}_articulation" if label else None)
+    return body
+
+
 def add_driven_body(
     builder: Any,
     *,

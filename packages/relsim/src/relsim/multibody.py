@@ -17,6 +17,7 @@ from relsim.config import MultiBodyPhysics
 from relsim.engine import (
     Engine,
     add_driven_body,
+    add_free_body,
     add_shape,
     check_device,
     check_finite,
@@ -236,11 +237,13 @@ class _MultiBodyWorld:
                 props = mass_properties(parts, density)
                 if props is None:  # a mesh part: the builder integrates the shapes of this density
                     cfg = shape_config(friction=physics.friction, contact_gap=physics.contact_gap, density=density)
-                    index = builder.add_body(xform=transform(frame), label=body.name)
+                    index = add_free_body(builder, xform=transform(frame), label=body.name)
                 else:  # given whole, the shapes add no mass of their own
                     mass, com, inertia = props
                     cfg = static_cfg
-                    index = builder.add_body(xform=transform(frame), mass=mass, com=tuple(com), inertia=inertia, label=body.name)
+                    index = add_free_body(
+                        builder, xform=transform(frame), mass=mass, com=tuple(com), inertia=inertia, label=body.name
+                    )
                 for shape, pose in parts:
                     add_shape(builder, index, shape, pose, cfg)
                 ids.append(index)

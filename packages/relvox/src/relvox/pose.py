@@ -116,7 +116,7 @@ class Pose:
     @classmethod
     def identity(cls) -> Pose:
         """The pose that leaves points where they are."""
-        return cls()
+        return cls.trusted(np.zeros(3), np.eye(3))
 
     @classmethod
     def from_xyz_yaw(cls, position: object, yaw: float = 0.0) -> Pose:
@@ -141,11 +141,13 @@ class Pose:
     def inverse(self) -> Pose:
         """The transform from the parent frame back into the body frame."""
         rotation_t = self.rotation.T
-        return Pose(-(rotation_t @ self.position), rotation_t)
+        return Pose.trusted(-(rotation_t @ self.position), rotation_t.copy())
 
     def compose(self, other: Pose) -> Pose:
-        """``self * other``: first ``other``, then ``self`` (``other`` is expressed in this pose's body frame)."""
-        return Pose(self.rotation @ other.position + self.position, self.rotation @ other.rotation)
+        """``self * other``: first ``other``, then ``self`` (``other`` is expressed in this pose's body frame).
+
+        Both are valid poses, so their product is one (to rounding): it is not checked again."""
+        return Pose.trusted(self.rotation @ other.position + self.position, self.rotation @ other.rotation)
 
     def transform_points(self, points: np.ndarray) -> np.ndarray:
         """Map (..., 3) points from the body frame into the parent frame [m]."""
