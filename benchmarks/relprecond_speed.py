@@ -197,8 +197,11 @@ def make_seconds(
 
 
 def world_seconds(tasks: list[str], device: str, *, counts: list[int], repeats: int) -> list[dict[str, Any]]:
-    """Seconds of building and of stepping one physics model of ``count`` candidates of each task (the
-    fastest of ``repeats``; the first judging on a device also compiles, so a warm-up runs first)."""
+    """Seconds of building and of stepping one physics model of ``count`` candidates of each task: each the
+    fastest of ``repeats``, taken apart so that a slow build is not hidden behind a fast step, and the first
+    build of each count apart again. A warm-up of 2 candidates compiles the kernels first; on CUDA Newton's
+    solver compiles some kernels for a model's sizes (dofs a world, world count), which a first build of a
+    larger model then pays, the fastest not."""
     from relprecond.splits import preset_pools
     from relprecond.tasks import GenerationConfig, task_generator
     from relprecond.tasks.common import candidate_rng
@@ -216,9 +219,9 @@ def world_seconds(tasks: list[str], device: str, *, counts: list[int], repeats: 
             best: dict[str, float] = {}
             for _ in range(repeats):
                 generator.judge(drawn[:count], simulator, generation.settle_time)
-                seconds = dict(simulator.last_seconds)
-                if not best or seconds["step"] < best["step"]:
-                    best = seconds
+                best.setdefault("first_build", simulator.last_seconds["build"])
+                for phase, seconds in simulator.last_seconds.items():
+                    best[phase] = min(seconds, best.get(phase, seconds))
             rows.append({"task": task, "objects": pool.count, "candidates": count, **{f"{k}_s": v for k, v in best.items()}})
             print(f"worlds {task}: {count} candidates, build {best['build']:.2f} s, step {best['step']:.2f} s", flush=True)
     return rows
@@ -347,13 +350,14 @@ def markdown(result: dict[str, Any]) -> list[str]:
     if result.get("worlds"):
         lines += [
             "One physics model of a task's candidates (of its paper-preset pool of the most objects): seconds to build"
-            f" it and to step it through the task's whole simulation (the fastest of {settings['repeats']} runs).",
+            f" it and to step it through the task's whole simulation (each the fastest of {settings['repeats']} runs),"
+            " and its first build (with any kernel compiled for its sizes).",
             "",
-            "| task | objects | candidates | build s | step s | step ms per candidate |",
-            "|---|---|---|---|---|---|",
+            "| task | objects | candidates | first build s | build s | step s | step ms per candidate |",
+            "|---|---|---|---|---|---|---|",
             *(
-                f"| {r['task']} | {r['objects']} | {r['candidates']} | {r['build_s']:.2f} | {r['step_s']:.2f} | "
-                f"{1e3 * r['step_s'] / r['candidates']:.1f} |"
+                f"| {r['task']} | {r['objects']} | {r['candidates']} | {r['first_build_s']:.2f} | "
+                f"{r['build_s']:.2f} | {r['step_s']:.2f} | {1e3 * r['step_s'] / r['candidates']:.1f} |"
                 for r in result["worlds"]
             ),
             "",

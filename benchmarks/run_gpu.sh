@@ -24,7 +24,7 @@
 #   make-batches:   make-task of sweeping's paper-preset pools cut to SCENES (default 32) a pool, with 4 and 8
 #                    processes and 16 and 64 scenes a batch (benchmarks/relprecond_speed.py; its stepping waits
 #                    for the card with 8 processes of 16)
-#   worlds:         one physics model of 16 to 1,024 candidates of each task: build and step seconds
+#   worlds:         one physics model of 16 to 1,024 candidates of each task: build (first and fastest) and step seconds
 #   make-rounds:    make-task of the whole paper preset (timed), then sweeping's pools cut to SCENES (default
 #                    40) a pool with the rounds' shared candidates and without (--round-candidates 0)
 #   cnn-cells:      the CNN baselines' paper-scale cells (ResNet-18, ResNet-34, VGG*) on split 345-7 of UNSTACK,
@@ -126,11 +126,13 @@ case "${1:-card}" in
   worlds)
     card=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o '[A-Z][0-9]\{2,4\}' | head -1 | tr A-Z a-z)
     python3 benchmarks/relprecond_speed.py --device cuda:0 --parts worlds --make-tasks sweep unstack cut \
-      --worlds 16 64 256 1024 --repeats 1 --out "$out/relprecond_worlds-cuda-$card.md" | tee "$out/worlds.txt"
+      --worlds 16 64 256 1024 --repeats 2 --out "$out/relprecond_worlds-cuda-$card.md" | tee "$out/worlds.txt"
     ;;
   make-rounds)
     card=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o '[A-Z][0-9]\{2,4\}' | head -1 | tr A-Z a-z)
-    for t in "cut --counts 0" "unstack --counts 3" "sweep --counts 3"; do
+    # A warm-up of every object count of the preset: on CUDA Newton's solver compiles some kernels for a
+    # model's dofs a world (docs/design/tasks.md), which the timed run would otherwise pay.
+    for t in "cut --counts 0 1 2 3 4" "unstack --counts 3 4 5 6 7" "sweep --counts 3 4 6"; do
       python3 -m relprecond make-task $t --scenes 1 --device cuda:0 --out "$work/warm.mcap" --force --no-progress
     done
     ( time python3 -m relprecond make-task --preset paper --out-dir "$work/tasks" --device cuda:0 --no-progress --force ) \
