@@ -132,8 +132,9 @@ case "${1:-card}" in
     card=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o '[A-Z][0-9]\{2,4\}' | head -1 | tr A-Z a-z)
     # A warm-up of every object count of the preset: on CUDA Newton's solver compiles some kernels for a
     # model's dofs a world (docs/design/tasks.md), which the timed run would otherwise pay.
-    for t in "cut --counts 0 1 2 3 4" "unstack --counts 3 4 5 6 7" "sweep --counts 3 4 6"; do
-      python3 -m relprecond make-task $t --scenes 1 --device cuda:0 --out "$work/warm.mcap" --force --no-progress
+    for t in cut unstack sweep; do
+      counts=$(python3 -c "from relprecond.splits import preset_pools; print(*sorted({p.count for p in preset_pools('$t', 'paper')}))")
+      python3 -m relprecond make-task "$t" --counts $counts --scenes 1 --device cuda:0 --out "$work/warm.mcap" --force --no-progress
     done
     ( time python3 -m relprecond make-task --preset paper --out-dir "$work/tasks" --device cuda:0 --no-progress --force ) \
       2>&1 | tail -40 | tee "$out/relprecond_make-cuda-$card-paper.txt"
