@@ -126,6 +126,19 @@ def test_knife_has_a_cutting_edge_on_the_blade():
     assert knife.volume() == pytest.approx(0.12 * 0.003 * 0.03 + 0.1 * 0.02 * 0.025)
 
 
+def test_a_posed_knife_is_the_union_of_its_posed_boxes():
+    knife = Knife(blade_size=(0.12, 0.003, 0.03), handle_size=(0.1, 0.02, 0.025))
+    pose = Pose.from_euler((0.1, -0.2, 0.3), roll=0.4, pitch=-0.7, yaw=2.0)
+    lower, upper = knife.local_bounds()
+    points = pose.transform_points(np.random.default_rng(3).uniform(lower - 0.005, upper + 0.005, size=(20_000, 3)))
+    inside_knife = knife.contains(pose.inverse().transform_points(points))
+    inside_boxes = np.zeros(len(points), dtype=bool)
+    for box, box_pose in knife.posed_boxes(pose):
+        inside_boxes |= box.contains(box_pose.inverse().transform_points(points))
+    assert 1_000 < inside_knife.sum() < 19_000
+    np.testing.assert_array_equal(inside_boxes, inside_knife)
+
+
 def test_shape_and_object_specs_round_trip():
     rng = np.random.default_rng(3)
     shapes = [sample_primitive(rng) for _ in range(6)] + [Knife(), MeshShape.from_trimesh(trimesh.creation.icosphere(1, 0.05))]

@@ -110,7 +110,7 @@ def add_shape(builder: Any, body: int, shape: Shape, pose: Pose | None, cfg: Any
     boxes; a :class:`relvox.MeshShape` becomes a triangle mesh."""
     if isinstance(shape, Knife):
         frame = pose if pose is not None else Pose.identity()
-        indices = [add_shape(builder, body, box, frame.compose(Pose(centre, np.eye(3))), cfg) for centre, box in shape.boxes()]
+        indices = [add_shape(builder, body, box, box_pose, cfg) for box, box_pose in shape.posed_boxes(frame)]
         return indices[0]
     xform = None if pose is None else transform(pose)
     if isinstance(shape, Cuboid):

@@ -37,7 +37,7 @@ def mass_properties(parts: Iterable[tuple[Shape, Pose]], density: float) -> tupl
     solids: list[tuple[Shape, Pose]] = []
     for shape, pose in parts:
         if isinstance(shape, Knife):
-            solids.extend((box, pose.compose(Pose(centre, np.eye(3)))) for centre, box in shape.boxes())
+            solids.extend(shape.posed_boxes(pose))
         elif isinstance(shape, Cuboid | Cylinder | Sphere):
             solids.append((shape, pose))
         else:

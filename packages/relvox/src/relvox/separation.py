@@ -61,11 +61,10 @@ class _ConvexPart:
 
 def _convex_parts(obj: SceneObject) -> list[_ConvexPart] | None:
     """The convex primitives whose union is ``obj``, or None for a mesh shape (not checked)."""
-    rotation, centre = obj.pose.rotation, obj.pose.position
     if isinstance(obj.shape, Knife):
-        return [_ConvexPart(box, centre + rotation @ offset, rotation) for offset, box in obj.shape.boxes()]
+        return [_ConvexPart(box, pose.position, pose.rotation) for box, pose in obj.shape.posed_boxes(obj.pose)]
     if isinstance(obj.shape, (Cuboid, Cylinder, Sphere)):
-        return [_ConvexPart(obj.shape, np.asarray(centre, dtype=float), np.asarray(rotation, dtype=float))]
+        return [_ConvexPart(obj.shape, np.asarray(obj.pose.position, dtype=float), np.asarray(obj.pose.rotation, dtype=float))]
     return None
 
 

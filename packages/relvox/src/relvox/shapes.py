@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import numpy as np
 
 from relvox.checks import finite_array, positive
+from relvox.pose import Pose
 
 if TYPE_CHECKING:  # trimesh is imported lazily: only meshes need it
     import trimesh
@@ -208,6 +209,11 @@ class Knife(Shape):
     def boxes(self) -> tuple[tuple[np.ndarray, Cuboid], ...]:
         """The handle and the blade as ((3,) centre in the body frame [m], cuboid), for simulators."""
         return tuple((np.array([centre, 0.0, 0.0]), Cuboid(size)) for centre, size in self._parts())
+
+    def posed_boxes(self, pose: Pose) -> tuple[tuple[Cuboid, Pose], ...]:
+        """The handle and the blade as (cuboid, its pose in the frame ``pose`` is given in): the knife's
+        parts for simulators, mass properties and separation tests."""
+        return tuple((box, pose.compose(Pose.trusted(centre, np.eye(3)))) for centre, box in self.boxes())
 
     def contains_xyz(self, x: Any, y: Any, z: Any) -> Any:
         (hc, hs), (bc, bs) = self._parts()
