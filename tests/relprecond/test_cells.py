@@ -7,6 +7,7 @@ import time
 import pytest
 
 import relprecond.cells
+import relprecond.evaluate
 from relprecond.cells import CellJob, cached_result, cell_device, run_cells, work_units
 from relprecond.config import EvalConfig
 from relprecond.inputs import Encoder, file_digest, relation_cache_path
@@ -129,3 +130,36 @@ def test_cells_of_models_on_relations_go_to_the_cpu_and_those_on_grids_or_scenes
     assert where["gnn_sparse"] == where["discrete_rel"] == where["centroid"] == "cpu"
     assert cell_device(registry, "gnn", "cuda:0", host=False) == "cuda:0"
     assert cell_device(registry, "vgg", "cpu", host=True) == "cpu"
+
+
+def test_cells_that_train_alike_train_once_and_score_as_if_each_had_trained(unstack_file, encoder, tmp_path, monkeypatch):
+    digest = file_digest(unstack_file)
+    again = Split("3-3 again", "unstack", SPLIT.train, SPLIT.test, "the same training pools")
+
+    def job(plugin, split, seeds=(0, 1)):
+        config = EvalConfig(plugin, unstack_file, split, encoder, seeds, folds=2, scale="demo", grid_pool=4)
+        return CellJob(tmp_path / split.name / f"{plugin}-{len(seeds)}.json", config, digest)
+
+    plugins = ("gnn_sparse", "centroid_box", "vgg")
+    jobs = [job(plugin, split) for split in (SPLIT, again) for plugin in plugins] + [job("centroid_box", again, (0,))]
+    registry = relprecond.cells.load_registry()
+    assert sorted(len(unit) for unit in work_units(jobs, registry)) == [1, 2, 2, 2]
+    trainings = []
+    fit_models = relprecond.evaluate.fit_models
+
+    def counted(cell, config, *args, **kwargs):
+        trainings.append((config.plugin, len(config.seeds)))
+        return fit_models(cell, config, *args, **kwargs)
+
+    monkeypatch.setattr(relprecond.evaluate, "fit_models", counted)
+    ended = {}
+    run_cells(jobs, processes=1, done=lambda j, result, error: ended.setdefault(j.path, (result, error)))
+    assert sorted(trainings) == sorted([(plugin, 2) for plugin in plugins] + [("centroid_box", 1)])
+    assert sum(result["training_reused"] for result, _ in ended.values()) == 3
+    # Each result is the one a cell that trained alone makes.
+    volatile = {"seconds", "training_reused", "split"}
+    for j in jobs:
+        result, error = ended[j.path]
+        assert error is None, error
+        alone = relprecond.evaluate.evaluate_plugin(j.config, registry=registry)
+        assert {k: v for k, v in result.items() if k not in volatile} == {k: v for k, v in alone.items() if k not in volatile}

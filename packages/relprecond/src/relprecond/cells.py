@@ -19,9 +19,10 @@ from pathlib import Path
 from typing import Any
 
 from relprecond.config import EvalConfig
-from relprecond.evaluate import evaluate_plugin, read_task_file, resolve_encoder, write_result
+from relprecond.evaluate import TrainedModels, evaluate_plugin, read_task_file, resolve_encoder, training_settings, write_result
 from relprecond.inputs import ENCODER_INPUTS, Encoder, cached_relations, file_digest
 from relprecond.plugins import PluginRegistry, load_registry
+from relprecond.splits import Split
 
 #: The value of a key that cells cached before it existed were made with.
 _KEY_DEFAULTS = {"test_part": "test"}
@@ -75,13 +76,16 @@ def cached_result(job: CellJob, *, registry: PluginRegistry | None = None) -> di
     return cached if same else None
 
 
-def run_cell(job: CellJob, *, registry: PluginRegistry | None = None, progress: bool = False) -> dict[str, Any]:
-    """The cached result of ``job``, else a new one, written to its path."""
+def run_cell(
+    job: CellJob, *, registry: PluginRegistry | None = None, progress: bool = False, trained: TrainedModels | None = None
+) -> dict[str, Any]:
+    """The cached result of ``job``, else a new one, written to its path (``trained``: the last training,
+    :class:`relprecond.evaluate.TrainedModels`)."""
     registry = registry if registry is not None else load_registry()
     cached = cached_result(job, registry=registry)
     if cached is not None:
         return cached
-    result = evaluate_plugin(job.config, registry=registry, progress=progress)
+    result = evaluate_plugin(job.config, registry=registry, progress=progress, trained=trained)
     job.path.parent.mkdir(parents=True, exist_ok=True)
     write_result(result, job.path)
     return result
@@ -116,26 +120,28 @@ def prepare_relations(
 
 def work_units(jobs: Sequence[CellJob], registry: PluginRegistry) -> list[list[CellJob]]:
     """``jobs`` in the units the cell processes take, the slowest first (started last, a slow cell runs on
-    while the other processes idle): the cells of a model that reads the scene itself (Real2Sim, which
-    simulates it) on one task file form one unit, run one after another in one process, so that the scenes
-    that process simulated serve every split that shares them (the module's cache); every other cell is a
-    unit of its own. Slow units are those of models that read the scene grid or the scene, the longest first;
-    ties keep the order of ``jobs``."""
+    while the other processes idle). A unit runs one after another in one process: the cells of a model that
+    reads the scene itself (Real2Sim, which simulates it) on one task file, so that the scenes that process
+    simulated serve every split that shares them (the module's cache); the cells of any other model that
+    train alike (the same plugin, task file, settings and training pools, tested on other pools or files),
+    so that they train once (:class:`relprecond.evaluate.TrainedModels`). Slow units are those of models
+    that read the scene grid or the scene, the longest first; ties keep the order of ``jobs``."""
 
     def consumes(job: CellJob) -> frozenset[str]:
         return _consumes(registry, job.config.plugin)
 
     units: list[list[CellJob]] = []
-    shared: dict[tuple[str, Path, Path | None], list[CellJob]] = {}
+    shared: dict[tuple[Any, ...], list[CellJob]] = {}
     for job in jobs:
+        config = job.config
         if "scene" in consumes(job):
-            key = (job.config.plugin, job.config.task_file, job.config.test_task)
-            if key not in shared:
-                shared[key] = []
-                units.append(shared[key])
-            shared[key].append(job)
+            key: tuple[Any, ...] = ("scene", config.plugin, config.task_file, config.test_task)
         else:
-            units.append([job])
+            key = ("training", config.split.train if isinstance(config.split, Split) else config.split, training_settings(config))
+        if key not in shared:
+            shared[key] = []
+            units.append(shared[key])
+        shared[key].append(job)
     return sorted(units, key=lambda unit: (not consumes(unit[0]) & _SLOW_INPUTS, -len(unit)))
 
 
@@ -153,21 +159,22 @@ def cell_device(registry: PluginRegistry, plugin: str, device: str, *, host: boo
 
 
 def _outcome(
-    job: CellJob, *, registry: PluginRegistry | None = None, progress: bool = False
+    job: CellJob, *, registry: PluginRegistry | None = None, progress: bool = False, trained: TrainedModels | None = None
 ) -> tuple[dict[str, Any] | None, str | None]:
     """(:func:`run_cell`'s result, None), or (None, the error's text): one failing cell must not lose the others."""
     try:
-        return run_cell(job, registry=registry, progress=progress), None
+        return run_cell(job, registry=registry, progress=progress, trained=trained), None
     except Exception as error:
         return None, _error_text(error)
 
 
 def _run_unit(jobs: Sequence[CellJob], threads: int) -> list[tuple[dict[str, Any] | None, str | None]]:
-    """Each job's :func:`_outcome`, one after another in this process."""
+    """Each job's :func:`_outcome`, one after another in this process, which keeps the last training."""
     import torch
 
     torch.set_num_threads(threads)
-    return [_outcome(job) for job in jobs]
+    trained = TrainedModels()
+    return [_outcome(job, trained=trained) for job in jobs]
 
 
 def _error_text(error: BaseException) -> str:
@@ -215,10 +222,12 @@ def run_cells(
     on_cpu = [job for job in pending if job.config.device == "cpu"] if processes > 1 else []
     if len(on_cpu) < 2:
         on_cpu = []
-    here = [job for job in pending if job not in on_cpu]
+    # The cells run here in their units' order, so that those that train alike follow one another.
+    here = [job for unit in work_units([job for job in pending if job not in on_cpu], registry) for job in unit]
+    trained = TrainedModels()
     if not on_cpu:
         for job in here:
-            ended(job, *_outcome(job, registry=registry, progress=progress))
+            ended(job, *_outcome(job, registry=registry, progress=progress, trained=trained))
     else:
         # Spawned, not forked: this process may hold a CUDA context (the encoder), which a fork cannot use.
         spawn = multiprocessing.get_context("spawn")
@@ -240,7 +249,7 @@ def run_cells(
 
             # The cells on a GPU run here while the processes run the CPU's.
             for job in here:
-                ended(job, *_outcome(job, registry=registry, progress=progress))
+                ended(job, *_outcome(job, registry=registry, progress=progress, trained=trained))
                 collect([future for future in running if future.done()])
             for future in concurrent.futures.as_completed(list(running)):
                 collect([future])

@@ -13,7 +13,7 @@ import json
 import os
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, cast
@@ -33,6 +33,8 @@ from relsim.provenance import package_versions, source_revision
 
 #: A scene is predicted to satisfy the precondition where the model's probability is at least this.
 THRESHOLD = 0.5
+#: The fields of an :class:`EvalConfig` that choose the scenes a cell tests on, not how it trains.
+_TEST_FIELDS = frozenset({"split", "test_task", "test_part"})
 
 
 def resolve_encoder(path: Path | None) -> Path:
@@ -212,6 +214,41 @@ def fit_models(
     return estimators, selection
 
 
+def training_settings(config: EvalConfig) -> str:
+    """What a cell's trained models depend on besides its training scenes: its config without the fields that
+    choose the test scenes (JSON)."""
+    kept = {key: value for key, value in asdict(config).items() if key not in _TEST_FIELDS}
+    return json.dumps(kept, sort_keys=True, default=str)
+
+
+class TrainedModels:
+    """The models of the last training, for the next cell that trains on the same scenes the same way.
+
+    The cells of splits that train on the same pools (sweeping's three splits, cutting's 012-3 and 012-4,
+    unstacking's 345-7 and 345-diff) and a split's cells on other test files then train once: each seed's
+    model and the selection are the ones that cell would have trained, as selection and training read the
+    training split only. One training is kept, released before the next, so that a CNN's seeds do not pile
+    up on a card. ``reused``: how many cells took a kept training.
+    """
+
+    def __init__(self) -> None:
+        self._key: Hashable | None = None
+        self._models: tuple[list[Any], dict[str, Any] | None] | None = None
+        self.reused = 0
+
+    def fit(
+        self, key: Hashable, train: Callable[[], tuple[list[Any], dict[str, Any] | None]]
+    ) -> tuple[tuple[list[Any], dict[str, Any] | None], bool]:
+        """(the models of ``key``, whether they were kept): the kept ones, else ``train()``'s, then kept."""
+        if self._models is not None and key == self._key:
+            self.reused += 1
+            return self._models, True
+        self._key, self._models = None, None
+        models = train()
+        self._key, self._models = key, models
+        return models, False
+
+
 def scenes_to_test(
     cell: Cell, config: EvalConfig, *, progress: bool = False
 ) -> tuple[list[TaskScene], dict[str, Any] | None, dict | None]:
@@ -230,8 +267,15 @@ def scenes_to_test(
     return chosen, {"path": str(config.test_task), "sha256": digest, "scenes": len(scenes), "part": config.test_part}, relations
 
 
-def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = None, progress: bool = False) -> dict[str, Any]:
-    """Run one evaluation; returns the result (JSON-compatible, see the module docstring)."""
+def evaluate_plugin(
+    config: EvalConfig,
+    *,
+    registry: PluginRegistry | None = None,
+    progress: bool = False,
+    trained: TrainedModels | None = None,
+) -> dict[str, Any]:
+    """Run one evaluation; returns the result (JSON-compatible, see the module docstring). ``trained``: take
+    its models where the last cell trained the same way (:class:`TrainedModels`), and keep this cell's."""
     start = time.perf_counter()
     cell = open_cell(config, registry=registry, progress=progress)
     model, split = cell.model, cell.split
@@ -270,10 +314,14 @@ def evaluate_plugin(config: EvalConfig, *, registry: PluginRegistry | None = Non
             "epoch": cell.encoder.run.epoch,
             "relations": config.relations,
         }
-    train_inputs = cell.inputs(cell.train, config)
     test_inputs = cell.inputs(test, config, test_relations)
     truth = np.array([s.label for s in test])
-    estimators, selection = fit_models(cell, config, train_inputs, progress=progress)
+    (estimators, selection), reused = (trained or TrainedModels()).fit(
+        (training_settings(config), cell.task_digest, tuple(s.index for s in cell.train), model.settings_digest(),
+         cell.encoder.digest if cell.encoder is not None else None),
+        lambda: fit_models(cell, config, cell.inputs(cell.train, config), progress=progress),
+    )  # fmt: skip
+    result["training_reused"] = reused
     if selection is not None:
         result["selection"] = selection
     runs, predictions, predicted_by_seed = [], [], []
