@@ -136,14 +136,18 @@ def test_cells_that_train_alike_train_once_and_score_as_if_each_had_trained(unst
     digest = file_digest(unstack_file)
     again = Split("3-3 again", "unstack", SPLIT.train, SPLIT.test, "the same training pools")
 
-    def job(plugin, split, seeds=(0, 1)):
-        config = EvalConfig(plugin, unstack_file, split, encoder, seeds, folds=2, scale="demo", grid_pool=4)
-        return CellJob(tmp_path / split.name / f"{plugin}-{len(seeds)}.json", config, digest)
+    def job(plugin, split, seeds=(0, 1), name="", **options):
+        config = EvalConfig(plugin, unstack_file, split, encoder, seeds, folds=2, scale="demo", grid_pool=4, **options)
+        return CellJob(tmp_path / split.name / f"{plugin}-{len(seeds)}{name}.json", config, digest)
 
     plugins = ("gnn_sparse", "centroid_box", "vgg")
-    jobs = [job(plugin, split) for split in (SPLIT, again) for plugin in plugins] + [job("centroid_box", again, (0,))]
+    jobs = [job(plugin, split) for split in (SPLIT, again) for plugin in plugins]
+    # Trained alike but tested on other scenes (every scene of a test file); trained otherwise: other seeds,
+    # the exact objects' relations.
+    jobs += [job("centroid_box", again, name="-all", test_task=unstack_file, test_part="all")]
+    jobs += [job("centroid_box", again, (0,)), job("gnn_sparse", again, name="-exact", relations="exact")]
     registry = relprecond.cells.load_registry()
-    assert sorted(len(unit) for unit in work_units(jobs, registry)) == [1, 2, 2, 2]
+    assert sorted(len(unit) for unit in work_units(jobs, registry)) == [1, 1, 2, 2, 3]
     trainings = []
     fit_models = relprecond.evaluate.fit_models
 
@@ -154,12 +158,36 @@ def test_cells_that_train_alike_train_once_and_score_as_if_each_had_trained(unst
     monkeypatch.setattr(relprecond.evaluate, "fit_models", counted)
     ended = {}
     run_cells(jobs, processes=1, done=lambda j, result, error: ended.setdefault(j.path, (result, error)))
-    assert sorted(trainings) == sorted([(plugin, 2) for plugin in plugins] + [("centroid_box", 1)])
-    assert sum(result["training_reused"] for result, _ in ended.values()) == 3
-    # Each result is the one a cell that trained alone makes.
-    volatile = {"seconds", "training_reused", "split"}
+    assert sorted(trainings) == sorted([(plugin, 2) for plugin in plugins] + [("centroid_box", 1), ("gnn_sparse", 2)])
+    assert sum(result["training_reused"] for result, _ in ended.values()) == 4
+    assert ended[jobs[6].path][0]["test_scenes"] == 48 and ended[jobs[4].path][0]["test_scenes"] == 16
+    # Each result is the one a cell that trained alone makes, its own split's.
     for j in jobs:
         result, error = ended[j.path]
         assert error is None, error
+        assert result["split"]["name"] == j.config.split.name
         alone = relprecond.evaluate.evaluate_plugin(j.config, registry=registry)
+        volatile = {"seconds", "training_reused"}
         assert {k: v for k, v in result.items() if k not in volatile} == {k: v for k, v in alone.items() if k not in volatile}
+    # A cell whose process failed after it wrote its result keeps it; one that wrote none fails.
+    assert relprecond.cells._written_or(jobs[0], "process died", registry)[0] == json.loads(json.dumps(ended[jobs[0].path][0]))
+    unwritten = dataclasses.replace(jobs[0], path=tmp_path / "never.json")
+    assert relprecond.cells._written_or(unwritten, "process died", registry) == (None, "process died")
+
+
+def test_cells_of_the_paper_splits_that_train_on_the_same_pools_share_a_unit_by_name_or_split(tmp_path):
+    registry = relprecond.cells.load_registry()
+
+    def job(split, plugin="gnn"):
+        name = split if isinstance(split, str) else split.name
+        return CellJob(tmp_path / f"{name}.json", EvalConfig(plugin, tmp_path / "t.mcap", split, None, (0,)), "0")
+
+    listed = Split("mine", "sweep", [(3, "standard"), (4, "standard")], [(6, "standard")], "pools as lists")
+    named = [job("34-4"), job("34-6"), job(listed), job("34-6diff", "rn"), job("01-2"), job("012-3"), job("012-4")]
+    units = work_units(named, registry)
+    assert [[j.path.stem for j in unit] for unit in units] == [
+        ["34-4", "34-6", "mine"],
+        ["012-3", "012-4"],
+        ["34-6diff"],
+        ["01-2"],
+    ]

@@ -22,7 +22,7 @@ from relprecond.config import EvalConfig
 from relprecond.evaluate import TrainedModels, evaluate_plugin, read_task_file, resolve_encoder, training_settings, write_result
 from relprecond.inputs import ENCODER_INPUTS, Encoder, cached_relations, file_digest
 from relprecond.plugins import PluginRegistry, load_registry
-from relprecond.splits import Split
+from relprecond.splits import SPLITS, Split
 
 #: The value of a key that cells cached before it existed were made with.
 _KEY_DEFAULTS = {"test_part": "test"}
@@ -137,12 +137,23 @@ def work_units(jobs: Sequence[CellJob], registry: PluginRegistry) -> list[list[C
         if "scene" in consumes(job):
             key: tuple[Any, ...] = ("scene", config.plugin, config.task_file, config.test_task)
         else:
-            key = ("training", config.split.train if isinstance(config.split, Split) else config.split, training_settings(config))
+            key = ("training", _training_pools(config.split), training_settings(config))
         if key not in shared:
             shared[key] = []
             units.append(shared[key])
         shared[key].append(job)
     return sorted(units, key=lambda unit: (not consumes(unit[0]) & _SLOW_INPUTS, -len(unit)))
+
+
+def _training_pools(split: str | Split) -> tuple[Any, ...] | str:
+    """The (count, family) pools ``split`` trains on, for a name the pools of the paper's split of that name
+    (the name itself where none or several tasks have one)."""
+    if isinstance(split, str):
+        named = [splits[split] for splits in SPLITS.values() if split in splits]
+        if len(named) != 1:
+            return split
+        split = named[0]
+    return tuple(tuple(pool) for pool in split.train)
 
 
 def _consumes(registry: PluginRegistry, plugin: str) -> frozenset[str]:
@@ -175,6 +186,12 @@ def _run_unit(jobs: Sequence[CellJob], threads: int) -> list[tuple[dict[str, Any
     torch.set_num_threads(threads)
     trained = TrainedModels()
     return [_outcome(job, trained=trained) for job in jobs]
+
+
+def _written_or(job: CellJob, error: str, registry: PluginRegistry) -> tuple[dict[str, Any] | None, str | None]:
+    """(the result ``job`` wrote, None) if it wrote one before its process failed, else (None, ``error``)."""
+    written = cached_result(job, registry=registry)
+    return (written, None) if written is not None else (None, error)
 
 
 def _error_text(error: BaseException) -> str:
@@ -228,6 +245,7 @@ def run_cells(
     if not on_cpu:
         for job in here:
             ended(job, *_outcome(job, registry=registry, progress=progress, trained=trained))
+        trained.clear()
     else:
         # Spawned, not forked: this process may hold a CUDA context (the encoder), which a fork cannot use.
         spawn = multiprocessing.get_context("spawn")
@@ -242,8 +260,8 @@ def run_cells(
                     unit = running.pop(future)
                     try:
                         outcomes = future.result()
-                    except Exception as error:  # the process itself failed: every cell of its unit did
-                        outcomes = [(None, _error_text(error))] * len(unit)
+                    except Exception as error:  # the process itself failed: every cell of its unit it had not ended
+                        outcomes = [_written_or(job, _error_text(error), registry) for job in unit]
                     for job, (result, error_text) in zip(unit, outcomes, strict=True):
                         ended(job, result, error_text)
 
@@ -251,6 +269,7 @@ def run_cells(
             for job in here:
                 ended(job, *_outcome(job, registry=registry, progress=progress, trained=trained))
                 collect([future for future in running if future.done()])
+            trained.clear()  # not kept on a card while the processes end
             for future in concurrent.futures.as_completed(list(running)):
                 collect([future])
     if bar is not None:

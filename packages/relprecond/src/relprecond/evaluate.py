@@ -227,8 +227,10 @@ class TrainedModels:
     The cells of splits that train on the same pools (sweeping's three splits, cutting's 012-3 and 012-4,
     unstacking's 345-7 and 345-diff) and a split's cells on other test files then train once: each seed's
     model and the selection are the ones that cell would have trained, as selection and training read the
-    training split only. One training is kept, released before the next, so that a CNN's seeds do not pile
-    up on a card. ``reused``: how many cells took a kept training.
+    training split only, and a model's ``predict`` leaves it as it was (the plugin contract,
+    :class:`relprecond.plugins.Estimator`). One training is kept, released before the next (or by
+    :meth:`clear`), so that a CNN's seeds do not pile up on a card. ``reused``: how many cells took a kept
+    training; such a cell's ``seconds`` hold no training.
     """
 
     def __init__(self) -> None:
@@ -243,10 +245,14 @@ class TrainedModels:
         if self._models is not None and key == self._key:
             self.reused += 1
             return self._models, True
-        self._key, self._models = None, None
+        self.clear()
         models = train()
         self._key, self._models = key, models
         return models, False
+
+    def clear(self) -> None:
+        """Let the kept training go."""
+        self._key, self._models = None, None
 
 
 def scenes_to_test(

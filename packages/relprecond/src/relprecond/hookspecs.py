@@ -31,7 +31,7 @@ class ModelSpec:
     Attributes:
         name: the model's name on the command line (``relprecond eval --plugin NAME``); unique over all
             plugins (a name that two plugins give can be used from neither, and the error names both).
-        factory: builds a fresh, untrained model for one run (one task, split and seed; see
+        factory: builds a fresh, untrained model for one run (one task, training split and seed; see
             :class:`relprecond.plugins.ModelContext` and :class:`relprecond.plugins.Estimator`). A model
             that also has ``select`` and ``adopt`` (:class:`relprecond.plugins.SelectingEstimator`) has its
             hyper-parameters chosen once per cell by k-fold cross-validation of the training split; one

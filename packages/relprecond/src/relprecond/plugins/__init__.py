@@ -79,7 +79,8 @@ class Estimator(Protocol):
         ...
 
     def predict(self, scenes: Sequence[SceneInputs]) -> np.ndarray:
-        """(N,) probabilities in [0, 1] that the precondition holds."""
+        """(N,) probabilities in [0, 1] that the precondition holds. It leaves the model as it was: one
+        trained model answers for every cell that trains alike (:class:`relprecond.evaluate.TrainedModels`)."""
         ...
 
 
