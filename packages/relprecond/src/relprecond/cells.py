@@ -245,7 +245,6 @@ def run_cells(
     if not on_cpu:
         for job in here:
             ended(job, *_outcome(job, registry=registry, progress=progress, trained=trained))
-        trained.clear()
     else:
         # Spawned, not forked: this process may hold a CUDA context (the encoder), which a fork cannot use.
         spawn = multiprocessing.get_context("spawn")

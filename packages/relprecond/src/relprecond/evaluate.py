@@ -229,21 +229,19 @@ class TrainedModels:
     model and the selection are the ones that cell would have trained, as selection and training read the
     training split only, and a model's ``predict`` leaves it as it was (the plugin contract,
     :class:`relprecond.plugins.Estimator`). One training is kept, released before the next (or by
-    :meth:`clear`), so that a CNN's seeds do not pile up on a card. ``reused``: how many cells took a kept
-    training; such a cell's ``seconds`` hold no training.
+    :meth:`clear`), so that a CNN's seeds do not pile up on a card. A cell that takes a kept training says
+    so (``training_reused``); its ``seconds`` hold no training.
     """
 
     def __init__(self) -> None:
         self._key: Hashable | None = None
         self._models: tuple[list[Any], dict[str, Any] | None] | None = None
-        self.reused = 0
 
     def fit(
         self, key: Hashable, train: Callable[[], tuple[list[Any], dict[str, Any] | None]]
     ) -> tuple[tuple[list[Any], dict[str, Any] | None], bool]:
         """(the models of ``key``, whether they were kept): the kept ones, else ``train()``'s, then kept."""
         if self._models is not None and key == self._key:
-            self.reused += 1
             return self._models, True
         self.clear()
         models = train()
