@@ -131,7 +131,9 @@ case "${1:-card}" in
   make-rounds)
     card=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o '[A-Z][0-9]\{2,4\}' | head -1 | tr A-Z a-z)
     # A warm-up of every object count of the preset: on CUDA Newton's solver compiles some kernels for a
-    # model's dofs a world (docs/design/tasks.md), which the timed run would otherwise pay.
+    # model's sizes, which the timed run would otherwise pay. One scene a count makes small models only: the
+    # kernel a model of many worlds compiles (56 s for 512 unstacking worlds on an H200, docs/design/tasks.md)
+    # is not warmed by it.
     for t in cut unstack sweep; do
       counts=$(python3 -c "from relprecond.splits import preset_pools; print(*sorted({p.count for p in preset_pools('$t', 'paper')}))")
       python3 -m relprecond make-task "$t" --counts $counts --scenes 1 --device cuda:0 --out "$work/warm.mcap" --force --no-progress
