@@ -13,7 +13,7 @@ from __future__ import annotations
 import functools
 import inspect
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -207,6 +207,20 @@ def add_driven_body(
     return body, joint
 
 
+class StepSettings(Protocol):
+    """What :meth:`Engine.stepping` reads of a simulation's settings (:class:`relsim.config.PhysicsConfig`,
+    :class:`relsim.multibody.MultiBodyPhysics`)."""
+
+    @property
+    def dt(self) -> float: ...
+    @property
+    def sample_steps(self) -> int: ...
+    @property
+    def solver_iterations(self) -> int: ...
+    @property
+    def point_friction(self) -> bool: ...
+
+
 class Engine:
     """Steel on a finalized model: reset, and advance one sample period of ``sample_steps`` steps.
 
@@ -265,6 +279,44 @@ class Engine:
                 with wp.ScopedCapture(device=device) as capture:
                     self._step(k)
                 self.graphs.append(capture.graph)
+
+    @classmethod
+    def stepping(
+        cls,
+        model: Any,
+        physics: StepSettings,
+        *,
+        device: str,
+        use_graph: bool = True,
+        before_step: Callable[[Engine], None] | None = None,
+        articulation_rows: int = 32,
+        free_body_rows: int = 512,
+        rigid_contact_max: int | None = None,
+    ) -> Engine:
+        """An engine of ``model`` with the time step, steps per sample, iterations and friction of ``physics``;
+        the other arguments as the constructor's."""
+        return cls(
+            model,
+            dt=physics.dt,
+            sample_steps=physics.sample_steps,
+            iterations=physics.solver_iterations,
+            point_friction=physics.point_friction,
+            device=device,
+            use_graph=use_graph,
+            before_step=before_step,
+            articulation_rows=articulation_rows,
+            free_body_rows=free_body_rows,
+            rigid_contact_max=rigid_contact_max,
+        )
+
+    def carry_weight(self, dofs: np.ndarray, weight: float) -> np.ndarray:
+        """The robot carries ``weight`` [N] of each driven body: an upward force on the z axis of the (N,)
+        prismatic ``dofs`` of their drives (the x, y, z axes first), for every step from now on; returns the
+        (joint_dof_count,) float32 joint forces set."""
+        joint_f = np.zeros(self.model.joint_dof_count, dtype=np.float32)
+        joint_f[np.asarray(dofs) + 2] = weight
+        self.control.joint_f.assign(joint_f)
+        return joint_f
 
     def _step(self, k: int) -> None:
         """Step ``k`` of a period: from ``states[k % 2]`` to the other state."""

@@ -278,12 +278,9 @@ class _MultiBodyWorld:
             self.dof_start = wp.array(dof_start, dtype=int, device=device)
             self.coord_start = wp.array(model.joint_q_start.numpy()[joints].astype(np.int32), dtype=int, device=device)
             self.displacement = wp.array(np.array([d for _, d in tools], dtype=np.float32), dtype=wp.vec3, device=device)
-        self.engine = Engine(
+        self.engine = Engine.stepping(
             model,
-            dt=physics.dt,
-            sample_steps=physics.sample_steps,
-            iterations=physics.solver_iterations,
-            point_friction=physics.point_friction,
+            physics,
             device=device,
             use_graph=use_graph,
             before_step=self._drive if tools else None,
@@ -291,9 +288,7 @@ class _MultiBodyWorld:
             free_body_rows=physics.body_contact_rows,
         )
         if tools:
-            joint_f = np.zeros(model.joint_dof_count, dtype=np.float32)
-            joint_f[dof_start + 2] = physics.tool_mass * physics.gravity  # the robot carries the tool's weight
-            self.engine.control.joint_f.assign(joint_f)
+            self.engine.carry_weight(dof_start, physics.tool_mass * physics.gravity)
 
     def _drive(self, engine: Engine) -> None:
         drive_targets = kernels().drive_targets

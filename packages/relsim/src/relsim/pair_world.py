@@ -242,21 +242,16 @@ class PairWorld:
         self.dof_start = model.joint_qd_start.numpy()[: self.worlds].astype(np.int32)
         self.displacement = wp.zeros(self.worlds, dtype=wp.vec3, device=device)
         self.dof_start_device = wp.array(self.dof_start, dtype=int, device=device)
-        self.engine = Engine(
+        self.engine = Engine.stepping(
             model,
-            dt=physics.dt,
-            sample_steps=physics.sample_steps,
-            iterations=physics.solver_iterations,
-            point_friction=physics.point_friction,
+            physics,
             device=device,
             use_graph=use_graph,
             before_step=self._drive,
             # The built layout's capacity (one shape pair per world): parked pairs never touch.
             rigid_contact_max=_contact_capacity(self.worlds) if reuse else None,
         )
-        joint_f = np.zeros(model.joint_dof_count, dtype=np.float32)
-        joint_f[self.dof_start + 2] = physics.referrant_mass * physics.gravity  # the robot carries the weight
-        self.engine.control.joint_f.assign(joint_f)
+        joint_f = self.engine.carry_weight(self.dof_start, physics.referrant_mass * physics.gravity)
         # The robot's drives and weight compensation as built, and the worlds where they are off now (a release).
         self._held = (
             model.joint_target_ke.numpy().copy(),
