@@ -316,12 +316,14 @@ REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
         grid_pool=4,
         measures=False,
     ),
+    # the encoder at 4 epochs: what fits beside the recording, the task files and the cells in 25 minutes on
+    # one H100 by the stages' measured rates (an epoch of the 100,000 scenes takes about 0.9 min there)
     "paper": ReproducePreset(
         name="paper",
         pair_scenes=100_000,
         held_scenes=2000,
         encoder="paper",
-        encoder_epochs=10,
+        encoder_epochs=4,
         task_preset="paper",
         seeds=10,
         folds=5,
