@@ -208,7 +208,7 @@ def add_driven_body(
 
 
 class StepSettings(Protocol):
-    """What :meth:`Engine.stepping` reads of a simulation's settings (:class:`relsim.config.PhysicsConfig`,
+    """What :class:`Engine` reads of a simulation's settings (:class:`relsim.config.PhysicsConfig`,
     :class:`relsim.multibody.MultiBodyPhysics`)."""
 
     @property
@@ -226,9 +226,9 @@ class Engine:
 
     Args:
         model: the finalized Newton model (all worlds).
-        dt: time step [s]; sample_steps: steps per :meth:`advance`.
-        iterations: Gauss-Seidel iterations; point_friction: Steel's point friction instead of friction
-            patches (see :class:`relsim.config.PhysicsConfig`).
+        physics: its ``dt`` (time step [s]), ``sample_steps`` (steps per :meth:`advance`),
+            ``solver_iterations`` (Gauss-Seidel iterations) and ``point_friction`` (Steel's point friction
+            instead of friction patches, see :class:`relsim.config.PhysicsConfig`).
         before_step: launches the caller's kernels before every step (drive targets); it is captured in
             the graph, so it must only launch kernels on arrays that live as long as the engine.
         articulation_rows: constraint rows per articulation (Steel's ``articulation_constraint_max``): a
@@ -242,11 +242,8 @@ class Engine:
     def __init__(
         self,
         model: Any,
+        physics: StepSettings,
         *,
-        dt: float,
-        sample_steps: int,
-        iterations: int,
-        point_friction: bool,
         device: str,
         use_graph: bool = True,
         before_step: Callable[[Engine], None] | None = None,
@@ -256,11 +253,11 @@ class Engine:
     ) -> None:
         wp, newton = warp_and_newton()
         self.wp, self.model, self.device = wp, model, device
-        self.dt, self.sample_steps, self.before_step = dt, sample_steps, before_step
+        self.dt, self.sample_steps, self.before_step = physics.dt, physics.sample_steps, before_step
         self.solver = newton.solvers.SolverSteel(
             model,
-            iterations=iterations,
-            friction_anchor_beta=0.0 if point_friction else None,
+            iterations=physics.solver_iterations,
+            friction_anchor_beta=0.0 if physics.point_friction else None,
             articulation_constraint_max=articulation_rows,
             free_body_constraint_max=free_body_rows,
         )
@@ -275,39 +272,10 @@ class Engine:
         self.graphs: list[Any] = []
         if use_graph:
             self.reset()
-            for k in range(min(2, sample_steps)):
+            for k in range(min(2, self.sample_steps)):
                 with wp.ScopedCapture(device=device) as capture:
                     self._step(k)
                 self.graphs.append(capture.graph)
-
-    @classmethod
-    def stepping(
-        cls,
-        model: Any,
-        physics: StepSettings,
-        *,
-        device: str,
-        use_graph: bool = True,
-        before_step: Callable[[Engine], None] | None = None,
-        articulation_rows: int = 32,
-        free_body_rows: int = 512,
-        rigid_contact_max: int | None = None,
-    ) -> Engine:
-        """An engine of ``model`` with the time step, steps per sample, iterations and friction of ``physics``;
-        the other arguments as the constructor's."""
-        return cls(
-            model,
-            dt=physics.dt,
-            sample_steps=physics.sample_steps,
-            iterations=physics.solver_iterations,
-            point_friction=physics.point_friction,
-            device=device,
-            use_graph=use_graph,
-            before_step=before_step,
-            articulation_rows=articulation_rows,
-            free_body_rows=free_body_rows,
-            rigid_contact_max=rigid_contact_max,
-        )
 
     def carry_weight(self, dofs: np.ndarray, weight: float) -> np.ndarray:
         """The robot carries ``weight`` [N] of each driven body: an upward force on the z axis of the (N,)

@@ -278,7 +278,7 @@ class _MultiBodyWorld:
             self.dof_start = wp.array(dof_start, dtype=int, device=device)
             self.coord_start = wp.array(model.joint_q_start.numpy()[joints].astype(np.int32), dtype=int, device=device)
             self.displacement = wp.array(np.array([d for _, d in tools], dtype=np.float32), dtype=wp.vec3, device=device)
-        self.engine = Engine.stepping(
+        self.engine = Engine(
             model,
             physics,
             device=device,

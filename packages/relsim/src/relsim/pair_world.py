@@ -242,7 +242,7 @@ class PairWorld:
         self.dof_start = model.joint_qd_start.numpy()[: self.worlds].astype(np.int32)
         self.displacement = wp.zeros(self.worlds, dtype=wp.vec3, device=device)
         self.dof_start_device = wp.array(self.dof_start, dtype=int, device=device)
-        self.engine = Engine.stepping(
+        self.engine = Engine(
             model,
             physics,
             device=device,
