@@ -4,6 +4,9 @@ the paper's, and a second run recomputes nothing."""
 import dataclasses
 import importlib
 import json
+import subprocess
+import sys
+import time
 
 import pytest
 
@@ -11,7 +14,7 @@ from relembed.checkpoint import load_checkpoint
 from relprecond.cli import main
 from relprecond.config import REPRODUCE_PRESETS, ReproduceConfig, ReproducePreset
 from relprecond.plugins import load_registry
-from relprecond.reproduce import plugin_names, reproduce
+from relprecond.reproduce import Stages, plugin_names, reproduce
 from relvox.options import read_config, write_config
 
 #: 32 + 16 pair scenes, one epoch of the small encoder at 36^3, the tiny unstacking pools of one split, one seed.
@@ -190,3 +193,35 @@ def test_the_paper_table_and_its_ablations_are_two_presets_and_a_run_names_its_p
     assert plugin_names(ReproduceConfig(preset=ablations), registry) == ["gnn", "gnn_sparse"]
     assert plugin_names(ReproduceConfig(preset=ablations, plugins=("rn",)), registry) == ["rn"]
     assert plugin_names(ReproduceConfig(preset=paper), registry) == sorted(registry.models)
+
+
+def test_a_run_killed_inside_a_stage_leaves_its_time_to_the_run_that_resumes_it(tmp_path):
+    script = (
+        "import sys, time\n"
+        "from pathlib import Path\n"
+        "from relprecond.reproduce import Stages\n"
+        "Stages(Path(sys.argv[1]), print, every=0.05).run('slow', lambda: time.sleep(120))\n"
+    )
+    started = time.monotonic()
+    process = subprocess.Popen([sys.executable, "-c", script, str(tmp_path)], stdout=subprocess.DEVNULL)
+    path = tmp_path / "timings.json"
+    try:
+        while time.monotonic() - started < 60 and not (path.is_file() and json.loads(path.read_text())["slow"] >= 0.3):
+            time.sleep(0.05)
+    finally:
+        process.kill()  # no chance to write anything more
+        process.wait()
+    left = json.loads(path.read_text())["slow"]
+    assert 0.3 <= left <= time.monotonic() - started
+    stages = Stages(tmp_path, lambda message: None)
+    stages.run("slow", lambda: None)  # resumed: the stage ends at once, after the time already spent
+    assert left <= stages.seconds["slow"] < left + 1.0
+
+    def failing():
+        time.sleep(0.1)
+        raise RuntimeError("a stage that fails")
+
+    with pytest.raises(RuntimeError, match="a stage that fails"):
+        stages.run("failing", failing)
+    kept = json.loads(path.read_text())
+    assert kept["failing"] >= 0.1 and kept["slow"] == stages.seconds["slow"]

@@ -12,6 +12,7 @@ import contextlib
 import dataclasses
 import functools
 import json
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -39,21 +40,40 @@ if TYPE_CHECKING:
 
 
 class Stages:
-    """Wall time of each stage, kept in ``timings.json`` across resumed runs."""
+    """Wall time of each stage, kept in ``timings.json`` across resumed runs. While a stage runs its seconds
+    are written every ``every`` seconds, so that a run stopped inside a stage (a time limit, a lost machine)
+    leaves the time it spent there, to within ``every``, to the run that resumes it; a stage that fails
+    keeps its time too."""
 
-    def __init__(self, folder: Path, say: Callable[[str], None]) -> None:
+    def __init__(self, folder: Path, say: Callable[[str], None], *, every: float = 10.0) -> None:
         self.path = folder / "timings.json"
-        self.say = say
+        self.say, self.every = say, every
         self.seconds: dict[str, float] = json.loads(self.path.read_text()) if self.path.is_file() else {}
+        self._writing = threading.Lock()
+
+    def _write(self) -> None:
+        with self._writing, replace_when_complete(self.path) as stream:
+            stream.write((json.dumps(self.seconds, indent=2) + "\n").encode())
 
     def run(self, name: str, work: Callable[[], Any]) -> Any:
         self.say(f"[{name}]")
-        start = time.perf_counter()
-        result = work()
-        self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
-        with replace_when_complete(self.path) as stream:
-            stream.write((json.dumps(self.seconds, indent=2) + "\n").encode())
-        return result
+        before, start = self.seconds.get(name, 0.0), time.perf_counter()
+        stop = threading.Event()
+
+        def beat() -> None:
+            while not stop.wait(self.every):
+                self.seconds[name] = before + time.perf_counter() - start
+                self._write()
+
+        beating = threading.Thread(target=beat, name=f"timings of {name}", daemon=True)
+        beating.start()
+        try:
+            return work()
+        finally:
+            stop.set()
+            beating.join()
+            self.seconds[name] = before + time.perf_counter() - start
+            self._write()
 
 
 class _Bar:
@@ -364,7 +384,13 @@ def write_report(
         lines += section
     lines += ["## The relation encoder on held-out pair scenes", "", "```", encoder.get("text", "not run"), "```", ""]
     tail = _in_short(folder, preset, cells, summaries)
-    lines += ["## Wall time per stage", "", "| stage | seconds |", "|---|---|"]
+    lines += [
+        "## Wall time per stage",
+        "",
+        "Summed over the runs that worked on each stage, those stopped inside it included.",
+        "",
+    ]
+    lines += ["| stage | seconds |", "|---|---|"]
     lines += [f"| {stage} | {value:.0f} |" for stage, value in seconds.items()]
     if failures:
         lines += ["", "## Cells that failed", ""] + [f"- {cell}: {message}" for cell, message in failures.items()]
