@@ -317,7 +317,7 @@ REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
         measures=False,
     ),
     # the encoder at 4 epochs: what fits beside the recording, the task files and the cells in 25 minutes on
-    # one H100 by the stages' measured rates (an epoch of the 100,000 scenes takes about 0.9 min there)
+    # one H100 by the stages' measured rates (an epoch of the 100,000 scenes takes about 0.85 min there)
     "paper": ReproducePreset(
         name="paper",
         pair_scenes=100_000,

@@ -49,21 +49,21 @@ class Stages:
         self.path = folder / "timings.json"
         self.say, self.every = say, every
         self.seconds: dict[str, float] = json.loads(self.path.read_text()) if self.path.is_file() else {}
-        self._writing = threading.Lock()
-
-    def _write(self) -> None:
-        with self._writing, replace_when_complete(self.path) as stream:
-            stream.write((json.dumps(self.seconds, indent=2) + "\n").encode())
 
     def run(self, name: str, work: Callable[[], Any]) -> Any:
         self.say(f"[{name}]")
         before, start = self.seconds.get(name, 0.0), time.perf_counter()
         stop = threading.Event()
 
+        def note() -> None:
+            # Written by the beat while the stage runs, then once here after it has stopped: never both at once.
+            self.seconds[name] = before + time.perf_counter() - start
+            with replace_when_complete(self.path) as stream:
+                stream.write((json.dumps(self.seconds, indent=2) + "\n").encode())
+
         def beat() -> None:
             while not stop.wait(self.every):
-                self.seconds[name] = before + time.perf_counter() - start
-                self._write()
+                note()
 
         beating = threading.Thread(target=beat, name=f"timings of {name}", daemon=True)
         beating.start()
@@ -72,8 +72,7 @@ class Stages:
         finally:
             stop.set()
             beating.join()
-            self.seconds[name] = before + time.perf_counter() - start
-            self._write()
+            note()
 
 
 class _Bar:
